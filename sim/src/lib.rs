@@ -1,0 +1,33 @@
+//! AsyncDriver-rs simulator and judge.
+//!
+//! A closed-loop driving simulator faithful to nuPlan's reactive setting: 10 Hz, 15 s scenarios,
+//! an LQR + kinematic-bicycle ego, IDM agents, nuPlan's closed-loop metrics and score, a seeded
+//! generator of the 14 nuPlan challenge scenario types, and the log-replay, IDM and PDM-Closed
+//! baselines.
+//!
+//! Module map (data → simulation → judgement):
+//! - [`geometry`], [`map`], [`state`], [`scenario`]: the world model and its file format.
+//! - [`trajectory`], [`planner`]: what planners receive and return.
+//! - [`ego`]: LQR tracker and kinematic bicycle (nuPlan's two-stage controller).
+//! - [`agents`]: reactive IDM agents and log replay of everything else.
+//! - [`simulation`]: the closed loop, recording a [`history::SimulationHistory`].
+//! - [`metrics`]: nuPlan's metrics, the scenario score and the fixture conformance runner.
+//! - [`scenarios`]: procedural scenario generator, type classifiers, splits.
+//! - [`planners`]: log replay, IDM, PDM-Closed.
+//! - [`report`], [`render`]: tables, JSON/CSV, shard merging, bird's-eye pictures.
+
+pub mod agents;
+pub mod ego;
+pub mod geometry;
+pub mod history;
+pub mod map;
+pub mod metrics;
+pub mod planner;
+pub mod planners;
+pub mod render;
+pub mod report;
+pub mod scenario;
+pub mod scenarios;
+pub mod simulation;
+pub mod state;
+pub mod trajectory;

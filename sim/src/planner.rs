@@ -1,0 +1,61 @@
+//! The one interface every planner implements.
+
+use crate::map::{LaneId, Map, RoadblockId};
+use crate::state::{EgoState, SignalState, TrackedObject, VehicleParameters};
+use crate::trajectory::Trajectory;
+
+/// Given to a planner once, before iteration 0.
+#[derive(Debug, Clone, Copy)]
+pub struct PlannerInitialization<'a> {
+    pub map: &'a Map,
+    /// Mission route, in order.
+    pub route_roadblocks: &'a [RoadblockId],
+    pub vehicle: VehicleParameters,
+}
+
+/// What a planner observes at one iteration.
+#[derive(Debug, Clone, Copy)]
+pub struct PlannerInput<'a> {
+    pub iteration: usize,
+    /// Ego states over the history buffer, oldest first; the last one is the current state.
+    pub ego_history: &'a [EgoState],
+    /// Observed objects at the same steps as `ego_history`.
+    pub object_history: &'a [Vec<TrackedObject>],
+    /// Current light state of every signalised connector that has a record.
+    pub traffic_lights: &'a [(LaneId, SignalState)],
+    pub map: &'a Map,
+    pub route_roadblocks: &'a [RoadblockId],
+    pub vehicle: VehicleParameters,
+}
+
+impl PlannerInput<'_> {
+    pub fn current_ego(&self) -> &EgoState {
+        self.ego_history.last().expect("history buffer is never empty")
+    }
+
+    pub fn current_objects(&self) -> &[TrackedObject] {
+        self.object_history.last().map_or(&[], |v| v.as_slice())
+    }
+
+    pub fn light_of(&self, lane: LaneId) -> Option<SignalState> {
+        self.traffic_lights.iter().find(|(l, _)| *l == lane).map(|(_, s)| *s)
+    }
+}
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum PlannerError {
+    #[error("planner failed: {0}")]
+    Failed(String),
+}
+
+pub trait Planner: Send {
+    /// Short name used in reports (`log-replay`, `idm`, `pdm-closed`, ...).
+    fn name(&self) -> &str;
+
+    fn initialize(&mut self, _init: &PlannerInitialization) -> Result<(), PlannerError> {
+        Ok(())
+    }
+
+    /// An 8 s trajectory at 0.1 s starting at the current ego state (global frame).
+    fn compute_trajectory(&mut self, input: &PlannerInput) -> Result<Trajectory, PlannerError>;
+}

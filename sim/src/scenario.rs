@@ -1,0 +1,323 @@
+//! Scenarios and their file format.
+//!
+//! A scenario is a recorded (or generated) log: the map, the expert ego trajectory, every
+//! agent's track and every signalised connector's light state, sampled at `dt` (0.1 s). Log step
+//! `t0_index` is the simulation's iteration 0; the steps before it fill the planner's 2 s history
+//! buffer, and the log continues past the last iteration so that the expert's 8 s future exists
+//! at every iteration.
+//!
+//! # File format (version [`FORMAT_VERSION`])
+//! The [`Scenario`] struct serialised with serde: `.json` files are human-readable JSON,
+//! `.bin` files are bincode 2 (`config::standard()`) of the same struct. Every file starts with
+//! `format_version`; readers refuse other versions. Coordinates are metres in a local planar
+//! frame (x east, y north), headings radians CCW, times seconds, speeds m/s. See the README
+//! section "Scenario files" for the field list.
+
+use crate::map::{LaneId, Map, MapError, RoadblockId};
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, TrackedObject};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_VERSION: u32 = 1;
+
+/// The 14 nuPlan challenge scenario types, with the ids AsyncDriver's evaluation uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScenarioType {
+    StartingLeftTurn = 0,
+    StartingRightTurn = 1,
+    StartingStraightTrafficLightIntersectionTraversal = 2,
+    StoppingWithLead = 3,
+    HighLateralAcceleration = 4,
+    HighMagnitudeSpeed = 5,
+    LowMagnitudeSpeed = 6,
+    TraversingPickupDropoff = 7,
+    WaitingForPedestrianToCross = 8,
+    BehindLongVehicle = 9,
+    StationaryInTraffic = 10,
+    NearMultipleVehicles = 11,
+    ChangingLane = 12,
+    FollowingLaneWithLead = 13,
+}
+
+impl ScenarioType {
+    pub const ALL: [ScenarioType; 14] = [
+        ScenarioType::StartingLeftTurn,
+        ScenarioType::StartingRightTurn,
+        ScenarioType::StartingStraightTrafficLightIntersectionTraversal,
+        ScenarioType::StoppingWithLead,
+        ScenarioType::HighLateralAcceleration,
+        ScenarioType::HighMagnitudeSpeed,
+        ScenarioType::LowMagnitudeSpeed,
+        ScenarioType::TraversingPickupDropoff,
+        ScenarioType::WaitingForPedestrianToCross,
+        ScenarioType::BehindLongVehicle,
+        ScenarioType::StationaryInTraffic,
+        ScenarioType::NearMultipleVehicles,
+        ScenarioType::ChangingLane,
+        ScenarioType::FollowingLaneWithLead,
+    ];
+
+    pub fn id(self) -> usize {
+        self as usize
+    }
+
+    pub fn from_id(id: usize) -> Option<Self> {
+        Self::ALL.get(id).copied()
+    }
+
+    /// nuPlan's name for the type.
+    pub fn name(self) -> &'static str {
+        match self {
+            ScenarioType::StartingLeftTurn => "starting_left_turn",
+            ScenarioType::StartingRightTurn => "starting_right_turn",
+            ScenarioType::StartingStraightTrafficLightIntersectionTraversal => {
+                "starting_straight_traffic_light_intersection_traversal"
+            }
+            ScenarioType::StoppingWithLead => "stopping_with_lead",
+            ScenarioType::HighLateralAcceleration => "high_lateral_acceleration",
+            ScenarioType::HighMagnitudeSpeed => "high_magnitude_speed",
+            ScenarioType::LowMagnitudeSpeed => "low_magnitude_speed",
+            ScenarioType::TraversingPickupDropoff => "traversing_pickup_dropoff",
+            ScenarioType::WaitingForPedestrianToCross => "waiting_for_pedestrian_to_cross",
+            ScenarioType::BehindLongVehicle => "behind_long_vehicle",
+            ScenarioType::StationaryInTraffic => "stationary_in_traffic",
+            ScenarioType::NearMultipleVehicles => "near_multiple_vehicles",
+            ScenarioType::ChangingLane => "changing_lane",
+            ScenarioType::FollowingLaneWithLead => "following_lane_with_lead",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+}
+
+impl fmt::Display for ScenarioType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Where a scenario came from; importers also list what the source could not provide.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum ScenarioSource {
+    Generated { seed: u64 },
+    Waymo { file: String },
+    Argoverse2 { file: String },
+    CommonRoad { file: String },
+    Other { description: String },
+}
+
+/// One agent's recorded track.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentTrack {
+    pub id: u32,
+    pub kind: AgentKind,
+    pub length: f64,
+    pub width: f64,
+    /// State per log step (`None` where the agent is not observed); same length as the log.
+    pub states: Vec<Option<AgentState>>,
+}
+
+impl AgentTrack {
+    pub fn object_at(&self, step: usize) -> Option<TrackedObject> {
+        self.states.get(step).copied().flatten().map(|state| TrackedObject {
+            id: self.id,
+            kind: self.kind,
+            state,
+            length: self.length,
+            width: self.width,
+        })
+    }
+}
+
+/// The light state of one signalised lane connector, per log step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrafficLightTrack {
+    pub lane: LaneId,
+    pub states: Vec<SignalState>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Scenario {
+    pub format_version: u32,
+    /// Unique, file-name-safe name.
+    pub name: String,
+    pub source: ScenarioSource,
+    pub scenario_type: Option<ScenarioType>,
+    /// Log sample period (s).
+    pub dt: f64,
+    /// Log step of simulation iteration 0.
+    pub t0_index: usize,
+    /// Simulation iterations (150 for nuPlan's 15 s scenarios; fewer for short real logs).
+    pub num_iterations: usize,
+    pub map: Map,
+    /// Expert ego states per log step.
+    pub ego: Vec<EgoState>,
+    pub agents: Vec<AgentTrack>,
+    pub traffic_lights: Vec<TrafficLightTrack>,
+    /// Roadblocks of the mission route, in order.
+    pub route_roadblocks: Vec<RoadblockId>,
+    /// Notes on derived or missing content (importers flag defaults here).
+    #[serde(default)]
+    pub notes: Vec<String>,
+}
+
+/// A scenario file that could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioReadError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a scenario JSON file: {source}")]
+    Json { path: PathBuf, source: serde_json::Error },
+    #[error("{path}: not a scenario bincode file: {source}")]
+    Bincode { path: PathBuf, source: bincode::error::DecodeError },
+    #[error("{path}: unknown extension (expected .json or .bin)")]
+    Extension { path: PathBuf },
+    #[error("{path}: format version {found} is not supported (expected {FORMAT_VERSION})")]
+    Version { path: PathBuf, found: u32 },
+    #[error("{path}: invalid map: {source}")]
+    Map { path: PathBuf, source: MapError },
+    #[error("{path}: invalid scenario: {reason}")]
+    Invalid { path: PathBuf, reason: String },
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioWriteError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {source}")]
+    Json { path: PathBuf, source: serde_json::Error },
+    #[error("{path}: {source}")]
+    Bincode { path: PathBuf, source: bincode::error::EncodeError },
+    #[error("{path}: unknown extension (expected .json or .bin)")]
+    Extension { path: PathBuf },
+}
+
+impl Scenario {
+    /// Number of log steps.
+    pub fn log_len(&self) -> usize {
+        self.ego.len()
+    }
+
+    /// Log step of a simulation iteration.
+    pub fn log_step(&self, iteration: usize) -> usize {
+        self.t0_index + iteration
+    }
+
+    pub fn time_of_iteration(&self, iteration: usize) -> f64 {
+        self.log_step(iteration) as f64 * self.dt
+    }
+
+    /// Objects observed at a log step.
+    pub fn objects_at(&self, step: usize) -> Vec<TrackedObject> {
+        self.agents.iter().filter_map(|a| a.object_at(step)).collect()
+    }
+
+    /// Light states at a log step (connectors without a record are not listed).
+    pub fn lights_at(&self, step: usize) -> Vec<(LaneId, SignalState)> {
+        self.traffic_lights.iter().map(|t| (t.lane, t.states.get(step).copied().unwrap_or_default())).collect()
+    }
+
+    /// Checks internal consistency and builds the map index.
+    pub fn validate(&mut self) -> Result<(), String> {
+        if self.format_version != FORMAT_VERSION {
+            return Err(format!("format version {} != {FORMAT_VERSION}", self.format_version));
+        }
+        if !(self.dt > 0.0 && self.dt.is_finite()) {
+            return Err(format!("dt {} is not a positive number", self.dt));
+        }
+        let n = self.ego.len();
+        if self.num_iterations == 0 || self.t0_index + self.num_iterations > n {
+            return Err(format!(
+                "log has {n} steps but t0_index {} + num_iterations {} exceeds it",
+                self.t0_index, self.num_iterations
+            ));
+        }
+        for (i, e) in self.ego.iter().enumerate() {
+            let vals = [e.time_s, e.rear_axle.x, e.rear_axle.y, e.rear_axle.heading, e.velocity[0], e.velocity[1]];
+            if vals.iter().any(|v| !v.is_finite()) {
+                return Err(format!("ego state at step {i} has a non-finite value"));
+            }
+        }
+        for a in &self.agents {
+            if a.states.len() != n {
+                return Err(format!("agent {} has {} states, log has {n}", a.id, a.states.len()));
+            }
+            if !(a.length > 0.0 && a.width > 0.0 && a.length.is_finite() && a.width.is_finite()) {
+                return Err(format!("agent {} has a non-positive size", a.id));
+            }
+            for (i, s) in a.states.iter().enumerate() {
+                if let Some(s) = s {
+                    let vals = [s.center.x, s.center.y, s.center.heading, s.velocity[0], s.velocity[1]];
+                    if vals.iter().any(|v| !v.is_finite()) {
+                        return Err(format!("agent {} has a non-finite state at step {i}", a.id));
+                    }
+                }
+            }
+        }
+        for t in &self.traffic_lights {
+            if t.lane >= self.map.lanes.len() {
+                return Err(format!("traffic light refers to missing lane {}", t.lane));
+            }
+            if t.states.len() != n {
+                return Err(format!("traffic light of lane {} has {} states, log has {n}", t.lane, t.states.len()));
+            }
+        }
+        for &r in &self.route_roadblocks {
+            if r >= self.map.roadblocks.len() {
+                return Err(format!("route refers to missing roadblock {r}"));
+            }
+        }
+        self.map.validate().map_err(|e| e.to_string())
+    }
+
+    /// Reads a `.json` or `.bin` scenario file and validates it.
+    pub fn read(path: &Path) -> Result<Scenario, ScenarioReadError> {
+        let p = || path.to_path_buf();
+        let bytes = std::fs::read(path).map_err(|source| ScenarioReadError::Io { path: p(), source })?;
+        let mut sc: Scenario = match path.extension().and_then(|e| e.to_str()) {
+            Some("json") => {
+                // Check the version first so an old file gets a version error, not a field error.
+                #[derive(Deserialize)]
+                struct Header {
+                    format_version: u32,
+                }
+                let h: Header =
+                    serde_json::from_slice(&bytes).map_err(|source| ScenarioReadError::Json { path: p(), source })?;
+                if h.format_version != FORMAT_VERSION {
+                    return Err(ScenarioReadError::Version { path: p(), found: h.format_version });
+                }
+                serde_json::from_slice(&bytes).map_err(|source| ScenarioReadError::Json { path: p(), source })?
+            }
+            Some("bin") => {
+                let (sc, _): (Scenario, usize) = bincode::serde::decode_from_slice(&bytes, bincode::config::standard())
+                    .map_err(|source| ScenarioReadError::Bincode { path: p(), source })?;
+                sc
+            }
+            _ => return Err(ScenarioReadError::Extension { path: p() }),
+        };
+        if sc.format_version != FORMAT_VERSION {
+            return Err(ScenarioReadError::Version { path: p(), found: sc.format_version });
+        }
+        sc.validate().map_err(|reason| ScenarioReadError::Invalid { path: p(), reason })?;
+        Ok(sc)
+    }
+
+    /// Writes the scenario as `.json` or `.bin` depending on the extension.
+    pub fn write(&self, path: &Path) -> Result<(), ScenarioWriteError> {
+        let p = || path.to_path_buf();
+        let bytes = match path.extension().and_then(|e| e.to_str()) {
+            Some("json") => {
+                serde_json::to_vec(self).map_err(|source| ScenarioWriteError::Json { path: p(), source })?
+            }
+            Some("bin") => bincode::serde::encode_to_vec(self, bincode::config::standard())
+                .map_err(|source| ScenarioWriteError::Bincode { path: p(), source })?,
+            _ => return Err(ScenarioWriteError::Extension { path: p() }),
+        };
+        std::fs::write(path, bytes).map_err(|source| ScenarioWriteError::Io { path: p(), source })
+    }
+}
