@@ -1,0 +1,191 @@
+//! Batch evaluation: planners × scenarios in closed loop, in parallel, with sharding.
+
+use crate::history::SimulationHistory;
+use crate::metrics;
+use crate::planner::Planner;
+use crate::planners::idm::IdmPlanner;
+use crate::planners::log_replay::LogReplayPlanner;
+use crate::planners::pdm_closed::PdmClosedPlanner;
+use crate::report::ScenarioResult;
+use crate::scenario::{Scenario, ScenarioReadError};
+use crate::scenarios::{self, splits::Split};
+use crate::simulation::{self, SimulationConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The planners the simulator ships.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlannerKind {
+    LogReplay,
+    Idm,
+    PdmClosed,
+}
+
+impl PlannerKind {
+    pub const ALL: [PlannerKind; 3] = [PlannerKind::LogReplay, PlannerKind::Idm, PlannerKind::PdmClosed];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PlannerKind::LogReplay => "log-replay",
+            PlannerKind::Idm => "idm",
+            PlannerKind::PdmClosed => "pdm-closed",
+        }
+    }
+
+    /// A fresh planner for one scenario (log replay reads the scenario's expert log).
+    pub fn build(self, scenario: &Arc<Scenario>) -> Box<dyn Planner> {
+        match self {
+            PlannerKind::LogReplay => Box::new(LogReplayPlanner::new(Arc::clone(scenario))),
+            PlannerKind::Idm => Box::new(IdmPlanner::default()),
+            PlannerKind::PdmClosed => Box::new(PdmClosedPlanner::default()),
+        }
+    }
+}
+
+/// Where the scenarios of an evaluation come from.
+#[derive(Debug, Clone)]
+pub enum ScenarioSet {
+    /// A split defined in the repository (generated from seeds on the fly).
+    Split(Split),
+    /// Every `.json`/`.bin` scenario file in a directory (sorted by name).
+    Dir(PathBuf),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Read(#[from] ScenarioReadError),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("generating {ty} seed {seed}: {reason}")]
+    Generate { ty: String, seed: u64, reason: String },
+    #[error("shard {index}/{count} is invalid (need 0 <= index < count)")]
+    Shard { index: usize, count: usize },
+    #[error("simulating {scenario} with {planner}: {reason}")]
+    Simulation { scenario: String, planner: String, reason: String },
+    #[error("building the thread pool: {0}")]
+    Pool(String),
+}
+
+/// One unit of work: a scenario reference that can be materialised on a worker.
+#[derive(Debug, Clone)]
+enum ScenarioRef {
+    Generated { ty: crate::scenario::ScenarioType, seed: u64 },
+    File(PathBuf),
+}
+
+impl ScenarioRef {
+    fn load(&self) -> Result<Scenario, EvalError> {
+        match self {
+            ScenarioRef::Generated { ty, seed } => scenarios::generate(*ty, *seed).map_err(|e| EvalError::Generate {
+                ty: ty.name().to_string(),
+                seed: *seed,
+                reason: e.to_string(),
+            }),
+            ScenarioRef::File(p) => Ok(Scenario::read(p)?),
+        }
+    }
+}
+
+fn scenario_refs(set: &ScenarioSet) -> Result<Vec<ScenarioRef>, EvalError> {
+    match set {
+        ScenarioSet::Split(split) => {
+            Ok(split.entries.iter().map(|e| ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed }).collect())
+        }
+        ScenarioSet::Dir(dir) => {
+            let rd = std::fs::read_dir(dir).map_err(|source| EvalError::Io { path: dir.clone(), source })?;
+            let mut files: Vec<PathBuf> = rd
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| matches!(p.extension().and_then(|e| e.to_str()), Some("json" | "bin")))
+                .collect();
+            files.sort();
+            Ok(files.into_iter().map(ScenarioRef::File).collect())
+        }
+    }
+}
+
+/// Runs one planner on one scenario and scores it.
+pub fn evaluate_one(
+    scenario: &Arc<Scenario>,
+    kind: PlannerKind,
+    cfg: &SimulationConfig,
+) -> Result<(ScenarioResult, SimulationHistory), EvalError> {
+    let mut planner = kind.build(scenario);
+    let history = simulation::run_scenario(scenario, planner.as_mut(), cfg).map_err(|e| EvalError::Simulation {
+        scenario: scenario.name.clone(),
+        planner: kind.name().to_string(),
+        reason: e.to_string(),
+    })?;
+    let evaluation = metrics::evaluate(&history, scenario, &cfg.vehicle);
+    let result = ScenarioResult::new(scenario, kind.name(), evaluation.scores, &history);
+    Ok((result, history))
+}
+
+/// Options of a batch evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    pub planners: Vec<PlannerKind>,
+    pub jobs: usize,
+    /// (index, count): evaluate only scenarios whose position modulo `count` is `index`.
+    pub shard: (usize, usize),
+    pub simulation: SimulationConfig,
+    pub progress: bool,
+}
+
+/// Evaluates every planner on every scenario of the set (this shard), in parallel.
+pub fn evaluate_set(set: &ScenarioSet, opts: &EvalOptions) -> Result<Vec<ScenarioResult>, EvalError> {
+    let (index, count) = opts.shard;
+    if count == 0 || index >= count {
+        return Err(EvalError::Shard { index, count });
+    }
+    let refs: Vec<ScenarioRef> =
+        scenario_refs(set)?.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, r)| r).collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.jobs.max(1))
+        .build()
+        .map_err(|e| EvalError::Pool(e.to_string()))?;
+    let bar = if opts.progress {
+        let b = ProgressBar::new((refs.len() * opts.planners.len()) as u64);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg} (eta {eta})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let started = Instant::now();
+    let results: Result<Vec<Vec<ScenarioResult>>, EvalError> = pool.install(|| {
+        refs.par_iter()
+            .map(|r| {
+                let scenario = Arc::new(r.load()?);
+                let mut out = Vec::with_capacity(opts.planners.len());
+                for &kind in &opts.planners {
+                    let (res, _) = evaluate_one(&scenario, kind, &opts.simulation)?;
+                    bar.set_message(format!("{} {}", kind.name(), scenario.name));
+                    bar.inc(1);
+                    out.push(res);
+                }
+                Ok(out)
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    tracing::info!(elapsed_s = started.elapsed().as_secs_f64(), "evaluation finished");
+    let mut flat: Vec<ScenarioResult> = results?.into_iter().flatten().collect();
+    flat.sort_by(|a, b| (a.planner.as_str(), a.scenario.as_str()).cmp(&(b.planner.as_str(), b.scenario.as_str())));
+    Ok(flat)
+}
+
+/// Resolves `--split`: a split name known to the repository, or a directory of scenario files.
+pub fn resolve_set(spec: &str) -> Result<ScenarioSet, String> {
+    let p = Path::new(spec);
+    if p.is_dir() {
+        return Ok(ScenarioSet::Dir(p.to_path_buf()));
+    }
+    scenarios::splits::load_split(spec).map(ScenarioSet::Split).map_err(|e| e.to_string())
+}
