@@ -20,6 +20,7 @@ pub mod agents;
 pub mod ego;
 pub mod geometry;
 pub mod history;
+pub mod import;
 pub mod instructions;
 pub mod map;
 pub mod metrics;
