@@ -1,7 +1,9 @@
 //! `asyncdriver-sim`: evaluate planners in closed loop, check metric conformance, render.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
+use asyncdriver_sim::report::EvaluationReport;
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(name = "asyncdriver-sim", version, about)]
@@ -11,7 +13,20 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Join shard reports of one split into one report (deduplicated, aggregates recomputed) and
+    /// print its tables.
+    Merge {
+        /// Merged report (JSON).
+        out: PathBuf,
+        /// Shard reports (JSON) to join.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Also write one CSV row per (planner, scenario) here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
+}
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
@@ -19,5 +34,18 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Merge { out, inputs, csv } => merge(&out, &inputs, csv.as_deref()),
+    }
+}
+
+fn merge(out: &std::path::Path, inputs: &[PathBuf], csv: Option<&std::path::Path>) -> Result<()> {
+    let shards = inputs.iter().map(|p| EvaluationReport::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let report = EvaluationReport::merge(shards).context("merging shard reports")?;
+    report.write_json(out)?;
+    if let Some(csv) = csv {
+        report.write_csv(csv)?;
+    }
+    print!("{report}");
+    Ok(())
 }
