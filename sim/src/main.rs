@@ -40,7 +40,10 @@ fn main() -> Result<()> {
 }
 
 fn merge(out: &std::path::Path, inputs: &[PathBuf], csv: Option<&std::path::Path>) -> Result<()> {
-    let shards = inputs.iter().map(|p| EvaluationReport::read(p)).collect::<Result<Vec<_>, _>>()?;
+    let shards = inputs
+        .iter()
+        .map(|p| EvaluationReport::read(p).with_context(|| format!("reading shard {}", p.display())))
+        .collect::<Result<Vec<_>>>()?;
     let report = EvaluationReport::merge(shards).context("merging shard reports")?;
     report.write_json(out)?;
     if let Some(csv) = csv {

@@ -222,8 +222,13 @@ pub enum ReportError {
     SchemaVersion { path: PathBuf, found: u32 },
     #[error("shard {shard} is of split {found:?}, expected {expected:?}")]
     SplitMismatch { shard: usize, expected: String, found: String },
-    #[error("planner {planner:?} on scenario {scenario:?} has two different results (shard {shard})")]
-    ConflictingDuplicate { shard: usize, planner: String, scenario: String },
+    /// `shard` is the index of the shard (in merge order) that brought the second result, `None`
+    /// when both came in one list of results.
+    #[error(
+        "planner {planner:?} on scenario {scenario:?} has two different results{}",
+        .shard.map(|s| format!(" (second one in shard {s})")).unwrap_or_default()
+    )]
+    ConflictingDuplicate { shard: Option<usize>, planner: String, scenario: String },
     #[error("no shards to merge")]
     NoShards,
     #[error("planner {planner:?} on scenario {scenario:?} has non-finite values")]
@@ -236,7 +241,7 @@ impl EvaluationReport {
     /// cannot hold it).
     pub fn new(split: impl Into<String>, results: Vec<ScenarioResult>) -> Result<EvaluationReport, ReportError> {
         let mut unique: BTreeMap<(String, String), ScenarioResult> = BTreeMap::new();
-        insert_results(&mut unique, results, 0)?;
+        insert_results(&mut unique, results, None)?;
         Ok(Self::from_unique(split.into(), unique))
     }
 
@@ -269,7 +274,7 @@ impl EvaluationReport {
                 }
                 Some(_) => {}
             }
-            insert_results(&mut unique, report.scenarios, shard)?;
+            insert_results(&mut unique, report.scenarios, Some(shard))?;
         }
         let split = split.ok_or(ReportError::NoShards)?;
         Ok(Self::from_unique(split, unique))
@@ -440,7 +445,7 @@ impl fmt::Display for EvaluationReport {
 fn insert_results(
     unique: &mut BTreeMap<(String, String), ScenarioResult>,
     results: Vec<ScenarioResult>,
-    shard: usize,
+    shard: Option<usize>,
 ) -> Result<(), ReportError> {
     for r in results {
         if !is_finite(&r) {
@@ -630,11 +635,11 @@ mod tests {
         let b = EvaluationReport::new("test", vec![changed.clone()]).unwrap();
         assert!(matches!(
             EvaluationReport::merge([a.clone(), b]),
-            Err(ReportError::ConflictingDuplicate { shard: 1, .. })
+            Err(ReportError::ConflictingDuplicate { shard: Some(1), .. })
         ));
         assert!(matches!(
             EvaluationReport::new("test", vec![all[0].clone(), changed]),
-            Err(ReportError::ConflictingDuplicate { .. })
+            Err(ReportError::ConflictingDuplicate { shard: None, .. })
         ));
         let other = EvaluationReport::new("val14", vec![all[1].clone()]).unwrap();
         assert!(matches!(EvaluationReport::merge([a, other]), Err(ReportError::SplitMismatch { shard: 1, .. })));
