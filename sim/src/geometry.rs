@@ -403,12 +403,12 @@ impl Polyline {
     pub fn curvatures(&self) -> Vec<f64> {
         let n = self.points.len();
         let mut k = vec![0.0; n];
-        for i in 1..n.saturating_sub(1) {
+        for (i, ki) in k.iter_mut().enumerate().take(n.saturating_sub(1)).skip(1) {
             let h0 = self.heading_at(self.s[i] - 1e-9);
             let h1 = self.heading_at(self.s[i] + 1e-9);
             let ds = 0.5 * (self.s[i + 1] - self.s[i - 1]);
             if ds > 0.0 {
-                k[i] = wrap_angle(h1 - h0) / ds;
+                *ki = wrap_angle(h1 - h0) / ds;
             }
         }
         if n >= 3 {
