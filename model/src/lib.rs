@@ -1,0 +1,6 @@
+//! Network code shared by both daemons and training (candle).
+//!
+//! - `llm`: a llama-architecture forward that takes input embeddings and returns post-norm
+//!   hidden states, GGUF and safetensors loading, the GGUF tokenizer.
+//! - `gameformer`: the GameFormer scene encoder, decoder levels, planning head and the Adaptive
+//!   Injection Block.
