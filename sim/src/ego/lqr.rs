@@ -165,6 +165,25 @@ fn solve_normal_equations(h: DMatrix<f64>, b: DVector<f64>) -> DVector<f64> {
     }
 }
 
+/// Normal equations of the lower-triangular "initial value plus integrated rate" design shared by
+/// both fits: row `k` is `w_k·[1, dt, dt, …, dt (k times), 0, …]` over unknowns
+/// `[x_0, ẋ_0, …, ẋ_{M-2}]`, observation `y_k`. Returns `(AᵀA, Aᵀy)` built in O(M²) from suffix
+/// sums instead of forming `A`: entry `(i, j)` only sums rows `k ≥ max(i, j)`.
+fn integrated_design_normal_equations(weights: &[f64], y: &[f64], dt: f64) -> (DMatrix<f64>, DVector<f64>) {
+    let m = weights.len();
+    // suffix_w2[k] = Σ_{r≥k} w_r², suffix_wy[k] = Σ_{r≥k} w_r·y_r.
+    let mut suffix_w2 = vec![0.0; m + 1];
+    let mut suffix_wy = vec![0.0; m + 1];
+    for k in (0..m).rev() {
+        suffix_w2[k] = suffix_w2[k + 1] + weights[k] * weights[k];
+        suffix_wy[k] = suffix_wy[k + 1] + weights[k] * y[k];
+    }
+    let column_scale = |j: usize| if j == 0 { 1.0 } else { dt };
+    let h = DMatrix::from_fn(m, m, |i, j| column_scale(i) * column_scale(j) * suffix_w2[i.max(j)]);
+    let b = DVector::from_fn(m, |i, _| column_scale(i) * suffix_wy[i]);
+    (h, b)
+}
+
 /// Fits initial velocity and accelerations to pose displacements (nuPlan's jerk-penalised fit).
 ///
 /// Displacement `k` is modelled as `dt·v_k·(cos h_k, sin h_k)` with `v_k = v_0 + dt·Σ_{j<k} a_j`.
@@ -174,17 +193,15 @@ fn solve_normal_equations(h: DMatrix<f64>, b: DVector<f64>) -> DVector<f64> {
 fn fit_velocity(displacements: &[[f64; 2]], headings: &[f64], dt: f64, jerk_penalty: f64) -> (f64, Vec<f64>) {
     let m = displacements.len();
     // Unknowns: [v_0, a_0, ..., a_{M-2}].
-    let mut a = DMatrix::<f64>::zeros(m, m);
-    let mut y = DVector::<f64>::zeros(m);
-    for k in 0..m {
-        let (s, c) = headings[k].sin_cos();
-        y[k] = c * displacements[k][0] + s * displacements[k][1];
-        a[(k, 0)] = dt;
-        for j in 1..=k {
-            a[(k, j)] = dt * dt;
-        }
-    }
-    let mut h = a.transpose() * &a;
+    let y: Vec<f64> = displacements
+        .iter()
+        .zip(headings)
+        .map(|(d, h)| {
+            let (s, c) = h.sin_cos();
+            c * d[0] + s * d[1]
+        })
+        .collect();
+    let (mut h, b) = integrated_design_normal_equations(&vec![dt; m], &y, dt);
     // Jerk regulariser: squared differences of consecutive accelerations (columns 1..M).
     for i in 1..m.saturating_sub(1) {
         h[(i, i)] += jerk_penalty;
@@ -192,7 +209,7 @@ fn fit_velocity(displacements: &[[f64; 2]], headings: &[f64], dt: f64, jerk_pena
         h[(i, i + 1)] -= jerk_penalty;
         h[(i + 1, i)] -= jerk_penalty;
     }
-    let x = solve_normal_equations(h, a.transpose() * y);
+    let x = solve_normal_equations(h, b);
     (x[0], x.iter().skip(1).copied().collect())
 }
 
@@ -205,20 +222,13 @@ fn fit_curvature(
     curvature_rate_penalty: f64,
 ) -> (f64, Vec<f64>) {
     let m = heading_displacements.len();
-    let mut a = DMatrix::<f64>::zeros(m, m);
-    for k in 0..m {
-        a[(k, 0)] = velocity[k] * dt;
-        for j in 1..=k {
-            a[(k, j)] = velocity[k] * dt * dt;
-        }
-    }
-    let mut h = a.transpose() * &a;
+    let weights: Vec<f64> = velocity[..m].iter().map(|v| v * dt).collect();
+    let (mut h, b) = integrated_design_normal_equations(&weights, heading_displacements, dt);
     h[(0, 0)] += INITIAL_CURVATURE_PENALTY;
     for i in 1..m {
         h[(i, i)] += curvature_rate_penalty;
     }
-    let y = DVector::from_column_slice(heading_displacements);
-    let x = solve_normal_equations(h, a.transpose() * y);
+    let x = solve_normal_equations(h, b);
     (x[0], x.iter().skip(1).copied().collect())
 }
 
@@ -431,6 +441,46 @@ mod tests {
         }
         for kk in &prof.curvature {
             assert!((kk - 1.0 / r).abs() < 1e-3, "curvature {kk}");
+        }
+    }
+
+    /// The structured normal equations equal the explicit 2-D design of nuPlan's velocity fit.
+    #[test]
+    fn structured_velocity_fit_matches_dense_two_dimensional_fit() {
+        let dt = 0.1;
+        let poses: Vec<Pose> = (0..=30)
+            .map(|k| {
+                let t = k as f64 * dt;
+                Pose::new(3.0 * t + 0.4 * t * t, 0.5 * (1.3 * t).sin(), 0.2 * (1.3 * t).cos() + 0.05 * t)
+            })
+            .collect();
+        let m = poses.len() - 1;
+        let mut a = DMatrix::<f64>::zeros(2 * m, m);
+        let mut y = DVector::<f64>::zeros(2 * m);
+        for k in 0..m {
+            let (s, c) = poses[k].heading.sin_cos();
+            y[2 * k] = poses[k + 1].x - poses[k].x;
+            y[2 * k + 1] = poses[k + 1].y - poses[k].y;
+            a[(2 * k, 0)] = c * dt;
+            a[(2 * k + 1, 0)] = s * dt;
+            for j in 1..=k {
+                a[(2 * k, j)] = c * dt * dt;
+                a[(2 * k + 1, j)] = s * dt * dt;
+            }
+        }
+        let mut jerk = DMatrix::<f64>::zeros(m - 2, m);
+        for r in 0..m - 2 {
+            jerk[(r, r + 1)] = -1.0;
+            jerk[(r, r + 2)] = 1.0;
+        }
+        let h = a.transpose() * &a + 1e-4 * jerk.transpose() * &jerk;
+        let dense = h.pseudo_inverse(1e-15).unwrap() * a.transpose() * y;
+        let displacements: Vec<[f64; 2]> = poses.windows(2).map(|w| [w[1].x - w[0].x, w[1].y - w[0].y]).collect();
+        let headings: Vec<f64> = poses[..m].iter().map(|p| p.heading).collect();
+        let (v0, acc) = fit_velocity(&displacements, &headings, dt, 1e-4);
+        assert!((v0 - dense[0]).abs() < 1e-6, "{v0} vs {}", dense[0]);
+        for (j, aj) in acc.iter().enumerate() {
+            assert!((aj - dense[j + 1]).abs() < 1e-5, "a[{j}] {aj} vs {}", dense[j + 1]);
         }
     }
 
