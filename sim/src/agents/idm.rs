@@ -1,0 +1,627 @@
+//! The Intelligent Driver Model and nuPlan's reactive IDM agents (`observation/idm/*`).
+//!
+//! [`IdmPolicy`] is the longitudinal law shared by the agents and by the IDM planner.
+//! [`IdmAgents`] holds the reactive vehicles of one scenario: spawned from the VEHICLE tracks
+//! seen at iteration 0, each follows a lane path, and each step picks a leader in its path
+//! corridor and advances along the path with one forward-Euler IDM step.
+
+use super::occupancy::{CapStyle, Shape};
+use crate::geometry::{OrientedBox, Polyline, Pose, wrap_angle};
+use crate::map::{LaneId, LaneKind, Map};
+use crate::scenario::Scenario;
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, TrackedObject, VehicleParameters};
+use std::collections::VecDeque;
+
+/// IDM parameters; [`Default`] is nuPlan's `idm_agents_observation.yaml`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct IdmParams {
+    /// Desired free-road speed (m/s); replaced by lane speed limits where known.
+    pub target_velocity: f64,
+    /// Jam distance s₀ (m).
+    pub min_gap_to_lead_agent: f64,
+    /// Desired time headway T (s).
+    pub headway_time: f64,
+    /// Maximum acceleration a (m/s²).
+    pub accel_max: f64,
+    /// Comfortable deceleration b, positive (m/s²); also the clip on braking.
+    pub decel_max: f64,
+    /// Free-road exponent δ.
+    pub acceleration_exponent: f64,
+}
+
+impl Default for IdmParams {
+    fn default() -> Self {
+        Self {
+            target_velocity: 10.0,
+            min_gap_to_lead_agent: 1.0,
+            headway_time: 1.5,
+            accel_max: 1.0,
+            decel_max: 2.0,
+            acceleration_exponent: 4.0,
+        }
+    }
+}
+
+/// What an IDM follower sees ahead, in path coordinates relative to the follower (whose own
+/// progress is 0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdmLeader {
+    /// Distance to the leader's reference point along the path (m).
+    pub progress: f64,
+    /// Leader speed along the follower's path (m/s).
+    pub velocity: f64,
+    /// Subtracted from `progress` to get the gap (m): half the follower's length when the
+    /// "leader" is the end of the path, 0 when `progress` is already a gap between footprints.
+    pub length_rear: f64,
+}
+
+/// The IDM longitudinal law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IdmPolicy {
+    pub params: IdmParams,
+}
+
+impl IdmPolicy {
+    pub fn new(params: IdmParams) -> Self {
+        Self { params }
+    }
+
+    /// Unclipped IDM acceleration (m/s²) of a follower at speed `v`.
+    pub fn acceleration(&self, v: f64, leader: &IdmLeader) -> f64 {
+        let p = &self.params;
+        let desired_gap = p.min_gap_to_lead_agent
+            + v * p.headway_time
+            + v * (v - leader.velocity) / (2.0 * (p.accel_max * p.decel_max).sqrt());
+        // Clamped from below so that touching or overlapping leaders do not divide by zero.
+        let gap = (leader.progress - leader.length_rear).max(p.min_gap_to_lead_agent);
+        // A non-positive target would divide by zero; nuPlan asserts it away, we floor it.
+        let target = p.target_velocity.max(1e-3);
+        p.accel_max * (1.0 - (v / target).powf(p.acceleration_exponent) - (desired_gap / gap).powi(2))
+    }
+
+    /// One forward-Euler step of `dt`: returns (distance travelled, new speed). The distance uses
+    /// the speed at the start of the step; the acceleration is clipped to
+    /// `[-decel_max, accel_max]` and the new speed floored at 0.
+    pub fn step(&self, v: f64, leader: &IdmLeader, dt: f64) -> (f64, f64) {
+        let p = &self.params;
+        let a = self.acceleration(v, leader).clamp(-p.decel_max, p.accel_max);
+        (v * dt, (v + dt * a).max(0.0))
+    }
+}
+
+/// Settings of the reactive agents; [`Default`] is nuPlan's plus our route choice.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct IdmAgentsConfig {
+    pub idm: IdmParams,
+    /// Path length an agent keeps ahead of itself beyond `target_velocity · headway_time` (m).
+    pub minimum_path_length: f64,
+    /// Agents whose centre is farther than this from the ego centre are removed (m).
+    pub radius: f64,
+    /// Most recent lanes remembered for red-light stop lines (nuPlan's route deque length).
+    pub max_route_len: usize,
+    /// Whether an agent extends its path along the lanes its logged track follows, before
+    /// falling back to the lowest-curvature successor. nuPlan (`false`) starts every agent on its
+    /// snapped lane only and always takes the lowest-curvature successor, so logged turns become
+    /// straight drives; `true` keeps the logged route where the lane graph allows it.
+    pub follow_logged_lanes: bool,
+}
+
+impl Default for IdmAgentsConfig {
+    fn default() -> Self {
+        Self {
+            idm: IdmParams::default(),
+            minimum_path_length: 20.0,
+            radius: 100.0,
+            max_route_len: 5,
+            follow_logged_lanes: true,
+        }
+    }
+}
+
+/// Light state as the agents read it: a connector may be entered if it is signalised and green,
+/// or unsignalised and not red.
+fn may_enter(map: &Map, lane: LaneId, lights: &[(LaneId, SignalState)]) -> bool {
+    let state = lights.iter().find(|(l, _)| *l == lane).map(|(_, s)| *s);
+    if map.lane(lane).signalized { state == Some(SignalState::Green) } else { state != Some(SignalState::Red) }
+}
+
+/// |curvature| at the start of a lane's baseline (0 for two-point lanes).
+fn start_curvature(map: &Map, lane: LaneId) -> f64 {
+    map.lane(lane).centerline.curvatures().first().copied().unwrap_or(0.0).abs()
+}
+
+/// The lane an agent starts on (nuPlan `get_starting_segment`): lanes containing the centre, or
+/// failing that connectors containing it (nuPlan asks for the centre to be in an intersection
+/// polygon first; maps without intersection outlines would lose every agent inside a junction,
+/// so containment by the connector itself is enough here). Among candidates, the smallest heading
+/// difference to the nearest baseline pose wins (wrapped; nuPlan compares raw differences).
+/// Returns the lane and the arc length of the projection.
+pub fn starting_lane(map: &Map, center: &Pose) -> Option<(LaneId, f64)> {
+    let p = center.point();
+    let containing = map.lanes_containing(p);
+    let of_kind =
+        |k: LaneKind| -> Vec<LaneId> { containing.iter().copied().filter(|&l| map.lane(l).kind == k).collect() };
+    let mut candidates = of_kind(LaneKind::Lane);
+    if candidates.is_empty() {
+        candidates = of_kind(LaneKind::Connector);
+    }
+    candidates
+        .into_iter()
+        .map(|l| {
+            let line = &map.lane(l).centerline;
+            let proj = line.project(p);
+            (l, proj.s, wrap_angle(line.heading_at(proj.s) - center.heading).abs())
+        })
+        .min_by(|a, b| a.2.total_cmp(&b.2))
+        .map(|(l, s, _)| (l, s))
+}
+
+/// Lanes the logged track drives through after `start`, following successor links: each later
+/// logged centre that leaves the current lane is matched to a successor (or a successor's
+/// successor, for short connectors) that contains it, smallest heading difference first. Logged
+/// positions that match no successor (lane changes, off-map driving) are skipped.
+fn logged_lane_sequence(map: &Map, start: LaneId, centers: impl Iterator<Item = Pose>) -> Vec<LaneId> {
+    let mut current = start;
+    let mut out = Vec::new();
+    for c in centers {
+        let p = c.point();
+        if map.lane(current).contains(p) {
+            continue;
+        }
+        let mut best: Option<(Vec<LaneId>, f64)> = None;
+        for &s1 in &map.lane(current).successors {
+            let mut options = vec![vec![s1]];
+            options.extend(map.lane(s1).successors.iter().map(|&s2| vec![s1, s2]));
+            for chain in options {
+                let Some(&last) = chain.last() else { continue };
+                let lane = map.lane(last);
+                if !lane.contains(p) {
+                    continue;
+                }
+                let proj = lane.centerline.project(p);
+                let err = wrap_angle(lane.centerline.heading_at(proj.s) - c.heading).abs();
+                // One-link chains win ties over two-link ones (listed first, strict `<`).
+                if best.as_ref().is_none_or(|(_, e)| err < *e) {
+                    best = Some((chain, err));
+                }
+            }
+        }
+        if let Some((chain, _)) = best {
+            current = *chain.last().unwrap_or(&current);
+            out.extend(chain);
+        }
+    }
+    out
+}
+
+/// One reactive vehicle.
+#[derive(Debug, Clone)]
+pub struct IdmAgent {
+    pub id: u32,
+    pub length: f64,
+    pub width: f64,
+    /// Path of box centres; progress 0 is its start.
+    path: Polyline,
+    /// Progress along `path` (m); may run past the end, poses use the clamped value.
+    progress: f64,
+    /// Speed along the path (m/s).
+    velocity: f64,
+    policy: IdmPolicy,
+    /// The most recent lanes appended to the path (the last is the end segment).
+    route: VecDeque<LaneId>,
+    /// Logged lanes still to append, in order.
+    planned: VecDeque<LaneId>,
+    /// Its entry in the occupancy map: the snapped box at spawn, then the projected footprint.
+    occupancy: Shape,
+}
+
+impl IdmAgent {
+    pub fn progress(&self) -> f64 {
+        self.progress
+    }
+
+    pub fn velocity(&self) -> f64 {
+        self.velocity
+    }
+
+    pub fn route(&self) -> impl Iterator<Item = LaneId> + '_ {
+        self.route.iter().copied()
+    }
+
+    fn bounded_progress(&self) -> f64 {
+        self.progress.clamp(0.0, self.path.length())
+    }
+
+    /// Box-centre pose.
+    pub fn pose(&self) -> Pose {
+        self.path.pose_at(self.bounded_progress())
+    }
+
+    pub fn footprint(&self) -> OrientedBox {
+        OrientedBox::new(self.pose(), self.length, self.width)
+    }
+
+    pub fn progress_to_go(&self) -> f64 {
+        self.path.length() - self.progress
+    }
+
+    pub fn path_to_go(&self) -> Polyline {
+        self.path.substring(self.bounded_progress(), self.path.length())
+    }
+
+    pub fn tracked_object(&self) -> TrackedObject {
+        let pose = self.pose();
+        let (s, c) = pose.heading.sin_cos();
+        TrackedObject {
+            id: self.id,
+            kind: AgentKind::Vehicle,
+            state: AgentState { center: pose, velocity: [self.velocity * c, self.velocity * s] },
+            length: self.length,
+            width: self.width,
+        }
+    }
+
+    /// Box plus the path ahead over the headway distance, buffered by half the width.
+    fn projected_footprint(&self) -> Shape {
+        let len = self.path.length();
+        let start = (self.progress - self.length / 2.0).clamp(0.0, len);
+        let end = (self.progress + self.length / 2.0 + self.velocity * self.policy.params.headway_time).clamp(0.0, len);
+        Shape::corridor(&self.path.substring(start, end), self.width / 2.0, CapStyle::Flat)
+            .union(Shape::from_box(&self.footprint()))
+    }
+
+    fn push_route(&mut self, lane: LaneId, max_len: usize) {
+        self.route.push_back(lane);
+        while self.route.len() > max_len.max(1) {
+            self.route.pop_front();
+        }
+    }
+
+    /// Extends the path while less than `minimum_path_length + target·headway` remains
+    /// (nuPlan `plan_route`). The next lane is the next logged lane when there is one and it is
+    /// a successor, else the lowest-curvature successor; only lanes the lights allow are taken,
+    /// and if the logged next lane is not allowed the path is not extended this step.
+    fn plan_route(&mut self, map: &Map, lights: &[(LaneId, SignalState)], cfg: &IdmAgentsConfig) {
+        // Bounds the loop on maps with zero-length lanes in a cycle.
+        const MAX_APPENDS_PER_STEP: usize = 32;
+        for _ in 0..MAX_APPENDS_PER_STEP {
+            let needed = cfg.minimum_path_length + self.policy.params.target_velocity * self.policy.params.headway_time;
+            if self.progress_to_go() >= needed {
+                break;
+            }
+            let Some(&end) = self.route.back() else { break };
+            let successors = &map.lane(end).successors;
+            let logged = self.planned.front().copied().filter(|l| successors.contains(l));
+            let next = match logged {
+                Some(l) => may_enter(map, l, lights).then_some(l),
+                None => {
+                    self.planned.clear();
+                    successors
+                        .iter()
+                        .copied()
+                        .filter(|&l| may_enter(map, l, lights))
+                        .min_by(|&a, &b| start_curvature(map, a).total_cmp(&start_curvature(map, b)))
+                }
+            };
+            let Some(next) = next else { break };
+            if logged.is_some() {
+                self.planned.pop_front();
+            }
+            self.path = self.path_to_go().extended(&map.lane(next).centerline);
+            self.progress = 0.0;
+            self.push_route(next, cfg.max_route_len);
+        }
+    }
+}
+
+/// Identifies what a leader search found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Entry {
+    Ego,
+    Agent(usize),
+    OpenLoop,
+    StopLine,
+}
+
+/// The reactive vehicles of one scenario (nuPlan `IDMAgentManager` + builder).
+#[derive(Debug, Clone)]
+pub struct IdmAgents {
+    agents: Vec<IdmAgent>,
+    cfg: IdmAgentsConfig,
+}
+
+impl IdmAgents {
+    /// Spawns agents from the VEHICLE tracks observed at iteration 0 (nuPlan
+    /// `build_idm_agents_on_map_rails`): each is snapped onto its starting lane and dropped if it
+    /// has none or if its snapped box collides with the ego, an open-loop object or an agent
+    /// spawned before it. The initial speed is the track's speed.
+    pub fn spawn(
+        scenario: &Scenario,
+        open_loop: &[TrackedObject],
+        ego: &EgoState,
+        vehicle: &VehicleParameters,
+        cfg: IdmAgentsConfig,
+    ) -> Self {
+        let _span = tracing::debug_span!("idm_spawn").entered();
+        let map = &scenario.map;
+        let t0 = scenario.log_step(0);
+        let mut taken: Vec<Shape> = open_loop.iter().map(|o| Shape::from_box(&o.footprint())).collect();
+        taken.push(Shape::from_box(&ego.footprint(vehicle)));
+        let mut agents = Vec::new();
+        for track in scenario.agents.iter().filter(|a| a.kind == AgentKind::Vehicle) {
+            let Some(obj) = track.object_at(t0) else { continue };
+            let Some((lane, s)) = starting_lane(map, &obj.state.center) else { continue };
+            let path = map.lane(lane).centerline.clone();
+            let snapped = OrientedBox::new(path.pose_at(s), obj.length, obj.width);
+            let shape = Shape::from_box(&snapped);
+            if taken.iter().any(|t| t.intersects(&shape)) {
+                continue;
+            }
+            taken.push(shape.clone());
+            let planned: VecDeque<LaneId> = if cfg.follow_logged_lanes {
+                let later = track.states.iter().skip(t0 + 1).flatten().map(|st| st.center);
+                logged_lane_sequence(map, lane, later).into()
+            } else {
+                VecDeque::new()
+            };
+            let idm =
+                IdmParams { target_velocity: map.lane(lane).speed_limit.unwrap_or(cfg.idm.target_velocity), ..cfg.idm };
+            agents.push(IdmAgent {
+                id: track.id,
+                length: obj.length,
+                width: obj.width,
+                path,
+                progress: s,
+                velocity: obj.speed(),
+                policy: IdmPolicy::new(idm),
+                route: VecDeque::from([lane]),
+                planned,
+                occupancy: shape,
+            });
+        }
+        tracing::debug!(agents = agents.len(), "spawned IDM agents");
+        Self { agents, cfg }
+    }
+
+    pub fn agents(&self) -> &[IdmAgent] {
+        &self.agents
+    }
+
+    pub fn objects(&self) -> Vec<TrackedObject> {
+        self.agents.iter().map(IdmAgent::tracked_object).collect()
+    }
+
+    /// Advances every agent by `dt` (nuPlan `propagate_agents`). `ego` is the ego state at the
+    /// step's start; `lights` and `open_loop` are those of the step's end. Agents are updated in
+    /// order, so later agents see the updated footprints of earlier ones.
+    pub fn step(
+        &mut self,
+        map: &Map,
+        ego: &EgoState,
+        vehicle: &VehicleParameters,
+        lights: &[(LaneId, SignalState)],
+        open_loop: &[TrackedObject],
+        dt: f64,
+    ) {
+        let _span = tracing::trace_span!("idm_step", agents = self.agents.len()).entered();
+        let ego_center = ego.center(vehicle);
+        let radius = self.cfg.radius;
+        self.agents.retain(|a| a.pose().distance_to(&ego_center) <= radius);
+
+        let ego_shape = Shape::from_box(&ego.footprint(vehicle));
+        let open_shapes: Vec<Shape> = open_loop.iter().map(|o| Shape::from_box(&o.footprint())).collect();
+        let cfg = self.cfg;
+        for i in 0..self.agents.len() {
+            self.agents[i].plan_route(map, lights, &cfg);
+            let agent = &self.agents[i];
+            let stop_lines: Vec<Shape> = agent
+                .route()
+                .filter(|&l| lights.iter().any(|(ll, s)| *ll == l && *s == SignalState::Red))
+                .flat_map(|l| map.stop_lines.iter().filter(move |sl| sl.lane == l))
+                .map(|sl| Shape::from_outline(&sl.outline))
+                .collect();
+            let corridor = Shape::corridor(&agent.path_to_go(), agent.width / 2.0, CapStyle::Flat);
+            let entries = std::iter::once((Entry::Ego, &ego_shape))
+                .chain(
+                    self.agents
+                        .iter()
+                        .enumerate()
+                        .filter(|(j, _)| *j != i)
+                        .map(|(j, a)| (Entry::Agent(j), &a.occupancy)),
+                )
+                .chain(open_shapes.iter().map(|s| (Entry::OpenLoop, s)))
+                .chain(stop_lines.iter().map(|s| (Entry::StopLine, s)));
+            let nearest = entries
+                .filter(|(_, s)| corridor.intersects(s))
+                .map(|(e, s)| (e, agent.occupancy.distance(s)))
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            let heading = agent.pose().heading;
+            let leader = match nearest {
+                Some((entry, distance)) => {
+                    let (speed, rel_heading) = match entry {
+                        Entry::Ego => (ego.velocity[0].hypot(ego.velocity[1]), ego.rear_axle.heading - heading),
+                        Entry::Agent(j) => (self.agents[j].velocity, self.agents[j].pose().heading - heading),
+                        // nuPlan treats open-loop objects (pedestrians included) as static leaders.
+                        Entry::OpenLoop | Entry::StopLine => (0.0, 0.0),
+                    };
+                    IdmLeader { progress: distance, velocity: speed * wrap_angle(rel_heading).cos(), length_rear: 0.0 }
+                }
+                None => IdmLeader { progress: agent.progress_to_go(), velocity: 0.0, length_rear: agent.length / 2.0 },
+            };
+            let agent = &mut self.agents[i];
+            // The speed limit of the path's last lane becomes the target (nuPlan reads the end
+            // segment, not the lane under the agent).
+            if let Some(limit) = agent.route.back().and_then(|&l| map.lane(l).speed_limit)
+                && limit > 0.0
+            {
+                agent.policy.params.target_velocity = limit;
+            }
+            let (ds, v) = agent.policy.step(agent.velocity, &leader, dt);
+            agent.progress += ds;
+            agent.velocity = v;
+            agent.occupancy = agent.projected_footprint();
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::map::{Lane, Roadblock, RoadblockKind, StopLine};
+
+    #[test]
+    fn idm_free_road_and_following() {
+        let policy = IdmPolicy::new(IdmParams::default());
+        let far = IdmLeader { progress: 1e6, velocity: 0.0, length_rear: 0.0 };
+        // At rest, free road: full acceleration.
+        assert!((policy.acceleration(0.0, &far) - 1.0).abs() < 1e-9);
+        // At the target speed, free road: zero.
+        let far_moving = IdmLeader { velocity: 10.0, ..far };
+        assert!(policy.acceleration(10.0, &far_moving).abs() < 1e-9);
+        // Closing fast on a stopped leader: clipped braking.
+        let close = IdmLeader { progress: 5.0, velocity: 0.0, length_rear: 0.0 };
+        let (ds, v) = policy.step(8.0, &close, 0.1);
+        assert!((ds - 0.8).abs() < 1e-12 && (v - 7.8).abs() < 1e-12);
+        // Speed never goes negative.
+        let touching = IdmLeader { progress: 0.5, ..close };
+        let (_, v) = policy.step(0.05, &touching, 1.0);
+        assert_eq!(v, 0.0);
+    }
+
+    /// A straight road along +x from x = 0 to 200 with lane 0 (0..100) then connector 1
+    /// (100..110, signalised, with a stop line at its entry) then lane 2 (110..200).
+    pub(crate) fn straight_road() -> Map {
+        let mk = |id: LaneId, kind, x0: f64, x1: f64| {
+            let c = Polyline::new((0..=((x1 - x0) as usize)).map(|k| [x0 + k as f64, 0.0]).collect());
+            Lane::new(id, kind, id, c.clone(), c.offset(1.75), c.offset(-1.75), Some(15.0))
+        };
+        let mut lanes = vec![
+            mk(0, LaneKind::Lane, 0.0, 100.0),
+            mk(1, LaneKind::Connector, 100.0, 110.0),
+            mk(2, LaneKind::Lane, 110.0, 200.0),
+        ];
+        lanes[0].successors = vec![1];
+        lanes[1].predecessors = vec![0];
+        lanes[1].successors = vec![2];
+        lanes[1].signalized = true;
+        lanes[2].predecessors = vec![1];
+        let roadblocks = (0..3)
+            .map(|id| Roadblock {
+                id,
+                kind: if id == 1 { RoadblockKind::Connector } else { RoadblockKind::Roadblock },
+                lanes: vec![id],
+                successors: if id < 2 { vec![id + 1] } else { vec![] },
+                predecessors: if id > 0 { vec![id - 1] } else { vec![] },
+                intersection: None,
+            })
+            .collect();
+        let mut map = Map::default();
+        map.lanes = lanes;
+        map.roadblocks = roadblocks;
+        map.stop_lines = vec![StopLine {
+            id: 0,
+            outline: vec![[99.5, -1.75], [100.0, -1.75], [100.0, 1.75], [99.5, 1.75]],
+            lane: 1,
+        }];
+        map.validate().expect("test map is valid");
+        map
+    }
+
+    fn agent_on(map: &Map, x: f64, v: f64) -> IdmAgent {
+        let path = map.lane(0).centerline.clone();
+        let pose = path.pose_at(x);
+        IdmAgent {
+            id: 7,
+            length: 4.5,
+            width: 2.0,
+            path,
+            progress: x,
+            velocity: v,
+            policy: IdmPolicy::new(IdmParams { target_velocity: 15.0, ..IdmParams::default() }),
+            route: VecDeque::from([0]),
+            planned: VecDeque::new(),
+            occupancy: Shape::from_box(&OrientedBox::new(pose, 4.5, 2.0)),
+        }
+    }
+
+    fn run_agent(
+        map: &Map,
+        agent: IdmAgent,
+        ego: EgoState,
+        lights: &[(LaneId, SignalState)],
+        steps: usize,
+    ) -> IdmAgents {
+        let mut agents = IdmAgents { agents: vec![agent], cfg: IdmAgentsConfig::default() };
+        for _ in 0..steps {
+            agents.step(map, &ego, &VehicleParameters::PACIFICA, lights, &[], 0.1);
+        }
+        agents
+    }
+
+    #[test]
+    fn agent_stops_behind_stationary_ego() {
+        let map = straight_road();
+        let veh = VehicleParameters::PACIFICA;
+        // Ego parked with its rear axle at x = 60 (rear bumper at 58.873).
+        let ego = EgoState { rear_axle: Pose::new(60.0, 0.0, 0.0), ..Default::default() };
+        let agents = run_agent(&map, agent_on(&map, 20.0, 8.0), ego, &[], 300);
+        let a = &agents.agents()[0];
+        assert!(a.velocity() < 0.05, "speed {}", a.velocity());
+        let gap = ego.footprint(&veh).center.x - veh.length / 2.0 - (a.pose().x + a.length / 2.0);
+        assert!(gap > 0.5 && gap < 5.0, "gap {gap}");
+        assert!(!a.footprint().intersects(&ego.footprint(&veh)));
+    }
+
+    #[test]
+    fn agent_stops_at_red_light_and_goes_on_green() {
+        let map = straight_road();
+        // Ego parked off the road, within the 100 m radius.
+        let ego = EgoState { rear_axle: Pose::new(80.0, 30.0, 0.0), ..Default::default() };
+        let red = [(1, SignalState::Red)];
+        let agents = run_agent(&map, agent_on(&map, 60.0, 8.0), ego, &red, 300);
+        let a = &agents.agents()[0];
+        assert!(a.velocity() < 0.05, "speed {}", a.velocity());
+        // Red when the path needed extending: the path ends at the connector, the agent stops
+        // before its end.
+        let front = a.pose().x + a.length / 2.0;
+        assert!(front < 100.0 && front > 95.0, "front at {front}");
+        assert_eq!(a.route().collect::<Vec<_>>(), vec![0]);
+
+        // Green long enough to take the connector into the route, then red: the connector's stop
+        // line (99.5..100) becomes the leader.
+        let mut agents = run_agent(&map, agent_on(&map, 60.0, 8.0), ego, &[(1, SignalState::Green)], 1);
+        assert!(agents.agents()[0].route().any(|l| l == 1));
+        for _ in 0..300 {
+            agents.step(&map, &ego, &VehicleParameters::PACIFICA, &red, &[], 0.1);
+        }
+        let a = &agents.agents()[0];
+        let front = a.pose().x + a.length / 2.0;
+        assert!(a.velocity() < 0.05 && front < 99.5 && front > 96.0, "front at {front}, v {}", a.velocity());
+
+        let green = [(1, SignalState::Green)];
+        let mut agents = agents;
+        for _ in 0..100 {
+            agents.step(&map, &ego, &VehicleParameters::PACIFICA, &green, &[], 0.1);
+        }
+        let a = &agents.agents()[0];
+        assert!(a.pose().x > 105.0, "x {}", a.pose().x);
+        assert!(a.route().any(|l| l == 1));
+    }
+
+    #[test]
+    fn agents_beyond_radius_are_removed() {
+        let map = straight_road();
+        let ego = EgoState { rear_axle: Pose::new(190.0, 0.0, 0.0), ..Default::default() };
+        let agents = run_agent(&map, agent_on(&map, 20.0, 0.0), ego, &[], 1);
+        assert!(agents.agents().is_empty());
+    }
+
+    #[test]
+    fn logged_lanes_follow_successors() {
+        let map = straight_road();
+        let centers = (0..40).map(|k| Pose::new(90.0 + k as f64, 0.0, 0.0));
+        assert_eq!(logged_lane_sequence(&map, 0, centers), vec![1, 2]);
+        assert_eq!(starting_lane(&map, &Pose::new(50.0, 0.3, 0.1)).map(|(l, _)| l), Some(0));
+        assert_eq!(starting_lane(&map, &Pose::new(50.0, 5.0, 0.0)), None);
+    }
+}
