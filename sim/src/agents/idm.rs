@@ -599,7 +599,6 @@ pub(crate) mod tests {
         assert!(a.velocity() < 0.05 && front < 99.5 && front > 96.0, "front at {front}, v {}", a.velocity());
 
         let green = [(1, SignalState::Green)];
-        let mut agents = agents;
         for _ in 0..100 {
             agents.step(&map, &ego, &VehicleParameters::PACIFICA, &green, &[], 0.1);
         }

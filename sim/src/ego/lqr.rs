@@ -152,16 +152,60 @@ fn integrate_profile(initial: f64, derivatives: &[f64], dt: f64) -> Vec<f64> {
     out
 }
 
-/// Solves the symmetric positive (semi-)definite normal equations `H x = b`, using Cholesky and
-/// falling back to the SVD pseudo-inverse (nuPlan uses `pinv` throughout) when `H` is singular.
-fn solve_normal_equations(h: DMatrix<f64>, b: DVector<f64>) -> DVector<f64> {
-    if let Some(chol) = h.clone().cholesky() {
-        return chol.solve(&b);
+/// In-place Cholesky solve of `H x = b` on a dense row-major `m × m` matrix; `None` when `H` is
+/// not numerically positive definite. Plain loops rather than nalgebra's generic kernels: the
+/// tracker runs once per simulation step (and many times per step inside PDM-Closed), and these
+/// loops stay fast in unoptimised test builds.
+fn cholesky_solve(h: &[f64], b: &[f64], m: usize) -> Option<Vec<f64>> {
+    let mut l = vec![0.0; m * m];
+    for i in 0..m {
+        for j in 0..=i {
+            let mut sum = h[i * m + j];
+            for k in 0..j {
+                sum -= l[i * m + k] * l[j * m + k];
+            }
+            if i == j {
+                if !(sum > 0.0 && sum.is_finite()) {
+                    return None;
+                }
+                l[i * m + i] = sum.sqrt();
+            } else {
+                l[i * m + j] = sum / l[j * m + j];
+            }
+        }
     }
-    match h.pseudo_inverse(1e-15) {
-        Ok(pinv) => pinv * b,
+    let mut y = vec![0.0; m];
+    for i in 0..m {
+        let mut sum = b[i];
+        for k in 0..i {
+            sum -= l[i * m + k] * y[k];
+        }
+        y[i] = sum / l[i * m + i];
+    }
+    let mut x = vec![0.0; m];
+    for i in (0..m).rev() {
+        let mut sum = y[i];
+        for k in i + 1..m {
+            sum -= l[k * m + i] * x[k];
+        }
+        x[i] = sum / l[i * m + i];
+    }
+    Some(x)
+}
+
+/// Solves the symmetric positive (semi-)definite normal equations `H x = b` (row-major `H`),
+/// using Cholesky and falling back to the SVD pseudo-inverse (nuPlan uses `pinv` throughout)
+/// when `H` is singular.
+fn solve_normal_equations(h: Vec<f64>, b: Vec<f64>) -> Vec<f64> {
+    let m = b.len();
+    if let Some(x) = cholesky_solve(&h, &b, m) {
+        return x;
+    }
+    let hm = DMatrix::from_row_slice(m, m, &h);
+    match hm.pseudo_inverse(1e-15) {
+        Ok(pinv) => (pinv * DVector::from_vec(b)).iter().copied().collect(),
         // Only reachable for a non-finite matrix; zero is the neutral fit.
-        Err(_) => DVector::zeros(b.len()),
+        Err(_) => vec![0.0; m],
     }
 }
 
@@ -169,7 +213,7 @@ fn solve_normal_equations(h: DMatrix<f64>, b: DVector<f64>) -> DVector<f64> {
 /// both fits: row `k` is `w_k·[1, dt, dt, …, dt (k times), 0, …]` over unknowns
 /// `[x_0, ẋ_0, …, ẋ_{M-2}]`, observation `y_k`. Returns `(AᵀA, Aᵀy)` built in O(M²) from suffix
 /// sums instead of forming `A`: entry `(i, j)` only sums rows `k ≥ max(i, j)`.
-fn integrated_design_normal_equations(weights: &[f64], y: &[f64], dt: f64) -> (DMatrix<f64>, DVector<f64>) {
+fn integrated_design_normal_equations(weights: &[f64], y: &[f64], dt: f64) -> (Vec<f64>, Vec<f64>) {
     let m = weights.len();
     // suffix_w2[k] = Σ_{r≥k} w_r², suffix_wy[k] = Σ_{r≥k} w_r·y_r.
     let mut suffix_w2 = vec![0.0; m + 1];
@@ -179,8 +223,13 @@ fn integrated_design_normal_equations(weights: &[f64], y: &[f64], dt: f64) -> (D
         suffix_wy[k] = suffix_wy[k + 1] + weights[k] * y[k];
     }
     let column_scale = |j: usize| if j == 0 { 1.0 } else { dt };
-    let h = DMatrix::from_fn(m, m, |i, j| column_scale(i) * column_scale(j) * suffix_w2[i.max(j)]);
-    let b = DVector::from_fn(m, |i, _| column_scale(i) * suffix_wy[i]);
+    let mut h = vec![0.0; m * m];
+    for i in 0..m {
+        for j in 0..m {
+            h[i * m + j] = column_scale(i) * column_scale(j) * suffix_w2[i.max(j)];
+        }
+    }
+    let b = (0..m).map(|i| column_scale(i) * suffix_wy[i]).collect();
     (h, b)
 }
 
@@ -204,10 +253,10 @@ fn fit_velocity(displacements: &[[f64; 2]], headings: &[f64], dt: f64, jerk_pena
     let (mut h, b) = integrated_design_normal_equations(&vec![dt; m], &y, dt);
     // Jerk regulariser: squared differences of consecutive accelerations (columns 1..M).
     for i in 1..m.saturating_sub(1) {
-        h[(i, i)] += jerk_penalty;
-        h[(i + 1, i + 1)] += jerk_penalty;
-        h[(i, i + 1)] -= jerk_penalty;
-        h[(i + 1, i)] -= jerk_penalty;
+        h[i * m + i] += jerk_penalty;
+        h[(i + 1) * m + i + 1] += jerk_penalty;
+        h[i * m + i + 1] -= jerk_penalty;
+        h[(i + 1) * m + i] -= jerk_penalty;
     }
     let x = solve_normal_equations(h, b);
     (x[0], x.iter().skip(1).copied().collect())
@@ -224,9 +273,9 @@ fn fit_curvature(
     let m = heading_displacements.len();
     let weights: Vec<f64> = velocity[..m].iter().map(|v| v * dt).collect();
     let (mut h, b) = integrated_design_normal_equations(&weights, heading_displacements, dt);
-    h[(0, 0)] += INITIAL_CURVATURE_PENALTY;
+    h[0] += INITIAL_CURVATURE_PENALTY;
     for i in 1..m {
-        h[(i, i)] += curvature_rate_penalty;
+        h[i * m + i] += curvature_rate_penalty;
     }
     let x = solve_normal_equations(h, b);
     (x[0], x.iter().skip(1).copied().collect())
