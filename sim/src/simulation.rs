@@ -395,6 +395,50 @@ mod tests {
         assert!(history.samples.iter().all(|s| s.objects.len() == 1 && s.objects[0].id == 1));
     }
 
+    /// An expert that speeds up from 6 to 10 m/s and changes lane (y 0 → 3.5 m over 5 s).
+    fn lane_change_log() -> Vec<EgoState> {
+        let pose_at = |t: f64| {
+            let ramp = (t / 10.0).min(1.0);
+            let x = 10.0 + 6.0 * t + 4.0 * (if t < 10.0 { t * t / 20.0 } else { t - 5.0 });
+            let phase = ((t - 5.0) / 5.0).clamp(0.0, 1.0);
+            let y = 1.75 * (1.0 - (std::f64::consts::PI * phase).cos());
+            (x, y, 6.0 + 4.0 * ramp)
+        };
+        (0..LOG_LEN)
+            .map(|k| {
+                let t = k as f64 * DT;
+                let (x, y, v) = pose_at(t);
+                let (x1, y1, _) = pose_at(t + 1e-3);
+                EgoState {
+                    time_s: t,
+                    rear_axle: Pose::new(x, y, (y1 - y).atan2(x1 - x)),
+                    velocity: [v, 0.0],
+                    ..Default::default()
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn log_replay_tracks_an_accelerating_lane_change() {
+        let sc = scenario(lane_change_log(), vec![]);
+        let history =
+            run_scenario(&sc, &mut LogReplayPlanner::from_scenario(&sc), &SimulationConfig::default()).expect("runs");
+        // Errors in the expert's frame. The longitudinal LQR tracks velocity, not position, so
+        // the lag built up while the expert accelerates is never recovered (as in nuPlan);
+        // the cross-track error stays small.
+        let (mut max_lon, mut max_lat) = (0.0f64, 0.0f64);
+        for s in &history.samples {
+            let local = sc.ego[T0 + s.iteration].rear_axle.to_local(&s.ego.rear_axle);
+            max_lon = max_lon.max(local.x.abs());
+            max_lat = max_lat.max(local.y.abs());
+        }
+        assert!(max_lat < 0.2, "cross-track error {max_lat} m");
+        assert!(max_lon < 0.7, "along-track error {max_lon} m");
+        let last = history.samples.last().expect("samples");
+        assert!((last.ego.rear_axle.y - 3.5).abs() < 0.1, "ended at y {}", last.ego.rear_axle.y);
+    }
+
     #[test]
     fn idm_agent_stops_behind_a_stationary_ego() {
         // Ego parked at x = 100; a vehicle 45 m behind it at 8 m/s.
