@@ -1,9 +1,49 @@
 //! nuPlan's closed-loop metrics and the scenario score.
 //!
-//! (The metric implementations are being written; the score aggregation below is the contract
-//! the reports rely on.)
+//! [`evaluate`] runs the metrics of nuPlan's `closed_loop_reactive_agents` configuration on a
+//! recorded [`SimulationHistory`] and aggregates them with [`MetricScores::score`]. Every metric
+//! is also exposed as a function on plain slices (ego states, per-step object lists, the map) in
+//! its own module, so planners (PDM's scorer), tests and the fixture [`conformance`] runner can
+//! call them directly.
+//!
+//! Lane-aware metrics share a [`route::LaneContext`] (which lane objects the ego centre and
+//! corners occupy per step), computed once per history as nuPlan's `ego_lane_change` metric does.
 
+pub mod conformance;
+pub mod drivable_area_compliance;
+pub mod driving_direction_compliance;
+pub mod ego_acceleration;
+pub mod ego_expert_l2_error;
+pub mod ego_is_comfortable;
+pub mod ego_is_making_progress;
+pub mod ego_jerk;
+pub mod ego_lane_change;
+pub mod ego_lat_acceleration;
+pub mod ego_lon_acceleration;
+pub mod ego_lon_jerk;
+pub mod ego_mean_speed;
+pub mod ego_progress_along_expert_route;
+pub mod ego_yaw_acceleration;
+pub mod ego_yaw_rate;
+pub mod no_ego_at_fault_collisions;
+pub mod planner_expert;
+pub mod route;
+pub mod savgol;
+pub mod speed_limit_compliance;
+pub mod statistics;
+pub mod time_to_collision_within_bound;
+pub mod within_bound;
+
+use crate::history::SimulationHistory;
+use crate::map::Map;
+use crate::scenario::Scenario;
+use crate::state::{EgoState, TrackedObject, VehicleParameters};
+use ego_is_comfortable::ComfortResult;
+use no_ego_at_fault_collisions::{Collision, CollisionType};
+use route::LaneContext;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
+use time_to_collision_within_bound::TtcParams;
 
 /// The per-scenario metric values that enter nuPlan's closed-loop score (each in [0, 1]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -33,4 +73,170 @@ impl MetricScores {
             * self.ego_is_making_progress
             * self.driving_direction_compliance
     }
+}
+
+/// Statistics behind the scores, for reports and debugging.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct MetricDetails {
+    /// History samples evaluated.
+    pub num_samples: usize,
+    /// Every first contact, at fault or not.
+    pub collisions: Vec<Collision>,
+    /// At-fault collisions per collision type.
+    pub at_fault_by_type: Vec<(CollisionType, usize)>,
+    pub at_fault_vru: usize,
+    pub at_fault_vehicle: usize,
+    pub at_fault_object: usize,
+    /// Smallest time to collision (s); `None` when no collision was projected.
+    pub min_ttc_s: Option<f64>,
+    /// Largest overspeed (m/s) and the number of overspeeding runs.
+    pub max_overspeed_mps: f64,
+    pub speed_violations: usize,
+    /// Ego and expert progress along the expert route (m; `None` without a route) and their ratio.
+    pub ego_progress_m: Option<f64>,
+    pub expert_progress_m: Option<f64>,
+    pub progress_ratio: f64,
+    /// Largest backwards progress within a 1 s window (m).
+    pub max_backwards_progress_m: f64,
+    /// First step with a corner farther than 0.3 m outside the drivable surface.
+    pub first_off_drivable_step: Option<usize>,
+    /// Comfort sub-results; `None` when the history is too short to differentiate (fewer than 4
+    /// samples), in which case comfort scores 0.
+    pub comfort: Option<ComfortResult>,
+    pub lane_changes: usize,
+    pub failed_lane_changes: usize,
+    pub ego_mean_speed_mps: f64,
+}
+
+/// One scenario's metric scores, overall score and supporting statistics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioEvaluation {
+    pub scores: MetricScores,
+    pub score: f64,
+    pub details: MetricDetails,
+}
+
+/// The expert states over the simulated iterations (nuPlan's `get_expert_ego_trajectory`).
+pub fn expert_states(scenario: &Scenario) -> &[EgoState] {
+    let start = scenario.t0_index.min(scenario.ego.len());
+    let end = (scenario.t0_index + scenario.num_iterations).min(scenario.ego.len());
+    &scenario.ego[start..end]
+}
+
+/// Runs nuPlan's closed-loop metrics on a history and scores it.
+///
+/// An empty history scores 0 with default details. The scenario's map is used as is when it is
+/// indexed, otherwise an indexed copy is made.
+pub fn evaluate(history: &SimulationHistory, scenario: &Scenario, vehicle: &VehicleParameters) -> ScenarioEvaluation {
+    let _span = tracing::info_span!("evaluate", scenario = %scenario.name, samples = history.samples.len()).entered();
+    let ego = history.ego_states();
+    if ego.is_empty() {
+        return ScenarioEvaluation { scores: MetricScores::default(), score: 0.0, details: MetricDetails::default() };
+    }
+    let map: Cow<'_, Map> = if scenario.map.is_indexed() {
+        Cow::Borrowed(&scenario.map)
+    } else {
+        let mut m = scenario.map.clone();
+        m.build_index();
+        Cow::Owned(m)
+    };
+    let objects: Vec<Vec<TrackedObject>> = history.samples.iter().map(|s| s.objects.clone()).collect();
+    let times: Vec<f64> = ego.iter().map(|s| s.time_s).collect();
+    let centers = route::centers(&ego, vehicle);
+    let lanes = LaneContext::new(&map, &ego, vehicle);
+
+    let collisions = no_ego_at_fault_collisions::no_ego_at_fault_collisions(
+        &ego,
+        &objects,
+        &lanes.in_common_or_connected,
+        vehicle,
+    );
+    let ttc = time_to_collision_within_bound::time_to_collision(
+        &ego,
+        &objects,
+        &collisions,
+        &lanes.in_common_or_connected,
+        &lanes.rear_axle_in_intersection,
+        vehicle,
+        &TtcParams::CLOSED_LOOP,
+    );
+    let drivable = drivable_area_compliance::drivable_area_compliance(
+        &map,
+        &ego,
+        &lanes,
+        vehicle,
+        drivable_area_compliance::MAX_VIOLATION_THRESHOLD,
+    );
+    let direction = driving_direction_compliance::driving_direction_compliance(
+        &map,
+        &centers,
+        &lanes.ego_driven_route,
+        &times,
+        driving_direction_compliance::COMPLIANCE_THRESHOLD,
+        driving_direction_compliance::VIOLATION_THRESHOLD,
+        driving_direction_compliance::TIME_HORIZON,
+    );
+    let comfort = ego_is_comfortable::ego_is_comfortable(&ego, vehicle).ok();
+    let expert_centers = route::centers(expert_states(scenario), vehicle);
+    let progress = ego_progress_along_expert_route::ego_progress_along_expert_route(
+        &map,
+        &centers,
+        &expert_centers,
+        ego_progress_along_expert_route::SCORE_PROGRESS_THRESHOLD,
+    );
+    let making_progress =
+        ego_is_making_progress::ego_is_making_progress(progress.ratio, ego_is_making_progress::MIN_PROGRESS_THRESHOLD);
+    let speed = speed_limit_compliance::speed_limit_compliance(
+        &map,
+        &ego,
+        &lanes.ego_driven_route,
+        speed_limit_compliance::MAX_OVERSPEED_VALUE_THRESHOLD,
+    );
+    let lane_changes = ego_lane_change::LaneChangeResult::new(
+        ego_lane_change::find_lane_changes(&map, &times, &lanes.common_or_connected),
+        ego_lane_change::MAX_FAIL_RATE,
+    );
+
+    let flag = |b: bool| if b { 1.0 } else { 0.0 };
+    let scores = MetricScores {
+        drivable_area_compliance: drivable.score(),
+        driving_direction_compliance: direction.score,
+        ego_is_comfortable: flag(comfort.as_ref().is_some_and(|c| c.comfortable)),
+        ego_progress_along_expert_route: progress.ratio,
+        no_ego_at_fault_collisions: collisions.score,
+        speed_limit_compliance: speed.score,
+        time_to_collision_within_bound: ttc.score(),
+        ego_is_making_progress: flag(making_progress),
+    };
+    let types = [
+        CollisionType::StoppedEgo,
+        CollisionType::StoppedTrack,
+        CollisionType::ActiveFront,
+        CollisionType::ActiveRear,
+        CollisionType::ActiveLateral,
+    ];
+    let details = MetricDetails {
+        num_samples: ego.len(),
+        at_fault_by_type: types
+            .iter()
+            .map(|&t| (t, collisions.collisions.iter().filter(|c| c.at_fault && c.collision_type == t).count()))
+            .collect(),
+        at_fault_vru: collisions.at_fault_vru,
+        at_fault_vehicle: collisions.at_fault_vehicle,
+        at_fault_object: collisions.at_fault_object,
+        collisions: collisions.collisions,
+        min_ttc_s: ttc.min_ttc.is_finite().then_some(ttc.min_ttc),
+        max_overspeed_mps: speed.max_overspeed(),
+        speed_violations: speed.violations.len(),
+        ego_progress_m: progress.ego_total,
+        expert_progress_m: progress.expert_total,
+        progress_ratio: progress.ratio,
+        max_backwards_progress_m: direction.max_negative_progress,
+        first_off_drivable_step: drivable.first_far_step,
+        comfort,
+        lane_changes: lane_changes.lane_changes.len(),
+        failed_lane_changes: lane_changes.lane_changes.iter().filter(|c| !c.success).count(),
+        ego_mean_speed_mps: ego_mean_speed::ego_mean_speed(&ego),
+    };
+    ScenarioEvaluation { score: scores.score(), scores, details }
 }

@@ -1,0 +1,81 @@
+//! `drivable_area_compliance`: whether the ego ever leaves the drivable surface by more than
+//! 0.3 m.
+//!
+//! Per step, a footprint corner is outside when it lies in no lane object and not in the
+//! DRIVABLE_AREA layer. An outside corner is far unless it is within the threshold of the lane
+//! objects of the ego centre or of the drivable area. Being far once makes the score 0.
+//!
+//! nuPlan's DRIVABLE_AREA layer covers the whole road surface (roadblocks, intersections, car
+//! parks). Our map stores lanes and connectors plus separate drivable-area polygons for the rest,
+//! so the layer here is their union: containment is [`Map::is_drivable`], and the distance to it
+//! is the smaller of the distance to the nearest lane polygon and to the nearest drivable-area
+//! polygon.
+
+use super::route::{LaneContext, RouteObjects, corners_nuplan_order};
+use super::statistics::Statistic;
+use crate::map::Map;
+use crate::state::{EgoState, VehicleParameters};
+use serde::{Deserialize, Serialize};
+
+pub const NAME: &str = "drivable_area_compliance";
+/// Tolerated distance (m) of a corner outside the drivable surface.
+pub const MAX_VIOLATION_THRESHOLD: f64 = 0.3;
+
+/// Distance (m) from `p` to the drivable layer as defined above (∞ on an empty map).
+pub fn distance_to_drivable_layer(map: &Map, p: [f64; 2]) -> f64 {
+    let lanes = map.lanes.iter().map(|l| l.distance_to(p)).fold(f64::INFINITY, f64::min);
+    lanes.min(map.distance_to_drivable_area(p))
+}
+
+fn corner_is_far(map: &Map, center_objects: &RouteObjects, corner: [f64; 2], threshold: f64) -> bool {
+    if !center_objects.is_empty() {
+        let d = center_objects.iter().map(|&id| map.lane(id).distance_to(corner)).fold(f64::INFINITY, f64::min);
+        if d < threshold {
+            return false;
+        }
+    }
+    distance_to_drivable_layer(map, corner) >= threshold
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DrivableAreaResult {
+    /// Per step: 1 when all four corners are on the drivable surface.
+    pub corners_in_drivable_area: Vec<f64>,
+    /// First step at which a corner was farther out than the threshold.
+    pub first_far_step: Option<usize>,
+}
+
+impl DrivableAreaResult {
+    pub fn score(&self) -> f64 {
+        if self.first_far_step.is_some() { 0.0 } else { 1.0 }
+    }
+
+    pub fn statistics(&self) -> Vec<Statistic> {
+        vec![Statistic::boolean(NAME, self.first_far_step.is_none())]
+    }
+}
+
+/// `ego`: `[n]` states; `lanes`: the lane context of the same history.
+pub fn drivable_area_compliance(
+    map: &Map,
+    ego: &[EgoState],
+    lanes: &LaneContext,
+    vehicle: &VehicleParameters,
+    threshold: f64,
+) -> DrivableAreaResult {
+    let mut corners_in = Vec::with_capacity(ego.len());
+    let mut first_far_step = None;
+    for (step, state) in ego.iter().enumerate() {
+        let corners = corners_nuplan_order(&state.footprint(vehicle));
+        let empty = Default::default();
+        let corner_objs = lanes.corners_route.get(step).unwrap_or(&empty);
+        let center = lanes.ego_driven_route.get(step).map_or(&[][..], |v| v.as_slice()).to_vec();
+        let outside: Vec<usize> =
+            (0..4).filter(|&k| corner_objs[k].is_empty() && !map.is_drivable(corners[k])).collect();
+        if first_far_step.is_none() && outside.iter().any(|&k| corner_is_far(map, &center, corners[k], threshold)) {
+            first_far_step = Some(step);
+        }
+        corners_in.push(if outside.is_empty() { 1.0 } else { 0.0 });
+    }
+    DrivableAreaResult { corners_in_drivable_area: corners_in, first_far_step }
+}

@@ -1,0 +1,16 @@
+//! `ego_mean_speed`: mean rear-axle speed over the history.
+
+use super::statistics::{Statistic, StatisticType, mean};
+use crate::state::EgoState;
+
+pub const NAME: &str = "ego_mean_speed";
+
+/// Mean speed (m/s) of `states` (NaN when empty).
+pub fn ego_mean_speed(states: &[EgoState]) -> f64 {
+    let speeds: Vec<f64> = states.iter().map(EgoState::speed).collect();
+    mean(&speeds)
+}
+
+pub fn statistics(mean_speed: f64) -> Vec<Statistic> {
+    vec![Statistic::new("ego_mean_speed_value", StatisticType::Value, mean_speed)]
+}

@@ -1,0 +1,190 @@
+//! Savitzky–Golay smoothing and differentiation, reproducing `scipy.signal.savgol_filter` in its
+//! default `mode='interp'` as nuPlan's state extractors call it.
+//!
+//! Semantics reproduced (they change the numbers, so they matter for conformance):
+//! - The interior samples `[w/2, n − w/2)` are a convolution with the least-squares filter
+//!   coefficients. For an **even** window the fitted polynomial is evaluated half a sample after
+//!   the output index (scipy centres even windows at `w/2 − 0.5` and the convolution's origin
+//!   shifts by one), so even-window interior outputs lag their index by half a sample.
+//! - The first and last `w/2` samples are replaced by a polynomial fitted to the first/last `w`
+//!   samples, evaluated (or differentiated) at the exact sample positions.
+//! - The derivative is divided by `delta^deriv`.
+
+use nalgebra::{DMatrix, DVector};
+
+/// Why a filter could not be applied.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SavgolError {
+    #[error("polynomial order {poly_order} must be less than the window length {window}")]
+    PolyOrderTooHigh { poly_order: usize, window: usize },
+    #[error("window length {window} exceeds the signal length {len}")]
+    WindowTooLong { window: usize, len: usize },
+    #[error("sample times are not strictly increasing")]
+    NonIncreasingTimes,
+    #[error("least-squares solve failed")]
+    Solve,
+}
+
+/// Filter parameters, as scipy names them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SavgolParams {
+    pub window: usize,
+    pub poly_order: usize,
+    pub deriv: usize,
+    /// Sample spacing (s) the derivative is scaled by.
+    pub delta: f64,
+}
+
+impl SavgolParams {
+    pub fn smoothing(window: usize, poly_order: usize) -> Self {
+        Self { window, poly_order, deriv: 0, delta: 1.0 }
+    }
+}
+
+fn factorial(k: usize) -> f64 {
+    (1..=k).map(|i| i as f64).product()
+}
+
+/// Convolution coefficients (scipy `savgol_coeffs(..., use='conv')`): `coeffs[k]` multiplies the
+/// sample `w/2 − k` positions after the output index.
+pub fn savgol_coeffs(p: SavgolParams) -> Result<Vec<f64>, SavgolError> {
+    let w = p.window;
+    if p.poly_order >= w {
+        return Err(SavgolError::PolyOrderTooHigh { poly_order: p.poly_order, window: w });
+    }
+    if p.deriv > p.poly_order {
+        return Ok(vec![0.0; w]);
+    }
+    let half = (w / 2) as f64;
+    let pos = if w % 2 == 0 { half - 0.5 } else { half };
+    // Positions relative to the evaluation point, in convolution (reversed) order.
+    let xs: Vec<f64> = (0..w).map(|k| (w - 1 - k) as f64 - pos).collect();
+    let rows = p.poly_order + 1;
+    let a = DMatrix::from_fn(rows, w, |i, k| xs[k].powi(i as i32));
+    let mut y = DVector::zeros(rows);
+    y[p.deriv] = factorial(p.deriv) / p.delta.powi(p.deriv as i32);
+    // The system is under-determined (rows ≤ w); scipy's lstsq returns the minimum-norm solution,
+    // which is what the pseudo-inverse gives.
+    let c = a.svd(true, true).solve(&y, 1e-12).map_err(|_| SavgolError::Solve)?;
+    Ok(c.iter().copied().collect())
+}
+
+/// Least-squares polynomial fit of `values` at positions `0, 1, …` (numpy `polyfit`), returned in
+/// ascending powers.
+fn polyfit(values: &[f64], poly_order: usize) -> Result<Vec<f64>, SavgolError> {
+    let v = DMatrix::from_fn(values.len(), poly_order + 1, |i, j| (i as f64).powi(j as i32));
+    let b = DVector::from_column_slice(values);
+    let beta = v.svd(true, true).solve(&b, 1e-12).map_err(|_| SavgolError::Solve)?;
+    Ok(beta.iter().copied().collect())
+}
+
+/// Value of the `deriv`-th derivative of the ascending-power polynomial `beta` at `t`.
+fn poly_derivative_at(beta: &[f64], deriv: usize, t: f64) -> f64 {
+    beta.iter()
+        .enumerate()
+        .skip(deriv)
+        .map(|(j, b)| b * factorial(j) / factorial(j - deriv) * t.powi((j - deriv) as i32))
+        .sum()
+}
+
+/// `scipy.signal.savgol_filter(x, window, poly_order, deriv, delta, mode='interp')`.
+pub fn savgol_filter(x: &[f64], p: SavgolParams) -> Result<Vec<f64>, SavgolError> {
+    let n = x.len();
+    let w = p.window;
+    let coeffs = savgol_coeffs(p)?;
+    if w > n {
+        return Err(SavgolError::WindowTooLong { window: w, len: n });
+    }
+    let half = w / 2;
+    let mut y = vec![0.0; n];
+    for (i, out) in y.iter_mut().enumerate().take(n - half).skip(half) {
+        // Interior: every index i + half − k lies inside the signal.
+        *out = coeffs.iter().enumerate().map(|(k, c)| c * x[i + half - k]).sum();
+    }
+    let scale = p.delta.powi(p.deriv as i32);
+    let mut fit_edge = |start: usize, from: usize, to: usize| -> Result<(), SavgolError> {
+        let beta = polyfit(&x[start..start + w], p.poly_order)?;
+        for (i, out) in y.iter_mut().enumerate().take(to).skip(from) {
+            *out = poly_derivative_at(&beta, p.deriv, (i - start) as f64) / scale;
+        }
+        Ok(())
+    };
+    fit_edge(0, 0, half)?;
+    fit_edge(n - w, n - half, n)?;
+    Ok(y)
+}
+
+/// nuPlan's `approximate_derivatives`: the window is clipped to the signal length, the spacing is
+/// the mean time step, and times must increase strictly.
+///
+/// `values`, `times_s`: `[n]`.
+pub fn approximate_derivatives(
+    values: &[f64],
+    times_s: &[f64],
+    window: usize,
+    poly_order: usize,
+    deriv: usize,
+) -> Result<Vec<f64>, SavgolError> {
+    let window = window.min(times_s.len());
+    if poly_order >= window {
+        return Err(SavgolError::PolyOrderTooHigh { poly_order, window });
+    }
+    if times_s.windows(2).any(|t| t[1] - t[0] <= 0.0) {
+        return Err(SavgolError::NonIncreasingTimes);
+    }
+    let delta = times_s.windows(2).map(|t| t[1] - t[0]).sum::<f64>() / (times_s.len() - 1) as f64;
+    savgol_filter(values, SavgolParams { window, poly_order, deriv, delta })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn odd_window_coefficients_match_the_classic_table() {
+        // Savitzky–Golay 5-point quadratic smoothing: (−3, 12, 17, 12, −3)/35.
+        let c = savgol_coeffs(SavgolParams::smoothing(5, 2)).unwrap();
+        let expected = [-3.0, 12.0, 17.0, 12.0, -3.0].map(|v| v / 35.0);
+        assert!(c.iter().zip(expected).all(|(a, b)| close(*a, b)), "{c:?}");
+    }
+
+    #[test]
+    fn polynomials_up_to_the_order_are_reproduced_exactly() {
+        // A quadratic is fitted exactly, so smoothing returns it and the derivative is exact,
+        // at interior and edge samples alike, for odd and even windows.
+        let t: Vec<f64> = (0..20).map(|i| i as f64 * 0.1).collect();
+        let x: Vec<f64> = t.iter().map(|t| 1.0 + 2.0 * t - 3.0 * t * t).collect();
+        for w in [5, 8, 15] {
+            let y = savgol_filter(&x, SavgolParams::smoothing(w, 2)).unwrap();
+            let d = approximate_derivatives(&x, &t, w, 2, 1).unwrap();
+            let half = w / 2;
+            for i in 0..x.len() {
+                // Even windows evaluate interior samples half a step late (scipy's behaviour).
+                let interior = i >= half && i < x.len() - half;
+                let te = if w % 2 == 0 && interior { t[i] + 0.05 } else { t[i] };
+                assert!(close(y[i], 1.0 + 2.0 * te - 3.0 * te * te), "w={w} i={i}");
+                assert!(close(d[i], 2.0 - 6.0 * te), "w={w} i={i}");
+            }
+        }
+    }
+
+    #[test]
+    fn invalid_parameters_are_errors() {
+        assert!(matches!(
+            savgol_filter(&[1.0, 2.0], SavgolParams::smoothing(3, 2)),
+            Err(SavgolError::WindowTooLong { .. })
+        ));
+        assert!(matches!(
+            approximate_derivatives(&[1.0, 2.0], &[0.0, 1.0], 5, 2, 1),
+            Err(SavgolError::PolyOrderTooHigh { .. })
+        ));
+        assert!(matches!(
+            approximate_derivatives(&[1.0, 2.0, 3.0], &[0.0, 1.0, 1.0], 3, 1, 1),
+            Err(SavgolError::NonIncreasingTimes)
+        ));
+    }
+}
