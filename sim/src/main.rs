@@ -1,7 +1,8 @@
 //! `asyncdriver-sim`: evaluate planners in closed loop, check metric conformance, render.
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(name = "asyncdriver-sim", version, about)]
@@ -11,7 +12,13 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Check our metrics against nuplan-devkit's metric fixture scenes (`DIR/<metric>/*.json`).
+    Conformance {
+        /// Fixture root, e.g. `../shared/data/nuplan-metric-fixtures`.
+        dir: PathBuf,
+    },
+}
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
@@ -19,5 +26,13 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Conformance { dir } => {
+            let summary = asyncdriver_sim::metrics::conformance::run_conformance(&dir, &mut std::io::stdout().lock())?;
+            if summary.mismatched > 0 {
+                bail!("{} fixture(s) mismatched", summary.mismatched);
+            }
+            Ok(())
+        }
+    }
 }
