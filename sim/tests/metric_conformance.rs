@@ -6,9 +6,9 @@ use asyncdriver_sim::metrics::conformance::run_conformance;
 use std::path::PathBuf;
 
 fn fixture_dir() -> PathBuf {
-    std::env::var_os("ASYNCDRIVER_FIXTURES").map(PathBuf::from).unwrap_or_else(|| {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuplan-metric-fixtures")
-    })
+    std::env::var_os("ASYNCDRIVER_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/nuplan-metric-fixtures"))
 }
 
 #[test]

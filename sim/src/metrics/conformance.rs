@@ -177,8 +177,7 @@ fn ego_state(v: &Value, path: &Path) -> Result<EgoState, ConformanceError> {
     let pose = numbers::<3>(v.get("pose"), path, "ego pose")?;
     let velocity = numbers::<2>(v.get("velocity"), path, "ego velocity")?;
     let acceleration = numbers::<2>(v.get("acceleration"), path, "ego acceleration")?;
-    let time_us =
-        v.get("time_us").and_then(number).ok_or_else(|| fixture_err(path, "ego state without time_us"))?;
+    let time_us = v.get("time_us").and_then(number).ok_or_else(|| fixture_err(path, "ego state without time_us"))?;
     Ok(EgoState {
         time_s: time_us / US_PER_S,
         rear_axle: Pose::new(pose[0], pose[1], pose[2]),
@@ -194,14 +193,18 @@ fn ego_state(v: &Value, path: &Path) -> Result<EgoState, ConformanceError> {
 /// magnitude is ever used.
 fn world_objects(world: &Value, path: &Path) -> Result<Vec<TrackedObject>, ConformanceError> {
     let mut out = Vec::new();
-    for (label, kind) in [("vehicles", AgentKind::Vehicle), ("bicycles", AgentKind::Bicycle), ("pedestrians", AgentKind::Pedestrian)] {
+    for (label, kind) in
+        [("vehicles", AgentKind::Vehicle), ("bicycles", AgentKind::Bicycle), ("pedestrians", AgentKind::Pedestrian)]
+    {
         let Some(list) = world.get(label).and_then(Value::as_array) else { continue };
         for obj in list {
-            let id = obj.get("id").and_then(Value::as_u64).ok_or_else(|| fixture_err(path, "object without integer id"))?;
+            let id =
+                obj.get("id").and_then(Value::as_u64).ok_or_else(|| fixture_err(path, "object without integer id"))?;
             let id = u32::try_from(id).map_err(|_| fixture_err(path, "object id out of range"))?;
             let b = obj.get("box").ok_or_else(|| fixture_err(path, "object without box"))?;
             let pose = numbers::<3>(b.get("pose"), path, "box pose")?;
-            let size = if b.get("size").is_some() { numbers::<2>(b.get("size"), path, "box size")? } else { DEFAULT_BOX_SIZE };
+            let size =
+                if b.get("size").is_some() { numbers::<2>(b.get("size"), path, "box size")? } else { DEFAULT_BOX_SIZE };
             let speed = obj.get("speed").and_then(number).unwrap_or(0.0);
             out.push(TrackedObject {
                 id,
@@ -235,7 +238,11 @@ pub fn simple_planner_trajectory(start: &EgoState) -> Trajectory {
         let h = state.rear_axle.heading;
         state = EgoState {
             time_s: state.time_s + dt,
-            rear_axle: Pose::new(state.rear_axle.x + vx * h.cos() * dt, state.rear_axle.y + vx * h.sin() * dt, wrap_angle(h)),
+            rear_axle: Pose::new(
+                state.rear_axle.x + vx * h.cos() * dt,
+                state.rear_axle.y + vx * h.sin() * dt,
+                wrap_angle(h),
+            ),
             velocity: [vx + state.acceleration[0] * dt, 0.0],
             acceleration: [state.acceleration[0], 0.0],
             ..Default::default()
@@ -265,7 +272,8 @@ fn mock_expert(initial_time_s: f64, time_step_s: f64) -> Vec<EgoState> {
 
 /// Reads one scene (see the module docs for the conventions).
 pub fn load_fixture(path: &Path) -> Result<Fixture, ConformanceError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConformanceError::Io { path: path.to_path_buf(), source })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| ConformanceError::Io { path: path.to_path_buf(), source })?;
     let scene: Value = serde_json::from_str(&sanitize_python_json(&text))
         .map_err(|source| ConformanceError::Json { path: path.to_path_buf(), source })?;
     let metric = path
@@ -394,8 +402,7 @@ fn planner_errors(f: &Fixture, vehicle: &VehicleParameters) -> PlannerExpertErro
     let mut expert: Vec<EgoState> = f.expert.iter().step_by(step).copied().collect();
     if let Some(&last) = sampled.last() {
         let stride = (max_h / (max_h / frequency).max(1)).max(1);
-        let window: Vec<EgoState> =
-            f.expert.iter().skip(last).take(max_h + 1).step_by(stride).copied().collect();
+        let window: Vec<EgoState> = f.expert.iter().skip(last).take(max_h + 1).step_by(stride).copied().collect();
         expert.extend(window.into_iter().skip(1).take(max_h / frequency));
     }
     let plans: Vec<Trajectory> = sampled.iter().map(|&i| simple_planner_trajectory(&f.ego[i])).collect();
@@ -422,9 +429,10 @@ fn evaluate_fixture(f: &Fixture, path: &Path, vehicle: &VehicleParameters) -> Re
         "ego_yaw_acceleration" => {
             Computed::within(ego_yaw_acceleration::ego_yaw_acceleration(&f.ego, 3.0).map_err(savgol)?)
         }
-        "ego_mean_speed" => {
-            Computed { statistics: ego_mean_speed::statistics(ego_mean_speed::ego_mean_speed(&f.ego)), time_series: None }
-        }
+        "ego_mean_speed" => Computed {
+            statistics: ego_mean_speed::statistics(ego_mean_speed::ego_mean_speed(&f.ego)),
+            time_series: None,
+        },
         "ego_expert_l2_error" => {
             let r = ego_expert_l2_error(&centers, &expert_centers, 1.0);
             Computed { statistics: r.statistics(), time_series: Some(r.errors) }
@@ -435,22 +443,46 @@ fn evaluate_fixture(f: &Fixture, path: &Path, vehicle: &VehicleParameters) -> Re
         }
         "planner_expert_average_l2_error_within_bound" => {
             let e = planner_errors(f, vehicle);
-            let s = planner_expert::open_loop_statistics("planner_expert_ADE", &f.metric, &e.horizons, &e.average_displacement, 8.0);
+            let s = planner_expert::open_loop_statistics(
+                "planner_expert_ADE",
+                &f.metric,
+                &e.horizons,
+                &e.average_displacement,
+                8.0,
+            );
             Computed { statistics: s, time_series: None }
         }
         "planner_expert_final_l2_error_within_bound" => {
             let e = planner_errors(f, vehicle);
-            let s = planner_expert::open_loop_statistics("planner_expert_FDE", &f.metric, &e.horizons, &e.final_displacement, 8.0);
+            let s = planner_expert::open_loop_statistics(
+                "planner_expert_FDE",
+                &f.metric,
+                &e.horizons,
+                &e.final_displacement,
+                8.0,
+            );
             Computed { statistics: s, time_series: None }
         }
         "planner_expert_average_heading_error_within_bound" => {
             let e = planner_errors(f, vehicle);
-            let s = planner_expert::open_loop_statistics("planner_expert_AHE", &f.metric, &e.horizons, &e.average_heading, 0.8);
+            let s = planner_expert::open_loop_statistics(
+                "planner_expert_AHE",
+                &f.metric,
+                &e.horizons,
+                &e.average_heading,
+                0.8,
+            );
             Computed { statistics: s, time_series: None }
         }
         "planner_expert_final_heading_error_within_bound" => {
             let e = planner_errors(f, vehicle);
-            let s = planner_expert::open_loop_statistics("planner_expert_FHE", &f.metric, &e.horizons, &e.final_heading, 0.8);
+            let s = planner_expert::open_loop_statistics(
+                "planner_expert_FHE",
+                &f.metric,
+                &e.horizons,
+                &e.final_heading,
+                0.8,
+            );
             Computed { statistics: s, time_series: None }
         }
         "planner_miss_rate_within_bound" => {
@@ -483,8 +515,14 @@ fn evaluate_fixture(f: &Fixture, path: &Path, vehicle: &VehicleParameters) -> Re
             };
             let (a, b) = (run(true), run(false));
             if !same_statistics(&a.statistics(), &b.statistics()) {
-                let steps: Vec<String> =
-                    a.ttc.iter().zip(&b.ttc).enumerate().filter(|(_, (x, y))| x != y).map(|(i, _)| i.to_string()).collect();
+                let steps: Vec<String> = a
+                    .ttc
+                    .iter()
+                    .zip(&b.ttc)
+                    .enumerate()
+                    .filter(|(_, (x, y))| x != y)
+                    .map(|(i, _)| i.to_string())
+                    .collect();
                 return Ok(Evaluation::Skipped(format!(
                     "needs map {} (LANE/LANE_CONNECTOR containment of the footprint corners and is_in_layer(INTERSECTION) \
                      at the rear axle decide whether lateral tracks are TTC candidates at step(s) {})",
@@ -546,10 +584,7 @@ fn compare(out: &mut dyn Write, computed: &Computed, expected: &Value, path: &Pa
         all = false;
     }
     for (i, e) in stats.iter().enumerate() {
-        let (Some(kind), Some(value)) = (
-            e.get(0).and_then(Value::as_str),
-            e.get(1).and_then(number),
-        ) else {
+        let (Some(kind), Some(value)) = (e.get(0).and_then(Value::as_str), e.get(1).and_then(number)) else {
             return Err(fixture_err(path, format!("expected.statistics[{i}] is not [type, value]")));
         };
         let Some(c) = computed.statistics.get(i) else {
@@ -559,7 +594,8 @@ fn compare(out: &mut dyn Write, computed: &Computed, expected: &Value, path: &Pa
         let expected_kind = StatisticType::from_name(kind);
         let ok = expected_kind == Some(c.kind) && values_match(c.value, value);
         all &= ok;
-        let shown_expected = if c.kind == StatisticType::Boolean { fmt_value(c.kind, value) } else { format!("{value}") };
+        let shown_expected =
+            if c.kind == StatisticType::Boolean { fmt_value(c.kind, value) } else { format!("{value}") };
         writeln!(
             out,
             "  {:<8} {:<44} computed {:>10} vs expected {:<8}  {}",
@@ -622,11 +658,7 @@ pub fn run_conformance(dir: &Path, out: &mut dyn Write) -> Result<ConformanceSum
     let mut summary = ConformanceSummary::default();
     for path in files {
         let fixture = load_fixture(&path)?;
-        let label = format!(
-            "{}/{}",
-            fixture.metric,
-            path.file_stem().and_then(|s| s.to_str()).unwrap_or_default()
-        );
+        let label = format!("{}/{}", fixture.metric, path.file_stem().and_then(|s| s.to_str()).unwrap_or_default());
         let outcome = match evaluate_fixture(&fixture, &path, &vehicle)? {
             Evaluation::Skipped(reason) => {
                 writeln!(out, "{label}: skipped: {reason}")?;
@@ -650,6 +682,10 @@ pub fn run_conformance(dir: &Path, out: &mut dyn Write) -> Result<ConformanceSum
         }
         summary.fixtures.push((label, outcome));
     }
-    writeln!(out, "conformance: {} matched, {} mismatched, {} skipped", summary.matched, summary.mismatched, summary.skipped)?;
+    writeln!(
+        out,
+        "conformance: {} matched, {} mismatched, {} skipped",
+        summary.matched, summary.mismatched, summary.skipped
+    )?;
     Ok(summary)
 }

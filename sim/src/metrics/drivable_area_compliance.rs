@@ -79,3 +79,43 @@ pub fn drivable_area_compliance(
     }
     DrivableAreaResult { corners_in_drivable_area: corners_in, first_far_step }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Pose;
+    use crate::metrics::testing::{drive, straight_road};
+
+    const V: VehicleParameters = VehicleParameters::PACIFICA;
+
+    fn run(map: &Map, ego: &[EgoState]) -> DrivableAreaResult {
+        let lanes = LaneContext::new(map, ego, &V);
+        drivable_area_compliance(map, ego, &lanes, &V, MAX_VIOLATION_THRESHOLD)
+    }
+
+    /// Drifts sideways at 1 m/s from the lane centre for 5 s.
+    fn drift() -> Vec<EgoState> {
+        drive(51, |t| Pose::new(50.0 + 5.0 * t, t, 0.0), 5.0)
+    }
+
+    #[test]
+    fn leaving_the_road_is_a_violation() {
+        let r = run(&straight_road(false), &drift());
+        // Corners leave the lane once y > 1.75 − 1.1485; "far" 0.3 m later, at y ≈ 0.90.
+        let step = r.first_far_step.expect("the ego left the road");
+        assert!((9..=10).contains(&step), "{step}");
+        assert_eq!(r.score(), 0.0);
+        assert!(r.corners_in_drivable_area[..6].iter().all(|&v| v == 1.0));
+    }
+
+    #[test]
+    fn a_car_park_beside_the_road_is_drivable() {
+        let r = run(&straight_road(true), &drift());
+        assert_eq!(r.first_far_step, None);
+        assert_eq!(r.score(), 1.0);
+        let small_excursion = drive(11, |t| Pose::new(50.0, 0.5 + t, 0.0), 1.0);
+        // Within 0.3 m of the lane: tolerated.
+        let r = run(&straight_road(false), &small_excursion[..3]);
+        assert_eq!(r.score(), 1.0);
+    }
+}

@@ -103,3 +103,33 @@ pub fn driving_direction_compliance(
     };
     DrivingDirectionResult { progress_over_horizon: windowed, max_negative_progress: m, score }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Pose;
+    use crate::metrics::route::{centers, driven_route};
+    use crate::metrics::testing::{drive, straight_road};
+    use crate::state::VehicleParameters;
+
+    /// Drives along the lane at `v` m/s (negative: reversing) for 3 s.
+    fn run(v: f64) -> DrivingDirectionResult {
+        let map = straight_road(false);
+        let ego = drive(31, |t| Pose::new(100.0 + v * t, 0.0, 0.0), v.abs());
+        let c = centers(&ego, &VehicleParameters::PACIFICA);
+        let route = driven_route(&map, &c);
+        let times: Vec<f64> = ego.iter().map(|s| s.time_s).collect();
+        driving_direction_compliance(&map, &c, &route, &times, COMPLIANCE_THRESHOLD, VIOLATION_THRESHOLD, TIME_HORIZON)
+    }
+
+    #[test]
+    fn driving_backwards_is_penalised_by_distance() {
+        assert_eq!(run(8.0).score, 1.0);
+        // A window sums the current and the 10 previous per-step progresses (1.1 s of motion):
+        // 3 m/s backwards → 3.3 m → 0.5; 10 m/s → 11 m → 0.
+        let slight = run(-3.0);
+        assert!((slight.max_negative_progress - 3.3).abs() < 1e-9, "{slight:?}");
+        assert_eq!(slight.score, 0.5);
+        assert_eq!(run(-10.0).score, 0.0);
+    }
+}

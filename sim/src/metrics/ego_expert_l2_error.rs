@@ -56,5 +56,8 @@ pub fn ego_expert_l2_error_with_yaw(
     discount_factor: f64,
     heading_diff_weight: f64,
 ) -> L2ErrorResult {
-    L2ErrorResult { name: NAME_WITH_YAW.into(), errors: trajectory_errors(ego, expert, heading_diff_weight, discount_factor) }
+    L2ErrorResult {
+        name: NAME_WITH_YAW.into(),
+        errors: trajectory_errors(ego, expert, heading_diff_weight, discount_factor),
+    }
 }

@@ -90,9 +90,17 @@ impl LaneChangeResult {
         let durations: Vec<f64> = self.lane_changes.iter().map(|c| c.duration_s).collect();
         vec![
             Statistic::count(format!("number_of_{NAME}"), n),
-            Statistic::new(format!("max_{NAME}_duration"), StatisticType::Max, durations.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
+            Statistic::new(
+                format!("max_{NAME}_duration"),
+                StatisticType::Max,
+                durations.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            ),
             Statistic::new(format!("avg_{NAME}_duration"), StatisticType::Mean, mean(&durations)),
-            Statistic::new(format!("ratio_of_failed_{NAME}"), StatisticType::Ratio, Self::failed_ratio_of(&self.lane_changes)),
+            Statistic::new(
+                format!("ratio_of_failed_{NAME}"),
+                StatisticType::Ratio,
+                Self::failed_ratio_of(&self.lane_changes),
+            ),
             Statistic::boolean(format!("{NAME}_fail_rate_below_threshold"), self.fail_rate_below_threshold),
         ]
     }

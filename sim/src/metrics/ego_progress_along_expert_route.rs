@@ -100,7 +100,8 @@ pub fn per_frame_progress(map: &Map, links: &[RouteLink], points: &[[f64; 2]]) -
             skipped = Some(next);
             let skipped_start = distance_along_baseline(map, links[next].baseline, previous_end);
             next += 1;
-            let following_start = distance_along_baseline(map, links[next - 1].baseline, first_point(map, links[next].baseline));
+            let following_start =
+                distance_along_baseline(map, links[next - 1].baseline, first_point(map, links[next].baseline));
             skipped_progress += following_start - skipped_start;
         }
         progress.push(multi_block);
@@ -156,4 +157,67 @@ pub fn ego_progress_along_expert_route(
         (ego_total.max(score_progress_threshold) / expert_total.max(score_progress_threshold)).min(1.0)
     };
     ProgressResult { expert_total: Some(expert_total), ego_total: Some(ego_total), ratio, ego_progress }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Polyline, Pose};
+    use crate::map::{Lane, LaneKind, Roadblock, RoadblockKind};
+    use crate::metrics::route::centers;
+    use crate::metrics::testing::{drive, straight_road};
+    use crate::state::VehicleParameters;
+
+    const V: VehicleParameters = VehicleParameters::PACIFICA;
+
+    /// Three 50 m roadblocks in a row, one lane each.
+    fn chain() -> Map {
+        let lanes = (0..3)
+            .map(|i| {
+                let x0 = 50.0 * i as f64;
+                let c = Polyline::new(vec![[x0, 0.0], [x0 + 50.0, 0.0]]);
+                let mut l = Lane::new(i, LaneKind::Lane, i, c.clone(), c.offset(1.75), c.offset(-1.75), Some(10.0));
+                l.successors = if i < 2 { vec![i + 1] } else { vec![] };
+                l.predecessors = if i > 0 { vec![i - 1] } else { vec![] };
+                l
+            })
+            .collect();
+        let roadblocks = (0..3)
+            .map(|i| Roadblock {
+                id: i,
+                kind: RoadblockKind::Roadblock,
+                lanes: vec![i],
+                successors: if i < 2 { vec![i + 1] } else { vec![] },
+                predecessors: if i > 0 { vec![i - 1] } else { vec![] },
+                intersection: None,
+            })
+            .collect();
+        let mut map = Map::default();
+        map.lanes = lanes;
+        map.roadblocks = roadblocks;
+        map.validate().unwrap();
+        map
+    }
+
+    #[test]
+    fn progress_spans_roadblocks_and_compares_with_the_expert() {
+        let map = chain();
+        let expert = centers(&drive(101, |t| Pose::new(10.0 + 10.0 * t, 0.0, 0.0), 10.0), &V);
+        let half = centers(&drive(101, |t| Pose::new(10.0 + 5.0 * t, 0.0, 0.0), 5.0), &V);
+        let r = ego_progress_along_expert_route(&map, &half, &expert, SCORE_PROGRESS_THRESHOLD);
+        assert!((r.expert_total.unwrap() - 100.0).abs() < 1e-6, "{r:?}");
+        assert!((r.ego_total.unwrap() - 50.0).abs() < 1e-6);
+        assert!((r.ratio - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn reversing_scores_zero_and_no_route_scores_one() {
+        let map = straight_road(false);
+        let expert = centers(&drive(50, |t| Pose::new(100.0 + 10.0 * t, 0.0, 0.0), 10.0), &V);
+        let back = centers(&drive(50, |t| Pose::new(100.0 - 2.0 * t, 0.0, 0.0), 2.0), &V);
+        assert_eq!(ego_progress_along_expert_route(&map, &back, &expert, SCORE_PROGRESS_THRESHOLD).ratio, 0.0);
+        let off_road = centers(&drive(50, |t| Pose::new(10.0 * t, 40.0, 0.0), 10.0), &V);
+        let r = ego_progress_along_expert_route(&map, &back, &off_road, SCORE_PROGRESS_THRESHOLD);
+        assert_eq!((r.ratio, r.expert_total), (1.0, None));
+    }
 }

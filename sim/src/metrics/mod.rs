@@ -145,12 +145,8 @@ pub fn evaluate(history: &SimulationHistory, scenario: &Scenario, vehicle: &Vehi
     let centers = route::centers(&ego, vehicle);
     let lanes = LaneContext::new(&map, &ego, vehicle);
 
-    let collisions = no_ego_at_fault_collisions::no_ego_at_fault_collisions(
-        &ego,
-        &objects,
-        &lanes.in_common_or_connected,
-        vehicle,
-    );
+    let collisions =
+        no_ego_at_fault_collisions::no_ego_at_fault_collisions(&ego, &objects, &lanes.in_common_or_connected, vehicle);
     let ttc = time_to_collision_within_bound::time_to_collision(
         &ego,
         &objects,
@@ -239,4 +235,145 @@ pub fn evaluate(history: &SimulationHistory, scenario: &Scenario, vehicle: &Vehi
         ego_mean_speed_mps: ego_mean_speed::ego_mean_speed(&ego),
     };
     ScenarioEvaluation { score: scores.score(), scores, details }
+}
+
+/// Small worlds for the metric tests: a straight one-lane road and drives along it.
+#[cfg(test)]
+pub(crate) mod testing {
+    use crate::geometry::{Polyline, Pose};
+    use crate::map::{Area, Lane, LaneKind, Map, Roadblock, RoadblockKind};
+    use crate::state::EgoState;
+
+    /// Lane half width (m); the Pacifica (2.297 m wide) fits with 0.6 m to spare.
+    pub const HALF_WIDTH: f64 = 1.75;
+    pub const SPEED_LIMIT: f64 = 10.0;
+
+    /// One lane along +x from 0 to 300 m (y ∈ [−1.75, 1.75]), optionally with a drivable area
+    /// (a car park) north of it.
+    pub fn straight_road(with_car_park: bool) -> Map {
+        let c = Polyline::new(vec![[0.0, 0.0], [300.0, 0.0]]);
+        let lane =
+            Lane::new(0, LaneKind::Lane, 0, c.clone(), c.offset(HALF_WIDTH), c.offset(-HALF_WIDTH), Some(SPEED_LIMIT));
+        let mut map = Map::default();
+        map.lanes = vec![lane];
+        map.roadblocks = vec![Roadblock {
+            id: 0,
+            kind: RoadblockKind::Roadblock,
+            lanes: vec![0],
+            successors: vec![],
+            predecessors: vec![],
+            intersection: None,
+        }];
+        if with_car_park {
+            map.drivable_areas =
+                vec![Area { id: 0, outline: vec![[0.0, HALF_WIDTH], [300.0, HALF_WIDTH], [300.0, 20.0], [0.0, 20.0]] }];
+        }
+        map.validate().expect("test map is valid");
+        map
+    }
+
+    /// `n` states at 0.1 s; `pose(t)` gives the rear axle, `speed` the body-frame speed.
+    pub fn drive(n: usize, pose: impl Fn(f64) -> Pose, speed: f64) -> Vec<EgoState> {
+        (0..n)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                EgoState { time_s: t, rear_axle: pose(t), velocity: [speed, 0.0], ..Default::default() }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testing::{drive, straight_road};
+    use super::*;
+    use crate::geometry::Pose;
+    use crate::history::SimulationSample;
+    use crate::scenario::{FORMAT_VERSION, ScenarioSource};
+    use crate::state::{AgentKind, AgentState};
+    use crate::trajectory::Trajectory;
+
+    fn scenario(expert: Vec<EgoState>) -> Scenario {
+        Scenario {
+            format_version: FORMAT_VERSION,
+            name: "straight".into(),
+            source: ScenarioSource::Generated { seed: 0 },
+            scenario_type: None,
+            dt: 0.1,
+            t0_index: 0,
+            num_iterations: expert.len(),
+            map: straight_road(false),
+            ego: expert,
+            agents: vec![],
+            traffic_lights: vec![],
+            route_roadblocks: vec![0],
+            notes: vec![],
+        }
+    }
+
+    fn history(ego: &[EgoState], objects: impl Fn(usize) -> Vec<TrackedObject>) -> SimulationHistory {
+        SimulationHistory {
+            samples: ego
+                .iter()
+                .enumerate()
+                .map(|(i, &e)| SimulationSample {
+                    iteration: i,
+                    ego: e,
+                    objects: objects(i),
+                    traffic_lights: vec![],
+                    trajectory: Trajectory::default(),
+                })
+                .collect(),
+            ..Default::default()
+        }
+    }
+
+    const V: VehicleParameters = VehicleParameters::PACIFICA;
+
+    #[test]
+    fn following_the_expert_scores_one() {
+        let expert = drive(150, |t| Pose::new(10.0 + 8.0 * t, 0.0, 0.0), 8.0);
+        let eval = evaluate(&history(&expert, |_| vec![]), &scenario(expert.clone()), &V);
+        assert_eq!(eval.scores.ego_progress_along_expert_route, 1.0);
+        assert_eq!(eval.score, 1.0, "{:?}", eval.scores);
+        assert!(eval.details.comfort.as_ref().is_some_and(|c| c.comfortable));
+        assert_eq!(eval.details.min_ttc_s, None);
+        assert!((eval.details.expert_progress_m.unwrap() - 8.0 * 14.9).abs() < 1e-6);
+    }
+
+    #[test]
+    fn standing_still_makes_no_progress_and_scores_zero() {
+        let expert = drive(150, |t| Pose::new(10.0 + 8.0 * t, 0.0, 0.0), 8.0);
+        let ego = drive(150, |_| Pose::new(10.0, 0.0, 0.0), 0.0);
+        let eval = evaluate(&history(&ego, |_| vec![]), &scenario(expert), &V);
+        assert!(eval.scores.ego_progress_along_expert_route < 0.2);
+        assert_eq!(eval.scores.ego_is_making_progress, 0.0);
+        assert_eq!(eval.score, 0.0);
+    }
+
+    #[test]
+    fn rear_ending_a_stopped_car_is_at_fault() {
+        let expert = drive(150, |t| Pose::new(10.0 + 8.0 * t, 0.0, 0.0), 8.0);
+        let parked = TrackedObject {
+            id: 3,
+            kind: AgentKind::Vehicle,
+            state: AgentState { center: Pose::new(60.0, 0.0, 0.0), velocity: [0.0, 0.0] },
+            length: 4.5,
+            width: 2.0,
+        };
+        let eval = evaluate(&history(&expert, |_| vec![parked]), &scenario(expert.clone()), &V);
+        assert_eq!(eval.scores.no_ego_at_fault_collisions, 0.0);
+        assert_eq!(eval.details.at_fault_vehicle, 1);
+        assert_eq!(eval.scores.time_to_collision_within_bound, 0.0);
+        assert_eq!(eval.details.min_ttc_s, Some(0.0));
+        assert_eq!(eval.score, 0.0);
+    }
+
+    #[test]
+    fn empty_history_scores_zero() {
+        let expert = drive(10, |t| Pose::new(8.0 * t, 0.0, 0.0), 8.0);
+        let eval = evaluate(&SimulationHistory::default(), &scenario(expert), &V);
+        assert_eq!(eval.score, 0.0);
+        assert_eq!(eval.details.num_samples, 0);
+    }
 }

@@ -228,7 +228,8 @@ impl CollisionResult {
             Statistic::boolean(NAME, self.at_fault_count() == 0),
             Statistic::count("number_of_all_at_fault_collisions", self.at_fault_count()),
         ];
-        let classes = [(CollisionClass::Vru, "VRUs"), (CollisionClass::Vehicle, "vehicles"), (CollisionClass::Object, "objects")];
+        let classes =
+            [(CollisionClass::Vru, "VRUs"), (CollisionClass::Vehicle, "vehicles"), (CollisionClass::Object, "objects")];
         let energies: Vec<Vec<f64>> = classes
             .iter()
             .map(|(class, _)| {
@@ -246,8 +247,16 @@ impl CollisionResult {
             if e.is_empty() {
                 continue;
             }
-            stats.push(Statistic::new(format!("max_collision_energy_with_{label}"), StatisticType::Max, e.iter().copied().fold(f64::NEG_INFINITY, f64::max)));
-            stats.push(Statistic::new(format!("min_collision_energy_with_{label}"), StatisticType::Min, e.iter().copied().fold(f64::INFINITY, f64::min)));
+            stats.push(Statistic::new(
+                format!("max_collision_energy_with_{label}"),
+                StatisticType::Max,
+                e.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            ));
+            stats.push(Statistic::new(
+                format!("min_collision_energy_with_{label}"),
+                StatisticType::Min,
+                e.iter().copied().fold(f64::INFINITY, f64::min),
+            ));
             stats.push(Statistic::new(format!("mean_collision_energy_with_{label}"), StatisticType::Mean, mean(e)));
         }
         stats
@@ -279,7 +288,10 @@ mod tests {
         TrackedObject {
             id,
             kind,
-            state: AgentState { center: Pose::new(x, y, heading), velocity: [speed * heading.cos(), speed * heading.sin()] },
+            state: AgentState {
+                center: Pose::new(x, y, heading),
+                velocity: [speed * heading.cos(), speed * heading.sin()],
+            },
             length: 4.0,
             width: 2.0,
         }

@@ -99,7 +99,13 @@ pub fn planner_expert_errors(
 
 /// nuPlan's open-loop statistic list for one error matrix: MEAN per horizon, BOOLEAN (overall
 /// mean ≤ threshold), MEAN over all horizons.
-pub fn open_loop_statistics(label: &str, metric: &str, horizons: &[usize], values: &[Vec<f64>], threshold: f64) -> Vec<Statistic> {
+pub fn open_loop_statistics(
+    label: &str,
+    metric: &str,
+    horizons: &[usize],
+    values: &[Vec<f64>],
+    threshold: f64,
+) -> Vec<Statistic> {
     let mut stats: Vec<Statistic> = horizons
         .iter()
         .zip(values)

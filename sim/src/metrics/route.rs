@@ -71,8 +71,7 @@ pub fn driven_route(map: &Map, points: &[[f64; 2]]) -> Vec<RouteObjects> {
             if let Some(previous) = route.last()
                 && i > 1
                 && is_connector(map, previous)
-                && (is_connector(map, &current)
-                    || (current.is_empty() && map.intersection_containing(p).is_some()))
+                && (is_connector(map, &current) || (current.is_empty() && map.intersection_containing(p).is_some()))
             {
                 let proximal: RouteObjects = previous
                     .iter()
@@ -127,8 +126,11 @@ pub fn corners_route(map: &Map, corners: &[[[f64; 2]; 4]]) -> Vec<[RouteObjects;
         let mut next_candidates: RouteObjects = Vec::new();
         let mut objs: [RouteObjects; 4] = Default::default();
         for (k, &corner) in sample.iter().enumerate() {
-            let mut found =
-                if candidates.is_empty() { Vec::new() } else { route_objects_with_candidates(map, corner, &candidates) };
+            let mut found = if candidates.is_empty() {
+                Vec::new()
+            } else {
+                route_objects_with_candidates(map, corner, &candidates)
+            };
             if found.is_empty() {
                 found = current_route_objects(map, corner);
                 if i == 1 {
@@ -172,7 +174,8 @@ pub fn common_or_connected_objects(map: &Map, corners: &[RouteObjects; 4]) -> Op
         return None;
     }
     let ids: Vec<BTreeSet<LaneId>> = corners.iter().map(|c| c.iter().copied().collect()).collect();
-    let common: BTreeSet<LaneId> = ids[0].iter().copied().filter(|id| ids[1..].iter().all(|s| s.contains(id))).collect();
+    let common: BTreeSet<LaneId> =
+        ids[0].iter().copied().filter(|id| ids[1..].iter().all(|s| s.contains(id))).collect();
     if !common.is_empty() {
         return Some(common);
     }
@@ -180,7 +183,8 @@ pub fn common_or_connected_objects(map: &Map, corners: &[RouteObjects; 4]) -> Op
     let (fl_ids, rl_ids, rr_ids, fr_ids) = (&ids[0], &ids[1], &ids[2], &ids[3]);
     let rr_or_out: BTreeSet<LaneId> = rr_ids.union(&successors_of(map, rr)).copied().collect();
     let rl_or_out: BTreeSet<LaneId> = rl_ids.union(&successors_of(map, rl)).copied().collect();
-    let rear_connected = rl_ids.intersection(&rr_or_out).next().is_some() || rr_ids.intersection(&rl_or_out).next().is_some();
+    let rear_connected =
+        rl_ids.intersection(&rr_or_out).next().is_some() || rr_ids.intersection(&rl_or_out).next().is_some();
     if rear_connected {
         let fl_or_in: BTreeSet<LaneId> = fl_ids.union(&predecessors_of(map, fl)).copied().collect();
         let fr_or_in: BTreeSet<LaneId> = fr_ids.union(&predecessors_of(map, fr)).copied().collect();
@@ -220,7 +224,8 @@ impl LaneContext {
         let corners_route = corners_route(map, &corners);
         let common_or_connected: Vec<Option<BTreeSet<LaneId>>> =
             corners_route.iter().map(|c| common_or_connected_objects(map, c)).collect();
-        let in_common_or_connected = common_or_connected.iter().map(|c| c.as_ref().is_some_and(|s| !s.is_empty())).collect();
+        let in_common_or_connected =
+            common_or_connected.iter().map(|c| c.as_ref().is_some_and(|s| !s.is_empty())).collect();
         let rear_axle_in_intersection =
             states.iter().map(|s| map.intersection_containing(s.rear_axle.point()).is_some()).collect();
         Self { ego_driven_route, corners_route, common_or_connected, in_common_or_connected, rear_axle_in_intersection }

@@ -56,7 +56,7 @@ pub fn savgol_coeffs(p: SavgolParams) -> Result<Vec<f64>, SavgolError> {
         return Ok(vec![0.0; w]);
     }
     let half = (w / 2) as f64;
-    let pos = if w % 2 == 0 { half - 0.5 } else { half };
+    let pos = if w.is_multiple_of(2) { half - 0.5 } else { half };
     // Positions relative to the evaluation point, in convolution (reversed) order.
     let xs: Vec<f64> = (0..w).map(|k| (w - 1 - k) as f64 - pos).collect();
     let rows = p.poly_order + 1;
@@ -165,7 +165,7 @@ mod tests {
             for i in 0..x.len() {
                 // Even windows evaluate interior samples half a step late (scipy's behaviour).
                 let interior = i >= half && i < x.len() - half;
-                let te = if w % 2 == 0 && interior { t[i] + 0.05 } else { t[i] };
+                let te = if w.is_multiple_of(2) && interior { t[i] + 0.05 } else { t[i] };
                 assert!(close(y[i], 1.0 + 2.0 * te - 3.0 * te * te), "w={w} i={i}");
                 assert!(close(d[i], 2.0 - 6.0 * te), "w={w} i={i}");
             }

@@ -74,8 +74,16 @@ impl SpeedLimitResult {
         let weighted: f64 = self.violations.iter().map(|v| v.mean_overspeed * v.duration_s).sum();
         vec![
             Statistic::count(format!("number_of_violations_of_{NAME}"), self.violations.len()),
-            Statistic::new(format!("max_violation_of_{NAME}"), StatisticType::Max, extrema.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
-            Statistic::new(format!("min_violation_of_{NAME}"), StatisticType::Min, extrema.iter().copied().fold(f64::INFINITY, f64::min)),
+            Statistic::new(
+                format!("max_violation_of_{NAME}"),
+                StatisticType::Max,
+                extrema.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            ),
+            Statistic::new(
+                format!("min_violation_of_{NAME}"),
+                StatisticType::Min,
+                extrema.iter().copied().fold(f64::INFINITY, f64::min),
+            ),
             Statistic::new(format!("mean_violation_of_{NAME}"), StatisticType::Mean, weighted / total),
             Statistic::boolean(NAME, false),
         ]
@@ -136,4 +144,41 @@ pub fn speed_limit_compliance(
         }
     };
     SpeedLimitResult { overspeed, violations, score }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Pose;
+    use crate::metrics::route::{centers, driven_route};
+    use crate::metrics::testing::{SPEED_LIMIT, drive, straight_road};
+    use crate::state::VehicleParameters;
+
+    fn run(speed: f64) -> SpeedLimitResult {
+        let map = straight_road(false);
+        let ego = drive(21, |t| Pose::new(10.0 + speed * t, 0.0, 0.0), speed);
+        let route = driven_route(&map, &centers(&ego, &VehicleParameters::PACIFICA));
+        speed_limit_compliance(&map, &ego, &route, MAX_OVERSPEED_VALUE_THRESHOLD)
+    }
+
+    #[test]
+    fn overspeed_costs_score_in_proportion() {
+        let r = run(SPEED_LIMIT + 1.0);
+        // 1 m/s over for the whole 2 s: 1 − (21 · 1 · 0.1)/(2.23 · 2).
+        assert!((r.score - (1.0 - 2.1 / (2.23 * 2.0))).abs() < 1e-9, "{r:?}");
+        assert_eq!(r.violations.len(), 1);
+        assert!((r.max_overspeed() - 1.0).abs() < 1e-9);
+        assert_eq!(r.statistics().len(), 5);
+        assert_eq!(run(SPEED_LIMIT + 10.0).score, 0.0);
+    }
+
+    #[test]
+    fn compliant_or_off_lane_driving_scores_one() {
+        let r = run(SPEED_LIMIT - 0.5);
+        assert_eq!((r.score, r.violations.len()), (1.0, 0));
+        let map = straight_road(false);
+        let ego = drive(5, |_| Pose::new(10.0, 50.0, 0.0), 30.0);
+        let route = driven_route(&map, &centers(&ego, &VehicleParameters::PACIFICA));
+        assert_eq!(speed_limit_compliance(&map, &ego, &route, MAX_OVERSPEED_VALUE_THRESHOLD).score, 1.0);
+    }
 }

@@ -128,7 +128,10 @@ impl TtcResult {
 
     /// nuPlan's statistic list: MIN TTC, BOOLEAN.
     pub fn statistics(&self) -> Vec<Statistic> {
-        vec![Statistic::new("min_time_to_collision", StatisticType::Min, self.min_ttc), Statistic::boolean(NAME, self.within_bound)]
+        vec![
+            Statistic::new("min_time_to_collision", StatisticType::Min, self.min_ttc),
+            Statistic::boolean(NAME, self.within_bound),
+        ]
     }
 }
 
