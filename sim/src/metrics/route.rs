@@ -6,6 +6,9 @@
 //!
 //! With a map that has no lanes every query comes back empty, which is how nuPlan behaves where
 //! no lane objects exist: the ego is never in common or connected lanes.
+//!
+//! The map must be indexed ([`Map::validate`] or [`Map::build_index`]) before these queries and
+//! the metrics built on them run; [`super::evaluate`] takes care of it.
 
 use crate::geometry::Pose;
 use crate::map::{LaneId, LaneKind, Map};

@@ -79,23 +79,23 @@ impl Statistic {
     }
 }
 
-fn finite_or_inf(values: &[f64]) -> impl Iterator<Item = f64> + '_ {
+fn non_nan(values: &[f64]) -> impl Iterator<Item = f64> + '_ {
     values.iter().copied().filter(|v| !v.is_nan())
 }
 
 /// `np.nanmax` (NaN when every value is NaN or the slice is empty).
 pub fn nan_max(values: &[f64]) -> f64 {
-    finite_or_inf(values).reduce(f64::max).unwrap_or(f64::NAN)
+    non_nan(values).reduce(f64::max).unwrap_or(f64::NAN)
 }
 
 /// `np.nanmin`.
 pub fn nan_min(values: &[f64]) -> f64 {
-    finite_or_inf(values).reduce(f64::min).unwrap_or(f64::NAN)
+    non_nan(values).reduce(f64::min).unwrap_or(f64::NAN)
 }
 
 /// `np.nanmean`.
 pub fn nan_mean(values: &[f64]) -> f64 {
-    let (sum, n) = finite_or_inf(values).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    let (sum, n) = non_nan(values).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 { f64::NAN } else { sum / n as f64 }
 }
 
@@ -109,7 +109,7 @@ pub fn mean(values: &[f64]) -> f64 {
 /// when the index is integral and even, otherwise the upper one. numpy 2 changed the parity rule;
 /// the fixtures were produced with the 1.x rule (a 5-sample P90 picks the maximum).
 pub fn nan_percentile_closest_observation(values: &[f64], q: f64) -> f64 {
-    let mut sorted: Vec<f64> = finite_or_inf(values).collect();
+    let mut sorted: Vec<f64> = non_nan(values).collect();
     if sorted.is_empty() {
         return f64::NAN;
     }
