@@ -1,6 +1,6 @@
 //! `asyncdriver-sim`: evaluate planners in closed loop, check metric conformance, render.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use asyncdriver_sim::report::EvaluationReport;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -14,6 +14,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+<<<<<<< HEAD
     /// Join shard reports of one split into one report (deduplicated, aggregates recomputed) and
     /// print its tables.
     Merge {
@@ -26,6 +27,11 @@ enum Command {
         #[arg(long)]
         csv: Option<PathBuf>,
     },
+    /// Check our metrics against nuplan-devkit's metric fixture scenes (`DIR/<metric>/*.json`).
+    Conformance {
+        /// Fixture root, e.g. `../shared/data/nuplan-metric-fixtures`.
+        dir: PathBuf,
+    },
 }
 
 fn main() -> Result<()> {
@@ -36,6 +42,13 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Merge { out, inputs, csv } => merge(&out, &inputs, csv.as_deref()),
+        Command::Conformance { dir } => {
+            let summary = asyncdriver_sim::metrics::conformance::run_conformance(&dir, &mut std::io::stdout().lock())?;
+            if summary.mismatched > 0 {
+                bail!("{} fixture(s) mismatched", summary.mismatched);
+            }
+            Ok(())
+        }
     }
 }
 
