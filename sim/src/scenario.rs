@@ -101,8 +101,11 @@ impl fmt::Display for ScenarioType {
 }
 
 /// Where a scenario came from; importers also list what the source could not provide.
+///
+/// Externally tagged (`{"waymo": {"file": ...}}`): an internally tagged enum needs
+/// `deserialize_any`, which bincode does not support, so `.bin` files could not be read back.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "kind")]
+#[serde(rename_all = "snake_case")]
 pub enum ScenarioSource {
     Generated { seed: u64 },
     Waymo { file: String },

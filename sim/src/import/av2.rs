@@ -23,8 +23,8 @@
 //! the log steps; their small jitter around 0.1 s is ignored.
 
 use super::{
-    DEFAULT_SPEED_LIMIT, HISTORY_STEPS, ImportError, LOG_DT, MAX_LOG_STEPS, RawLane, build_lane_graph,
-    choose_timing, ego_states, file_safe, finish_scenario, midline, midline_samples, timing_notes,
+    DEFAULT_SPEED_LIMIT, HISTORY_STEPS, ImportError, LOG_DT, MAX_LOG_STEPS, RawLane, build_lane_graph, choose_timing,
+    ego_states, file_safe, finish_scenario, midline, midline_samples, timing_notes,
 };
 use crate::geometry::{Polyline, Pose, wrap_angle};
 use crate::map::{Area, Crosswalk, Map};
@@ -85,10 +85,8 @@ pub fn import_av2(path: impl AsRef<Path>) -> Result<Vec<Scenario>, ImportError> 
 }
 
 fn list_dir(dir: &Path) -> Result<Vec<PathBuf>, ImportError> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| ImportError::io(dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .collect();
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(dir).map_err(|e| ImportError::io(dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
     v.sort();
     Ok(v)
 }
@@ -453,7 +451,8 @@ fn import_forecasting(path: &Path) -> Result<Scenario, ImportError> {
     let mut order: Vec<String> = Vec::new();
     let mut states: HashMap<String, (String, Vec<Option<AgentState>>)> = HashMap::new();
     for r in 0..rows {
-        let id = track_id[r].clone().ok_or_else(|| ImportError::invalid(path, format!("row {r}: `track_id` is null")))?;
+        let id =
+            track_id[r].clone().ok_or_else(|| ImportError::invalid(path, format!("row {r}: `track_id` is null")))?;
         let t = need(path, &timestep, r, "timestep")? as usize;
         let vals = [
             need(path, &px, r, "position_x")?,
@@ -669,7 +668,10 @@ fn import_sensor_log(dir: &Path, annotations_path: &Path) -> Result<Scenario, Im
                 format!("sweeps are not at 10 Hz (a gap deviates from 0.1 s by {max_jitter:.3} s)"),
             ));
         }
-        notes.push(format!("sweep timestamps deviate from the 0.1 s grid by up to {:.1} ms (ignored)", 1e3 * max_jitter));
+        notes.push(format!(
+            "sweep timestamps deviate from the 0.1 s grid by up to {:.1} ms (ignored)",
+            1e3 * max_jitter
+        ));
     }
     let ego_poses: Vec<Pose> = ego_tf.iter().map(|t| t.pose()).collect();
     let ego = ego_states(&ego_poses, None, LOG_DT);
@@ -689,7 +691,8 @@ fn import_sensor_log(dir: &Path, annotations_path: &Path) -> Result<Scenario, Im
     let mut order: Vec<String> = Vec::new();
     let mut tracks: HashMap<String, Pending> = HashMap::new();
     for r in 0..ann.rows() {
-        let id = uuid[r].clone().ok_or_else(|| ImportError::invalid(annotations_path, format!("row {r}: null uuid")))?;
+        let id =
+            uuid[r].clone().ok_or_else(|| ImportError::invalid(annotations_path, format!("row {r}: null uuid")))?;
         let step = step_of[&need(annotations_path, &ts, r, "timestamp_ns")?];
         let city = ego_tf[step].compose(&obj_tf[r]);
         let entry = tracks.entry(id.clone()).or_insert_with(|| {
@@ -729,8 +732,7 @@ fn import_sensor_log(dir: &Path, annotations_path: &Path) -> Result<Scenario, Im
                     (None, None) => ((i, pose), (i, pose)),
                 };
                 let dt = times[b.0] - times[a.0];
-                let velocity =
-                    if dt > 0.0 { [(b.1.x - a.1.x) / dt, (b.1.y - a.1.y) / dt] } else { [0.0, 0.0] };
+                let velocity = if dt > 0.0 { [(b.1.x - a.1.x) / dt, (b.1.y - a.1.y) / dt] } else { [0.0, 0.0] };
                 Some(AgentState { center: pose, velocity })
             })
             .collect();
@@ -835,7 +837,8 @@ mod tests {
             for other in ["annotations.feather", "city_SE3_egovehicle.feather"] {
                 std::fs::copy(log.join(other), log_dir.join(other)).unwrap();
             }
-            let rejected = corrupt_and_import(&log.join(name), &log_dir.join(name), 0x5EED_0004, |_| import_av2(&log_dir));
+            let rejected =
+                corrupt_and_import(&log.join(name), &log_dir.join(name), 0x5EED_0004, |_| import_av2(&log_dir));
             println!("{name}: {rejected} of 20 corrupted copies rejected");
             assert!(rejected >= 8);
         }

@@ -18,7 +18,9 @@
 //! - **Ego.** Rear-axle pose; where a source gives the box centre, the rear axle is 1.461 m
 //!   behind it along the heading (the Pacifica's offset, [`VehicleParameters::PACIFICA`]).
 //!   Velocity is rotated into the body frame; yaw rate, accelerations and steering come from
-//!   central finite differences (one-sided at the ends).
+//!   central finite differences (one-sided at the ends); yaw rates and the velocities that are
+//!   differentiated into accelerations are averaged over 0.5 s first, since recorded poses are
+//!   noisy.
 //! - **Roadblocks.** Parallel same-direction lanes (the neighbour relation, transitively) of the
 //!   same kind form one roadblock; its lanes are ordered left to right by their lateral offset.
 //!   Connector roadblocks whose footprints overlap form one intersection (its outline is their
@@ -27,11 +29,12 @@
 //!   by a short search in the roadblock graph, extended by up to two successors past the end.
 
 pub mod av2;
-// pub mod commonroad;
+pub mod commonroad;
 pub mod tfrecord;
 pub mod waymo;
 
 pub use av2::import_av2;
+pub use commonroad::import_commonroad;
 pub use waymo::import_waymo;
 
 use crate::geometry::{Polyline, Pose, unwrap_angles, wrap_angle};
@@ -63,6 +66,8 @@ const ROUTE_GAP_SEARCH_DEPTH: usize = 4;
 const INTERSECTION_MARGIN: f64 = 0.5;
 /// Speed below which steering is not inferred from the yaw rate (m/s).
 const STEERING_MIN_SPEED: f64 = 0.5;
+/// Half width of the moving average applied before second derivatives (samples; 0.5 s window).
+const SMOOTHING_HALF_WINDOW: usize = 2;
 /// Steering angle limit used when inferring steering (rad; nuPlan's π/3).
 const MAX_STEERING: f64 = std::f64::consts::FRAC_PI_3;
 
@@ -114,11 +119,10 @@ pub fn import(source: Source, path: &Path) -> Result<Vec<Scenario>, ImportError>
     match source {
         Source::Waymo => import_waymo(path),
         Source::Argoverse2 => import_av2(path),
-        Source::CommonRoad => todo_av2(path),
+        Source::CommonRoad => import_commonroad(path),
     }
 }
 
-fn todo_av2(_p: &Path) -> Result<Vec<Scenario>, ImportError> { unimplemented!() }
 /// Root of the real-data samples: `$ASYNCDRIVER_DATA`, else `shared/data` beside the project.
 pub fn data_root() -> PathBuf {
     match std::env::var_os("ASYNCDRIVER_DATA") {
@@ -215,9 +219,23 @@ pub(crate) fn derivative(values: &[f64], dt: f64) -> Vec<f64> {
         .collect()
 }
 
-/// Yaw rate per step (rad/s) from headings, unwrapped first so ±π crossings are smooth.
+/// Centred moving average over `2·half + 1` samples (the window shrinks at the ends).
+pub(crate) fn smooth(values: &[f64], half: usize) -> Vec<f64> {
+    let n = values.len();
+    (0..n)
+        .map(|i| {
+            let lo = i.saturating_sub(half);
+            let hi = (i + half + 1).min(n);
+            values[lo..hi].iter().sum::<f64>() / (hi - lo) as f64
+        })
+        .collect()
+}
+
+/// Yaw rate per step (rad/s) from headings, unwrapped first so ±π crossings are smooth, then
+/// averaged over 0.5 s: recorded headings jitter (NGSIM by up to 0.5 rad between samples), and
+/// the yaw rate also feeds the rear-axle velocity and the steering angle.
 pub(crate) fn yaw_rates(headings: &[f64], dt: f64) -> Vec<f64> {
-    derivative(&unwrap_angles(headings), dt)
+    smooth(&derivative(&unwrap_angles(headings), dt), SMOOTHING_HALF_WINDOW)
 }
 
 /// Rear-axle poses and global rear-axle velocities of a vehicle recorded at its box centre.
@@ -259,8 +277,10 @@ pub(crate) fn ego_states(rear: &[Pose], velocity_global: Option<&[[f64; 2]]>, dt
         Some(v) if v.len() == n => (v.iter().map(|v| v[0]).collect(), v.iter().map(|v| v[1]).collect()),
         _ => (derivative(&xs, dt), derivative(&ys, dt)),
     };
-    let ax = derivative(&vx, dt);
-    let ay = derivative(&vy, dt);
+    // Recorded positions and headings are noisy (NGSIM especially); second derivatives are
+    // taken of smoothed first derivatives so single-sample jitter does not become a 15 m/s² spike.
+    let ax = derivative(&smooth(&vx, SMOOTHING_HALF_WINDOW), dt);
+    let ay = derivative(&smooth(&vy, SMOOTHING_HALF_WINDOW), dt);
     let omega = yaw_rates(&rear.iter().map(|p| p.heading).collect::<Vec<_>>(), dt);
     let alpha = derivative(&omega, dt);
     let wheel_base = VehicleParameters::PACIFICA.wheel_base;
@@ -537,14 +557,14 @@ pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
     }
     let mut group_of_root: HashMap<usize, RoadblockId> = HashMap::new();
     let mut groups: Vec<Vec<LaneId>> = Vec::new();
-    for id in 0..n {
+    for (id, lane) in lanes.iter_mut().enumerate() {
         let root = uf.find(id);
         let g = *group_of_root.entry(root).or_insert_with(|| {
             groups.push(vec![]);
             groups.len() - 1
         });
         groups[g].push(id);
-        lanes[id].roadblock = g;
+        lane.roadblock = g;
     }
     let mut roadblocks: Vec<Roadblock> = groups
         .into_iter()
@@ -556,7 +576,8 @@ pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
                 reference.project(mid).lateral
             };
             members.sort_by(|&a, &b| lateral(&lanes[b]).total_cmp(&lateral(&lanes[a])));
-            let kind = if lanes[members[0]].is_connector() { RoadblockKind::Connector } else { RoadblockKind::Roadblock };
+            let kind =
+                if lanes[members[0]].is_connector() { RoadblockKind::Connector } else { RoadblockKind::Roadblock };
             Roadblock { id: rid, kind, lanes: members, successors: vec![], predecessors: vec![], intersection: None }
         })
         .collect();
@@ -769,7 +790,7 @@ pub(crate) fn derive_route(map: &Map, ego: &[EgoState], from_step: usize, notes:
             added += 1;
         }
         if added > 0 {
-            notes.push(format!("route extended by {added} roadblocks past the end of the expert's path"));
+            notes.push(format!("route extended by {added} roadblock(s) past the end of the expert's path"));
         }
     }
     route
@@ -886,6 +907,7 @@ mod tests {
     fn finite_differences_and_ego_frame() {
         let d = derivative(&[0.0, 1.0, 4.0, 9.0], 1.0);
         assert_eq!(d, vec![1.0, 2.0, 4.0, 5.0]);
+        assert_eq!(smooth(&[0.0, 3.0, 0.0, 3.0], 1), vec![1.5, 1.0, 2.0, 1.5]);
         // A car driving north at 10 m/s: body-frame velocity is forward, time stamps follow dt.
         let rear: Vec<Pose> = (0..5).map(|i| Pose::new(0.0, i as f64, std::f64::consts::FRAC_PI_2)).collect();
         let ego = ego_states(&rear, None, 0.1);
@@ -948,6 +970,30 @@ mod tests {
         let mut notes = vec![];
         let route = derive_route(&map, &ego, 0, &mut notes);
         assert_eq!(route, vec![map.lanes[1].roadblock, map.lanes[2].roadblock, map.lanes[3].roadblock]);
+    }
+
+    #[test]
+    fn imported_scenario_round_trips_through_files() {
+        let Some(path) = test_support::sample("commonroad/USA_Peach-4_8_T-1.xml") else { return };
+        let sc = import_commonroad(&path).unwrap().remove(0);
+        let dir = test_support::temp_dir("roundtrip");
+        for ext in ["json", "bin"] {
+            let file = dir.join(format!("{}.{ext}", sc.name));
+            sc.write(&file).unwrap();
+            let back = Scenario::read(&file).unwrap();
+            // JSON may round the last digit of a float; bincode is exact.
+            let tol = if ext == "json" { 1e-9 } else { 0.0 };
+            assert_eq!(back.ego.len(), sc.ego.len());
+            for (a, b) in back.ego.iter().zip(&sc.ego) {
+                assert!(a.rear_axle.distance_to(&b.rear_axle) <= tol && (a.velocity[0] - b.velocity[0]).abs() <= tol);
+            }
+            assert_eq!(back.agents.len(), sc.agents.len());
+            assert_eq!(back.traffic_lights, sc.traffic_lights);
+            assert_eq!(back.route_roadblocks, sc.route_roadblocks);
+            assert_eq!(back.map.lanes.len(), sc.map.lanes.len());
+            assert_eq!(back.notes, sc.notes);
+        }
+        let _ = std::fs::remove_dir_all(dir);
     }
 
     #[test]

@@ -20,11 +20,15 @@ const MASK_DELTA: u32 = 0xA282_EAD8;
 pub enum TfRecordError {
     #[error("record {index} at byte {offset}: header cut short ({available} of 12 bytes)")]
     TruncatedHeader { index: usize, offset: usize, available: usize },
-    #[error("record {index} at byte {offset}: length checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
+    #[error(
+        "record {index} at byte {offset}: length checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
+    )]
     LengthCrc { index: usize, offset: usize, stored: u32, computed: u32 },
     #[error("record {index} at byte {offset}: length {length} exceeds the {available} bytes left")]
     TruncatedData { index: usize, offset: usize, length: u64, available: usize },
-    #[error("record {index} at byte {offset}: data checksum mismatch (stored {stored:#010x}, computed {computed:#010x})")]
+    #[error(
+        "record {index} at byte {offset}: data checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
+    )]
     DataCrc { index: usize, offset: usize, stored: u32, computed: u32 },
 }
 

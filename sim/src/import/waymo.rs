@@ -24,9 +24,9 @@
 //! - No drivable-area polygons (road edges are lines): drivable area = lanes and connectors.
 
 use super::{
-    DEFAULT_LANE_WIDTH, DEFAULT_SPEED_LIMIT, ImportError, LOG_DT, MAX_LOG_STEPS, MPH_TO_MPS, RawLane,
-    build_lane_graph, choose_timing, ego_states, file_safe, fill_nearest, finish_scenario, read_file,
-    rear_axle_from_center, tfrecord, timing_notes,
+    DEFAULT_LANE_WIDTH, DEFAULT_SPEED_LIMIT, ImportError, LOG_DT, MAX_LOG_STEPS, MPH_TO_MPS, RawLane, build_lane_graph,
+    choose_timing, ego_states, file_safe, fill_nearest, finish_scenario, read_file, rear_axle_from_center, tfrecord,
+    timing_notes,
 };
 use crate::geometry::{Polyline, Pose};
 use crate::map::{Crosswalk, LaneId, StopLine};
@@ -224,8 +224,11 @@ pub fn import_waymo(path: impl AsRef<Path>) -> Result<Vec<Scenario>, ImportError
         .iter()
         .enumerate()
         .map(|(i, r)| {
-            let msg = WaymoScenario::decode(*r)
-                .map_err(|source| ImportError::Protobuf { path: path.to_path_buf(), record: i, source })?;
+            let msg = WaymoScenario::decode(*r).map_err(|source| ImportError::Protobuf {
+                path: path.to_path_buf(),
+                record: i,
+                source,
+            })?;
             convert(path, i, &msg)
         })
         .collect()
@@ -363,7 +366,8 @@ fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, 
     if msg.timestamps_seconds.len() >= 2 {
         let ts = &msg.timestamps_seconds;
         let dt = median(ts.windows(2).map(|w| w[1] - w[0]).collect()).unwrap_or(LOG_DT);
-        if !((dt - LOG_DT).abs() <= 0.1 * LOG_DT) {
+        let supported = (dt - LOG_DT).abs() <= 0.1 * LOG_DT;
+        if !supported {
             return Err(invalid(format!("sample period {dt} s is not the supported {LOG_DT} s")));
         }
     }
@@ -472,8 +476,7 @@ fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, 
         } else {
             (vec![], vec![])
         };
-        let speed_limit =
-            lane.speed_limit_mph.filter(|v| v.is_finite() && *v > 0.0).map(|mph| mph * MPH_TO_MPS);
+        let speed_limit = lane.speed_limit_mph.filter(|v| v.is_finite() && *v > 0.0).map(|mph| mph * MPH_TO_MPS);
         raw.push(RawLane {
             name: id.to_string(),
             centerline: center,
