@@ -372,7 +372,7 @@ fn read_map(path: &Path, notes: &mut Vec<String>) -> Result<Map, ImportError> {
         notes.push(format!("{derived} lane segments have no centerline: derived as the mid-line of their boundaries"));
     }
     if bike > 0 {
-        notes.push(format!("{bike} bike lanes left out of the lane graph"));
+        notes.push(format!("{bike} bike lane(s) left out of the lane graph"));
     }
     if opposite > 0 {
         notes.push(format!("{opposite} opposite-direction neighbour links dropped"));
@@ -769,7 +769,7 @@ mod tests {
         assert_eq!((sc.t0_index, sc.num_iterations), (20, 89));
         // 71 lane segments, 37 of them bike lanes (left out).
         assert_eq!(sc.map.lanes.len(), 34);
-        assert!(sc.notes.iter().any(|n| n.contains("37 bike lanes")));
+        assert!(sc.notes.iter().any(|n| n.contains("37 bike lane(s)")));
         assert!(!sc.map.drivable_areas.is_empty() && !sc.map.crosswalks.is_empty());
         assert!(sc.map.lanes.iter().all(|l| l.speed_limit == Some(DEFAULT_SPEED_LIMIT)));
         assert!(sc.traffic_lights.is_empty());

@@ -511,7 +511,7 @@ fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, 
         ));
     }
     if bike_lanes > 0 {
-        notes.push(format!("{bike_lanes} bike lanes left out of the lane graph"));
+        notes.push(format!("{bike_lanes} bike lane(s) left out of the lane graph"));
     }
     if fallback_points > 0 {
         notes.push(format!(
