@@ -1,9 +1,11 @@
-//! `asyncdriver-sim`: evaluate planners in closed loop, check metric conformance, render.
+//! `asyncdriver-sim`: evaluate planners in closed loop, check metric conformance, import real
+//! data, render scenarios, merge shard reports.
 
 use anyhow::{Context, Result, bail};
+use asyncdriver_sim::import;
 use asyncdriver_sim::report::EvaluationReport;
-use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(name = "asyncdriver-sim", version, about)]
@@ -14,7 +16,6 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-<<<<<<< HEAD
     /// Join shard reports of one split into one report (deduplicated, aggregates recomputed) and
     /// print its tables.
     Merge {
@@ -32,6 +33,45 @@ enum Command {
         /// Fixture root, e.g. `../shared/data/nuplan-metric-fixtures`.
         dir: PathBuf,
     },
+    /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
+    Import(ImportArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ImportSource {
+    /// Waymo Open Motion `Scenario` TFRecord file.
+    Waymo,
+    /// Argoverse 2 forecasting parquet, sensor-log directory, or a directory of either.
+    Av2,
+    /// CommonRoad XML file or a directory of them.
+    Commonroad,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ScenarioFormat {
+    Json,
+    Bin,
+}
+
+impl ScenarioFormat {
+    fn extension(self) -> &'static str {
+        match self {
+            ScenarioFormat::Json => "json",
+            ScenarioFormat::Bin => "bin",
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct ImportArgs {
+    source: ImportSource,
+    /// File or directory to import.
+    path: PathBuf,
+    /// Directory the scenario files are written to (created if missing).
+    #[arg(long)]
+    out_dir: PathBuf,
+    #[arg(long, value_enum, default_value = "json")]
+    format: ScenarioFormat,
 }
 
 fn main() -> Result<()> {
@@ -49,10 +89,11 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
+        Command::Import(args) => run_import(args),
     }
 }
 
-fn merge(out: &std::path::Path, inputs: &[PathBuf], csv: Option<&std::path::Path>) -> Result<()> {
+fn merge(out: &Path, inputs: &[PathBuf], csv: Option<&Path>) -> Result<()> {
     let shards = inputs
         .iter()
         .map(|p| EvaluationReport::read(p).with_context(|| format!("reading shard {}", p.display())))
@@ -63,5 +104,22 @@ fn merge(out: &std::path::Path, inputs: &[PathBuf], csv: Option<&std::path::Path
         report.write_csv(csv)?;
     }
     print!("{report}");
+    Ok(())
+}
+
+fn run_import(args: ImportArgs) -> Result<()> {
+    let source = match args.source {
+        ImportSource::Waymo => import::Source::Waymo,
+        ImportSource::Av2 => import::Source::Argoverse2,
+        ImportSource::Commonroad => import::Source::CommonRoad,
+    };
+    let ext = args.format.extension();
+    let scenarios = import::import(source, &args.path)?;
+    std::fs::create_dir_all(&args.out_dir).with_context(|| format!("creating {}", args.out_dir.display()))?;
+    for sc in &scenarios {
+        let out = args.out_dir.join(format!("{}.{ext}", sc.name));
+        sc.write(&out)?;
+        println!("{} -> {}", import::summary_line(sc), out.display());
+    }
     Ok(())
 }
