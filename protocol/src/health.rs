@@ -1,0 +1,183 @@
+//! [`Health`]: a process's periodic status report.
+
+use crate::dims::HEALTH_TEXT_BYTES;
+use crate::error::{ProtocolError, Result};
+use crate::text::FixedText;
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Which process reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Component {
+    Simulator = 0,
+    Planner = 1,
+    LlmDaemon = 2,
+    Operator = 3,
+    Bridge = 4,
+}
+
+impl Component {
+    pub const ALL: [Component; 5] =
+        [Component::Simulator, Component::Planner, Component::LlmDaemon, Component::Operator, Component::Bridge];
+
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|c| *c as u32 == code)
+    }
+}
+
+/// Overall condition of the reporting process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum HealthState {
+    Ok = 0,
+    /// Working, but on a fallback (stale feature, missed deadlines).
+    Degraded = 1,
+    Failed = 2,
+    Stopping = 3,
+}
+
+impl HealthState {
+    pub const ALL: [HealthState; 4] =
+        [HealthState::Ok, HealthState::Degraded, HealthState::Failed, HealthState::Stopping];
+
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|c| *c as u32 == code)
+    }
+}
+
+/// Bits of [`Health::flags`].
+pub mod health_flags {
+    /// `feature_age_us` is meaningful (a feature has been received).
+    pub const HAS_FEATURE: u32 = 1 << 0;
+    pub const ALL: u32 = HAS_FEATURE;
+}
+
+/// Counters since the process started, and its last error.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
+#[type_name("AsyncDriverHealthV1")]
+pub struct Health {
+    pub seq: u64,
+    /// Wall-clock publish time (µs since the UNIX epoch).
+    pub timestamp_us: u64,
+    /// Time since the process started (µs).
+    pub uptime_us: u64,
+    /// Ticks (planning cycles, scenes, LLM runs) completed.
+    pub ticks: u64,
+    /// Ticks that missed their deadline.
+    pub deadline_misses: u64,
+    /// Ticks served by a fallback (last valid trajectory, rule-based plan, stale feature).
+    pub fallbacks: u64,
+    /// Errors of any kind.
+    pub errors: u64,
+    /// Received messages that failed `validate()`.
+    pub invalid_messages: u64,
+    /// Age of the newest instruction feature at the last tick (µs).
+    pub feature_age_us: u64,
+    /// Duration of the last tick (µs).
+    pub last_tick_us: u32,
+    /// [`Component`] code.
+    pub component: u32,
+    /// [`HealthState`] code.
+    pub state: u32,
+    /// [`health_flags`] bits.
+    pub flags: u32,
+    /// The last error message (may be empty).
+    pub last_error: FixedText<HEALTH_TEXT_BYTES>,
+    _reserved: u32,
+}
+
+pub const HEALTH_BYTES: usize = 224;
+const _: () = assert!(core::mem::size_of::<Health>() == HEALTH_BYTES);
+
+impl Health {
+    pub const fn zeroed() -> Self {
+        Self {
+            seq: 0,
+            timestamp_us: 0,
+            uptime_us: 0,
+            ticks: 0,
+            deadline_misses: 0,
+            fallbacks: 0,
+            errors: 0,
+            invalid_messages: 0,
+            feature_age_us: 0,
+            last_tick_us: 0,
+            component: 0,
+            state: 0,
+            flags: 0,
+            last_error: FixedText::zeroed(),
+            _reserved: 0,
+        }
+    }
+
+    pub fn new(component: Component, state: HealthState) -> Self {
+        Self { component: component as u32, state: state as u32, ..Self::zeroed() }
+    }
+
+    pub fn component(&self) -> Result<Component> {
+        Component::from_code(self.component)
+            .ok_or(ProtocolError::UnknownCode { field: "component", value: self.component })
+    }
+
+    pub fn state(&self) -> Result<HealthState> {
+        HealthState::from_code(self.state).ok_or(ProtocolError::UnknownCode { field: "state", value: self.state })
+    }
+
+    /// Sets the last error, cut to the capacity at a character boundary.
+    pub fn set_last_error(&mut self, message: &str) {
+        self.last_error = FixedText::new_truncated(message);
+    }
+
+    /// Checks codes, counters' consistency (misses and fallbacks cannot exceed ticks) and text.
+    pub fn validate(&self) -> Result<()> {
+        self.component()?;
+        self.state()?;
+        if self.flags & !health_flags::ALL != 0 {
+            return Err(ProtocolError::UnknownCode { field: "flags", value: self.flags });
+        }
+        for (field, v) in [("deadline_misses", self.deadline_misses), ("fallbacks", self.fallbacks)] {
+            if v > self.ticks {
+                return Err(ProtocolError::OutOfRange {
+                    field: field.into(),
+                    value: v as f64,
+                    min: 0.0,
+                    max: self.ticks as f64,
+                });
+            }
+        }
+        if self.flags & health_flags::HAS_FEATURE == 0 && self.feature_age_us != 0 {
+            return Err(ProtocolError::PaddingNotZero { field: "feature_age_us".into() });
+        }
+        self.last_error.validate("last_error")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validation() {
+        let mut h = Health::new(Component::Planner, HealthState::Degraded);
+        h.ticks = 10;
+        h.deadline_misses = 2;
+        h.set_last_error("feature stale for 1.2 s");
+        h.validate().unwrap();
+        assert_eq!(h.component().unwrap(), Component::Planner);
+        assert_eq!(h.last_error.as_str("last_error").unwrap(), "feature stale for 1.2 s");
+        let mut bad = h;
+        bad.state = 17;
+        assert!(matches!(bad.validate(), Err(ProtocolError::UnknownCode { field: "state", .. })));
+        let mut bad = h;
+        bad.fallbacks = 11;
+        assert!(matches!(bad.validate(), Err(ProtocolError::OutOfRange { .. })));
+        let mut bad = h;
+        bad.last_error.bytes[0] = 0xff;
+        assert!(matches!(bad.validate(), Err(ProtocolError::InvalidUtf8 { .. })));
+        let long = "x".repeat(500);
+        h.set_last_error(&long);
+        assert_eq!(h.last_error.len as usize, HEALTH_TEXT_BYTES);
+        h.validate().unwrap();
+    }
+}

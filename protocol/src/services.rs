@@ -1,0 +1,67 @@
+//! Service (topic) names, defined once.
+//!
+//! A service name is `<prefix>/<topic>`. Production processes use [`DEFAULT_PREFIX`]; tests pass
+//! a unique prefix so that parallel test runs never share shared-memory services.
+
+/// Prefix of every production service name.
+pub const DEFAULT_PREFIX: &str = "asyncdriver";
+
+/// The topics of the system, one per message type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topic {
+    /// [`crate::SceneFrame`]: simulator (or vehicle) → planner and LLM daemon.
+    Scene,
+    /// [`crate::InstructionFeature`]: LLM daemon → planner.
+    Feature,
+    /// [`crate::PlannedTrajectory`]: planner → simulator.
+    Trajectory,
+    /// [`crate::OperatorInstruction`]: operator console → LLM daemon.
+    Instruction,
+    /// [`crate::Health`]: every process → monitor.
+    Health,
+}
+
+impl Topic {
+    pub const ALL: [Topic; 5] = [Topic::Scene, Topic::Feature, Topic::Trajectory, Topic::Instruction, Topic::Health];
+
+    /// The topic's last path component.
+    pub const fn suffix(self) -> &'static str {
+        match self {
+            Topic::Scene => "scene",
+            Topic::Feature => "feature",
+            Topic::Trajectory => "trajectory",
+            Topic::Instruction => "instruction",
+            Topic::Health => "health",
+        }
+    }
+
+    /// The full service name under `prefix`, e.g. `asyncdriver/scene`.
+    pub fn service_name(self, prefix: &str) -> String {
+        format!("{prefix}/{}", self.suffix())
+    }
+
+    /// The production service name.
+    pub fn default_service_name(self) -> String {
+        self.service_name(DEFAULT_PREFIX)
+    }
+}
+
+pub const SCENE: &str = "asyncdriver/scene";
+pub const FEATURE: &str = "asyncdriver/feature";
+pub const TRAJECTORY: &str = "asyncdriver/trajectory";
+pub const INSTRUCTION: &str = "asyncdriver/instruction";
+pub const HEALTH: &str = "asyncdriver/health";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constants_match_the_topic_names() {
+        let consts = [SCENE, FEATURE, TRAJECTORY, INSTRUCTION, HEALTH];
+        for (t, c) in Topic::ALL.into_iter().zip(consts) {
+            assert_eq!(t.default_service_name(), c);
+        }
+        assert_eq!(Topic::Scene.service_name("test-42"), "test-42/scene");
+    }
+}
