@@ -57,6 +57,8 @@ mod tests {
         }
         scene.instruction.set("turn left in 12.3 meters. ", "instruction").unwrap();
         round_trip(&*scene);
+        // The frame has no padding, so its record is exactly its in-memory size.
+        assert_eq!(encode_record(&*scene).unwrap().len(), SCENE_FRAME_BYTES);
 
         let mut plan = PlannedTrajectory::zeroed();
         plan.scene_seq = 9;

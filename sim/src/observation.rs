@@ -207,7 +207,8 @@ impl<'a> ObservationBuilder<'a> {
                 lanes.push((closest, lane.id));
             }
         }
-        let mut in_radius_roadblocks: Vec<RoadblockId> = lanes.iter().map(|&(_, id)| self.map.lanes[id].roadblock).collect();
+        let mut in_radius_roadblocks: Vec<RoadblockId> =
+            lanes.iter().map(|&(_, id)| self.map.lanes[id].roadblock).collect();
         in_radius_roadblocks.sort_unstable();
         in_radius_roadblocks.dedup();
 
@@ -326,20 +327,16 @@ impl<'a> ObservationBuilder<'a> {
             }
             candidates.push((lane.id, proj.s, proj.distance, heading_err));
         }
-        let close: Vec<_> =
-            candidates.iter().copied().filter(|c| c.2 <= self.cfg.path_candidate_radius_m).collect();
+        let close: Vec<_> = candidates.iter().copied().filter(|c| c.2 <= self.cfg.path_candidate_radius_m).collect();
         let pool = if close.is_empty() {
             candidates.iter().copied().min_by(|a, b| a.2.total_cmp(&b.2)).into_iter().collect()
         } else {
             close
         };
-        let on_route_depth = |id: LaneId| if self.route_pos(id).is_some() { 1 + self.route_progress(id, ROUTE_LOOKAHEAD) } else { 0 };
+        let on_route_depth =
+            |id: LaneId| if self.route_pos(id).is_some() { 1 + self.route_progress(id, ROUTE_LOOKAHEAD) } else { 0 };
         pool.into_iter()
-            .max_by(|a, b| {
-                on_route_depth(a.0)
-                    .cmp(&on_route_depth(b.0))
-                    .then((b.2 + b.3).total_cmp(&(a.2 + a.3)))
-            })
+            .max_by(|a, b| on_route_depth(a.0).cmp(&on_route_depth(b.0)).then((b.2 + b.3).total_cmp(&(a.2 + a.3))))
             .map(|c| (c.0, c.1))
     }
 
@@ -538,6 +535,16 @@ pub fn savgol_derivative_w3(y: &[f64], delta: f64) -> Vec<f64> {
     }
 }
 
+/// One agent at one frame, in the ego frame.
+#[derive(Debug, Clone, Copy)]
+struct AgentSample {
+    pose: Pose,
+    /// Velocity rotated into the ego frame (m/s).
+    velocity: [f64; 2],
+    length: f64,
+    width: f64,
+}
+
 /// Fills the neighbour tensor; returns how many rows were written.
 fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig, frame: &mut SceneFrame) -> usize {
     let _span = tracing::trace_span!("observation_agents").entered();
@@ -552,8 +559,8 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
         .map(|objs| objs.iter().filter(|o| o.kind.is_agent()).map(|o| (o.id, o)).collect())
         .collect();
 
-    // Back-filled, ego-frame histories: [agent][frame] = (pose, velocity, length, width).
-    let histories: Vec<Vec<(Pose, [f64; 2], f64, f64)>> = current
+    // Back-filled, ego-frame histories: [agent][frame].
+    let histories: Vec<Vec<AgentSample>> = current
         .iter()
         .map(|&now| {
             let mut states = vec![now; frames];
@@ -562,7 +569,12 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
             }
             states
                 .iter()
-                .map(|o| (anchor.to_local(&o.state.center), anchor.vector_to_local(o.state.velocity), o.length, o.width))
+                .map(|o| AgentSample {
+                    pose: anchor.to_local(&o.state.center),
+                    velocity: anchor.vector_to_local(o.state.velocity),
+                    length: o.length,
+                    width: o.width,
+                })
                 .collect()
         })
         .collect();
@@ -570,7 +582,7 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
     let delta = (window.times[frames - 1] - window.times[0]) / (frames - 1) as f64;
     let mut order: Vec<usize> = (0..current.len()).collect();
     let dist = |i: usize| {
-        let p = histories[i][frames - 1].0;
+        let p = histories[i][frames - 1].pose;
         p.x.hypot(p.y)
     };
     order.sort_by(|&a, &b| dist(a).total_cmp(&dist(b)));
@@ -579,10 +591,10 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
     let mut written = 0;
     for i in order {
         let h = &histories[i];
-        if cfg.drop_agents_behind && h[frames - 1].0.x < cfg.behind_cutoff_m {
+        if cfg.drop_agents_behind && h[frames - 1].pose.x < cfg.behind_cutoff_m {
             continue;
         }
-        let headings: Vec<f64> = h.iter().map(|s| s.0.heading).collect();
+        let headings: Vec<f64> = h.iter().map(|s| s.pose.heading).collect();
         let yaw_rate = savgol_derivative_w3(&unwrap_angles(&headings), delta);
         let one_hot = match current[i].kind {
             AgentKind::Vehicle => [1.0, 0.0, 0.0],
@@ -591,16 +603,16 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
         };
         for (t, row) in frame.neighbor_agents_past[written].iter_mut().enumerate() {
             let f = window.lead + t;
-            let (pose, vel, length, width) = h[f];
+            let a = &h[f];
             use dims::neighbor as n;
-            row[n::X] = pose.x as f32;
-            row[n::Y] = pose.y as f32;
-            row[n::HEADING] = pose.heading as f32;
-            row[n::VX] = vel[0] as f32;
-            row[n::VY] = vel[1] as f32;
+            row[n::X] = a.pose.x as f32;
+            row[n::Y] = a.pose.y as f32;
+            row[n::HEADING] = a.pose.heading as f32;
+            row[n::VX] = a.velocity[0] as f32;
+            row[n::VY] = a.velocity[1] as f32;
             row[n::YAW_RATE] = yaw_rate[f] as f32;
-            row[n::LENGTH] = length as f32;
-            row[n::WIDTH] = width as f32;
+            row[n::LENGTH] = a.length as f32;
+            row[n::WIDTH] = a.width as f32;
             row[n::TYPE_ONE_HOT].copy_from_slice(&one_hot);
         }
         written += 1;
@@ -684,11 +696,12 @@ pub(crate) mod test_world {
 
     pub fn line(a: [f64; 2], b: [f64; 2], step: f64) -> Vec<[f64; 2]> {
         let n = ((b[0] - a[0]).hypot(b[1] - a[1]) / step).ceil().max(1.0) as usize;
-        (0..=n).map(|i| {
-            let t = i as f64 / n as f64;
-            [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
-        })
-        .collect()
+        (0..=n)
+            .map(|i| {
+                let t = i as f64 / n as f64;
+                [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
+            })
+            .collect()
     }
 
     pub fn connect(map: &mut Map, from: usize, to: usize) {
@@ -717,19 +730,19 @@ pub(crate) mod test_world {
             .collect();
         let mut map = Map::default();
         map.lanes = vec![
-                lane(0, Lane, 0, line([-100.0, 0.0], [0.0, 0.0], 1.0), Some(13.0)),
-                lane(1, Connector, 1, line([0.0, 0.0], [20.0, 0.0], 1.0), None),
-                lane(2, Connector, 2, arc, None),
-                lane(3, Lane, 3, line([20.0, 0.0], [120.0, 0.0], 1.0), Some(13.0)),
-                lane(4, Lane, 4, line([10.0, 10.0], [10.0, 110.0], 1.0), Some(11.0)),
-                lane(5, Lane, 0, line([-100.0, 3.5], [0.0, 3.5], 1.0), Some(13.0)),
+            lane(0, Lane, 0, line([-100.0, 0.0], [0.0, 0.0], 1.0), Some(13.0)),
+            lane(1, Connector, 1, line([0.0, 0.0], [20.0, 0.0], 1.0), None),
+            lane(2, Connector, 2, arc, None),
+            lane(3, Lane, 3, line([20.0, 0.0], [120.0, 0.0], 1.0), Some(13.0)),
+            lane(4, Lane, 4, line([10.0, 10.0], [10.0, 110.0], 1.0), Some(11.0)),
+            lane(5, Lane, 0, line([-100.0, 3.5], [0.0, 3.5], 1.0), Some(13.0)),
         ];
         map.roadblocks = vec![
-                roadblock(0, RoadblockKind::Roadblock, vec![5, 0]),
-                roadblock(1, RoadblockKind::Connector, vec![1]),
-                roadblock(2, RoadblockKind::Connector, vec![2]),
-                roadblock(3, RoadblockKind::Roadblock, vec![3]),
-                roadblock(4, RoadblockKind::Roadblock, vec![4]),
+            roadblock(0, RoadblockKind::Roadblock, vec![5, 0]),
+            roadblock(1, RoadblockKind::Connector, vec![1]),
+            roadblock(2, RoadblockKind::Connector, vec![2]),
+            roadblock(3, RoadblockKind::Roadblock, vec![3]),
+            roadblock(4, RoadblockKind::Roadblock, vec![4]),
         ];
         map.crosswalks = vec![Crosswalk { id: 0, outline: vec![[28.0, -4.0], [32.0, -4.0], [32.0, 4.0], [28.0, 4.0]] }];
         map.lanes[0].left_neighbor = Some(5);
@@ -1056,19 +1069,23 @@ mod tests {
         assert_eq!(row_of(-80.0, 3.5), Some(1));
         let lane0 = &f.map_lanes[0];
         // 101 points resampled to 50 by index: point j at x = −80 + 100 j / 49.
-        assert!((lane0[49][lane::X] - 20.0).abs() < 1e-4 && (lane0[10][lane::X] - (-80.0 + 1000.0 / 49.0)).abs() < 1e-3);
+        assert!(
+            (lane0[49][lane::X] - 20.0).abs() < 1e-4 && (lane0[10][lane::X] - (-80.0 + 1000.0 / 49.0)).abs() < 1e-3
+        );
         assert!(lane0.iter().all(|p| p[lane::HEADING] == 0.0 && p[lane::LIGHT_UNKNOWN] == 1.0));
         let straight = row_of(20.0, 0.0).unwrap();
         assert!(f.map_lanes[straight].iter().all(|p| p[lane::LIGHT_GREEN] == 1.0));
         let left = row_of(20.0, 0.0).map(|_| {
-            f.map_lanes[..6].iter().position(|l| (l[49][lane::X] - 30.0).abs() < 1e-3 && (l[49][lane::Y] - 10.0).abs() < 1e-3)
+            f.map_lanes[..6]
+                .iter()
+                .position(|l| (l[49][lane::X] - 30.0).abs() < 1e-3 && (l[49][lane::Y] - 10.0).abs() < 1e-3)
         });
         let left = left.flatten().expect("left connector");
         assert!(f.map_lanes[left].iter().all(|p| p[lane::LIGHT_RED] == 1.0));
         // The left turn's last heading repeats the one before it (≈ +90°).
         let h = f.map_lanes[left][49][lane::HEADING];
         assert_eq!(h, f.map_lanes[left][48][lane::HEADING]);
-        assert!((h - 1.5708).abs() < 0.1, "{h}");
+        assert!((h - std::f32::consts::FRAC_PI_2).abs() < 0.1, "{h}");
         // Yellow is encoded as unknown, like the reference.
         let after = row_of(40.0, 0.0).unwrap();
         assert_eq!(f.map_lanes[after][0][lane::LIGHT_ONE_HOT], [0.0, 0.0, 0.0, 1.0]);
@@ -1158,8 +1175,7 @@ mod tests {
     fn short_history_is_front_padded() {
         let (map, route) = t_junction();
         let ego = ego_history(3, -20.0, 0.0, 5.0);
-        let objects =
-            vec![vec![agent(1, AgentKind::Vehicle, Pose::new(-10.0, 3.0, 0.0), [1.0, 0.0])]; 3];
+        let objects = vec![vec![agent(1, AgentKind::Vehicle, Pose::new(-10.0, 3.0, 0.0), [1.0, 0.0])]; 3];
         let f = build_scene_frame(&input(&map, &route, &ego, &objects, &[]), &ObservationConfig::default());
         // The oldest state fills the missing frames.
         assert_eq!(f.ego_agent_past[0], f.ego_agent_past[18]);
@@ -1199,14 +1215,23 @@ mod tests {
         let builder = ObservationBuilder::new(&map, &route, ObservationConfig::simulation());
         let mut frame = SceneFrame::boxed_zeroed();
         let mut times = Vec::new();
+        let mut medians = Vec::new();
         let mut fresh_times = Vec::new();
         for step in 0..400 {
             let x = start[0] + 0.5 * step as f64;
             let ego = ego_history(22, x, start[1], 10.0);
             let inp = input(&map, &route, &ego, &objects, &lights);
-            let t0 = std::time::Instant::now();
-            builder.fill(&inp, &mut frame);
-            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            // Five runs per step: every run counts for the raw percentiles; the per-step median
+            // filters out the scheduling stalls of a shared 2-core machine.
+            let mut runs = [0.0; 5];
+            for r in &mut runs {
+                let t0 = std::time::Instant::now();
+                builder.fill(&inp, &mut frame);
+                *r = t0.elapsed().as_secs_f64() * 1e3;
+            }
+            times.extend_from_slice(&runs);
+            runs.sort_by(f64::total_cmp);
+            medians.push(runs[2]);
             if step % 10 == 0 {
                 let t0 = std::time::Instant::now();
                 let f = build_scene_frame(&inp, &ObservationConfig::simulation());
@@ -1236,6 +1261,13 @@ mod tests {
             pct(&mut times, 0.99),
             pct(&mut times, 1.0),
             times.len()
+        );
+        println!(
+            "  per-step median of 5     p50 {:.3} ms  p99 {:.3} ms  max {:.3} ms  (n = {})",
+            pct(&mut medians, 0.5),
+            pct(&mut medians, 0.99),
+            pct(&mut medians, 1.0),
+            medians.len()
         );
         println!(
             "build_scene_frame (fresh)  p50 {:.3} ms  p99 {:.3} ms  (n = {})",
