@@ -299,9 +299,10 @@ impl<'a> ObservationBuilder<'a> {
         let rank = |s: LaneId| {
             let sp = self.route_pos(s);
             match (pos, sp) {
-                (Some(p), Some(q)) if q == p + 1 => (0, usize::MAX - self.route_progress(s, ROUTE_LOOKAHEAD), 0),
-                (_, Some(q)) if pos.is_none_or(|p| q > p) => (1, q, 0),
-                _ => (2, 0, 0),
+                // Lower is better: (class, tie-break within the class).
+                (Some(p), Some(q)) if q == p + 1 => (0, usize::MAX - self.route_progress(s, ROUTE_LOOKAHEAD)),
+                (_, Some(q)) if pos.is_none_or(|p| q > p) => (1, q),
+                _ => (2, 0),
             }
         };
         l.successors.iter().copied().min_by(|&a, &b| rank(a).cmp(&rank(b)).then(turn(a).total_cmp(&turn(b))))
