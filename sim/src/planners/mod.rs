@@ -1,1 +1,3 @@
-//! (being written)
+//! Baseline planners.
+
+pub mod pdm_closed;

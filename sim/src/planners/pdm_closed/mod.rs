@@ -1,0 +1,288 @@
+//! PDM-Closed (Dauner et al., "Parting with Misconceptions about Learning-based Vehicle Motion
+//! Planning", CoRL 2023), re-derived from tuplan_garage's `pdm_planner` and fact sheet §7.
+//!
+//! Each planning call runs six steps, one per room (as `abstract_pdm_closed_planner.py`):
+//! 1. [`observation`]: drivable-area map around the ego and constant-velocity forecasts of the
+//!    objects within 50 m (red on-route connectors become obstacles);
+//! 2. [`centerline`]: at iteration 0 the route is corrected and the centerline built (Dijkstra
+//!    over on-route lanes); every call the IDM targets follow the current lane's speed limit;
+//! 3. [`proposal`]: 3 lateral paths (centerline, ±1 m) × 5 IDM policies (0.2…1.0 of the limit),
+//!    unrolled 4 s at 0.1 s with the leader searched in each path's corridor;
+//! 4. [`simulation`]: each proposal tracked by the LQR and propagated by the kinematic bicycle;
+//! 5. [`scoring`]: PDM's version of nuPlan's metrics; the best-scoring proposal wins;
+//! 6. [`emergency_brake`] when the winner still collides within 2 s at low speed; otherwise the
+//!    winner is unrolled to 8 s and returned.
+
+pub mod centerline;
+pub mod config;
+pub mod emergency_brake;
+pub mod observation;
+pub mod path;
+pub mod proposal;
+pub mod savgol;
+pub mod scoring;
+pub mod shapes;
+pub mod simulation;
+
+pub use config::PdmConfig;
+pub use scoring::{CandidateScore, PdmScorer, ScoringContext, ScoringError};
+
+use crate::geometry::wrap_angle;
+use crate::map::{Map, RoadblockId};
+use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
+use crate::state::{EgoState, VehicleParameters};
+use crate::trajectory::Trajectory;
+use centerline::Route;
+use observation::{DrivableAreaMap, MapRings, Observation};
+use path::PdmPath;
+use proposal::ProposalGenerator;
+use simulation::ProposalSimulator;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PdmError {
+    #[error("the route has no roadblock the map knows")]
+    EmptyRoute,
+    #[error("no on-route lane to start the centerline from")]
+    NoStartingLane,
+    #[error("the centerline has fewer than two points")]
+    DegenerateCenterline,
+    #[error("planner state is missing: run a planning call first")]
+    NotPlanned,
+    #[error(transparent)]
+    Scoring(#[from] ScoringError),
+}
+
+impl From<PdmError> for PlannerError {
+    fn from(e: PdmError) -> Self {
+        PlannerError::Failed(e.to_string())
+    }
+}
+
+/// What the last planning call decided (for inspection and tests).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PdmDecision {
+    /// Scores of the proposals, in proposal order (lateral-major).
+    pub scores: Vec<CandidateScore>,
+    /// Index of the winning proposal.
+    pub best: usize,
+    /// Whether the emergency brake replaced the winner.
+    pub emergency_brake: bool,
+}
+
+/// The PDM-Closed planner.
+#[derive(Debug, Clone)]
+pub struct PdmClosedPlanner {
+    config: PdmConfig,
+    iteration: usize,
+    initialized: bool,
+    route_input: Vec<RoadblockId>,
+    vehicle: VehicleParameters,
+    rings: MapRings,
+    route: Route,
+    drivable: DrivableAreaMap,
+    observation: Observation,
+    generator: ProposalGenerator,
+    simulator: ProposalSimulator,
+    scorer: PdmScorer,
+    decision: PdmDecision,
+}
+
+impl Default for PdmClosedPlanner {
+    fn default() -> Self {
+        Self::new(PdmConfig::default())
+    }
+}
+
+impl PdmClosedPlanner {
+    pub fn new(config: PdmConfig) -> Self {
+        Self {
+            generator: ProposalGenerator::new(config.proposal.clone(), config.sampling),
+            scorer: PdmScorer::new(config.scorer.clone()),
+            simulator: ProposalSimulator::default(),
+            config,
+            iteration: 0,
+            initialized: false,
+            route_input: Vec::new(),
+            vehicle: VehicleParameters::PACIFICA,
+            rings: MapRings::default(),
+            route: Route::default(),
+            drivable: DrivableAreaMap::default(),
+            observation: Observation::default(),
+            decision: PdmDecision::default(),
+        }
+    }
+
+    pub fn config(&self) -> &PdmConfig {
+        &self.config
+    }
+
+    /// The decision of the last planning call.
+    pub fn decision(&self) -> &PdmDecision {
+        &self.decision
+    }
+
+    /// The centerline built at iteration 0.
+    pub fn centerline(&self) -> Option<&PdmPath> {
+        self.generator.centerline()
+    }
+
+    /// The corrected route.
+    pub fn route(&self) -> &Route {
+        &self.route
+    }
+
+    fn setup(&mut self, map: &Map, route: &[RoadblockId], vehicle: VehicleParameters) {
+        self.iteration = 0;
+        self.initialized = true;
+        self.route_input = route.to_vec();
+        self.vehicle = vehicle;
+        self.rings = MapRings::new(map);
+        self.route = Route::new(map, route);
+        self.observation.reset();
+        self.generator = ProposalGenerator::new(self.config.proposal.clone(), self.config.sampling);
+        self.decision = PdmDecision::default();
+    }
+
+    /// Scores external candidate trajectories (states at the proposal interval from the current
+    /// iteration) against the observation and maps of the last planning call.
+    pub fn score_trajectories<T: AsRef<[EgoState]>>(
+        &mut self,
+        map: &Map,
+        candidates: &[T],
+    ) -> Result<&[CandidateScore], PdmError> {
+        let centerline = self.generator.centerline().ok_or(PdmError::NotPlanned)?;
+        let ctx = ScoringContext {
+            map,
+            rings: &self.rings,
+            drivable: &self.drivable,
+            observation: &self.observation,
+            centerline,
+            vehicle: self.vehicle,
+            interval_s: self.config.sampling.interval_s,
+        };
+        Ok(self.scorer.score(&ctx, candidates)?)
+    }
+
+    fn plan(&mut self, input: &PlannerInput) -> Result<Trajectory, PdmError> {
+        let map = input.map;
+        if !self.initialized || self.rings.lanes.len() != map.lanes.len() {
+            self.setup(map, input.route_roadblocks, input.vehicle);
+        }
+        let ego = *input.current_ego();
+        let vehicle = self.vehicle;
+        let cfg = &self.config;
+        if self.route.is_empty() {
+            return Err(PdmError::EmptyRoute);
+        }
+        // 0. Route correction once the ego state is known.
+        if self.iteration == 0 {
+            self.route = centerline::correct_route(map, &ego, &self.route, &self.rings.lanes, &cfg.route);
+        }
+        let center = ego.center(&vehicle).point();
+        self.drivable.update(map, &self.rings, &self.route, center, cfg.observation.map_radius);
+
+        // 1. Environment forecast.
+        {
+            let _span = tracing::trace_span!("pdm.observation").entered();
+            self.observation.update(
+                &cfg.observation,
+                cfg.sampling.interval_s,
+                cfg.observation_steps(),
+                &ego,
+                &vehicle,
+                input.current_objects(),
+                input.traffic_lights,
+                map,
+                &self.rings,
+                &self.route,
+            );
+        }
+
+        // 2. Centerline (iteration 0) and IDM targets from the current lane.
+        let start = centerline::starting_lane(map, &ego, &vehicle, &self.route, &self.rings.lanes)
+            .ok_or(PdmError::NoStartingLane)?;
+        if self.iteration == 0 || !self.generator.has_paths() {
+            let plan = centerline::lane_plan(map, &self.route, start, cfg.route.centerline_search_depth);
+            let path = PdmPath::from_points(&centerline::discrete_centerline(map, &plan));
+            if path.len() < 2 {
+                return Err(PdmError::DegenerateCenterline);
+            }
+            self.generator.set_paths(path);
+        }
+        self.generator.idm_mut().update(map.lane(start).speed_limit);
+
+        // 3. Unroll proposals.
+        self.generator.generate(&ego, &self.observation, &self.rings, &vehicle);
+
+        // 4. Simulate them.
+        let num_poses = cfg.sampling.proposal_num_poses;
+        self.simulator.simulate(&ego, &self.generator, num_poses, cfg.sampling.interval_s, &vehicle);
+
+        // 5. Score.
+        let Some(centerline) = self.generator.centerline() else { return Err(PdmError::NotPlanned) };
+        let ctx = ScoringContext {
+            map,
+            rings: &self.rings,
+            drivable: &self.drivable,
+            observation: &self.observation,
+            centerline,
+            vehicle,
+            interval_s: cfg.sampling.interval_s,
+        };
+        let scores = self.scorer.score(&ctx, self.simulator.states())?;
+        // First maximum, as numpy's argmax.
+        let best = scores.iter().enumerate().fold(0, |b, (i, s)| if s.score > scores[b].score { i } else { b });
+        self.decision = PdmDecision { scores: scores.to_vec(), best, emergency_brake: false };
+
+        // 6. Emergency brake, else the winner extended to the full horizon.
+        if emergency_brake::should_brake(&cfg.emergency_brake, &scores[best], &ego) {
+            self.decision.emergency_brake = true;
+            return Ok(emergency_brake::braking_trajectory(&cfg.emergency_brake, &cfg.sampling, &ego, &vehicle));
+        }
+        self.generator.extend(best, &self.observation, &self.rings, &vehicle);
+        Ok(self.output_trajectory(&ego, best))
+    }
+
+    /// The winner's poses as a trajectory that starts at the current ego state; speeds are the
+    /// IDM's, accelerations and yaw rates their finite differences.
+    fn output_trajectory(&self, ego: &EgoState, best: usize) -> Trajectory {
+        let dt = self.config.sampling.interval_s;
+        let poses = self.generator.poses(best);
+        let idm = self.generator.idm_states(best);
+        let mut states = Vec::with_capacity(poses.len());
+        states.push(*ego);
+        for k in 1..poses.len() {
+            let v = idm[k].velocity;
+            let yaw_rate = wrap_angle(poses[k].heading - poses[k - 1].heading) / dt;
+            let steering_angle = if v.abs() > 0.1 { (self.vehicle.wheel_base * yaw_rate / v).atan() } else { 0.0 };
+            states.push(EgoState {
+                time_s: ego.time_s + k as f64 * dt,
+                rear_axle: poses[k],
+                velocity: [v, 0.0],
+                acceleration: [(v - idm[k - 1].velocity) / dt, 0.0],
+                angular_velocity: yaw_rate,
+                steering_angle,
+                ..Default::default()
+            });
+        }
+        Trajectory::new(states)
+    }
+}
+
+impl Planner for PdmClosedPlanner {
+    fn name(&self) -> &str {
+        "pdm-closed"
+    }
+
+    fn initialize(&mut self, init: &PlannerInitialization) -> Result<(), PlannerError> {
+        self.setup(init.map, init.route_roadblocks, init.vehicle);
+        Ok(())
+    }
+
+    fn compute_trajectory(&mut self, input: &PlannerInput) -> Result<Trajectory, PlannerError> {
+        let _span = tracing::debug_span!("pdm_closed", iteration = self.iteration).entered();
+        let result = self.plan(input);
+        self.iteration += 1;
+        Ok(result?)
+    }
+}

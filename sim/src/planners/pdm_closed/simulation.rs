@@ -1,0 +1,227 @@
+//! Simulation of the proposals (`simulation/pdm_simulator.py`): every proposal is tracked from
+//! the current ego state by nuPlan's LQR and propagated by the kinematic bicycle, 40 steps of
+//! 0.1 s, so that the scorer sees what the ego would actually do.
+//!
+//! Like tuplan's batch LQR, the reference velocity and curvature profiles of each proposal are
+//! fitted once (`update(proposal_states)`) and reused at every step; the per-step control law is
+//! the one of [`crate::ego::LqrTracker::track`] (a test checks both give the same commands).
+//! The motion model is [`crate::ego::KinematicBicycle`].
+
+use super::proposal::ProposalGenerator;
+use crate::ego::{
+    BicycleParams, KinematicBicycle, LqrParams, ReferenceProfiles, fit_velocity_curvature_profiles,
+    sample_trajectory_poses,
+};
+use crate::geometry::wrap_angle;
+use crate::state::{EgoState, VehicleParameters};
+use crate::trajectory::Trajectory;
+use nalgebra::{Matrix3, RowVector3, Vector3};
+
+/// Positions in the lateral LQR state `[lateral error, heading error, steering angle]`.
+const LATERAL_ERROR: usize = 0;
+const HEADING_ERROR: usize = 1;
+const STEERING_ANGLE: usize = 2;
+
+/// A reference trajectory with its fitted profiles.
+#[derive(Debug, Clone, Default)]
+struct Reference {
+    trajectory: Trajectory,
+    /// Times of the profile samples (s).
+    times: Vec<f64>,
+    profiles: ReferenceProfiles,
+}
+
+/// nuPlan's LQR with the reference profiles fitted once per trajectory.
+#[derive(Debug, Clone)]
+pub struct CachedLqr {
+    params: LqrParams,
+}
+
+impl CachedLqr {
+    pub fn new(params: LqrParams) -> Self {
+        Self { params }
+    }
+
+    fn fit(&self, trajectory: Trajectory) -> Reference {
+        let p = &self.params;
+        let (mut times, poses) = sample_trajectory_poses(&trajectory, p.discretization_time);
+        let profiles =
+            fit_velocity_curvature_profiles(&poses, p.discretization_time, p.jerk_penalty, p.curvature_rate_penalty);
+        // Profiles hold one sample fewer than the poses.
+        times.truncate(times.len().saturating_sub(1));
+        Reference { trajectory, times, profiles }
+    }
+
+    /// (acceleration command m/s², steering-rate command rad/s) at `current.time_s`.
+    fn command(&self, current: &EgoState, reference: &Reference, vehicle: &VehicleParameters) -> (f64, f64) {
+        let p = &self.params;
+        let dt = p.discretization_time;
+        let n = p.tracking_horizon;
+        let now = current.time_s;
+        let r = reference.trajectory.state_at(now).rear_axle;
+        let (s, c) = r.heading.sin_cos();
+        let dx = current.rear_axle.x - r.x;
+        let dy = current.rear_axle.y - r.y;
+        let initial =
+            Vector3::new(-dx * s + dy * c, wrap_angle(current.rear_axle.heading - r.heading), current.steering_angle);
+        let v0 = current.velocity[0];
+        let reference_velocity = interp(now + n as f64 * dt, &reference.times, &reference.profiles.velocity);
+        if reference_velocity <= p.stopping_velocity && v0 <= p.stopping_velocity {
+            return (-p.stopping_proportional_gain * (v0 - reference_velocity), 0.0);
+        }
+        let b_lon = n as f64 * dt;
+        let accel = -(b_lon * p.q_longitudinal * (v0 - reference_velocity))
+            / (b_lon * p.q_longitudinal * b_lon + p.r_longitudinal);
+        let mut a = Matrix3::<f64>::identity();
+        let mut b = Vector3::<f64>::zeros();
+        let mut g = Vector3::<f64>::zeros();
+        let mut input = Vector3::<f64>::zeros();
+        input[STEERING_ANGLE] = dt;
+        for k in 0..n {
+            let v = v0 + k as f64 * dt * accel;
+            let kappa = interp(now + k as f64 * dt, &reference.times, &reference.profiles.curvature);
+            let mut step = Matrix3::<f64>::identity();
+            step[(LATERAL_ERROR, HEADING_ERROR)] = v * dt;
+            step[(HEADING_ERROR, STEERING_ANGLE)] = v * dt / vehicle.wheel_base;
+            let mut affine = Vector3::<f64>::zeros();
+            affine[HEADING_ERROR] = -v * kappa * dt;
+            a = step * a;
+            b = step * b + input;
+            g = step * g + affine;
+        }
+        let mut error = a * initial + g;
+        for idx in [HEADING_ERROR, STEERING_ANGLE] {
+            error[idx] = wrap_angle(error[idx]);
+        }
+        let q = Matrix3::from_diagonal(&Vector3::from(p.q_lateral));
+        let bt: RowVector3<f64> = b.transpose();
+        let denom = (bt * q * b)[(0, 0)] + p.r_lateral;
+        (accel, -(bt * q * error)[(0, 0)] / denom)
+    }
+}
+
+/// `numpy.interp` at one point (clamped to the end values).
+fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
+    let n = xs.len().min(ys.len());
+    if n == 0 {
+        return 0.0;
+    }
+    if x <= xs[0] {
+        return ys[0];
+    }
+    if x >= xs[n - 1] {
+        return ys[n - 1];
+    }
+    let i = xs[..n].partition_point(|&v| v <= x) - 1;
+    let w = (x - xs[i]) / (xs[i + 1] - xs[i]);
+    ys[i] + w * (ys[i + 1] - ys[i])
+}
+
+/// Tracks and propagates every proposal; keeps its output buffers between calls.
+#[derive(Debug, Clone)]
+pub struct ProposalSimulator {
+    tracker: CachedLqr,
+    motion: KinematicBicycle,
+    /// `states[p][k]`: simulated ego state of proposal `p` at step `k` (k = 0 is the current state).
+    states: Vec<Vec<EgoState>>,
+}
+
+impl Default for ProposalSimulator {
+    fn default() -> Self {
+        Self::new(LqrParams::default(), BicycleParams::default())
+    }
+}
+
+impl ProposalSimulator {
+    pub fn new(lqr: LqrParams, bicycle: BicycleParams) -> Self {
+        Self { tracker: CachedLqr::new(lqr), motion: KinematicBicycle::new(bicycle), states: Vec::new() }
+    }
+
+    /// Simulates the first `num_poses` steps of every proposal of `generator` from `ego`.
+    pub fn simulate(
+        &mut self,
+        ego: &EgoState,
+        generator: &ProposalGenerator,
+        num_poses: usize,
+        dt: f64,
+        vehicle: &VehicleParameters,
+    ) -> &[Vec<EgoState>] {
+        let _span = tracing::trace_span!("pdm.simulate").entered();
+        let n = generator.proposals().len();
+        self.states.resize_with(n, Vec::new);
+        for (p, out) in self.states.iter_mut().enumerate() {
+            let poses = generator.poses(p);
+            let idm = generator.idm_states(p);
+            let count = (num_poses + 1).min(poses.len());
+            let reference_states: Vec<EgoState> = (0..count)
+                .map(|k| EgoState {
+                    time_s: ego.time_s + k as f64 * dt,
+                    rear_axle: poses[k],
+                    velocity: [idm[k].velocity, 0.0],
+                    ..Default::default()
+                })
+                .collect();
+            let reference = self.tracker.fit(Trajectory::new(reference_states));
+            out.clear();
+            out.push(*ego);
+            for _ in 1..count {
+                let current = out[out.len() - 1];
+                let (accel, steering_rate) = self.tracker.command(&current, &reference, vehicle);
+                out.push(self.motion.propagate(&current, accel, steering_rate, dt, vehicle));
+            }
+        }
+        &self.states
+    }
+
+    pub fn states(&self) -> &[Vec<EgoState>] {
+        &self.states
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ego::LqrTracker;
+    use crate::geometry::Pose;
+
+    #[test]
+    fn cached_commands_equal_the_ego_tracker() {
+        let vehicle = VehicleParameters::PACIFICA;
+        // A gentle left curve with a speed change, and an ego off the path.
+        let states: Vec<EgoState> = (0..=40)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                let s = 6.0 * t + 0.2 * t * t;
+                let th = s / 40.0;
+                EgoState {
+                    time_s: 3.0 + t,
+                    rear_axle: Pose::new(40.0 * th.sin(), 40.0 * (1.0 - th.cos()), th),
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let trajectory = Trajectory::new(states);
+        let cached = CachedLqr::new(LqrParams::default());
+        let reference = cached.fit(trajectory.clone());
+        let tracker = LqrTracker::new(LqrParams::default());
+        for (k, y) in [(0usize, 0.4), (5, -0.3), (20, 0.0)] {
+            let current = EgoState {
+                time_s: 3.0 + k as f64 * 0.1,
+                rear_axle: Pose::new(k as f64 * 0.6, y, 0.05),
+                velocity: [5.5, 0.0],
+                steering_angle: 0.02,
+                ..Default::default()
+            };
+            let a = cached.command(&current, &reference, &vehicle);
+            let b = tracker.track(&current, &trajectory, &vehicle);
+            assert!((a.0 - b.0).abs() < 1e-9 && (a.1 - b.1).abs() < 1e-9, "{a:?} vs {b:?}");
+        }
+        // Near standstill the stopping controller applies.
+        let stopped =
+            Trajectory::new((0..=40).map(|k| EgoState { time_s: k as f64 * 0.1, ..Default::default() }).collect());
+        let reference = cached.fit(stopped.clone());
+        let current = EgoState { velocity: [0.1, 0.0], ..Default::default() };
+        let a = cached.command(&current, &reference, &vehicle);
+        assert_eq!(a, tracker.track(&current, &stopped, &vehicle));
+    }
+}
