@@ -325,7 +325,7 @@ pub fn lane_plan(map: &Map, route: &Route, start: LaneId, depth: usize) -> Vec<L
     let blocks = route.roadblocks();
     let start_block = map.lane(start).roadblock;
     let start_idx = blocks.iter().position(|&r| r == start_block).unwrap_or(0);
-    let Some(&target) = blocks[start_idx..].iter().take(depth.max(1)).last() else {
+    let Some(&target) = blocks[start_idx..].iter().take(depth.max(1)).next_back() else {
         return vec![start];
     };
     let mut parent: HashMap<LaneId, Option<LaneId>> = HashMap::new();

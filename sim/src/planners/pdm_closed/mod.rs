@@ -286,3 +286,175 @@ impl Planner for PdmClosedPlanner {
         Ok(result?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ego::TwoStageController;
+    use crate::geometry::Pose;
+    use crate::map::LaneId;
+    use crate::planners::pdm_closed::centerline::tests::straight_road;
+    use crate::state::{AgentKind, AgentState, SignalState, TrackedObject};
+
+    const DT: f64 = 0.1;
+
+    fn stopped_vehicle(id: u32, x: f64) -> TrackedObject {
+        TrackedObject {
+            id,
+            kind: AgentKind::Vehicle,
+            state: AgentState { center: Pose::new(x, 0.0, 0.0), velocity: [0.0, 0.0] },
+            length: 4.5,
+            width: 2.0,
+        }
+    }
+
+    struct Run {
+        states: Vec<EgoState>,
+        decisions: Vec<PdmDecision>,
+    }
+
+    /// Closed loop: PDM plans, the two-stage controller follows, objects stay put.
+    fn closed_loop(
+        map: &Map,
+        start: EgoState,
+        objects: &[TrackedObject],
+        lights: &[(LaneId, SignalState)],
+        steps: usize,
+    ) -> Run {
+        let route: Vec<RoadblockId> = (0..map.roadblocks.len()).collect();
+        let vehicle = VehicleParameters::PACIFICA;
+        let mut planner = PdmClosedPlanner::default();
+        planner
+            .initialize(&PlannerInitialization { map, route_roadblocks: &route, vehicle })
+            .expect("initialisation cannot fail");
+        let controller = TwoStageController::default();
+        let objects = vec![objects.to_vec()];
+        let mut ego = start;
+        let mut run = Run { states: vec![ego], decisions: Vec::new() };
+        for iteration in 0..steps {
+            let history = [ego];
+            let input = PlannerInput {
+                iteration,
+                ego_history: &history,
+                object_history: &objects,
+                traffic_lights: lights,
+                map,
+                route_roadblocks: &route,
+                vehicle,
+            };
+            let trajectory = planner.compute_trajectory(&input).expect("PDM plans on a valid map");
+            assert_eq!(trajectory.states.len(), 81);
+            assert_eq!(trajectory.states[0], ego);
+            trajectory.validate(&ego, 7.9, 0.1).expect("trajectory is valid");
+            run.decisions.push(planner.decision().clone());
+            ego = controller.step(&ego, &trajectory, DT, &vehicle);
+            run.states.push(ego);
+        }
+        run
+    }
+
+    fn ego_at(x: f64, speed: f64) -> EgoState {
+        EgoState { rear_axle: Pose::new(x, 0.0, 0.0), velocity: [speed, 0.0], ..Default::default() }
+    }
+
+    #[test]
+    fn stops_behind_a_stopped_vehicle_without_colliding() {
+        let map = straight_road(4, 60.0, 1, 15.0);
+        let obstacle = stopped_vehicle(7, 60.0);
+        let run = closed_loop(&map, ego_at(20.0, 8.0), &[obstacle], &[], 90);
+        let vehicle = VehicleParameters::PACIFICA;
+        let obstacle_rect = shapes::Rect::from_box(&obstacle.footprint());
+        for s in &run.states {
+            let ego = shapes::Rect::from_box(&s.footprint(&vehicle));
+            assert!(!ego.intersects(&obstacle_rect), "collision at t = {:.1}", s.time_s);
+        }
+        let last = run.states.last().copied().unwrap_or_default();
+        assert!(last.speed() < 0.3, "still moving at {:.2} m/s", last.speed());
+        let gap = obstacle_rect.distance(&shapes::Rect::from_box(&last.footprint(&vehicle)));
+        assert!(gap > 0.5 && gap < 6.0, "gap {gap:.2} m");
+        // The winner always follows the centerline: the ±1 m paths leave the single lane.
+        assert!(run.decisions.iter().all(|d| d.best < 5));
+    }
+
+    #[test]
+    fn free_road_drives_at_the_full_speed_limit_fraction() {
+        let map = straight_road(5, 100.0, 1, 15.0);
+        let run = closed_loop(&map, ego_at(5.0, 10.0), &[], &[], 70);
+        // With nothing ahead the fastest policy on the centerline progresses most. (It loses
+        // now and then when its 4 s end reaches a roadblock that starts beyond the 50 m
+        // drivable-map radius: PDM then sees non-drivable area, as the original does.)
+        let late = &run.decisions[15..];
+        let fastest = late.iter().filter(|d| d.best == 4).count();
+        assert!(fastest * 4 >= late.len() * 3, "{:?}", late.iter().map(|d| d.best).collect::<Vec<_>>());
+        for d in late.iter().filter(|d| d.best != 4) {
+            assert_eq!(d.scores[4].drivable_area * d.scores[4].driving_direction, 0.0);
+        }
+        let last = run.states.last().copied().unwrap_or_default();
+        assert!(last.speed() > 13.5 && last.speed() < 15.5, "speed {:.2}", last.speed());
+        assert!(last.rear_axle.y.abs() < 0.1);
+        // Offset paths leave the single lane.
+        assert!(late.iter().all(|d| d.scores[5..].iter().all(|s| s.drivable_area == 0.0)));
+    }
+
+    #[test]
+    fn stops_at_a_red_light_on_the_route() {
+        let map = straight_road(4, 60.0, 1, 15.0);
+        // Lane 2 (x in [120, 180]) is treated as a red connector.
+        let run = closed_loop(&map, ego_at(80.0, 8.0), &[], &[(2, SignalState::Red)], 90);
+        let vehicle = VehicleParameters::PACIFICA;
+        for s in &run.states {
+            let front = s.rear_axle.x + vehicle.front_length;
+            assert!(front < 120.0, "entered the red connector at t = {:.1}", s.time_s);
+        }
+        assert!(run.states.last().copied().unwrap_or_default().speed() < 0.3);
+    }
+
+    #[test]
+    fn emergency_brake_when_a_collision_is_imminent_at_low_speed() {
+        let map = straight_road(3, 60.0, 1, 15.0);
+        let vehicle = VehicleParameters::PACIFICA;
+        let ego = ego_at(20.0, 4.0);
+        // Obstacle 1.5 m ahead of the front bumper: no proposal can stop in time.
+        let obstacle = stopped_vehicle(3, 20.0 + vehicle.front_length + 1.5 + 2.25);
+        let run = closed_loop(&map, ego, &[obstacle], &[], 1);
+        assert!(run.decisions[0].emergency_brake);
+        assert!(run.decisions[0].scores[run.decisions[0].best].time_to_at_fault_collision.is_some_and(|t| t <= 2.0));
+        // Same geometry at 8 m/s: too fast for PDM's emergency brake.
+        let fast = ego_at(20.0, 8.0);
+        let run = closed_loop(&map, fast, &[obstacle], &[], 1);
+        assert!(!run.decisions[0].emergency_brake);
+    }
+
+    #[test]
+    fn external_trajectories_are_scored_with_the_last_context() {
+        let map = straight_road(3, 60.0, 1, 15.0);
+        let route: Vec<RoadblockId> = vec![0, 1, 2];
+        let vehicle = VehicleParameters::PACIFICA;
+        let mut planner = PdmClosedPlanner::default();
+        let ego = ego_at(5.0, 8.0);
+        let history = [ego];
+        let objects = vec![vec![]];
+        let input = PlannerInput {
+            iteration: 0,
+            ego_history: &history,
+            object_history: &objects,
+            traffic_lights: &[],
+            map: &map,
+            route_roadblocks: &route,
+            vehicle,
+        };
+        assert!(matches!(planner.score_trajectories(&map, &[vec![ego; 41]]), Err(PdmError::NotPlanned)));
+        planner.compute_trajectory(&input).expect("plans");
+        let straight: Vec<EgoState> = (0..=40)
+            .map(|k| EgoState {
+                time_s: k as f64 * DT,
+                rear_axle: Pose::new(5.0 + 8.0 * k as f64 * DT, 0.0, 0.0),
+                ..ego
+            })
+            .collect();
+        let scores = planner.score_trajectories(&map, &[straight]).expect("scores");
+        assert_eq!(scores.len(), 1);
+        // A single candidate has normalised progress 1.
+        assert!((scores[0].progress - 1.0).abs() < 1e-12 && (scores[0].score - 1.0).abs() < 1e-12);
+    }
+}

@@ -1,12 +1,15 @@
 //! A discrete path interpolated by arc length (tuplan's `PDMPath`): vertices with their own
 //! headings, linear interpolation of (x, y, unwrapped heading), projection of points.
 
+use super::shapes::{Aabb, aabb_of, aabb_point_distance};
 use crate::geometry::{Pose, wrap_angle};
 
 /// Vertices closer than this are merged, so every segment has a direction (m).
 const MIN_SEGMENT_LENGTH: f64 = 1e-6;
 /// Interpolation clips arc length to at least this, as PDM does (m).
 const MIN_INTERPOLATION_S: f64 = 1e-5;
+/// Segments per bounding box of the projection index.
+const CHUNK: usize = 16;
 
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PdmPath {
@@ -15,6 +18,8 @@ pub struct PdmPath {
     headings: Vec<f64>,
     /// Cumulative arc length per vertex (m); `s[0] = 0`.
     s: Vec<f64>,
+    /// Bounding box of segments `[k·CHUNK, (k+1)·CHUNK)`, to prune projections.
+    chunks: Vec<Aabb>,
 }
 
 impl PdmPath {
@@ -67,7 +72,11 @@ impl PdmPath {
             }
             s.push(acc);
         }
-        Self { points, headings, s }
+        let segments = points.len().saturating_sub(1);
+        let chunks = (0..segments.div_ceil(CHUNK))
+            .map(|k| aabb_of(&points[k * CHUNK..((k + 1) * CHUNK + 1).min(points.len())]))
+            .collect();
+        Self { points, headings, s, chunks }
     }
 
     /// The parallel path `offset` metres to the left (negative = right) of every vertex.
@@ -116,24 +125,32 @@ impl PdmPath {
         }
     }
 
-    /// Arc length of the point of the path nearest to `p` (shapely's `project`).
+    /// Arc length of the point of the path nearest to `p` (shapely's `project`); chunks whose
+    /// bounding box is farther than the best distance so far are skipped.
     pub fn project(&self, p: [f64; 2]) -> f64 {
         if self.points.len() < 2 {
             return 0.0;
         }
+        let segments = self.points.len() - 1;
         let mut best_d2 = f64::INFINITY;
         let mut best_s = 0.0;
-        for i in 0..self.points.len() - 1 {
-            let a = self.points[i];
-            let b = self.points[i + 1];
-            let d = [b[0] - a[0], b[1] - a[1]];
-            let len2 = d[0] * d[0] + d[1] * d[1];
-            let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
-            let q = [a[0] + t * d[0] - p[0], a[1] + t * d[1] - p[1]];
-            let d2 = q[0] * q[0] + q[1] * q[1];
-            if d2 < best_d2 {
-                best_d2 = d2;
-                best_s = self.s[i] + t * (self.s[i + 1] - self.s[i]);
+        for (k, bb) in self.chunks.iter().enumerate() {
+            let d = aabb_point_distance(bb, p);
+            if d * d > best_d2 {
+                continue;
+            }
+            for i in k * CHUNK..((k + 1) * CHUNK).min(segments) {
+                let a = self.points[i];
+                let b = self.points[i + 1];
+                let d = [b[0] - a[0], b[1] - a[1]];
+                let len2 = d[0] * d[0] + d[1] * d[1];
+                let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
+                let q = [a[0] + t * d[0] - p[0], a[1] + t * d[1] - p[1]];
+                let d2 = q[0] * q[0] + q[1] * q[1];
+                if d2 < best_d2 {
+                    best_d2 = d2;
+                    best_s = self.s[i] + t * (self.s[i + 1] - self.s[i]);
+                }
             }
         }
         best_s
@@ -178,5 +195,31 @@ mod tests {
         assert!((left.points()[0][1] - 1.0).abs() < 1e-12);
         assert_eq!(path.substring(3.0, 12.0), vec![[3.0, 0.0], [10.0, 0.0], [10.0, 2.0]]);
         assert_eq!(path.substring(0.0, 20.0).len(), 3);
+    }
+
+    #[test]
+    fn pruned_projection_matches_brute_force() {
+        // A spiral long enough for many chunks, with points near several turns.
+        let pts: Vec<[f64; 2]> = (0..500)
+            .map(|i| {
+                let a = i as f64 * 0.05;
+                [(5.0 + a) * a.cos(), (5.0 + a) * a.sin()]
+            })
+            .collect();
+        let path = PdmPath::from_points(&pts);
+        for q in [[0.0, 0.0], [7.0, 3.0], [-20.0, 11.0], [30.0, -30.0]] {
+            let mut best = (f64::INFINITY, 0.0);
+            for i in 0..path.len() - 1 {
+                let (a, b) = (path.points[i], path.points[i + 1]);
+                let d = [b[0] - a[0], b[1] - a[1]];
+                let len2 = d[0] * d[0] + d[1] * d[1];
+                let t = (((q[0] - a[0]) * d[0] + (q[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
+                let dist = (a[0] + t * d[0] - q[0]).hypot(a[1] + t * d[1] - q[1]);
+                if dist < best.0 {
+                    best = (dist, path.s[i] + t * (path.s[i + 1] - path.s[i]));
+                }
+            }
+            assert!((path.project(q) - best.1).abs() < 1e-9);
+        }
     }
 }

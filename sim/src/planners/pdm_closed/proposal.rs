@@ -221,7 +221,7 @@ impl ProposalGenerator {
         };
         let dt = self.sampling.interval_s;
         let update_rate = self.cfg.leading_agent_update_rate.max(1);
-        if step % update_rate != 0 {
+        if !step.is_multiple_of(update_rate) {
             for p in 0..self.proposals.len() {
                 if in_batch(p, &self.proposals) {
                     self.leaders[p][step] = self.leaders[p][step - 1];

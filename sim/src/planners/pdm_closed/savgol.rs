@@ -54,7 +54,7 @@ impl SavgolFilter {
             return Err(SavgolError::WindowTooLong { window, len });
         }
         let half = window / 2;
-        let pos = if window % 2 == 0 { half as f64 - 0.5 } else { half as f64 };
+        let pos = if window.is_multiple_of(2) { half as f64 - 0.5 } else { half as f64 };
         let mut matrix = vec![0.0; len * len];
         let interior = fit_coefficients(window, poly, deriv, delta, pos);
         let lead = pos.floor() as usize;
@@ -107,7 +107,8 @@ mod tests {
             SavgolFilter::new(n, window, 2, 0, dt).unwrap().apply(&x, &mut y);
             for i in 0..n {
                 // Even windows evaluate half a sample later on the interior rows.
-                let shift = if window % 2 == 0 && i >= window / 2 && i < n - window / 2 { 0.5 * dt } else { 0.0 };
+                let shift =
+                    if window.is_multiple_of(2) && i >= window / 2 && i < n - window / 2 { 0.5 * dt } else { 0.0 };
                 let tt = t[i] + shift;
                 assert!((y[i] - (1.0 + 2.0 * tt - 0.5 * tt * tt)).abs() < 1e-9, "w {window} i {i}");
             }

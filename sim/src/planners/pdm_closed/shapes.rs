@@ -356,7 +356,7 @@ mod tests {
         let b = Rect::new(Pose::new(6.0, 0.0, 0.0), 4.0, 2.0);
         assert!(!a.intersects(&b));
         assert!((a.distance(&b) - 2.0).abs() < 1e-12);
-        assert!(a.intersects(&b.translated([-1.5, 0.0])));
+        assert!(a.intersects(&b.translated([-2.5, 0.0])));
         assert!(a.contains_point([1.9, 0.9]) && !a.contains_point([2.1, 0.0]));
         assert!((a.segment_distance([0.0, 3.0], [5.0, 3.0]) - 2.0).abs() < 1e-12);
     }
