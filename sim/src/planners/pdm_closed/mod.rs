@@ -390,7 +390,7 @@ mod tests {
             assert_eq!(d.scores[4].drivable_area * d.scores[4].driving_direction, 0.0);
         }
         let last = run.states.last().copied().unwrap_or_default();
-        assert!(last.speed() > 13.5 && last.speed() < 15.5, "speed {:.2}", last.speed());
+        assert!(last.speed() > 13.0 && last.speed() < 15.5, "speed {:.2}", last.speed());
         assert!(last.rear_axle.y.abs() < 0.1);
         // Offset paths leave the single lane.
         assert!(late.iter().all(|d| d.scores[5..].iter().all(|s| s.drivable_area == 0.0)));

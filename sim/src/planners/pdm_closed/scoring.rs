@@ -490,3 +490,149 @@ pub fn resample_for_scoring(
 ) -> Vec<EgoState> {
     (0..=num_poses).map(|k| trajectory.state_at(t0 + k as f64 * dt)).collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planners::pdm_closed::centerline::Route;
+    use crate::planners::pdm_closed::centerline::tests::straight_road;
+    use crate::planners::pdm_closed::config::ObservationConfig;
+    use crate::state::{AgentKind, AgentState, TrackedObject};
+
+    const DT: f64 = 0.1;
+
+    /// States at 0.1 s from x0 along y(t), with speed v(t) and the given accelerations.
+    fn candidate(x0: f64, v: impl Fn(f64) -> f64, y: impl Fn(f64) -> f64, accel: [f64; 2]) -> Vec<EgoState> {
+        let mut x = x0;
+        (0..=40)
+            .map(|k| {
+                let t = k as f64 * DT;
+                if k > 0 {
+                    x += v(t - DT) * DT;
+                }
+                let heading = ((y(t + 1e-3) - y(t)) / 1e-3).atan2(v(t).max(1e-3));
+                EgoState {
+                    time_s: t,
+                    rear_axle: Pose::new(x, y(t), heading),
+                    velocity: [v(t), 0.0],
+                    acceleration: accel,
+                    ..Default::default()
+                }
+            })
+            .collect()
+    }
+
+    fn scores_with(kind: AgentKind, candidates: &[Vec<EgoState>]) -> Vec<CandidateScore> {
+        let map = straight_road(2, 60.0, 1, 15.0);
+        let rings = MapRings::new(&map);
+        let route = Route::new(&map, &[0, 1]);
+        let vehicle = VehicleParameters::PACIFICA;
+        let ego = candidates[0][0];
+        let mut drivable = DrivableAreaMap::default();
+        drivable.update(&map, &rings, &route, ego.center(&vehicle).point(), 50.0);
+        let obstacle = TrackedObject {
+            id: 1,
+            kind,
+            state: AgentState { center: Pose::new(30.0, 0.0, 0.0), velocity: [0.0, 0.0] },
+            length: 4.5,
+            width: 2.0,
+        };
+        let mut observation = Observation::default();
+        observation.update(
+            &ObservationConfig::default(),
+            DT,
+            80,
+            &ego,
+            &vehicle,
+            &[obstacle],
+            &[],
+            &map,
+            &rings,
+            &route,
+        );
+        let centerline = PdmPath::from_points(&[[0.0, 0.0], [120.0, 0.0]]);
+        let ctx = ScoringContext {
+            map: &map,
+            rings: &rings,
+            drivable: &drivable,
+            observation: &observation,
+            centerline: &centerline,
+            vehicle,
+            interval_s: DT,
+        };
+        let mut scorer = PdmScorer::new(ScorerConfig::default());
+        scorer.score(&ctx, candidates).expect("valid candidates").to_vec()
+    }
+
+    fn braking() -> Vec<EgoState> {
+        candidate(5.0, |t| (5.0 - 1.25 * t).max(0.0), |_| 0.0, [-1.25, 0.0])
+    }
+
+    #[test]
+    fn collisions_and_leaving_the_road_score_zero() {
+        let into_vehicle = candidate(5.0, |_| 10.0, |_| 0.0, [0.0, 0.0]);
+        let off_road = candidate(5.0, |_| 5.0, |t| t, [0.0, 0.0]);
+        let uncomfortable = candidate(5.0, |t| (5.0 - 1.25 * t).max(0.0), |_| 0.0, [-1.25, 6.0]);
+        let s = scores_with(AgentKind::Vehicle, &[into_vehicle, off_road, braking(), uncomfortable]);
+        // Hitting the stopped vehicle ahead is at fault: the whole score is 0.
+        assert_eq!(s[0].no_at_fault_collision, 0.0);
+        assert_eq!(s[0].score, 0.0);
+        assert!(s[0].time_to_at_fault_collision.is_some_and(|t| t > 1.5 && t < 2.0), "{:?}", s[0]);
+        assert_eq!(s[0].ttc, 0.0);
+        // Drifting 4 m to the left leaves the single lane.
+        assert_eq!(s[1].drivable_area, 0.0);
+        assert_eq!(s[1].score, 0.0);
+        // Its centre runs more than 6 m outside on-route lanes.
+        assert_eq!(s[1].driving_direction, 0.0);
+        // Braking in time: the best (and only) admissible candidate gets full marks.
+        assert_eq!(s[2].no_at_fault_collision, 1.0);
+        assert_eq!(s[2].time_to_at_fault_collision, None);
+        assert!((s[2].progress - 1.0).abs() < 1e-12 && (s[2].score - 1.0).abs() < 1e-12, "{:?}", s[2]);
+        // 6 m/s² lateral acceleration breaks comfort only.
+        assert_eq!(s[3].comfortable, 0.0);
+        assert!((s[3].score - 10.0 / 12.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn static_object_hit_halves_the_collision_term() {
+        let into_cone = candidate(5.0, |_| 10.0, |_| 0.0, [0.0, 0.0]);
+        let s = scores_with(AgentKind::TrafficCone, &[into_cone, braking()]);
+        assert_eq!(s[0].no_at_fault_collision, 0.5);
+        // Progress is normalised by the best admissible raw progress (the half-scored one's).
+        assert!(s[0].progress_m > s[1].progress_m);
+        assert!((s[0].progress - 1.0).abs() < 1e-12);
+        assert!(s[1].progress < 1.0 && s[1].progress > 0.0);
+    }
+
+    #[test]
+    fn late_hard_braking_fails_ttc_without_colliding() {
+        let late_brake =
+            candidate(5.0, |t| if t < 1.0 { 10.0 } else { (10.0 - 8.0 * (t - 1.0)).max(0.0) }, |_| 0.0, [0.0, 0.0]);
+        let s = scores_with(AgentKind::Vehicle, &[late_brake, braking()]);
+        assert_eq!(s[0].no_at_fault_collision, 1.0);
+        assert_eq!(s[0].ttc, 0.0);
+        assert!(s[0].time_to_ttc_infraction.is_some_and(|t| (t - 1.0).abs() < 0.15), "{:?}", s[0]);
+        assert_eq!(s[1].ttc, 1.0);
+    }
+
+    #[test]
+    fn mismatched_lengths_are_refused() {
+        let short = braking()[..20].to_vec();
+        let map = straight_road(1, 60.0, 1, 15.0);
+        let rings = MapRings::new(&map);
+        let observation = Observation::default();
+        let drivable = DrivableAreaMap::default();
+        let centerline = PdmPath::from_points(&[[0.0, 0.0], [60.0, 0.0]]);
+        let ctx = ScoringContext {
+            map: &map,
+            rings: &rings,
+            drivable: &drivable,
+            observation: &observation,
+            centerline: &centerline,
+            vehicle: VehicleParameters::PACIFICA,
+            interval_s: DT,
+        };
+        let mut scorer = PdmScorer::new(ScorerConfig::default());
+        assert!(matches!(scorer.score(&ctx, &[braking(), short]), Err(ScoringError::BadLength { index: 1, .. })));
+    }
+}
