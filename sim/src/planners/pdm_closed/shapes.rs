@@ -182,11 +182,17 @@ pub fn segment_distance(a0: [f64; 2], a1: [f64; 2], b0: [f64; 2], b1: [f64; 2]) 
         .min(point_segment_distance(b1, a0, a1))
 }
 
+/// Edges per bounding box of a ring's point-in-polygon index.
+const RING_CHUNK: usize = 8;
+
 /// A simple polygon given by its ring (closing vertex not repeated) and bounding box.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Ring {
     pub points: Vec<[f64; 2]>,
     pub aabb: Aabb,
+    /// Bounding box of edges `[k·RING_CHUNK, (k+1)·RING_CHUNK)`: lane polygons have hundreds of
+    /// vertices, and a ray only meets the few chunks that span the query's y.
+    chunks: Vec<Aabb>,
 }
 
 impl Ring {
@@ -195,7 +201,17 @@ impl Ring {
             points.pop();
         }
         let aabb = aabb_of(&points);
-        Self { points, aabb }
+        let n = points.len();
+        let chunks = (0..n.div_ceil(RING_CHUNK))
+            .map(|k| {
+                let mut bb = aabb_of(&points[k * RING_CHUNK..((k + 1) * RING_CHUNK).min(n)]);
+                // Include the closing vertex of the chunk's last edge.
+                let closing = points[((k + 1) * RING_CHUNK).min(n) % n];
+                bb = [bb[0].min(closing[0]), bb[1].min(closing[1]), bb[2].max(closing[0]), bb[3].max(closing[1])];
+                bb
+            })
+            .collect();
+        Self { points, aabb, chunks }
     }
 
     pub fn from_polygon(poly: &geo::Polygon<f64>) -> Self {
@@ -212,12 +228,21 @@ impl Ring {
         if p[0] < self.aabb[0] || p[0] > self.aabb[2] || p[1] < self.aabb[1] || p[1] > self.aabb[3] {
             return false;
         }
+        let n = self.points.len();
         let mut inside = false;
-        for (a, b) in self.edges() {
-            if (a[1] > p[1]) != (b[1] > p[1]) {
-                let x = a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]);
-                if p[0] < x {
-                    inside = !inside;
+        for (k, bb) in self.chunks.iter().enumerate() {
+            // A +x ray from p can only cross edges that span p's y and reach right of p.
+            if p[1] < bb[1] || p[1] >= bb[3] || bb[2] <= p[0] {
+                continue;
+            }
+            for i in k * RING_CHUNK..((k + 1) * RING_CHUNK).min(n) {
+                let a = self.points[i];
+                let b = self.points[(i + 1) % n];
+                if (a[1] > p[1]) != (b[1] > p[1]) {
+                    let x = a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]);
+                    if p[0] < x {
+                        inside = !inside;
+                    }
                 }
             }
         }
@@ -373,6 +398,29 @@ mod tests {
         assert!(ring.contains_rect(&inside) && ring.rect_distance(&inside) == 0.0);
         let outside = Rect::new(Pose::new(15.0, 2.0, 0.0), 4.0, 2.0);
         assert!((ring.rect_distance(&outside) - 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn chunked_containment_matches_plain_ray_casting() {
+        // A wavy strip with many vertices (like a lane polygon).
+        let top: Vec<[f64; 2]> = (0..=100).map(|i| [i as f64, 2.0 + (i as f64 * 0.2).sin()]).collect();
+        let mut pts = top.clone();
+        pts.extend(top.iter().rev().map(|p| [p[0], p[1] - 3.5]));
+        let ring = Ring::new(pts.clone());
+        let plain = |p: [f64; 2]| {
+            let mut inside = false;
+            for i in 0..pts.len() {
+                let (a, b) = (pts[i], pts[(i + 1) % pts.len()]);
+                if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]) {
+                    inside = !inside;
+                }
+            }
+            inside
+        };
+        for i in 0..400 {
+            let p = [(i as f64 * 0.37) % 104.0 - 2.0, (i as f64 * 0.113) % 6.0 - 2.5];
+            assert_eq!(ring.contains(p), plain(p), "{p:?}");
+        }
     }
 
     #[test]
