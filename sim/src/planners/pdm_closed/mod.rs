@@ -12,6 +12,17 @@
 //! 5. [`scoring`]: PDM's version of nuPlan's metrics; the best-scoring proposal wins;
 //! 6. [`emergency_brake`] when the winner still collides within 2 s at low speed; otherwise the
 //!    winner is unrolled to 8 s and returned.
+//!
+//! Where this differs from tuplan on purpose:
+//! - the returned trajectory starts at the current ego state (our [`Trajectory`] contract);
+//!   tuplan's first pose is the ego's projection onto the path;
+//! - tuplan's generator reuses one leader array across the proposals of a path, so a free-road
+//!   proposal can leak its `length_rear` into the next one's leader; each proposal here gets
+//!   its own leader;
+//! - forecasts are computed on demand instead of materialised as 41 STR-trees, and the driving
+//!   corridor is tested by distance to the path (round joins) plus square end caps;
+//! - IDM target speeds are floored at 1 mm/s so that a zero speed limit cannot divide by zero;
+//! - the braking trajectory's states carry the speed its poses move at (tuplan's carry zero).
 
 pub mod centerline;
 pub mod config;
@@ -243,8 +254,9 @@ impl PdmClosedPlanner {
         Ok(self.output_trajectory(&ego, best))
     }
 
-    /// The winner's poses as a trajectory that starts at the current ego state; speeds are the
-    /// IDM's, accelerations and yaw rates their finite differences.
+    /// The winner's poses as a trajectory that starts at the current ego state (PDM's own first
+    /// pose would be the ego projected onto the path); speeds are the IDM's, accelerations and
+    /// yaw rates their finite differences.
     fn output_trajectory(&self, ego: &EgoState, best: usize) -> Trajectory {
         let dt = self.config.sampling.interval_s;
         let poses = self.generator.poses(best);
@@ -423,6 +435,67 @@ mod tests {
         let fast = ego_at(20.0, 8.0);
         let run = closed_loop(&map, fast, &[obstacle], &[], 1);
         assert!(!run.decisions[0].emergency_brake);
+    }
+
+    #[test]
+    fn follows_a_reactive_lead_in_the_closed_loop_without_collision() {
+        use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource};
+        use crate::simulation::{SimulationConfig, run_scenario};
+        const T0: usize = 21;
+        const ITERATIONS: usize = 80;
+        const LOG_LEN: usize = T0 + ITERATIONS + 80;
+        let ego_log: Vec<EgoState> = (0..LOG_LEN)
+            .map(|k| EgoState {
+                time_s: k as f64 * DT,
+                rear_axle: Pose::new(10.0 + 9.0 * k as f64 * DT, 0.0, 0.0),
+                velocity: [9.0, 0.0],
+                ..Default::default()
+            })
+            .collect();
+        let lead = AgentTrack {
+            id: 1,
+            kind: AgentKind::Vehicle,
+            length: 4.8,
+            width: 2.0,
+            states: (0..LOG_LEN)
+                .map(|k| {
+                    Some(AgentState { center: Pose::new(60.0 + 5.0 * k as f64 * DT, 0.0, 0.0), velocity: [5.0, 0.0] })
+                })
+                .collect(),
+        };
+        let mut scenario = Scenario {
+            format_version: FORMAT_VERSION,
+            name: "pdm_follow".into(),
+            source: ScenarioSource::Other { description: "unit test".into() },
+            scenario_type: None,
+            dt: DT,
+            t0_index: T0,
+            num_iterations: ITERATIONS,
+            map: straight_road(4, 100.0, 1, 15.0),
+            ego: ego_log,
+            agents: vec![lead],
+            traffic_lights: vec![],
+            route_roadblocks: vec![0, 1, 2, 3],
+            notes: vec![],
+        };
+        scenario.validate().expect("valid scenario");
+        let mut planner = PdmClosedPlanner::default();
+        let history = run_scenario(&scenario, &mut planner, &SimulationConfig::default()).expect("runs");
+        assert_eq!(history.faults.errors + history.faults.invalid_trajectories, 0);
+        let vehicle = VehicleParameters::PACIFICA;
+        for s in &history.samples {
+            let ego = shapes::Rect::from_box(&s.ego.footprint(&vehicle));
+            for o in &s.objects {
+                assert!(
+                    !ego.intersects(&shapes::Rect::from_box(&o.footprint())),
+                    "collision at iteration {}",
+                    s.iteration
+                );
+            }
+        }
+        // It keeps moving behind the lead instead of stopping.
+        let last = history.samples.last().map(|s| s.ego).unwrap_or_default();
+        assert!(last.speed() > 3.0, "speed {:.2}", last.speed());
     }
 
     #[test]
