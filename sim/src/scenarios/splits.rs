@@ -1,0 +1,240 @@
+//! Scenario splits: named lists of `(type, seed)` pairs, stored as small TOML (or JSON) files
+//! under `sim/splits/` and loaded by name or path.
+//!
+//! - `random20`: 20 seeds per type drawn from [`RANDOM20_BASE_SEED`].
+//! - `hard20_candidates`: 100 seeds per type drawn from [`HARD20_CANDIDATES_BASE_SEED`]; the
+//!   `hard20` split keeps the 20 lowest-scoring candidates per type under PDM-Closed
+//!   ([`select_hardest`]), following the paper's recipe (100 random scenarios per type, the 20
+//!   on which PDM scores lowest).
+
+use super::mix64;
+use crate::scenario::ScenarioType;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const RANDOM20_BASE_SEED: u64 = 0x0A5D_2020;
+pub const HARD20_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0100;
+/// Directory holding the stored split files.
+pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
+
+/// One scenario of a split.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SplitEntry {
+    #[serde(rename = "type")]
+    pub scenario_type: ScenarioType,
+    pub seed: u64,
+}
+
+/// A named list of scenarios to generate.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Split {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// Base seed the entries were drawn from, when they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_seed: Option<u64>,
+    pub scenarios: Vec<SplitEntry>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SplitError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a split TOML file: {source}")]
+    TomlRead { path: PathBuf, source: toml::de::Error },
+    #[error("split {name}: cannot be written as TOML: {source}")]
+    TomlWrite { name: String, source: toml::ser::Error },
+    #[error("{path}: not a split JSON file: {source}")]
+    Json { path: PathBuf, source: serde_json::Error },
+    #[error("{path}: unknown extension (expected .toml or .json)")]
+    Extension { path: PathBuf },
+    #[error("no split named {0:?} (looked for a file, in {SPLITS_DIR}, and among the built-in splits)")]
+    NotFound(String),
+    #[error("{scores} scores for {candidates} candidates")]
+    ScoreCount { scores: usize, candidates: usize },
+    #[error("score of {ty} seed {seed} is not a number")]
+    NonFiniteScore { ty: ScenarioType, seed: u64 },
+}
+
+/// Seeds are kept below 2³² so that every TOML reader (64-bit signed integers) round-trips them.
+fn derived_seed(base: u64, ty: ScenarioType, index: usize) -> u64 {
+    mix64(base ^ mix64(((ty.id() as u64) << 20) | index as u64)) & 0xFFFF_FFFF
+}
+
+/// `per_type` seeds for every type, drawn from `base`.
+pub fn seeded_split(name: &str, description: &str, base: u64, per_type: usize) -> Split {
+    let scenarios = ScenarioType::ALL
+        .into_iter()
+        .flat_map(|ty| (0..per_type).map(move |i| SplitEntry { scenario_type: ty, seed: derived_seed(base, ty, i) }))
+        .collect();
+    Split { name: name.into(), description: description.into(), base_seed: Some(base), scenarios }
+}
+
+pub fn random20() -> Split {
+    seeded_split("random20", "20 random seeds per scenario type", RANDOM20_BASE_SEED, 20)
+}
+
+pub fn hard20_candidates() -> Split {
+    seeded_split(
+        "hard20_candidates",
+        "100 random seeds per scenario type; hard20 keeps the 20 lowest-scoring under PDM-Closed",
+        HARD20_CANDIDATES_BASE_SEED,
+        100,
+    )
+}
+
+/// Keeps, per type, the `per_type` candidates with the lowest score (`scores[i]` belongs to
+/// `candidates.scenarios[i]`); ties are broken by seed. Output keeps the type order of
+/// [`ScenarioType::ALL`], lowest score first within a type.
+pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Result<Split, SplitError> {
+    if scores.len() != candidates.scenarios.len() {
+        return Err(SplitError::ScoreCount { scores: scores.len(), candidates: candidates.scenarios.len() });
+    }
+    for (e, s) in candidates.scenarios.iter().zip(scores) {
+        if !s.is_finite() {
+            return Err(SplitError::NonFiniteScore { ty: e.scenario_type, seed: e.seed });
+        }
+    }
+    let mut scenarios = vec![];
+    for ty in ScenarioType::ALL {
+        let mut of_type: Vec<(f64, SplitEntry)> = candidates
+            .scenarios
+            .iter()
+            .zip(scores)
+            .filter(|(e, _)| e.scenario_type == ty)
+            .map(|(e, s)| (*s, *e))
+            .collect();
+        of_type.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.seed.cmp(&b.1.seed)));
+        scenarios.extend(of_type.into_iter().take(per_type).map(|x| x.1));
+    }
+    Ok(Split {
+        name: "hard20".into(),
+        description: format!("the {per_type} lowest-scoring of {} per type under PDM-Closed", candidates.name),
+        base_seed: candidates.base_seed,
+        scenarios,
+    })
+}
+
+/// Writes a split as `.toml` or `.json` by extension.
+pub fn write_split(path: &Path, split: &Split) -> Result<(), SplitError> {
+    let p = || path.to_path_buf();
+    let text = match path.extension().and_then(|e| e.to_str()) {
+        Some("toml") => toml::to_string(split)
+            .map_err(|source| SplitError::TomlWrite { name: split.name.clone(), source })?,
+        Some("json") => {
+            serde_json::to_string_pretty(split).map_err(|source| SplitError::Json { path: p(), source })? + "\n"
+        }
+        _ => return Err(SplitError::Extension { path: p() }),
+    };
+    std::fs::write(path, text).map_err(|source| SplitError::Io { path: p(), source })
+}
+
+fn read_split(path: &Path) -> Result<Split, SplitError> {
+    let p = || path.to_path_buf();
+    let text = std::fs::read_to_string(path).map_err(|source| SplitError::Io { path: p(), source })?;
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("toml") => toml::from_str(&text).map_err(|source| SplitError::TomlRead { path: p(), source }),
+        Some("json") => serde_json::from_str(&text).map_err(|source| SplitError::Json { path: p(), source }),
+        _ => Err(SplitError::Extension { path: p() }),
+    }
+}
+
+/// Loads a split from a file path, else `sim/splits/<name>.toml` / `.json`, else a built-in
+/// definition (`random20`, `hard20_candidates`).
+pub fn load_split(name_or_path: &str) -> Result<Split, SplitError> {
+    let direct = Path::new(name_or_path);
+    if direct.is_file() {
+        return read_split(direct);
+    }
+    for ext in ["toml", "json"] {
+        let p = Path::new(SPLITS_DIR).join(format!("{name_or_path}.{ext}"));
+        if p.is_file() {
+            return read_split(&p);
+        }
+    }
+    match name_or_path {
+        "random20" => Ok(random20()),
+        "hard20_candidates" => Ok(hard20_candidates()),
+        _ => Err(SplitError::NotFound(name_or_path.into())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeded_splits_have_the_right_shape_and_distinct_seeds() {
+        let r = random20();
+        assert_eq!(r.scenarios.len(), 14 * 20);
+        let c = hard20_candidates();
+        assert_eq!(c.scenarios.len(), 14 * 100);
+        for ty in ScenarioType::ALL {
+            let mut seeds: Vec<u64> = c.scenarios.iter().filter(|e| e.scenario_type == ty).map(|e| e.seed).collect();
+            seeds.sort_unstable();
+            seeds.dedup();
+            assert_eq!(seeds.len(), 100, "{ty}");
+        }
+        assert_ne!(r.scenarios[0].seed, c.scenarios[0].seed);
+    }
+
+    #[test]
+    fn select_hardest_keeps_lowest_with_seed_tie_break() {
+        let cand = Split {
+            name: "c".into(),
+            description: String::new(),
+            base_seed: None,
+            scenarios: vec![
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5 },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3 },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 9 },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 1 },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 2 },
+            ],
+        };
+        let hard = select_hardest(&cand, &[0.5, 0.5, 0.9, 0.7, 0.1], 2).unwrap();
+        let got: Vec<(ScenarioType, u64)> = hard.scenarios.iter().map(|e| (e.scenario_type, e.seed)).collect();
+        assert_eq!(
+            got,
+            vec![
+                (ScenarioType::StartingLeftTurn, 2),
+                (ScenarioType::StartingLeftTurn, 9),
+                (ScenarioType::ChangingLane, 3),
+                (ScenarioType::ChangingLane, 5),
+            ]
+        );
+        assert!(matches!(select_hardest(&cand, &[0.1], 2), Err(SplitError::ScoreCount { .. })));
+        assert!(matches!(
+            select_hardest(&cand, &[0.1, f64::NAN, 0.0, 0.0, 0.0], 2),
+            Err(SplitError::NonFiniteScore { .. })
+        ));
+    }
+
+    #[test]
+    fn splits_round_trip_through_toml_and_json() {
+        let dir = std::env::temp_dir().join(format!("asyncdriver-splits-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let r = random20();
+        for ext in ["toml", "json"] {
+            let p = dir.join(format!("r.{ext}"));
+            write_split(&p, &r).unwrap();
+            assert_eq!(load_split(p.to_str().unwrap()).unwrap(), r);
+        }
+        assert!(matches!(write_split(&dir.join("r.txt"), &r), Err(SplitError::Extension { .. })));
+        assert!(matches!(load_split("no_such_split"), Err(SplitError::NotFound(_))));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn stored_split_files_match_their_definitions() {
+        for split in [random20(), hard20_candidates()] {
+            let path = Path::new(SPLITS_DIR).join(format!("{}.toml", split.name));
+            if std::env::var_os("ASYNCDRIVER_BLESS").is_some() {
+                write_split(&path, &split).unwrap();
+            }
+            let stored = read_split(&path).unwrap_or_else(|e| panic!("{e} (run with ASYNCDRIVER_BLESS=1 to write it)"));
+            assert_eq!(stored, split, "{} is stale", path.display());
+        }
+    }
+}

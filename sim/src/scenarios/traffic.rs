@@ -1,0 +1,681 @@
+//! The logged world: vehicles (the expert included) driving along lane paths, pedestrians on
+//! sidewalks and crosswalks, cyclists on the shoulder, static objects, and the traffic-light
+//! program. [`World::rollout`] integrates everything jointly at the log rate, so that
+//! background vehicles react to the expert as much as the expert reacts to them.
+//!
+//! Every vehicle moves along a [`Path`] (a chain of lanes) at arc length `s` of its box centre,
+//! plus a lateral offset from a [`LateralPlan`] (lane changes, shoulder riding). Leaders are
+//! found through the lane graph: another vehicle is ahead when a lane it occupies is on (or, for
+//! a vehicle changing lanes, parallel to) this vehicle's path.
+
+use super::driver::{
+    ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate,
+};
+use super::roads::{smooth_heading, smooth_pose};
+use crate::geometry::{Pose, Polyline};
+use crate::map::{LaneId, Map};
+use crate::scenario::{AgentTrack, TrafficLightTrack};
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, VehicleParameters};
+
+/// Lateral acceleration background drivers accept in curves (m/s²).
+const AGENT_LAT_ACCEL: f64 = 2.5;
+/// How far ahead drivers look for curvature and speed limits (m).
+const PREVIEW: f64 = 60.0;
+/// Spacing of curvature preview samples (m).
+const PREVIEW_STEP: f64 = 3.0;
+/// How far ahead a leader is searched (m).
+const LEADER_RANGE: f64 = 150.0;
+/// Deceleration up to which a driver stops for a yellow light (m/s²).
+const YELLOW_STOP_DECEL: f64 = 2.5;
+/// Prediction horizon and step for pedestrian conflicts (s).
+const PED_HORIZON: f64 = 3.0;
+const PED_STEP: f64 = 0.5;
+/// Lateral clearance to a pedestrian, beyond half the vehicle width, that makes a driver
+/// yield: now and predicted (m).
+const PED_MARGIN_NOW: f64 = 2.0;
+const PED_MARGIN_PREDICTED: f64 = 1.2;
+/// Distance before a crosswalk at which a yielding driver stops its front bumper (m).
+const CROSSWALK_STOP_BACK: f64 = 1.0;
+/// Offset beyond which a lane-changing vehicle occupies the neighbouring lane (m).
+const OCCUPY_SIDE: f64 = 0.9;
+
+/// A crosswalk crossed by a path.
+#[derive(Debug, Clone)]
+pub struct Crossing {
+    pub crosswalk: usize,
+    pub s_enter: f64,
+    pub s_exit: f64,
+    /// Path pose at the middle of the crossing.
+    pub frame: Pose,
+}
+
+/// A lane chain with its concatenated centreline and precomputed look-ups.
+#[derive(Debug, Clone)]
+pub struct Path {
+    pub lanes: Vec<LaneId>,
+    pub line: Polyline,
+    /// Arc length at which each lane starts on `line`.
+    pub lane_start: Vec<f64>,
+    pub lane_len: Vec<f64>,
+    pub speed_limits: Vec<f64>,
+    pub signalized: Vec<bool>,
+    pub crossings: Vec<Crossing>,
+    /// |curvature| sampled every [`PREVIEW_STEP`] metres.
+    curvature: Vec<f64>,
+}
+
+impl Path {
+    pub fn new(map: &Map, lanes: Vec<LaneId>) -> Self {
+        let mut line = Polyline::default();
+        let mut lane_start = vec![];
+        let mut lane_len = vec![];
+        let mut acc = 0.0;
+        for &l in &lanes {
+            let c = &map.lanes[l].centerline;
+            lane_start.push(acc);
+            lane_len.push(c.length());
+            acc += c.length();
+            line = if line.is_empty() { c.clone() } else { line.extended(c) };
+        }
+        let speed_limits = lanes.iter().map(|&l| map.lanes[l].speed_limit.unwrap_or(f64::INFINITY)).collect();
+        let signalized = lanes.iter().map(|&l| map.lanes[l].signalized).collect();
+        let n = (line.length() / PREVIEW_STEP).ceil() as usize + 1;
+        let curvature = (0..n).map(|i| smooth_heading(&line, i as f64 * PREVIEW_STEP).1.abs()).collect();
+        let mut crossings = vec![];
+        if !map.crosswalks.is_empty() {
+            let step = 0.5;
+            let m = (line.length() / step) as usize;
+            let mut open: Option<(usize, f64)> = None;
+            for i in 0..=m {
+                let s = i as f64 * step;
+                let inside = map.crosswalk_containing(line.point_at(s));
+                match (open, inside) {
+                    (None, Some(c)) => open = Some((c, s)),
+                    (Some((c, s0)), x) if x != Some(c) => {
+                        let mid = 0.5 * (s0 + s);
+                        crossings.push(Crossing { crosswalk: c, s_enter: s0, s_exit: s, frame: smooth_pose(&line, mid) });
+                        open = x.map(|c2| (c2, s));
+                    }
+                    _ => {}
+                }
+            }
+        }
+        Self { lanes, line, lane_start, lane_len, speed_limits, signalized, crossings, curvature }
+    }
+
+    pub fn length(&self) -> f64 {
+        self.line.length()
+    }
+
+    /// Index in `lanes` of the lane holding arc length `s`.
+    pub fn lane_index(&self, s: f64) -> usize {
+        self.lane_start.partition_point(|&v| v <= s).saturating_sub(1)
+    }
+
+    /// Maximum |curvature| over `[s0, s1]`.
+    pub fn max_curvature(&self, s0: f64, s1: f64) -> f64 {
+        let i0 = (s0.max(0.0) / PREVIEW_STEP).floor() as usize;
+        let i1 = ((s1.max(0.0) / PREVIEW_STEP).ceil() as usize).min(self.curvature.len().saturating_sub(1));
+        self.curvature.get(i0..=i1.max(i0)).map_or(0.0, |w| w.iter().copied().fold(0.0, f64::max))
+    }
+
+    /// Arc length on this path of a point, near a guess (local search on the lane at the guess).
+    pub fn pose_at(&self, s: f64, offset: f64) -> Pose {
+        let p = smooth_pose(&self.line, s);
+        let q = p.point_to_global([0.0, offset]);
+        Pose::new(q[0], q[1], p.heading)
+    }
+}
+
+/// How a vehicle chooses its acceleration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Model {
+    Idm(IdmParams),
+    Expert(ExpertParams),
+}
+
+/// A scripted stop: the vehicle's front stops at path arc length `s` until time `until`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScriptedStop {
+    pub s: f64,
+    pub until: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Vehicle {
+    pub id: u32,
+    pub kind: AgentKind,
+    pub length: f64,
+    pub width: f64,
+    pub path: usize,
+    /// Initial arc length of the box centre (m) and speed (m/s).
+    pub s0: f64,
+    pub v0: f64,
+    pub model: Model,
+    /// Desired-speed changes: from time t (s), desired speed v (m/s).
+    pub speed_schedule: Vec<(f64, f64)>,
+    pub stops: Vec<ScriptedStop>,
+    pub lateral: LateralPlan,
+    /// Lanes parallel to the path on the side the vehicle starts offset to (same indexing as
+    /// the path's lanes), for a lane change.
+    pub side_lanes: Vec<Option<LaneId>>,
+    /// Whether the vehicle takes part in car following (shoulder cyclists do not).
+    pub interacts: bool,
+}
+
+impl Vehicle {
+    pub fn new(id: u32, kind: AgentKind, length: f64, width: f64, path: usize, s0: f64, v0: f64, model: Model) -> Self {
+        Self {
+            id,
+            kind,
+            length,
+            width,
+            path,
+            s0,
+            v0,
+            model,
+            speed_schedule: vec![],
+            stops: vec![],
+            lateral: LateralPlan::default(),
+            side_lanes: vec![],
+            interacts: true,
+        }
+    }
+
+    fn desired_speed(&self, t: f64) -> f64 {
+        let base = match self.model {
+            Model::Idm(p) => p.v_des,
+            Model::Expert(p) => p.idm.v_des,
+        };
+        self.speed_schedule.iter().rev().find(|(t0, _)| t >= *t0).map_or(base, |x| x.1)
+    }
+}
+
+/// A pedestrian walking a polyline at constant speed from `start` (s), standing before and after.
+#[derive(Debug, Clone)]
+pub struct Pedestrian {
+    pub id: u32,
+    pub path: Polyline,
+    pub speed: f64,
+    pub start: f64,
+    pub size: f64,
+}
+
+impl Pedestrian {
+    /// Position, heading and global velocity at time `t`.
+    pub fn state_at(&self, t: f64) -> AgentState {
+        let walked = ((t - self.start) * self.speed).clamp(0.0, self.path.length());
+        let p = self.path.pose_at(walked);
+        let moving = t > self.start && walked < self.path.length();
+        let v = if moving { self.speed } else { 0.0 };
+        AgentState { center: p, velocity: [v * p.heading.cos(), v * p.heading.sin()] }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct StaticObject {
+    pub id: u32,
+    pub kind: AgentKind,
+    pub pose: Pose,
+    pub length: f64,
+    pub width: f64,
+}
+
+/// One phase of a signal cycle: `green` group (if any) shows `state`, all others red.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Phase {
+    pub duration: f64,
+    pub group: Option<usize>,
+    pub state: SignalState,
+}
+
+/// A fixed-time signal program over groups of connectors.
+#[derive(Debug, Clone, Default)]
+pub struct SignalProgram {
+    pub groups: Vec<Vec<LaneId>>,
+    pub phases: Vec<Phase>,
+    /// Time (s) at which the first phase starts; the cycle repeats both ways.
+    pub offset: f64,
+}
+
+impl SignalProgram {
+    pub fn period(&self) -> f64 {
+        self.phases.iter().map(|p| p.duration).sum()
+    }
+
+    fn group_of(&self, lane: LaneId) -> Option<usize> {
+        self.groups.iter().position(|g| g.contains(&lane))
+    }
+
+    pub fn state(&self, lane: LaneId, t: f64) -> SignalState {
+        let Some(g) = self.group_of(lane) else { return SignalState::Unknown };
+        let period = self.period();
+        if period <= 0.0 {
+            return SignalState::Unknown;
+        }
+        let mut u = (t - self.offset).rem_euclid(period);
+        for p in &self.phases {
+            if u < p.duration {
+                return if p.group == Some(g) { p.state } else { SignalState::Red };
+            }
+            u -= p.duration;
+        }
+        SignalState::Red
+    }
+
+    /// Start time of the first green of `group` at or after time `t`... within one period
+    /// before `t` (used by tests and generators to reason about the program).
+    pub fn green_interval_containing_or_after(&self, group: usize, t: f64) -> Option<(f64, f64)> {
+        let period = self.period();
+        let mut start = self.offset + ((t - self.offset) / period).floor() * period - period;
+        for _ in 0..3 {
+            let mut u = start;
+            for p in &self.phases {
+                if p.group == Some(group) && p.state == SignalState::Green && u + p.duration > t {
+                    return Some((u, u + p.duration));
+                }
+                u += p.duration;
+            }
+            start += period;
+        }
+        None
+    }
+}
+
+/// Per-step kinematic state of a rolled-out vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct VehicleStep {
+    pub s: f64,
+    pub v: f64,
+    pub a: f64,
+    pub offset: f64,
+    pub offset_rate: f64,
+    pub active: bool,
+}
+
+/// Everything in the logged world.
+#[derive(Debug, Clone)]
+pub struct World {
+    pub paths: Vec<Path>,
+    pub vehicles: Vec<Vehicle>,
+    pub pedestrians: Vec<Pedestrian>,
+    pub objects: Vec<StaticObject>,
+    pub signals: SignalProgram,
+}
+
+/// Why a rollout could not be completed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RolloutError {
+    #[error("the expert reached the end of its path at step {0}")]
+    EgoOffPath(usize),
+}
+
+impl World {
+    pub fn new() -> Self {
+        Self { paths: vec![], vehicles: vec![], pedestrians: vec![], objects: vec![], signals: SignalProgram::default() }
+    }
+
+    /// Adds (or reuses) a path over a lane chain and returns its index.
+    pub fn path(&mut self, map: &Map, lanes: &[LaneId]) -> usize {
+        if let Some(i) = self.paths.iter().position(|p| p.lanes == lanes) {
+            return i;
+        }
+        self.paths.push(Path::new(map, lanes.to_vec()));
+        self.paths.len() - 1
+    }
+
+    fn occupancy(&self, i: usize, st: &VehicleStep) -> [Option<(LaneId, f64)>; 2] {
+        let veh = &self.vehicles[i];
+        let path = &self.paths[veh.path];
+        let m = path.lane_index(st.s).min(path.lanes.len() - 1);
+        let sl = st.s - path.lane_start[m];
+        let primary = (st.offset.abs() < LANE_CHANGE_PRIMARY).then_some((path.lanes[m], sl));
+        let side = if st.offset.abs() > OCCUPY_SIDE {
+            veh.side_lanes.get(m).copied().flatten().map(|l| (l, sl))
+        } else {
+            None
+        };
+        [primary, side]
+    }
+
+    /// Rolls the world out for `steps` log steps of `dt` seconds. Vehicle 0 is the expert.
+    pub fn rollout(&self, map: &Map, steps: usize, dt: f64) -> Result<Vec<Vec<VehicleStep>>, RolloutError> {
+        let _span = tracing::debug_span!("scenario_rollout", vehicles = self.vehicles.len(), steps).entered();
+        let nv = self.vehicles.len();
+        let mut out: Vec<Vec<VehicleStep>> = vec![Vec::with_capacity(steps); nv];
+        let mut cur: Vec<VehicleStep> = self
+            .vehicles
+            .iter()
+            .map(|v| {
+                let (offset, offset_rate) = v.lateral.at(0.0);
+                VehicleStep { s: v.s0, v: v.v0, a: 0.0, offset, offset_rate, active: true }
+            })
+            .collect();
+        let mut committed: Vec<Option<usize>> = vec![None; nv];
+        let mut ped_cache: Vec<Vec<AgentState>> = Vec::new();
+        let mut by_lane: Vec<Vec<(f64, usize)>> = vec![Vec::new(); map.lanes.len()];
+        for k in 0..steps {
+            let t = k as f64 * dt;
+            // Pedestrian positions over the prediction horizon, shared by every vehicle.
+            ped_cache.clear();
+            let nh = (PED_HORIZON / PED_STEP) as usize;
+            for h in 0..=nh {
+                ped_cache.push(self.pedestrians.iter().map(|p| p.state_at(t + h as f64 * PED_STEP)).collect());
+            }
+            // Who occupies which lane, at which arc length along it.
+            for b in &mut by_lane {
+                b.clear();
+            }
+            for j in 0..nv {
+                if cur[j].active && self.vehicles[j].interacts {
+                    for (lane, sl) in self.occupancy(j, &cur[j]).into_iter().flatten() {
+                        by_lane[lane].push((sl, j));
+                    }
+                }
+            }
+            let mut next = cur.clone();
+            for i in 0..nv {
+                let st = cur[i];
+                if !st.active {
+                    continue;
+                }
+                let veh = &self.vehicles[i];
+                let path = &self.paths[veh.path];
+                let front = st.s + veh.length / 2.0;
+                let li = path.lane_index(st.s);
+                // Leader through the lane graph: occupants of the path's lanes ahead, and of the
+                // lanes beside them while a lane change still overlaps the side lane.
+                let mut leader: Option<Leader> = None;
+                if veh.interacts {
+                    let side_active = st.offset.abs() > OCCUPY_SIDE;
+                    let lo = li.saturating_sub(1);
+                    let hi = (li + 6).min(path.lanes.len());
+                    let mut consider = |s_on: f64, j: usize| {
+                        if j == i || s_on <= st.s {
+                            return;
+                        }
+                        let gap = s_on - st.s - 0.5 * (veh.length + self.vehicles[j].length);
+                        if gap < LEADER_RANGE && leader.is_none_or(|l| gap < l.gap) {
+                            leader = Some(Leader { gap, speed: cur[j].v });
+                        }
+                    };
+                    for m in lo..hi {
+                        for &(sl, j) in &by_lane[path.lanes[m]] {
+                            consider(path.lane_start[m] + sl, j);
+                        }
+                        if side_active && let Some(side) = veh.side_lanes.get(m).copied().flatten() {
+                            let scale = path.lane_len[m] / map.lanes[side].centerline.length().max(1e-6);
+                            for &(sl, j) in &by_lane[side] {
+                                consider(path.lane_start[m] + sl * scale, j);
+                            }
+                        }
+                    }
+                }
+                // Stop points ahead (distances from the front bumper).
+                let mut stops: Vec<f64> = vec![];
+                for sc in &veh.stops {
+                    if t < sc.until && front < sc.s + 0.5 {
+                        stops.push(sc.s - front);
+                    }
+                }
+                if veh.interacts {
+                    // Traffic lights: the first signalised connector ahead.
+                    for m in li..path.lanes.len() {
+                        let entry = path.lane_start[m];
+                        if entry - front > PREVIEW {
+                            break;
+                        }
+                        if !path.signalized[m] || front > entry + 0.2 {
+                            continue;
+                        }
+                        if committed[i] == Some(m) {
+                            break;
+                        }
+                        let d = entry - front;
+                        let needed = st.v * st.v / (2.0 * d.max(0.1));
+                        match self.signals.state(path.lanes[m], t) {
+                            SignalState::Red if needed < super::driver::EMERGENCY_DECEL => stops.push(d),
+                            SignalState::Yellow if needed <= YELLOW_STOP_DECEL => stops.push(d),
+                            SignalState::Red | SignalState::Yellow => committed[i] = Some(m),
+                            _ => {}
+                        }
+                        break;
+                    }
+                    // Pedestrians about to be in front of the vehicle at a crosswalk.
+                    for c in &path.crossings {
+                        if front > c.s_enter + 0.3 || c.s_enter - front > PREVIEW {
+                            continue;
+                        }
+                        let half_depth = 0.5 * (c.s_exit - c.s_enter) + 0.8;
+                        let conflict = ped_cache.iter().enumerate().any(|(h, peds)| {
+                            let margin = if h == 0 { PED_MARGIN_NOW } else { PED_MARGIN_PREDICTED };
+                            peds.iter().any(|p| {
+                                let q = c.frame.point_to_local([p.center.x, p.center.y]);
+                                q[0].abs() < half_depth && q[1].abs() < veh.width / 2.0 + margin
+                            })
+                        });
+                        if conflict {
+                            stops.push(c.s_enter - front - CROSSWALK_STOP_BACK);
+                        }
+                    }
+                }
+                let limit = path.speed_limits[li.min(path.lanes.len() - 1)];
+                let v_des = veh.desired_speed(t).min(limit);
+                let a_cmd = match veh.model {
+                    Model::Idm(p) => {
+                        let kmax = path.max_curvature(st.s, st.s + 30.0);
+                        let v_curve = if kmax > 1e-4 { (AGENT_LAT_ACCEL / kmax).sqrt() } else { f64::INFINITY };
+                        let p = IdmParams { v_des: v_des.min(v_curve), ..p };
+                        let mut a = idm_accel(&p, st.v, leader);
+                        for &d in &stops {
+                            a = a.min(idm_accel(&p, st.v, Some(Leader { gap: d.max(0.05), speed: 0.0 })));
+                        }
+                        a
+                    }
+                    Model::Expert(p) => {
+                        let mut caps = vec![];
+                        let mut dist = 0.0;
+                        while dist <= PREVIEW {
+                            let s_here = st.s + dist;
+                            let kmax = path.max_curvature(s_here - 1.5, s_here + 1.5);
+                            if kmax > 1e-4 {
+                                caps.push((dist, (p.lat_accel_max / kmax).sqrt()));
+                            }
+                            dist += PREVIEW_STEP;
+                        }
+                        for m in li + 1..path.lanes.len() {
+                            let d = path.lane_start[m] - front;
+                            if d > PREVIEW {
+                                break;
+                            }
+                            caps.push((d.max(0.0), path.speed_limits[m]));
+                        }
+                        let p = ExpertParams { idm: IdmParams { v_des, ..p.idm }, ..p };
+                        let inp = ExpertInputs { v: st.v, a_prev: st.a, leader, stops, speed_caps: caps };
+                        expert_accel(&p, &inp, dt)
+                    }
+                };
+                let (s1, v1, a1) = integrate(st.s, st.v, a_cmd, dt);
+                let (offset, offset_rate) = veh.lateral.at(t + dt);
+                // The logged acceleration of step k is the one applied from k to k+1.
+                out[i].push(VehicleStep { a: a1, ..st });
+                let active = s1 + veh.length / 2.0 < path.length();
+                if !active && i == 0 {
+                    return Err(RolloutError::EgoOffPath(k));
+                }
+                next[i] = VehicleStep { s: s1, v: v1, a: a1, offset, offset_rate, active };
+            }
+            for i in 0..nv {
+                if !cur[i].active {
+                    out[i].push(VehicleStep { active: false, ..cur[i] });
+                }
+            }
+            cur = next;
+        }
+        Ok(out)
+    }
+
+    /// Converts the rollout of vehicle 0 into expert ego states at the rear axle.
+    pub fn ego_states(&self, roll: &[VehicleStep], dt: f64) -> Vec<EgoState> {
+        let veh = &self.vehicles[0];
+        let path = &self.paths[veh.path];
+        let vp = VehicleParameters::PACIFICA;
+        let back = vp.rear_axle_to_center();
+        let poses: Vec<Pose> = roll
+            .iter()
+            .map(|st| {
+                let mut p = path.pose_at(st.s - back, st.offset);
+                p.heading += st.offset_rate.atan2(st.v.max(0.5));
+                p
+            })
+            .collect();
+        let headings = crate::geometry::unwrap_angles(&poses.iter().map(|p| p.heading).collect::<Vec<_>>());
+        let n = roll.len();
+        let yaw_rate: Vec<f64> = (0..n)
+            .map(|k| {
+                let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                if b > a { (headings[b] - headings[a]) / ((b - a) as f64 * dt) } else { 0.0 }
+            })
+            .collect();
+        let curvature: Vec<f64> = (0..n)
+            .map(|k| {
+                let st = roll[k];
+                if st.v > 0.5 { yaw_rate[k] / st.v } else { smooth_heading(&path.line, st.s - back).1 }
+            })
+            .collect();
+        let steering: Vec<f64> = curvature.iter().map(|k| (vp.wheel_base * k).atan()).collect();
+        (0..n)
+            .map(|k| {
+                let st = roll[k];
+                let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                let span = (b - a).max(1) as f64 * dt;
+                EgoState {
+                    time_s: k as f64 * dt,
+                    rear_axle: Pose::new(poses[k].x, poses[k].y, crate::geometry::wrap_angle(headings[k])),
+                    velocity: [st.v, 0.0],
+                    acceleration: [st.a, st.v * yaw_rate[k]],
+                    angular_velocity: yaw_rate[k],
+                    angular_acceleration: (yaw_rate[b] - yaw_rate[a]) / span,
+                    steering_angle: steering[k],
+                    steering_rate: (steering[b] - steering[a]) / span,
+                }
+            })
+            .collect()
+    }
+
+    /// Agent tracks: every vehicle but the expert, then pedestrians, then static objects.
+    pub fn agent_tracks(&self, roll: &[Vec<VehicleStep>], steps: usize, dt: f64) -> Vec<AgentTrack> {
+        let mut tracks = vec![];
+        for (i, veh) in self.vehicles.iter().enumerate().skip(1) {
+            let path = &self.paths[veh.path];
+            let states = roll[i]
+                .iter()
+                .map(|st| {
+                    st.active.then(|| {
+                        let mut p = path.pose_at(st.s, st.offset);
+                        let lat_h = st.offset_rate.atan2(st.v.max(0.5));
+                        p.heading += lat_h;
+                        let base = smooth_pose(&path.line, st.s).heading;
+                        let vel = [
+                            st.v * base.cos() - st.offset_rate * base.sin(),
+                            st.v * base.sin() + st.offset_rate * base.cos(),
+                        ];
+                        AgentState { center: p, velocity: vel }
+                    })
+                })
+                .collect();
+            tracks.push(AgentTrack { id: veh.id, kind: veh.kind, length: veh.length, width: veh.width, states });
+        }
+        for p in &self.pedestrians {
+            let states = (0..steps).map(|k| Some(p.state_at(k as f64 * dt))).collect();
+            tracks.push(AgentTrack { id: p.id, kind: AgentKind::Pedestrian, length: p.size, width: p.size, states });
+        }
+        for o in &self.objects {
+            let st = AgentState { center: o.pose, velocity: [0.0, 0.0] };
+            tracks.push(AgentTrack { id: o.id, kind: o.kind, length: o.length, width: o.width, states: vec![Some(st); steps] });
+        }
+        tracks
+    }
+
+    /// Light tracks for every signalised connector in the program.
+    pub fn light_tracks(&self, steps: usize, dt: f64) -> Vec<TrafficLightTrack> {
+        let mut lanes: Vec<LaneId> = self.signals.groups.iter().flatten().copied().collect();
+        lanes.sort_unstable();
+        lanes.dedup();
+        lanes
+            .into_iter()
+            .map(|lane| TrafficLightTrack {
+                lane,
+                states: (0..steps).map(|k| self.signals.state(lane, k as f64 * dt)).collect(),
+            })
+            .collect()
+    }
+}
+
+impl Default for World {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Offset below which a lane-changing vehicle still occupies its path lane (m).
+const LANE_CHANGE_PRIMARY: f64 = 2.6;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenarios::roads::{CorridorSpec, MapBuilder, Piece, build_corridor};
+
+    fn idm(v: f64) -> Model {
+        Model::Idm(IdmParams { v_des: v, a_max: 1.0, b_comf: 2.0, headway: 1.5, min_gap: 2.0 })
+    }
+
+    #[test]
+    fn followers_keep_their_distance_and_stop_behind_a_scripted_stop() {
+        let mut b = MapBuilder::new();
+        let spec = CorridorSpec {
+            start: Pose::new(0.0, 0.0, 0.0),
+            pieces: vec![Piece::Straight(600.0)],
+            forward_lanes: 1,
+            backward_lanes: 0,
+            speed_limit: 15.0,
+            crosswalk_at: None,
+            pudo: None,
+        };
+        let c = build_corridor(&mut b, &spec);
+        let map = b.finish().unwrap();
+        let mut w = World::new();
+        let p = w.path(&map, &c.forward[0]);
+        w.vehicles.push(Vehicle::new(0, AgentKind::Vehicle, 5.0, 2.0, p, 50.0, 10.0, idm(12.0)));
+        let mut lead = Vehicle::new(1, AgentKind::Vehicle, 5.0, 2.0, p, 80.0, 10.0, idm(12.0));
+        lead.stops.push(ScriptedStop { s: 200.0, until: 1e9 });
+        w.vehicles.push(lead);
+        let roll = w.rollout(&map, 300, 0.1).unwrap();
+        for k in 0..300 {
+            let gap = roll[1][k].s - roll[0][k].s - 5.0;
+            assert!(gap > 1.0, "gap {gap} at step {k}");
+        }
+        let last = roll[1][299];
+        assert!(last.v < 0.05 && last.s + 2.5 < 200.6);
+    }
+
+    #[test]
+    fn signal_program_cycles() {
+        let prog = SignalProgram {
+            groups: vec![vec![3], vec![4]],
+            phases: vec![
+                Phase { duration: 10.0, group: Some(0), state: SignalState::Green },
+                Phase { duration: 3.0, group: Some(0), state: SignalState::Yellow },
+                Phase { duration: 10.0, group: Some(1), state: SignalState::Green },
+            ],
+            offset: -2.0,
+        };
+        assert_eq!(prog.state(3, 0.0), SignalState::Green);
+        assert_eq!(prog.state(3, 9.0), SignalState::Yellow);
+        assert_eq!(prog.state(4, 9.0), SignalState::Red);
+        assert_eq!(prog.state(4, 12.0), SignalState::Green);
+        assert_eq!(prog.state(3, 23.0), SignalState::Green);
+        assert_eq!(prog.state(7, 0.0), SignalState::Unknown);
+        assert_eq!(prog.green_interval_containing_or_after(1, 0.0), Some((11.0, 21.0)));
+    }
+}
