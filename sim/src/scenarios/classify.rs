@@ -409,7 +409,11 @@ pub fn check_expert(sc: &Scenario) -> Result<(), String> {
             }
         }
         let ego = v.ego_box(k);
+        let reach = ego.circumradius();
         for o in sc.objects_at(k) {
+            if o.state.center.distance_to(&ego.center) > reach + 0.5 * o.length.hypot(o.width) {
+                continue;
+            }
             if ego.intersects(&o.footprint()) {
                 return Err(format!("step {k}: expert overlaps {:?} {}", o.kind, o.id));
             }
@@ -442,10 +446,17 @@ pub fn check_background(sc: &Scenario) -> Result<(), String> {
         let objs = sc.objects_at(k);
         let boxes: Vec<OrientedBox> = objs.iter().map(|o| o.footprint()).collect();
         // Sweep along x over circumscribed circles: only boxes whose x-extents overlap are tested.
+        // Sweep along the axis on which the objects spread most (roads are nearly 1-D).
+        let spread = |f: fn(&OrientedBox) -> f64| {
+            let (lo, hi) = boxes.iter().map(f).fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| (a.0.min(v), a.1.max(v)));
+            hi - lo
+        };
+        let along_x = spread(|b| b.center.x) >= spread(|b| b.center.y);
         order.clear();
         order.extend(boxes.iter().enumerate().map(|(i, b)| {
             let r = b.circumradius();
-            (b.center.x - r, b.center.x + r, i)
+            let c = if along_x { b.center.x } else { b.center.y };
+            (c - r, c + r, i)
         }));
         order.sort_by(|a, b| a.0.total_cmp(&b.0));
         for (n, &(_, hi, i)) in order.iter().enumerate() {

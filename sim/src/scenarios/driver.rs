@@ -121,11 +121,11 @@ pub fn expert_accel(p: &ExpertParams, inp: &ExpertInputs, dt: f64) -> f64 {
     let mut a = idm_free(&p.idm, v);
     for &(dist, cap) in &inp.speed_caps {
         if v > cap {
-            let needed = if dist <= 0.5 { (cap - v) / 1.0 } else { (cap * cap - v * v) / (2.0 * dist) };
+            let needed = if dist <= 0.5 { 2.0 * (cap - v) } else { (cap * cap - v * v) / (2.0 * dist) };
             a = a.min(needed);
         } else if dist <= 0.5 {
             // Track the cap where we are without overshooting it.
-            a = a.min((cap - v) / 1.0 + 0.0);
+            a = a.min(cap - v);
         }
     }
     let mut hold = false;
@@ -161,7 +161,11 @@ pub fn expert_accel(p: &ExpertParams, inp: &ExpertInputs, dt: f64) -> f64 {
     // faster, like a driver's foot moving to the brake.
     let up = p.jerk * dt;
     let down = 3.0 * p.jerk * dt;
-    let a = a.clamp(inp.a_prev - down, inp.a_prev + up);
+    let mut a = a.clamp(inp.a_prev - down, inp.a_prev + up);
+    // The desired speed is capped by the speed limit: never step over it.
+    if v <= p.idm.v_des {
+        a = a.min((p.idm.v_des - v) / dt);
+    }
     a.clamp(-p.decel_limit.min(EXPERT_DECEL_MAX), p.idm.a_max.min(EXPERT_ACCEL_MAX))
 }
 

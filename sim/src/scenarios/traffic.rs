@@ -12,7 +12,7 @@ use super::driver::{
     ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate,
 };
 use super::roads::{smooth_heading, smooth_pose};
-use crate::geometry::{Pose, Polyline};
+use crate::geometry::{OrientedBox, Pose, Polyline};
 use crate::map::{LaneId, Map};
 use crate::scenario::{AgentTrack, TrafficLightTrack};
 use crate::state::{AgentKind, AgentState, EgoState, SignalState, VehicleParameters};
@@ -28,7 +28,10 @@ const LEADER_RANGE: f64 = 150.0;
 /// Deceleration up to which a driver stops for a yellow light (m/s²).
 const YELLOW_STOP_DECEL: f64 = 2.5;
 /// Prediction horizon and step for pedestrian conflicts (s).
-const PED_HORIZON: f64 = 3.0;
+const PED_HORIZON: f64 = 4.0;
+/// Lateral reach (m) from a vehicle's lane within which a pedestrian on a zebra counts as
+/// crossing towards it.
+const ZEBRA_REACH: f64 = 10.0;
 const PED_STEP: f64 = 0.5;
 /// Lateral clearance to a pedestrian, beyond half the vehicle width, that makes a driver
 /// yield: now and predicted (m).
@@ -36,6 +39,8 @@ const PED_MARGIN_NOW: f64 = 2.0;
 const PED_MARGIN_PREDICTED: f64 = 1.2;
 /// Distance before a crosswalk at which a yielding driver stops its front bumper (m).
 const CROSSWALK_STOP_BACK: f64 = 1.0;
+/// Fraction of an upcoming lane's speed limit the expert aims for when entering it.
+const LIMIT_MARGIN: f64 = 0.97;
 /// Offset beyond which a lane-changing vehicle occupies the neighbouring lane (m).
 const OCCUPY_SIDE: f64 = 0.9;
 
@@ -62,7 +67,12 @@ pub struct Path {
     pub crossings: Vec<Crossing>,
     /// |curvature| sampled every [`PREVIEW_STEP`] metres.
     curvature: Vec<f64>,
+    /// Maximum of `curvature` over the next [`AGENT_CURVE_PREVIEW`] metres from each sample.
+    curvature_ahead: Vec<f64>,
 }
+
+/// How far ahead background drivers look for curvature (m).
+const AGENT_CURVE_PREVIEW: f64 = 30.0;
 
 impl Path {
     pub fn new(map: &Map, lanes: Vec<LaneId>) -> Self {
@@ -80,7 +90,10 @@ impl Path {
         let speed_limits = lanes.iter().map(|&l| map.lanes[l].speed_limit.unwrap_or(f64::INFINITY)).collect();
         let signalized = lanes.iter().map(|&l| map.lanes[l].signalized).collect();
         let n = (line.length() / PREVIEW_STEP).ceil() as usize + 1;
-        let curvature = (0..n).map(|i| smooth_heading(&line, i as f64 * PREVIEW_STEP).1.abs()).collect();
+        let curvature: Vec<f64> = (0..n).map(|i| smooth_heading(&line, i as f64 * PREVIEW_STEP).1.abs()).collect();
+        let w = (AGENT_CURVE_PREVIEW / PREVIEW_STEP).ceil() as usize;
+        let curvature_ahead =
+            (0..n).map(|i| curvature[i..(i + w + 1).min(n)].iter().copied().fold(0.0, f64::max)).collect();
         let mut crossings = vec![];
         if !map.crosswalks.is_empty() {
             let step = 0.5;
@@ -100,7 +113,7 @@ impl Path {
                 }
             }
         }
-        Self { lanes, line, lane_start, lane_len, speed_limits, signalized, crossings, curvature }
+        Self { lanes, line, lane_start, lane_len, speed_limits, signalized, crossings, curvature, curvature_ahead }
     }
 
     pub fn length(&self) -> f64 {
@@ -119,7 +132,13 @@ impl Path {
         self.curvature.get(i0..=i1.max(i0)).map_or(0.0, |w| w.iter().copied().fold(0.0, f64::max))
     }
 
-    /// Arc length on this path of a point, near a guess (local search on the lane at the guess).
+    /// Maximum |curvature| over the next [`AGENT_CURVE_PREVIEW`] metres from `s`.
+    pub fn curvature_ahead(&self, s: f64) -> f64 {
+        let i = (s.max(0.0) / PREVIEW_STEP) as usize;
+        self.curvature_ahead.get(i.min(self.curvature_ahead.len().saturating_sub(1))).copied().unwrap_or(0.0)
+    }
+
+    /// Pose at arc length `s`, shifted laterally by `offset` (positive left).
     pub fn pose_at(&self, s: f64, offset: f64) -> Pose {
         let p = smooth_pose(&self.line, s);
         let q = p.point_to_global([0.0, offset]);
@@ -202,15 +221,48 @@ pub struct Pedestrian {
 }
 
 impl Pedestrian {
-    /// Position, heading and global velocity at time `t`.
-    pub fn state_at(&self, t: f64) -> AgentState {
-        let walked = ((t - self.start) * self.speed).clamp(0.0, self.path.length());
-        let p = self.path.pose_at(walked);
-        let moving = t > self.start && walked < self.path.length();
+    /// State after walking `walked` metres along the path.
+    pub fn state_after(&self, walked: f64, moving: bool) -> AgentState {
+        let w = walked.clamp(0.0, self.path.length());
+        let p = self.path.pose_at(w);
         let v = if moving { self.speed } else { 0.0 };
         AgentState { center: p, velocity: [v * p.heading.cos(), v * p.heading.sin()] }
     }
+
+    /// Distance walked `tau` seconds after time `t` if it keeps walking from `walked`.
+    fn walked_ahead(&self, walked: f64, t: f64, tau: f64) -> f64 {
+        let begin = t.max(self.start);
+        walked + self.speed * (t + tau - begin).max(0.0)
+    }
+
+    /// Points where the path steps from the kerb onto a lane, as walking distances at which the
+    /// pedestrian waits, with the corridor it will then cross.
+    fn kerb_points(&self, map: &Map) -> Vec<(f64, OrientedBox)> {
+        let step = 0.25;
+        let n = (self.path.length() / step) as usize;
+        let mut out = vec![];
+        let mut was_on_road = !map.lanes_containing(self.path.point_at(0.0)).is_empty();
+        for i in 1..=n {
+            let w = i as f64 * step;
+            let on_road = !map.lanes_containing(self.path.point_at(w)).is_empty();
+            if on_road && !was_on_road {
+                let mid = self.path.pose_at(w + KERB_CORRIDOR_LENGTH / 2.0);
+                let corridor = OrientedBox::new(mid, KERB_CORRIDOR_LENGTH, KERB_CORRIDOR_WIDTH);
+                out.push(((w - KERB_WAIT_BACK).max(0.0), corridor));
+            }
+            was_on_road = on_road;
+        }
+        out
+    }
 }
+
+/// A pedestrian about to step onto the road waits while a vehicle occupies, or is about to
+/// reach at its current speed, the corridor it is going to cross: length along its path and
+/// width (m), how far before the kerb it stands (m), and the look-ahead (s).
+const KERB_CORRIDOR_LENGTH: f64 = 7.0;
+const KERB_CORRIDOR_WIDTH: f64 = 3.0;
+const KERB_WAIT_BACK: f64 = 0.3;
+const KERB_LOOKAHEAD: f64 = 2.5;
 
 #[derive(Debug, Clone, Copy)]
 pub struct StaticObject {
@@ -282,6 +334,13 @@ impl SignalProgram {
     }
 }
 
+/// Everything a rollout produced: per vehicle and per pedestrian, one entry per log step.
+#[derive(Debug, Clone)]
+pub struct Rollout {
+    pub vehicles: Vec<Vec<VehicleStep>>,
+    pub pedestrians: Vec<Vec<AgentState>>,
+}
+
 /// Per-step kinematic state of a rolled-out vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct VehicleStep {
@@ -339,7 +398,7 @@ impl World {
     }
 
     /// Rolls the world out for `steps` log steps of `dt` seconds. Vehicle 0 is the expert.
-    pub fn rollout(&self, map: &Map, steps: usize, dt: f64) -> Result<Vec<Vec<VehicleStep>>, RolloutError> {
+    pub fn rollout(&self, map: &Map, steps: usize, dt: f64) -> Result<Rollout, RolloutError> {
         let _span = tracing::debug_span!("scenario_rollout", vehicles = self.vehicles.len(), steps).entered();
         let nv = self.vehicles.len();
         let mut out: Vec<Vec<VehicleStep>> = vec![Vec::with_capacity(steps); nv];
@@ -353,6 +412,9 @@ impl World {
             .collect();
         let mut committed: Vec<Option<usize>> = vec![None; nv];
         let mut ped_cache: Vec<Vec<AgentState>> = Vec::new();
+        let kerbs: Vec<Vec<(f64, OrientedBox)>> = self.pedestrians.iter().map(|p| p.kerb_points(map)).collect();
+        let mut walked = vec![0.0; self.pedestrians.len()];
+        let mut ped_out: Vec<Vec<AgentState>> = vec![Vec::with_capacity(steps); self.pedestrians.len()];
         let mut by_lane: Vec<Vec<(f64, usize)>> = vec![Vec::new(); map.lanes.len()];
         for k in 0..steps {
             let t = k as f64 * dt;
@@ -360,8 +422,15 @@ impl World {
             ped_cache.clear();
             let nh = (PED_HORIZON / PED_STEP) as usize;
             for h in 0..=nh {
-                ped_cache.push(self.pedestrians.iter().map(|p| p.state_at(t + h as f64 * PED_STEP)).collect());
+                ped_cache.push(
+                    self.pedestrians
+                        .iter()
+                        .zip(&walked)
+                        .map(|(p, &w)| p.state_after(p.walked_ahead(w, t, h as f64 * PED_STEP), false))
+                        .collect(),
+                );
             }
+            self.step_pedestrians(&cur, &kerbs, &mut walked, &mut ped_out, t, dt);
             // Who occupies which lane, at which arc length along it.
             for b in &mut by_lane {
                 b.clear();
@@ -372,6 +441,9 @@ impl World {
                         by_lane[lane].push((sl, j));
                     }
                 }
+            }
+            for b in &mut by_lane {
+                b.sort_by(|x, y| x.0.total_cmp(&y.0));
             }
             let mut next = cur.clone();
             for i in 0..nv {
@@ -388,26 +460,31 @@ impl World {
                 let mut leader: Option<Leader> = None;
                 if veh.interacts {
                     let side_active = st.offset.abs() > OCCUPY_SIDE;
-                    let lo = li.saturating_sub(1);
                     let hi = (li + 6).min(path.lanes.len());
-                    let mut consider = |s_on: f64, j: usize| {
-                        if j == i || s_on <= st.s {
-                            return;
-                        }
-                        let gap = s_on - st.s - 0.5 * (veh.length + self.vehicles[j].length);
-                        if gap < LEADER_RANGE && leader.is_none_or(|l| gap < l.gap) {
-                            leader = Some(Leader { gap, speed: cur[j].v });
-                        }
+                    // Occupants are sorted by arc length: the first one ahead in the nearest lane
+                    // that has one is the leader.
+                    let first_ahead = |lane: LaneId, start: f64, scale: f64| {
+                        let occ = &by_lane[lane];
+                        let idx = occ.partition_point(|e| start + e.0 * scale <= st.s);
+                        occ[idx..].iter().find(|e| e.1 != i).map(|e| (start + e.0 * scale, e.1))
                     };
-                    for m in lo..hi {
-                        for &(sl, j) in &by_lane[path.lanes[m]] {
-                            consider(path.lane_start[m] + sl, j);
+                    for m in li..hi {
+                        if path.lane_start[m] - st.s > LEADER_RANGE {
+                            break;
                         }
+                        let mut found = first_ahead(path.lanes[m], path.lane_start[m], 1.0);
                         if side_active && let Some(side) = veh.side_lanes.get(m).copied().flatten() {
                             let scale = path.lane_len[m] / map.lanes[side].centerline.length().max(1e-6);
-                            for &(sl, j) in &by_lane[side] {
-                                consider(path.lane_start[m] + sl * scale, j);
+                            if let Some(f) = first_ahead(side, path.lane_start[m], scale)
+                                && found.is_none_or(|g| f.0 < g.0)
+                            {
+                                found = Some(f);
                             }
+                        }
+                        if let Some((s_on, j)) = found {
+                            let gap = s_on - st.s - 0.5 * (veh.length + self.vehicles[j].length);
+                            leader = Some(Leader { gap, speed: cur[j].v });
+                            break;
                         }
                     }
                 }
@@ -447,13 +524,24 @@ impl World {
                             continue;
                         }
                         let half_depth = 0.5 * (c.s_exit - c.s_enter) + 0.8;
-                        let conflict = ped_cache.iter().enumerate().any(|(h, peds)| {
+                        // In (or about to be in) front of the vehicle within the horizon.
+                        let in_band = ped_cache.iter().enumerate().any(|(h, peds)| {
                             let margin = if h == 0 { PED_MARGIN_NOW } else { PED_MARGIN_PREDICTED };
                             peds.iter().any(|p| {
                                 let q = c.frame.point_to_local([p.center.x, p.center.y]);
                                 q[0].abs() < half_depth && q[1].abs() < veh.width / 2.0 + margin
                             })
                         });
+                        // On the zebra (or at its kerb) facing towards this vehicle's lane: drivers
+                        // yield to pedestrians who are crossing, in whichever lane they are now.
+                        let approaching = ped_cache.first().is_some_and(|peds| {
+                            peds.iter().any(|p| {
+                                let q = c.frame.point_to_local([p.center.x, p.center.y]);
+                                let toward = -q[1].signum() * (p.center.heading - c.frame.heading).sin();
+                                q[0].abs() < half_depth && q[1].abs() < ZEBRA_REACH && toward > 0.3
+                            })
+                        });
+                        let conflict = in_band || approaching;
                         if conflict {
                             stops.push(c.s_enter - front - CROSSWALK_STOP_BACK);
                         }
@@ -463,7 +551,7 @@ impl World {
                 let v_des = veh.desired_speed(t).min(limit);
                 let a_cmd = match veh.model {
                     Model::Idm(p) => {
-                        let kmax = path.max_curvature(st.s, st.s + 30.0);
+                        let kmax = path.curvature_ahead(st.s);
                         let v_curve = if kmax > 1e-4 { (AGENT_LAT_ACCEL / kmax).sqrt() } else { f64::INFINITY };
                         let p = IdmParams { v_des: v_des.min(v_curve), ..p };
                         let mut a = idm_accel(&p, st.v, leader);
@@ -488,7 +576,8 @@ impl World {
                             if d > PREVIEW {
                                 break;
                             }
-                            caps.push((d.max(0.0), path.speed_limits[m]));
+                            // Aim slightly under a lower limit ahead so as to enter at or below it.
+                            caps.push((d.max(0.0), path.speed_limits[m] * LIMIT_MARGIN));
                         }
                         let p = ExpertParams { idm: IdmParams { v_des, ..p.idm }, ..p };
                         let inp = ExpertInputs { v: st.v, a_prev: st.a, leader, stops, speed_caps: caps };
@@ -512,7 +601,65 @@ impl World {
             }
             cur = next;
         }
-        Ok(out)
+        Ok(Rollout { vehicles: out, pedestrians: ped_out })
+    }
+
+    /// Box of vehicle `i` in a rollout state.
+    fn vehicle_box(&self, i: usize, st: &VehicleStep) -> OrientedBox {
+        let v = &self.vehicles[i];
+        OrientedBox::new(self.paths[v.path].pose_at(st.s, st.offset), v.length, v.width)
+    }
+
+    /// Advances every pedestrian one step, recording its state at time `t`; a pedestrian at a
+    /// kerb waits while a vehicle is in, or about to reach, the corridor it would cross.
+    fn step_pedestrians(
+        &self,
+        cur: &[VehicleStep],
+        kerbs: &[Vec<(f64, OrientedBox)>],
+        walked: &mut [f64],
+        out: &mut [Vec<AgentState>],
+        t: f64,
+        dt: f64,
+    ) {
+        for (pi, p) in self.pedestrians.iter().enumerate() {
+            let w = walked[pi];
+            let started = t >= p.start && w < p.path.length();
+            let mut next = if started { (w + p.speed * dt).min(p.path.length()) } else { w };
+            if started {
+                for (wait_at, corridor) in &kerbs[pi] {
+                    if w <= wait_at + 1e-9 && next > *wait_at && self.corridor_blocked(cur, corridor) {
+                        next = *wait_at;
+                    }
+                }
+            }
+            out[pi].push(p.state_after(w, started && next > w));
+            walked[pi] = next;
+        }
+    }
+
+    fn corridor_blocked(&self, cur: &[VehicleStep], corridor: &OrientedBox) -> bool {
+        let reach = corridor.circumradius() + 60.0;
+        self.vehicles.iter().enumerate().any(|(i, v)| {
+            let st = &cur[i];
+            if !st.active {
+                return false;
+            }
+            let b = self.vehicle_box(i, st);
+            if b.center.distance_to(&corridor.center) > reach {
+                return false;
+            }
+            if b.intersects(corridor) {
+                return true;
+            }
+            if st.v < 0.5 {
+                return false;
+            }
+            let n = (KERB_LOOKAHEAD / 0.5) as usize;
+            (1..=n).any(|h| {
+                let ahead = OrientedBox::new(b.center.forward(st.v * h as f64 * 0.5), v.length, v.width);
+                ahead.intersects(corridor)
+            })
+        })
     }
 
     /// Converts the rollout of vehicle 0 into expert ego states at the rear axle.
@@ -564,7 +711,8 @@ impl World {
     }
 
     /// Agent tracks: every vehicle but the expert, then pedestrians, then static objects.
-    pub fn agent_tracks(&self, roll: &[Vec<VehicleStep>], steps: usize, dt: f64) -> Vec<AgentTrack> {
+    pub fn agent_tracks(&self, rollout: &Rollout, steps: usize) -> Vec<AgentTrack> {
+        let roll = &rollout.vehicles;
         let mut tracks = vec![];
         for (i, veh) in self.vehicles.iter().enumerate().skip(1) {
             let path = &self.paths[veh.path];
@@ -573,9 +721,8 @@ impl World {
                 .map(|st| {
                     st.active.then(|| {
                         let mut p = path.pose_at(st.s, st.offset);
-                        let lat_h = st.offset_rate.atan2(st.v.max(0.5));
-                        p.heading += lat_h;
-                        let base = smooth_pose(&path.line, st.s).heading;
+                        let base = p.heading;
+                        p.heading += st.offset_rate.atan2(st.v.max(0.5));
                         let vel = [
                             st.v * base.cos() - st.offset_rate * base.sin(),
                             st.v * base.sin() + st.offset_rate * base.cos(),
@@ -586,8 +733,8 @@ impl World {
                 .collect();
             tracks.push(AgentTrack { id: veh.id, kind: veh.kind, length: veh.length, width: veh.width, states });
         }
-        for p in &self.pedestrians {
-            let states = (0..steps).map(|k| Some(p.state_at(k as f64 * dt))).collect();
+        for (p, walk) in self.pedestrians.iter().zip(&rollout.pedestrians) {
+            let states = walk.iter().map(|s| Some(*s)).collect();
             tracks.push(AgentTrack { id: p.id, kind: AgentKind::Pedestrian, length: p.size, width: p.size, states });
         }
         for o in &self.objects {
@@ -650,7 +797,7 @@ mod tests {
         let mut lead = Vehicle::new(1, AgentKind::Vehicle, 5.0, 2.0, p, 80.0, 10.0, idm(12.0));
         lead.stops.push(ScriptedStop { s: 200.0, until: 1e9 });
         w.vehicles.push(lead);
-        let roll = w.rollout(&map, 300, 0.1).unwrap();
+        let roll = w.rollout(&map, 300, 0.1).unwrap().vehicles;
         for k in 0..300 {
             let gap = roll[1][k].s - roll[0][k].s - 5.0;
             assert!(gap > 1.0, "gap {gap} at step {k}");

@@ -141,8 +141,8 @@ pub fn build(ty: ScenarioType, ctx: &mut Ctx) -> Result<Draft, String> {
 pub fn assemble(ty: ScenarioType, seed: u64, draft: Draft) -> Result<Scenario, String> {
     let Draft { map, world, notes } = draft;
     let roll = world.rollout(&map, LOG_LEN, DT).map_err(|e| e.to_string())?;
-    let ego = world.ego_states(&roll[0], DT);
-    let agents = world.agent_tracks(&roll, LOG_LEN, DT);
+    let ego = world.ego_states(&roll.vehicles[0], DT);
+    let agents = world.agent_tracks(&roll, LOG_LEN);
     let traffic_lights = world.light_tracks(LOG_LEN, DT);
     let mut route_roadblocks: Vec<RoadblockId> = vec![];
     let ego_path = &world.paths[world.vehicles[0].path];
@@ -321,7 +321,21 @@ fn street_extras(ctx: &mut Ctx, world: &mut World, c: &Corridor, map: &Map, righ
 }
 
 /// Background traffic on the backward lanes and on forward lanes other than `ego_lane`.
-fn background_lanes(ctx: &mut Ctx, world: &mut World, map: &Map, c: &Corridor, ego_lane: Option<usize>, density: f64) {
+const SAME_DIRECTION_BEHIND: f64 = 120.0;
+const SAME_DIRECTION_AHEAD: f64 = 250.0;
+
+/// Same-direction traffic is placed within [`SAME_DIRECTION_BEHIND`] behind to
+/// [`SAME_DIRECTION_AHEAD`] ahead of the expert's start `ego_s` (it moves along with the
+/// expert); oncoming traffic along the whole street (it sweeps past).
+fn background_lanes(
+    ctx: &mut Ctx,
+    world: &mut World,
+    map: &Map,
+    c: &Corridor,
+    ego_lane: Option<usize>,
+    ego_s: f64,
+    density: f64,
+) {
     let len = c.axis.length();
     let limit = c.spec.speed_limit;
     let lanes: Vec<(bool, usize)> =
@@ -335,7 +349,13 @@ fn background_lanes(ctx: &mut Ctx, world: &mut World, map: &Map, c: &Corridor, e
         let v = limit * ctx.u(0.6, 0.95);
         let sparse = 1.0 / density.max(0.1);
         let v_des = limit * ctx.u(0.8, 1.0);
-        platoon(ctx, world, path, 5.0, len - 30.0, v, v_des, (1.0 * sparse, 3.0 * sparse));
+        let (lo, hi) = if fwd {
+            ((ego_s - SAME_DIRECTION_BEHIND).max(5.0), (ego_s + SAME_DIRECTION_AHEAD).min(len - 30.0))
+        } else {
+            (5.0, len - 30.0)
+        };
+        let spread = if fwd { (1.0 * sparse, 3.0 * sparse) } else { (2.0 * sparse, 5.0 * sparse) };
+        platoon(ctx, world, path, lo, hi, v, v_des, spread);
     }
 }
 
@@ -382,7 +402,7 @@ fn high_magnitude_speed(ctx: &mut Ctx) -> Result<Draft, String> {
     let s0 = ctx.u(80.0, 120.0);
     ctx.note(format!("speed limit {:.1} m/s, expert desired speed {v_des:.1} m/s, lane {j}", spec.speed_limit));
     let path = world.path(&map_view, &c.forward[j]);
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 1.0);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 1.0);
     platoon(ctx, &mut world, path, 5.0, s0 - 30.0, v0, spec.speed_limit, (1.2, 2.5));
     if ctx.chance(0.7) {
         let lead_s = s0 + ctx.u(50.0, 90.0);
@@ -540,7 +560,7 @@ fn stationary_in_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
 fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
     let opts = StreetOpts {
         forward: (4, 4),
-        backward: (2, 3),
+        backward: (2, 2),
         limits_mph: &[30.0, 35.0, 40.0],
         bend_radius: Some(300.0),
         length: 600.0,
@@ -562,7 +582,7 @@ fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
     for jj in 0..c.forward.len() {
         let pp = world.path(&map_view, &c.forward[jj]);
         let v = v_t * ctx.u(0.97, 1.03);
-        let ids = platoon(ctx, &mut world, pp, 10.0, c.axis.length() - 40.0, v, v * 1.1, (0.5, 0.75));
+        let ids = platoon(ctx, &mut world, pp, s0 - 60.0, s0 + 200.0, v, v * 1.1, (0.5, 0.75));
         for &i in &ids {
             if let Model::Idm(ip) = &mut world.vehicles[i].model {
                 ip.headway = ctx.u(0.6, 0.9);
@@ -580,7 +600,11 @@ fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
     for jj in 0..c.backward.len() {
         let pp = world.path(&map_view, &c.backward[jj]);
         let v = ctx.u(6.0, 10.0).min(spec.speed_limit);
-        platoon(ctx, &mut world, pp, 5.0, c.axis.length() - 30.0, v, v, (0.6, 1.0));
+        // Only the oncoming lane next to the centre line is close enough to count.
+        let spread = if jj == 0 { (0.6, 1.0) } else { (1.5, 3.0) };
+        // Oncoming lanes run the other way: their arc length at the expert is length − s0.
+        let at_ego = c.axis.length() - s0;
+        platoon(ctx, &mut world, pp, (at_ego - 250.0).max(5.0), at_ego + 120.0, v, v, spread);
     }
     ego_vehicle(&mut world, path, s0, v_t, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, false);
@@ -627,7 +651,7 @@ fn following_lane_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     let lead_front = lead_s + len / 2.0;
     platoon(ctx, &mut world, path, lead_front + 15.0, lead_front + 120.0, v_lead, v_lead, (1.5, 3.0));
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 4.0, v_lead, spec.speed_limit * 0.9, (1.2, 2.0));
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 1.0);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 1.0);
     ego_vehicle(&mut world, path, s0, v_lead, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     finish(ctx, b, world)
@@ -670,7 +694,7 @@ fn behind_long_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     }
     world.vehicles.push(lv);
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 4.0, v_lv, spec.speed_limit * 0.9, (1.2, 2.0));
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 0.8);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.8);
     ego_vehicle(&mut world, path, s0, v_lv, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     finish(ctx, b, world)
@@ -692,7 +716,7 @@ fn stopping_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     let j = ctx.int(0, c.forward.len() - 1);
     let path = world.path(&map_view, &c.forward[j]);
     let s0 = ctx.u(80.0, 120.0);
-    let v0 = ctx.u(4.0, 10.0).min(spec.speed_limit * 0.9);
+    let v0 = ctx.u(3.0, 7.5).min(spec.speed_limit * 0.9);
     let mut p = ctx.expert(v0);
     p.idm.headway = ctx.u(1.2, 1.8);
     p.stop_decel = ctx.u(0.9, 1.5);
@@ -700,12 +724,12 @@ fn stopping_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
     // The lead is another human driver who brakes firmly for a standing queue.
     let mut lp = ctx.expert(v0);
-    lp.stop_decel = ctx.u(1.3, 2.2);
+    lp.stop_decel = ctx.u(1.0, 1.7);
     lp.stop_gap = ctx.u(2.0, 3.0);
     let gap = (p.idm.min_gap + v0 * p.idm.headway) * ctx.u(1.0, 1.2);
     let (len, wid) = ctx.car();
     let lead_s = s0 + ego_len / 2.0 + gap + len / 2.0;
-    let t_brake = ctx.u(0.3, 2.5);
+    let t_brake = ctx.u(0.0, 1.0);
     let tail = lead_s + len / 2.0 + v0 * t_brake + v0 * v0 / (2.0 * lp.stop_decel) + lp.stop_gap;
     let release = ctx.u(TAG_TIME + 4.0, 16.0);
     ctx.note(format!("lead at {v0:.1} m/s brakes at {:.1} m/s² from {t_brake:.1} s; queue released at {release:.1} s", lp.stop_decel));
@@ -717,7 +741,7 @@ fn stopping_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
         return Err("no room for the standing queue".into());
     }
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 4.0, v0, spec.speed_limit * 0.9, (1.2, 2.0));
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 0.8);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.8);
     ego_vehicle(&mut world, path, s0, v0, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     finish(ctx, b, world)
@@ -774,7 +798,7 @@ fn high_lateral_acceleration(ctx: &mut Ctx) -> Result<Draft, String> {
     let path = world.path(&map_view, &c.forward[j]);
     let mut p = ctx.expert(v);
     p.lat_accel_max = (a_lat + 0.4).min(2.9);
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 0.8);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.8);
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 15.0, v, limit, (1.5, 3.0));
     ego_vehicle(&mut world, path, s0, v, p);
@@ -843,7 +867,8 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
         }
         let pp = world.path(&map_view, &c.forward[jj]);
         let v = spec.speed_limit * ctx.u(0.6, 0.95);
-        platoon(ctx, &mut world, pp, 5.0, c.axis.length() - 30.0, v, v, (1.2, 3.0));
+        let (lo, hi) = ((s0 - SAME_DIRECTION_BEHIND).max(5.0), s0 + SAME_DIRECTION_AHEAD);
+        platoon(ctx, &mut world, pp, lo, hi, v, v, (1.2, 3.0));
     }
     for jj in 0..c.backward.len() {
         let pp = world.path(&map_view, &c.backward[jj]);
@@ -889,7 +914,7 @@ fn traversing_pickup_dropoff(ctx: &mut Ctx) -> Result<Draft, String> {
     let path = world.path(&map_view, &c.forward[j]);
     ctx.note(format!("pickup/drop-off zone {pudo_start:.0}–{:.0} m, expert at {v0:.1} m/s", pudo_start + pudo_len));
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 0.8);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.8);
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 12.0, v0, spec.speed_limit * 0.9, (1.3, 2.5));
     if ctx.chance(0.5) {
         let lead_s = s0 + ctx.u(30.0, 60.0);
@@ -983,7 +1008,7 @@ fn waiting_for_pedestrian(ctx: &mut Ctx) -> Result<Draft, String> {
     }
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
     // Free-flow arrival of the expert's front at the zebra near the pedestrian's arrival.
-    let delay = ctx.u(-0.5, 1.2);
+    let delay = ctx.u(0.3, 2.5);
     let cw_near = s_cross - super::roads::CROSSWALK_DEPTH / 2.0;
     let s0 = cw_near - ego_len / 2.0 - v0 * (t_arrive + delay);
     if s0 < 30.0 {
@@ -992,7 +1017,7 @@ fn waiting_for_pedestrian(ctx: &mut Ctx) -> Result<Draft, String> {
     ctx.note(format!("pedestrian at {speed:.1} m/s reaches the zebra at {t_arrive:.1} s; expert at {v0:.1} m/s"));
     let mut p = ctx.expert(v0);
     p.stop_decel = ctx.u(1.0, 1.6);
-    background_lanes(ctx, &mut world, &map_view, &c, Some(j), 0.6);
+    background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.6);
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - 12.0, v0, spec.speed_limit * 0.9, (1.3, 2.5));
     ego_vehicle(&mut world, path, s0, v0, p);
     street_extras(ctx, &mut world, &c, &map_view, right_walk, true);
@@ -1058,10 +1083,22 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
     let ego_path = world.path(&map_view, &[ec.from_lane, ec.lane, ec.to_lane]);
     let lane_len = map_view.lanes[ec.from_lane].centerline.length();
     let limit = map_view.lanes[ec.from_lane].speed_limit.unwrap_or(11.0);
-    let v0 = ctx.u(5.0, 11.0).min(limit * 0.95);
-    let t_enter = ctx.u(T0_TIME + 1.5, TAG_TIME + 1.2);
+    let draw = ctx.u(0.7, 0.95);
+    let mut p = ctx.expert(limit * draw);
+    p.lat_accel_max = ctx.u(1.8, 2.4);
+    let v0 = ctx.u(5.0, 11.0).min(p.idm.v_des);
+    let t_enter = ctx.u(T0_TIME + 1.0, TAG_TIME + 1.0);
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
-    let s0 = lane_len - ego_len / 2.0 - v0 * t_enter;
+    // Where to start so that the expert's front reaches the intersection at t_enter, allowing
+    // for braking (about 1.2 m/s²) to its turning speed before the connector.
+    let kappa = world.paths[ego_path].max_curvature(lane_len, lane_len + map_view.lanes[ec.lane].centerline.length());
+    let v_turn = if kappa > 1e-3 { (p.lat_accel_max / kappa).sqrt().min(v0) } else { v0 };
+    let brake = 1.2;
+    let t_brake = (v0 - v_turn) / brake;
+    let d_brake = (v0 * v0 - v_turn * v_turn) / (2.0 * brake);
+    let approach =
+        if t_enter > t_brake { d_brake + v0 * (t_enter - t_brake) } else { 0.5 * (v0 + v_turn) * t_enter };
+    let s0 = lane_len - ego_len / 2.0 - approach;
     let green_start = ctx.u(-8.0, t_enter - 1.5);
     let green = ctx.u(12.0, 20.0).max(t_enter - green_start + 6.0);
     let (program, _) = split_phase_program(ctx, &built, ego_arm, green_start, green);
@@ -1071,9 +1108,6 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
         green_start + green
     ));
     world.signals = program;
-    let draw = ctx.u(0.7, 0.95);
-    let mut p = ctx.expert(limit * draw);
-    p.lat_accel_max = ctx.u(1.8, 2.4);
     // Background: arriving traffic on every arm, leaving traffic on every exit.
     for (ai, arm) in built.arms.iter().enumerate() {
         for &lane in &arm.lanes_in {
@@ -1130,9 +1164,9 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
                 }
                 rear -= 25.0;
             }
-            // Approaching traffic further back, spaced to stop comfortably.
+            // Approaching traffic further back, far enough from a red light to stop comfortably.
             let v = lim * ctx.u(0.6, 0.9);
-            let mut cursor = rear;
+            let mut cursor = if red_now && !is_ego_lane { rear.min(len - v * v / 2.0 - 10.0) } else { rear };
             let lo = if is_ego_lane { 5.0 } else { 20.0 };
             while cursor > lo {
                 let (l, w) = ctx.car();
