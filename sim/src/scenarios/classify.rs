@@ -242,14 +242,12 @@ pub fn matches_type(scenario: &Scenario, ty: ScenarioType) -> Result<(), String>
             v.exists(|k| v.speed(k) < STATIONARY_SPEED && v.vehicles_within(k, 8.0, false) > 6)
         }
         // Faster than 6 m/s with more than six moving vehicles within 8 m.
-        ScenarioType::NearMultipleVehicles => {
-            v.exists(|k| v.speed(k) > 6.0 && v.vehicles_within(k, 8.0, true) > 6)
-        }
+        ScenarioType::NearMultipleVehicles => v.exists(|k| v.speed(k) > 6.0 && v.vehicles_within(k, 8.0, true) > 6),
         ScenarioType::ChangingLane => return changing_lane(&v),
         // A vehicle ahead in the same lane faster than 3.5 m/s within 7.5 m, ego keeping its lane.
-        ScenarioType::FollowingLaneWithLead => v.exists(|k| {
-            v.centred_in_lane(k, 0.7) && v.lead(k).is_some_and(|l| l.object.speed() > 3.5 && l.gap < 7.5)
-        }),
+        ScenarioType::FollowingLaneWithLead => {
+            v.exists(|k| v.centred_in_lane(k, 0.7) && v.lead(k).is_some_and(|l| l.object.speed() > 3.5 && l.gap < 7.5))
+        }
     };
     match found {
         Some(_) => Ok(()),
@@ -277,7 +275,7 @@ fn waiting_for_pedestrian_at(v: &View, k: usize) -> bool {
             continue;
         }
         let pt = Point::new(p[0], p[1]);
-        for (ci, poly) in polys.iter().enumerate() {
+        for poly in polys {
             let d = Euclidean.distance(&pt, poly);
             let time = if d <= 0.0 { 0.0 } else { d / o.speed().max(0.1) };
             if time >= 1.5 {
@@ -298,7 +296,6 @@ fn waiting_for_pedestrian_at(v: &View, k: usize) -> bool {
             let Some(reach) = later_on else { continue };
             let yielded = (k..=reach).any(|j| v.speed(j) < 1.0);
             if yielded {
-                let _ = ci;
                 return true;
             }
         }
@@ -448,7 +445,8 @@ pub fn check_background(sc: &Scenario) -> Result<(), String> {
         // Sweep along x over circumscribed circles: only boxes whose x-extents overlap are tested.
         // Sweep along the axis on which the objects spread most (roads are nearly 1-D).
         let spread = |f: fn(&OrientedBox) -> f64| {
-            let (lo, hi) = boxes.iter().map(f).fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| (a.0.min(v), a.1.max(v)));
+            let (lo, hi) =
+                boxes.iter().map(f).fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| (a.0.min(v), a.1.max(v)));
             hi - lo
         };
         let along_x = spread(|b| b.center.x) >= spread(|b| b.center.y);

@@ -10,7 +10,7 @@
 //! transitions), so that curvature, and with it yaw rate and lateral acceleration, changes
 //! continuously along every lane.
 
-use crate::geometry::{Pose, Polyline, wrap_angle};
+use crate::geometry::{Polyline, Pose, wrap_angle};
 use crate::map::{
     Area, Crosswalk, Intersection, IntersectionId, Lane, LaneId, LaneKind, Map, MapError, Roadblock, RoadblockId,
     RoadblockKind, StopLine,
@@ -157,11 +157,7 @@ pub fn build_axis(start: Pose, pieces: &[Piece]) -> (Polyline, Vec<f64>) {
                 let n = (total / CURVE_STEP).ceil().max(1.0) as usize;
                 let ds = total / n as f64;
                 let k_at = |u: f64| {
-                    if ramp <= 0.0 {
-                        kappa
-                    } else {
-                        kappa * (u / ramp).min(1.0).min((total - u) / ramp).max(0.0)
-                    }
+                    if ramp <= 0.0 { kappa } else { kappa * (u / ramp).min(1.0).min((total - u) / ramp).max(0.0) }
                 };
                 for i in 0..n {
                     // Midpoint rule on curvature keeps the integrated heading exact for the
@@ -651,7 +647,14 @@ pub fn build_intersection(b: &mut MapBuilder, spec: &IntersectionSpec) -> BuiltI
                 b.map.lanes[lane].signalized = true;
                 b.link(from, lane);
                 b.link(lane, to);
-                connectors.push(ConnectorInfo { lane, from_arm: ai, from_lane: from, to_arm: bi, to_lane: to, movement });
+                connectors.push(ConnectorInfo {
+                    lane,
+                    from_arm: ai,
+                    from_lane: from,
+                    to_arm: bi,
+                    to_lane: to,
+                    movement,
+                });
                 // Stop line: a thin band across the connector's entry.
                 let f = a_pose;
                 let sl = vec![
@@ -690,7 +693,11 @@ mod tests {
     fn curve_turns_by_the_requested_angle_with_continuous_curvature() {
         let (axis, ends) = build_axis(
             Pose::new(0.0, 0.0, 0.0),
-            &[Piece::Straight(50.0), Piece::Curve { radius: 40.0, angle: FRAC_PI_2, ramp: 20.0 }, Piece::Straight(30.0)],
+            &[
+                Piece::Straight(50.0),
+                Piece::Curve { radius: 40.0, angle: FRAC_PI_2, ramp: 20.0 },
+                Piece::Straight(30.0),
+            ],
         );
         let (h_end, _) = smooth_heading(&axis, axis.length());
         assert!((h_end - FRAC_PI_2).abs() < 1e-3, "end heading {h_end}");

@@ -120,8 +120,9 @@ pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Re
 pub fn write_split(path: &Path, split: &Split) -> Result<(), SplitError> {
     let p = || path.to_path_buf();
     let text = match path.extension().and_then(|e| e.to_str()) {
-        Some("toml") => toml::to_string(split)
-            .map_err(|source| SplitError::TomlWrite { name: split.name.clone(), source })?,
+        Some("toml") => {
+            toml::to_string(split).map_err(|source| SplitError::TomlWrite { name: split.name.clone(), source })?
+        }
         Some("json") => {
             serde_json::to_string_pretty(split).map_err(|source| SplitError::Json { path: p(), source })? + "\n"
         }

@@ -8,11 +8,9 @@
 //! found through the lane graph: another vehicle is ahead when a lane it occupies is on (or, for
 //! a vehicle changing lanes, parallel to) this vehicle's path.
 
-use super::driver::{
-    ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate,
-};
+use super::driver::{ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate};
 use super::roads::{smooth_heading, smooth_pose};
-use crate::geometry::{OrientedBox, Pose, Polyline};
+use crate::geometry::{OrientedBox, Polyline, Pose};
 use crate::map::{LaneId, Map};
 use crate::scenario::{AgentTrack, TrafficLightTrack};
 use crate::state::{AgentKind, AgentState, EgoState, SignalState, VehicleParameters};
@@ -106,7 +104,12 @@ impl Path {
                     (None, Some(c)) => open = Some((c, s)),
                     (Some((c, s0)), x) if x != Some(c) => {
                         let mid = 0.5 * (s0 + s);
-                        crossings.push(Crossing { crosswalk: c, s_enter: s0, s_exit: s, frame: smooth_pose(&line, mid) });
+                        crossings.push(Crossing {
+                            crosswalk: c,
+                            s_enter: s0,
+                            s_exit: s,
+                            frame: smooth_pose(&line, mid),
+                        });
                         open = x.map(|c2| (c2, s));
                     }
                     _ => {}
@@ -183,6 +186,9 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
+    /// A vehicle with box `length × width` (m) starting at centre arc length `s0` (m) with
+    /// speed `v0` (m/s) on path index `path`.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(id: u32, kind: AgentKind, length: f64, width: f64, path: usize, s0: f64, v0: f64, model: Model) -> Self {
         Self {
             id,
@@ -315,8 +321,8 @@ impl SignalProgram {
         SignalState::Red
     }
 
-    /// Start time of the first green of `group` at or after time `t`... within one period
-    /// before `t` (used by tests and generators to reason about the program).
+    /// The green interval `(start, end)` of `group` that contains time `t`, or else the next
+    /// one after `t`.
     pub fn green_interval_containing_or_after(&self, group: usize, t: f64) -> Option<(f64, f64)> {
         let period = self.period();
         let mut start = self.offset + ((t - self.offset) / period).floor() * period - period;
@@ -371,7 +377,13 @@ pub enum RolloutError {
 
 impl World {
     pub fn new() -> Self {
-        Self { paths: vec![], vehicles: vec![], pedestrians: vec![], objects: vec![], signals: SignalProgram::default() }
+        Self {
+            paths: vec![],
+            vehicles: vec![],
+            pedestrians: vec![],
+            objects: vec![],
+            signals: SignalProgram::default(),
+        }
     }
 
     /// Adds (or reuses) a path over a lane chain and returns its index.
@@ -435,9 +447,9 @@ impl World {
             for b in &mut by_lane {
                 b.clear();
             }
-            for j in 0..nv {
-                if cur[j].active && self.vehicles[j].interacts {
-                    for (lane, sl) in self.occupancy(j, &cur[j]).into_iter().flatten() {
+            for (j, st) in cur.iter().enumerate() {
+                if st.active && self.vehicles[j].interacts {
+                    for (lane, sl) in self.occupancy(j, st).into_iter().flatten() {
                         by_lane[lane].push((sl, j));
                     }
                 }
@@ -739,7 +751,13 @@ impl World {
         }
         for o in &self.objects {
             let st = AgentState { center: o.pose, velocity: [0.0, 0.0] };
-            tracks.push(AgentTrack { id: o.id, kind: o.kind, length: o.length, width: o.width, states: vec![Some(st); steps] });
+            tracks.push(AgentTrack {
+                id: o.id,
+                kind: o.kind,
+                length: o.length,
+                width: o.width,
+                states: vec![Some(st); steps],
+            });
         }
         tracks
     }
@@ -798,8 +816,8 @@ mod tests {
         lead.stops.push(ScriptedStop { s: 200.0, until: 1e9 });
         w.vehicles.push(lead);
         let roll = w.rollout(&map, 300, 0.1).unwrap().vehicles;
-        for k in 0..300 {
-            let gap = roll[1][k].s - roll[0][k].s - 5.0;
+        for (k, (follower, lead)) in roll[0].iter().zip(&roll[1]).enumerate() {
+            let gap = lead.s - follower.s - 5.0;
             assert!(gap > 1.0, "gap {gap} at step {k}");
         }
         let last = roll[1][299];

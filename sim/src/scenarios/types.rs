@@ -8,12 +8,12 @@
 
 use super::driver::{ExpertParams, IdmParams, LateralPlan};
 use super::roads::{
-    ArmSpec, BuiltIntersection, Corridor, CorridorSpec, IntersectionSpec, LANE_WIDTH, LAYBY_DEPTH, MapBuilder, Movement,
-    Piece, SIDEWALK_OFFSET, build_corridor, build_intersection, cross_arms, smooth_pose,
+    ArmSpec, BuiltIntersection, Corridor, CorridorSpec, IntersectionSpec, LANE_WIDTH, LAYBY_DEPTH, MapBuilder,
+    Movement, Piece, SIDEWALK_OFFSET, build_corridor, build_intersection, cross_arms, smooth_pose,
 };
 use super::traffic::{Model, Pedestrian, Phase, ScriptedStop, SignalProgram, StaticObject, Vehicle, World};
 use super::{DT, LOG_LEN, NUM_ITERATIONS, T0_INDEX, TAG_OFFSET_ITERATIONS};
-use crate::geometry::{Pose, Polyline};
+use crate::geometry::{Polyline, Pose};
 use crate::map::{LaneId, Map, RoadblockId};
 use crate::scenario::{FORMAT_VERSION, Scenario, ScenarioSource, ScenarioType};
 use crate::state::{AgentKind, SignalState};
@@ -243,7 +243,14 @@ fn platoon(
 
 /// Places a standing queue on `path` whose head's front bumper is at `head_front`, extending
 /// back to `s_lo`; the head holds until `release` and every car keeps its initial gap.
-fn standing_queue(ctx: &mut Ctx, world: &mut World, path: usize, head_front: f64, s_lo: f64, release: f64) -> Vec<usize> {
+fn standing_queue(
+    ctx: &mut Ctx,
+    world: &mut World,
+    path: usize,
+    head_front: f64,
+    s_lo: f64,
+    release: f64,
+) -> Vec<usize> {
     let mut out = vec![];
     let mut rear = head_front;
     let mut first = true;
@@ -315,7 +322,13 @@ fn street_extras(ctx: &mut Ctx, world: &mut World, c: &Corridor, map: &Map, righ
             let (kind, l, w) =
                 if barrier { (AgentKind::Barrier, 2.0, 0.5) } else { (AgentKind::TrafficCone, 0.4, 0.4) };
             let id = ctx.id();
-            world.objects.push(StaticObject { id, kind, pose: Pose::new(q[0], q[1], base.heading), length: l, width: w });
+            world.objects.push(StaticObject {
+                id,
+                kind,
+                pose: Pose::new(q[0], q[1], base.heading),
+                length: l,
+                width: w,
+            });
         }
     }
 }
@@ -732,7 +745,10 @@ fn stopping_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     let t_brake = ctx.u(0.0, 1.0);
     let tail = lead_s + len / 2.0 + v0 * t_brake + v0 * v0 / (2.0 * lp.stop_decel) + lp.stop_gap;
     let release = ctx.u(TAG_TIME + 4.0, 16.0);
-    ctx.note(format!("lead at {v0:.1} m/s brakes at {:.1} m/s² from {t_brake:.1} s; queue released at {release:.1} s", lp.stop_decel));
+    ctx.note(format!(
+        "lead at {v0:.1} m/s brakes at {:.1} m/s² from {t_brake:.1} s; queue released at {release:.1} s",
+        lp.stop_decel
+    ));
     let id = ctx.id();
     world.vehicles.push(Vehicle::new(id, AgentKind::Vehicle, len, wid, path, lead_s, v0, Model::Expert(lp)));
     let queue_len = ctx.u(6.0, 25.0);
@@ -846,7 +862,8 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     let gap_behind = ctx.u(20.0, 35.0).max(1.5 * v0);
     let gap_ahead = ctx.u(25.0, 50.0).max(2.0 * v0);
     platoon(ctx, &mut world, path, 5.0, s0 - ego_len / 2.0 - gap_behind, v0, spec.speed_limit * 0.9, (1.2, 2.5));
-    let ahead = platoon(ctx, &mut world, path, s0 + gap_ahead, c.axis.length() - 30.0, v0, spec.speed_limit, (1.5, 3.0));
+    let ahead =
+        platoon(ctx, &mut world, path, s0 + gap_ahead, c.axis.length() - 30.0, v0, spec.speed_limit, (1.5, 3.0));
     for i in ahead {
         if let Model::Idm(ip) = &mut world.vehicles[i].model {
             ip.v_des = (v0 * 1.05).min(spec.speed_limit);
@@ -857,7 +874,8 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     if ctx.chance(0.7) {
         let lead_s = s0 + ctx.u(20.0, 40.0);
         let ids = platoon(ctx, &mut world, src_path, lead_s, lead_s + 1.0, v0 * 0.8, v0 * 0.75, (1.0, 1.0));
-        let more = platoon(ctx, &mut world, src_path, lead_s + 20.0, c.axis.length() - 30.0, v0 * 0.75, v0 * 0.8, (1.5, 3.0));
+        let more =
+            platoon(ctx, &mut world, src_path, lead_s + 20.0, c.axis.length() - 30.0, v0 * 0.75, v0 * 0.8, (1.5, 3.0));
         let _ = (ids, more);
     }
     platoon(ctx, &mut world, src_path, 5.0, s0 - ego_len / 2.0 - 15.0, v0, spec.speed_limit * 0.9, (1.5, 3.0));
@@ -951,7 +969,13 @@ fn traversing_pickup_dropoff(ctx: &mut Ctx) -> Result<Draft, String> {
             let id = ctx.id();
             let speed = ctx.u(0.8, 1.4);
             let start = ctx.u(0.0, 8.0);
-            world.pedestrians.push(Pedestrian { id, path: Polyline::new(vec![from, to]), speed, start, size: PED_SIZE });
+            world.pedestrians.push(Pedestrian {
+                id,
+                path: Polyline::new(vec![from, to]),
+                speed,
+                start,
+                size: PED_SIZE,
+            });
         }
         s_park += len + ctx.u(1.5, 5.0);
     }
@@ -962,13 +986,8 @@ fn traversing_pickup_dropoff(ctx: &mut Ctx) -> Result<Draft, String> {
 }
 
 fn waiting_for_pedestrian(ctx: &mut Ctx) -> Result<Draft, String> {
-    let opts = StreetOpts {
-        forward: (1, 2),
-        backward: (1, 2),
-        limits_mph: &[25.0, 30.0],
-        bend_radius: None,
-        length: 450.0,
-    };
+    let opts =
+        StreetOpts { forward: (1, 2), backward: (1, 2), limits_mph: &[25.0, 30.0], bend_radius: None, length: 450.0 };
     let mut spec = street_spec(ctx, &opts);
     let v0 = ctx.u(4.0, 9.0).min(spec.speed_limit * 0.95);
     let s_cross = ctx.u(140.0, 180.0);
@@ -1096,8 +1115,7 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
     let brake = 1.2;
     let t_brake = (v0 - v_turn) / brake;
     let d_brake = (v0 * v0 - v_turn * v_turn) / (2.0 * brake);
-    let approach =
-        if t_enter > t_brake { d_brake + v0 * (t_enter - t_brake) } else { 0.5 * (v0 + v_turn) * t_enter };
+    let approach = if t_enter > t_brake { d_brake + v0 * (t_enter - t_brake) } else { 0.5 * (v0 + v_turn) * t_enter };
     let s0 = lane_len - ego_len / 2.0 - approach;
     let green_start = ctx.u(-8.0, t_enter - 1.5);
     let green = ctx.u(12.0, 20.0).max(t_enter - green_start + 6.0);
