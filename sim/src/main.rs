@@ -7,6 +7,8 @@ use asyncdriver_sim::report::EvaluationReport;
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::{Path, PathBuf};
 
+mod cli;
+
 #[derive(Parser)]
 #[command(name = "asyncdriver-sim", version, about)]
 struct Cli {
@@ -33,6 +35,8 @@ enum Command {
         /// Fixture root, e.g. `../shared/data/nuplan-metric-fixtures`.
         dir: PathBuf,
     },
+    /// Generate scenarios: one (`--type`, `--seed`, `--out`) or a whole split (`--split`, `--out-dir`).
+    Generate(cli::generate::GenerateArgs),
     /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
     Import(ImportArgs),
 }
@@ -90,6 +94,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Import(args) => run_import(args),
+        Command::Generate(args) => cli::generate::run(args),
     }
 }
 

@@ -1,0 +1,3 @@
+//! Subcommand implementations of the `asyncdriver-sim` binary.
+
+pub mod generate;
