@@ -39,7 +39,7 @@ impl PlannerKind {
     /// A fresh planner for one scenario (log replay reads the scenario's expert log).
     pub fn build(self, scenario: &Arc<Scenario>) -> Box<dyn Planner> {
         match self {
-            PlannerKind::LogReplay => Box::new(LogReplayPlanner::new(Arc::clone(scenario))),
+            PlannerKind::LogReplay => Box::new(LogReplayPlanner::from_scenario(scenario)),
             PlannerKind::Idm => Box::new(IdmPlanner::default()),
             PlannerKind::PdmClosed => Box::new(PdmClosedPlanner::default()),
         }
@@ -94,7 +94,7 @@ impl ScenarioRef {
 fn scenario_refs(set: &ScenarioSet) -> Result<Vec<ScenarioRef>, EvalError> {
     match set {
         ScenarioSet::Split(split) => {
-            Ok(split.entries.iter().map(|e| ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed }).collect())
+            Ok(split.scenarios.iter().map(|e| ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed }).collect())
         }
         ScenarioSet::Dir(dir) => {
             let rd = std::fs::read_dir(dir).map_err(|source| EvalError::Io { path: dir.clone(), source })?;
@@ -121,7 +121,7 @@ pub fn evaluate_one(
         reason: e.to_string(),
     })?;
     let evaluation = metrics::evaluate(&history, scenario, &cfg.vehicle);
-    let result = ScenarioResult::new(scenario, kind.name(), evaluation.scores, &history);
+    let result = ScenarioResult::from_history(scenario, &history, evaluation.scores);
     Ok((result, history))
 }
 

@@ -18,6 +18,7 @@
 
 pub mod agents;
 pub mod ego;
+pub mod eval;
 pub mod geometry;
 pub mod history;
 pub mod import;

@@ -35,6 +35,13 @@ enum Command {
         /// Fixture root, e.g. `../shared/data/nuplan-metric-fixtures`.
         dir: PathBuf,
     },
+    /// Evaluate planners in closed loop on a split or a directory of scenarios and print the
+    /// paper's Table 1 and Table 2 layouts (JSON and CSV are written too).
+    Eval(cli::eval::EvalArgs),
+    /// Run one planner on one scenario and draw it: a PNG of one iteration or a GIF of the run.
+    Render(cli::eval::RenderArgs),
+    /// Make the hard20 split: PDM-Closed on 100 candidates per type, keep the 20 lowest per type.
+    MakeSplit(cli::eval::MakeSplitArgs),
     /// Generate scenarios: one (`--type`, `--seed`, `--out`) or a whole split (`--split`, `--out-dir`).
     Generate(cli::generate::GenerateArgs),
     /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
@@ -95,6 +102,9 @@ fn main() -> Result<()> {
         }
         Command::Import(args) => run_import(args),
         Command::Generate(args) => cli::generate::run(args),
+        Command::Eval(args) => cli::eval::run_eval(args),
+        Command::Render(args) => cli::eval::run_render(args),
+        Command::MakeSplit(args) => cli::eval::run_make_split(args),
     }
 }
 

@@ -60,6 +60,11 @@ pub fn attempt_seed(ty: ScenarioType, seed: u64, attempt: u32) -> u64 {
 }
 
 /// Builds and checks one candidate.
+/// The name of the generated scenario of `ty` with user seed `seed` (unique within a split).
+pub fn scenario_name(ty: ScenarioType, seed: u64) -> String {
+    format!("{}-{seed:016x}", ty.name())
+}
+
 pub fn generate_attempt(ty: ScenarioType, seed: u64, attempt: u32) -> Result<Scenario, String> {
     let _span = tracing::debug_span!("generate_attempt", %ty, seed, attempt).entered();
     let mut ctx = types::Ctx::new(ChaCha8Rng::seed_from_u64(attempt_seed(ty, seed, attempt)));

@@ -154,7 +154,7 @@ pub fn assemble(ty: ScenarioType, seed: u64, draft: Draft) -> Result<Scenario, S
     }
     Ok(Scenario {
         format_version: FORMAT_VERSION,
-        name: format!("{}-{seed:016x}", ty.name()),
+        name: super::scenario_name(ty, seed),
         source: ScenarioSource::Generated { seed },
         scenario_type: Some(ty),
         dt: DT,

@@ -1,0 +1,218 @@
+//! `asyncdriver-sim eval`, `render` and `make-split`: closed-loop runs of the shipped planners.
+
+use anyhow::{Context, Result, bail};
+use asyncdriver_sim::eval::{self, EvalOptions, PlannerKind, ScenarioSet};
+use asyncdriver_sim::render::{self, RenderOptions};
+use asyncdriver_sim::report::EvaluationReport;
+use asyncdriver_sim::scenario::Scenario;
+use asyncdriver_sim::scenarios::{self, splits};
+use asyncdriver_sim::simulation::{AgentMode, SimulationConfig};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum Mode {
+    /// IDM agents react to the ego (nuPlan closed_loop_reactive_agents).
+    Reactive,
+    /// Every agent replays its log.
+    NonReactive,
+}
+
+impl From<Mode> for AgentMode {
+    fn from(m: Mode) -> Self {
+        match m {
+            Mode::Reactive => AgentMode::Reactive,
+            Mode::NonReactive => AgentMode::NonReactive,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Planners to evaluate (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "log-replay,idm,pdm-closed")]
+    pub planner: Vec<PlannerKind>,
+    /// A split name (hard20, random20, hard20_candidates), a split file, or a directory of
+    /// scenario files.
+    #[arg(long, default_value = "hard20")]
+    pub split: String,
+    /// Worker threads (scenarios run in parallel).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Evaluate only shard i of n (`i/n`, 0-based): scenario k belongs to shard k mod n.
+    #[arg(long, default_value = "0/1", value_parser = parse_shard)]
+    pub shard: (usize, usize),
+    #[arg(long, value_enum, default_value = "reactive")]
+    pub mode: Mode,
+    /// Directory for report.json and report.csv (default: out/eval-<split>[-shard-i-of-n]).
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} is not i/n"))?;
+    let i: usize = i.parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
+    let n: usize = n.parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
+    if n == 0 || i >= n {
+        return Err(format!("shard {i}/{n}: need 0 <= i < n"));
+    }
+    Ok((i, n))
+}
+
+fn split_label(spec: &str) -> String {
+    Path::new(spec).file_stem().and_then(|s| s.to_str()).unwrap_or(spec).to_string()
+}
+
+pub fn run_eval(args: EvalArgs) -> Result<()> {
+    let set = eval::resolve_set(&args.split).map_err(anyhow::Error::msg)?;
+    let label = split_label(&args.split);
+    let opts = EvalOptions {
+        planners: args.planner.clone(),
+        jobs: args.jobs,
+        shard: args.shard,
+        simulation: SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() },
+        progress: !args.quiet,
+    };
+    let count = match &set {
+        ScenarioSet::Split(s) => s.scenarios.len(),
+        ScenarioSet::Dir(_) => 0,
+    };
+    eprintln!(
+        "evaluating {} on {label} ({} scenarios in the split, shard {}/{}, {} jobs, {} agents)",
+        args.planner.iter().map(|p| p.name()).collect::<Vec<_>>().join(", "),
+        count,
+        args.shard.0,
+        args.shard.1,
+        args.jobs,
+        match args.mode {
+            Mode::Reactive => "reactive",
+            Mode::NonReactive => "non-reactive",
+        }
+    );
+    let started = std::time::Instant::now();
+    let results = eval::evaluate_set(&set, &opts)?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let report = EvaluationReport::new(label.clone(), results)?;
+    let out_dir = args.out_dir.unwrap_or_else(|| {
+        let shard = if args.shard.1 > 1 { format!("-shard-{}-of-{}", args.shard.0, args.shard.1) } else { String::new() };
+        PathBuf::from(format!("out/eval-{label}{shard}"))
+    });
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    report.write_json(&out_dir.join("report.json"))?;
+    report.write_csv(&out_dir.join("report.csv"))?;
+    print!("{report}");
+    println!("wall time {elapsed:.1} s; report written to {}", out_dir.join("report.json").display());
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    /// A scenario file, or `TYPE:SEED` for a generated one (type id or name).
+    pub scenario: String,
+    #[arg(long, value_enum, default_value = "pdm-closed")]
+    pub planner: PlannerKind,
+    /// Output picture: `.png` (the frame at `--iteration`) or `.gif` (the whole run).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Iteration drawn into a PNG.
+    #[arg(long, default_value_t = 0)]
+    pub iteration: usize,
+    /// Draw every k-th iteration into a GIF.
+    #[arg(long, default_value_t = 2)]
+    pub stride: usize,
+    #[arg(long, value_enum, default_value = "reactive")]
+    pub mode: Mode,
+}
+
+/// Reads a scenario file or generates `TYPE:SEED`.
+pub fn load_scenario(spec: &str) -> Result<Scenario> {
+    let path = Path::new(spec);
+    if path.exists() {
+        return Scenario::read(path).map_err(Into::into);
+    }
+    let Some((ty, seed)) = spec.split_once(':') else {
+        bail!("{spec:?} is neither a scenario file nor TYPE:SEED");
+    };
+    let ty = super::generate::parse_type(ty)?;
+    let seed: u64 = seed.parse().with_context(|| format!("seed {seed:?} is not a number"))?;
+    Ok(scenarios::generate(ty, seed)?)
+}
+
+pub fn run_render(args: RenderArgs) -> Result<()> {
+    let scenario = Arc::new(load_scenario(&args.scenario)?);
+    let cfg = SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() };
+    let (result, history) = eval::evaluate_one(&scenario, args.planner, &cfg)?;
+    let opts = RenderOptions { gif_stride: args.stride, ..RenderOptions::default() };
+    match args.out.extension().and_then(|e| e.to_str()) {
+        Some("gif") => {
+            let frames = render::render_gif(&scenario, &history, &args.out, &opts)?;
+            eprintln!("wrote {} ({frames} frames)", args.out.display());
+        }
+        Some("png") => {
+            let sample = history
+                .samples
+                .get(args.iteration)
+                .with_context(|| format!("iteration {} is past the run's {} samples", args.iteration, history.samples.len()))?;
+            render::render_png(&scenario, sample, &args.out, &opts)?;
+            eprintln!("wrote {}", args.out.display());
+        }
+        _ => bail!("{}: the output must end in .png or .gif", args.out.display()),
+    }
+    println!("{} {} score {:.4} {:?}", result.planner, result.scenario, result.score, result.metrics);
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct MakeSplitArgs {
+    /// Candidate split (100 scenarios per type).
+    #[arg(long, default_value = "hard20_candidates")]
+    pub candidates: String,
+    /// Scenarios kept per type (the lowest PDM-Closed scores).
+    #[arg(long, default_value_t = 20)]
+    pub per_type: usize,
+    #[arg(long, default_value = "hard20")]
+    pub name: String,
+    /// Output split file (default: sim/splits/<name>.toml).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+}
+
+/// Hard20 exactly as the paper made it: run PDM-Closed on the candidates (100 per type) and keep
+/// the 20 lowest-scoring per type.
+pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
+    let candidates = splits::load_split(&args.candidates)?;
+    let opts = EvalOptions {
+        planners: vec![PlannerKind::PdmClosed],
+        jobs: args.jobs,
+        shard: (0, 1),
+        simulation: SimulationConfig::default(),
+        progress: true,
+    };
+    let results = eval::evaluate_set(&ScenarioSet::Split(candidates.clone()), &opts)?;
+    let by_name: std::collections::HashMap<&str, f64> = results.iter().map(|r| (r.scenario.as_str(), r.score)).collect();
+    let scores = candidates
+        .scenarios
+        .iter()
+        .map(|e| {
+            let name = scenarios::scenario_name(e.scenario_type, e.seed);
+            by_name.get(name.as_str()).copied().with_context(|| format!("no result for {name}"))
+        })
+        .collect::<Result<Vec<f64>>>()?;
+    let mut split = splits::select_hardest(&candidates, &scores, args.per_type)?;
+    split.name = args.name.clone();
+    split.description = format!(
+        "The {} lowest-scoring scenarios per type of PDM-Closed (reactive closed loop) among `{}`, made by `asyncdriver-sim make-split`.",
+        args.per_type, candidates.name
+    );
+    let out = args.out.unwrap_or_else(|| Path::new(splits::SPLITS_DIR).join(format!("{}.toml", args.name)));
+    splits::write_split(&out, &split)?;
+    let report = EvaluationReport::new(candidates.name.clone(), results)?;
+    print!("{report}");
+    println!("wrote {} ({} scenarios)", out.display(), split.scenarios.len());
+    Ok(())
+}
