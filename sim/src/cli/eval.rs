@@ -161,7 +161,10 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         }
         _ => bail!("{}: the output must end in .png or .gif", args.out.display()),
     }
-    println!("{} {} score {:.4} {:?}", result.planner, result.scenario, result.score, result.metrics);
+    println!("{} {} score {:.4}", result.planner, result.scenario, result.score);
+    println!("metrics: {}", serde_json::to_string(&result.metrics)?);
+    let evaluation = asyncdriver_sim::metrics::evaluate(&history, &scenario, &cfg.vehicle);
+    println!("details: {}", serde_json::to_string(&evaluation.details)?);
     Ok(())
 }
 
