@@ -3,4 +3,4 @@
 # Real-data and fixture tests read ../shared/data unless ASYNCDRIVER_DATA / ASYNCDRIVER_FIXTURES say otherwise.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo test --workspace --all-targets
+cargo test --workspace
