@@ -14,9 +14,11 @@
 //! - [`metrics`]: nuPlan's metrics, the scenario score and the fixture conformance runner.
 //! - [`scenarios`]: procedural scenario generator, type classifiers, splits.
 //! - [`planners`]: log replay, IDM, PDM-Closed.
+//! - [`bridge`]: a planner in another process drives the ego over iceoryx2.
 //! - [`report`], [`render`]: tables, JSON/CSV, shard merging, bird's-eye pictures.
 
 pub mod agents;
+pub mod bridge;
 pub mod ego;
 pub mod geometry;
 pub mod history;

@@ -39,6 +39,8 @@ enum Command {
     Generate(cli::generate::GenerateArgs),
     /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
     Import(ImportArgs),
+    /// Run scenarios closed loop against a planner in another process (iceoryx2 bridge).
+    Serve(cli::serve::ServeArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -95,6 +97,7 @@ fn main() -> Result<()> {
         }
         Command::Import(args) => run_import(args),
         Command::Generate(args) => cli::generate::run(args),
+        Command::Serve(args) => cli::serve::run(args),
     }
 }
 
