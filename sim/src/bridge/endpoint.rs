@@ -40,11 +40,19 @@ pub struct PlannerEndpoint<S: Service> {
 impl<S: Service> PlannerEndpoint<S> {
     /// Opens (or creates) `<prefix>/scene` and `<prefix>/trajectory`.
     pub fn open(prefix: &str) -> Result<Self, BridgeError> {
-        let node =
-            NodeBuilder::new().create::<S>().map_err(|e| BridgeError::Setup(format!("creating the iceoryx2 node: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .create::<S>()
+            .map_err(|e| BridgeError::Setup(format!("creating the iceoryx2 node: {e:?}")))?;
         let scenes = transport::open_subscriber::<_, SceneFrame>(&node, &Topic::Scene.service_name(prefix))?;
         let plans = transport::open_publisher::<_, PlannedTrajectory>(&node, &Topic::Trajectory.service_name(prefix))?;
-        Ok(Self { node, scenes, plans, frame: SceneFrame::boxed_zeroed(), next_seq: 1, stats: EndpointStats::default() })
+        Ok(Self {
+            node,
+            scenes,
+            plans,
+            frame: SceneFrame::boxed_zeroed(),
+            next_seq: 1,
+            stats: EndpointStats::default(),
+        })
     }
 
     /// Sleeps `d` through `Node::wait`; true when SIGINT/SIGTERM was received.
@@ -77,7 +85,12 @@ impl<S: Service> PlannerEndpoint<S> {
     }
 
     /// Stamps `plan` (seq, wall time, scene wait and total time from `received`) and publishes it.
-    pub fn answer(&mut self, mut plan: PlannedTrajectory, received: Instant, scene_timestamp_us: u64) -> Result<(), BridgeError> {
+    pub fn answer(
+        &mut self,
+        mut plan: PlannedTrajectory,
+        received: Instant,
+        scene_timestamp_us: u64,
+    ) -> Result<(), BridgeError> {
         plan.seq = self.next_seq;
         self.next_seq += 1;
         plan.timestamp_us = unix_time_us();

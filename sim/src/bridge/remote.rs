@@ -222,8 +222,8 @@ fn open_service<T: asyncdriver_protocol::Message>(
     node: &Node<SimService>,
     name: &str,
 ) -> Result<PubSubFactory<SimService, T, ()>, BridgeError> {
-    let service_name = ServiceName::new(name)
-        .map_err(|e| BridgeError::Setup(format!("invalid service name {name:?}: {e:?}")))?;
+    let service_name =
+        ServiceName::new(name).map_err(|e| BridgeError::Setup(format!("invalid service name {name:?}: {e:?}")))?;
     // Same settings as `asyncdriver_protocol::transport`, so either side may create the service.
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
@@ -506,10 +506,9 @@ impl Planner for RemotePlanner {
                 Some(a) => Ok(plan_to_trajectory(a, &p)),
                 None => Err(PlannerError::Failed(format!("no frame state kept for scene {}", p.scene_seq))),
             },
-            Exchange::Miss => Err(PlannerError::Failed(format!(
-                "no valid answer to scene tick {} by the deadline",
-                input.iteration
-            ))),
+            Exchange::Miss => {
+                Err(PlannerError::Failed(format!("no valid answer to scene tick {} by the deadline", input.iteration)))
+            }
             Exchange::Terminated => Err(PlannerError::Failed("terminated by signal".into())),
         }
     }

@@ -127,12 +127,17 @@ impl FramePath {
             let (a, b) = (self.points[i], self.points[i + 1]);
             let d = [b[0] - a[0], b[1] - a[1]];
             let len2 = d[0] * d[0] + d[1] * d[1];
-            let t = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let t =
+                if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
             let q = [a[0] + t * d[0], a[1] + t * d[1]];
             let dist = (p[0] - q[0]).hypot(p[1] - q[1]);
             if dist < best.distance {
                 let s = self.s[i] + t * (self.s[i + 1] - self.s[i]);
-                best = PathProjection { s, distance: dist, heading: self.headings[i] + t * (self.headings[i + 1] - self.headings[i]) };
+                best = PathProjection {
+                    s,
+                    distance: dist,
+                    heading: self.headings[i] + t * (self.headings[i + 1] - self.headings[i]),
+                };
             }
         }
         best
@@ -245,7 +250,13 @@ impl FrameIdmPlanner {
             s += ds;
             v = nv;
             let [x, y, h] = path.pose_at(s);
-            *pose = PlannedPose { x: x as f32, y: y as f32, heading: h as f32, speed: v as f32, acceleration: accel as f32 };
+            *pose = PlannedPose {
+                x: x as f32,
+                y: y as f32,
+                heading: h as f32,
+                speed: v as f32,
+                acceleration: accel as f32,
+            };
         }
         out
     }
