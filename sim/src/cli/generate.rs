@@ -74,3 +74,4 @@ pub fn run(args: GenerateArgs) -> Result<()> {
     }
     Ok(())
 }
+
