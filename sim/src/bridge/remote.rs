@@ -212,6 +212,9 @@ pub struct RemotePlanner {
     slot_end: Option<Instant>,
     stats: BridgeStats,
     round_trip_s: Vec<f64>,
+    /// Counters and round trips of every [`Self::take_stats`] so far.
+    totals: BridgeStats,
+    all_round_trip_s: Vec<f64>,
     terminated: bool,
     /// The answer to the frame being waited for arrived and was invalid (lock-step: no point
     /// waiting further, a planner answers each frame once).
@@ -264,6 +267,8 @@ impl RemotePlanner {
             slot_end: None,
             stats: BridgeStats::default(),
             round_trip_s: Vec::new(),
+            totals: BridgeStats::default(),
+            all_round_trip_s: Vec::new(),
             terminated,
             own_rejected: false,
         })
@@ -310,8 +315,20 @@ impl RemotePlanner {
         let mut stats = std::mem::take(&mut self.stats);
         stats.round_trip = LatencySummary::from_seconds(&self.round_trip_s);
         stats.terminated = self.terminated;
-        self.round_trip_s.clear();
+        self.totals.accumulate(&stats);
+        self.all_round_trip_s.append(&mut self.round_trip_s);
         stats
+    }
+
+    /// Everything since creation: the sum of all [`Self::take_stats`] results plus the counters
+    /// not yet taken, with the round-trip summary over all ticks.
+    pub fn total_stats(&self) -> BridgeStats {
+        let mut total = self.totals.clone();
+        total.accumulate(&self.stats);
+        let all: Vec<f64> = self.all_round_trip_s.iter().chain(&self.round_trip_s).copied().collect();
+        total.round_trip = LatencySummary::from_seconds(&all);
+        total.terminated = self.terminated;
+        total
     }
 
     /// Sleeps through `Node::wait`; true when a termination was requested.
@@ -517,4 +534,38 @@ impl Planner for RemotePlanner {
 /// Seconds as whole microseconds, saturating (for the `u32` timing fields of the protocol).
 pub fn duration_us_u32(d: Duration) -> u32 {
     (d.as_secs_f64() * US_PER_S).min(u32::MAX as f64) as u32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_accumulate_counters_and_summaries_cover_the_samples() {
+        let mut a = BridgeStats { frames_published: 3, misses: 1, invalid_answers: 2, ..BridgeStats::default() };
+        let b = BridgeStats { frames_published: 4, stale_answers: 5, terminated: true, ..BridgeStats::default() };
+        a.accumulate(&b);
+        assert_eq!((a.frames_published, a.misses, a.invalid_answers, a.stale_answers), (7, 1, 2, 5));
+        assert!(a.terminated);
+        let s = LatencySummary::from_seconds(&[0.001, 0.002, 0.003]);
+        assert_eq!((s.p50_ms, s.max_ms), (2.0, 3.0));
+        assert_eq!(LatencySummary::from_seconds(&[]), LatencySummary::default());
+        assert!(a.to_string().contains("| misses | 1 |"));
+    }
+
+    #[test]
+    fn no_planner_is_a_typed_error_and_a_lone_exchange_misses() {
+        let prefix = format!("adunit-{}-lone", std::process::id());
+        let cfg =
+            BridgeConfig { service_prefix: prefix, deadline: Duration::from_millis(5), ..BridgeConfig::default() };
+        let mut remote = RemotePlanner::new(cfg).unwrap();
+        assert!(!remote.planner_connected());
+        assert!(matches!(remote.wait_for_planner(Duration::ZERO), Err(BridgeError::NoPlanner { .. })));
+        let mut frame = SceneFrame::boxed_zeroed();
+        assert_eq!(remote.exchange(&mut frame, &EgoState::default()).unwrap(), Exchange::Miss);
+        assert_eq!(frame.seq, 1);
+        let stats = remote.take_stats();
+        assert_eq!((stats.frames_published, stats.misses, stats.misses_planner_absent), (1, 1, 1));
+        assert_eq!(remote.total_stats().misses, 1);
+    }
 }

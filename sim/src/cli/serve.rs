@@ -81,11 +81,9 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let sim = SimulationConfig::default();
     let mut results = Vec::new();
     let mut per_scenario: Vec<(String, BridgeStats)> = Vec::new();
-    let mut total = BridgeStats::default();
     for sc in &scenarios {
         let history = run_scenario(sc, &mut planner, &sim)?;
         let stats = planner.take_stats();
-        total.accumulate(&stats);
         if planner.terminated() {
             eprintln!("terminated by signal during {}; its result is discarded", sc.name);
             break;
@@ -103,7 +101,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
             report.write_json(out)?;
         }
     }
-    println!("\n{total}");
+    println!("\n{}", planner.total_stats());
     if let Some(path) = &args.stats_out {
         let rows: Vec<ScenarioStats> =
             per_scenario.iter().map(|(s, b)| ScenarioStats { scenario: s, bridge: b }).collect();
