@@ -46,6 +46,8 @@ enum Command {
     Generate(cli::generate::GenerateArgs),
     /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
     Import(ImportArgs),
+    /// Run scenarios closed loop against a planner in another process (iceoryx2 bridge).
+    Serve(cli::serve::ServeArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -105,6 +107,7 @@ fn main() -> Result<()> {
         Command::Eval(args) => cli::eval::run_eval(args),
         Command::Render(args) => cli::eval::run_render(args),
         Command::MakeSplit(args) => cli::eval::run_make_split(args),
+        Command::Serve(args) => cli::serve::run(args),
     }
 }
 
