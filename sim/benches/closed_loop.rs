@@ -71,7 +71,7 @@ fn main() {
     let mut rows = Vec::new();
     for (mode, label) in [(AgentMode::Reactive, "reactive"), (AgentMode::NonReactive, "non-reactive")] {
         let cfg = SimulationConfig { mode, ..SimulationConfig::default() };
-        for kind in PlannerKind::ALL {
+        for kind in PlannerKind::BASELINES {
             if mode == AgentMode::NonReactive && kind != PlannerKind::LogReplay {
                 continue;
             }

@@ -3,6 +3,8 @@
 use crate::history::SimulationHistory;
 use crate::metrics;
 use crate::planner::Planner;
+use crate::observation::ObservationConfig;
+use crate::planners::frame_idm::{FrameIdmAdapter, FrameIdmParams, FrameIdmPlanner};
 use crate::planners::idm::IdmPlanner;
 use crate::planners::log_replay::LogReplayPlanner;
 use crate::planners::pdm_closed::PdmClosedPlanner;
@@ -23,16 +25,20 @@ pub enum PlannerKind {
     LogReplay,
     Idm,
     PdmClosed,
+    /// IDM along the `SceneFrame`'s reference path, seeing only the frame (the bridge's planner).
+    FrameIdm,
 }
 
 impl PlannerKind {
-    pub const ALL: [PlannerKind; 3] = [PlannerKind::LogReplay, PlannerKind::Idm, PlannerKind::PdmClosed];
+    /// The baselines the paper compares against (log replay is the expert).
+    pub const BASELINES: [PlannerKind; 3] = [PlannerKind::LogReplay, PlannerKind::Idm, PlannerKind::PdmClosed];
 
     pub fn name(self) -> &'static str {
         match self {
             PlannerKind::LogReplay => "log-replay",
             PlannerKind::Idm => "idm",
             PlannerKind::PdmClosed => "pdm-closed",
+            PlannerKind::FrameIdm => "frame-idm",
         }
     }
 
@@ -42,6 +48,10 @@ impl PlannerKind {
             PlannerKind::LogReplay => Box::new(LogReplayPlanner::from_scenario(scenario)),
             PlannerKind::Idm => Box::new(IdmPlanner::default()),
             PlannerKind::PdmClosed => Box::new(PdmClosedPlanner::default()),
+            PlannerKind::FrameIdm => Box::new(FrameIdmAdapter::new(
+                FrameIdmPlanner::new(FrameIdmParams::default()),
+                ObservationConfig::simulation(),
+            )),
         }
     }
 }
