@@ -97,7 +97,8 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
     let elapsed = started.elapsed().as_secs_f64();
     let report = EvaluationReport::new(label.clone(), results)?;
     let out_dir = args.out_dir.unwrap_or_else(|| {
-        let shard = if args.shard.1 > 1 { format!("-shard-{}-of-{}", args.shard.0, args.shard.1) } else { String::new() };
+        let shard =
+            if args.shard.1 > 1 { format!("-shard-{}-of-{}", args.shard.0, args.shard.1) } else { String::new() };
         PathBuf::from(format!("out/eval-{label}{shard}"))
     });
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
@@ -152,10 +153,9 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
             eprintln!("wrote {} ({frames} frames)", args.out.display());
         }
         Some("png") => {
-            let sample = history
-                .samples
-                .get(args.iteration)
-                .with_context(|| format!("iteration {} is past the run's {} samples", args.iteration, history.samples.len()))?;
+            let sample = history.samples.get(args.iteration).with_context(|| {
+                format!("iteration {} is past the run's {} samples", args.iteration, history.samples.len())
+            })?;
             render::render_png(&scenario, sample, &args.out, &opts)?;
             eprintln!("wrote {}", args.out.display());
         }
@@ -197,7 +197,8 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
         progress: true,
     };
     let results = eval::evaluate_set(&ScenarioSet::Split(candidates.clone()), &opts)?;
-    let by_name: std::collections::HashMap<&str, f64> = results.iter().map(|r| (r.scenario.as_str(), r.score)).collect();
+    let by_name: std::collections::HashMap<&str, f64> =
+        results.iter().map(|r| (r.scenario.as_str(), r.score)).collect();
     let scores = candidates
         .scenarios
         .iter()

@@ -1,4 +1,4 @@
 //! Subcommand implementations of the `asyncdriver-sim` binary.
 
-pub mod generate;
 pub mod eval;
+pub mod generate;

@@ -35,7 +35,14 @@ const STOP_LINE_SETBACK: f64 = 1.0;
 /// Depth of a stop-line polygon along the lane (m).
 const STOP_LINE_DEPTH: f64 = 0.5;
 /// Kerb radius margin added to the intersection box beyond the crossing road's width (m).
-const CORNER_MARGIN: f64 = 2.0;
+/// Together with the crosswalk and stop-line setbacks it sets the tangent length of the
+/// tightest right turn (rightmost lane into the rightmost lane of the widest crossing road):
+/// 0.5·[`LANE_WIDTH`] + 6 + 5.5 = 13.25 m, which gives a minimum radius of about 10.4 m with
+/// the clothoid ramps of [`turn_curve`], as on urban corners where a car turns right at
+/// 4–5 m/s; left turns sweep across the box and come out wider (about 13 m and more).
+const CORNER_MARGIN: f64 = 6.0;
+/// Smallest turning radius any intersection connector has (m).
+pub const MIN_TURN_RADIUS: f64 = 10.0;
 /// Depth of a pickup/drop-off lay-by outside the rightmost lane (m).
 pub const LAYBY_DEPTH: f64 = 3.0;
 /// Lateral distance of a sidewalk path from the road edge (m).
@@ -495,7 +502,9 @@ pub fn turn_curve(a: Pose, b: Pose) -> Polyline {
     let t1 = (d[0] * ub[1] - d[1] * ub[0]) / det;
     let t2 = (ua[0] * d[1] - ua[1] * d[0]) / det;
     // Unit-scale symmetric curve turning by delta: ramp fraction of the length at each end.
-    const RAMP: f64 = 0.35;
+    // Fraction of the length spent ramping curvature at each end: long enough for a smooth
+    // steering input, short enough not to sharpen the central arc much beyond the circle's.
+    const RAMP: f64 = 0.25;
     const N: usize = 200;
     let k_max = delta / (1.0 - RAMP);
     let unit = |scale: f64| {
@@ -753,10 +762,11 @@ mod tests {
     #[test]
     fn intersection_connectors_meet_their_lanes() {
         let mut b = MapBuilder::new();
+        // The widest road has 3 lanes: its rightmost arriving lane turns right tightest.
         let arms = cross_arms(0.4, Some(3), |k| ArmSpec {
             angle: 0.0,
-            lanes_in: 1 + k % 2,
-            lanes_out: 2,
+            lanes_in: 1 + k,
+            lanes_out: 2 + k / 2,
             length_in: 100.0,
             length_out: 150.0,
             speed_limit: 12.0,
@@ -781,7 +791,14 @@ mod tests {
             assert!(map.stop_lines.iter().any(|s| s.lane == ci.lane));
             // Curvature stays bounded (no kinks) along the connector.
             let ks = l.centerline.curvatures();
-            assert!(ks.iter().all(|k| k.abs() < 0.25), "connector {} max curvature too high", ci.lane);
+            let k_max = ks.iter().fold(0.0f64, |m, k| m.max(k.abs()));
+            assert!(
+                k_max < 1.0 / MIN_TURN_RADIUS,
+                "connector {} ({:?}) radius {:.1} m",
+                ci.lane,
+                ci.movement,
+                1.0 / k_max
+            );
         }
     }
 }

@@ -222,12 +222,30 @@ fn platoon(
     v_des: f64,
     spacing: (f64, f64),
 ) -> Vec<usize> {
+    platoon_tuned(ctx, world, path, s_lo, s_hi, v, v_des, spacing, |_, _| {})
+}
+
+/// [`platoon`] whose drivers' IDM parameters are adjusted by `tune` before their initial gaps
+/// are drawn, so that every car starts at the gap its own parameters ask for.
+#[allow(clippy::too_many_arguments)]
+fn platoon_tuned(
+    ctx: &mut Ctx,
+    world: &mut World,
+    path: usize,
+    s_lo: f64,
+    s_hi: f64,
+    v: f64,
+    v_des: f64,
+    spacing: (f64, f64),
+    tune: impl Fn(&mut Ctx, &mut IdmParams),
+) -> Vec<usize> {
     let mut out = vec![];
     let mut rear = s_hi + 2.5;
     loop {
         let (len, wid) = ctx.car();
         let draw = ctx.u(0.9, 1.05);
-        let p = ctx.idm(v_des * draw);
+        let mut p = ctx.idm(v_des * draw);
+        tune(ctx, &mut p);
         let gap = (p.min_gap + v * p.headway) * ctx.u(spacing.0, spacing.1);
         let s = rear - gap - len / 2.0;
         if s < s_lo {
@@ -583,25 +601,36 @@ fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
     let c = build_corridor(&mut b, &spec);
     let map_view = b.indexed_view();
     let mut world = World::new();
-    let j = ctx.int(1, 2);
+    // The second lane from the centre line: one forward lane and the nearest oncoming lane on
+    // one side, two forward lanes on the other, so that enough neighbours are within 8 m
+    // without anyone tailgating.
+    let j = 1;
     let path = world.path(&map_view, &c.forward[j]);
-    let v_t = ctx.u(6.8, 9.0).min(spec.speed_limit * 0.95);
+    let v_t = ctx.u(6.6, 8.5).min(spec.speed_limit * 0.95);
     let s0 = ctx.u(150.0, 200.0);
     let mut p = ctx.expert(v_t + 1.0);
-    p.idm.headway = ctx.u(0.6, 0.8);
-    p.idm.min_gap = 1.5;
+    // Human following in dense traffic: about 1.3–1.6 s plus 2 m, not bumper to bumper.
+    p.idm.headway = ctx.u(1.3, 1.6);
+    p.idm.min_gap = ctx.u(2.0, 2.5);
     ctx.note(format!("dense traffic at {v_t:.1} m/s on 4 lanes, expert in lane {j}"));
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
     for jj in 0..c.forward.len() {
         let pp = world.path(&map_view, &c.forward[jj]);
         let v = v_t * ctx.u(0.97, 1.03);
-        let ids = platoon(ctx, &mut world, pp, s0 - 60.0, s0 + 200.0, v, v * 1.1, (0.5, 0.75));
-        for &i in &ids {
-            if let Model::Idm(ip) = &mut world.vehicles[i].model {
-                ip.headway = ctx.u(0.6, 0.9);
-                ip.min_gap = ctx.u(1.5, 2.0);
-            }
-        }
+        let ids = if jj == j {
+            // The expert's lane keeps gaps at least as long as a reactive agent's desired gap
+            // (1 m + 1.5 s, fact sheet §6.1), so that when the log is replayed no agent ahead
+            // brakes below its logged speed into the expert's path.
+            platoon_tuned(ctx, &mut world, pp, s0 - 60.0, s0 + 200.0, v, v * 1.1, (1.0, 1.15), |ctx, ip| {
+                ip.headway = ctx.u(1.5, 1.9);
+                ip.min_gap = ctx.u(2.0, 3.0);
+            })
+        } else {
+            platoon_tuned(ctx, &mut world, pp, s0 - 60.0, s0 + 200.0, v, v * 1.1, (1.0, 1.15), |ctx, ip| {
+                ip.headway = ctx.u(1.0, 1.5);
+                ip.min_gap = ctx.u(1.8, 2.6);
+            })
+        };
         // Lane heads set the pace.
         if let Some(&head) = ids.first()
             && let Model::Idm(ip) = &mut world.vehicles[head].model
@@ -609,7 +638,9 @@ fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
             ip.v_des = v;
         }
     }
-    clear_around(&mut world, path, s0 - ego_len / 2.0 - 2.5, s0 + ego_len / 2.0 + 2.5);
+    // Room for the expert at its own following distance behind the car ahead of it.
+    let gap_ahead = p.idm.min_gap + v_t * p.idm.headway;
+    clear_around(&mut world, path, s0 - ego_len / 2.0 - 4.0, s0 + ego_len / 2.0 + gap_ahead);
     for jj in 0..c.backward.len() {
         let pp = world.path(&map_view, &c.backward[jj]);
         let v = ctx.u(6.0, 10.0).min(spec.speed_limit);
