@@ -74,4 +74,3 @@ pub fn run(args: GenerateArgs) -> Result<()> {
     }
     Ok(())
 }
-

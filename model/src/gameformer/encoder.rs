@@ -1,0 +1,353 @@
+//! Scene encoder (fact sheet §2.1): LSTM agent encoders, vector map encoders and the fusion
+//! transformer over `[ego | 20 neighbours | 200 lane tokens | 15 crosswalk tokens]`.
+
+use asyncdriver_protocol::dims;
+use candle_core::{D, DType, IndexOp, Module, ModuleT, Result, Tensor};
+use candle_nn::{Dropout, Linear, VarBuilder};
+
+use super::config::GameFormerConfig;
+use super::layers::{FeedForward, LayerNorm, MultiHeadAttention, linear, linear_nd, mask_bias, sinusoidal_encoding};
+
+/// Channels of an actor's state that the decoder uses as its current state and that decide
+/// whether a neighbour slot is empty: x, y, heading, vx, vy (the first five of both the ego
+/// and the neighbour layouts).
+pub const ACTOR_STATE_CHANNELS: usize = 5;
+const _: () = assert!(dims::ego::VY + 1 == ACTOR_STATE_CHANNELS && dims::neighbor::VY + 1 == ACTOR_STATE_CHANNELS);
+
+/// A stacked unidirectional LSTM, batch first, PyTorch gate order (input, forget, cell, output)
+/// and parameter names (`weight_ih_l{k}`, `weight_hh_l{k}`, `bias_ih_l{k}`, `bias_hh_l{k}`).
+#[derive(Debug, Clone)]
+pub struct Lstm {
+    layers: Vec<LstmLayer>,
+    hidden: usize,
+}
+
+#[derive(Debug, Clone)]
+struct LstmLayer {
+    /// `(D_in, 4h)`, transposed once at load.
+    w_ih_t: Tensor,
+    /// `(h, 4h)`.
+    w_hh_t: Tensor,
+    /// `(4h,)` each. Kept apart (not summed at load) so that an optimiser updating the
+    /// variables in place is seen by the next forward pass.
+    b_ih: Tensor,
+    b_hh: Tensor,
+}
+
+impl Lstm {
+    pub fn load(vb: VarBuilder, input: usize, hidden: usize, layers: usize) -> Result<Self> {
+        // PyTorch's LSTM initialisation: U(−1/√h, 1/√h) for every parameter.
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        let layers = (0..layers)
+            .map(|k| {
+                let d_in = if k == 0 { input } else { hidden };
+                let w_ih = vb.get_with_hints((4 * hidden, d_in), &format!("weight_ih_l{k}"), init)?;
+                let w_hh = vb.get_with_hints((4 * hidden, hidden), &format!("weight_hh_l{k}"), init)?;
+                let b_ih = vb.get_with_hints(4 * hidden, &format!("bias_ih_l{k}"), init)?;
+                let b_hh = vb.get_with_hints(4 * hidden, &format!("bias_hh_l{k}"), init)?;
+                Ok(LstmLayer { w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { layers, hidden })
+    }
+
+    /// `(N, T, D_in)` → the last layer's hidden state at the last step, `(N, h)`.
+    pub fn forward_last(&self, xs: &Tensor) -> Result<Tensor> {
+        let (n, t, _) = xs.dims3()?;
+        let h_dim = self.hidden;
+        let mut seq = xs.clone();
+        let mut last = None;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let keep_seq = k + 1 < self.layers.len();
+            // Input projections of every step in one matmul: (N, T, 4h).
+            let d_in = seq.dim(2)?;
+            let bias = (&layer.b_ih + &layer.b_hh)?;
+            let x_proj =
+                seq.reshape((n * t, d_in))?.matmul(&layer.w_ih_t)?.broadcast_add(&bias)?.reshape((n, t, 4 * h_dim))?;
+            let mut h = Tensor::zeros((n, h_dim), xs.dtype(), xs.device())?;
+            let mut c = h.clone();
+            let mut outputs = Vec::with_capacity(if keep_seq { t } else { 0 });
+            for step in 0..t {
+                let gates = (x_proj.i((.., step))? + h.matmul(&layer.w_hh_t)?)?;
+                // One sigmoid over all four blocks (the cell block's is unused) is cheaper
+                // than four separate launches.
+                let sig = candle_nn::ops::sigmoid(&gates)?;
+                let input_gate = sig.narrow(1, 0, h_dim)?;
+                let forget_gate = sig.narrow(1, h_dim, h_dim)?;
+                let cell = gates.narrow(1, 2 * h_dim, h_dim)?.tanh()?;
+                let output_gate = sig.narrow(1, 3 * h_dim, h_dim)?;
+                c = ((forget_gate * &c)? + (input_gate * cell)?)?;
+                h = (output_gate * c.tanh()?)?;
+                if keep_seq {
+                    outputs.push(h.clone());
+                }
+            }
+            if keep_seq {
+                seq = Tensor::stack(&outputs, 1)?;
+            }
+            last = Some(h);
+        }
+        match last {
+            Some(h) => Ok(h),
+            None => candle_core::bail!("Lstm without layers"),
+        }
+    }
+}
+
+/// Encodes an actor's history: a 2-layer LSTM, output = hidden state at the current step.
+#[derive(Debug, Clone)]
+pub struct AgentEncoder {
+    motion: Lstm,
+}
+
+impl AgentEncoder {
+    /// Layers of the reference's agent LSTM.
+    pub const LAYERS: usize = 2;
+
+    pub fn load(vb: VarBuilder, input: usize, d_model: usize) -> Result<Self> {
+        Ok(Self { motion: Lstm::load(vb.pp("motion"), input, d_model, Self::LAYERS)? })
+    }
+
+    /// `(N, T, D)` → `(N, d)`.
+    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.motion.forward_last(xs)
+    }
+}
+
+/// Encodes polylines into tokens: per-point MLP `D → 64 → 128 → d` (ReLU), plus a sinusoidal
+/// encoding of the point index, dropout, then a max-pool over consecutive groups of
+/// `map_group` points. A token is padding when any point of its group has x == 0 exactly (the
+/// reference's rule; zero rows are how the observation marks missing elements).
+#[derive(Debug, Clone)]
+pub struct VectorMapEncoder {
+    fc1: Linear,
+    fc2: Linear,
+    fc3: Linear,
+    /// `(P, d)`.
+    position: Tensor,
+    dropout: Dropout,
+    group: usize,
+}
+
+impl VectorMapEncoder {
+    pub fn load(vb: VarBuilder, cfg: &GameFormerConfig, point_dim: usize, points: usize) -> Result<Self> {
+        let [h1, h2] = cfg.map_mlp_dims;
+        let vb_net = vb.pp("point_net");
+        Ok(Self {
+            fc1: linear(point_dim, h1, vb_net.pp("fc1"))?,
+            fc2: linear(h1, h2, vb_net.pp("fc2"))?,
+            fc3: linear(h2, cfg.d_model, vb_net.pp("fc3"))?,
+            position: sinusoidal_encoding(points, cfg.d_model, vb.device())?.to_dtype(vb.dtype())?,
+            dropout: Dropout::new(cfg.dropout),
+            group: cfg.map_group,
+        })
+    }
+
+    /// `(B, E, P, D)` → tokens `(B, E·P/group, d)` and padding mask `(B, E·P/group)` (1.0 =
+    /// padding).
+    pub fn forward_t(&self, xs: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let (b, e, p, _) = xs.dims4()?;
+        let groups = p / self.group;
+        let h = linear_nd(&self.fc1, xs)?.relu()?;
+        let h = linear_nd(&self.fc2, &h)?.relu()?;
+        let h = linear_nd(&self.fc3, &h)?.broadcast_add(&self.position)?;
+        let h = self.dropout.forward(&h, train)?;
+        let d = h.dim(D::Minus1)?;
+        let tokens = h.reshape((b, e, groups, self.group, d))?.max(3)?.reshape((b, e * groups, d))?;
+        let mask = xs
+            .i((.., .., .., dims::polyline::X))?
+            .eq(0.0)?
+            .to_dtype(xs.dtype())?
+            .reshape((b, e, groups, self.group))?
+            .max(D::Minus1)?
+            .reshape((b, e * groups))?;
+        Ok((tokens, mask))
+    }
+}
+
+/// `nn.TransformerEncoderLayer` (post-norm, GELU, dropout): `x = LN(x + Drop(SA(x)))`,
+/// `x = LN(x + FFN(x))`.
+#[derive(Debug, Clone)]
+pub struct FusionLayer {
+    attention: MultiHeadAttention,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    ffn: FeedForward,
+    dropout: Dropout,
+}
+
+impl FusionLayer {
+    pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
+        Ok(Self {
+            attention: MultiHeadAttention::load(vb.pp("self_attn"), cfg.d_model, cfg.heads, cfg.dropout)?,
+            norm1: LayerNorm::load(vb.pp("norm1"), cfg.d_model)?,
+            norm2: LayerNorm::load(vb.pp("norm2"), cfg.d_model)?,
+            ffn: FeedForward::load(vb.pp("ffn"), cfg.d_model, cfg.ffn_dim, cfg.dropout)?,
+            dropout: Dropout::new(cfg.dropout),
+        })
+    }
+
+    /// `(B, T, d)`, bias `(B, 1, 1, T)` → `(B, T, d)`.
+    pub fn forward_t(&self, xs: &Tensor, bias: &Tensor, train: bool) -> Result<Tensor> {
+        let attn = self.attention.forward_t(xs, xs, Some(bias), train)?;
+        let xs = self.norm1.forward(&(xs + self.dropout.forward(&attn, train)?)?)?;
+        self.norm2.forward(&(&xs + self.ffn.forward_t(&xs, train)?)?)
+    }
+}
+
+/// What the encoder hands to the decoder.
+#[derive(Debug, Clone)]
+pub struct EncoderOutput {
+    /// `(B, 21, 5)`: current (x, y, heading, vx, vy) of the ego and the 20 neighbour slots.
+    pub current_states: Tensor,
+    /// `(B, 236, d)`: fused scene tokens.
+    pub encoding: Tensor,
+    /// `(B, 236)`: 1.0 where the token is padding.
+    pub mask: Tensor,
+}
+
+/// The scene encoder.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    ego_encoder: AgentEncoder,
+    agent_encoder: AgentEncoder,
+    lane_encoder: VectorMapEncoder,
+    crosswalk_encoder: VectorMapEncoder,
+    layers: Vec<FusionLayer>,
+}
+
+impl Encoder {
+    pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
+        Ok(Self {
+            ego_encoder: AgentEncoder::load(vb.pp("ego_encoder"), dims::EGO_CHANNELS, cfg.d_model)?,
+            agent_encoder: AgentEncoder::load(vb.pp("agent_encoder"), dims::NEIGHBOR_CHANNELS, cfg.d_model)?,
+            lane_encoder: VectorMapEncoder::load(vb.pp("lane_encoder"), cfg, dims::LANE_CHANNELS, dims::LANE_POINTS)?,
+            crosswalk_encoder: VectorMapEncoder::load(
+                vb.pp("crosswalk_encoder"),
+                cfg,
+                dims::CROSSWALK_CHANNELS,
+                dims::CROSSWALK_POINTS,
+            )?,
+            layers: (0..cfg.encoder_layers)
+                .map(|i| FusionLayer::load(vb.pp(format!("fusion.{i}")), cfg))
+                .collect::<Result<Vec<_>>>()?,
+        })
+    }
+
+    /// ego `(B, 21, 7)`, neighbours `(B, 20, 21, 11)`, lanes `(B, 40, 50, 7)`, crosswalks
+    /// `(B, 5, 30, 3)`.
+    ///
+    /// Actor mask: a neighbour slot is padding when x + y + heading + vx + vy of its current
+    /// frame sum to 0 (the reference's rule). The ego is never masked, unlike the reference, in
+    /// which a standing ego (at the origin by construction, heading 0, speed 0) is masked from
+    /// every attention. The ego is always present, and keeping its token also guarantees every
+    /// query at least one valid key.
+    pub fn forward_t(
+        &self,
+        ego: &Tensor,
+        neighbors: &Tensor,
+        lanes: &Tensor,
+        crosswalks: &Tensor,
+        train: bool,
+    ) -> Result<EncoderOutput> {
+        let _span = tracing::trace_span!("gameformer_encoder").entered();
+        let (b, n, t, c) = neighbors.dims4()?;
+        let encoded_ego = self.ego_encoder.forward(ego)?.unsqueeze(1)?;
+        let encoded_neighbors = self.agent_encoder.forward(&neighbors.reshape((b * n, t, c))?)?.reshape((b, n, ()))?;
+        let actors = Tensor::cat(&[&encoded_ego, &encoded_neighbors], 1)?;
+
+        let ego_now = ego.i((.., t - 1, ..ACTOR_STATE_CHANNELS))?.unsqueeze(1)?;
+        let neighbors_now = neighbors.i((.., .., t - 1, ..ACTOR_STATE_CHANNELS))?;
+        let current_states = Tensor::cat(&[&ego_now, &neighbors_now], 1)?.contiguous()?;
+        let neighbor_mask = neighbors_now.sum(D::Minus1)?.eq(0.0)?.to_dtype(DType::F32)?;
+        let ego_mask = Tensor::zeros((b, 1), DType::F32, ego.device())?;
+
+        let (lane_tokens, lane_mask) = self.lane_encoder.forward_t(lanes, train)?;
+        let (crosswalk_tokens, crosswalk_mask) = self.crosswalk_encoder.forward_t(crosswalks, train)?;
+
+        let mut encoding = Tensor::cat(&[&actors, &lane_tokens, &crosswalk_tokens], 1)?;
+        let mask = Tensor::cat(
+            &[&ego_mask, &neighbor_mask, &lane_mask.to_dtype(DType::F32)?, &crosswalk_mask.to_dtype(DType::F32)?],
+            1,
+        )?
+        .to_dtype(encoding.dtype())?;
+        let bias = mask_bias(&mask)?;
+        for layer in &self.layers {
+            encoding = layer.forward_t(&encoding, &bias, train)?;
+        }
+        Ok(EncoderOutput { current_states, encoding, mask })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+
+    #[test]
+    fn lstm_matches_a_hand_rolled_step() {
+        // One layer, one step, hidden 1: h = o·tanh(i·g) with c0 = 0, checked by hand.
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let lstm = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), 1, 1, 1).unwrap();
+        let w = Tensor::new(&[[0.5f32], [-1.0], [2.0], [0.25]], &dev).unwrap();
+        let b = Tensor::new(&[0.1f32, 0.0, -0.3, 0.2], &dev).unwrap();
+        {
+            let data = vm.data().lock().unwrap();
+            data["weight_ih_l0"].set(&w).unwrap();
+            data["bias_ih_l0"].set(&b).unwrap();
+            data["bias_hh_l0"].set(&b.zeros_like().unwrap()).unwrap();
+        }
+        let x = 0.8f32;
+        let h = lstm.forward_last(&Tensor::new(&[[[x]]], &dev).unwrap()).unwrap();
+        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
+        let (i, g, o) = (sig(0.5 * x + 0.1), (2.0 * x - 0.3).tanh(), sig(0.25 * x + 0.2));
+        let expected = o * (i * g).tanh();
+        let got = h.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!((got - expected).abs() < 1e-6, "{got} vs {expected}");
+    }
+
+    #[test]
+    fn map_tokens_pool_groups_and_mask_zero_points() {
+        let dev = Device::Cpu;
+        let cfg = GameFormerConfig::tiny();
+        let vm = VarMap::new();
+        let enc = VectorMapEncoder::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg, 3, 30).unwrap();
+        // One element: points 0..9 valid, point 13 has x == 0, points 20..29 valid.
+        let mut pts = vec![0f32; 30 * 3];
+        for p in 0..30 {
+            pts[p * 3] = if p == 13 { 0.0 } else { 1.0 + p as f32 };
+            pts[p * 3 + 1] = 0.5;
+        }
+        let xs = Tensor::from_vec(pts, (1, 1, 30, 3), &dev).unwrap();
+        let (tokens, mask) = enc.forward_t(&xs, false).unwrap();
+        assert_eq!(tokens.dims(), &[1, 3, cfg.d_model]);
+        assert_eq!(mask.to_vec2::<f32>().unwrap(), vec![vec![0.0, 1.0, 0.0]]);
+    }
+
+    #[test]
+    fn empty_neighbour_slots_are_masked_but_a_standing_ego_is_not() {
+        let dev = Device::Cpu;
+        let cfg = GameFormerConfig::tiny();
+        let vm = VarMap::new();
+        let enc = Encoder::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg).unwrap();
+        let ego = Tensor::zeros((1, 21, 7), DType::F32, &dev).unwrap();
+        let mut nb = vec![0f32; 20 * 21 * 11];
+        // Neighbour 3 is present now (x = 5 m).
+        nb[(3 * 21 + 20) * 11] = 5.0;
+        let neighbors = Tensor::from_vec(nb, (1, 20, 21, 11), &dev).unwrap();
+        let lanes = Tensor::zeros((1, 40, 50, 7), DType::F32, &dev).unwrap();
+        let crosswalks = Tensor::zeros((1, 5, 30, 3), DType::F32, &dev).unwrap();
+        let out = enc.forward_t(&ego, &neighbors, &lanes, &crosswalks, false).unwrap();
+        assert_eq!(out.encoding.dims(), &[1, cfg.scene_tokens(), cfg.d_model]);
+        let mask = out.mask.to_vec2::<f32>().unwrap().remove(0);
+        assert_eq!(mask[0], 0.0, "ego");
+        assert_eq!(mask[1 + 3], 0.0, "present neighbour");
+        assert_eq!(mask.iter().filter(|m| **m == 0.0).count(), 2);
+        assert_eq!(out.current_states.dims(), &[1, 21, ACTOR_STATE_CHANNELS]);
+        // Finite everywhere, even with every map token padded.
+        assert!(out.encoding.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|x| x.is_finite()));
+    }
+}
