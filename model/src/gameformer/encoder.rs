@@ -7,93 +7,13 @@ use candle_nn::{Dropout, Linear, VarBuilder};
 
 use super::config::GameFormerConfig;
 use super::layers::{FeedForward, LayerNorm, MultiHeadAttention, linear, linear_nd, mask_bias, sinusoidal_encoding};
+use super::lstm::Lstm;
 
 /// Channels of an actor's state that the decoder uses as its current state and that decide
 /// whether a neighbour slot is empty: x, y, heading, vx, vy (the first five of both the ego
 /// and the neighbour layouts).
 pub const ACTOR_STATE_CHANNELS: usize = 5;
 const _: () = assert!(dims::ego::VY + 1 == ACTOR_STATE_CHANNELS && dims::neighbor::VY + 1 == ACTOR_STATE_CHANNELS);
-
-/// A stacked unidirectional LSTM, batch first, PyTorch gate order (input, forget, cell, output)
-/// and parameter names (`weight_ih_l{k}`, `weight_hh_l{k}`, `bias_ih_l{k}`, `bias_hh_l{k}`).
-#[derive(Debug, Clone)]
-pub struct Lstm {
-    layers: Vec<LstmLayer>,
-    hidden: usize,
-}
-
-#[derive(Debug, Clone)]
-struct LstmLayer {
-    /// `(D_in, 4h)`, transposed once at load.
-    w_ih_t: Tensor,
-    /// `(h, 4h)`.
-    w_hh_t: Tensor,
-    /// `(4h,)` each. Kept apart (not summed at load) so that an optimiser updating the
-    /// variables in place is seen by the next forward pass.
-    b_ih: Tensor,
-    b_hh: Tensor,
-}
-
-impl Lstm {
-    pub fn load(vb: VarBuilder, input: usize, hidden: usize, layers: usize) -> Result<Self> {
-        // PyTorch's LSTM initialisation: U(−1/√h, 1/√h) for every parameter.
-        let bound = 1.0 / (hidden as f64).sqrt();
-        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
-        let layers = (0..layers)
-            .map(|k| {
-                let d_in = if k == 0 { input } else { hidden };
-                let w_ih = vb.get_with_hints((4 * hidden, d_in), &format!("weight_ih_l{k}"), init)?;
-                let w_hh = vb.get_with_hints((4 * hidden, hidden), &format!("weight_hh_l{k}"), init)?;
-                let b_ih = vb.get_with_hints(4 * hidden, &format!("bias_ih_l{k}"), init)?;
-                let b_hh = vb.get_with_hints(4 * hidden, &format!("bias_hh_l{k}"), init)?;
-                Ok(LstmLayer { w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Self { layers, hidden })
-    }
-
-    /// `(N, T, D_in)` → the last layer's hidden state at the last step, `(N, h)`.
-    pub fn forward_last(&self, xs: &Tensor) -> Result<Tensor> {
-        let (n, t, _) = xs.dims3()?;
-        let h_dim = self.hidden;
-        let mut seq = xs.clone();
-        let mut last = None;
-        for (k, layer) in self.layers.iter().enumerate() {
-            let keep_seq = k + 1 < self.layers.len();
-            // Input projections of every step in one matmul: (N, T, 4h).
-            let d_in = seq.dim(2)?;
-            let bias = (&layer.b_ih + &layer.b_hh)?;
-            let x_proj =
-                seq.reshape((n * t, d_in))?.matmul(&layer.w_ih_t)?.broadcast_add(&bias)?.reshape((n, t, 4 * h_dim))?;
-            let mut h = Tensor::zeros((n, h_dim), xs.dtype(), xs.device())?;
-            let mut c = h.clone();
-            let mut outputs = Vec::with_capacity(if keep_seq { t } else { 0 });
-            for step in 0..t {
-                let gates = (x_proj.i((.., step))? + h.matmul(&layer.w_hh_t)?)?;
-                // One sigmoid over all four blocks (the cell block's is unused) is cheaper
-                // than four separate launches.
-                let sig = candle_nn::ops::sigmoid(&gates)?;
-                let input_gate = sig.narrow(1, 0, h_dim)?;
-                let forget_gate = sig.narrow(1, h_dim, h_dim)?;
-                let cell = gates.narrow(1, 2 * h_dim, h_dim)?.tanh()?;
-                let output_gate = sig.narrow(1, 3 * h_dim, h_dim)?;
-                c = ((forget_gate * &c)? + (input_gate * cell)?)?;
-                h = (output_gate * c.tanh()?)?;
-                if keep_seq {
-                    outputs.push(h.clone());
-                }
-            }
-            if keep_seq {
-                seq = Tensor::stack(&outputs, 1)?;
-            }
-            last = Some(h);
-        }
-        match last {
-            Some(h) => Ok(h),
-            None => candle_core::bail!("Lstm without layers"),
-        }
-    }
-}
 
 /// Encodes an actor's history: a 2-layer LSTM, output = hidden state at the current step.
 #[derive(Debug, Clone)]
@@ -285,29 +205,6 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use candle_nn::VarMap;
-
-    #[test]
-    fn lstm_matches_a_hand_rolled_step() {
-        // One layer, one step, hidden 1: h = o·tanh(i·g) with c0 = 0, checked by hand.
-        let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let lstm = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), 1, 1, 1).unwrap();
-        let w = Tensor::new(&[[0.5f32], [-1.0], [2.0], [0.25]], &dev).unwrap();
-        let b = Tensor::new(&[0.1f32, 0.0, -0.3, 0.2], &dev).unwrap();
-        {
-            let data = vm.data().lock().unwrap();
-            data["weight_ih_l0"].set(&w).unwrap();
-            data["bias_ih_l0"].set(&b).unwrap();
-            data["bias_hh_l0"].set(&b.zeros_like().unwrap()).unwrap();
-        }
-        let x = 0.8f32;
-        let h = lstm.forward_last(&Tensor::new(&[[[x]]], &dev).unwrap()).unwrap();
-        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
-        let (i, g, o) = (sig(0.5 * x + 0.1), (2.0 * x - 0.3).tanh(), sig(0.25 * x + 0.2));
-        let expected = o * (i * g).tanh();
-        let got = h.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
-        assert!((got - expected).abs() < 1e-6, "{got} vs {expected}");
-    }
 
     #[test]
     fn map_tokens_pool_groups_and_mask_zero_points() {

@@ -6,7 +6,8 @@
 //!
 //! - [`config`]: sizes ([`GameFormerConfig::paper`], [`GameFormerConfig::cpu_default`]).
 //! - [`inputs`]: [`SceneInputs`] from protocol `SceneFrame`s.
-//! - [`encoder`]: LSTM agent encoders, vector map encoders, fusion transformer.
+//! - [`encoder`]: LSTM agent encoders, vector map encoders, fusion transformer ([`lstm`]: the
+//!   LSTM with a fused CPU cell).
 //! - [`decoder`]: level-0 and interaction levels with GMM heads.
 //! - [`planner`]: route cross-attention and plan MLP.
 //! - [`injection`]: the Adaptive Injection Block, usable by any decoder layer.
@@ -26,6 +27,7 @@ pub mod injection;
 pub mod inputs;
 pub mod layers;
 pub mod loss;
+pub mod lstm;
 pub mod model;
 pub mod planner;
 

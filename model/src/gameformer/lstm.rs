@@ -1,0 +1,247 @@
+//! A stacked LSTM with a fused CPU cell.
+//!
+//! An LSTM step written with tensor ops is about a dozen small launches (gate slices, two
+//! activations, products on strided views); over 21 steps, 2 layers and 2 encoders that is
+//! ~1000 launches per tick and dominated the encoder's time. On the CPU the cell update runs
+//! here as one custom op (with a backward pass written in tensor ops, so training works); other
+//! devices and dtypes take the plain tensor-op path, which computes the same function.
+
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
+
+/// The LSTM cell: input gates `xg (N, 4h)` and recurrent gates `hg (N, 4h)` (PyTorch order
+/// input, forget, cell, output), previous cell `c (N, h)` → new state `[h | c] (N, 2h)`.
+struct LstmCell;
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&s.as_slice::<f32>()?[start..end]),
+        None => candle_core::bail!("lstm cell: {what} is not contiguous"),
+    }
+}
+
+impl CustomOp3 for LstmCell {
+    fn name(&self) -> &'static str {
+        "lstm-cell"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, h) = l3.shape().dims2()?;
+        let xg = contiguous(s1, l1, "xg")?;
+        let hg = contiguous(s2, l2, "hg")?;
+        let c_prev = contiguous(s3, l3, "c")?;
+        if xg.len() != n * 4 * h || hg.len() != n * 4 * h {
+            candle_core::bail!("lstm cell: gate sizes {} / {} for state ({n}, {h})", xg.len(), hg.len());
+        }
+        let mut out = vec![0f32; n * 2 * h];
+        for row in 0..n {
+            let g = row * 4 * h;
+            let (h_out, c_out) = out[row * 2 * h..(row + 1) * 2 * h].split_at_mut(h);
+            for j in 0..h {
+                let i = sigmoid(xg[g + j] + hg[g + j]);
+                let f = sigmoid(xg[g + h + j] + hg[g + h + j]);
+                let cell = (xg[g + 2 * h + j] + hg[g + 2 * h + j]).tanh();
+                let o = sigmoid(xg[g + 3 * h + j] + hg[g + 3 * h + j]);
+                let c = f * c_prev[row * h + j] + i * cell;
+                c_out[j] = c;
+                h_out[j] = o * c.tanh();
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((n, 2 * h))))
+    }
+
+    fn bwd(
+        &self,
+        xg: &Tensor,
+        hg: &Tensor,
+        c_prev: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let h = c_prev.dim(1)?;
+        let gates = (xg + hg)?;
+        let sig = candle_nn::ops::sigmoid(&gates)?;
+        let i = sig.narrow(1, 0, h)?;
+        let f = sig.narrow(1, h, h)?;
+        let g = gates.narrow(1, 2 * h, h)?.tanh()?;
+        let o = sig.narrow(1, 3 * h, h)?;
+        let tanh_c = res.narrow(1, h, h)?.tanh()?;
+        let dh = grad_res.narrow(1, 0, h)?;
+        let dc = (grad_res.narrow(1, h, h)? + (&dh * &o)?.mul(&(1.0 - tanh_c.sqr()?)?)?)?;
+        let d_o = (&dh * &tanh_c)?;
+        let sig_grad = |x: &Tensor| -> Result<Tensor> { x.mul(&(1.0 - x)?) };
+        let d_gates = Tensor::cat(
+            &[
+                (&dc * &g)?.mul(&sig_grad(&i)?)?,
+                (&dc * c_prev)?.mul(&sig_grad(&f)?)?,
+                (&dc * &i)?.mul(&(1.0 - g.sqr()?)?)?,
+                d_o.mul(&sig_grad(&o)?)?,
+            ],
+            1,
+        )?;
+        let d_c_prev = (&dc * &f)?;
+        Ok((Some(d_gates.clone()), Some(d_gates), Some(d_c_prev)))
+    }
+}
+
+/// One cell update with tensor ops only (any device, any float dtype).
+fn cell_ops(xg: &Tensor, hg: &Tensor, c_prev: &Tensor) -> Result<(Tensor, Tensor)> {
+    let h = c_prev.dim(1)?;
+    let gates = (xg + hg)?;
+    let i = candle_nn::ops::sigmoid(&gates.narrow(1, 0, h)?)?;
+    let f = candle_nn::ops::sigmoid(&gates.narrow(1, h, h)?)?;
+    let g = gates.narrow(1, 2 * h, h)?.tanh()?;
+    let o = candle_nn::ops::sigmoid(&gates.narrow(1, 3 * h, h)?)?;
+    let c = ((f * c_prev)? + (i * g)?)?;
+    let h = (o * c.tanh()?)?;
+    Ok((h, c))
+}
+
+/// A stacked unidirectional LSTM, batch first, PyTorch gate order (input, forget, cell, output)
+/// and parameter names (`weight_ih_l{k}`, `weight_hh_l{k}`, `bias_ih_l{k}`, `bias_hh_l{k}`).
+#[derive(Debug, Clone)]
+pub struct Lstm {
+    layers: Vec<LstmLayer>,
+    hidden: usize,
+    /// Use the tensor-op cell even on the CPU (for tests of the fused cell).
+    force_ops: bool,
+}
+
+#[derive(Debug, Clone)]
+struct LstmLayer {
+    /// `(D_in, 4h)`, a transposed view of the `(4h, D_in)` variable (shares its storage, so an
+    /// optimiser's in-place update is seen).
+    w_ih_t: Tensor,
+    /// `(h, 4h)`.
+    w_hh_t: Tensor,
+    /// `(4h,)` each. Kept apart (not summed at load) for the same reason.
+    b_ih: Tensor,
+    b_hh: Tensor,
+}
+
+impl Lstm {
+    pub fn load(vb: VarBuilder, input: usize, hidden: usize, layers: usize) -> Result<Self> {
+        // PyTorch's LSTM initialisation: U(−1/√h, 1/√h) for every parameter.
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        let layers = (0..layers)
+            .map(|k| {
+                let d_in = if k == 0 { input } else { hidden };
+                let w_ih = vb.get_with_hints((4 * hidden, d_in), &format!("weight_ih_l{k}"), init)?;
+                let w_hh = vb.get_with_hints((4 * hidden, hidden), &format!("weight_hh_l{k}"), init)?;
+                let b_ih = vb.get_with_hints(4 * hidden, &format!("bias_ih_l{k}"), init)?;
+                let b_hh = vb.get_with_hints(4 * hidden, &format!("bias_hh_l{k}"), init)?;
+                Ok(LstmLayer { w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        if layers.is_empty() {
+            candle_core::bail!("Lstm needs at least one layer");
+        }
+        Ok(Self { layers, hidden, force_ops: false })
+    }
+
+    /// `(N, T, D_in)` → the last layer's hidden state at the last step, `(N, h)`.
+    pub fn forward_last(&self, xs: &Tensor) -> Result<Tensor> {
+        let (n, t, _) = xs.dims3()?;
+        let h_dim = self.hidden;
+        let fused = !self.force_ops && xs.device().is_cpu() && xs.dtype() == DType::F32;
+        // Time-major, so that each step's input gates are one contiguous block.
+        let mut seq = xs.transpose(0, 1)?.contiguous()?;
+        let mut h = Tensor::zeros((n, h_dim), xs.dtype(), xs.device())?;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let keep_seq = k + 1 < self.layers.len();
+            let d_in = seq.dim(2)?;
+            let bias = (&layer.b_ih + &layer.b_hh)?;
+            // Input gates of every step in one matmul: (T, N, 4h).
+            let x_gates =
+                seq.reshape((t * n, d_in))?.matmul(&layer.w_ih_t)?.broadcast_add(&bias)?.reshape((t, n, 4 * h_dim))?;
+            h = Tensor::zeros((n, h_dim), xs.dtype(), xs.device())?;
+            let mut c = h.clone();
+            let mut outputs = Vec::with_capacity(if keep_seq { t } else { 0 });
+            for step in 0..t {
+                let xg = x_gates.get(step)?;
+                let hg = h.matmul(&layer.w_hh_t)?;
+                (h, c) = if fused {
+                    let state = xg.apply_op3(&hg, &c, LstmCell)?;
+                    (state.narrow(1, 0, h_dim)?.contiguous()?, state.narrow(1, h_dim, h_dim)?.contiguous()?)
+                } else {
+                    cell_ops(&xg, &hg, &c)?
+                };
+                if keep_seq {
+                    outputs.push(h.clone());
+                }
+            }
+            if keep_seq {
+                seq = Tensor::stack(&outputs, 0)?;
+            }
+        }
+        Ok(h)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn one_step_matches_a_hand_computation() {
+        // One layer, one step, hidden 1: h = o·tanh(i·g) with c0 = 0.
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let lstm = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), 1, 1, 1).unwrap();
+        {
+            let data = vm.data().lock().unwrap();
+            data["weight_ih_l0"].set(&Tensor::new(&[[0.5f32], [-1.0], [2.0], [0.25]], &dev).unwrap()).unwrap();
+            data["bias_ih_l0"].set(&Tensor::new(&[0.1f32, 0.0, -0.3, 0.2], &dev).unwrap()).unwrap();
+            data["bias_hh_l0"].set(&Tensor::zeros(4, DType::F32, &dev).unwrap()).unwrap();
+        }
+        let x = 0.8f32;
+        let (i, g, o) = (sigmoid(0.5 * x + 0.1), (2.0 * x - 0.3).tanh(), sigmoid(0.25 * x + 0.2));
+        let expected = o * (i * g).tanh();
+        for force_ops in [false, true] {
+            let lstm = Lstm { force_ops, ..lstm.clone() };
+            let h = lstm.forward_last(&Tensor::new(&[[[x]]], &dev).unwrap()).unwrap();
+            let got = h.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
+            assert!((got - expected).abs() < 1e-6, "force_ops {force_ops}: {got} vs {expected}");
+        }
+    }
+
+    #[test]
+    fn fused_cell_matches_tensor_ops_in_value_and_gradient() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let lstm = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), 3, 5, 2).unwrap();
+        let x = Var::new(Tensor::randn(0f32, 1.0, (4, 6, 3), &dev).unwrap().to_vec3::<f32>().unwrap(), &dev).unwrap();
+        let weights = Tensor::randn(0f32, 1.0, (4, 5), &dev).unwrap();
+        let run = |force_ops: bool| {
+            let lstm = Lstm { force_ops, ..lstm.clone() };
+            let h = lstm.forward_last(x.as_tensor()).unwrap();
+            let grads = (&h * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut all = vec![h, grads.get(x.as_tensor()).unwrap().clone()];
+            for var in vm.all_vars() {
+                all.push(grads.get(var.as_tensor()).unwrap().clone());
+            }
+            all
+        };
+        let (fused, ops) = (run(false), run(true));
+        for (a, b) in fused.iter().zip(&ops) {
+            let diff =
+                (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "{diff}");
+        }
+    }
+}
