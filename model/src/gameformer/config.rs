@@ -90,7 +90,8 @@ impl GameFormerConfig {
 
     /// The configuration of the real-time planner on one CPU core: the paper's structure
     /// (all inputs, 6 modes, 10 predicted neighbours, 80 steps) at half the width, two encoder
-    /// layers and one interaction level, so that a batch-1 forward pass stays a few
+    /// layers, one interaction level and a future-encoder hidden width of 32 (its second layer
+    /// runs on all 11·6·80 predicted steps and was the decoder's largest cost), so that a batch-1 forward pass stays a few
     /// milliseconds on one core (see `benches/gameformer.rs`).
     pub fn cpu_default() -> Self {
         Self {
@@ -107,7 +108,7 @@ impl GameFormerConfig {
             map_group: 10,
             gmm_hidden: 256,
             score_hidden: 64,
-            future_hidden: 64,
+            future_hidden: 32,
             plan_hidden: 128,
             feature_dim: dims::FEATURE_DIM,
             injection: true,

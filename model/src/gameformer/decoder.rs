@@ -1,17 +1,24 @@
 //! Level-k decoder (fact sheet §2.2): cross/self transformers with Adaptive Injection Blocks,
 //! the GMM head, the future encoder, the level-0 and interaction levels.
 //!
+//! This follows AsyncDriver's copy of the decoder, which differs from upstream GameFormer in
+//! three places: no learned per-agent query embedding at level 0, no masking of an agent's own
+//! interaction token in the level-k cross-attention, and no `detach` of the previous level's
+//! trajectories in the future encoder.
+//!
 //! The reference decodes agent by agent, running one cross-attention over that agent's modes.
 //! Cross-attention, LayerNorm and the FFN treat every query independently and all agents share
 //! the keys and mask, so here all `N·M` queries go through one call: same result, one launch.
 
 use asyncdriver_protocol::dims::STEP_S;
 use candle_core::{D, IndexOp, Module, ModuleT, Result, Tensor};
-use candle_nn::{Embedding, VarBuilder, embedding};
+use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 
 use super::config::GameFormerConfig;
 use super::injection::AdaptiveInjection;
-use super::layers::{Activation, FeedForward, LayerNorm, Mlp2, MultiHeadAttention, atan, mask_bias, softmax_last};
+use super::layers::{
+    Activation, FeedForward, LayerNorm, Mlp2, MultiHeadAttention, atan, linear, linear_nd, mask_bias, softmax_last,
+};
 
 /// Channels of a predicted step: μx, μy, log σx, log σy.
 pub const GMM_CHANNELS: usize = 4;
@@ -151,7 +158,8 @@ impl GmmPredictor {
 /// → max over time. One instance is shared by every interaction level.
 #[derive(Debug, Clone)]
 pub struct FutureEncoder {
-    mlp: Mlp2,
+    fc1: Linear,
+    fc2: Linear,
 }
 
 impl FutureEncoder {
@@ -160,13 +168,10 @@ impl FutureEncoder {
 
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         // The reference has no dropout in this MLP.
+        let vb = vb.pp("mlp");
         Ok(Self {
-            mlp: Mlp2::load(
-                vb.pp("mlp"),
-                [Self::STATE_CHANNELS, cfg.future_hidden, cfg.d_model],
-                Activation::Relu,
-                0.0,
-            )?,
+            fc1: linear(Self::STATE_CHANNELS, cfg.future_hidden, vb.pp("fc1"))?,
+            fc2: linear(cfg.future_hidden, cfg.d_model, vb.pp("fc2"))?,
         })
     }
 
@@ -186,7 +191,15 @@ impl FutureEncoder {
         let heading = atan(&(dy / dx.maximum(MIN_HEADING_DX_M)?)?)?;
         let velocity = (delta / STEP_S)?;
         let states = Tensor::cat(&[trajectories, &heading, &velocity], 4)?;
-        self.mlp.forward_t(&states, false)?.max(3)
+        let hidden = linear_nd(&self.fc1, &states)?.relu()?;
+        // The output bias is the same at every step, so it is added after the max over time
+        // (same result, one pass over B·N·M·d instead of B·N·M·T·d).
+        let projected = hidden.reshape((b * n * m * t, ()))?.matmul(&self.fc2.weight().t()?)?;
+        let pooled = projected.reshape((b, n, m, t, ()))?.max(3)?;
+        match self.fc2.bias() {
+            Some(bias) => pooled.broadcast_add(bias),
+            None => Ok(pooled),
+        }
     }
 }
 

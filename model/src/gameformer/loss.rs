@@ -97,8 +97,8 @@ pub fn imitation_loss(
 /// drops the ego's score term when its first future x is exactly 0, i.e. when it stands still;
 /// we keep it, matching the encoder's never-masked ego).
 pub fn gameformer_loss(output: &GameFormerOutput, targets: &Targets) -> Result<LossBreakdown> {
-    let first = output.final_level()?;
-    let (b, n, _, t, _) = first.trajectories.dims5()?;
+    let last = output.final_level()?;
+    let (b, n, _, t, _) = last.trajectories.dims5()?;
     let neighbors = n - 1;
     let ego_gt = targets.ego_future.narrow(D::Minus1, 0, 2)?.unsqueeze(1)?;
     let nb_gt = targets.neighbors_future.narrow(1, 0, neighbors)?.narrow(D::Minus1, 0, 2)?;
@@ -107,10 +107,10 @@ pub fn gameformer_loss(output: &GameFormerOutput, targets: &Targets) -> Result<L
             "targets: ego {:?} / neighbours {:?} do not fit predictions {:?}",
             targets.ego_future.dims(),
             targets.neighbors_future.dims(),
-            first.trajectories.dims()
+            last.trajectories.dims()
         );
     }
-    let dtype = first.trajectories.dtype();
+    let dtype = last.trajectories.dtype();
     let ground_truth = Tensor::cat(&[&ego_gt, &nb_gt], 1)?;
     // (B, N−1, T): per-step validity of the neighbours.
     let step_valid = nb_gt.i((.., .., .., 0))?.ne(0.0)?.to_dtype(dtype)?;

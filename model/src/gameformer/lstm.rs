@@ -13,8 +13,30 @@ use candle_nn::VarBuilder;
 /// input, forget, cell, output), previous cell `c (N, h)` → new state `[h | c] (N, 2h)`.
 struct LstmCell;
 
+/// `tanh` as a clamped odd rational function (degree 13/6 minimax fit, the form Eigen uses;
+/// |error| < 1e-6 against `f32::tanh`). libm's `tanhf` is a call per element that the compiler
+/// cannot vectorise; with 5 activations per state element it dominated the neighbour LSTM.
+#[inline]
+fn fast_tanh(x: f32) -> f32 {
+    // Beyond this |x|, tanh(x) rounds to ±1 in f32.
+    const CLAMP: f32 = 7.998_811_7;
+    const ALPHA: [f32; 7] =
+        [4.893_524_6e-3, 6.372_619_3e-4, 1.485_722_4e-5, 5.122_297e-8, -8.604_672e-11, 2.000_188e-13, -2.760_768_5e-16];
+    const BETA: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = ALPHA[6];
+    for a in ALPHA[..6].iter().rev() {
+        p = p * x2 + a;
+    }
+    let q = ((BETA[3] * x2 + BETA[2]) * x2 + BETA[1]) * x2 + BETA[0];
+    x * p / q
+}
+
+/// σ(x) = ½ + ½·tanh(x/2).
+#[inline]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    0.5 + 0.5 * fast_tanh(0.5 * x)
 }
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -52,11 +74,11 @@ impl CustomOp3 for LstmCell {
             for j in 0..h {
                 let i = sigmoid(xg[g + j] + hg[g + j]);
                 let f = sigmoid(xg[g + h + j] + hg[g + h + j]);
-                let cell = (xg[g + 2 * h + j] + hg[g + 2 * h + j]).tanh();
+                let cell = fast_tanh(xg[g + 2 * h + j] + hg[g + 2 * h + j]);
                 let o = sigmoid(xg[g + 3 * h + j] + hg[g + 3 * h + j]);
                 let c = f * c_prev[row * h + j] + i * cell;
                 c_out[j] = c;
-                h_out[j] = o * c.tanh();
+                h_out[j] = o * fast_tanh(c);
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((n, 2 * h))))
@@ -198,6 +220,19 @@ mod tests {
     use candle_nn::VarMap;
 
     #[test]
+    fn fast_activations_match_std() {
+        let mut worst: f32 = 0.0;
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 1e-3;
+            worst = worst.max((fast_tanh(x) - x.tanh()).abs());
+            worst = worst.max((sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs());
+        }
+        assert!(worst < 1e-6, "{worst}");
+        assert!((fast_tanh(1e4) - 1.0).abs() < 1e-6);
+        assert!((fast_tanh(-50.0) + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
     fn one_step_matches_a_hand_computation() {
         // One layer, one step, hidden 1: h = o·tanh(i·g) with c0 = 0.
         let dev = Device::Cpu;
@@ -210,7 +245,8 @@ mod tests {
             data["bias_hh_l0"].set(&Tensor::zeros(4, DType::F32, &dev).unwrap()).unwrap();
         }
         let x = 0.8f32;
-        let (i, g, o) = (sigmoid(0.5 * x + 0.1), (2.0 * x - 0.3).tanh(), sigmoid(0.25 * x + 0.2));
+        let exact_sigmoid = |v: f32| 1.0 / (1.0 + (-v).exp());
+        let (i, g, o) = (exact_sigmoid(0.5 * x + 0.1), (2.0 * x - 0.3).tanh(), exact_sigmoid(0.25 * x + 0.2));
         let expected = o * (i * g).tanh();
         for force_ops in [false, true] {
             let lstm = Lstm { force_ops, ..lstm.clone() };
