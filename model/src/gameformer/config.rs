@@ -177,10 +177,10 @@ impl GameFormerConfig {
                 return Err(ConfigError::Zero { field });
             }
         }
-        if self.d_model % self.heads != 0 {
+        if !self.d_model.is_multiple_of(self.heads) {
             return Err(ConfigError::HeadsDoNotDivide { d_model: self.d_model, heads: self.heads });
         }
-        if self.d_model % 2 != 0 {
+        if !self.d_model.is_multiple_of(2) {
             return Err(ConfigError::OddModel(self.d_model));
         }
         if self.predicted_neighbors > dims::MAX_NEIGHBORS {
@@ -194,7 +194,7 @@ impl GameFormerConfig {
             ("crosswalks", dims::CROSSWALK_POINTS),
             ("route lanes", dims::ROUTE_LANE_POINTS),
         ] {
-            if points % self.map_group != 0 {
+            if !points.is_multiple_of(self.map_group) {
                 return Err(ConfigError::Group { what, points, group: self.map_group });
             }
         }

@@ -35,7 +35,7 @@ pub struct AdaptiveInjection {
 impl AdaptiveInjection {
     /// `d_model`: width of the query and of the output; `feature_dim`: width of the feature.
     pub fn load(vb: VarBuilder, d_model: usize, feature_dim: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || d_model % heads != 0 {
+        if heads == 0 || !d_model.is_multiple_of(heads) {
             candle_core::bail!("adaptive injection: d_model {d_model} not divisible by heads {heads}");
         }
         Ok(Self {

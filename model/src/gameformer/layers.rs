@@ -6,7 +6,7 @@
 //! takes the differentiable composition of basic ops, otherwise (inference from safetensors) the
 //! fused kernel. Both compute the same function up to float rounding.
 
-use candle_core::{D, DType, Device, Module, ModuleT, Result, Tensor};
+use candle_core::{D, Device, Module, ModuleT, Result, Tensor};
 use candle_nn::{Dropout, Init, Linear, VarBuilder};
 
 /// LayerNorm ε of PyTorch's default.
@@ -265,7 +265,7 @@ pub fn linear_nd(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Var;
+    use candle_core::{DType, Var};
 
     #[test]
     fn atan_matches_std() {
