@@ -4,3 +4,5 @@
 //!   hidden states, GGUF and safetensors loading, the GGUF tokenizer.
 //! - `gameformer`: the GameFormer scene encoder, decoder levels, planning head and the Adaptive
 //!   Injection Block.
+
+pub mod llm;

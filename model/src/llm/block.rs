@@ -1,0 +1,58 @@
+//! One pre-norm transformer block: x + attn(norm(x)), then h + mlp(norm(h)).
+
+use candle_core::Tensor;
+
+use super::attention::Attention;
+use super::cache::KvCache;
+use super::error::Result;
+use super::mlp::Mlp;
+use super::rope::RopeCache;
+
+/// A transformer block.
+#[derive(Debug, Clone)]
+pub struct Block {
+    /// (d) RMSNorm scale before attention.
+    attn_norm: Tensor,
+    attention: Attention,
+    /// (d) RMSNorm scale before the MLP.
+    ffn_norm: Tensor,
+    mlp: Mlp,
+    rms_norm_eps: f32,
+}
+
+impl Block {
+    pub fn new(
+        attn_norm: Tensor,
+        attention: Attention,
+        ffn_norm: Tensor,
+        mlp: Mlp,
+        rms_norm_eps: f32,
+    ) -> Self {
+        Self {
+            attn_norm,
+            attention,
+            ffn_norm,
+            mlp,
+            rms_norm_eps,
+        }
+    }
+
+    /// `x`: (b, t, d) → (b, t, d); see [`Attention::forward`] for the other arguments.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        rope: &RopeCache,
+        index_pos: usize,
+        mask: Option<&Tensor>,
+        layer: usize,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
+        let _span = tracing::trace_span!("llm.block", layer).entered();
+        let normed = candle_nn::ops::rms_norm(x, &self.attn_norm, self.rms_norm_eps)?;
+        let h = (x + self
+            .attention
+            .forward(&normed, rope, index_pos, mask, layer, cache)?)?;
+        let normed = candle_nn::ops::rms_norm(&h, &self.ffn_norm, self.rms_norm_eps)?;
+        Ok((&h + self.mlp.forward(&normed)?)?)
+    }
+}

@@ -1,0 +1,90 @@
+//! Typed errors of the LLM side: loading (GGUF, safetensors, config), tokenizing, running.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while loading or running the LLM.
+#[derive(Debug, thiserror::Error)]
+pub enum LlmError {
+    /// The model file (or a tokenizer/config file) does not exist or cannot be opened.
+    #[error("cannot open {path}: {source}")]
+    Open {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Reading a file failed after it was opened.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The GGUF header, metadata or tensor table could not be parsed (bad magic, cut short, ...).
+    #[error("{path} is not a readable GGUF file (corrupt or truncated?): {reason}")]
+    InvalidGguf { path: PathBuf, reason: String },
+    /// The file ends before the data of a tensor it declares.
+    #[error(
+        "{path} is truncated: tensor '{tensor}' needs bytes up to offset {needed}, file has {file_size}"
+    )]
+    Truncated {
+        path: PathBuf,
+        tensor: String,
+        needed: u64,
+        file_size: u64,
+    },
+    /// A safetensors file could not be parsed.
+    #[error("{path} is not a readable safetensors file (corrupt or truncated?): {reason}")]
+    InvalidSafetensors { path: PathBuf, reason: String },
+    /// The checkpoint is not a llama-architecture model.
+    #[error("unsupported architecture '{found}' (only 'llama' is supported)")]
+    WrongArchitecture { found: String },
+    /// A required metadata key is missing or has the wrong type.
+    #[error("metadata key '{key}' is missing or invalid: {reason}")]
+    Metadata { key: String, reason: String },
+    /// `config.json` cannot be parsed or describes an unsupported variant.
+    #[error("invalid model config {path}: {reason}")]
+    Config { path: PathBuf, reason: String },
+    /// A tensor the architecture needs is not in the checkpoint.
+    #[error("tensor '{name}' is missing from the checkpoint")]
+    MissingTensor { name: String },
+    /// A tensor is present but its shape does not fit the config.
+    #[error("tensor '{name}' has shape {found:?}, expected {expected:?}")]
+    TensorShape {
+        name: String,
+        found: Vec<usize>,
+        expected: Vec<usize>,
+    },
+    /// The weight mode cannot be used with this kind of checkpoint.
+    #[error("weight mode {mode:?} is not available for {source_kind} checkpoints")]
+    UnsupportedWeightMode {
+        mode: super::WeightMode,
+        source_kind: &'static str,
+    },
+    /// The tokenizer described by the metadata is not one we can build faithfully.
+    #[error("unsupported tokenizer: {0}")]
+    UnsupportedTokenizer(String),
+    /// The `tokenizers` crate failed (building, encoding or decoding).
+    #[error("tokenizer error: {0}")]
+    Tokenizer(String),
+    /// The sequence would run past the model's context window.
+    #[error("position {end} exceeds the context length {max}")]
+    ContextOverflow { end: usize, max: usize },
+    /// The KV cache length and the position the caller passed disagree.
+    #[error("index_pos {index_pos} does not match the KV cache length {cache_len}")]
+    CachePosition { index_pos: usize, cache_len: usize },
+    /// A KV cache was built for a different model shape.
+    #[error("KV cache has {found} layers, model has {expected}")]
+    CacheLayers { found: usize, expected: usize },
+    /// The input tensor does not have the shape the call expects.
+    #[error("bad input shape {found:?}: {expected}")]
+    InputShape {
+        found: Vec<usize>,
+        expected: &'static str,
+    },
+    /// A candle operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Result alias for the LLM module.
+pub type Result<T> = std::result::Result<T, LlmError>;
