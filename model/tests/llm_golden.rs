@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use asyncdriver_model::llm::model_path::model_for_tests;
-use asyncdriver_model::llm::{LlamaModel, LlmTokenizer, PrefixCache, WeightMode, chatml, ChatMessage};
+use asyncdriver_model::llm::{ChatMessage, LlamaModel, LlmTokenizer, PrefixCache, WeightMode, chatml};
 use candle_core::{DType, Device, IndexOp, Tensor};
 use serde::Deserialize;
 
@@ -86,10 +86,7 @@ fn base64_decode(text: &str) -> Vec<u8> {
 /// llama.cpp's hidden states of a prompt as (t, d) f32.
 fn golden_hidden(p: &PromptGolden, d: usize) -> Tensor {
     let raw = base64_decode(&p.hidden_f16_b64);
-    Tensor::from_raw_buffer(&raw, DType::F16, &[p.ids.len(), d], &Device::Cpu)
-        .unwrap()
-        .to_dtype(DType::F32)
-        .unwrap()
+    Tensor::from_raw_buffer(&raw, DType::F16, &[p.ids.len(), d], &Device::Cpu).unwrap().to_dtype(DType::F32).unwrap()
 }
 
 /// Per-row cosine of two (t, d) tensors.
@@ -112,11 +109,7 @@ fn tokenizer_matches_llama_cpp_on_all_golden_strings() {
     assert!(golden.cases.len() >= 500);
     let forward: ForwardGolden = read_json("forward.json");
     let mut mismatches = Vec::new();
-    let all = golden
-        .cases
-        .iter()
-        .map(|c| (&c.text, &c.ids))
-        .chain(forward.prompts.iter().map(|p| (&p.text, &p.ids)));
+    let all = golden.cases.iter().map(|c| (&c.text, &c.ids)).chain(forward.prompts.iter().map(|p| (&p.text, &p.ids)));
     let mut total = 0;
     for (text, ids) in all {
         total += 1;
@@ -149,18 +142,13 @@ fn check_forward(mode: WeightMode) {
     let (mut head_agree, mut flips_on_close_calls) = (0usize, 0usize);
     for p in &golden.prompts {
         let mut cache = model.new_cache();
-        let hidden = model
-            .forward_hidden(&model.embed_ids(&p.ids).unwrap(), 0, &mut cache)
-            .unwrap()
-            .i(0)
-            .unwrap();
+        let hidden = model.forward_hidden(&model.embed_ids(&p.ids).unwrap(), 0, &mut cache).unwrap().i(0).unwrap();
         let theirs = golden_hidden(p, golden.n_embd);
         let cos = row_cosines(&hidden, &theirs);
         let ours_argmax = argmax_rows(&model.logits(&hidden.unsqueeze(0).unwrap()).unwrap().i(0).unwrap());
         // Our LM head on llama.cpp's vectors must give llama.cpp's argmax: this is what shows the
         // golden vectors are the post-norm hidden states (the LM head's input).
-        let head_on_theirs =
-            argmax_rows(&model.logits(&theirs.unsqueeze(0).unwrap()).unwrap().i(0).unwrap());
+        let head_on_theirs = argmax_rows(&model.logits(&theirs.unsqueeze(0).unwrap()).unwrap().i(0).unwrap());
         let mut prompt_agree = 0;
         for i in 0..p.ids.len() {
             if ours_argmax[i] == p.argmax[i] {
@@ -215,9 +203,7 @@ fn prefix_reuse_matches_uncached_on_real_model() {
     let model = LlamaModel::from_gguf(&path, WeightMode::F32, &Device::Cpu).unwrap();
     let tok = LlmTokenizer::from_gguf_file(&path).unwrap();
     let system = ChatMessage::new("system", "You drive an autonomous car. Follow the navigation.");
-    let prompt = |instruction: &str| {
-        chatml(&[system.clone(), ChatMessage::new("user", instruction)], true)
-    };
+    let prompt = |instruction: &str| chatml(&[system.clone(), ChatMessage::new("user", instruction)], true);
     let prefix_ids = tok.encode(&chatml(std::slice::from_ref(&system), false)).unwrap();
     let prefix = PrefixCache::new(&model, &prefix_ids).unwrap();
     for instruction in ["Turn left in 12.3 meters.", "Stop. A pedestrian is crossing."] {
@@ -226,9 +212,7 @@ fn prefix_reuse_matches_uncached_on_real_model() {
         let (suffix_h, cache) = prefix.forward_prompt(&model, &ids).unwrap();
         assert_eq!(cache.len(), ids.len());
         let mut full_cache = model.new_cache();
-        let full = model
-            .forward_hidden(&model.embed_ids(&ids).unwrap(), 0, &mut full_cache)
-            .unwrap();
+        let full = model.forward_hidden(&model.embed_ids(&ids).unwrap(), 0, &mut full_cache).unwrap();
         let joined = Tensor::cat(&[prefix.hidden(), &suffix_h], 1).unwrap();
         let diff = (&full - &joined)
             .unwrap()
@@ -259,9 +243,7 @@ fn greedy_chat_answer_names_paris() {
     let mut next = ids.clone();
     let mut answer = Vec::new();
     for _ in 0..16 {
-        let h = model
-            .forward_hidden(&model.embed_ids(&next).unwrap(), cache.len(), &mut cache)
-            .unwrap();
+        let h = model.forward_hidden(&model.embed_ids(&next).unwrap(), cache.len(), &mut cache).unwrap();
         let logits = model.logits(&h).unwrap().i((0, h.dim(1).unwrap() - 1)).unwrap();
         let id = logits.argmax(0).unwrap().to_scalar::<u32>().unwrap();
         if id == eos {

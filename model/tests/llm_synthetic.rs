@@ -4,9 +4,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use asyncdriver_model::llm::{
-    LlamaModel, LlmError, PrefixCache, TensorName, WeightMode, permute_qk_hf_to_gguf,
-};
+use asyncdriver_model::llm::{LlamaModel, LlmError, PrefixCache, TensorName, WeightMode, permute_qk_hf_to_gguf};
 use candle_core::quantized::gguf_file::{self, Value};
 use candle_core::quantized::{GgmlDType, QTensor};
 use candle_core::{DType, Device, IndexOp, Tensor};
@@ -102,13 +100,7 @@ fn write_hf(dir: &Path, weights: &HashMap<String, Tensor>) -> (PathBuf, PathBuf)
 
 /// The GGUF llama.cpp's converter would write for these HF weights: renamed tensors, q/k rows
 /// permuted for interleaved rope, `llama.*` metadata. `dtype` picks the tensor storage.
-fn write_gguf(
-    path: &Path,
-    weights: &HashMap<String, Tensor>,
-    dtype: GgmlDType,
-    arch: &str,
-    skip: Option<TensorName>,
-) {
+fn write_gguf(path: &Path, weights: &HashMap<String, Tensor>, dtype: GgmlDType, arch: &str, skip: Option<TensorName>) {
     let config = hf_config();
     let mut tensors: Vec<(String, QTensor)> = Vec::new();
     let mut names = vec![TensorName::TokenEmbedding, TensorName::OutputNorm, TensorName::Output];
@@ -170,16 +162,7 @@ fn run(model: &LlamaModel, ids: &[u32]) -> Tensor {
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
 /// Smallest per-position cosine between two (1, t, d) tensors.
@@ -188,12 +171,7 @@ fn min_cosine(a: &Tensor, b: &Tensor) -> f32 {
     let na = a.sqr().unwrap().sum(2).unwrap().sqrt().unwrap();
     let nb = b.sqr().unwrap().sum(2).unwrap().sqrt().unwrap();
     let cos = (dot / (na * nb).unwrap()).unwrap();
-    cos.flatten_all()
-        .unwrap()
-        .min(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    cos.flatten_all().unwrap().min(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
 #[test]
@@ -242,9 +220,7 @@ fn directory_input_and_tied_embeddings() {
     let weights = random_hf_weights(11, true);
     let (_, cfg) = write_hf(dir.path(), &weights);
     let dev = Device::Cpu;
-    let model =
-        LlamaModel::from_safetensors(&[dir.path().to_path_buf()], &cfg, WeightMode::F32, &dev)
-            .unwrap();
+    let model = LlamaModel::from_safetensors(&[dir.path().to_path_buf()], &cfg, WeightMode::F32, &dev).unwrap();
     assert!(model.tied_embeddings());
     let h = run(&model, &ids(5));
     let logits = model.logits(&h).unwrap();
@@ -291,24 +267,16 @@ fn kv_cache_incremental_equals_full_and_prefix_cache_equals_uncached() {
     // Truncating a cache back to the prefix gives the same continuation again.
     let mut cache = ext.clone();
     cache.truncate(18).unwrap();
-    let again = model
-        .forward_hidden(&model.embed_ids(&tokens[18..]).unwrap(), 18, &mut cache)
-        .unwrap();
+    let again = model.forward_hidden(&model.embed_ids(&tokens[18..]).unwrap(), 18, &mut cache).unwrap();
     assert!(max_abs_diff(&again, &suffix_h) <= 1e-6);
 
     // Wrong index_pos is refused, not silently mis-masked.
     let mut cache = model.new_cache();
     let e = model.embed_ids(&tokens[..3]).unwrap();
-    assert!(matches!(
-        model.forward_hidden(&e, 2, &mut cache),
-        Err(LlmError::CachePosition { .. })
-    ));
+    assert!(matches!(model.forward_hidden(&e, 2, &mut cache), Err(LlmError::CachePosition { .. })));
     // So is running past the context window.
     let long = model.embed_ids(&ids(CONTEXT + 1)).unwrap();
-    assert!(matches!(
-        model.forward_hidden(&long, 0, &mut model.new_cache()),
-        Err(LlmError::ContextOverflow { .. })
-    ));
+    assert!(matches!(model.forward_hidden(&long, 0, &mut model.new_cache()), Err(LlmError::ContextOverflow { .. })));
 }
 
 #[test]
@@ -342,10 +310,7 @@ fn bad_files_give_typed_errors() {
     let weights = random_hf_weights(9, false);
 
     let missing = dir.path().join("absent.gguf");
-    assert!(matches!(
-        LlamaModel::from_gguf(&missing, WeightMode::F32, &dev),
-        Err(LlmError::Open { .. })
-    ));
+    assert!(matches!(LlamaModel::from_gguf(&missing, WeightMode::F32, &dev), Err(LlmError::Open { .. })));
 
     let good = dir.path().join("good.gguf");
     write_gguf(&good, &weights, GgmlDType::F32, "llama", None);
@@ -355,10 +320,7 @@ fn bad_files_give_typed_errors() {
         let truncated = dir.path().join(format!("cut-{cut}.gguf"));
         std::fs::write(&truncated, &bytes[..cut]).unwrap();
         let err = LlamaModel::from_gguf(&truncated, WeightMode::F32, &dev).unwrap_err();
-        assert!(
-            matches!(err, LlmError::InvalidGguf { .. } | LlmError::Truncated { .. }),
-            "cut at {cut}: {err}"
-        );
+        assert!(matches!(err, LlmError::InvalidGguf { .. } | LlmError::Truncated { .. }), "cut at {cut}: {err}");
     }
     let half = dir.path().join("cut-half.gguf");
     std::fs::write(&half, &bytes[..bytes.len() / 2]).unwrap();
@@ -375,17 +337,14 @@ fn bad_files_give_typed_errors() {
     let holey = dir.path().join("holey.gguf");
     write_gguf(&holey, &weights, GgmlDType::F32, "llama", Some(TensorName::Up(1)));
     let err = LlamaModel::from_gguf(&holey, WeightMode::F32, &dev).unwrap_err();
-    assert!(
-        matches!(&err, LlmError::MissingTensor { name } if name == "blk.1.ffn_up.weight"),
-        "{err}"
-    );
+    assert!(matches!(&err, LlmError::MissingTensor { name } if name == "blk.1.ffn_up.weight"), "{err}");
 
     // safetensors: a missing tensor is named with its HF name; a truncated file is an error.
     let mut partial = weights.clone();
     partial.remove(&TensorName::V(0).hf());
     let st_dir = tempfile::tempdir().unwrap();
     let (st, cfg) = write_hf(st_dir.path(), &partial);
-    let err = LlamaModel::from_safetensors(&[st.clone()], &cfg, WeightMode::F32, &dev).unwrap_err();
+    let err = LlamaModel::from_safetensors(std::slice::from_ref(&st), &cfg, WeightMode::F32, &dev).unwrap_err();
     assert!(
         matches!(&err, LlmError::MissingTensor { name } if name == "model.layers.0.self_attn.v_proj.weight"),
         "{err}"
@@ -399,10 +358,7 @@ fn bad_files_give_typed_errors() {
 
     // A wrong shape is reported with the tensor name.
     let mut reshaped = weights.clone();
-    reshaped.insert(
-        TensorName::Gate(0).hf(),
-        Tensor::zeros((FFN + 1, HIDDEN), DType::F32, &dev).unwrap(),
-    );
+    reshaped.insert(TensorName::Gate(0).hf(), Tensor::zeros((FFN + 1, HIDDEN), DType::F32, &dev).unwrap());
     let (st, cfg) = write_hf(st_dir.path(), &reshaped);
     assert!(matches!(
         LlamaModel::from_safetensors(&[st], &cfg, WeightMode::F32, &dev),

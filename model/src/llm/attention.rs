@@ -26,15 +26,7 @@ pub struct Attention {
 
 impl Attention {
     pub fn new(q: QMatMul, k: QMatMul, v: QMatMul, o: QMatMul, config: &LlamaConfig) -> Self {
-        Self {
-            q,
-            k,
-            v,
-            o,
-            num_heads: config.num_heads,
-            num_kv_heads: config.num_kv_heads,
-            head_dim: config.head_dim,
-        }
+        Self { q, k, v, o, num_heads: config.num_heads, num_kv_heads: config.num_kv_heads, head_dim: config.head_dim }
     }
 
     /// `x`: (b, t, d) at positions `index_pos..index_pos + t`; `mask`: additive (t, len + t) with
@@ -52,9 +44,7 @@ impl Attention {
         let (b, t, _) = x.dims3()?;
         // (b, t, heads·hd) → (b, heads, t, hd); rope needs contiguous input.
         let split = |y: Tensor, heads: usize| -> Result<Tensor> {
-            Ok(y.reshape((b, t, heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()?)
+            Ok(y.reshape((b, t, heads, self.head_dim))?.transpose(1, 2)?.contiguous()?)
         };
         let q = split(self.q.forward(x)?, self.num_heads)?;
         let k = split(self.k.forward(x)?, self.num_kv_heads)?;
@@ -76,10 +66,7 @@ impl Attention {
         };
         let probs = candle_nn::ops::softmax_last_dim(&scores)?;
         // (b, heads, t, hd) → (b, t, heads·hd)
-        let out = probs
-            .matmul(&v.contiguous()?)?
-            .transpose(1, 2)?
-            .reshape((b, t, self.num_heads * self.head_dim))?;
+        let out = probs.matmul(&v.contiguous()?)?.transpose(1, 2)?.reshape((b, t, self.num_heads * self.head_dim))?;
         debug_assert_eq!(out.dim(D::Minus1)?, self.num_heads * self.head_dim);
         Ok(self.o.forward(&out)?)
     }

@@ -21,20 +21,8 @@ pub struct Block {
 }
 
 impl Block {
-    pub fn new(
-        attn_norm: Tensor,
-        attention: Attention,
-        ffn_norm: Tensor,
-        mlp: Mlp,
-        rms_norm_eps: f32,
-    ) -> Self {
-        Self {
-            attn_norm,
-            attention,
-            ffn_norm,
-            mlp,
-            rms_norm_eps,
-        }
+    pub fn new(attn_norm: Tensor, attention: Attention, ffn_norm: Tensor, mlp: Mlp, rms_norm_eps: f32) -> Self {
+        Self { attn_norm, attention, ffn_norm, mlp, rms_norm_eps }
     }
 
     /// `x`: (b, t, d) → (b, t, d); see [`Attention::forward`] for the other arguments.
@@ -49,9 +37,7 @@ impl Block {
     ) -> Result<Tensor> {
         let _span = tracing::trace_span!("llm.block", layer).entered();
         let normed = candle_nn::ops::rms_norm(x, &self.attn_norm, self.rms_norm_eps)?;
-        let h = (x + self
-            .attention
-            .forward(&normed, rope, index_pos, mask, layer, cache)?)?;
+        let h = (x + self.attention.forward(&normed, rope, index_pos, mask, layer, cache)?)?;
         let normed = candle_nn::ops::rms_norm(&h, &self.ffn_norm, self.rms_norm_eps)?;
         Ok((&h + self.mlp.forward(&normed)?)?)
     }

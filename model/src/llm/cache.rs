@@ -20,10 +20,7 @@ pub struct KvCache {
 impl KvCache {
     /// An empty cache for a model with `num_layers` blocks.
     pub fn new(num_layers: usize) -> Self {
-        Self {
-            layers: vec![None; num_layers],
-            len: 0,
-        }
+        Self { layers: vec![None; num_layers], len: 0 }
     }
 
     /// Number of cached positions.
@@ -67,16 +64,8 @@ impl KvCache {
     /// Appends `t` new positions to block `layer` and returns the full keys/values.
     ///
     /// `k`, `v`: (b, kv_heads, t, head_dim) → (b, kv_heads, len + t, head_dim).
-    pub(crate) fn append(
-        &mut self,
-        layer: usize,
-        k: Tensor,
-        v: Tensor,
-    ) -> Result<(Tensor, Tensor)> {
-        let slot = self.layers.get_mut(layer).ok_or(LlmError::CacheLayers {
-            found: layer,
-            expected: layer + 1,
-        })?;
+    pub(crate) fn append(&mut self, layer: usize, k: Tensor, v: Tensor) -> Result<(Tensor, Tensor)> {
+        let slot = self.layers.get_mut(layer).ok_or(LlmError::CacheLayers { found: layer, expected: layer + 1 })?;
         let (k, v) = match slot.take() {
             None => (k, v),
             Some((pk, pv)) => (Tensor::cat(&[&pk, &k], 2)?, Tensor::cat(&[&pv, &v], 2)?),

@@ -51,10 +51,7 @@ pub struct LlamaConfig {
 impl LlamaConfig {
     /// Checks the relations the layer code relies on.
     pub fn validate(&self) -> Result<()> {
-        let bad = |reason: String| LlmError::Metadata {
-            key: "config".into(),
-            reason,
-        };
+        let bad = |reason: String| LlmError::Metadata { key: "config".into(), reason };
         if self.num_heads == 0 || self.num_kv_heads == 0 || self.num_layers == 0 {
             return Err(bad("head and layer counts must be positive".into()));
         }
@@ -123,45 +120,30 @@ impl LlamaConfig {
 
     /// Parses an HF `config.json` (`LlamaForCausalLM`).
     pub fn from_hf_json(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| LlmError::Open {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| LlmError::Open { path: path.to_path_buf(), source })?;
         Self::from_hf_json_str(&text).map_err(|err| match err {
-            LlmError::Config { reason, .. } => LlmError::Config {
-                path: path.to_path_buf(),
-                reason,
-            },
+            LlmError::Config { reason, .. } => LlmError::Config { path: path.to_path_buf(), reason },
             other => other,
         })
     }
 
     /// Parses the text of an HF `config.json`; errors carry an empty path.
     pub fn from_hf_json_str(text: &str) -> Result<Self> {
-        let config_err = |reason: String| LlmError::Config {
-            path: Default::default(),
-            reason,
-        };
-        let hf: HfLlamaConfig =
-            serde_json::from_str(text).map_err(|e| config_err(e.to_string()))?;
+        let config_err = |reason: String| LlmError::Config { path: Default::default(), reason };
+        let hf: HfLlamaConfig = serde_json::from_str(text).map_err(|e| config_err(e.to_string()))?;
         if let Some(model_type) = &hf.model_type
             && model_type != "llama"
         {
-            return Err(LlmError::WrongArchitecture {
-                found: model_type.clone(),
-            });
+            return Err(LlmError::WrongArchitecture { found: model_type.clone() });
         }
         if let Some(scaling) = &hf.rope_scaling
             && !scaling.is_null()
         {
-            return Err(config_err(format!(
-                "rope_scaling {scaling} is not supported"
-            )));
+            return Err(config_err(format!("rope_scaling {scaling} is not supported")));
         }
         let num_kv_heads = hf.num_key_value_heads.unwrap_or(hf.num_attention_heads);
-        let head_dim = hf
-            .head_dim
-            .unwrap_or(hf.hidden_size / hf.num_attention_heads.max(1));
+        let head_dim = hf.head_dim.unwrap_or(hf.hidden_size / hf.num_attention_heads.max(1));
         let config = Self {
             vocab_size: hf.vocab_size,
             hidden_size: hf.hidden_size,
@@ -175,9 +157,7 @@ impl LlamaConfig {
             max_position: hf.max_position_embeddings,
             rope: RopeVariant::RotateHalf,
         };
-        config
-            .validate()
-            .map_err(|e| config_err(e.to_string()))?;
+        config.validate().map_err(|e| config_err(e.to_string()))?;
         Ok(config)
     }
 }
@@ -200,10 +180,7 @@ struct HfLlamaConfig {
 }
 
 fn gguf_value<'a>(metadata: &'a HashMap<String, Value>, key: &str) -> Result<&'a Value> {
-    metadata.get(key).ok_or_else(|| LlmError::Metadata {
-        key: key.into(),
-        reason: "missing".into(),
-    })
+    metadata.get(key).ok_or_else(|| LlmError::Metadata { key: key.into(), reason: "missing".into() })
 }
 
 /// Reads an unsigned integer stored with any integer width (converters differ).
@@ -220,31 +197,24 @@ pub(crate) fn gguf_usize(metadata: &HashMap<String, Value>, key: &str) -> Result
         Value::I64(v) => u64::try_from(*v).ok(),
         _ => None,
     };
-    wide.and_then(|v| usize::try_from(v).ok())
-        .ok_or_else(|| LlmError::Metadata {
-            key: key.into(),
-            reason: format!("expected a non-negative integer, found {value:?}"),
-        })
+    wide.and_then(|v| usize::try_from(v).ok()).ok_or_else(|| LlmError::Metadata {
+        key: key.into(),
+        reason: format!("expected a non-negative integer, found {value:?}"),
+    })
 }
 
 pub(crate) fn gguf_f32(metadata: &HashMap<String, Value>, key: &str) -> Result<f32> {
     match gguf_value(metadata, key)? {
         Value::F32(v) => Ok(*v),
         Value::F64(v) => Ok(*v as f32),
-        other => Err(LlmError::Metadata {
-            key: key.into(),
-            reason: format!("expected a float, found {other:?}"),
-        }),
+        other => Err(LlmError::Metadata { key: key.into(), reason: format!("expected a float, found {other:?}") }),
     }
 }
 
 pub(crate) fn gguf_string(metadata: &HashMap<String, Value>, key: &str) -> Result<String> {
     match gguf_value(metadata, key)? {
         Value::String(s) => Ok(s.clone()),
-        other => Err(LlmError::Metadata {
-            key: key.into(),
-            reason: format!("expected a string, found {other:?}"),
-        }),
+        other => Err(LlmError::Metadata { key: key.into(), reason: format!("expected a string, found {other:?}") }),
     }
 }
 
@@ -254,20 +224,14 @@ mod tests {
 
     fn smollm_like_metadata() -> HashMap<String, Value> {
         let mut m = HashMap::new();
-        m.insert(
-            "general.architecture".into(),
-            Value::String("llama".into()),
-        );
+        m.insert("general.architecture".into(), Value::String("llama".into()));
         m.insert("llama.embedding_length".into(), Value::U32(576));
         m.insert("llama.attention.head_count".into(), Value::U32(9));
         m.insert("llama.attention.head_count_kv".into(), Value::U32(3));
         m.insert("llama.feed_forward_length".into(), Value::U32(1536));
         m.insert("llama.block_count".into(), Value::U32(30));
         m.insert("llama.rope.freq_base".into(), Value::F32(100_000.0));
-        m.insert(
-            "llama.attention.layer_norm_rms_epsilon".into(),
-            Value::F32(1e-5),
-        );
+        m.insert("llama.attention.layer_norm_rms_epsilon".into(), Value::F32(1e-5));
         m.insert("llama.context_length".into(), Value::U32(8192));
         m
     }
@@ -284,10 +248,7 @@ mod tests {
     #[test]
     fn gguf_wrong_architecture_is_rejected() {
         let mut m = smollm_like_metadata();
-        m.insert(
-            "general.architecture".into(),
-            Value::String("qwen2".into()),
-        );
+        m.insert("general.architecture".into(), Value::String("qwen2".into()));
         let err = LlamaConfig::from_gguf_metadata(&m, 10).unwrap_err();
         assert!(matches!(err, LlmError::WrongArchitecture { found } if found == "qwen2"));
     }
@@ -311,14 +272,8 @@ mod tests {
         assert_eq!(config.rope, RopeVariant::RotateHalf);
 
         let mistral = json.replace("\"llama\"", "\"mistral\"");
-        assert!(matches!(
-            LlamaConfig::from_hf_json_str(&mistral),
-            Err(LlmError::WrongArchitecture { .. })
-        ));
+        assert!(matches!(LlamaConfig::from_hf_json_str(&mistral), Err(LlmError::WrongArchitecture { .. })));
         let bad_heads = json.replace("\"num_key_value_heads\":2", "\"num_key_value_heads\":3");
-        assert!(matches!(
-            LlamaConfig::from_hf_json_str(&bad_heads),
-            Err(LlmError::Config { .. })
-        ));
+        assert!(matches!(LlamaConfig::from_hf_json_str(&bad_heads), Err(LlmError::Config { .. })));
     }
 }

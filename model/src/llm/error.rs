@@ -23,15 +23,8 @@ pub enum LlmError {
     #[error("{path} is not a readable GGUF file (corrupt or truncated?): {reason}")]
     InvalidGguf { path: PathBuf, reason: String },
     /// The file ends before the data of a tensor it declares.
-    #[error(
-        "{path} is truncated: tensor '{tensor}' needs bytes up to offset {needed}, file has {file_size}"
-    )]
-    Truncated {
-        path: PathBuf,
-        tensor: String,
-        needed: u64,
-        file_size: u64,
-    },
+    #[error("{path} is truncated: tensor '{tensor}' needs bytes up to offset {needed}, file has {file_size}")]
+    Truncated { path: PathBuf, tensor: String, needed: u64, file_size: u64 },
     /// A safetensors file could not be parsed.
     #[error("{path} is not a readable safetensors file (corrupt or truncated?): {reason}")]
     InvalidSafetensors { path: PathBuf, reason: String },
@@ -49,17 +42,10 @@ pub enum LlmError {
     MissingTensor { name: String },
     /// A tensor is present but its shape does not fit the config.
     #[error("tensor '{name}' has shape {found:?}, expected {expected:?}")]
-    TensorShape {
-        name: String,
-        found: Vec<usize>,
-        expected: Vec<usize>,
-    },
+    TensorShape { name: String, found: Vec<usize>, expected: Vec<usize> },
     /// The weight mode cannot be used with this kind of checkpoint.
     #[error("weight mode {mode:?} is not available for {source_kind} checkpoints")]
-    UnsupportedWeightMode {
-        mode: super::WeightMode,
-        source_kind: &'static str,
-    },
+    UnsupportedWeightMode { mode: super::WeightMode, source_kind: &'static str },
     /// The tokenizer described by the metadata is not one we can build faithfully.
     #[error("unsupported tokenizer: {0}")]
     UnsupportedTokenizer(String),
@@ -77,10 +63,7 @@ pub enum LlmError {
     CacheLayers { found: usize, expected: usize },
     /// The input tensor does not have the shape the call expects.
     #[error("bad input shape {found:?}: {expected}")]
-    InputShape {
-        found: Vec<usize>,
-        expected: &'static str,
-    },
+    InputShape { found: Vec<usize>, expected: &'static str },
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -29,6 +29,4 @@ pub use model::LlamaModel;
 pub use prefix::PrefixCache;
 pub use rope::RopeCache;
 pub use tokenizer::{ChatMessage, LlmTokenizer, chatml};
-pub use weights::{
-    GgufWeights, SafetensorsWeights, TensorName, WeightMode, WeightSource, permute_qk_hf_to_gguf,
-};
+pub use weights::{GgufWeights, SafetensorsWeights, TensorName, WeightMode, WeightSource, permute_qk_hf_to_gguf};

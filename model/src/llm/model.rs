@@ -48,18 +48,10 @@ impl LlamaModel {
 
     /// Loads an HF `LlamaForCausalLM` checkpoint: safetensors files (or directories holding
     /// them) and its `config.json`. [`WeightMode::Quantized`] is not available here.
-    pub fn from_safetensors(
-        paths: &[PathBuf],
-        config_json: &Path,
-        mode: WeightMode,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn from_safetensors(paths: &[PathBuf], config_json: &Path, mode: WeightMode, device: &Device) -> Result<Self> {
         let _span = tracing::debug_span!("llm.load_safetensors").entered();
         if mode == WeightMode::Quantized {
-            return Err(LlmError::UnsupportedWeightMode {
-                mode,
-                source_kind: "safetensors",
-            });
+            return Err(LlmError::UnsupportedWeightMode { mode, source_kind: "safetensors" });
         }
         let config = LlamaConfig::from_hf_json(config_json)?;
         let mut source = SafetensorsWeights::open(paths, device)?;
@@ -84,11 +76,7 @@ impl LlamaModel {
                     "GGUF" => name.gguf(),
                     _ => name.hf(),
                 };
-                return Err(LlmError::TensorShape {
-                    name: label,
-                    found,
-                    expected,
-                });
+                return Err(LlmError::TensorShape { name: label, found, expected });
             }
             Ok(())
         };
@@ -172,10 +160,7 @@ impl LlamaModel {
     /// Token ids (b, t) u32 → embeddings (b, t, d) f32.
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
         if ids.rank() != 2 {
-            return Err(LlmError::InputShape {
-                found: ids.dims().to_vec(),
-                expected: "token ids (b, t)",
-            });
+            return Err(LlmError::InputShape { found: ids.dims().to_vec(), expected: "token ids (b, t)" });
         }
         Ok(self.embedding.forward(ids)?)
     }
@@ -191,16 +176,10 @@ impl LlamaModel {
     ///
     /// `index_pos` must equal `cache.len()`; it is passed explicitly so a caller that splices
     /// extra embeddings (map tokens) keeps its position bookkeeping visible.
-    pub fn forward_hidden(
-        &self,
-        embeds: &Tensor,
-        index_pos: usize,
-        cache: &mut KvCache,
-    ) -> Result<Tensor> {
-        let (_, t, d) = embeds.dims3().map_err(|_| LlmError::InputShape {
-            found: embeds.dims().to_vec(),
-            expected: "embeddings (b, t, d)",
-        })?;
+    pub fn forward_hidden(&self, embeds: &Tensor, index_pos: usize, cache: &mut KvCache) -> Result<Tensor> {
+        let (_, t, d) = embeds
+            .dims3()
+            .map_err(|_| LlmError::InputShape { found: embeds.dims().to_vec(), expected: "embeddings (b, t, d)" })?;
         if d != self.config.hidden_size || t == 0 {
             return Err(LlmError::InputShape {
                 found: embeds.dims().to_vec(),
@@ -208,40 +187,23 @@ impl LlamaModel {
             });
         }
         if cache.num_layers() != self.blocks.len() {
-            return Err(LlmError::CacheLayers {
-                found: cache.num_layers(),
-                expected: self.blocks.len(),
-            });
+            return Err(LlmError::CacheLayers { found: cache.num_layers(), expected: self.blocks.len() });
         }
         if index_pos != cache.len() {
-            return Err(LlmError::CachePosition {
-                index_pos,
-                cache_len: cache.len(),
-            });
+            return Err(LlmError::CachePosition { index_pos, cache_len: cache.len() });
         }
         if index_pos + t > self.rope.max_position() {
-            return Err(LlmError::ContextOverflow {
-                end: index_pos + t,
-                max: self.rope.max_position(),
-            });
+            return Err(LlmError::ContextOverflow { end: index_pos + t, max: self.rope.max_position() });
         }
         let _span = tracing::debug_span!("llm.forward_hidden", t, index_pos).entered();
-        let mask = if t > 1 {
-            Some(self.additive_mask(t, index_pos)?)
-        } else {
-            None
-        };
+        let mask = if t > 1 { Some(self.additive_mask(t, index_pos)?) } else { None };
         let embeds = embeds.to_dtype(DType::F32)?.contiguous()?;
         let mut x = embeds;
         for (layer, block) in self.blocks.iter().enumerate() {
             x = block.forward(&x, &self.rope, index_pos, mask.as_ref(), layer, cache)?;
         }
         cache.advance(t);
-        Ok(candle_nn::ops::rms_norm(
-            &x,
-            &self.output_norm,
-            self.config.rms_norm_eps,
-        )?)
+        Ok(candle_nn::ops::rms_norm(&x, &self.output_norm, self.config.rms_norm_eps)?)
     }
 
     /// Post-norm hidden states (b, t, d) → logits (b, t, vocab).

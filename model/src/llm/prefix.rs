@@ -19,20 +19,13 @@ impl PrefixCache {
     /// Runs `prefix_ids` (at least one token) through `model` from position 0.
     pub fn new(model: &LlamaModel, prefix_ids: &[u32]) -> Result<Self> {
         if prefix_ids.is_empty() {
-            return Err(LlmError::InputShape {
-                found: vec![0],
-                expected: "a non-empty prefix",
-            });
+            return Err(LlmError::InputShape { found: vec![0], expected: "a non-empty prefix" });
         }
         let _span = tracing::debug_span!("llm.prefix", len = prefix_ids.len()).entered();
         let mut cache = model.new_cache();
         let embeds = model.embed_ids(prefix_ids)?;
         let hidden = model.forward_hidden(&embeds, 0, &mut cache)?;
-        Ok(Self {
-            ids: prefix_ids.to_vec(),
-            cache,
-            hidden,
-        })
+        Ok(Self { ids: prefix_ids.to_vec(), cache, hidden })
     }
 
     /// Token ids of the prefix.
@@ -62,22 +55,14 @@ impl PrefixCache {
 
     /// Runs `suffix_embeds` (1, s, d) after the cached prefix; returns the suffix's post-norm
     /// hidden states (1, s, d) and the extended cache (the prefix cache itself is untouched).
-    pub fn forward_suffix(
-        &self,
-        model: &LlamaModel,
-        suffix_embeds: &Tensor,
-    ) -> Result<(Tensor, KvCache)> {
+    pub fn forward_suffix(&self, model: &LlamaModel, suffix_embeds: &Tensor) -> Result<(Tensor, KvCache)> {
         let mut cache = self.cache.clone();
         let hidden = model.forward_hidden(suffix_embeds, self.len(), &mut cache)?;
         Ok((hidden, cache))
     }
 
     /// [`Self::forward_suffix`] for a full prompt given as ids that must start with the prefix.
-    pub fn forward_prompt(
-        &self,
-        model: &LlamaModel,
-        prompt_ids: &[u32],
-    ) -> Result<(Tensor, KvCache)> {
+    pub fn forward_prompt(&self, model: &LlamaModel, prompt_ids: &[u32]) -> Result<(Tensor, KvCache)> {
         if !self.serves(prompt_ids) || prompt_ids.len() == self.len() {
             return Err(LlmError::InputShape {
                 found: vec![prompt_ids.len()],

@@ -20,20 +20,14 @@ impl RopeCache {
     /// Angles θ_{p,i} = p · base^(−2i / head_dim) for positions p < `max_position`.
     pub fn new(config: &LlamaConfig, device: &Device) -> Result<Self> {
         let half = config.head_dim / 2;
-        let inv_freq: Vec<f32> = (0..half)
-            .map(|i| 1.0 / config.rope_theta.powf(2.0 * i as f32 / config.head_dim as f32))
-            .collect();
+        let inv_freq: Vec<f32> =
+            (0..half).map(|i| 1.0 / config.rope_theta.powf(2.0 * i as f32 / config.head_dim as f32)).collect();
         let inv_freq = Tensor::from_vec(inv_freq, (1, half), device)?;
         let positions = Tensor::arange(0u32, config.max_position as u32, device)?
             .to_dtype(DType::F32)?
             .reshape((config.max_position, 1))?;
         let angles = positions.broadcast_mul(&inv_freq)?;
-        Ok(Self {
-            cos: angles.cos()?,
-            sin: angles.sin()?,
-            variant: config.rope,
-            max_position: config.max_position,
-        })
+        Ok(Self { cos: angles.cos()?, sin: angles.sin()?, variant: config.rope, max_position: config.max_position })
     }
 
     /// Rotates q or k.
@@ -43,10 +37,7 @@ impl RopeCache {
     pub fn apply(&self, x: &Tensor, index_pos: usize) -> Result<Tensor> {
         let (_, _, t, _) = x.dims4()?;
         if index_pos + t > self.max_position {
-            return Err(LlmError::ContextOverflow {
-                end: index_pos + t,
-                max: self.max_position,
-            });
+            return Err(LlmError::ContextOverflow { end: index_pos + t, max: self.max_position });
         }
         let cos = self.cos.narrow(0, index_pos, t)?;
         let sin = self.sin.narrow(0, index_pos, t)?;
@@ -87,10 +78,7 @@ mod tests {
         let dev = Device::Cpu;
         for variant in [RopeVariant::Interleaved, RopeVariant::RotateHalf] {
             let rope = RopeCache::new(&config(variant), &dev).unwrap();
-            let x = Tensor::arange(0f32, 8.0, &dev)
-                .unwrap()
-                .reshape((1, 1, 2, 4))
-                .unwrap();
+            let x = Tensor::arange(0f32, 8.0, &dev).unwrap().reshape((1, 1, 2, 4)).unwrap();
             let y = rope.apply(&x, 0).unwrap();
             let first: Vec<f32> = y.get(0).unwrap().get(0).unwrap().get(0).unwrap().to_vec1().unwrap();
             assert_eq!(first, vec![0., 1., 2., 3.]);
@@ -121,9 +109,6 @@ mod tests {
         let dev = Device::Cpu;
         let rope = RopeCache::new(&config(RopeVariant::Interleaved), &dev).unwrap();
         let x = Tensor::zeros((1, 1, 4, 4), DType::F32, &dev).unwrap();
-        assert!(matches!(
-            rope.apply(&x, 14),
-            Err(LlmError::ContextOverflow { end: 18, max: 16 })
-        ));
+        assert!(matches!(rope.apply(&x, 14), Err(LlmError::ContextOverflow { end: 18, max: 16 })));
     }
 }

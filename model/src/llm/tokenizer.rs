@@ -45,16 +45,9 @@ impl std::fmt::Debug for LlmTokenizer {
 impl LlmTokenizer {
     /// Reads only the GGUF header of `path` and builds the tokenizer from it.
     pub fn from_gguf_file(path: &Path) -> Result<Self> {
-        let file = File::open(path).map_err(|source| LlmError::Open {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let content = gguf_file::Content::read(&mut BufReader::new(file)).map_err(|e| {
-            LlmError::InvalidGguf {
-                path: path.to_path_buf(),
-                reason: e.to_string(),
-            }
-        })?;
+        let file = File::open(path).map_err(|source| LlmError::Open { path: path.to_path_buf(), source })?;
+        let content = gguf_file::Content::read(&mut BufReader::new(file))
+            .map_err(|e| LlmError::InvalidGguf { path: path.to_path_buf(), reason: e.to_string() })?;
         Self::from_gguf_metadata(&content.metadata)
     }
 
@@ -95,12 +88,10 @@ impl LlmTokenizer {
         let merges = merges
             .iter()
             .map(|m| {
-                m.split_once(' ')
-                    .map(|(a, b)| (a.to_string(), b.to_string()))
-                    .ok_or_else(|| LlmError::Metadata {
-                        key: "tokenizer.ggml.merges".into(),
-                        reason: format!("merge '{m}' is not two space-separated tokens"),
-                    })
+                m.split_once(' ').map(|(a, b)| (a.to_string(), b.to_string())).ok_or_else(|| LlmError::Metadata {
+                    key: "tokenizer.ggml.merges".into(),
+                    reason: format!("merge '{m}' is not two space-separated tokens"),
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         let bpe = BPE::builder()
@@ -121,20 +112,14 @@ impl LlmTokenizer {
             .filter(|(_, ty)| matches!(**ty, TOKEN_TYPE_CONTROL | TOKEN_TYPE_USER_DEFINED))
             .map(|(tok, _)| AddedToken::from(tok.to_string(), true))
             .collect();
-        inner
-            .add_special_tokens(specials)
-            .map_err(|e| LlmError::Tokenizer(e.to_string()))?;
+        inner.add_special_tokens(specials).map_err(|e| LlmError::Tokenizer(e.to_string()))?;
 
         let id_key = |key: &str| -> Result<Option<u32>> {
             match metadata.get(key) {
                 None => Ok(None),
-                Some(v) => v
-                    .to_u32()
-                    .map(Some)
-                    .map_err(|e| LlmError::Metadata {
-                        key: key.into(),
-                        reason: e.to_string(),
-                    }),
+                Some(v) => {
+                    v.to_u32().map(Some).map_err(|e| LlmError::Metadata { key: key.into(), reason: e.to_string() })
+                }
             }
         };
         Ok(Self {
@@ -146,35 +131,23 @@ impl LlmTokenizer {
 
     /// Loads an HF `tokenizer.json` as is.
     pub fn from_tokenizer_json(path: &Path) -> Result<Self> {
-        let inner = Tokenizer::from_file(path).map_err(|e| LlmError::Tokenizer(format!(
-            "{}: {e}",
-            path.display()
-        )))?;
+        let inner = Tokenizer::from_file(path).map_err(|e| LlmError::Tokenizer(format!("{}: {e}", path.display())))?;
         let bos_id = inner.token_to_id("<|endoftext|>");
         let eos_id = inner.token_to_id("<|im_end|>").or(bos_id);
-        Ok(Self {
-            inner,
-            bos_id,
-            eos_id,
-        })
+        Ok(Self { inner, bos_id, eos_id })
     }
 
     /// Token ids of `text`. Special tokens written in the text (`<|im_start|>`) become their ids;
     /// no BOS is added (SmolLM2's GGUF sets `add_bos_token = false`).
     pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
         let _span = tracing::trace_span!("llm.tokenize", bytes = text.len()).entered();
-        let encoding = self
-            .inner
-            .encode_fast(text, false)
-            .map_err(|e| LlmError::Tokenizer(e.to_string()))?;
+        let encoding = self.inner.encode_fast(text, false).map_err(|e| LlmError::Tokenizer(e.to_string()))?;
         Ok(encoding.get_ids().to_vec())
     }
 
     /// Text of `ids`; special tokens are dropped when `skip_special` is set.
     pub fn decode(&self, ids: &[u32], skip_special: bool) -> Result<String> {
-        self.inner
-            .decode(ids, skip_special)
-            .map_err(|e| LlmError::Tokenizer(e.to_string()))
+        self.inner.decode(ids, skip_special).map_err(|e| LlmError::Tokenizer(e.to_string()))
     }
 
     /// Id of a token string, added tokens included.
@@ -211,10 +184,7 @@ pub struct ChatMessage {
 
 impl ChatMessage {
     pub fn new(role: impl Into<String>, content: impl Into<String>) -> Self {
-        Self {
-            role: role.into(),
-            content: content.into(),
-        }
+        Self { role: role.into(), content: content.into() }
     }
 }
 
@@ -243,10 +213,7 @@ fn array<'a>(metadata: &'a HashMap<String, Value>, key: &str) -> Result<&'a Vec<
             key: key.into(),
             reason: format!("expected an array, found {:?}", other.value_type()),
         }),
-        None => Err(LlmError::Metadata {
-            key: key.into(),
-            reason: "missing".into(),
-        }),
+        None => Err(LlmError::Metadata { key: key.into(), reason: "missing".into() }),
     }
 }
 
@@ -296,10 +263,7 @@ mod tests {
             "tokenizer.ggml.tokens".into(),
             Value::Array(tokens.iter().map(|t| Value::String(t.to_string())).collect()),
         );
-        m.insert(
-            "tokenizer.ggml.token_type".into(),
-            Value::Array(types.iter().map(|t| Value::I32(*t)).collect()),
-        );
+        m.insert("tokenizer.ggml.token_type".into(), Value::Array(types.iter().map(|t| Value::I32(*t)).collect()));
         m.insert(
             "tokenizer.ggml.merges".into(),
             Value::Array(merges.iter().map(|t| Value::String(t.to_string())).collect()),
@@ -324,18 +288,12 @@ mod tests {
     fn other_pre_tokenizers_are_refused() {
         let mut m = toy_metadata();
         m.insert("tokenizer.ggml.pre".into(), Value::String("llama3".into()));
-        assert!(matches!(
-            LlmTokenizer::from_gguf_metadata(&m),
-            Err(LlmError::UnsupportedTokenizer(_))
-        ));
+        assert!(matches!(LlmTokenizer::from_gguf_metadata(&m), Err(LlmError::UnsupportedTokenizer(_))));
     }
 
     #[test]
     fn chatml_layout() {
-        let text = chatml(
-            &[ChatMessage::new("system", "Drive."), ChatMessage::new("user", "Go")],
-            true,
-        );
+        let text = chatml(&[ChatMessage::new("system", "Drive."), ChatMessage::new("user", "Go")], true);
         assert_eq!(
             text,
             "<|im_start|>system\nDrive.<|im_end|>\n<|im_start|>user\nGo<|im_end|>\n<|im_start|>assistant\n"

@@ -128,33 +128,18 @@ impl GgufWeights {
     /// Parses the header and checks that every declared tensor lies inside the file, so a
     /// truncated download fails here with the first tensor it cuts, not halfway through loading.
     pub fn open(path: &Path, device: &Device) -> Result<Self> {
-        let file = File::open(path).map_err(|source| LlmError::Open {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let file_size = file
-            .metadata()
-            .map_err(|source| LlmError::Read {
-                path: path.to_path_buf(),
-                source,
-            })?
-            .len();
+        let file = File::open(path).map_err(|source| LlmError::Open { path: path.to_path_buf(), source })?;
+        let file_size = file.metadata().map_err(|source| LlmError::Read { path: path.to_path_buf(), source })?.len();
         let mut reader = BufReader::new(file);
-        let content =
-            gguf_file::Content::read(&mut reader).map_err(|e| LlmError::InvalidGguf {
-                path: path.to_path_buf(),
-                reason: e.to_string(),
-            })?;
+        let content = gguf_file::Content::read(&mut reader)
+            .map_err(|e| LlmError::InvalidGguf { path: path.to_path_buf(), reason: e.to_string() })?;
         let mut infos: Vec<_> = content.tensor_infos.iter().collect();
         infos.sort_by_key(|(_, info)| info.offset);
         for (name, info) in infos {
             let elems = info.shape.elem_count() as u64;
             let block = info.ggml_dtype.block_size() as u64;
             let bytes = elems / block * info.ggml_dtype.type_size() as u64;
-            let end = content
-                .tensor_data_offset
-                .saturating_add(info.offset)
-                .saturating_add(bytes);
+            let end = content.tensor_data_offset.saturating_add(info.offset).saturating_add(bytes);
             if end > file_size {
                 return Err(LlmError::Truncated {
                     path: path.to_path_buf(),
@@ -164,12 +149,7 @@ impl GgufWeights {
                 });
             }
         }
-        Ok(Self {
-            path: path.to_path_buf(),
-            content,
-            reader,
-            device: device.clone(),
-        })
+        Ok(Self { path: path.to_path_buf(), content, reader, device: device.clone() })
     }
 
     /// GGUF metadata (model hyper-parameters, tokenizer tables, chat template).
@@ -184,10 +164,7 @@ impl GgufWeights {
         }
         self.content
             .tensor(&mut self.reader, &key, &self.device)
-            .map_err(|e| LlmError::InvalidGguf {
-                path: self.path.clone(),
-                reason: format!("tensor '{key}': {e}"),
-            })
+            .map_err(|e| LlmError::InvalidGguf { path: self.path.clone(), reason: format!("tensor '{key}': {e}") })
     }
 }
 
@@ -215,16 +192,11 @@ impl WeightSource for GgufWeights {
 
     fn matrix(&mut self, name: TensorName, mode: WeightMode) -> Result<QMatMul> {
         let qt = self.qtensor(name)?;
-        let already_dense = matches!(
-            qt.dtype(),
-            GgmlDType::F32 | GgmlDType::F16 | GgmlDType::BF16
-        );
+        let already_dense = matches!(qt.dtype(), GgmlDType::F32 | GgmlDType::F16 | GgmlDType::BF16);
         Ok(match mode {
             // Dense storage has nothing to gain from the quantized kernel path.
             WeightMode::Quantized if !already_dense => QMatMul::QTensor(Arc::new(qt)),
-            WeightMode::Quantized | WeightMode::F32 => {
-                QMatMul::Tensor(qt.dequantize(&self.device)?)
-            }
+            WeightMode::Quantized | WeightMode::F32 => QMatMul::Tensor(qt.dequantize(&self.device)?),
             WeightMode::F16 => QMatMul::TensorF16(qt.dequantize_f16(&self.device)?),
         })
     }
@@ -245,10 +217,8 @@ impl SafetensorsWeights {
         let mut files = Vec::new();
         for path in paths {
             if path.is_dir() {
-                let entries = std::fs::read_dir(path).map_err(|source| LlmError::Open {
-                    path: path.clone(),
-                    source,
-                })?;
+                let entries =
+                    std::fs::read_dir(path).map_err(|source| LlmError::Open { path: path.clone(), source })?;
                 let mut found: Vec<PathBuf> = entries
                     .filter_map(|e| e.ok().map(|e| e.path()))
                     .filter(|p| p.extension().is_some_and(|ext| ext == "safetensors"))
@@ -270,16 +240,9 @@ impl SafetensorsWeights {
         }
         let mut tensors = HashMap::new();
         for file in files {
-            let bytes = std::fs::read(&file).map_err(|source| LlmError::Open {
-                path: file.clone(),
-                source,
-            })?;
-            let loaded = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
-                LlmError::InvalidSafetensors {
-                    path: file.clone(),
-                    reason: e.to_string(),
-                }
-            })?;
+            let bytes = std::fs::read(&file).map_err(|source| LlmError::Open { path: file.clone(), source })?;
+            let loaded = candle_core::safetensors::load_buffer(&bytes, device)
+                .map_err(|e| LlmError::InvalidSafetensors { path: file.clone(), reason: e.to_string() })?;
             tensors.extend(loaded);
         }
         Ok(Self { tensors })
@@ -292,9 +255,7 @@ impl SafetensorsWeights {
 
     fn get(&self, name: TensorName) -> Result<&Tensor> {
         let key = name.hf();
-        self.tensors
-            .get(&key)
-            .ok_or(LlmError::MissingTensor { name: key })
+        self.tensors.get(&key).ok_or(LlmError::MissingTensor { name: key })
     }
 }
 
@@ -320,10 +281,7 @@ impl WeightSource for SafetensorsWeights {
         match mode {
             WeightMode::F32 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
             WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
-            WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode {
-                mode,
-                source_kind: "safetensors",
-            }),
+            WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "safetensors" }),
         }
     }
 
@@ -341,18 +299,11 @@ impl WeightSource for SafetensorsWeights {
 pub fn permute_qk_hf_to_gguf(weight: &Tensor, n_heads: usize) -> Result<Tensor> {
     let (rows, cols) = weight.dims2()?;
     if n_heads == 0 || !rows.is_multiple_of(2 * n_heads) {
-        return Err(LlmError::InputShape {
-            found: vec![rows, cols],
-            expected: "rows divisible by 2 · n_heads",
-        });
+        return Err(LlmError::InputShape { found: vec![rows, cols], expected: "rows divisible by 2 · n_heads" });
     }
     let half = rows / n_heads / 2;
     // (heads, 2, half, in) → swap the pair axis inside → (heads, half, 2, in).
-    Ok(weight
-        .reshape((n_heads, 2, half, cols))?
-        .transpose(1, 2)?
-        .contiguous()?
-        .reshape((rows, cols))?)
+    Ok(weight.reshape((n_heads, 2, half, cols))?.transpose(1, 2)?.contiguous()?.reshape((rows, cols))?)
 }
 
 #[cfg(test)]
@@ -378,9 +329,6 @@ mod tests {
     #[test]
     fn names_follow_both_conventions() {
         assert_eq!(TensorName::K(7).gguf(), "blk.7.attn_k.weight");
-        assert_eq!(
-            TensorName::Down(2).hf(),
-            "model.layers.2.mlp.down_proj.weight"
-        );
+        assert_eq!(TensorName::Down(2).hf(), "model.layers.2.mlp.down_proj.weight");
     }
 }
