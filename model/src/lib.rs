@@ -6,3 +6,4 @@
 //!   Injection Block.
 
 pub mod gameformer;
+pub mod llm;
