@@ -2,8 +2,8 @@
 
 use crate::history::SimulationHistory;
 use crate::metrics;
-use crate::planner::Planner;
 use crate::observation::ObservationConfig;
+use crate::planner::Planner;
 use crate::planners::frame_idm::{FrameIdmAdapter, FrameIdmParams, FrameIdmPlanner};
 use crate::planners::idm::IdmPlanner;
 use crate::planners::log_replay::LogReplayPlanner;
