@@ -40,6 +40,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Run one planner on one scenario and draw it: a PNG of one iteration or a GIF of the run.
     Render(cli::eval::RenderArgs),
+    /// Print the routing instruction made from the expert's next 8 s at a few iterations.
+    Instructions(cli::eval::InstructionsArgs),
     /// Make the hard20 split: PDM-Closed on 100 candidates per type, keep the 20 lowest per type.
     MakeSplit(cli::eval::MakeSplitArgs),
     /// Generate scenarios: one (`--type`, `--seed`, `--out`) or a whole split (`--split`, `--out-dir`).
@@ -107,6 +109,7 @@ fn main() -> Result<()> {
         Command::Eval(args) => cli::eval::run_eval(args),
         Command::Render(args) => cli::eval::run_render(args),
         Command::MakeSplit(args) => cli::eval::run_make_split(args),
+        Command::Instructions(args) => cli::eval::run_instructions(args),
         Command::Serve(args) => cli::serve::run(args),
     }
 }

@@ -220,3 +220,37 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
     println!("wrote {} ({} scenarios)", out.display(), split.scenarios.len());
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct InstructionsArgs {
+    /// A scenario file, or `TYPE:SEED` for a generated one.
+    pub scenario: String,
+    /// Iterations at which to read the expert's next 8 s (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "0,30,60,90")]
+    pub iterations: Vec<usize>,
+}
+
+/// Prints the training-label routing instruction (paper §3.2 rules, left = positive heading
+/// change) made from the expert's next 8 s at a few iterations.
+pub fn run_instructions(args: InstructionsArgs) -> Result<()> {
+    use asyncdriver_sim::instructions::instruction_label_from_future;
+    use asyncdriver_sim::trajectory::NUM_POSES;
+    let scenario = load_scenario(&args.scenario)?;
+    for &it in &args.iterations {
+        let now = scenario.log_step(it);
+        if now + NUM_POSES >= scenario.ego.len() {
+            println!("iteration {it:>3}: the log has no 8 s future here");
+            continue;
+        }
+        let anchor = scenario.ego[now].rear_axle;
+        let future: Vec<_> =
+            scenario.ego[now + 1..=now + NUM_POSES].iter().map(|s| anchor.to_local(&s.rear_axle)).collect();
+        let heading_change = future.last().map_or(0.0, |p| p.heading.to_degrees());
+        println!(
+            "iteration {it:>3} ({}; expert heading change over 8 s {heading_change:+.0} deg): {}",
+            scenario.name,
+            instruction_label_from_future(&future).to_text()
+        );
+    }
+    Ok(())
+}
