@@ -121,6 +121,16 @@ fn tokenizer_matches_llama_cpp_on_all_golden_strings() {
         assert_eq!(&tok.decode(&ours, false).unwrap(), text);
     }
     eprintln!("tokenizer: {}/{total} strings match llama.cpp", total - mismatches.len());
+
+    // The tokenizer.json path: our GGUF-built tokenizer saved as JSON and loaded back must agree.
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("tokenizer.json");
+    std::fs::write(&json, tok.inner().to_string(false).unwrap()).unwrap();
+    let from_json = LlmTokenizer::from_tokenizer_json(&json).unwrap();
+    assert_eq!((from_json.bos_id(), from_json.eos_id()), (tok.bos_id(), tok.eos_id()));
+    for case in &golden.cases {
+        assert_eq!(from_json.encode(&case.text).unwrap(), case.ids, "{:?}", case.text);
+    }
     assert!(
         mismatches.is_empty(),
         "{} of {total} differ:\n{}",
@@ -255,4 +265,25 @@ fn greedy_chat_answer_names_paris() {
     }
     let text = tok.decode(&answer, true).unwrap();
     assert!(text.contains("Paris"), "answer: {text:?}");
+}
+
+#[test]
+fn truncated_real_gguf_is_a_clear_error() {
+    let Some(path) = model_or_skip() else { return };
+    let bytes = std::fs::read(&path).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Inside the metadata (tokenizer tables), then inside the tensor data.
+    for (cut, want_truncated) in [(1 << 20, false), (bytes.len() / 2, true), (bytes.len() - 16, true)] {
+        let file = dir.path().join("cut.gguf");
+        std::fs::write(&file, &bytes[..cut]).unwrap();
+        let err = LlamaModel::from_gguf(&file, WeightMode::F32, &Device::Cpu).unwrap_err();
+        let message = err.to_string();
+        assert!(message.contains("cut.gguf"), "{message}");
+        if want_truncated {
+            assert!(matches!(err, asyncdriver_model::llm::LlmError::Truncated { .. }), "{message}");
+        } else {
+            assert!(matches!(err, asyncdriver_model::llm::LlmError::InvalidGguf { .. }), "{message}");
+        }
+        assert!(LlmTokenizer::from_gguf_file(&file).is_ok() == want_truncated, "tokenizer at cut {cut}");
+    }
 }

@@ -65,7 +65,8 @@ impl KvCache {
     ///
     /// `k`, `v`: (b, kv_heads, t, head_dim) → (b, kv_heads, len + t, head_dim).
     pub(crate) fn append(&mut self, layer: usize, k: Tensor, v: Tensor) -> Result<(Tensor, Tensor)> {
-        let slot = self.layers.get_mut(layer).ok_or(LlmError::CacheLayers { found: layer, expected: layer + 1 })?;
+        let found = self.layers.len();
+        let slot = self.layers.get_mut(layer).ok_or(LlmError::CacheLayers { found, expected: layer + 1 })?;
         let (k, v) = match slot.take() {
             None => (k, v),
             Some((pk, pv)) => (Tensor::cat(&[&pk, &k], 2)?, Tensor::cat(&[&pv, &v], 2)?),

@@ -129,11 +129,13 @@ impl LlmTokenizer {
         })
     }
 
-    /// Loads an HF `tokenizer.json` as is.
+    /// Loads an HF `tokenizer.json` as is. It has no bos/eos fields, so they are looked up by
+    /// their ChatML names (`<|im_start|>`, `<|im_end|>`) and are `None` for other vocabularies.
     pub fn from_tokenizer_json(path: &Path) -> Result<Self> {
         let inner = Tokenizer::from_file(path).map_err(|e| LlmError::Tokenizer(format!("{}: {e}", path.display())))?;
-        let bos_id = inner.token_to_id("<|endoftext|>");
-        let eos_id = inner.token_to_id("<|im_end|>").or(bos_id);
+        // Same ids as SmolLM2's GGUF metadata (bos 1 = <|im_start|>, eos 2 = <|im_end|>).
+        let bos_id = inner.token_to_id("<|im_start|>");
+        let eos_id = inner.token_to_id("<|im_end|>");
         Ok(Self { inner, bos_id, eos_id })
     }
 
