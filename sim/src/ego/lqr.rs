@@ -377,6 +377,28 @@ impl LqrTracker {
     pub fn track(&self, current: &EgoState, trajectory: &Trajectory, vehicle: &VehicleParameters) -> (f64, f64) {
         let _span = tracing::trace_span!("lqr_track").entered();
         let p = &self.params;
+        // Reference profiles over the whole trajectory; velocity at the lookahead time and the
+        // curvature over the horizon are read off them.
+        let (mut times, poses) = sample_trajectory_poses(trajectory, p.discretization_time);
+        let profiles =
+            fit_velocity_curvature_profiles(&poses, p.discretization_time, p.jerk_penalty, p.curvature_rate_penalty);
+        // Profiles hold one sample fewer than the poses.
+        times.truncate(times.len().saturating_sub(1));
+        self.track_profiles(current, trajectory, &times, &profiles, vehicle)
+    }
+
+    /// [`LqrTracker::track`] with the reference profiles already fitted (`profile_times[i]` is the
+    /// time of `profiles.velocity[i]`): lets a caller that tracks one trajectory over many steps
+    /// (PDM-Closed's proposal simulation) fit once.
+    pub fn track_profiles(
+        &self,
+        current: &EgoState,
+        trajectory: &Trajectory,
+        profile_times: &[f64],
+        profiles: &ReferenceProfiles,
+        vehicle: &VehicleParameters,
+    ) -> (f64, f64) {
+        let p = &self.params;
         let dt = p.discretization_time;
         let n = p.tracking_horizon;
         let now = current.time_s;
@@ -391,20 +413,14 @@ impl LqrTracker {
         let initial_velocity = current.velocity[0];
         let initial_lateral = Vector3::new(lateral_error, heading_error, current.steering_angle);
 
-        // Reference profiles over the whole trajectory; velocity at the lookahead time and the
-        // curvature over the horizon are read off them.
-        let (times, poses) = sample_trajectory_poses(trajectory, dt);
-        let profiles = fit_velocity_curvature_profiles(&poses, dt, p.jerk_penalty, p.curvature_rate_penalty);
-        let profile_times = &times[..times.len().saturating_sub(1)];
         let reference_velocity = interp(now + n as f64 * dt, profile_times, &profiles.velocity);
-        let curvature: Vec<f64> =
-            (0..n).map(|k| interp(now + k as f64 * dt, profile_times, &profiles.curvature)).collect();
-
         if reference_velocity <= p.stopping_velocity && initial_velocity <= p.stopping_velocity {
             return self.stopping_controller(initial_velocity, reference_velocity);
         }
         let accel = self.longitudinal(initial_velocity, reference_velocity);
         let velocity: Vec<f64> = (0..n).map(|k| initial_velocity + k as f64 * dt * accel).collect();
+        let curvature: Vec<f64> =
+            (0..n).map(|k| interp(now + k as f64 * dt, profile_times, &profiles.curvature)).collect();
         let steering_rate = self.lateral(initial_lateral, &velocity, &curvature, vehicle.wheel_base);
         (accel, steering_rate)
     }

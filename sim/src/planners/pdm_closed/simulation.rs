@@ -9,18 +9,11 @@
 
 use super::proposal::ProposalGenerator;
 use crate::ego::{
-    BicycleParams, KinematicBicycle, LqrParams, ReferenceProfiles, fit_velocity_curvature_profiles,
+    BicycleParams, KinematicBicycle, LqrParams, LqrTracker, ReferenceProfiles, fit_velocity_curvature_profiles,
     sample_trajectory_poses,
 };
-use crate::geometry::wrap_angle;
 use crate::state::{EgoState, VehicleParameters};
 use crate::trajectory::Trajectory;
-use nalgebra::{Matrix3, RowVector3, Vector3};
-
-/// Positions in the lateral LQR state `[lateral error, heading error, steering angle]`.
-const LATERAL_ERROR: usize = 0;
-const HEADING_ERROR: usize = 1;
-const STEERING_ANGLE: usize = 2;
 
 /// A reference trajectory with its fitted profiles.
 #[derive(Debug, Clone, Default)]
@@ -35,11 +28,13 @@ struct Reference {
 #[derive(Debug, Clone)]
 pub struct CachedLqr {
     params: LqrParams,
+    tracker: LqrTracker,
 }
 
 impl CachedLqr {
     pub fn new(params: LqrParams) -> Self {
-        Self { params }
+        let tracker = LqrTracker::new(params);
+        Self { params, tracker }
     }
 
     fn fit(&self, trajectory: Trajectory) -> Reference {
@@ -54,67 +49,8 @@ impl CachedLqr {
 
     /// (acceleration command m/s², steering-rate command rad/s) at `current.time_s`.
     fn command(&self, current: &EgoState, reference: &Reference, vehicle: &VehicleParameters) -> (f64, f64) {
-        let p = &self.params;
-        let dt = p.discretization_time;
-        let n = p.tracking_horizon;
-        let now = current.time_s;
-        let r = reference.trajectory.state_at(now).rear_axle;
-        let (s, c) = r.heading.sin_cos();
-        let dx = current.rear_axle.x - r.x;
-        let dy = current.rear_axle.y - r.y;
-        let initial =
-            Vector3::new(-dx * s + dy * c, wrap_angle(current.rear_axle.heading - r.heading), current.steering_angle);
-        let v0 = current.velocity[0];
-        let reference_velocity = interp(now + n as f64 * dt, &reference.times, &reference.profiles.velocity);
-        if reference_velocity <= p.stopping_velocity && v0 <= p.stopping_velocity {
-            return (-p.stopping_proportional_gain * (v0 - reference_velocity), 0.0);
-        }
-        let b_lon = n as f64 * dt;
-        let accel = -(b_lon * p.q_longitudinal * (v0 - reference_velocity))
-            / (b_lon * p.q_longitudinal * b_lon + p.r_longitudinal);
-        let mut a = Matrix3::<f64>::identity();
-        let mut b = Vector3::<f64>::zeros();
-        let mut g = Vector3::<f64>::zeros();
-        let mut input = Vector3::<f64>::zeros();
-        input[STEERING_ANGLE] = dt;
-        for k in 0..n {
-            let v = v0 + k as f64 * dt * accel;
-            let kappa = interp(now + k as f64 * dt, &reference.times, &reference.profiles.curvature);
-            let mut step = Matrix3::<f64>::identity();
-            step[(LATERAL_ERROR, HEADING_ERROR)] = v * dt;
-            step[(HEADING_ERROR, STEERING_ANGLE)] = v * dt / vehicle.wheel_base;
-            let mut affine = Vector3::<f64>::zeros();
-            affine[HEADING_ERROR] = -v * kappa * dt;
-            a = step * a;
-            b = step * b + input;
-            g = step * g + affine;
-        }
-        let mut error = a * initial + g;
-        for idx in [HEADING_ERROR, STEERING_ANGLE] {
-            error[idx] = wrap_angle(error[idx]);
-        }
-        let q = Matrix3::from_diagonal(&Vector3::from(p.q_lateral));
-        let bt: RowVector3<f64> = b.transpose();
-        let denom = (bt * q * b)[(0, 0)] + p.r_lateral;
-        (accel, -(bt * q * error)[(0, 0)] / denom)
+        self.tracker.track_profiles(current, &reference.trajectory, &reference.times, &reference.profiles, vehicle)
     }
-}
-
-/// `numpy.interp` at one point (clamped to the end values).
-fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
-    let n = xs.len().min(ys.len());
-    if n == 0 {
-        return 0.0;
-    }
-    if x <= xs[0] {
-        return ys[0];
-    }
-    if x >= xs[n - 1] {
-        return ys[n - 1];
-    }
-    let i = xs[..n].partition_point(|&v| v <= x) - 1;
-    let w = (x - xs[i]) / (xs[i + 1] - xs[i]);
-    ys[i] + w * (ys[i + 1] - ys[i])
 }
 
 /// Tracks and propagates every proposal; keeps its output buffers between calls.
