@@ -59,6 +59,17 @@ pub const PLAN_POSES: usize = 80;
 /// Width of the LLM instruction feature (the feature adapter's output).
 pub const FEATURE_DIM: usize = 256;
 
+/// Capacity of an operator command's free text (UTF-8 bytes): one or two spoken sentences.
+pub const COMMAND_TEXT_BYTES: usize = 256;
+
+/// Capacity of the instruction text an LLM feature was computed with (UTF-8 bytes): the
+/// routing instruction plus the operator's words.
+pub const FEATURE_INSTRUCTION_TEXT_BYTES: usize = 512;
+
+/// Capacity of the model name carried with a feature (UTF-8 bytes); the fingerprint is the
+/// exact identity, the name is for people.
+pub const MODEL_NAME_BYTES: usize = 60;
+
 /// Capacity of the free-text error field of a health message (UTF-8 bytes).
 pub const HEALTH_TEXT_BYTES: usize = 128;
 

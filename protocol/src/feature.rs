@@ -1,8 +1,9 @@
 //! [`InstructionFeature`]: the LLM daemon's 256-d feature for the planner.
 
-use crate::dims::FEATURE_DIM;
+use crate::dims::{FEATURE_DIM, FEATURE_INSTRUCTION_TEXT_BYTES, MODEL_NAME_BYTES};
 use crate::error::{ProtocolError, Result, check_abs, check_range, check_zero};
 use crate::limits::*;
+use crate::text::FixedText;
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The alignment-assistance heads' outputs (fact sheet §3.4), for telemetry and debugging.
@@ -61,26 +62,40 @@ pub mod feature_flags {
 }
 
 /// The LLM's instruction feature: the feature adapter's output (5120 → 256) on the last token
-/// of the prompt built from scene `source_scene_seq`.
+/// of the prompt built from scene `source_scene_seq`, with everything needed to judge how old
+/// it is and what it was computed from.
+///
+/// Times are wall clock, µs since the UNIX epoch: `llm_start_us ≤ llm_end_us ≤ timestamp_us`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
-#[type_name("AsyncDriverInstructionFeatureV1")]
+#[type_name("AsyncDriverInstructionFeatureV2")]
 pub struct InstructionFeature {
     pub seq: u64,
-    /// Wall-clock publish time (µs since the UNIX epoch).
+    /// Publish time.
     pub timestamp_us: u64,
-    /// Wall-clock time the LLM started on this feature (µs since the UNIX epoch).
-    pub started_us: u64,
-    /// `seq` and `tick` of the scene the prompt was built from.
+    /// The LLM started on the prompt.
+    pub llm_start_us: u64,
+    /// The feature was ready.
+    pub llm_end_us: u64,
+    /// `seq`, `tick` and simulation time (µs) of the scene the prompt was built from.
     pub source_scene_seq: u64,
     pub source_scene_tick: u64,
+    pub source_scene_sim_time_us: u64,
+    /// Identity of the weights (a hash of the model file and adapter; 0 = unknown).
+    pub model_fingerprint: u64,
+    /// `seq` of the newest [`crate::InstructionCommand`] the prompt included; 0 = none.
+    pub applied_command_seq: u64,
     /// [`feature_flags`] bits.
     pub flags: u32,
+    /// Human-readable model name, e.g. `SmolLM2-135M-Instruct.Q4_1`.
+    pub model_name: FixedText<MODEL_NAME_BYTES>,
+    /// The instruction text the prompt actually carried (routing plus operator words).
+    pub instruction_text: FixedText<FEATURE_INSTRUCTION_TEXT_BYTES>,
     pub feature: [f32; FEATURE_DIM],
     pub alignment: AlignmentTelemetry,
 }
 
-pub const INSTRUCTION_FEATURE_BYTES: usize = 1_128;
+pub const INSTRUCTION_FEATURE_BYTES: usize = 1_736;
 const _: () = assert!(core::mem::size_of::<InstructionFeature>() == INSTRUCTION_FEATURE_BYTES);
 
 impl InstructionFeature {
@@ -88,10 +103,16 @@ impl InstructionFeature {
         Self {
             seq: 0,
             timestamp_us: 0,
-            started_us: 0,
+            llm_start_us: 0,
+            llm_end_us: 0,
             source_scene_seq: 0,
             source_scene_tick: 0,
+            source_scene_sim_time_us: 0,
+            model_fingerprint: 0,
+            applied_command_seq: 0,
             flags: 0,
+            model_name: FixedText::zeroed(),
+            instruction_text: FixedText::zeroed(),
             feature: [0.0; FEATURE_DIM],
             alignment: AlignmentTelemetry::ZERO,
         }
@@ -101,19 +122,31 @@ impl InstructionFeature {
         self.flags & feature_flags::HAS_ALIGNMENT != 0
     }
 
-    /// Checks flags, the feature's finiteness and magnitude, and the telemetry's probabilities.
+    /// Time from the end of the LLM run to `now_us` (µs), 0 if `now_us` is earlier.
+    pub fn age_since_llm_end_us(&self, now_us: u64) -> u64 {
+        now_us.saturating_sub(self.llm_end_us)
+    }
+
+    /// Checks flags, time order, texts, the feature's finiteness and magnitude, and the
+    /// telemetry's probabilities.
     pub fn validate(&self) -> Result<()> {
         if self.flags & !feature_flags::ALL != 0 {
             return Err(ProtocolError::UnknownCode { field: "flags", value: self.flags });
         }
-        if self.started_us > self.timestamp_us {
-            return Err(ProtocolError::OutOfRange {
-                field: "started_us".into(),
-                value: self.started_us as f64,
-                min: 0.0,
-                max: self.timestamp_us as f64,
-            });
+        let order =
+            [("llm_start_us", self.llm_start_us, self.llm_end_us), ("llm_end_us", self.llm_end_us, self.timestamp_us)];
+        for (field, earlier, later) in order {
+            if earlier > later {
+                return Err(ProtocolError::OutOfRange {
+                    field: field.into(),
+                    value: earlier as f64,
+                    min: 0.0,
+                    max: later as f64,
+                });
+            }
         }
+        self.model_name.validate("model_name")?;
+        self.instruction_text.validate("instruction_text")?;
         for (i, &v) in self.feature.iter().enumerate() {
             check_abs(v as f64, MAX_FEATURE_ABS, || format!("feature[{i}]"))?;
         }
@@ -154,7 +187,17 @@ mod tests {
         g.feature[255] = f32::NAN;
         assert!(matches!(g.validate(), Err(ProtocolError::NonFinite { field, .. }) if field == "feature[255]"));
         let mut h = InstructionFeature::zeroed();
-        h.started_us = 10;
-        assert!(h.validate().is_err());
+        h.llm_start_us = 10;
+        assert!(matches!(h.validate(), Err(ProtocolError::OutOfRange { field, .. }) if field == "llm_start_us"));
+        h.llm_end_us = 20;
+        assert!(matches!(h.validate(), Err(ProtocolError::OutOfRange { field, .. }) if field == "llm_end_us"));
+        h.timestamp_us = 25;
+        h.validate().unwrap();
+        assert_eq!((h.age_since_llm_end_us(30), h.age_since_llm_end_us(5)), (10, 0));
+        h.model_name.set("SmolLM2-135M", "model_name").unwrap();
+        h.instruction_text.set("turn left in 12.0 meters", "instruction_text").unwrap();
+        h.validate().unwrap();
+        h.instruction_text.bytes[3] = 0xfe;
+        assert!(matches!(h.validate(), Err(ProtocolError::InvalidUtf8 { field: "instruction_text", .. })));
     }
 }

@@ -11,12 +11,12 @@
 //! | [`SceneFrame`] | `asyncdriver/scene` | [`SCENE_FRAME_BYTES`] |
 //! | [`PlannedTrajectory`] | `asyncdriver/trajectory` | [`PLANNED_TRAJECTORY_BYTES`] |
 //! | [`InstructionFeature`] | `asyncdriver/feature` | [`INSTRUCTION_FEATURE_BYTES`] |
-//! | [`OperatorInstruction`] | `asyncdriver/instruction` | [`OPERATOR_INSTRUCTION_BYTES`] |
+//! | [`InstructionCommand`] | `asyncdriver/instruction` (ordered queue) | [`INSTRUCTION_COMMAND_BYTES`] |
 //! | [`Health`] | `asyncdriver/health` | [`HEALTH_BYTES`] |
 //!
 //! Dimensions live in [`dims`], service names in [`services`], plausibility bounds in
-//! [`limits`]; [`transport`] has newest-value pub/sub helpers and [`record`] the bincode
-//! recording format.
+//! [`limits`]; [`transport`] has newest-value pub/sub, the lossless command queue, stale-node
+//! cleanup and the SIGTERM-aware wait, and [`record`] the bincode recording format.
 
 pub mod dims;
 pub mod error;
@@ -34,7 +34,7 @@ pub mod transport;
 pub use error::ProtocolError;
 pub use feature::{AlignmentTelemetry, INSTRUCTION_FEATURE_BYTES, InstructionFeature, feature_flags};
 pub use health::{Component, HEALTH_BYTES, Health, HealthState, health_flags};
-pub use instruction::{OPERATOR_INSTRUCTION_BYTES, OperatorCommand, OperatorInstruction, instruction_flags};
+pub use instruction::{INSTRUCTION_COMMAND_BYTES, InstructionCommand, InstructionKind, command_flags};
 pub use scene::{RoutePoint, SCENE_FRAME_BYTES, SceneFrame, scene_flags};
 pub use services::Topic;
 pub use text::FixedText;
@@ -51,6 +51,8 @@ pub trait Message:
     const TOPIC: Topic;
     /// The publisher's sequence number.
     fn seq(&self) -> u64;
+    /// Wall-clock publish time (µs since the UNIX epoch).
+    fn timestamp_us(&self) -> u64;
     /// See each message's `validate`.
     fn validate(&self) -> Result<(), ProtocolError>;
 }
@@ -62,6 +64,9 @@ macro_rules! impl_message {
             fn seq(&self) -> u64 {
                 self.seq
             }
+            fn timestamp_us(&self) -> u64 {
+                self.timestamp_us
+            }
             fn validate(&self) -> Result<(), ProtocolError> {
                 <$t>::validate(self)
             }
@@ -72,5 +77,5 @@ macro_rules! impl_message {
 impl_message!(SceneFrame, Topic::Scene);
 impl_message!(PlannedTrajectory, Topic::Trajectory);
 impl_message!(InstructionFeature, Topic::Feature);
-impl_message!(OperatorInstruction, Topic::Instruction);
+impl_message!(InstructionCommand, Topic::Instruction);
 impl_message!(Health, Topic::Health);

@@ -27,3 +27,5 @@ pub const MAX_CURVATURE_PER_M: f64 = 5.0;
 pub const MAX_FEATURE_ABS: f64 = 1.0e4;
 /// Largest distance of an operator command (m).
 pub const MAX_COMMAND_DISTANCE_M: f64 = 1000.0;
+/// Longest time-to-live of an operator command (s); 0 means "until replaced".
+pub const MAX_COMMAND_TTL_S: f64 = 3600.0;

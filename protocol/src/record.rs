@@ -68,9 +68,23 @@ mod tests {
 
         let mut feature = InstructionFeature::zeroed();
         feature.feature[100] = -0.5;
+        feature.llm_start_us = 1;
+        feature.llm_end_us = 2;
+        feature.timestamp_us = 3;
+        feature.applied_command_seq = 7;
+        feature.model_name.set("SmolLM2", "model_name").unwrap();
+        feature.instruction_text.set("stop", "instruction_text").unwrap();
         round_trip(&feature);
+        // The feature has no implicit padding either.
+        assert_eq!(encode_record(&feature).unwrap().len(), INSTRUCTION_FEATURE_BYTES);
 
-        round_trip(&OperatorInstruction::new(3, 4, OperatorCommand::GoStraight, Some(40.0)));
+        round_trip(&InstructionCommand::new(3, 4, InstructionKind::TurnLeft, Some(40.0), 5.0, None).unwrap());
+        round_trip(&InstructionCommand::new(4, 5, InstructionKind::Say, None, 0.0, Some("slow down, kids")).unwrap());
+        assert_eq!(
+            encode_record(&InstructionCommand::zeroed()).unwrap().len(),
+            INSTRUCTION_COMMAND_BYTES,
+            "the command record is its in-memory size"
+        );
 
         let mut health = Health::new(Component::Simulator, HealthState::Ok);
         health.ticks = 150;

@@ -6,6 +6,15 @@
 /// Prefix of every production service name.
 pub const DEFAULT_PREFIX: &str = "asyncdriver";
 
+/// Environment variable that overrides [`DEFAULT_PREFIX`] for every process (tests, a second
+/// system on the same machine).
+pub const PREFIX_ENV: &str = "ASYNCDRIVER_SERVICE_PREFIX";
+
+/// The prefix from [`PREFIX_ENV`] if set and not empty, else [`DEFAULT_PREFIX`].
+pub fn prefix_from_env() -> String {
+    std::env::var(PREFIX_ENV).ok().filter(|p| !p.is_empty()).unwrap_or_else(|| DEFAULT_PREFIX.to_string())
+}
+
 /// The topics of the system, one per message type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Topic {
@@ -15,7 +24,8 @@ pub enum Topic {
     Feature,
     /// [`crate::PlannedTrajectory`]: planner → simulator.
     Trajectory,
-    /// [`crate::OperatorInstruction`]: operator console → LLM daemon.
+    /// [`crate::InstructionCommand`]: operator console → LLM daemon (and planner), an ordered
+    /// lossless queue rather than a newest value.
     Instruction,
     /// [`crate::Health`]: every process → monitor.
     Health,
