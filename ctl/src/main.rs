@@ -18,7 +18,7 @@ mod view;
 use anyhow::{Context, Result, bail};
 use asyncdriver_protocol::dims::COMMAND_TEXT_BYTES;
 use asyncdriver_protocol::services::{PREFIX_ENV, Topic};
-use asyncdriver_protocol::transport::{self, AckOutcome, QueuePublisher, QUEUE_SEND_TIMEOUT};
+use asyncdriver_protocol::transport::{self, AckOutcome, QUEUE_SEND_TIMEOUT, QueuePublisher};
 use asyncdriver_protocol::{InstructionCommand, InstructionKind};
 use clap::{Parser, Subcommand, ValueEnum};
 use iceoryx2::prelude::{Config, NodeBuilder, SemanticString, ipc};
