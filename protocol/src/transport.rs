@@ -750,9 +750,10 @@ mod tests {
             got
         });
         let outcome = tx.wait_for_acks(&tx_node, 1, Duration::from_secs(20), Duration::from_millis(1)).unwrap();
-        assert_eq!(outcome, AckOutcome::Acknowledged(1));
         drop(tx);
-        assert_eq!(receiver.join().unwrap(), vec![1]);
+        let received = receiver.join();
+        assert_eq!(outcome, AckOutcome::Acknowledged(1), "receiver: {received:?}");
+        assert_eq!(received.unwrap(), vec![1]);
     }
 
     /// Env var that turns [`child_process_entry`] into a child process: `MODE:SERVICE_NAME`.
@@ -778,8 +779,9 @@ mod tests {
         let prefix = format!("{key}=");
         loop {
             let line = lines.next().expect("child ended early").unwrap();
-            if let Some(v) = line.strip_prefix(&prefix) {
-                return v.to_string();
+            // The harness may print "test ... " on the same line first.
+            if let Some(at) = line.find(&prefix) {
+                return line[at + prefix.len()..].trim().to_string();
             }
         }
     }
