@@ -56,6 +56,23 @@ impl PlannerKind {
     }
 }
 
+/// Builds a fresh planner for one scenario: how planners that live outside this crate (the
+/// learned planner) take part in [`evaluate_set_with`].
+pub type PlannerFactory = Arc<dyn Fn(&Arc<Scenario>) -> Box<dyn Planner> + Send + Sync>;
+
+/// A planner outside [`PlannerKind`]: its report name and its factory.
+#[derive(Clone)]
+pub struct CustomPlanner {
+    pub name: String,
+    pub build: PlannerFactory,
+}
+
+impl std::fmt::Debug for CustomPlanner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CustomPlanner").field("name", &self.name).finish_non_exhaustive()
+    }
+}
+
 /// Where the scenarios of an evaluation come from.
 #[derive(Debug, Clone)]
 pub enum ScenarioSet {
@@ -124,10 +141,18 @@ pub fn evaluate_one(
     kind: PlannerKind,
     cfg: &SimulationConfig,
 ) -> Result<(ScenarioResult, SimulationHistory), EvalError> {
-    let mut planner = kind.build(scenario);
+    evaluate_planner(scenario, kind.build(scenario), cfg)
+}
+
+/// Runs an already built planner on one scenario and scores it.
+pub fn evaluate_planner(
+    scenario: &Arc<Scenario>,
+    mut planner: Box<dyn Planner>,
+    cfg: &SimulationConfig,
+) -> Result<(ScenarioResult, SimulationHistory), EvalError> {
     let history = simulation::run_scenario(scenario, planner.as_mut(), cfg).map_err(|e| EvalError::Simulation {
         scenario: scenario.name.clone(),
-        planner: kind.name().to_string(),
+        planner: planner.name().to_string(),
         reason: e.to_string(),
     })?;
     let evaluation = metrics::evaluate(&history, scenario, &cfg.vehicle);
@@ -148,6 +173,16 @@ pub struct EvalOptions {
 
 /// Evaluates every planner on every scenario of the set (this shard), in parallel.
 pub fn evaluate_set(set: &ScenarioSet, opts: &EvalOptions) -> Result<Vec<ScenarioResult>, EvalError> {
+    evaluate_set_with(set, opts, &[])
+}
+
+/// [`evaluate_set`] with planners from outside this crate run after `opts.planners` on each
+/// scenario.
+pub fn evaluate_set_with(
+    set: &ScenarioSet,
+    opts: &EvalOptions,
+    custom: &[CustomPlanner],
+) -> Result<Vec<ScenarioResult>, EvalError> {
     let (index, count) = opts.shard;
     if count == 0 || index >= count {
         return Err(EvalError::Shard { index, count });
@@ -159,7 +194,7 @@ pub fn evaluate_set(set: &ScenarioSet, opts: &EvalOptions) -> Result<Vec<Scenari
         .build()
         .map_err(|e| EvalError::Pool(e.to_string()))?;
     let bar = if opts.progress {
-        let b = ProgressBar::new((refs.len() * opts.planners.len()) as u64);
+        let b = ProgressBar::new((refs.len() * (opts.planners.len() + custom.len())) as u64);
         b.set_style(
             ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg} (eta {eta})")
                 .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -173,10 +208,16 @@ pub fn evaluate_set(set: &ScenarioSet, opts: &EvalOptions) -> Result<Vec<Scenari
         refs.par_iter()
             .map(|r| {
                 let scenario = Arc::new(r.load()?);
-                let mut out = Vec::with_capacity(opts.planners.len());
+                let mut out = Vec::with_capacity(opts.planners.len() + custom.len());
                 for &kind in &opts.planners {
                     let (res, _) = evaluate_one(&scenario, kind, &opts.simulation)?;
                     bar.set_message(format!("{} {}", kind.name(), scenario.name));
+                    bar.inc(1);
+                    out.push(res);
+                }
+                for c in custom {
+                    let (res, _) = evaluate_planner(&scenario, (c.build)(&scenario), &opts.simulation)?;
+                    bar.set_message(format!("{} {}", c.name, scenario.name));
                     bar.inc(1);
                     out.push(res);
                 }

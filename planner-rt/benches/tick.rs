@@ -1,0 +1,214 @@
+//! Per-tick latency of the planner pipeline on closed-loop frames, beside PDM-Closed on the
+//! same ticks, all in one run. Prints one table (p50/p99 in ms).
+//!
+//! `cargo bench -p asyncdriver-planner --bench tick [-- --scenarios N --stride K]`
+//!
+//! PDM-Closed drives the ego (so the frames are those of a sensible closed loop); at every
+//! `stride`-th tick the probe also builds the `SceneFrame` and runs, for each variant
+//! (`cpu_default`/`paper` × without/with a random 256-d feature), scene → inputs, the network
+//! (encoder + decoder + planning head) and post-processing (projection, speed QP, validation).
+//! Weights are freshly initialised: latency does not depend on their values, but the QP sees
+//! meaningless network plans (it still solves the full problem every tick).
+//!
+//! candle's CPU matmul sizes its rayon pool from `RAYON_NUM_THREADS` (unset: every core); set it
+//! to 1 to measure the one-core budget.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use asyncdriver_model::gameformer::GameFormerConfig;
+use asyncdriver_planner::{PlanningNetwork, PostProcessor, TrajectoryValidator};
+use asyncdriver_protocol::SceneFrame;
+use asyncdriver_protocol::dims::FEATURE_DIM;
+use asyncdriver_sim::observation::{ObservationBuilder, ObservationConfig};
+use asyncdriver_sim::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
+use asyncdriver_sim::planners::pdm_closed::PdmClosedPlanner;
+use asyncdriver_sim::scenario::ScenarioType;
+use asyncdriver_sim::simulation::{self, SimulationConfig};
+use asyncdriver_sim::trajectory::Trajectory;
+use rand::{Rng, SeedableRng};
+
+struct Variant {
+    name: String,
+    network: PlanningNetwork,
+    feature: Option<Vec<f32>>,
+    post: PostProcessor,
+    validator: TrajectoryValidator,
+    inputs_ms: Vec<f64>,
+    network_ms: Vec<f64>,
+    post_ms: Vec<f64>,
+    total_ms: Vec<f64>,
+}
+
+struct Probe {
+    pdm: PdmClosedPlanner,
+    variants: Vec<Variant>,
+    stride: usize,
+    frame: Box<SceneFrame>,
+    scene_ms: Vec<f64>,
+    pdm_ms: Vec<f64>,
+    errors: usize,
+}
+
+fn ms(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl Planner for Probe {
+    fn name(&self) -> &str {
+        "tick-probe"
+    }
+
+    fn initialize(&mut self, init: &PlannerInitialization) -> Result<(), PlannerError> {
+        self.pdm = PdmClosedPlanner::default();
+        for v in &mut self.variants {
+            v.validator.reset();
+        }
+        self.pdm.initialize(init)
+    }
+
+    fn compute_trajectory(&mut self, input: &PlannerInput) -> Result<Trajectory, PlannerError> {
+        let t = Instant::now();
+        let trajectory = self.pdm.compute_trajectory(input)?;
+        let pdm = ms(t.elapsed());
+        if !input.iteration.is_multiple_of(self.stride) {
+            return Ok(trajectory);
+        }
+        self.pdm_ms.push(pdm);
+        let t = Instant::now();
+        ObservationBuilder::new(input.map, input.route_roadblocks, ObservationConfig::simulation())
+            .fill(input, &mut self.frame);
+        self.scene_ms.push(ms(t.elapsed()));
+        for v in &mut self.variants {
+            let t = Instant::now();
+            let plan = match v.network.plan(&self.frame, v.feature.as_deref()) {
+                Ok(p) => p,
+                Err(e) => {
+                    eprintln!("{}: {e}", v.name);
+                    self.errors += 1;
+                    continue;
+                }
+            };
+            let t_post = Instant::now();
+            let mut poses = v.post.process(&self.frame, &plan).poses;
+            v.validator.validate(&self.frame, &mut poses);
+            let done = Instant::now();
+            v.inputs_ms.push(plan.timing.inputs_us as f64 * 1e-3);
+            v.network_ms.push(plan.timing.forward_us as f64 * 1e-3);
+            v.post_ms.push(ms(done - t_post));
+            v.total_ms.push(ms(done - t));
+        }
+        Ok(trajectory)
+    }
+}
+
+fn percentile(xs: &[f64], q: f64) -> f64 {
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn cell(xs: &[f64]) -> String {
+    format!("{:>7.2} {:>7.2}", percentile(xs, 0.5), percentile(xs, 0.99))
+}
+
+fn arg(args: &[String], name: &str, default: usize) -> usize {
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let scenarios = arg(&args, "--scenarios", 2);
+    let stride = arg(&args, "--stride", 3).max(1);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let feature: Vec<f32> = (0..FEATURE_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut variants = Vec::new();
+    for (cfg_name, cfg) in [("cpu_default", GameFormerConfig::cpu_default()), ("paper", GameFormerConfig::paper())] {
+        let network = PlanningNetwork::fresh(&cfg)?;
+        for with_feature in [false, true] {
+            variants.push(Variant {
+                name: format!("{cfg_name}{}", if with_feature { " + feature" } else { "" }),
+                network: network.clone(),
+                feature: with_feature.then(|| feature.clone()),
+                post: PostProcessor::default(),
+                validator: TrajectoryValidator::default(),
+                inputs_ms: Vec::new(),
+                network_ms: Vec::new(),
+                post_ms: Vec::new(),
+                total_ms: Vec::new(),
+            });
+        }
+    }
+    let mut probe = Probe {
+        pdm: PdmClosedPlanner::default(),
+        variants,
+        stride,
+        frame: SceneFrame::boxed_zeroed(),
+        scene_ms: Vec::new(),
+        pdm_ms: Vec::new(),
+        errors: 0,
+    };
+    let types = [
+        ScenarioType::FollowingLaneWithLead,
+        ScenarioType::StartingLeftTurn,
+        ScenarioType::NearMultipleVehicles,
+        ScenarioType::StoppingWithLead,
+    ];
+    let started = Instant::now();
+    for (i, ty) in types.iter().cycle().take(scenarios).enumerate() {
+        let scenario = Arc::new(asyncdriver_sim::scenarios::generate(*ty, 100 + i as u64)?);
+        simulation::run_scenario(&scenario, &mut probe, &SimulationConfig::default())?;
+    }
+    let wall = started.elapsed().as_secs_f64();
+
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset (all cores)".into());
+    println!(
+        "planner tick latency: {} ticks measured ({scenarios} scenarios, every {stride}th tick, PDM-Closed driving), \
+         wall {wall:.1} s",
+        probe.scene_ms.len()
+    );
+    println!(
+        "hardware: {}, {} cores visible; RAYON_NUM_THREADS {threads}; fresh weights; f32 CPU; release={}",
+        cpu_model(),
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        !cfg!(debug_assertions)
+    );
+    println!(
+        "{:<22} | {:^15} | {:^15} | {:^15} | {:^15}",
+        "ms (p50 p99)", "scene→inputs", "network", "post-process", "total"
+    );
+    println!("{}", "-".repeat(94));
+    let blank = format!("{:>15}", "");
+    for v in &probe.variants {
+        println!(
+            "{:<22} | {} | {} | {} | {}",
+            v.name,
+            cell(&v.inputs_ms),
+            cell(&v.network_ms),
+            cell(&v.post_ms),
+            cell(&v.total_ms)
+        );
+    }
+    println!("{:<22} | {} | {} | {} | {}", "SceneFrame build", blank, blank, blank, cell(&probe.scene_ms));
+    println!("{:<22} | {} | {} | {} | {}", "PDM-Closed (baseline)", blank, blank, blank, cell(&probe.pdm_ms));
+    println!(
+        "knobs: post-process defaults (QP 240 variables, {} solves per tick), validator defaults; network errors {}",
+        PostProcessor::default().config.iterations,
+        probe.errors
+    );
+    Ok(())
+}

@@ -1,0 +1,194 @@
+//! [`FramePlanner`]: network → post-processing → validation for one [`SceneFrame`].
+
+use std::path::Path;
+use std::time::Instant;
+
+use asyncdriver_protocol::{PlanTiming, PlannedTrajectory, SceneFrame, plan_flags};
+use serde::{Deserialize, Serialize};
+
+use crate::network::PlanningNetwork;
+use crate::postprocess::{Outcome, PostProcessConfig, PostProcessCounters, PostProcessor};
+use crate::validator::{TrajectoryValidator, ValidatorConfig, ValidatorCounters, Verdict};
+
+/// Everything of the planner that a TOML file can set; missing tables and fields take their
+/// defaults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    pub postprocess: PostProcessConfig,
+    pub validator: ValidatorConfig,
+}
+
+impl PlannerConfig {
+    pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
+        toml::from_str(text)
+    }
+
+    pub fn from_toml_file(path: &Path) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_toml_str(&text).with_context(|| format!("parsing {}", path.display()))
+    }
+}
+
+/// An instruction feature offered to the planner for one tick.
+#[derive(Debug, Clone, Copy)]
+pub struct FeatureInput<'a> {
+    pub values: &'a [f32],
+    /// `seq` of the feature message.
+    pub seq: u64,
+    /// Its age when the tick started (µs).
+    pub age_us: u64,
+}
+
+/// Counts of the whole pipeline.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PlannerCounters {
+    pub ticks: u64,
+    /// Ticks where the network failed (the validator's stop was sent).
+    pub network_errors: u64,
+    pub postprocess: PostProcessCounters,
+    pub validator: ValidatorCounters,
+}
+
+impl PlannerCounters {
+    /// Adds `other` into `self`.
+    pub fn accumulate(&mut self, other: &PlannerCounters) {
+        self.ticks += other.ticks;
+        self.network_errors += other.network_errors;
+        let (p, q) = (&mut self.postprocess, &other.postprocess);
+        p.raw += q.raw;
+        p.no_path += q.no_path;
+        p.optimised += q.optimised;
+        p.fallbacks += q.fallbacks;
+        p.slack_active += q.slack_active;
+        let (v, w) = (&mut self.validator, &other.validator);
+        v.checked += w.checked;
+        v.passed += w.passed;
+        for (a, b) in v.failures.iter_mut().zip(w.failures) {
+            *a += b;
+        }
+        v.republished += w.republished;
+        v.stopped += w.stopped;
+    }
+}
+
+/// The planner of one stream of frames (keeps the last valid plan between ticks).
+#[derive(Debug, Clone)]
+pub struct FramePlanner {
+    network: PlanningNetwork,
+    postprocess: PostProcessor,
+    validator: TrajectoryValidator,
+    ticks: u64,
+    network_errors: u64,
+}
+
+fn us(d: std::time::Duration) -> u32 {
+    d.as_micros().min(u32::MAX as u128) as u32
+}
+
+impl FramePlanner {
+    pub fn new(network: PlanningNetwork, config: &PlannerConfig) -> Self {
+        Self {
+            network,
+            postprocess: PostProcessor::new(config.postprocess.clone()),
+            validator: TrajectoryValidator::new(config.validator.clone()),
+            ticks: 0,
+            network_errors: 0,
+        }
+    }
+
+    pub fn network(&self) -> &PlanningNetwork {
+        &self.network
+    }
+
+    pub fn counters(&self) -> PlannerCounters {
+        PlannerCounters {
+            ticks: self.ticks,
+            network_errors: self.network_errors,
+            postprocess: self.postprocess.counters(),
+            validator: self.validator.counters(),
+        }
+    }
+
+    /// Forgets the last valid plan (a new scenario or a restart of the stream).
+    pub fn reset(&mut self) {
+        self.validator.reset();
+    }
+
+    /// Plans `frame`. `seq` and `timestamp_us` are the publisher's to fill; `scene_wait_us`
+    /// too.
+    pub fn plan(&mut self, frame: &SceneFrame, feature: Option<FeatureInput>) -> PlannedTrajectory {
+        let _span = tracing::debug_span!("plan_tick", tick = frame.tick).entered();
+        let started = Instant::now();
+        self.ticks += 1;
+        let mut out = PlannedTrajectory::zeroed();
+        out.scene_seq = frame.seq;
+        out.scene_tick = frame.tick;
+        let mut fallback = false;
+        match self.network.plan(frame, feature.map(|f| f.values)) {
+            Ok(net) => {
+                out.timing.preprocess_us = net.timing.inputs_us;
+                out.timing.inference_us = net.timing.forward_us;
+                if let Some(f) = feature {
+                    out.flags |= plan_flags::USED_FEATURE;
+                    out.feature_seq = f.seq;
+                    out.feature_age_us = f.age_us;
+                }
+                let post_started = Instant::now();
+                let processed = self.postprocess.process(frame, &net);
+                fallback |= processed.outcome == Outcome::Fallback;
+                out.poses = processed.poses;
+                fallback |= self.validator.validate(frame, &mut out.poses) != Verdict::Passed;
+                out.timing.postprocess_us = us(post_started.elapsed());
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, tick = frame.tick, "network failed; stopping");
+                self.network_errors += 1;
+                out.poses = self.validator.stop(frame);
+                fallback = true;
+            }
+        }
+        if fallback {
+            out.flags |= plan_flags::FALLBACK;
+        }
+        out.timing = PlanTiming { total_us: us(started.elapsed()), ..out.timing };
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use asyncdriver_model::gameformer::GameFormerConfig;
+
+    #[test]
+    fn fresh_network_plans_a_valid_message_and_counts_ticks() {
+        let net = PlanningNetwork::fresh(&GameFormerConfig::tiny()).unwrap();
+        let mut p = FramePlanner::new(net, &PlannerConfig::default());
+        let mut f = SceneFrame::boxed_zeroed();
+        f.ego_speed = 3.0;
+        let feature = vec![0.1f32; 12];
+        let plan = p.plan(&f, Some(FeatureInput { values: &feature, seq: 7, age_us: 1000 }));
+        plan.validate().unwrap();
+        assert!(plan.used_feature());
+        assert_eq!(plan.feature_seq, 7);
+        // A feature of the wrong width is a network error: the stop is sent and flagged.
+        let plan = p.plan(&f, Some(FeatureInput { values: &[0.0; 3], seq: 8, age_us: 0 }));
+        assert!(plan.flags & plan_flags::FALLBACK != 0);
+        assert_eq!(plan.poses[79].speed, 0.0);
+        let c = p.counters();
+        assert_eq!((c.ticks, c.network_errors), (2, 1));
+    }
+
+    #[test]
+    fn planner_config_toml_takes_partial_tables() {
+        let cfg =
+            PlannerConfig::from_toml_str("[postprocess]\nmode = \"raw\"\n[validator]\naction = \"comfortable_stop\"\n")
+                .unwrap();
+        assert_eq!(cfg.postprocess.mode, crate::PostProcessMode::Raw);
+        assert_eq!(cfg.validator.action, crate::FailureAction::ComfortableStop);
+        assert_eq!(PlannerConfig::from_toml_str("").unwrap(), PlannerConfig::default());
+        assert!(PlannerConfig::from_toml_str("[other]\n").is_err());
+    }
+}

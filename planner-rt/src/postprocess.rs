@@ -1,0 +1,728 @@
+//! From the network's raw plan to executable poses (issue 5 item 3).
+//!
+//! [`PostProcessMode::Projected`] with a reference path:
+//! 1. every raw plan point is projected onto the scene's reference path, giving the arc length
+//!    the network wants at each step, `s_net[k]`;
+//! 2. a QP over the 80 arc lengths `S[k]` (0.1 … 8.0 s) tracks `s_net` with costs on
+//!    acceleration and jerk, under hard limits `v ≥ 0`, `a ∈ [a_min, a_max]` (finite differences
+//!    seeded with the frame's speed and acceleration) and soft upper bounds, each with its own
+//!    non-negative slack so that the QP is always feasible:
+//!    - speed ≤ the stricter of the map limit and `sqrt(a_lat / |κ|)` at the step's position;
+//!    - position ≤ the rear of what occupies the path at that step (predicted neighbours' best
+//!      modes, red lanes on the path, the end of the path), minus the ego's front overhang and
+//!      a gap;
+//! 3. the poses are the path sampled at the optimised `S[k]`.
+//!
+//! The speed limit is looked up at the network's `s_net` first and at the optimised `S` in
+//! later iterations ([`PostProcessConfig::iterations`]).
+//!
+//! Occupancy is decided per neighbour, once: at the first step its box comes within the ego's
+//! half-width plus its own extent plus a margin of the path (ahead of the ego's front bumper),
+//! the ego yields unless the network's plan is already past the box then. A yielded neighbour
+//! bounds every later step at which it is still on the path. This keeps a stopped car a stop
+//! for the whole horizon while letting the network pass in front of a crossing agent it clears.
+//!
+//! Without a reference path, or in [`PostProcessMode::Raw`], the raw plan is used with headings
+//! derived from its own motion. A failed solve gives a comfortable stop along the path, counted
+//! in [`PostProcessCounters::fallbacks`].
+
+use asyncdriver_protocol::dims::{PLAN_POSES, STEP_S, lane};
+use asyncdriver_protocol::{PlannedPose, SceneFrame};
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use serde::{Deserialize, Serialize};
+
+use crate::network::{NetworkPlan, PredictedNeighbor};
+use crate::path::{ReferencePath, wrap_angle};
+
+const T: usize = PLAN_POSES;
+
+/// Which plan the planner executes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PostProcessMode {
+    /// The network's (x, y) with headings from its own motion (ablation).
+    Raw,
+    /// Path projection + speed-profile QP (see the module docs).
+    #[default]
+    Projected,
+}
+
+/// Knobs of [`PostProcessor`]; every field has a default, so a TOML file names only changes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PostProcessConfig {
+    pub mode: PostProcessMode,
+    /// Weight of `(S[k] − s_net[k])²` (1/m²).
+    pub tracking_weight: f64,
+    /// Weight of `a[k]²` (s⁴/m²).
+    pub acceleration_weight: f64,
+    /// Weight of `jerk[k]²` (s⁶/m²).
+    pub jerk_weight: f64,
+    /// Hard acceleration limits (m/s²).
+    pub min_acceleration: f64,
+    pub max_acceleration: f64,
+    /// Lateral acceleration allowed in curves (m/s²).
+    pub max_lateral_acceleration: f64,
+    /// Speed limit where neither the path point nor the frame has one (m/s).
+    pub default_speed_limit: f64,
+    /// Linear and quadratic weight of the speed-limit slack (per m/s). Exact penalties: they
+    /// must exceed what tracking can gain from a violation (≲ 2·tracking_weight·120 m·8 s).
+    pub speed_slack_weight: f64,
+    /// Linear and quadratic weight of the occupancy slack (per m).
+    pub occupancy_slack_weight: f64,
+    /// Rear axle to front bumper (m; Pacifica 4.049).
+    pub ego_front_length: f64,
+    /// Ego width (m; Pacifica 2.297).
+    pub ego_width: f64,
+    /// Extra lateral clearance for occupancy (m).
+    pub lateral_margin: f64,
+    /// Gap kept between the ego's front bumper and what it stops behind (m).
+    pub stop_gap: f64,
+    /// Steps of the neighbours' predictions that make occupancy (≤ 80).
+    pub occupancy_horizon_steps: usize,
+    /// Stop before red lanes on the path.
+    pub red_lights: bool,
+    /// A red lane is on the path when all its points that project inside the path lie this
+    /// close to it (m).
+    pub red_lane_on_path_m: f64,
+    /// Most QP solves per plan: the first looks the speed limit up at the network's arc
+    /// lengths, each later one also at the previous solution's (stopping when nothing changes).
+    pub iterations: usize,
+    /// Interior-point iteration limit of each solve.
+    pub max_solver_iterations: u32,
+    /// Deceleration of the fallback stop profile (m/s²).
+    pub fallback_deceleration: f64,
+}
+
+impl Default for PostProcessConfig {
+    fn default() -> Self {
+        Self {
+            mode: PostProcessMode::Projected,
+            tracking_weight: 1.0,
+            acceleration_weight: 0.5,
+            jerk_weight: 0.05,
+            min_acceleration: -4.0,
+            max_acceleration: 2.4,
+            max_lateral_acceleration: 3.0,
+            default_speed_limit: 15.0,
+            speed_slack_weight: 1.0e4,
+            occupancy_slack_weight: 1.0e4,
+            ego_front_length: 4.049,
+            ego_width: 2.297,
+            lateral_margin: 0.3,
+            stop_gap: 2.0,
+            occupancy_horizon_steps: T,
+            red_lights: true,
+            red_lane_on_path_m: 0.5,
+            iterations: 3,
+            max_solver_iterations: 200,
+            fallback_deceleration: 3.0,
+        }
+    }
+}
+
+/// How a plan was made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Raw plan by configuration.
+    Raw,
+    /// Raw plan because the frame has no usable reference path.
+    NoPath,
+    /// Path projection and QP.
+    Optimised,
+    /// The QP failed or the raw plan was unusable: comfortable stop.
+    Fallback,
+}
+
+/// Counts of [`Outcome`]s since the processor was made.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PostProcessCounters {
+    pub raw: u64,
+    pub no_path: u64,
+    pub optimised: u64,
+    pub fallbacks: u64,
+    /// Solves where an occupancy or speed slack was active (> 1 cm or 1 cm/s).
+    pub slack_active: u64,
+}
+
+/// The post-processed plan, ego frame of the frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProcessedPlan {
+    pub poses: [PlannedPose; T],
+    pub outcome: Outcome,
+    /// The arc lengths the network asked for (empty without a path).
+    pub network_s: Vec<f64>,
+}
+
+/// Turns [`NetworkPlan`]s into poses; see the module docs.
+#[derive(Debug, Clone, Default)]
+pub struct PostProcessor {
+    pub config: PostProcessConfig,
+    counters: PostProcessCounters,
+}
+
+/// A linear expression `Σ coef·x[i] + constant` over the QP variables.
+#[derive(Debug, Clone, Default)]
+struct Lin {
+    terms: Vec<(usize, f64)>,
+    constant: f64,
+}
+
+impl Lin {
+    fn var(i: usize) -> Self {
+        Self { terms: vec![(i, 1.0)], constant: 0.0 }
+    }
+    fn constant(c: f64) -> Self {
+        Self { terms: Vec::new(), constant: c }
+    }
+    /// `(self − other) / d`.
+    fn diff_over(&self, other: &Lin, d: f64) -> Lin {
+        let mut terms: Vec<(usize, f64)> = self.terms.iter().map(|&(i, c)| (i, c / d)).collect();
+        terms.extend(other.terms.iter().map(|&(i, c)| (i, -c / d)));
+        terms.sort_by_key(|t| t.0);
+        let mut merged: Vec<(usize, f64)> = Vec::with_capacity(terms.len());
+        for (i, c) in terms {
+            match merged.last_mut() {
+                Some(last) if last.0 == i => last.1 += c,
+                _ => merged.push((i, c)),
+            }
+        }
+        merged.retain(|t| t.1 != 0.0);
+        Lin { terms: merged, constant: (self.constant - other.constant) / d }
+    }
+}
+
+/// Upper-triangular cost `½xᵀPx + qᵀx` and constraints `Ax ≤ b` being assembled.
+struct QpBuilder {
+    n: usize,
+    p: (Vec<usize>, Vec<usize>, Vec<f64>),
+    q: Vec<f64>,
+    a: (Vec<usize>, Vec<usize>, Vec<f64>),
+    b: Vec<f64>,
+}
+
+impl QpBuilder {
+    fn new(n: usize) -> Self {
+        Self { n, p: Default::default(), q: vec![0.0; n], a: Default::default(), b: Vec::new() }
+    }
+
+    /// Adds `w · expr²`.
+    fn square(&mut self, w: f64, e: &Lin) {
+        for &(i, ci) in &e.terms {
+            self.q[i] += 2.0 * w * e.constant * ci;
+            for &(j, cj) in &e.terms {
+                if i <= j {
+                    self.p.0.push(i);
+                    self.p.1.push(j);
+                    self.p.2.push(2.0 * w * ci * cj);
+                }
+            }
+        }
+    }
+
+    /// Adds `lin·x[i] + quad·x[i]²`.
+    fn penalty(&mut self, i: usize, lin: f64, quad: f64) {
+        self.q[i] += lin;
+        self.p.0.push(i);
+        self.p.1.push(i);
+        self.p.2.push(2.0 * quad);
+    }
+
+    /// Adds `expr ≤ upper`.
+    fn at_most(&mut self, e: &Lin, upper: f64) {
+        let row = self.b.len();
+        for &(i, c) in &e.terms {
+            self.a.0.push(row);
+            self.a.1.push(i);
+            self.a.2.push(c);
+        }
+        self.b.push(upper - e.constant);
+    }
+
+    fn solve(self, max_iter: u32) -> Option<Vec<f64>> {
+        let m = self.b.len();
+        let p = CscMatrix::new_from_triplets(self.n, self.n, self.p.0, self.p.1, self.p.2);
+        let a = CscMatrix::new_from_triplets(m, self.n, self.a.0, self.a.1, self.a.2);
+        let settings = DefaultSettingsBuilder::default().verbose(false).max_iter(max_iter).build().ok()?;
+        let cones = [NonnegativeConeT(m)];
+        let mut solver = match DefaultSolver::new(&p, &self.q, &a, &self.b, &cones, settings) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(error = %e, "speed QP setup failed");
+                return None;
+            }
+        };
+        solver.solve();
+        match solver.solution.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => Some(solver.solution.x.clone()),
+            status => {
+                tracing::warn!(?status, "speed QP did not solve");
+                None
+            }
+        }
+    }
+}
+
+/// The raw plan as poses: headings from each step's motion (the previous heading while nearly
+/// still), speeds and accelerations from finite differences starting at the frame's speed.
+pub fn raw_poses(plan: &[[f32; 2]; T], v0: f64) -> [PlannedPose; T] {
+    let mut poses = [PlannedPose::ZERO; T];
+    let (mut prev, mut heading, mut v_prev) = ([0.0f64, 0.0], 0.0f64, v0);
+    for (k, p) in plan.iter().enumerate() {
+        let q = [p[0] as f64, p[1] as f64];
+        let (dx, dy) = (q[0] - prev[0], q[1] - prev[1]);
+        let step = dx.hypot(dy);
+        if step > 0.05 {
+            heading += wrap_angle(dy.atan2(dx) - heading);
+        }
+        let v = step / STEP_S;
+        let a = if k == 0 { 0.0 } else { (v - v_prev) / STEP_S };
+        poses[k] = PlannedPose {
+            x: q[0] as f32,
+            y: q[1] as f32,
+            heading: heading as f32,
+            speed: v as f32,
+            acceleration: a as f32,
+        };
+        prev = q;
+        v_prev = v;
+    }
+    poses
+}
+
+impl PostProcessor {
+    pub fn new(config: PostProcessConfig) -> Self {
+        Self { config, counters: PostProcessCounters::default() }
+    }
+
+    pub fn counters(&self) -> PostProcessCounters {
+        self.counters
+    }
+
+    /// Post-processes `plan`, made for `frame`.
+    pub fn process(&mut self, frame: &SceneFrame, plan: &NetworkPlan) -> ProcessedPlan {
+        let _span = tracing::debug_span!("postprocess", tick = frame.tick).entered();
+        let v0 = if frame.ego_speed.is_finite() { (frame.ego_speed as f64).max(0.0) } else { 0.0 };
+        let raw_finite = plan.plan.iter().flatten().all(|v| v.is_finite());
+        let path = ReferencePath::from_frame(frame);
+        let (outcome, poses, network_s) = match (self.config.mode, path) {
+            (_, None) if !raw_finite => (Outcome::Fallback, self.stop_straight(v0), Vec::new()),
+            (PostProcessMode::Raw, _) if raw_finite => (Outcome::Raw, raw_poses(&plan.plan, v0), Vec::new()),
+            (_, None) => (Outcome::NoPath, raw_poses(&plan.plan, v0), Vec::new()),
+            (_, Some(path)) if !raw_finite => (Outcome::Fallback, self.stop_along(&path, 0.0, v0), Vec::new()),
+            (_, Some(path)) => self.optimise(frame, plan, &path, v0),
+        };
+        match outcome {
+            Outcome::Raw => self.counters.raw += 1,
+            Outcome::NoPath => self.counters.no_path += 1,
+            Outcome::Optimised => self.counters.optimised += 1,
+            Outcome::Fallback => self.counters.fallbacks += 1,
+        }
+        ProcessedPlan { poses, outcome, network_s }
+    }
+
+    fn optimise(
+        &mut self,
+        frame: &SceneFrame,
+        plan: &NetworkPlan,
+        path: &ReferencePath,
+        v0: f64,
+    ) -> (Outcome, [PlannedPose; T], Vec<f64>) {
+        let cfg = &self.config;
+        let s0 = path.project([0.0, 0.0]).s;
+        let network_s: Vec<f64> = plan.plan.iter().map(|p| path.project([p[0] as f64, p[1] as f64]).s).collect();
+        let upper = self.occupancy_bounds(frame, path, &plan.neighbors, s0, &network_s);
+        let a0 = frame.ego_acceleration[0] as f64;
+        let a0 = if a0.is_finite() { a0.clamp(cfg.min_acceleration, cfg.max_acceleration) } else { 0.0 };
+        let default_limit = if frame.speed_limit > 0.0 { frame.speed_limit as f64 } else { cfg.default_speed_limit };
+        let limit_at = |s: f64| path.speed_limit_at(s, default_limit, cfg.max_lateral_acceleration);
+        // Limits only tighten from one solve to the next, so that a step that was somewhere
+        // slow in an earlier solve stays bounded when the next solve moves it.
+        let mut limits: Vec<f64> = network_s.iter().map(|&s| limit_at(s.max(s0))).collect();
+        let mut solution = None;
+        for _ in 0..cfg.iterations.max(1) {
+            let Some((s, slack)) = self.solve_speed(s0, v0, a0, &network_s, &limits, &upper) else {
+                solution = None;
+                break;
+            };
+            let mut tightened = false;
+            for (limit, &sk) in limits.iter_mut().zip(&s) {
+                let here = limit_at(sk);
+                if here < *limit - 1e-6 {
+                    *limit = here;
+                    tightened = true;
+                }
+            }
+            solution = Some((s, slack));
+            if !tightened {
+                break;
+            }
+        }
+        let Some((s, slack_active)) = solution else {
+            return (Outcome::Fallback, self.stop_along(path, s0, v0), network_s);
+        };
+        if slack_active {
+            self.counters.slack_active += 1;
+        }
+        let mut poses = [PlannedPose::ZERO; T];
+        let (mut prev_s, mut prev_v) = (s0, v0);
+        for (k, pose) in poses.iter_mut().enumerate() {
+            let v = ((s[k] - prev_s) / STEP_S).max(0.0);
+            let a = (v - prev_v) / STEP_S;
+            let [x, y, h] = path.pose_at(s[k]);
+            *pose =
+                PlannedPose { x: x as f32, y: y as f32, heading: h as f32, speed: v as f32, acceleration: a as f32 };
+            prev_s = s[k];
+            prev_v = v;
+        }
+        (Outcome::Optimised, poses, network_s)
+    }
+
+    /// Per-step upper bound on the rear axle's arc length (+∞ where free).
+    fn occupancy_bounds(
+        &self,
+        frame: &SceneFrame,
+        path: &ReferencePath,
+        neighbors: &[PredictedNeighbor],
+        s0: f64,
+        network_s: &[f64],
+    ) -> Vec<f64> {
+        let cfg = &self.config;
+        let length = path.length();
+        let ego_front0 = s0 + cfg.ego_front_length;
+        let stop = |s_rear: f64| s_rear - cfg.ego_front_length - cfg.stop_gap;
+        // Where the rear axle stops at the end of the path: it may drive up to it.
+        let mut upper = vec![length; T];
+        let horizon = cfg.occupancy_horizon_steps.min(T);
+        for agent in neighbors {
+            let (l2, w2) = (agent.length as f64 / 2.0, agent.width as f64 / 2.0);
+            let mut heading = agent.heading as f64;
+            let mut prev: Option<[f64; 2]> = None;
+            let mut yielding: Option<bool> = None;
+            for (k, p) in agent.positions.iter().enumerate().take(horizon) {
+                let q = [p[0] as f64, p[1] as f64];
+                if !(q[0].is_finite() && q[1].is_finite()) {
+                    break;
+                }
+                if let Some(pr) = prev
+                    && (q[0] - pr[0]).hypot(q[1] - pr[1]) > 0.05
+                {
+                    heading = (q[1] - pr[1]).atan2(q[0] - pr[0]);
+                }
+                prev = Some(q);
+                let proj = path.project(q);
+                let rel = wrap_angle(heading - proj.heading);
+                let (sr, cr) = rel.sin_cos();
+                let lateral_extent = sr.abs() * l2 + cr.abs() * w2;
+                let longitudinal_extent = cr.abs() * l2 + sr.abs() * w2;
+                let on_path =
+                    proj.lateral.abs() <= cfg.ego_width / 2.0 + cfg.lateral_margin + lateral_extent && proj.s < length;
+                let (s_lo, s_hi) = (proj.s - longitudinal_extent, proj.s + longitudinal_extent);
+                if !on_path || s_hi < ego_front0 {
+                    continue;
+                }
+                let yield_now = *yielding.get_or_insert_with(|| {
+                    // The network passes first if its rear axle is already beyond the box.
+                    network_s[k] <= s_hi
+                });
+                if yield_now {
+                    upper[k] = upper[k].min(stop(s_lo));
+                }
+            }
+            // A yielded neighbour that stays on the path past the horizon is taken to stay
+            // where it was last seen.
+            if yielding == Some(true) && horizon < T && horizon > 0 {
+                let last = upper[horizon - 1];
+                for u in upper.iter_mut().skip(horizon) {
+                    *u = u.min(last);
+                }
+            }
+        }
+        if cfg.red_lights {
+            for el in frame.map_lanes.iter().take(frame.lane_count as usize) {
+                if el[0][lane::LIGHT_RED] != 1.0 {
+                    continue;
+                }
+                let projections: Vec<_> = el
+                    .iter()
+                    .map(|p| {
+                        let q = [p[lane::X] as f64, p[lane::Y] as f64];
+                        path.project(q)
+                    })
+                    .collect();
+                let mut inside = projections.iter().filter(|p| p.s < length).peekable();
+                let on_path = inside.peek().is_some() && inside.all(|p| p.lateral.abs() <= cfg.red_lane_on_path_m);
+                let start = projections[0];
+                if on_path && start.lateral.abs() <= cfg.red_lane_on_path_m && start.s >= ego_front0 {
+                    for u in upper.iter_mut() {
+                        *u = u.min(stop(start.s));
+                    }
+                }
+            }
+        }
+        upper
+    }
+
+    /// Solves the speed QP; `None` when the solver fails. Returns the arc lengths and whether a
+    /// slack was active.
+    fn solve_speed(
+        &self,
+        s0: f64,
+        v0: f64,
+        a0: f64,
+        network_s: &[f64],
+        limits: &[f64],
+        upper: &[f64],
+    ) -> Option<(Vec<f64>, bool)> {
+        let cfg = &self.config;
+        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T].
+        let (speed_slack, occ_slack) = (T, 2 * T);
+        let mut qp = QpBuilder::new(3 * T);
+        let position = |k: isize| if k < 0 { Lin::constant(s0) } else { Lin::var(k as usize) };
+        let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { position(k).diff_over(&position(k - 1), STEP_S) };
+        let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { speed(k).diff_over(&speed(k - 1), STEP_S) };
+        for k in 0..T {
+            let ki = k as isize;
+            let (v, a) = (speed(ki), accel(ki));
+            let jerk = a.diff_over(&accel(ki - 1), STEP_S);
+            let target = if network_s[k].is_finite() { network_s[k] } else { s0 };
+            qp.square(cfg.tracking_weight, &Lin { terms: vec![(k, 1.0)], constant: -target });
+            qp.square(cfg.acceleration_weight, &a);
+            qp.square(cfg.jerk_weight, &jerk);
+            // v ≥ 0, a_min ≤ a ≤ a_max.
+            qp.at_most(&Lin::constant(0.0).diff_over(&v, 1.0), 0.0);
+            qp.at_most(&a, cfg.max_acceleration);
+            qp.at_most(&Lin::constant(0.0).diff_over(&a, 1.0), -cfg.min_acceleration);
+            // v − σ_v ≤ limit.
+            let mut soft_v = v.clone();
+            soft_v.terms.push((speed_slack + k, -1.0));
+            qp.at_most(&soft_v, limits[k].max(0.0));
+            qp.penalty(speed_slack + k, cfg.speed_slack_weight, cfg.speed_slack_weight);
+            qp.at_most(&Lin { terms: vec![(speed_slack + k, -1.0)], constant: 0.0 }, 0.0);
+            // S − σ_o ≤ upper.
+            if upper[k].is_finite() {
+                qp.at_most(&Lin { terms: vec![(k, 1.0), (occ_slack + k, -1.0)], constant: 0.0 }, upper[k]);
+            }
+            qp.penalty(occ_slack + k, cfg.occupancy_slack_weight, cfg.occupancy_slack_weight);
+            qp.at_most(&Lin { terms: vec![(occ_slack + k, -1.0)], constant: 0.0 }, 0.0);
+        }
+        let x = qp.solve(cfg.max_solver_iterations)?;
+        if x.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let slack = x[T..].iter().any(|&v| v > 0.01);
+        // The interior-point solution meets `v ≥ 0` only to its tolerance; make it exact.
+        let mut s = x[..T].to_vec();
+        let mut prev = s0;
+        for v in s.iter_mut() {
+            *v = v.max(prev);
+            prev = *v;
+        }
+        Some((s, slack))
+    }
+
+    /// Comfortable stop along the path from arc length `s0`.
+    fn stop_along(&self, path: &ReferencePath, s0: f64, v0: f64) -> [PlannedPose; T] {
+        let mut poses = self.stop_straight(v0);
+        for p in poses.iter_mut() {
+            let [x, y, h] = path.pose_at(s0 + p.x as f64);
+            (p.x, p.y, p.heading) = (x as f32, y as f32, h as f32);
+        }
+        poses
+    }
+
+    /// Comfortable stop straight ahead.
+    fn stop_straight(&self, v0: f64) -> [PlannedPose; T] {
+        comfortable_stop(v0, self.config.fallback_deceleration)
+    }
+}
+
+/// Constant deceleration `decel` from `v0` to a stop, straight along x.
+pub fn comfortable_stop(v0: f64, decel: f64) -> [PlannedPose; T] {
+    let b = if decel > 0.0 { decel } else { 3.0 };
+    let stop_t = v0 / b;
+    let mut poses = [PlannedPose::ZERO; T];
+    for (k, pose) in poses.iter_mut().enumerate() {
+        let t = (k + 1) as f64 * STEP_S;
+        let tc = t.min(stop_t);
+        let moving = t < stop_t;
+        *pose = PlannedPose {
+            x: (v0 * tc - 0.5 * b * tc * tc) as f32,
+            y: 0.0,
+            heading: 0.0,
+            speed: if moving { (v0 - b * t) as f32 } else { 0.0 },
+            acceleration: if moving { -b as f32 } else { 0.0 },
+        };
+    }
+    poses
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::NetworkTiming;
+    use asyncdriver_protocol::{RoutePoint, scene_flags};
+
+    fn straight_frame(v0: f32, limit: f32) -> Box<SceneFrame> {
+        let mut f = SceneFrame::boxed_zeroed();
+        f.ego_speed = v0;
+        f.ego_velocity = [v0, 0.0];
+        f.speed_limit = limit;
+        f.flags = scene_flags::HAS_REFERENCE_PATH;
+        f.reference_path_len = 120;
+        for (k, p) in f.reference_path.iter_mut().enumerate() {
+            *p = RoutePoint { x: k as f32, y: 0.0, heading: 0.0, curvature: 0.0, speed_limit: limit };
+        }
+        f
+    }
+
+    /// A network plan at constant speed `v`, offset sideways by `y`.
+    fn plan_at(v: f32, y: f32) -> NetworkPlan {
+        let mut plan = [[0.0f32; 2]; T];
+        for (k, p) in plan.iter_mut().enumerate() {
+            *p = [v * (k + 1) as f32 * 0.1, y];
+        }
+        NetworkPlan { plan, neighbors: Vec::new(), used_feature: false, timing: NetworkTiming::default() }
+    }
+
+    fn stopped_car(x: f32) -> PredictedNeighbor {
+        PredictedNeighbor { row: 0, length: 4.5, width: 2.0, heading: 0.0, positions: vec![[x, 0.2]; T] }
+    }
+
+    fn assert_finite(p: &ProcessedPlan) {
+        assert!(p.poses.iter().all(|q| [q.x, q.y, q.heading, q.speed, q.acceleration].iter().all(|v| v.is_finite())));
+    }
+
+    #[test]
+    fn straight_path_tracks_the_network_and_snaps_onto_the_path() {
+        let f = straight_frame(8.0, 15.0);
+        let mut pp = PostProcessor::default();
+        let out = pp.process(&f, &plan_at(8.0, 0.4));
+        assert_eq!(out.outcome, Outcome::Optimised);
+        assert_finite(&out);
+        assert!(out.poses.iter().all(|p| p.y == 0.0 && p.heading == 0.0));
+        let last = out.poses[T - 1];
+        assert!((last.x - 64.0).abs() < 1.0, "{last:?}");
+        assert!((last.speed - 8.0).abs() < 0.3, "{last:?}");
+        assert!(out.poses.iter().all(|p| p.acceleration >= -4.01 && p.acceleration <= 2.41));
+        assert_eq!(pp.counters().optimised, 1);
+
+        let mut raw = PostProcessor::new(PostProcessConfig { mode: PostProcessMode::Raw, ..Default::default() });
+        let r = raw.process(&f, &plan_at(8.0, 0.4));
+        assert_eq!(r.outcome, Outcome::Raw);
+        assert_eq!(r.poses[T - 1].y, 0.4);
+    }
+
+    #[test]
+    fn stopped_obstacle_ahead_gives_a_stop_before_it() {
+        let f = straight_frame(10.0, 15.0);
+        let mut plan = plan_at(10.0, 0.0); // the network drives straight through
+        plan.neighbors.push(stopped_car(50.0));
+        let mut pp = PostProcessor::default();
+        let out = pp.process(&f, &plan);
+        assert_eq!(out.outcome, Outcome::Optimised);
+        assert_finite(&out);
+        let cfg = PostProcessConfig::default();
+        let rear = 50.0 - 2.25;
+        for p in &out.poses {
+            assert!(p.x as f64 + cfg.ego_front_length <= rear - cfg.stop_gap + 0.05, "{p:?}");
+        }
+        assert!(out.poses[T - 1].speed < 0.1, "{:?}", out.poses[T - 1]);
+        // The same car one lane over is no obstacle.
+        let mut beside = plan_at(10.0, 0.0);
+        beside.neighbors.push(PredictedNeighbor { positions: vec![[50.0, 3.7]; T], ..stopped_car(50.0) });
+        assert!(pp.process(&f, &beside).poses[T - 1].x > 70.0);
+        // Too close to stop: the slack gives way instead of failing, braking hard.
+        let mut close = plan_at(10.0, 0.0);
+        close.neighbors.push(stopped_car(12.0));
+        let out = pp.process(&f, &close);
+        assert_eq!(out.outcome, Outcome::Optimised);
+        assert!(out.poses.iter().all(|p| p.acceleration >= -4.01));
+        assert!(pp.counters().slack_active >= 1);
+    }
+
+    #[test]
+    fn speed_limit_and_curve_limit_are_respected() {
+        let f = straight_frame(10.0, 10.0);
+        let mut pp = PostProcessor::default();
+        let out = pp.process(&f, &plan_at(20.0, 0.0)); // the network wants 20 m/s
+        assert!(
+            out.poses.iter().all(|p| p.speed <= 10.05),
+            "{:?}",
+            out.poses.iter().map(|p| p.speed).fold(0.0, f32::max)
+        );
+        // A tight curve 40 m ahead: κ = 0.12 ⇒ sqrt(3/0.12) = 5 m/s there.
+        let mut f = straight_frame(10.0, 10.0);
+        for p in f.reference_path.iter_mut().skip(40) {
+            p.curvature = 0.12;
+        }
+        let out = pp.process(&f, &plan_at(10.0, 0.0));
+        for p in &out.poses {
+            if p.x > 41.0 {
+                assert!(p.speed <= 5.1, "{p:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn red_lane_on_the_path_is_a_stop() {
+        let mut f = straight_frame(8.0, 15.0);
+        f.lane_count = 1;
+        for (p, pt) in f.map_lanes[0].iter_mut().enumerate() {
+            pt[lane::X] = 40.0 + p as f32 * 0.3;
+            pt[lane::LIGHT_RED] = 1.0;
+        }
+        let out = PostProcessor::default().process(&f, &plan_at(8.0, 0.0));
+        assert!(out.poses.iter().all(|p| p.x + 4.049 < 40.0), "{:?}", out.poses[T - 1]);
+    }
+
+    #[test]
+    fn degenerate_inputs_give_finite_plans() {
+        let mut pp = PostProcessor::default();
+        // No path: raw plan with derived headings.
+        let mut turn = plan_at(5.0, 0.0);
+        for (k, p) in turn.plan.iter_mut().enumerate() {
+            p[1] = 0.02 * (k * k) as f32;
+        }
+        let out = pp.process(&SceneFrame::zeroed(), &turn);
+        assert_eq!(out.outcome, Outcome::NoPath);
+        assert!(out.poses[T - 1].heading > 0.5);
+        assert_finite(&out);
+        // Standing still, a plan that never moves, a plan that goes backwards.
+        let f = straight_frame(0.0, 0.0);
+        for plan in [plan_at(0.0, 0.0), plan_at(-3.0, 0.0)] {
+            let out = pp.process(&f, &plan);
+            assert_finite(&out);
+            assert!(out.poses.iter().all(|p| p.speed >= 0.0 && p.x >= -1e-3));
+        }
+        // A non-finite plan: counted fallback.
+        let mut nan = plan_at(5.0, 0.0);
+        nan.plan[3][0] = f32::NAN;
+        let out = pp.process(&straight_frame(5.0, 10.0), &nan);
+        assert_eq!(out.outcome, Outcome::Fallback);
+        assert_finite(&out);
+        assert_eq!(out.poses[T - 1].speed, 0.0);
+        assert_eq!(pp.process(&SceneFrame::zeroed(), &nan).outcome, Outcome::Fallback);
+        assert_eq!(pp.counters().fallbacks, 2);
+        // A path with every point in one place has no length: treated as no path.
+        let mut f = straight_frame(5.0, 10.0);
+        for p in f.reference_path.iter_mut() {
+            p.x = 0.0;
+        }
+        assert_eq!(pp.process(&f, &plan_at(5.0, 0.0)).outcome, Outcome::NoPath);
+        // Neighbour predictions that are NaN are ignored.
+        let mut p = plan_at(5.0, 0.0);
+        p.neighbors.push(PredictedNeighbor { positions: vec![[f32::NAN, 0.0]; T], ..stopped_car(0.0) });
+        assert_finite(&pp.process(&straight_frame(5.0, 10.0), &p));
+    }
+
+    #[test]
+    fn config_reads_from_partial_toml() {
+        let cfg: PostProcessConfig = toml::from_str("mode = \"raw\"\nstop_gap = 3.0").unwrap();
+        assert_eq!(cfg.mode, PostProcessMode::Raw);
+        assert_eq!(cfg.stop_gap, 3.0);
+        assert_eq!(cfg.max_acceleration, 2.4);
+        assert!(toml::from_str::<PostProcessConfig>("stop_gapp = 1.0").is_err());
+    }
+}
