@@ -4,6 +4,8 @@
 //!   hidden states, GGUF and safetensors loading, the GGUF tokenizer.
 //! - `gameformer`: the GameFormer scene encoder, decoder levels, planning head and the Adaptive
 //!   Injection Block.
+//! - `multimodal`: the LLM feature pipeline (prompt with spliced map tokens, adapters, heads).
 
 pub mod gameformer;
 pub mod llm;
+pub mod multimodal;

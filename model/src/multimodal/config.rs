@@ -1,0 +1,117 @@
+//! [`FeatureConfig`]: the knobs of the feature pipeline, loadable from TOML with defaults.
+
+use serde::{Deserialize, Serialize};
+
+use super::error::{FeatureError, Result};
+use crate::gameformer::GameFormerConfig;
+use crate::llm::WeightMode;
+
+/// Scene tokens of the GameFormer encoder (1 ego + 20 neighbours + 200 lane + 15 crosswalk).
+pub const MAX_MAP_TOKENS: usize = 236;
+
+/// How the LLM's matrices are held; [`WeightMode`] in config form.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightModeSetting {
+    /// Dequantized to f32 at load (fastest on CPU).
+    #[default]
+    F32,
+    /// f16 matrices.
+    F16,
+    /// The GGUF's quantized blocks (small, slow in candle for Q4_1).
+    Quantized,
+}
+
+impl From<WeightModeSetting> for WeightMode {
+    fn from(s: WeightModeSetting) -> Self {
+        match s {
+            WeightModeSetting::F32 => WeightMode::F32,
+            WeightModeSetting::F16 => WeightMode::F16,
+            WeightModeSetting::Quantized => WeightMode::Quantized,
+        }
+    }
+}
+
+/// Knobs of [`super::FeaturePipeline`]. Every field has a default (`#[serde(default)]`), so an
+/// empty TOML table is the default configuration; unknown keys are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FeatureConfig {
+    /// Map tokens spliced after `<map>`, at most [`MAX_MAP_TOKENS`]. The first `map_tokens`
+    /// valid scene tokens in scene order are kept (see [`super::scene_tokens`]); the paper uses
+    /// all 236. Default 32: on one core the refresh then stays within 250 ms (`benches/feature.rs`).
+    pub map_tokens: usize,
+    /// CPU threads of the LLM. candle reads `RAYON_NUM_THREADS` (per matmul, and rayon once per
+    /// process), so the daemon must export this value before it starts any computation; the
+    /// pipeline warns when the environment disagrees. Default 1: the planner keeps the other core.
+    pub threads: usize,
+    /// How the LLM's weights are held. Default f32.
+    pub weight_mode: WeightModeSetting,
+    /// Longest instruction text accepted (UTF-8 bytes); longer text is an error, not truncated.
+    pub max_instruction_bytes: usize,
+    /// Fusion transformer layers of the LLM's own scene encoder (reference: 3).
+    pub map_encoder_layers: usize,
+}
+
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        Self {
+            map_tokens: 32,
+            threads: 1,
+            weight_mode: WeightModeSetting::F32,
+            max_instruction_bytes: 512,
+            map_encoder_layers: 3,
+        }
+    }
+}
+
+impl FeatureConfig {
+    /// Checks the ranges of every knob.
+    pub fn validate(&self) -> Result<()> {
+        if self.map_tokens > MAX_MAP_TOKENS {
+            return Err(FeatureError::Config(format!("map_tokens {} exceeds {MAX_MAP_TOKENS}", self.map_tokens)));
+        }
+        if self.threads == 0 {
+            return Err(FeatureError::Config("threads must be at least 1".into()));
+        }
+        if self.max_instruction_bytes == 0 {
+            return Err(FeatureError::Config("max_instruction_bytes must be positive".into()));
+        }
+        if self.map_encoder_layers == 0 {
+            return Err(FeatureError::Config("map_encoder_layers must be positive".into()));
+        }
+        Ok(())
+    }
+
+    /// The LLM's scene encoder: the paper's GameFormer encoder (d = 256, 8 heads) with
+    /// `map_encoder_layers` fusion layers.
+    pub fn map_encoder(&self) -> GameFormerConfig {
+        GameFormerConfig { encoder_layers: self.map_encoder_layers, ..GameFormerConfig::paper() }
+    }
+
+    /// The thread count `RAYON_NUM_THREADS` asks for, if set.
+    pub fn threads_from_env() -> Option<usize> {
+        std::env::var("RAYON_NUM_THREADS").ok().and_then(|s| s.parse().ok())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_defaults_and_overrides() {
+        let empty: FeatureConfig = toml::from_str("").unwrap();
+        assert_eq!(empty, FeatureConfig::default());
+        empty.validate().unwrap();
+        let cfg: FeatureConfig = toml::from_str("map_tokens = 64\nweight_mode = \"quantized\"").unwrap();
+        assert_eq!(cfg.map_tokens, 64);
+        assert_eq!(WeightMode::from(cfg.weight_mode), WeightMode::Quantized);
+        assert_eq!(cfg.threads, 1);
+        assert!(toml::from_str::<FeatureConfig>("map_token = 3").is_err(), "typo must be refused");
+        let cfg = FeatureConfig { map_tokens: 237, ..FeatureConfig::default() };
+        assert!(matches!(cfg.validate(), Err(FeatureError::Config(_))));
+        let cfg = FeatureConfig { threads: 0, ..FeatureConfig::default() };
+        assert!(cfg.validate().is_err());
+    }
+}
