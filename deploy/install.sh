@@ -66,6 +66,14 @@ for conf in "$repo"/deploy/config/*; do
         render "$conf" >"$dest"
     fi
 done
+# The planner's committed CPU-default checkpoint (planner.toml points at this copy).
+weights_src="$repo/planner-rt/weights/cpu-default"
+if [[ -f "$weights_src/model.safetensors" ]]; then
+    install -d "$root$statedir/planner/cpu-default"
+    install -m 0644 "$weights_src"/model.safetensors "$weights_src"/config.json "$root$statedir/planner/cpu-default/"
+else
+    echo "install: $weights_src/model.safetensors not found; the planner will not start without --weights" >&2
+fi
 install -m 0644 "$repo/deploy/sysusers.d/asyncdriver.conf" "$root/usr/lib/sysusers.d/asyncdriver.conf"
 install -m 0644 "$repo/README.md" "$root$docdir/README.md"
 

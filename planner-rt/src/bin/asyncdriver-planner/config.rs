@@ -1,0 +1,221 @@
+//! The daemon's settings: a TOML file (every key optional) overridden by command-line flags.
+//!
+//! `deploy/config/planner.toml` lists every key with its default.
+
+use anyhow::{Context, Result, bail};
+use asyncdriver_planner::{PlannerConfig, PostProcessConfig, PostProcessMode, ValidatorConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// When a tick happens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// Plan each new `SceneFrame` as soon as it arrives (the bridge waits for the answer).
+    #[default]
+    LockStep,
+    /// Plan on a fixed timer (`period_ms`, 10 Hz) with the newest frame.
+    RealTime,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::LockStep => "lock-step",
+            Mode::RealTime => "real-time",
+        }
+    }
+}
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LogFormat {
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// Network sizes a `--fresh-weights` run can be built with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum FreshModel {
+    /// The test-sized network (fast on any build).
+    #[default]
+    Tiny,
+    CpuDefault,
+    Paper,
+}
+
+/// Everything the file can set. Field names are the TOML keys.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// Services are `<prefix>/scene`, `<prefix>/feature`, `<prefix>/trajectory`, `<prefix>/health`.
+    /// Unset: env `ASYNCDRIVER_SERVICE_PREFIX`, else `asyncdriver`.
+    pub service_prefix: Option<String>,
+    pub mode: Mode,
+    /// A checkpoint directory (model.safetensors + config.json) or a safetensors file.
+    /// Unset: env `ASYNCDRIVER_PLANNER_WEIGHTS`, else the committed CPU-default weights.
+    pub weights: Option<PathBuf>,
+    /// Plan with randomly initialised weights (pipeline checks only; logged as a warning).
+    pub fresh_weights: bool,
+    /// Size of the network that `fresh_weights` builds.
+    pub fresh_model: FreshModel,
+    /// Oldest instruction feature that is injected (ms); older ones are ignored.
+    pub max_feature_age_ms: u64,
+    /// Only inject features whose `model_fingerprint` equals this; unset accepts every
+    /// fingerprint (the feature width is always checked against the network).
+    pub expected_fingerprint: Option<u64>,
+    /// A tick longer than this counts as a deadline miss (ms); both modes.
+    pub tick_budget_ms: u64,
+    /// Real-time mode: the timer period (ms).
+    pub period_ms: u64,
+    /// Lock-step mode: sleep between polls for a new frame (µs). The bridge does not notify,
+    /// so the daemon polls; this bounds the latency it adds.
+    pub poll_us: u64,
+    /// Period of the `Health` message (ms).
+    pub health_period_ms: u64,
+    /// Compute threads of the network (RAYON_NUM_THREADS when it is not set).
+    pub compute_threads: usize,
+    pub log_format: LogFormat,
+    /// Write the statistics JSON here on exit.
+    pub stats_out: Option<PathBuf>,
+    /// `[postprocess]`: mode (`projected` or `raw`) and the speed-profile QP's knobs.
+    pub postprocess: PostProcessConfig,
+    /// `[validator]`: limits and the action on a failing plan (`republish_last`, `comfortable_stop`).
+    pub validator: ValidatorConfig,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            service_prefix: None,
+            mode: Mode::LockStep,
+            weights: None,
+            fresh_weights: false,
+            fresh_model: FreshModel::Tiny,
+            max_feature_age_ms: 2000,
+            expected_fingerprint: None,
+            tick_budget_ms: 100,
+            period_ms: 100,
+            poll_us: 500,
+            health_period_ms: 1000,
+            compute_threads: 1,
+            log_format: LogFormat::Text,
+            stats_out: None,
+            postprocess: PostProcessConfig::default(),
+            validator: ValidatorConfig::default(),
+        }
+    }
+}
+
+/// The committed CPU-default checkpoint, resolved at build time.
+pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-default");
+/// Overrides [`DEFAULT_WEIGHTS_DIR`].
+pub const WEIGHTS_ENV: &str = "ASYNCDRIVER_PLANNER_WEIGHTS";
+/// Weights file name inside a checkpoint directory.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+impl DaemonConfig {
+    pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
+        toml::from_str(text)
+    }
+
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        Self::from_toml_str(&text).with_context(|| format!("parsing config {}", path.display()))
+    }
+
+    /// Rejects values the loop cannot work with.
+    pub fn check(&self) -> Result<()> {
+        for (name, v) in [("tick_budget_ms", self.tick_budget_ms), ("period_ms", self.period_ms)] {
+            if v == 0 {
+                bail!("{name} must be at least 1");
+            }
+        }
+        if self.health_period_ms == 0 {
+            bail!("health_period_ms must be at least 1");
+        }
+        if self.compute_threads == 0 {
+            bail!("compute_threads must be at least 1");
+        }
+        if self.fresh_weights && self.weights.is_some() {
+            bail!("weights and fresh_weights exclude each other");
+        }
+        Ok(())
+    }
+
+    pub fn planner_config(&self) -> PlannerConfig {
+        PlannerConfig { postprocess: self.postprocess.clone(), validator: self.validator.clone() }
+    }
+
+    pub fn max_feature_age(&self) -> Duration {
+        Duration::from_millis(self.max_feature_age_ms)
+    }
+
+    pub fn tick_budget(&self) -> Duration {
+        Duration::from_millis(self.tick_budget_ms)
+    }
+
+    /// The weights file to load (not for `fresh_weights`): the configured path (a directory
+    /// means its `model.safetensors`), else the env override, else the committed default.
+    pub fn weights_file(&self) -> PathBuf {
+        let base = match &self.weights {
+            Some(p) => p.clone(),
+            None => match std::env::var_os(WEIGHTS_ENV).filter(|v| !v.is_empty()) {
+                Some(p) => PathBuf::from(p),
+                None => PathBuf::from(DEFAULT_WEIGHTS_DIR),
+            },
+        };
+        if base.extension().is_some_and(|e| e == "safetensors") { base } else { base.join(WEIGHTS_FILE) }
+    }
+
+    pub fn postprocess_mode(&self) -> PostProcessMode {
+        self.postprocess.mode
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_defaults_and_unknown_keys_fail() {
+        assert_eq!(DaemonConfig::from_toml_str("").unwrap(), DaemonConfig::default());
+        assert!(DaemonConfig::from_toml_str("max_feature_age = 3\n").is_err());
+        let c = DaemonConfig::from_toml_str(
+            "mode = \"real-time\"\nmax_feature_age_ms = 500\nexpected_fingerprint = 42\n\
+             [postprocess]\nmode = \"raw\"\n[validator]\naction = \"comfortable_stop\"\n",
+        )
+        .unwrap();
+        assert_eq!(c.mode, Mode::RealTime);
+        assert_eq!(c.max_feature_age(), Duration::from_millis(500));
+        assert_eq!(c.expected_fingerprint, Some(42));
+        assert_eq!(c.postprocess_mode(), PostProcessMode::Raw);
+        assert_eq!(c.validator.action, asyncdriver_planner::FailureAction::ComfortableStop);
+        c.check().unwrap();
+    }
+
+    #[test]
+    fn the_shipped_file_parses_to_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/config/planner.toml");
+        let mut shipped = DaemonConfig::from_file(&path).unwrap();
+        // The installed copy of the committed weights (install.sh fills in @STATEDIR@).
+        assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-default")));
+        assert_eq!(shipped, DaemonConfig::default());
+    }
+
+    #[test]
+    fn weights_paths() {
+        let dir = DaemonConfig { weights: Some("/x/ckpt".into()), ..DaemonConfig::default() };
+        assert_eq!(dir.weights_file(), PathBuf::from("/x/ckpt/model.safetensors"));
+        let file = DaemonConfig { weights: Some("/x/w.safetensors".into()), ..DaemonConfig::default() };
+        assert_eq!(file.weights_file(), PathBuf::from("/x/w.safetensors"));
+        let bad = DaemonConfig { fresh_weights: true, ..file };
+        assert!(bad.check().is_err());
+        assert!(DaemonConfig { period_ms: 0, ..DaemonConfig::default() }.check().is_err());
+    }
+}

@@ -1,0 +1,460 @@
+//! The planning loop: scene in, feature (maybe) in, trajectory and health out.
+//!
+//! **When it ticks.** Lock-step: on every new valid `SceneFrame`. The bridge publishes without
+//! an event notification, so the loop polls the newest-value subscriber and sleeps `poll_us`
+//! between polls through the termination-aware [`wait_or_shutdown`]; that bounds the latency
+//! it adds to `poll_us`. Real-time: on a fixed `period_ms` timer, planning the newest frame
+//! if one arrived since the last plan (a slot without one is counted idle; slots lost to a
+//! long tick are counted skipped and the timer re-synchronises instead of bursting).
+//!
+//! **One tick** (each a `tracing` span): feature read (poll, copy, [`FeaturePolicy`]) →
+//! inputs → network → post-processing → validation (the library's [`TrajectoryValidator`]
+//! with its configured fallback, then the protocol's own check) → publish. A tick longer
+//! than `tick_budget_ms` is a deadline miss. Nothing in a tick waits for the LLM.
+//!
+//! **What goes out.** `PlannedTrajectory` with the frame's seq/tick, the feature's seq and age
+//! when one was injected (`USED_FEATURE`), `FALLBACK` when the trajectory is not the network's
+//! own plan, and the timing: `scene_wait_us` (scene publish → read, wall clock),
+//! `preprocess_us` (feature read + inputs), `inference_us` (network), `postprocess_us`
+//! (post-processing + validation), `total_us` (read → publish call). A trajectory that fails
+//! the protocol check even after the fallback is never published (counted `withheld`).
+//! `Health` every `health_period_ms`; `WATCHDOG=1` to systemd on every tick and while idle.
+//!
+//! **Bad input.** A scene that fails `validate()` (NaN, out-of-range) is counted and not
+//! answered; the previous frame is not re-planned. An invalid feature is counted by the
+//! subscriber and never injected.
+
+use crate::config::{DaemonConfig, Mode};
+use crate::policy::{Candidate, FeaturePolicy, Rejection};
+use crate::stats::{DaemonStats, Fallback, Stage};
+use asyncdriver_planner::postprocess::Outcome;
+use asyncdriver_planner::validator::ValidationFailure;
+use asyncdriver_planner::{PlanningNetwork, PostProcessor, TrajectoryValidator, Verdict};
+use asyncdriver_protocol::services::Topic;
+use asyncdriver_protocol::transport::{
+    self, MessagePublisher, NewestValue, TransportError, Update, Wait, wait_or_shutdown,
+};
+use asyncdriver_protocol::{
+    Component, Health, HealthState, InstructionFeature, PlannedTrajectory, SceneFrame, health_flags, plan_flags,
+};
+use iceoryx2::node::Node;
+use iceoryx2::prelude::ipc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+type Svc = ipc::Service;
+
+/// Longest sleep of an idle loop, so that watchdog and health keep their period.
+const MAX_IDLE_SLEEP: Duration = Duration::from_millis(50);
+/// Watchdog pings while idle at least this often (the unit's WatchdogSec is 2 s).
+const IDLE_WATCHDOG: Duration = Duration::from_millis(250);
+
+fn unix_time_us() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+}
+
+fn us_u32(d: Duration) -> u32 {
+    d.as_micros().min(u32::MAX as u128) as u32
+}
+
+/// The iceoryx2 side of the daemon.
+pub struct Ports {
+    pub node: Node<Svc>,
+    scenes: NewestValue<Svc, SceneFrame>,
+    features: NewestValue<Svc, InstructionFeature>,
+    plans: MessagePublisher<Svc, PlannedTrajectory>,
+    /// `None` when the health service could not be joined (e.g. its publisher slots are
+    /// taken): planning goes on, the failure is counted once.
+    health: Option<MessagePublisher<Svc, Health>>,
+}
+
+impl Ports {
+    pub fn open(node: Node<Svc>, prefix: &str) -> Result<Self, TransportError> {
+        let scenes = NewestValue::open(&node, &Topic::Scene.service_name(prefix))?;
+        let features = NewestValue::open(&node, &Topic::Feature.service_name(prefix))?;
+        let plans = transport::open_publisher(&node, &Topic::Trajectory.service_name(prefix))?;
+        let health = match transport::open_publisher(&node, &Topic::Health.service_name(prefix)) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                tracing::warn!(error = %e, "no health publisher; planning without status messages");
+                None
+            }
+        };
+        Ok(Self { node, scenes, features, plans, health })
+    }
+}
+
+/// The planner's state across ticks.
+pub struct Daemon {
+    cfg: DaemonConfig,
+    network: PlanningNetwork,
+    postprocess: PostProcessor,
+    validator: TrajectoryValidator,
+    policy: FeaturePolicy,
+    pub stats: DaemonStats,
+    started: Instant,
+    next_seq: u64,
+    health_seq: u64,
+    /// `(tick, sim_time_us)` of the last frame planned, to notice a new scenario.
+    last_frame_clock: Option<(u64, u64)>,
+    last_watchdog: Instant,
+    last_health: Instant,
+    last_tick_us: u32,
+    /// Age of the kept feature at the last tick, if one is kept.
+    last_feature_age: Option<Duration>,
+    /// The last tick fell back or missed its deadline (for the health state).
+    degraded: bool,
+}
+
+impl Daemon {
+    pub fn new(cfg: DaemonConfig, network: PlanningNetwork) -> Self {
+        let planner = cfg.planner_config();
+        let policy = FeaturePolicy {
+            max_age: cfg.max_feature_age(),
+            expected_fingerprint: cfg.expected_fingerprint,
+            network_feature_dim: network.config().feature_dim,
+        };
+        let now = Instant::now();
+        let mut stats = DaemonStats::default();
+        stats.validator_failures = ValidationFailure::KIND_NAMES.iter().map(|k| (*k, 0)).collect();
+        Self {
+            cfg,
+            network,
+            postprocess: PostProcessor::new(planner.postprocess),
+            validator: TrajectoryValidator::new(planner.validator),
+            policy,
+            stats,
+            started: now,
+            next_seq: 1,
+            health_seq: 1,
+            last_frame_clock: None,
+            last_watchdog: now,
+            last_health: now,
+            last_tick_us: 0,
+            last_feature_age: None,
+            degraded: false,
+        }
+    }
+
+    pub fn policy(&self) -> &FeaturePolicy {
+        &self.policy
+    }
+
+    pub fn uptime(&self) -> Duration {
+        self.started.elapsed()
+    }
+
+    /// Runs until SIGTERM/SIGINT.
+    pub fn run(&mut self, ports: &mut Ports) {
+        match self.cfg.mode {
+            Mode::LockStep => self.run_lock_step(ports),
+            Mode::RealTime => self.run_real_time(ports),
+        }
+        self.publish_health(ports, HealthState::Stopping);
+    }
+
+    fn run_lock_step(&mut self, ports: &mut Ports) {
+        let poll = Duration::from_micros(self.cfg.poll_us).min(MAX_IDLE_SLEEP);
+        loop {
+            let read_at = Instant::now();
+            if self.poll_scene(ports) {
+                self.tick(ports, read_at);
+            } else {
+                self.idle(ports);
+                if wait_or_shutdown(&ports.node, poll) == Wait::Shutdown {
+                    return;
+                }
+            }
+        }
+    }
+
+    fn run_real_time(&mut self, ports: &mut Ports) {
+        let period = Duration::from_millis(self.cfg.period_ms);
+        let mut next = Instant::now() + period;
+        loop {
+            // Sleep to the slot boundary in short steps (watchdog, health, signals).
+            loop {
+                let now = Instant::now();
+                if now >= next {
+                    break;
+                }
+                self.idle(ports);
+                if wait_or_shutdown(&ports.node, (next - now).min(MAX_IDLE_SLEEP)) == Wait::Shutdown {
+                    return;
+                }
+            }
+            let read_at = Instant::now();
+            if self.poll_scene(ports) {
+                self.tick(ports, read_at);
+            } else {
+                self.stats.idle_slots += 1;
+                self.idle(ports);
+            }
+            next += period;
+            let now = Instant::now();
+            if now >= next {
+                // A tick overran whole slots: count them and start afresh rather than burst.
+                let behind = (now - next).as_nanos() / period.as_nanos().max(1) + 1;
+                self.stats.skipped_slots += behind as u64;
+                next += period * behind as u32;
+            }
+        }
+    }
+
+    /// Watchdog and health duties of a loop iteration without a tick.
+    fn idle(&mut self, ports: &mut Ports) {
+        if self.last_watchdog.elapsed() >= IDLE_WATCHDOG {
+            self.watchdog();
+        }
+        self.maybe_health(ports);
+    }
+
+    fn watchdog(&mut self) {
+        // A no-op without NOTIFY_SOCKET (not under systemd).
+        if let Err(e) = sd_notify::notify(false, &[sd_notify::NotifyState::Watchdog]) {
+            tracing::debug!(error = %e, "watchdog notification failed");
+        }
+        self.last_watchdog = Instant::now();
+    }
+
+    /// Polls the scene subscriber; true when a new valid frame arrived (and is kept).
+    fn poll_scene(&mut self, ports: &mut Ports) -> bool {
+        match ports.scenes.poll() {
+            Ok(Update::New) => {
+                self.stats.frames_received += 1;
+                true
+            }
+            Ok(Update::Unchanged) => false,
+            Ok(Update::Invalid(e)) => {
+                self.stats.frames_received += 1;
+                self.stats.frames_invalid += 1;
+                tracing::warn!(error = %e, "invalid scene frame; not answered");
+                self.stats.error(format!("invalid scene: {e}"));
+                false
+            }
+            Err(e) => {
+                self.stats.receive_errors += 1;
+                self.stats.error(format!("scene: {e}"));
+                tracing::warn!(error = %e, "receiving scenes failed");
+                false
+            }
+        }
+    }
+
+    /// Polls the feature subscriber and applies the policy: `(values, seq, age)` to inject.
+    fn read_feature(&mut self, ports: &mut Ports) -> Option<(Box<[f32]>, u64, Duration)> {
+        let _span = tracing::debug_span!("feature_read").entered();
+        match ports.features.poll() {
+            Ok(Update::New) => self.stats.features_received += 1,
+            Ok(Update::Unchanged) => {}
+            Ok(Update::Invalid(e)) => {
+                self.stats.features_received += 1;
+                self.stats.features_invalid += 1;
+                tracing::warn!(error = %e, "invalid instruction feature; not used");
+                self.stats.error(format!("invalid feature: {e}"));
+            }
+            Err(e) => {
+                self.stats.receive_errors += 1;
+                self.stats.error(format!("feature: {e}"));
+            }
+        }
+        let candidate = match (ports.features.latest(), ports.features.age()) {
+            (Some(feature), Some(received_age)) => Some(Candidate { feature, received_age, now_us: unix_time_us() }),
+            _ => None,
+        };
+        self.last_feature_age = candidate.as_ref().map(|c| c.age());
+        match self.policy.decide(candidate.as_ref()) {
+            Ok(age) => {
+                let f = candidate.map(|c| c.feature)?;
+                self.stats.injected += 1;
+                self.stats.feature_age.record(age);
+                Some((f.feature.to_vec().into_boxed_slice(), f.seq, age))
+            }
+            Err(reason) => {
+                self.stats.not_injected[reason.index()] += 1;
+                if reason != Rejection::NoFeature {
+                    tracing::debug!(reason = reason.name(), "planning without the instruction feature");
+                }
+                None
+            }
+        }
+    }
+
+    /// Plans the kept frame and publishes the answer.
+    fn tick(&mut self, ports: &mut Ports, read_at: Instant) {
+        let Some(frame) = ports.scenes.latest().copied().map(Box::new) else { return };
+        let _span = tracing::info_span!("tick", scene_seq = frame.seq, scene_tick = frame.tick).entered();
+        self.stats.ticks += 1;
+        let clock = (frame.tick, frame.sim_time_us);
+        if self.last_frame_clock.is_some_and(|(tick, t)| clock.0 < tick || clock.1 < t) {
+            // Time went backwards: a new scenario (or a restarted simulator). The last valid
+            // plan belongs to another world; do not republish or compare against it.
+            tracing::info!(tick = frame.tick, "scene clock restarted; forgetting the last valid plan");
+            self.validator.reset();
+        }
+        self.last_frame_clock = Some(clock);
+
+        let mut out = PlannedTrajectory::zeroed();
+        out.scene_seq = frame.seq;
+        out.scene_tick = frame.tick;
+        let received_us = unix_time_us();
+        out.timing.scene_wait_us = received_us.saturating_sub(frame.timestamp_us).min(u32::MAX as u64) as u32;
+
+        let t_feature = Instant::now();
+        let feature = self.read_feature(ports);
+        let feature_us = t_feature.elapsed();
+        self.stats.stage(Stage::FeatureRead, feature_us);
+
+        let mut fallback = [false; 5];
+        let t_validate;
+        let planned = {
+            let _s = tracing::debug_span!("network").entered();
+            self.network.plan(&frame, feature.as_ref().map(|(v, _, _)| &v[..]))
+        };
+        match planned {
+            Ok(net) => {
+                self.stats.stage(Stage::Inputs, Duration::from_micros(net.timing.inputs_us as u64));
+                self.stats.stage(Stage::Network, Duration::from_micros(net.timing.forward_us as u64));
+                out.timing.preprocess_us = us_u32(feature_us).saturating_add(net.timing.inputs_us);
+                out.timing.inference_us = net.timing.forward_us;
+                if let (Some((_, seq, age)), true) = (&feature, net.used_feature) {
+                    out.flags |= plan_flags::USED_FEATURE;
+                    out.feature_seq = *seq;
+                    out.feature_age_us = age.as_micros() as u64;
+                }
+                let t_post = Instant::now();
+                let processed = {
+                    let _s = tracing::debug_span!("postprocess").entered();
+                    self.postprocess.process(&frame, &net)
+                };
+                let post = t_post.elapsed();
+                self.stats.stage(Stage::PostProcess, post);
+                fallback[Fallback::PostProcess as usize] = processed.outcome == Outcome::Fallback;
+                out.poses = processed.poses;
+                t_validate = Instant::now();
+                let _s = tracing::debug_span!("validate").entered();
+                match self.validator.validate(&frame, &mut out.poses) {
+                    Verdict::Passed => {}
+                    Verdict::Republished(f) => {
+                        fallback[Fallback::Republished as usize] = true;
+                        self.stats.validator_failures[f.kind()].1 += 1;
+                    }
+                    Verdict::Stopped(f) => {
+                        fallback[Fallback::Stopped as usize] = true;
+                        self.stats.validator_failures[f.kind()].1 += 1;
+                    }
+                }
+                out.timing.postprocess_us = us_u32(post);
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "network failed; sending a comfortable stop");
+                self.stats.error(format!("network: {e}"));
+                fallback[Fallback::NetworkError as usize] = true;
+                t_validate = Instant::now();
+                out.poses = self.validator.stop(&frame);
+            }
+        }
+        if out.validate().is_err() {
+            fallback[Fallback::ProtocolCheck as usize] = true;
+            out.poses = self.validator.stop(&frame);
+            out.flags &= !plan_flags::USED_FEATURE;
+            (out.feature_seq, out.feature_age_us) = (0, 0);
+        }
+        let fell_back = fallback.iter().any(|f| *f);
+        if fell_back {
+            out.flags |= plan_flags::FALLBACK;
+        }
+        let valid = out.validate();
+        let validate_time = t_validate.elapsed();
+        self.stats.stage(Stage::Validate, validate_time);
+        out.timing.postprocess_us = out.timing.postprocess_us.saturating_add(us_u32(validate_time));
+        for (i, f) in fallback.iter().enumerate() {
+            self.stats.fallbacks[i] += u64::from(*f);
+        }
+        self.stats.fallback_ticks += u64::from(fell_back);
+
+        let t_publish = Instant::now();
+        match valid {
+            Ok(()) => {
+                out.seq = self.next_seq;
+                out.timestamp_us = unix_time_us();
+                out.timing.total_us = us_u32(read_at.elapsed());
+                let _s = tracing::debug_span!("publish").entered();
+                match transport::publish(&ports.plans, &out) {
+                    Ok(()) => {
+                        self.next_seq += 1;
+                        self.stats.published += 1;
+                    }
+                    Err(e) => {
+                        self.stats.publish_errors += 1;
+                        self.stats.error(format!("publish: {e}"));
+                        tracing::warn!(error = %e, "publishing the trajectory failed");
+                    }
+                }
+            }
+            Err(e) => {
+                // Not even the stop is a valid message (a frame beyond the protocol's limits
+                // slipped through): answer nothing rather than something invalid.
+                self.stats.withheld += 1;
+                self.stats.error(format!("trajectory withheld: {e}"));
+                tracing::error!(error = %e, "no valid trajectory for this frame; nothing published");
+            }
+        }
+        self.stats.stage(Stage::Publish, t_publish.elapsed());
+
+        let took = read_at.elapsed();
+        self.stats.tick.record(took);
+        self.last_tick_us = us_u32(took);
+        let missed = took > self.cfg.tick_budget();
+        if missed {
+            self.stats.deadline_misses += 1;
+            tracing::warn!(tick_ms = took.as_secs_f64() * 1e3, budget_ms = self.cfg.tick_budget_ms, "tick over budget");
+        }
+        self.degraded = missed || fell_back;
+        self.watchdog();
+        self.maybe_health(ports);
+    }
+
+    fn maybe_health(&mut self, ports: &mut Ports) {
+        if self.last_health.elapsed() >= Duration::from_millis(self.cfg.health_period_ms) {
+            let state = if self.degraded { HealthState::Degraded } else { HealthState::Ok };
+            self.publish_health(ports, state);
+        }
+    }
+
+    /// The status message: counters since start, the kept feature's age and the last error.
+    ///
+    /// `fallbacks` counts ticks whose trajectory was a fallback plus ticks that planned
+    /// without the feature although one was kept (stale, wrong model or size), as the
+    /// protocol defines it; the split is in the statistics file.
+    fn publish_health(&mut self, ports: &mut Ports, state: HealthState) {
+        self.last_health = Instant::now();
+        let Some(publisher) = &ports.health else { return };
+        let s = &self.stats;
+        let mut h = Health::new(Component::Planner, state);
+        h.seq = self.health_seq;
+        h.timestamp_us = unix_time_us();
+        h.uptime_us = self.started.elapsed().as_micros() as u64;
+        h.ticks = s.ticks;
+        h.deadline_misses = s.deadline_misses;
+        let feature_fallbacks = s.not_injected_total() - s.not_injected[Rejection::NoFeature.index()];
+        h.fallbacks = (s.fallback_ticks + feature_fallbacks).min(s.ticks);
+        h.errors = s.errors;
+        h.invalid_messages = s.frames_invalid + s.features_invalid;
+        if let Some(age) = self.last_feature_age {
+            h.flags |= health_flags::HAS_FEATURE;
+            h.feature_age_us = age.as_micros() as u64;
+        }
+        h.last_tick_us = self.last_tick_us;
+        h.set_last_error(&s.last_error);
+        match transport::publish(publisher, &h) {
+            Ok(()) => {
+                self.health_seq += 1;
+                self.stats.health_published += 1;
+            }
+            Err(e) => {
+                self.stats.health_errors += 1;
+                tracing::debug!(error = %e, "publishing health failed");
+            }
+        }
+    }
+}
