@@ -158,7 +158,11 @@ impl World {
     }
 
     /// Steps until `done(answer)`, at most `timeout`; the answers seen.
-    fn step_until(&mut self, timeout: Duration, mut done: impl FnMut(&PlannedTrajectory) -> bool) -> Vec<PlannedTrajectory> {
+    fn step_until(
+        &mut self,
+        timeout: Duration,
+        mut done: impl FnMut(&PlannedTrajectory) -> bool,
+    ) -> Vec<PlannedTrajectory> {
         let start = Instant::now();
         let mut seen = Vec::new();
         while start.elapsed() < timeout {
@@ -169,7 +173,10 @@ impl World {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        panic!("condition not reached in {timeout:?}; last answers {:?}", seen.iter().rev().take(3).map(|p| (p.flags, p.feature_seq)).collect::<Vec<_>>());
+        panic!(
+            "condition not reached in {timeout:?}; last answers {:?}",
+            seen.iter().rev().take(3).map(|p| (p.flags, p.feature_seq)).collect::<Vec<_>>()
+        );
     }
 }
 
@@ -243,8 +250,7 @@ fn wrong_fingerprint_and_wrong_width_are_not_injected() {
     // Pinned fingerprint: 5 is accepted, 6 is not.
     let prefix = unique_prefix("fp");
     let mut world = World::new(&prefix);
-    let planner =
-        spawn_planner(dir.path(), "pinned", &prefix, &["--fresh-weights", "--expected-fingerprint", "5"]);
+    let planner = spawn_planner(dir.path(), "pinned", &prefix, &["--fresh-weights", "--expected-fingerprint", "5"]);
     world.wait_for_planner(&planner);
     let publisher = world.feature_publisher();
     transport::publish(&publisher, &feature(10, 6)).unwrap();
@@ -359,7 +365,12 @@ fn bridge_totals(path: &Path) -> (u64, u64, u64, u64) {
     let rows: Vec<Value> = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     rows.iter().fold((0, 0, 0, 0), |(f, a, m, absent), r| {
         let b = &r["bridge"];
-        (f + n(b, "frames_published"), a + n(b, "answers_used"), m + n(b, "misses"), absent + n(b, "misses_planner_absent"))
+        (
+            f + n(b, "frames_published"),
+            a + n(b, "answers_used"),
+            m + n(b, "misses"),
+            absent + n(b, "misses_planner_absent"),
+        )
     })
 }
 

@@ -3,7 +3,7 @@
 //! `deploy/config/planner.toml` lists every key with its default.
 
 use anyhow::{Context, Result, bail};
-use asyncdriver_planner::{PlannerConfig, PostProcessConfig, PostProcessMode, ValidatorConfig};
+use asyncdriver_planner::{PlannerConfig, PostProcessConfig, ValidatorConfig};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -172,15 +172,12 @@ impl DaemonConfig {
         };
         if base.extension().is_some_and(|e| e == "safetensors") { base } else { base.join(WEIGHTS_FILE) }
     }
-
-    pub fn postprocess_mode(&self) -> PostProcessMode {
-        self.postprocess.mode
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use asyncdriver_planner::PostProcessMode;
 
     #[test]
     fn empty_file_is_the_defaults_and_unknown_keys_fail() {
@@ -194,7 +191,7 @@ mod tests {
         assert_eq!(c.mode, Mode::RealTime);
         assert_eq!(c.max_feature_age(), Duration::from_millis(500));
         assert_eq!(c.expected_fingerprint, Some(42));
-        assert_eq!(c.postprocess_mode(), PostProcessMode::Raw);
+        assert_eq!(c.postprocess.mode, PostProcessMode::Raw);
         assert_eq!(c.validator.action, asyncdriver_planner::FailureAction::ComfortableStop);
         c.check().unwrap();
     }

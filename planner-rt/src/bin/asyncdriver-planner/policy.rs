@@ -35,7 +35,8 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    pub const ALL: [Rejection; 4] = [Rejection::NoFeature, Rejection::Fingerprint, Rejection::FeatureSize, Rejection::Stale];
+    pub const ALL: [Rejection; 4] =
+        [Rejection::NoFeature, Rejection::Fingerprint, Rejection::FeatureSize, Rejection::Stale];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -110,7 +111,11 @@ mod tests {
     }
 
     fn policy() -> FeaturePolicy {
-        FeaturePolicy { max_age: Duration::from_millis(500), expected_fingerprint: None, network_feature_dim: FEATURE_DIM }
+        FeaturePolicy {
+            max_age: Duration::from_millis(500),
+            expected_fingerprint: None,
+            network_feature_dim: FEATURE_DIM,
+        }
     }
 
     #[test]

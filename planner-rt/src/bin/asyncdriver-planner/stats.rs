@@ -38,10 +38,6 @@ impl Histogram {
         self.max_s = self.max_s.max(s);
     }
 
-    pub fn count(&self) -> u64 {
-        self.n
-    }
-
     /// The `q` quantile (0–1) in ms: the geometric middle of its bin, capped at the maximum;
     /// 0 when empty.
     pub fn quantile_ms(&self, q: f64) -> f64 {
@@ -125,8 +121,13 @@ pub enum Fallback {
 }
 
 impl Fallback {
-    pub const ALL: [Fallback; 5] =
-        [Fallback::NetworkError, Fallback::PostProcess, Fallback::Republished, Fallback::Stopped, Fallback::ProtocolCheck];
+    pub const ALL: [Fallback; 5] = [
+        Fallback::NetworkError,
+        Fallback::PostProcess,
+        Fallback::Republished,
+        Fallback::Stopped,
+        Fallback::ProtocolCheck,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -260,7 +261,7 @@ mod tests {
         // Out of range both ways lands in the end bins without panicking.
         h.record(Duration::ZERO);
         h.record(Duration::from_secs(1000));
-        assert_eq!(h.count(), 102);
+        assert_eq!(h.n, 102);
         assert_eq!(h.max_ms(), 1e6);
     }
 
