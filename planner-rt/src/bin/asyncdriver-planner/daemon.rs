@@ -114,8 +114,10 @@ impl Daemon {
             network_feature_dim: network.config().feature_dim,
         };
         let now = Instant::now();
-        let mut stats = DaemonStats::default();
-        stats.validator_failures = ValidationFailure::KIND_NAMES.iter().map(|k| (*k, 0)).collect();
+        let stats = DaemonStats {
+            validator_failures: ValidationFailure::KIND_NAMES.iter().map(|k| (*k, 0)).collect(),
+            ..DaemonStats::default()
+        };
         Self {
             cfg,
             network,
