@@ -172,6 +172,13 @@ impl<'a> ObservationBuilder<'a> {
     /// Overwrites `frame` with the observation of `input`. `seq` and `timestamp_us` are left 0
     /// for the publisher to stamp.
     pub fn fill(&self, input: &PlannerInput, frame: &mut SceneFrame) {
+        self.fill_with_track_ids(input, frame);
+    }
+
+    /// [`Self::fill`], also returning the track id of each neighbour row: entry `i` belongs to
+    /// row `i` of `neighbor_agents_past`, valid for `i < frame.neighbor_count` (0 beyond).
+    /// Training uses it to look up the neighbours' logged futures in the same row order.
+    pub fn fill_with_track_ids(&self, input: &PlannerInput, frame: &mut SceneFrame) -> [u32; MAX_NEIGHBORS] {
         let _span = tracing::trace_span!("build_scene_frame", iteration = input.iteration).entered();
         *frame = SceneFrame::zeroed();
         let ego = *input.current_ego();
@@ -186,9 +193,11 @@ impl<'a> ObservationBuilder<'a> {
 
         let window = HistoryWindow::new(input, self.cfg.yaw_rate_lead_frame);
         fill_ego_past(&window, &ego.rear_axle, frame);
-        frame.neighbor_count = fill_neighbors(&window, &ego.rear_axle, &self.cfg, frame) as u32;
+        let mut track_ids = [0u32; MAX_NEIGHBORS];
+        frame.neighbor_count = fill_neighbors(&window, &ego.rear_axle, &self.cfg, frame, &mut track_ids) as u32;
         self.fill_map(input, &ego.rear_axle, frame);
         self.fill_reference_path(&ego, frame);
+        track_ids
     }
 
     fn fill_map(&self, input: &PlannerInput, anchor: &Pose, frame: &mut SceneFrame) {
@@ -546,8 +555,15 @@ struct AgentSample {
     width: f64,
 }
 
-/// Fills the neighbour tensor; returns how many rows were written.
-fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig, frame: &mut SceneFrame) -> usize {
+/// Fills the neighbour tensor and the track id of each written row; returns how many rows were
+/// written.
+fn fill_neighbors(
+    window: &HistoryWindow,
+    anchor: &Pose,
+    cfg: &ObservationConfig,
+    frame: &mut SceneFrame,
+    track_ids: &mut [u32; MAX_NEIGHBORS],
+) -> usize {
     let _span = tracing::trace_span!("observation_agents").entered();
     let frames = window.len();
     let current: Vec<&TrackedObject> = window.objects[frames - 1].iter().filter(|o| o.kind.is_agent()).collect();
@@ -616,6 +632,7 @@ fn fill_neighbors(window: &HistoryWindow, anchor: &Pose, cfg: &ObservationConfig
             row[n::WIDTH] = a.width as f32;
             row[n::TYPE_ONE_HOT].copy_from_slice(&one_hot);
         }
+        track_ids[written] = current[i].id;
         written += 1;
     }
     written

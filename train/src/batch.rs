@@ -1,0 +1,38 @@
+//! Samples → network inputs and loss targets.
+
+use crate::dataset::{FUTURE_STEPS, PREDICTED_NEIGHBORS, Sample};
+use asyncdriver_model::gameformer::{SceneInputs, Targets};
+use candle_core::{Device, Result, Tensor};
+
+/// One batch on a device.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub inputs: SceneInputs,
+    pub targets: Targets,
+}
+
+impl Batch {
+    /// Stacks samples in order: inputs from their frames, ego future `(B, 80, 3)`, neighbour
+    /// futures `(B, 10, 80, 3)` with missing rows and steps zero.
+    pub fn from_samples(samples: &[Sample], device: &Device) -> Result<Self> {
+        let b = samples.len();
+        let frames: Vec<&asyncdriver_protocol::SceneFrame> = samples.iter().map(|s| s.frame.as_ref()).collect();
+        let inputs = SceneInputs::from_frames(&frames, device)?;
+        let mut ego: Vec<f32> = Vec::with_capacity(b * FUTURE_STEPS * 3);
+        let mut neighbors: Vec<f32> = Vec::with_capacity(b * PREDICTED_NEIGHBORS * FUTURE_STEPS * 3);
+        for s in samples {
+            if s.ego_future.len() != FUTURE_STEPS {
+                candle_core::bail!("sample {}@{}: ego future has {} steps", s.scenario, s.log_step, s.ego_future.len());
+            }
+            ego.extend(s.ego_future.iter().flatten());
+            neighbors.extend(s.neighbors_future_padded());
+        }
+        Ok(Self {
+            inputs,
+            targets: Targets {
+                ego_future: Tensor::from_vec(ego, (b, FUTURE_STEPS, 3), device)?,
+                neighbors_future: Tensor::from_vec(neighbors, (b, PREDICTED_NEIGHBORS, FUTURE_STEPS, 3), device)?,
+            },
+        })
+    }
+}

@@ -1,0 +1,480 @@
+//! Imitation dataset: samples cut from generated scenarios, stored as compressed shards.
+//!
+//! A sample is one log step of one scenario where the expert's 8 s future exists: the
+//! [`SceneFrame`] the simulator's [`ObservationBuilder`] makes from the logged state (expert ego
+//! history, logged agents, map, lights), the expert's future, the futures of the first
+//! [`PREDICTED_NEIGHBORS`] neighbour rows, the routing-instruction label and the Alignment
+//! Assistance labels ([`crate::labels`]).
+//!
+//! Layout of a dataset directory: `manifest.json` ([`Manifest`]) and shard files
+//! `train-NNNNN.bin` / `val-NNNNN.bin`. A shard is [`SHARD_MAGIC`] followed by the bincode 2
+//! (`config::standard()`) encoding of [`ShardFile`], whose blobs are each one [`Sample`] in
+//! bincode, LZ4-compressed with its size prepended (`lz4_flex::compress_prepend_size`). The
+//! blobs stay compressed in memory during training (a frame is 85 KiB raw, mostly zero padding).
+//!
+//! Seeds: training scenarios use their own base seed ([`DEFAULT_BASE_SEED`]) and skip every
+//! `(type, seed)` of the evaluation splits (`random20`, `hard20`, `hard20_candidates`).
+
+use crate::labels::{RawAlignmentLabels, alignment_labels};
+use asyncdriver_protocol::SceneFrame;
+use asyncdriver_protocol::dims::{MAX_NEIGHBORS, PLAN_POSES};
+use asyncdriver_sim::geometry::Pose;
+use asyncdriver_sim::instructions::instruction_label_from_future;
+use asyncdriver_sim::observation::{ObservationBuilder, ObservationConfig};
+use asyncdriver_sim::planner::PlannerInput;
+use asyncdriver_sim::scenario::{Scenario, ScenarioType};
+use asyncdriver_sim::scenarios::splits::load_split;
+use asyncdriver_sim::scenarios::{self, mix64};
+use asyncdriver_sim::state::{TrackedObject, VehicleParameters};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+/// Steps of every future target (8 s at 10 Hz).
+pub const FUTURE_STEPS: usize = PLAN_POSES;
+/// Neighbour rows whose futures are stored (GameFormer predicts 10).
+pub const PREDICTED_NEIGHBORS: usize = 10;
+/// States in the simulator's history buffer (2 s + current + the yaw-rate lead state).
+pub const HISTORY_STATES: usize = scenarios::T0_INDEX + 1;
+/// Base seed of the training scenarios (distinct from every evaluation split's base).
+pub const DEFAULT_BASE_SEED: u64 = 0x0A5D_7A1E;
+/// Version of the shard and manifest layout.
+pub const DATASET_FORMAT_VERSION: u32 = 1;
+/// First bytes of every shard file.
+pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
+/// Evaluation splits whose scenarios never enter training.
+pub const EVAL_SPLITS: [&str; 3] = ["random20", "hard20", "hard20_candidates"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a training shard (bad magic)")]
+    Magic { path: PathBuf },
+    #[error("{path}: shard decode: {source}")]
+    Decode { path: PathBuf, source: bincode::error::DecodeError },
+    #[error("shard encode: {0}")]
+    Encode(#[from] bincode::error::EncodeError),
+    #[error("sample blob: {0}")]
+    Blob(String),
+    #[error("{path}: manifest: {source}")]
+    Manifest { path: PathBuf, source: serde_json::Error },
+    #[error("{path}: dataset format {found}, expected {DATASET_FORMAT_VERSION}")]
+    Version { path: PathBuf, found: u32 },
+    #[error("evaluation split {name}: {reason}")]
+    Split { name: String, reason: String },
+}
+
+/// One training sample (see the module docs).
+#[derive(Debug, Clone, bincode::Encode, bincode::Decode)]
+pub struct Sample {
+    pub scenario: String,
+    /// [`ScenarioType::id`].
+    pub scenario_type: u8,
+    pub seed: u64,
+    /// Log step of the current state.
+    pub log_step: u32,
+    /// The observation, ego frame of the current state.
+    pub frame: Box<SceneFrame>,
+    /// `(80, 3)`: expert rear-axle (x, y, heading) at 0.1 … 8 s, ego frame.
+    pub ego_future: Vec<[f32; 3]>,
+    /// `(80)`: whether the log has the expert at that step (always true for generated logs).
+    pub ego_future_valid: Vec<bool>,
+    /// Track id of each stored neighbour row (the first `min(neighbor_count, 10)` rows).
+    pub neighbor_track_ids: Vec<u32>,
+    /// `(rows·80, 3)`: each stored neighbour's centre (x, y, heading), ego frame; zero where
+    /// the agent is not observed.
+    pub neighbors_future: Vec<[f32; 3]>,
+    /// `(rows·80)`: whether the agent is observed at that step.
+    pub neighbors_future_valid: Vec<bool>,
+    /// The routing-instruction label from the expert's next 8 s (`ins_wo_stop` form).
+    pub instruction: String,
+    pub labels: RawAlignmentLabels,
+}
+
+impl Sample {
+    pub fn neighbor_rows(&self) -> usize {
+        self.neighbor_track_ids.len()
+    }
+
+    /// `(10, 80, 3)` flattened, rows beyond [`Self::neighbor_rows`] and invalid steps zero:
+    /// the layout [`asyncdriver_model::gameformer::Targets::neighbors_future`] takes.
+    pub fn neighbors_future_padded(&self) -> Vec<f32> {
+        let mut out = vec![0f32; PREDICTED_NEIGHBORS * FUTURE_STEPS * 3];
+        for (i, (p, &valid)) in self.neighbors_future.iter().zip(&self.neighbors_future_valid).enumerate() {
+            if valid {
+                out[i * 3..i * 3 + 3].copy_from_slice(p);
+            }
+        }
+        out
+    }
+}
+
+/// The on-disk content of one shard after [`SHARD_MAGIC`].
+#[derive(Debug, Clone, bincode::Encode, bincode::Decode)]
+pub struct ShardFile {
+    pub format_version: u32,
+    /// Each blob: one LZ4-compressed bincode [`Sample`].
+    pub samples: Vec<Vec<u8>>,
+}
+
+pub fn encode_sample(s: &Sample) -> Result<Vec<u8>, DatasetError> {
+    let raw = bincode::encode_to_vec(s, bincode::config::standard())?;
+    Ok(lz4_flex::compress_prepend_size(&raw))
+}
+
+pub fn decode_sample(blob: &[u8]) -> Result<Sample, DatasetError> {
+    let raw = lz4_flex::decompress_size_prepended(blob).map_err(|e| DatasetError::Blob(e.to_string()))?;
+    let (s, _): (Sample, usize) = bincode::decode_from_slice(&raw, bincode::config::standard())
+        .map_err(|e| DatasetError::Blob(e.to_string()))?;
+    Ok(s)
+}
+
+pub fn write_shard(path: &Path, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
+    let shard = ShardFile { format_version: DATASET_FORMAT_VERSION, samples: blobs };
+    let mut bytes = SHARD_MAGIC.to_vec();
+    bytes.extend(bincode::encode_to_vec(&shard, bincode::config::standard())?);
+    let tmp = path.with_extension("bin.tmp");
+    let io = |source| DatasetError::Io { path: path.to_path_buf(), source };
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+pub fn read_shard(path: &Path) -> Result<Vec<Vec<u8>>, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
+    let Some(body) = bytes.strip_prefix(&SHARD_MAGIC[..]) else {
+        return Err(DatasetError::Magic { path: path.to_path_buf() });
+    };
+    let (shard, _): (ShardFile, usize) = bincode::decode_from_slice(body, bincode::config::standard())
+        .map_err(|source| DatasetError::Decode { path: path.to_path_buf(), source })?;
+    if shard.format_version != DATASET_FORMAT_VERSION {
+        return Err(DatasetError::Version { path: path.to_path_buf(), found: shard.format_version });
+    }
+    Ok(shard.samples)
+}
+
+/// Train or validation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Part {
+    Train,
+    Val,
+}
+
+/// One planned scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlannedScenario {
+    pub scenario_type: ScenarioType,
+    pub seed: u64,
+    pub part: Part,
+}
+
+/// The `index`-th candidate training seed of a type (below 2³², like the split seeds).
+pub fn training_seed(base: u64, ty: ScenarioType, index: u64) -> u64 {
+    mix64(base ^ mix64(0x7A1E_0000_0000_0000 ^ ((ty.id() as u64) << 40) ^ index)) & 0xFFFF_FFFF
+}
+
+/// Every `(type, seed)` of the [`EVAL_SPLITS`] (from `sim/splits/`).
+pub fn eval_exclusions() -> Result<HashSet<(ScenarioType, u64)>, DatasetError> {
+    let mut out = HashSet::new();
+    for name in EVAL_SPLITS {
+        let split = load_split(name).map_err(|e| DatasetError::Split { name: name.into(), reason: e.to_string() })?;
+        out.extend(split.scenarios.iter().map(|e| (e.scenario_type, e.seed)));
+    }
+    Ok(out)
+}
+
+/// `per_type` seeds per type from `base`, skipping excluded pairs (and repeats); every
+/// `val_every`-th scenario of a type goes to validation. Returns the plan and how many
+/// candidates were skipped because they are excluded.
+pub fn plan_scenarios(
+    base: u64,
+    per_type: usize,
+    val_every: usize,
+    excluded: &HashSet<(ScenarioType, u64)>,
+) -> (Vec<PlannedScenario>, usize) {
+    let mut plan = Vec::with_capacity(per_type * ScenarioType::ALL.len());
+    let mut skipped = 0;
+    for ty in ScenarioType::ALL {
+        let mut seen = HashSet::new();
+        let mut index = 0u64;
+        while seen.len() < per_type {
+            let seed = training_seed(base, ty, index);
+            index += 1;
+            if excluded.contains(&(ty, seed)) {
+                skipped += 1;
+                continue;
+            }
+            if !seen.insert(seed) {
+                continue;
+            }
+            let k = seen.len();
+            let part = if val_every > 0 && k % val_every == 0 { Part::Val } else { Part::Train };
+            plan.push(PlannedScenario { scenario_type: ty, seed, part });
+        }
+    }
+    (plan, skipped)
+}
+
+/// Log steps of a scenario that become samples: from iteration 0 every `stride` steps while
+/// the expert's 8 s future (and the 5 s lane-change horizon) lies in the log.
+pub fn sample_steps(sc: &Scenario, stride: usize) -> Vec<usize> {
+    let stride = stride.max(1);
+    let Some(last) = sc.log_len().checked_sub(FUTURE_STEPS + 1) else { return Vec::new() };
+    (sc.t0_index..=last).step_by(stride).collect()
+}
+
+/// Cuts the samples of one scenario (see [`sample_steps`]).
+pub fn scenario_samples(sc: &Scenario, seed: u64, stride: usize, obs: &ObservationConfig) -> Vec<Sample> {
+    let _span = tracing::debug_span!("scenario_samples", scenario = %sc.name).entered();
+    let vehicle = VehicleParameters::PACIFICA;
+    let builder = ObservationBuilder::new(&sc.map, &sc.route_roadblocks, obs.clone());
+    let objects: Vec<Vec<TrackedObject>> = (0..sc.log_len()).map(|s| sc.objects_at(s)).collect();
+    let track_index: HashMap<u32, usize> = sc.agents.iter().enumerate().map(|(i, a)| (a.id, i)).collect();
+    let ty = sc.scenario_type.map_or(u8::MAX, |t| t.id() as u8);
+    let mut out = Vec::new();
+    for step in sample_steps(sc, stride) {
+        let first = step.saturating_sub(HISTORY_STATES - 1);
+        let lights = sc.lights_at(step);
+        let input = PlannerInput {
+            iteration: step - sc.t0_index,
+            ego_history: &sc.ego[first..=step],
+            object_history: &objects[first..=step],
+            traffic_lights: &lights,
+            map: &sc.map,
+            route_roadblocks: &sc.route_roadblocks,
+            vehicle,
+        };
+        let mut frame = SceneFrame::boxed_zeroed();
+        let ids = builder.fill_with_track_ids(&input, &mut frame);
+        let anchor = sc.ego[step].rear_axle;
+
+        let future_poses: Vec<Pose> =
+            sc.ego[step + 1..=step + FUTURE_STEPS].iter().map(|e| anchor.to_local(&e.rear_axle)).collect();
+        let ego_future = future_poses.iter().map(|p| [p.x as f32, p.y as f32, p.heading as f32]).collect();
+
+        let rows = (frame.neighbor_count as usize).min(PREDICTED_NEIGHBORS).min(MAX_NEIGHBORS);
+        let neighbor_track_ids = ids[..rows].to_vec();
+        let mut neighbors_future = vec![[0f32; 3]; rows * FUTURE_STEPS];
+        let mut neighbors_future_valid = vec![false; rows * FUTURE_STEPS];
+        for (r, id) in neighbor_track_ids.iter().enumerate() {
+            let Some(track) = track_index.get(id).map(|&i| &sc.agents[i]) else { continue };
+            for k in 0..FUTURE_STEPS {
+                if let Some(state) = track.states.get(step + 1 + k).copied().flatten() {
+                    let p = anchor.to_local(&state.center);
+                    neighbors_future[r * FUTURE_STEPS + k] = [p.x as f32, p.y as f32, p.heading as f32];
+                    neighbors_future_valid[r * FUTURE_STEPS + k] = true;
+                }
+            }
+        }
+        out.push(Sample {
+            scenario: sc.name.clone(),
+            scenario_type: ty,
+            seed,
+            log_step: step as u32,
+            frame,
+            ego_future,
+            ego_future_valid: vec![true; FUTURE_STEPS],
+            neighbor_track_ids,
+            neighbors_future,
+            neighbors_future_valid,
+            instruction: instruction_label_from_future(&future_poses).to_text(),
+            labels: alignment_labels(sc, step, &vehicle),
+        });
+    }
+    out
+}
+
+/// What [`build_dataset`] is asked for.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DatasetSpec {
+    pub base_seed: u64,
+    pub per_type: usize,
+    pub stride: usize,
+    /// Every `val_every`-th scenario of a type is validation (10 → 90/10).
+    pub val_every: usize,
+    pub samples_per_shard: usize,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ShardEntry {
+    pub file: String,
+    pub samples: usize,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct PartManifest {
+    pub scenarios: usize,
+    pub samples: usize,
+    pub shards: Vec<ShardEntry>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ScenarioRecord {
+    #[serde(rename = "type")]
+    pub scenario_type: ScenarioType,
+    pub seed: u64,
+    pub part: Part,
+    /// Samples cut from it (0 when generation failed).
+    pub samples: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// `manifest.json` of a dataset directory.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub spec: DatasetSpec,
+    /// Observation configuration name ("training": no behind filter, 21-frame yaw rates).
+    pub observation: String,
+    pub future_steps: usize,
+    pub predicted_neighbors: usize,
+    /// Candidate seeds skipped because an evaluation split holds them.
+    pub excluded_skipped: usize,
+    pub train: PartManifest,
+    pub val: PartManifest,
+    pub scenarios: Vec<ScenarioRecord>,
+}
+
+impl Manifest {
+    pub fn path(dir: &Path) -> PathBuf {
+        dir.join("manifest.json")
+    }
+
+    pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
+        let path = Self::path(dir);
+        let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
+        let m: Manifest =
+            serde_json::from_str(&text).map_err(|source| DatasetError::Manifest { path: path.clone(), source })?;
+        if m.format_version != DATASET_FORMAT_VERSION {
+            return Err(DatasetError::Version { path, found: m.format_version });
+        }
+        Ok(m)
+    }
+
+    pub fn part(&self, part: Part) -> &PartManifest {
+        match part {
+            Part::Train => &self.train,
+            Part::Val => &self.val,
+        }
+    }
+}
+
+/// Every compressed sample blob of one part, in manifest order.
+pub fn load_part(dir: &Path, manifest: &Manifest, part: Part) -> Result<Vec<Vec<u8>>, DatasetError> {
+    let mut out = Vec::with_capacity(manifest.part(part).samples);
+    for shard in &manifest.part(part).shards {
+        out.extend(read_shard(&dir.join(&shard.file))?);
+    }
+    Ok(out)
+}
+
+/// Accumulates blobs of one part into shards.
+struct ShardWriter {
+    dir: PathBuf,
+    prefix: &'static str,
+    per_shard: usize,
+    pending: Vec<Vec<u8>>,
+    manifest: PartManifest,
+}
+
+impl ShardWriter {
+    fn new(dir: &Path, prefix: &'static str, per_shard: usize) -> Self {
+        Self { dir: dir.to_path_buf(), prefix, per_shard: per_shard.max(1), pending: Vec::new(), manifest: Default::default() }
+    }
+
+    fn push(&mut self, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
+        self.manifest.scenarios += 1;
+        self.pending.extend(blobs);
+        while self.pending.len() >= self.per_shard {
+            let rest = self.pending.split_off(self.per_shard);
+            let full = std::mem::replace(&mut self.pending, rest);
+            self.flush(full)?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
+        if blobs.is_empty() {
+            return Ok(());
+        }
+        let file = format!("{}-{:05}.bin", self.prefix, self.manifest.shards.len());
+        let samples = blobs.len();
+        write_shard(&self.dir.join(&file), blobs)?;
+        self.manifest.samples += samples;
+        self.manifest.shards.push(ShardEntry { file, samples });
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<PartManifest, DatasetError> {
+        let rest = std::mem::take(&mut self.pending);
+        self.flush(rest)?;
+        Ok(self.manifest)
+    }
+}
+
+/// Generates the planned scenarios (rayon, in chunks so memory stays bounded and the output
+/// order is deterministic), cuts their samples and writes shards and the manifest to `dir`.
+/// `progress` is called once per finished scenario.
+pub fn build_dataset(
+    dir: &Path,
+    spec: &DatasetSpec,
+    excluded: &HashSet<(ScenarioType, u64)>,
+    progress: &(dyn Fn(&ScenarioRecord) + Sync),
+) -> Result<Manifest, DatasetError> {
+    std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io { path: dir.to_path_buf(), source })?;
+    let (plan, excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
+    let obs = ObservationConfig::training();
+    let mut train = ShardWriter::new(dir, "train", spec.samples_per_shard);
+    let mut val = ShardWriter::new(dir, "val", spec.samples_per_shard);
+    let mut records = Vec::with_capacity(plan.len());
+    let chunk = 4 * rayon::current_num_threads().max(1);
+    for group in plan.chunks(chunk) {
+        let results: Vec<(ScenarioRecord, Result<Vec<Vec<u8>>, DatasetError>)> = group
+            .par_iter()
+            .map(|p| {
+                let (blobs, error) = match scenarios::generate(p.scenario_type, p.seed) {
+                    Ok(sc) => {
+                        let blobs: Result<Vec<_>, _> =
+                            scenario_samples(&sc, p.seed, spec.stride, &obs).iter().map(encode_sample).collect();
+                        (blobs, None)
+                    }
+                    Err(e) => (Ok(Vec::new()), Some(e.to_string())),
+                };
+                let samples = blobs.as_ref().map_or(0, |b| b.len());
+                let record =
+                    ScenarioRecord { scenario_type: p.scenario_type, seed: p.seed, part: p.part, samples, error };
+                progress(&record);
+                (record, blobs)
+            })
+            .collect();
+        for (record, blobs) in results {
+            let blobs = blobs?;
+            if record.error.is_none() {
+                match record.part {
+                    Part::Train => train.push(blobs)?,
+                    Part::Val => val.push(blobs)?,
+                }
+            }
+            records.push(record);
+        }
+    }
+    let manifest = Manifest {
+        format_version: DATASET_FORMAT_VERSION,
+        spec: spec.clone(),
+        observation: "training".into(),
+        future_steps: FUTURE_STEPS,
+        predicted_neighbors: PREDICTED_NEIGHBORS,
+        excluded_skipped,
+        train: train.finish()?,
+        val: val.finish()?,
+        scenarios: records,
+    };
+    let path = Manifest::path(dir);
+    let text = serde_json::to_string_pretty(&manifest)
+        .map_err(|source| DatasetError::Manifest { path: path.clone(), source })?;
+    std::fs::write(&path, text + "\n").map_err(|source| DatasetError::Io { path, source })?;
+    Ok(manifest)
+}

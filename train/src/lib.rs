@@ -1,0 +1,17 @@
+//! Imitation training of the GameFormer-only planner (AsyncDriver's GameFormer pretraining
+//! stage, fact sheet §2.4 and §9) on scenarios from the simulator's generator.
+//!
+//! - [`dataset`]: samples cut from generated scenarios (the simulator's observation builder on
+//!   the logged expert), compressed shards and their manifest; evaluation seeds are excluded.
+//! - [`labels`]: the Alignment Assistance labels stored with each sample for the LLM side.
+//! - [`batch`]: samples → [`asyncdriver_model::gameformer::SceneInputs`] and targets.
+//! - [`init`]: a seeded variable initialiser, so that a run is reproducible from its seed.
+//! - [`optim`]: AdamW with exportable moments, gradient-norm clipping, the step schedule.
+//! - [`fit`]: the training loop, validation and resumable checkpoints.
+
+pub mod batch;
+pub mod dataset;
+pub mod fit;
+pub mod init;
+pub mod labels;
+pub mod optim;

@@ -1,0 +1,278 @@
+//! `asyncdriver-train`: build the imitation dataset, fit GameFormer, measure a training step.
+
+use anyhow::{Context, Result, bail};
+use asyncdriver_train::dataset::{self, DEFAULT_BASE_SEED, DatasetSpec, Manifest, Part};
+use asyncdriver_train::fit::{FitConfig, Trainer, latest_checkpoint};
+use candle_core::Device;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "asyncdriver-train", about = "Imitation training of the GameFormer-only planner")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate scenarios of all 14 types (evaluation seeds excluded) and cut them into shards.
+    Dataset(DatasetArgs),
+    /// Train GameFormer (no injection) on a dataset, with resumable checkpoints.
+    Fit(FitArgs),
+    /// Time training steps on a dataset (prints a table; nothing is saved).
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+struct DatasetArgs {
+    #[arg(long)]
+    out: PathBuf,
+    /// Scenarios per type.
+    #[arg(long, default_value_t = 40)]
+    per_type: usize,
+    /// Keep every K-th log step.
+    #[arg(long, default_value_t = 5)]
+    stride: usize,
+    #[arg(long, default_value_t = DEFAULT_BASE_SEED)]
+    base_seed: u64,
+    /// Every N-th scenario of a type goes to validation.
+    #[arg(long, default_value_t = 10)]
+    val_every: usize,
+    #[arg(long, default_value_t = 512)]
+    samples_per_shard: usize,
+    /// Worker threads for scenario generation.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+}
+
+#[derive(clap::Args)]
+struct FitArgs {
+    #[arg(long)]
+    data: PathBuf,
+    /// Checkpoint directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// TOML file with [`FitConfig`] keys; flags below override it.
+    #[arg(long)]
+    config_file: Option<PathBuf>,
+    /// Network preset: cpu-default, paper or tiny.
+    #[arg(long)]
+    config: Option<String>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    weight_decay: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    dropout: Option<f32>,
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    #[arg(long)]
+    max_val_samples: Option<usize>,
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Stop (with a checkpoint) after this many updates in total; `--resume` continues.
+    #[arg(long)]
+    stop_at_step: Option<u64>,
+    /// Continue from `OUT/latest` (the stored configuration wins, except `--epochs`).
+    #[arg(long)]
+    resume: bool,
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value = "cpu-default")]
+    config: String,
+    /// Batch sizes to time.
+    #[arg(long, value_delimiter = ',', default_value = "8,32")]
+    batch: Vec<usize>,
+    /// Timed steps per batch size (after one warm-up step).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+}
+
+/// Compute threads: candle's matrix products read `RAYON_NUM_THREADS` on every call and its
+/// other parallel kernels use rayon's global pool, so both are set before any work starts.
+fn set_threads(n: usize) -> Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called at the start of main, before any thread exists.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+    }
+    rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("rayon pool")?;
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    match Cli::parse().command {
+        Command::Dataset(a) => run_dataset(a),
+        Command::Fit(a) => run_fit(a),
+        Command::Bench(a) => run_bench(a),
+    }
+}
+
+fn run_dataset(a: DatasetArgs) -> Result<()> {
+    set_threads(a.jobs.max(1))?;
+    let excluded = dataset::eval_exclusions()?;
+    let spec = DatasetSpec {
+        base_seed: a.base_seed,
+        per_type: a.per_type,
+        stride: a.stride,
+        val_every: a.val_every,
+        samples_per_shard: a.samples_per_shard,
+    };
+    let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len();
+    let pb = ProgressBar::new(total as u64);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
+    let started = Instant::now();
+    let manifest = dataset::build_dataset(&a.out, &spec, &excluded, &|r| {
+        pb.inc(1);
+        if let Some(e) = &r.error {
+            pb.println(format!("{} seed {}: {e}", r.scenario_type, r.seed));
+        }
+    })?;
+    pb.finish();
+    let failed = manifest.scenarios.iter().filter(|r| r.error.is_some()).count();
+    println!(
+        "wrote {}: train {} samples / {} scenarios, val {} samples / {} scenarios, {failed} failed, \
+         {} eval seeds skipped, {:.0} s",
+        a.out.display(),
+        manifest.train.samples,
+        manifest.train.scenarios,
+        manifest.val.samples,
+        manifest.val.scenarios,
+        manifest.excluded_skipped,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn fit_config(a: &FitArgs) -> Result<FitConfig> {
+    let mut cfg = match &a.config_file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
+        }
+        None => FitConfig::default(),
+    };
+    if let Some(v) = &a.config {
+        cfg.preset = v.clone();
+    }
+    macro_rules! set {
+        ($($field:ident),*) => { $(if let Some(v) = a.$field { cfg.$field = v; })* };
+    }
+    set!(epochs, batch, lr, weight_decay, seed, checkpoint_every, threads);
+    if a.dropout.is_some() {
+        cfg.dropout = a.dropout;
+    }
+    if a.max_val_samples.is_some() {
+        cfg.max_val_samples = a.max_val_samples;
+    }
+    Ok(cfg)
+}
+
+fn run_fit(a: FitArgs) -> Result<()> {
+    let cfg = fit_config(&a)?;
+    set_threads(cfg.threads)?;
+    let device = Device::Cpu;
+    let manifest = Manifest::read(&a.data)?;
+    let load_started = Instant::now();
+    let train = dataset::load_part(&a.data, &manifest, Part::Train)?;
+    let val = dataset::load_part(&a.data, &manifest, Part::Val)?;
+    let bytes: usize = train.iter().chain(&val).map(Vec::len).sum();
+    tracing::info!(
+        train = train.len(),
+        val = val.len(),
+        mib = bytes / (1 << 20),
+        seconds = load_started.elapsed().as_secs_f64(),
+        "dataset loaded"
+    );
+    let mut trainer = if a.resume {
+        let Some(dir) = latest_checkpoint(&a.out) else { bail!("--resume: no checkpoint in {}", a.out.display()) };
+        tracing::info!(from = %dir.display(), "resuming");
+        Trainer::resume(&dir, train.len(), a.epochs, &device)?
+    } else {
+        if latest_checkpoint(&a.out).is_some() {
+            bail!("{} already holds a run; pass --resume or choose another --out", a.out.display());
+        }
+        Trainer::new(cfg, train.len(), &device)?
+    };
+    let s = &trainer.state;
+    tracing::info!(
+        preset = %s.config.preset,
+        epochs = s.config.epochs,
+        batch = s.config.batch,
+        steps_per_epoch = s.steps_per_epoch,
+        total_steps = s.total_steps,
+        at_step = s.global_step,
+        threads = s.config.threads,
+        "fit"
+    );
+    let pb = ProgressBar::new(s.total_steps);
+    pb.set_position(s.global_step);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps {elapsed} eta {eta} {msg}")?);
+    trainer.run(&a.out, &train, &val, a.stop_at_step, &mut |state, stats, step_s| {
+        pb.set_position(state.global_step);
+        pb.set_message(format!(
+            "epoch {} loss {:.3} plan {:.3} {:.0} ms/step",
+            state.epoch,
+            stats.loss,
+            stats.planning,
+            step_s * 1e3
+        ));
+    })?;
+    pb.finish();
+    let s = &trainer.state;
+    println!(
+        "done: {} steps, best val loss {:?} (epoch {:?}); checkpoints in {}",
+        s.global_step,
+        s.best_val_loss,
+        s.best_epoch,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn run_bench(a: BenchArgs) -> Result<()> {
+    set_threads(a.threads)?;
+    let device = Device::Cpu;
+    let manifest = Manifest::read(&a.data)?;
+    let train = dataset::load_part(&a.data, &manifest, Part::Train)?;
+    let samples = train.iter().take(a.batch.iter().copied().max().unwrap_or(1)).map(|b| dataset::decode_sample(b));
+    let samples = samples.collect::<Result<Vec<_>, _>>()?;
+    println!("preset {}, {} compute thread(s), {}", a.config, a.threads, std::env::consts::ARCH);
+    println!("{:>6} {:>12} {:>14}", "batch", "ms/step", "ms/sample");
+    for &b in &a.batch {
+        if b == 0 || b > samples.len() {
+            bail!("batch {b}: the dataset has {} training samples", samples.len());
+        }
+        let cfg = FitConfig { preset: a.config.clone(), batch: b, threads: a.threads, ..FitConfig::default() };
+        let mut trainer = Trainer::new(cfg, samples.len(), &device)?;
+        trainer.train_step(&samples[..b])?;
+        let started = Instant::now();
+        for _ in 0..a.steps {
+            trainer.train_step(&samples[..b])?;
+        }
+        let ms = started.elapsed().as_secs_f64() * 1e3 / a.steps as f64;
+        println!("{b:>6} {ms:>12.1} {:>14.2}", ms / b as f64);
+    }
+    Ok(())
+}

@@ -1,0 +1,188 @@
+//! Dataset and training-loop tests on tiny data.
+
+use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig};
+use asyncdriver_protocol::dims::neighbor;
+use asyncdriver_sim::observation::ObservationConfig;
+use asyncdriver_sim::scenario::ScenarioType;
+use asyncdriver_sim::scenarios;
+use asyncdriver_train::dataset::{
+    self, DEFAULT_BASE_SEED, FUTURE_STEPS, Part, Sample, decode_sample, encode_sample, plan_scenarios,
+    training_seed,
+};
+use asyncdriver_train::fit::{FitConfig, Trainer, latest_checkpoint};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use std::collections::HashSet;
+use std::sync::OnceLock;
+
+/// Samples of one generated training scenario (cut once, shared by the tests).
+fn samples() -> &'static [Sample] {
+    static SAMPLES: OnceLock<Vec<Sample>> = OnceLock::new();
+    SAMPLES.get_or_init(|| {
+        let ty = ScenarioType::FollowingLaneWithLead;
+        let seed = training_seed(DEFAULT_BASE_SEED, ty, 0);
+        let sc = scenarios::generate(ty, seed).unwrap();
+        dataset::scenario_samples(&sc, seed, 10, &ObservationConfig::training())
+    })
+}
+
+fn tiny_fit(epochs: usize, batch: usize) -> FitConfig {
+    FitConfig {
+        preset: "tiny".into(),
+        dropout: Some(0.0),
+        epochs,
+        batch,
+        lr: 1e-2,
+        checkpoint_every: 1000,
+        log_every: 1000,
+        val_batch: 4,
+        ..FitConfig::default()
+    }
+}
+
+#[test]
+fn dataset_excludes_eval_seeds() {
+    let excluded = dataset::eval_exclusions().unwrap();
+    // random20 (280) and hard20_candidates (1400) are disjoint; hard20 is a subset of the latter.
+    assert_eq!(excluded.len(), 14 * 20 + 14 * 100);
+    let (plan, skipped) = plan_scenarios(DEFAULT_BASE_SEED, 50, 10, &excluded);
+    assert_eq!(plan.len(), 14 * 50);
+    assert_eq!(skipped, 0);
+    assert!(plan.iter().all(|p| !excluded.contains(&(p.scenario_type, p.seed))));
+    assert_eq!(plan.iter().filter(|p| p.part == Part::Val).count(), 14 * 5);
+
+    // A base seed whose first candidates are evaluation scenarios: they are skipped, not used.
+    let ty = ScenarioType::ChangingLane;
+    let clash: HashSet<_> = (0..3).map(|i| (ty, training_seed(7, ty, i))).collect();
+    let mut all = excluded.clone();
+    all.extend(clash.iter().copied());
+    let (plan, skipped) = plan_scenarios(7, 4, 10, &all);
+    assert_eq!(skipped, 3);
+    let of_type: Vec<u64> = plan.iter().filter(|p| p.scenario_type == ty).map(|p| p.seed).collect();
+    assert_eq!(of_type.len(), 4);
+    assert!(of_type.iter().all(|s| !clash.contains(&(ty, *s))));
+    assert_eq!(of_type[0], training_seed(7, ty, 3));
+}
+
+#[test]
+fn sample_targets_are_consistent_with_the_frame() {
+    let samples = samples();
+    assert!(samples.len() >= 10, "{} samples", samples.len());
+    for s in samples {
+        assert_eq!(s.ego_future.len(), FUTURE_STEPS);
+        // The first future pose is one 0.1 s step from the current rear axle.
+        let speed = s.frame.ego_speed;
+        let [x0, y0, h0] = s.ego_future[0];
+        assert!(x0.hypot(y0) <= 0.1 * speed + 0.3, "step 0 at ({x0}, {y0}) with speed {speed}");
+        assert!(h0.abs() < 0.1);
+        for w in s.ego_future.windows(2) {
+            let dh = (w[1][2] - w[0][2] + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
+                - std::f32::consts::PI;
+            assert!(dh.abs() < 0.2, "heading jumps by {dh}");
+            assert!((w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) < 4.0);
+        }
+        // Neighbour rows: futures follow on from the row's current position in the frame.
+        let rows = s.neighbor_rows();
+        assert_eq!(rows, (s.frame.neighbor_count as usize).min(10));
+        assert_eq!(s.neighbors_future.len(), rows * FUTURE_STEPS);
+        for r in 0..rows {
+            let now = s.frame.neighbor_agents_past[r][20];
+            if s.neighbors_future_valid[r * FUTURE_STEPS] {
+                let [x, y, _] = s.neighbors_future[r * FUTURE_STEPS];
+                let d = (x - now[neighbor::X]).hypot(y - now[neighbor::Y]);
+                assert!(d < 0.1 * now[neighbor::VX].hypot(now[neighbor::VY]) + 0.5, "row {r} jumps {d} m");
+            }
+        }
+        assert!(s.instruction.ends_with(". "), "{:?}", s.instruction);
+        assert!(s.labels.acceleration <= 2 && s.labels.traffic_light <= 3);
+    }
+    // Compressed blobs round-trip.
+    let blob = encode_sample(&samples[0]).unwrap();
+    let back = decode_sample(&blob).unwrap();
+    assert_eq!(back.frame, samples[0].frame);
+    assert_eq!(back.ego_future, samples[0].ego_future);
+    assert_eq!(back.labels, samples[0].labels);
+    assert!(blob.len() < 85_640 / 2, "blob {} bytes", blob.len());
+}
+
+#[test]
+fn shards_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let blobs: Vec<Vec<u8>> = samples()[..3].iter().map(|s| encode_sample(s).unwrap()).collect();
+    let path = dir.path().join("train-00000.bin");
+    dataset::write_shard(&path, blobs.clone()).unwrap();
+    assert_eq!(dataset::read_shard(&path).unwrap(), blobs);
+    std::fs::write(&path, b"not a shard").unwrap();
+    assert!(dataset::read_shard(&path).is_err());
+}
+
+fn loss_of(trainer: &Trainer, blobs: &[Vec<u8>]) -> f64 {
+    trainer.evaluate(blobs).unwrap().loss
+}
+
+#[test]
+fn thirty_steps_on_four_samples_reduce_the_loss() {
+    let dev = Device::Cpu;
+    let four: Vec<Sample> = samples()[..4].to_vec();
+    let blobs: Vec<Vec<u8>> = four.iter().map(|s| encode_sample(s).unwrap()).collect();
+    let mut trainer = Trainer::new(tiny_fit(30, 4), 4, &dev).unwrap();
+    // The same seed gives the same initial weights.
+    let twin = Trainer::new(tiny_fit(30, 4), 4, &dev).unwrap();
+    let initial = loss_of(&trainer, &blobs);
+    assert_eq!(initial, loss_of(&twin, &blobs));
+    for _ in 0..30 {
+        trainer.train_step(&four).unwrap();
+    }
+    let last = loss_of(&trainer, &blobs);
+    assert!(last < 0.5 * initial, "loss {initial} → {last}");
+    let metrics = trainer.evaluate(&blobs).unwrap();
+    assert!(metrics.plan_ade.is_finite() && metrics.plan_fde >= 0.0);
+}
+
+fn params(trainer: &Trainer) -> Vec<(String, Vec<f32>)> {
+    let data = trainer.vars.data().lock().unwrap();
+    let mut out: Vec<(String, Vec<f32>)> =
+        data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())).collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+#[test]
+fn resume_continues_with_identical_parameters() {
+    let dev = Device::Cpu;
+    let data: Vec<Vec<u8>> = samples()[..6].iter().map(|s| encode_sample(s).unwrap()).collect();
+    let val = &data[..2];
+    // Two epochs of three batches of two; a checkpoint every 2 updates.
+    let cfg = FitConfig { checkpoint_every: 2, ..tiny_fit(2, 2) };
+    let full_dir = tempfile::tempdir().unwrap();
+    let mut full = Trainer::new(cfg.clone(), data.len(), &dev).unwrap();
+    full.run(full_dir.path(), &data, val, None, &mut |_, _, _| {}).unwrap();
+    assert_eq!(full.state.global_step, 6);
+
+    // The same run stopped after 4 updates (mid epoch 1) and resumed from its checkpoint.
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Trainer::new(cfg, data.len(), &dev).unwrap();
+    first.run(dir.path(), &data, val, Some(4), &mut |_, _, _| {}).unwrap();
+    let latest = latest_checkpoint(dir.path()).unwrap();
+    let mut resumed = Trainer::resume(&latest, data.len(), None, &dev).unwrap();
+    assert_eq!((resumed.state.global_step, resumed.state.epoch, resumed.state.batch_in_epoch), (4, 1, 1));
+    assert_eq!(params(&first), params(&resumed), "checkpoint does not hold the parameters");
+    resumed.run(dir.path(), &data, val, None, &mut |_, _, _| {}).unwrap();
+    assert_eq!(resumed.state.global_step, 6);
+    assert_eq!(params(&full), params(&resumed), "resumed run diverged");
+    assert_eq!(full.state.best_val_loss, resumed.state.best_val_loss);
+
+    // The weights load into the inference network from plain safetensors.
+    let latest = latest_checkpoint(dir.path()).unwrap();
+    let tensors = candle_core::safetensors::load(latest.join("model.safetensors"), &dev).unwrap();
+    let text = std::fs::read_to_string(latest.join("gameformer.json")).unwrap();
+    let cfg: GameFormerConfig = serde_json::from_str(&text).unwrap();
+    assert!(!cfg.injection);
+    let model = GameFormer::load(VarBuilder::from_tensors(tensors, DType::F32, &dev), &cfg).unwrap();
+    let batch = asyncdriver_train::batch::Batch::from_samples(&samples()[..1], &dev).unwrap();
+    let plan: Tensor = model.forward_t(&batch.inputs, None, false).unwrap().plan;
+    assert!(plan.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|v| v.is_finite()));
+    assert!(dir.path().join("best/model.safetensors").is_file());
+    let log = std::fs::read_to_string(dir.path().join("train_log.jsonl")).unwrap();
+    assert_eq!(log.lines().filter(|l| l.contains("\"kind\":\"val\"")).count(), 2);
+}
