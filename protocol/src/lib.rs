@@ -16,7 +16,8 @@
 //!
 //! Dimensions live in [`dims`], service names in [`services`], plausibility bounds in
 //! [`limits`]; [`transport`] has newest-value pub/sub, the lossless command queue, stale-node
-//! cleanup and the SIGTERM-aware wait, and [`record`] the bincode recording format.
+//! cleanup and the SIGTERM-aware wait, [`record`] the bincode recording format, and [`routing`]
+//! the rule-based routing-instruction generator shared by the simulator and the LLM daemon.
 
 pub mod dims;
 pub mod error;
@@ -25,6 +26,7 @@ pub mod health;
 pub mod instruction;
 pub mod limits;
 pub mod record;
+pub mod routing;
 pub mod scene;
 pub mod services;
 pub mod text;
