@@ -1,0 +1,159 @@
+//! The daemon's configuration: a TOML file (every key optional) overridden by command-line
+//! flags. `deploy/config/llm.toml` documents every key with its default.
+
+use crate::daemon::{DEFAULT_POLL, LoopConfig};
+use crate::schedule::{DEFAULT_MIN_PERIOD, ScheduleConfig};
+use asyncdriver_model::multimodal::FeatureConfig;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// The `[daemon]`-level keys of the TOML file; `[feature]` is the pipeline's own table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FileConfig {
+    /// Service prefix (default: env `ASYNCDRIVER_SERVICE_PREFIX`, else `asyncdriver`).
+    pub service_prefix: Option<String>,
+    /// The LLM GGUF (default: env `ASYNCDRIVER_MODEL`, else the cache path).
+    pub model: Option<PathBuf>,
+    /// Safetensors checkpoint of the map encoder, adapters and heads.
+    pub adapters: Option<PathBuf>,
+    /// Run with freshly initialised adapters instead of a checkpoint (explicit; logged).
+    pub fresh_adapters: bool,
+    /// Seed of the fresh initialisation.
+    pub fresh_seed: u64,
+    /// Minimum time between two scene-triggered features (ms).
+    pub min_period_ms: u64,
+    /// The paper's fixed interval: compute on scene ticks 0, N, 2N, … (0 = off).
+    pub frame_interval: u64,
+    /// Longest sleep of one loop pass (ms, 1–1000): the watchdog ping period while idle.
+    pub poll_ms: u64,
+    pub log_format: LogFormat,
+    /// Where to write the stats JSON on exit.
+    pub stats_out: Option<PathBuf>,
+    /// The feature pipeline's knobs (map tokens, threads, weight mode, ...).
+    pub feature: FeatureConfig,
+}
+
+impl Default for FileConfig {
+    fn default() -> Self {
+        Self {
+            service_prefix: None,
+            model: None,
+            adapters: None,
+            fresh_adapters: false,
+            fresh_seed: 0,
+            min_period_ms: DEFAULT_MIN_PERIOD.as_millis() as u64,
+            frame_interval: 0,
+            poll_ms: DEFAULT_POLL.as_millis() as u64,
+            log_format: LogFormat::Text,
+            stats_out: None,
+            feature: FeatureConfig::default(),
+        }
+    }
+}
+
+/// A configuration error (one clear line).
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid setting: {0}")]
+    Invalid(String),
+}
+
+impl FileConfig {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        Self::parse(&text).map_err(|message| ConfigError::Parse { path: path.to_path_buf(), message })
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| e.to_string().trim().replace('\n', " "))
+    }
+
+    /// Range checks of every knob, including the pipeline's.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=1000).contains(&self.poll_ms) {
+            return Err(ConfigError::Invalid(format!("poll_ms {} is outside 1..=1000", self.poll_ms)));
+        }
+        if self.fresh_adapters && self.adapters.is_some() {
+            return Err(ConfigError::Invalid("both an adapters checkpoint and fresh_adapters are set".into()));
+        }
+        if !self.fresh_adapters && self.adapters.is_none() {
+            return Err(ConfigError::Invalid(
+                "no adapters checkpoint: pass --adapters PATH, or --fresh-adapters to run untrained adapters".into(),
+            ));
+        }
+        self.feature.validate().map_err(|e| ConfigError::Invalid(e.to_string()))
+    }
+
+    /// The loop's knobs.
+    pub fn loop_config(&self) -> LoopConfig {
+        LoopConfig {
+            schedule: ScheduleConfig {
+                min_period: Duration::from_millis(self.min_period_ms),
+                frame_interval: (self.frame_interval > 0).then_some(self.frame_interval),
+            },
+            poll: Duration::from_millis(self.poll_ms),
+            max_features: None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_default_and_typos_are_refused() {
+        assert_eq!(FileConfig::parse("").unwrap(), FileConfig::default());
+        let c = FileConfig::parse("min_period_ms = 100\nframe_interval = 3\n[feature]\nmap_tokens = 8\n").unwrap();
+        assert_eq!((c.min_period_ms, c.frame_interval, c.feature.map_tokens), (100, 3, 8));
+        let l = c.loop_config();
+        assert_eq!((l.schedule.min_period, l.schedule.frame_interval), (Duration::from_millis(100), Some(3)));
+        let err = FileConfig::parse("min_period = 100").unwrap_err();
+        assert!(err.contains("min_period"), "{err}");
+        assert!(FileConfig::parse("[feature]\nmap_token = 3").is_err());
+    }
+
+    #[test]
+    fn adapters_must_be_chosen_explicitly() {
+        let mut c = FileConfig::default();
+        assert!(matches!(c.validate(), Err(ConfigError::Invalid(m)) if m.contains("--fresh-adapters")));
+        c.fresh_adapters = true;
+        c.validate().unwrap();
+        c.adapters = Some("a.safetensors".into());
+        assert!(c.validate().is_err());
+        let c = FileConfig { fresh_adapters: true, poll_ms: 0, ..FileConfig::default() };
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn the_shipped_config_parses_to_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/config/llm.toml");
+        let text = std::fs::read_to_string(&path).unwrap().replace("@STATEDIR@", "/var/lib/asyncdriver");
+        let c = FileConfig::parse(&text).unwrap();
+        let defaults = FileConfig {
+            adapters: c.adapters.clone(),
+            model: c.model.clone(),
+            stats_out: c.stats_out.clone(),
+            ..FileConfig::default()
+        };
+        assert_eq!(c, defaults, "deploy/config/llm.toml must state the defaults");
+        assert!(c.adapters.is_some(), "the deployed daemon loads a trained checkpoint");
+    }
+}

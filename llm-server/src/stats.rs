@@ -1,0 +1,181 @@
+//! Counters and latency percentiles written by `--stats-out` (one JSON object).
+
+use crate::instructions::InstructionCounters;
+use crate::schedule::SkipCounters;
+use asyncdriver_protocol::transport::{NewestStats, QueueStats};
+use serde_json::{Value, json};
+use std::path::Path;
+
+/// Samples kept per latency series: percentiles are over the newest this many.
+pub const LATENCY_WINDOW: usize = 65_536;
+
+/// A bounded series of latency samples (ms).
+#[derive(Debug, Clone, Default)]
+pub struct Series {
+    samples: Vec<f64>,
+    /// Next slot to overwrite once the window is full.
+    next: usize,
+    count: u64,
+}
+
+impl Series {
+    pub fn push(&mut self, ms: f64) {
+        if !ms.is_finite() {
+            return;
+        }
+        self.count += 1;
+        if self.samples.len() < LATENCY_WINDOW {
+            self.samples.push(ms);
+        } else {
+            self.samples[self.next] = ms;
+            self.next = (self.next + 1) % LATENCY_WINDOW;
+        }
+    }
+
+    /// Nearest-rank percentile `p` ∈ [0, 100]; `None` without samples.
+    pub fn percentile(&self, p: f64) -> Option<f64> {
+        if self.samples.is_empty() {
+            return None;
+        }
+        let mut sorted = self.samples.clone();
+        sorted.sort_by(f64::total_cmp);
+        let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+        Some(sorted[rank.clamp(1, sorted.len()) - 1])
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    fn to_json(&self) -> Value {
+        let r = |v: Option<f64>| v.map_or(Value::from(0.0), |x| Value::from((x * 1000.0).round() / 1000.0));
+        let max = self.samples.iter().copied().fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
+        json!({ "count": self.count, "p50": r(self.percentile(50.0)), "p99": r(self.percentile(99.0)), "max": r(max) })
+    }
+}
+
+/// Everything the daemon reports.
+#[derive(Debug, Clone, Default)]
+pub struct DaemonStats {
+    pub features_published: u64,
+    pub publish_errors: u64,
+    /// Computations by trigger.
+    pub triggered_new_scene: u64,
+    pub triggered_instruction_change: u64,
+    pub triggered_frame_interval: u64,
+    /// Wall time of one computation (ms).
+    pub compute_ms: Series,
+    pub tokenize_ms: Series,
+    pub scene_encode_ms: Series,
+    pub prefill_ms: Series,
+    pub adapters_ms: Series,
+    /// Publish time minus the source scene's publish time (ms).
+    pub feature_age_ms: Series,
+    pub fresh_adapters: bool,
+    pub model_fingerprint: u64,
+    pub model_name: String,
+    pub transport_errors: u64,
+}
+
+impl DaemonStats {
+    /// The JSON object of `--stats-out`.
+    pub fn to_json(
+        &self,
+        skips: SkipCounters,
+        scenes: NewestStats,
+        queue: QueueStats,
+        instructions: InstructionCounters,
+    ) -> Value {
+        json!({
+            "features_published": self.features_published,
+            "publish_errors": self.publish_errors,
+            "transport_errors": self.transport_errors,
+            "triggers": {
+                "new_scene": self.triggered_new_scene,
+                "instruction_change": self.triggered_instruction_change,
+                "frame_interval": self.triggered_frame_interval,
+            },
+            "scenes": {
+                "received": scenes.updates,
+                "skipped_invalid": skips.invalid,
+                "skipped_stale": skips.stale,
+                "skipped_off_interval": skips.off_interval,
+                "superseded": skips.superseded,
+                "compute_errors": skips.compute_error,
+            },
+            "instructions": {
+                "received": queue.received,
+                "invalid": queue.invalid + instructions.invalid,
+                "gaps": queue.gaps,
+                "seq_resets": queue.seq_resets,
+                "applied": instructions.applied,
+                "expired_on_arrival": instructions.expired_on_arrival,
+                "ttl_expiries": instructions.ttl_expiries,
+                "rejected_text": instructions.rejected_text,
+                "routing_truncated": instructions.routing_truncated,
+            },
+            "compute_ms": self.compute_ms.to_json(),
+            "stage_ms": {
+                "tokenize": self.tokenize_ms.to_json(),
+                "scene_encode": self.scene_encode_ms.to_json(),
+                "prefill": self.prefill_ms.to_json(),
+                "adapters": self.adapters_ms.to_json(),
+            },
+            "feature_age_ms": self.feature_age_ms.to_json(),
+            "fresh_adapters": u8::from(self.fresh_adapters),
+            "model_fingerprint": format!("{:016x}", self.model_fingerprint),
+            "model_name": self.model_name,
+        })
+    }
+}
+
+/// Writes `value` to `path` (through a temporary file and a rename, so that a reader never
+/// sees half a file).
+pub fn write_json(path: &Path, value: &Value) -> std::io::Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(value).map_err(std::io::Error::other)?;
+    std::fs::write(&tmp, text + "\n")?;
+    std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank_and_windowed() {
+        let mut s = Series::default();
+        assert_eq!(s.percentile(50.0), None);
+        for v in 1..=100 {
+            s.push(v as f64);
+        }
+        s.push(f64::NAN);
+        assert_eq!((s.percentile(50.0), s.percentile(99.0), s.percentile(100.0)), (Some(50.0), Some(99.0), Some(100.0)));
+        assert_eq!(s.count(), 100);
+        for _ in 0..LATENCY_WINDOW {
+            s.push(7.0);
+        }
+        assert_eq!(s.percentile(99.0), Some(7.0), "old samples left the window");
+        assert_eq!(s.count(), 100 + LATENCY_WINDOW as u64);
+    }
+
+    #[test]
+    fn json_has_every_section() {
+        let st = DaemonStats { fresh_adapters: true, model_fingerprint: 0xabc, ..Default::default() };
+        let v = st.to_json(SkipCounters::default(), NewestStats::default(), QueueStats::default(), Default::default());
+        for key in ["features_published", "scenes", "instructions", "compute_ms", "feature_age_ms", "stage_ms"] {
+            assert!(v.get(key).is_some(), "{key}");
+        }
+        assert_eq!(v["fresh_adapters"], 1);
+        assert_eq!(v["model_fingerprint"], "0000000000000abc");
+        let dir = std::env::temp_dir().join(format!("llm-stats-test-{}", std::process::id()));
+        let path = dir.join("s.json");
+        write_json(&path, &v).unwrap();
+        let back: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back, v);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
