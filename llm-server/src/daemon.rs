@@ -13,12 +13,12 @@ use crate::engine::{EngineError, FeatureEngine};
 use crate::instructions::{Applied, InstructionState};
 use crate::schedule::{SceneStamp, ScheduleConfig, Scheduler, Trigger};
 use crate::stats::DaemonStats;
+use asyncdriver_protocol::FixedText;
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{
     self, MessagePublisher, NewestValue, QueueReceiver, TransportError, Update, Wait, wait_or_shutdown,
 };
 use asyncdriver_protocol::{InstructionCommand, InstructionFeature, SceneFrame, feature_flags};
-use asyncdriver_protocol::FixedText;
 use iceoryx2::node::Node;
 use iceoryx2::service::Service;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -148,7 +148,7 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
             Ok(Update::Invalid(e)) => {
                 self.scheduler.note_invalid();
                 let n = self.scheduler.skips().invalid;
-                if n == 1 || n % INVALID_LOG_EVERY == 0 {
+                if n == 1 || n.is_multiple_of(INVALID_LOG_EVERY) {
                     tracing::warn!(error = %e, invalid_so_far = n, "invalid scene skipped");
                 }
             }

@@ -13,10 +13,10 @@
 //!
 //! [`SceneFrame`]: asyncdriver_protocol::SceneFrame
 
+pub mod config;
 pub mod daemon;
 pub mod engine;
 pub mod instructions;
+pub mod pipeline;
 pub mod schedule;
 pub mod stats;
-pub mod config;
-pub mod pipeline;

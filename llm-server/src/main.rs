@@ -19,7 +19,12 @@ use std::process::ExitCode;
 const IOX2_CONFIG_ENV: &str = "ASYNCDRIVER_IOX2_CONFIG";
 
 #[derive(Debug, Parser)]
-#[command(name = "asyncdriver-llm", version, about = "LLM instruction-feature daemon of AsyncDriver")]
+#[command(
+    name = "asyncdriver-llm",
+    version,
+    about = "LLM instruction-feature daemon of AsyncDriver",
+    args_override_self = true
+)]
 struct Cli {
     /// TOML configuration (every key optional; flags override it).
     #[arg(long)]
@@ -150,7 +155,10 @@ fn run(cli: &Cli, settings: FileConfig) -> Result<()> {
     let adapters = match &settings.adapters {
         Some(path) => AdapterSource::Checkpoint(path),
         None => {
-            tracing::warn!(seed = settings.fresh_seed, "--fresh-adapters: the published features come from UNTRAINED adapters");
+            tracing::warn!(
+                seed = settings.fresh_seed,
+                "--fresh-adapters: the published features come from UNTRAINED adapters"
+            );
             AdapterSource::Fresh { seed: settings.fresh_seed }
         }
     };

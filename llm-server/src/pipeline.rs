@@ -10,7 +10,9 @@ use std::path::Path;
 pub enum AdapterSource<'a> {
     Checkpoint(&'a Path),
     /// Freshly initialised from this seed (explicit; the feature carries no learned meaning).
-    Fresh { seed: u64 },
+    Fresh {
+        seed: u64,
+    },
 }
 
 /// The loaded pipeline as the daemon's engine.

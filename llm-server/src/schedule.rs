@@ -98,7 +98,14 @@ pub struct Scheduler {
 
 impl Scheduler {
     pub fn new(cfg: ScheduleConfig) -> Self {
-        Self { cfg, pending: None, last: None, have_scene: false, instruction_changed: false, skips: SkipCounters::default() }
+        Self {
+            cfg,
+            pending: None,
+            last: None,
+            have_scene: false,
+            instruction_changed: false,
+            skips: SkipCounters::default(),
+        }
     }
 
     /// A newest scene failed validation (the caller keeps using the previous valid one).
@@ -121,7 +128,7 @@ impl Scheduler {
             return false;
         }
         if let Some(n) = self.cfg.frame_interval
-            && stamp.tick % n.max(1) != 0
+            && !stamp.tick.is_multiple_of(n.max(1))
         {
             self.skips.off_interval += 1;
             // The scene is still the newest view of the world for an instruction change.

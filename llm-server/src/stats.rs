@@ -153,7 +153,10 @@ mod tests {
             s.push(v as f64);
         }
         s.push(f64::NAN);
-        assert_eq!((s.percentile(50.0), s.percentile(99.0), s.percentile(100.0)), (Some(50.0), Some(99.0), Some(100.0)));
+        assert_eq!(
+            (s.percentile(50.0), s.percentile(99.0), s.percentile(100.0)),
+            (Some(50.0), Some(99.0), Some(100.0))
+        );
         assert_eq!(s.count(), 100);
         for _ in 0..LATENCY_WINDOW {
             s.push(7.0);

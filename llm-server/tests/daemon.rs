@@ -47,7 +47,11 @@ fn ctl_exe() -> PathBuf {
     // target/<profile>/deps/<test> → target/<profile>/asyncdriver-ctl
     let dir = exe.parent().and_then(Path::parent).unwrap();
     let ctl = dir.join(format!("asyncdriver-ctl{}", std::env::consts::EXE_SUFFIX));
-    assert!(ctl.is_file(), "{} is missing: run `cargo build -p asyncdriver-ctl` (or cargo test --workspace)", ctl.display());
+    assert!(
+        ctl.is_file(),
+        "{} is missing: run `cargo build -p asyncdriver-ctl` (or cargo test --workspace)",
+        ctl.display()
+    );
     ctl
 }
 
@@ -151,11 +155,25 @@ impl World {
     }
 
     /// Publishes a scene every 100 ms until a feature satisfying `want` arrives.
-    fn wait_feature(&mut self, daemon: &DaemonProcess, want: impl Fn(&InstructionFeature) -> bool) -> InstructionFeature {
+    fn wait_feature(
+        &mut self,
+        daemon: &DaemonProcess,
+        want: impl Fn(&InstructionFeature) -> bool,
+    ) -> InstructionFeature {
+        self.wait_feature_with(daemon, true, want)
+    }
+
+    /// Waits for a feature satisfying `want`, publishing scenes meanwhile if `republish`.
+    fn wait_feature_with(
+        &mut self,
+        daemon: &DaemonProcess,
+        republish: bool,
+        want: impl Fn(&InstructionFeature) -> bool,
+    ) -> InstructionFeature {
         let deadline = Instant::now() + FEATURE_TIMEOUT;
         let mut last_scene = Instant::now() - Duration::from_secs(1);
         loop {
-            if last_scene.elapsed() >= Duration::from_millis(100) {
+            if republish && last_scene.elapsed() >= Duration::from_millis(100) {
                 self.publish_scene();
                 last_scene = Instant::now();
             }
@@ -174,7 +192,11 @@ impl World {
     /// `asyncdriver-ctl --prefix P ARGS…`: (exit status, stdout, stderr).
     fn ctl(&self, args: &[&str]) -> (ExitStatus, String, String) {
         let out = Command::new(ctl_exe()).arg("--prefix").arg(&self.prefix).args(args).output().unwrap();
-        (out.status, String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+        (
+            out.status,
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     }
 }
 
@@ -249,6 +271,9 @@ fn bad_scenes_command_floods_and_oversize_text_never_stop_the_daemon() {
     let mut daemon = DaemonProcess::spawn(&prefix, &model, &dir, "bad", &[]);
     world.wait_feature(&daemon, |_| true);
 
+    // Let the daemon catch up and go idle (nothing pending), so that it reads the NaN scene.
+    let last = world.publish_scene();
+    world.wait_feature_with(&daemon, false, |f| f.source_scene_seq == last);
     // NaN in a scene: skipped and counted, the next valid scene is computed.
     let mut nan = scene(world.next_scene, 0);
     nan.ego_speed = f32::NAN;
@@ -288,14 +313,15 @@ fn bad_scenes_command_floods_and_oversize_text_never_stop_the_daemon() {
         )
         .unwrap();
         match queue.send(&cmd) {
-            Ok(_) => {
+            Ok(1) => {
                 delivered += 1;
                 last_delivered = seq;
             }
-            Err(TransportError::Undeliverable { .. }) => undeliverable += 1,
+            Ok(_) | Err(TransportError::Undeliverable { .. }) => undeliverable += 1,
             Err(e) => panic!("{e}"),
         }
     }
+    eprintln!("flood: {delivered} delivered, {undeliverable} undeliverable, last delivered {last_delivered}");
     assert_eq!(delivered + undeliverable, 1000);
     let acked = queue.wait_for_acks(&world.node, last_delivered, FEATURE_TIMEOUT, Duration::from_millis(5)).unwrap();
     assert!(matches!(acked, transport::AckOutcome::Acknowledged(1)), "{acked:?}; log:\n{}", daemon.log());
@@ -345,7 +371,8 @@ fn missing_truncated_and_foreign_model_files_fail_before_ready() {
 
 #[test]
 fn running_without_an_adapter_choice_is_a_usage_error() {
-    let out = Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm")).args(["--service-prefix", "unused"]).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm")).args(["--service-prefix", "unused"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("--fresh-adapters") && stderr.lines().count() == 1, "{stderr}");
