@@ -70,7 +70,7 @@ done
 weights_src="$repo/planner-rt/weights/cpu-default"
 if [[ -f "$weights_src/model.safetensors" ]]; then
     install -d "$root$statedir/planner/cpu-default"
-    install -m 0644 "$weights_src"/model.safetensors "$weights_src"/config.json "$root$statedir/planner/cpu-default/"
+    install -m 0644 "$weights_src"/* "$root$statedir/planner/cpu-default/"
 else
     echo "install: $weights_src/model.safetensors not found; the planner will not start without --weights" >&2
 fi
