@@ -126,8 +126,8 @@ pub fn encode_sample(s: &Sample) -> Result<Vec<u8>, DatasetError> {
 
 pub fn decode_sample(blob: &[u8]) -> Result<Sample, DatasetError> {
     let raw = lz4_flex::decompress_size_prepended(blob).map_err(|e| DatasetError::Blob(e.to_string()))?;
-    let (s, _): (Sample, usize) = bincode::decode_from_slice(&raw, bincode::config::standard())
-        .map_err(|e| DatasetError::Blob(e.to_string()))?;
+    let (s, _): (Sample, usize) =
+        bincode::decode_from_slice(&raw, bincode::config::standard()).map_err(|e| DatasetError::Blob(e.to_string()))?;
     Ok(s)
 }
 
@@ -382,7 +382,13 @@ struct ShardWriter {
 
 impl ShardWriter {
     fn new(dir: &Path, prefix: &'static str, per_shard: usize) -> Self {
-        Self { dir: dir.to_path_buf(), prefix, per_shard: per_shard.max(1), pending: Vec::new(), manifest: Default::default() }
+        Self {
+            dir: dir.to_path_buf(),
+            prefix,
+            per_shard: per_shard.max(1),
+            pending: Vec::new(),
+            manifest: Default::default(),
+        }
     }
 
     fn push(&mut self, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
@@ -415,6 +421,9 @@ impl ShardWriter {
     }
 }
 
+/// One scenario's samples, each bincode-encoded, or the error that stopped its encoding.
+type EncodedSamples = Result<Vec<Vec<u8>>, DatasetError>;
+
 /// Generates the planned scenarios (rayon, in chunks so memory stays bounded and the output
 /// order is deterministic), cuts their samples and writes shards and the manifest to `dir`.
 /// `progress` is called once per finished scenario.
@@ -432,7 +441,7 @@ pub fn build_dataset(
     let mut records = Vec::with_capacity(plan.len());
     let chunk = 4 * rayon::current_num_threads().max(1);
     for group in plan.chunks(chunk) {
-        let results: Vec<(ScenarioRecord, Result<Vec<Vec<u8>>, DatasetError>)> = group
+        let results: Vec<(ScenarioRecord, EncodedSamples)> = group
             .par_iter()
             .map(|p| {
                 let (blobs, error) = match scenarios::generate(p.scenario_type, p.seed) {

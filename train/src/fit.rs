@@ -298,7 +298,8 @@ impl Trainer {
         }
         state.config.check()?;
         let mut vars = VarMap::new();
-        let model = GameFormer::load(SeededVarMap::builder(&vars, state.config.seed, DType::F32, device), &state.model)?;
+        let model =
+            GameFormer::load(SeededVarMap::builder(&vars, state.config.seed, DType::F32, device), &state.model)?;
         vars.load(dir.join("model.safetensors"))?;
         let mut opt = AdamW::new(&vars, state.config.adamw())?;
         opt.load(&dir.join("optimizer.safetensors"), state.global_step, device)?;
@@ -415,7 +416,7 @@ impl Trainer {
                 (acc_loss, acc_plan, acc_time, acc_n) =
                     (acc_loss + stats.loss, acc_plan + stats.planning, acc_time + step_s, acc_n + 1);
                 let step = self.state.global_step;
-                if step % self.state.config.log_every.max(1) == 0 {
+                if step.is_multiple_of(self.state.config.log_every.max(1)) {
                     let n = acc_n as f64;
                     let record = serde_json::json!({
                         "kind": "train", "step": step, "epoch": self.state.epoch, "lr": stats.lr,
@@ -436,7 +437,7 @@ impl Trainer {
                     );
                     (acc_loss, acc_plan, acc_time, acc_n) = (0.0, 0.0, 0.0, 0);
                 }
-                if step % self.state.config.checkpoint_every.max(1) == 0 {
+                if step.is_multiple_of(self.state.config.checkpoint_every.max(1)) {
                     self.save(root, "latest", true)?;
                 }
                 if stop_at_step.is_some_and(|s| step >= s) {

@@ -122,7 +122,12 @@ impl AdamW {
                     candle_core::bail!("{}: no tensor {name}", path.display());
                 };
                 if t.dims() != slot.var.dims() {
-                    candle_core::bail!("{}: {name} has shape {:?}, expected {:?}", path.display(), t.dims(), slot.var.dims());
+                    candle_core::bail!(
+                        "{}: {name} has shape {:?}, expected {:?}",
+                        path.display(),
+                        t.dims(),
+                        slot.var.dims()
+                    );
                 }
                 *target = t;
             }

@@ -6,8 +6,7 @@ use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::scenario::ScenarioType;
 use asyncdriver_sim::scenarios;
 use asyncdriver_train::dataset::{
-    self, DEFAULT_BASE_SEED, FUTURE_STEPS, Part, Sample, decode_sample, encode_sample, plan_scenarios,
-    training_seed,
+    self, DEFAULT_BASE_SEED, FUTURE_STEPS, Part, Sample, decode_sample, encode_sample, plan_scenarios, training_seed,
 };
 use asyncdriver_train::fit::{FitConfig, Trainer, latest_checkpoint};
 use candle_core::{DType, Device, Tensor};
@@ -76,8 +75,8 @@ fn sample_targets_are_consistent_with_the_frame() {
         assert!(x0.hypot(y0) <= 0.1 * speed + 0.3, "step 0 at ({x0}, {y0}) with speed {speed}");
         assert!(h0.abs() < 0.1);
         for w in s.ego_future.windows(2) {
-            let dh = (w[1][2] - w[0][2] + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU)
-                - std::f32::consts::PI;
+            let dh =
+                (w[1][2] - w[0][2] + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
             assert!(dh.abs() < 0.2, "heading jumps by {dh}");
             assert!((w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) < 4.0);
         }
