@@ -12,7 +12,10 @@ use asyncdriver_planner::validator::ValidationFailure;
 use asyncdriver_planner::{FramePlanner, GameFormerPlanner, PlannerConfig, PlanningNetwork, PostProcessMode};
 use asyncdriver_sim::eval::{self, CustomPlanner, EvalOptions, PlannerKind, ScenarioSet};
 use asyncdriver_sim::observation::ObservationConfig;
+use asyncdriver_sim::render::{self, RenderOptions};
 use asyncdriver_sim::report::EvaluationReport;
+use asyncdriver_sim::scenario::{Scenario, ScenarioType};
+use asyncdriver_sim::scenarios;
 use asyncdriver_sim::simulation::{AgentMode, SimulationConfig};
 use clap::Parser;
 
@@ -62,6 +65,25 @@ struct Args {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Instead of evaluating a split: run the first GameFormer variant on one generated scenario
+    /// (`TYPE:SEED`, type name or id) and write a bird's-eye GIF of it to `--gif-out`.
+    #[arg(long, requires = "gif_out")]
+    render: Option<String>,
+    /// The GIF written by `--render`.
+    #[arg(long)]
+    gif_out: Option<PathBuf>,
+}
+
+/// `TYPE:SEED` → the generated scenario.
+fn generated_scenario(spec: &str) -> Result<Scenario> {
+    let Some((ty, seed)) = spec.split_once(':') else { bail!("{spec:?} is not TYPE:SEED") };
+    let ty = match ty.parse::<usize>() {
+        Ok(id) => ScenarioType::from_id(id),
+        Err(_) => ScenarioType::from_name(ty),
+    }
+    .with_context(|| format!("unknown scenario type {ty:?}"))?;
+    let seed: u64 = seed.parse().with_context(|| format!("seed {seed:?} is not a number"))?;
+    Ok(scenarios::generate(ty, seed)?)
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize), String> {
@@ -174,6 +196,24 @@ fn main() -> Result<()> {
         });
     }
 
+    if let (Some(spec), Some(out)) = (&args.render, &args.gif_out) {
+        let scenario = Arc::new(generated_scenario(spec)?);
+        let Some(first) = custom.first() else { bail!("no GameFormer variant to render") };
+        let sim = SimulationConfig {
+            mode: if args.non_reactive { AgentMode::NonReactive } else { AgentMode::Reactive },
+            ..SimulationConfig::default()
+        };
+        let (result, history) = eval::evaluate_planner(&scenario, (first.build)(&scenario), &sim)?;
+        let frames = render::render_gif(&scenario, &history, out, &RenderOptions::default())?;
+        println!(
+            "{} {} score {:.4}; wrote {} ({frames} frames)",
+            first.name,
+            result.scenario,
+            result.score,
+            out.display()
+        );
+        return Ok(());
+    }
     let set = eval::resolve_set(&args.split).map_err(anyhow::Error::msg)?;
     let label = Path::new(&args.split).file_stem().and_then(|s| s.to_str()).unwrap_or(&args.split).to_string();
     let count = match &set {
