@@ -353,11 +353,18 @@ fn missing_and_corrupt_weights_are_one_clear_error() {
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(err.contains("model.safetensors"), "{err}");
 
-    // The default path (the committed weights, or the env override) reports its path too.
-    let (status, err) = run(&[]);
-    if !status.success() {
-        assert!(err.contains("model.safetensors"), "{err}");
-    }
+    // Without --weights the daemon takes the env override (else the committed weights, which
+    // load and run, so they are not exercised here); a missing override names its path.
+    let absent = dir.path().join("absent-default");
+    let out = Command::new(PLANNER_BIN)
+        .args(["--service-prefix", &unique_prefix("weights-env")])
+        .env("RUST_LOG", "off")
+        .env("ASYNCDRIVER_PLANNER_WEIGHTS", &absent)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("absent-default") && err.contains("model.safetensors"), "{err}");
 }
 
 /// Per-scenario bridge statistics of `serve --stats-out`, summed.

@@ -232,6 +232,17 @@ pub fn evaluate_set_with(
     Ok(flat)
 }
 
+/// Parses a `--shard i/n` argument (0-based shard `i` of `n`).
+pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} is not i/n"))?;
+    let i: usize = i.parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
+    let n: usize = n.parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
+    if n == 0 || i >= n {
+        return Err(format!("shard {i}/{n}: need 0 <= i < n"));
+    }
+    Ok((i, n))
+}
+
 /// Resolves `--split`: a split name known to the repository, or a directory of scenario files.
 pub fn resolve_set(spec: &str) -> Result<ScenarioSet, String> {
     let p = Path::new(spec);

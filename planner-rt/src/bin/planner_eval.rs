@@ -54,7 +54,7 @@ struct Args {
     #[arg(long, default_value_t = 2)]
     jobs: usize,
     /// Evaluate only shard i of n (`i/n`, 0-based).
-    #[arg(long, default_value = "0/1", value_parser = parse_shard)]
+    #[arg(long, default_value = "0/1", value_parser = eval::parse_shard)]
     shard: (usize, usize),
     /// Agents replay their logs instead of reacting to the ego.
     #[arg(long)]
@@ -84,16 +84,6 @@ fn generated_scenario(spec: &str) -> Result<Scenario> {
     .with_context(|| format!("unknown scenario type {ty:?}"))?;
     let seed: u64 = seed.parse().with_context(|| format!("seed {seed:?} is not a number"))?;
     Ok(scenarios::generate(ty, seed)?)
-}
-
-fn parse_shard(s: &str) -> Result<(usize, usize), String> {
-    let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} is not i/n"))?;
-    let i: usize = i.parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
-    let n: usize = n.parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
-    if n == 0 || i >= n {
-        return Err(format!("shard {i}/{n}: need 0 <= i < n"));
-    }
-    Ok((i, n))
 }
 
 fn model_config(args: &Args) -> Result<Option<GameFormerConfig>> {

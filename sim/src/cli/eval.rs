@@ -40,7 +40,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
     /// Evaluate only shard i of n (`i/n`, 0-based): scenario k belongs to shard k mod n.
-    #[arg(long, default_value = "0/1", value_parser = parse_shard)]
+    #[arg(long, default_value = "0/1", value_parser = eval::parse_shard)]
     pub shard: (usize, usize),
     #[arg(long, value_enum, default_value = "reactive")]
     pub mode: Mode,
@@ -50,16 +50,6 @@ pub struct EvalArgs {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
-}
-
-pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
-    let (i, n) = s.split_once('/').ok_or_else(|| format!("shard {s:?} is not i/n"))?;
-    let i: usize = i.parse().map_err(|_| format!("shard index {i:?} is not a number"))?;
-    let n: usize = n.parse().map_err(|_| format!("shard count {n:?} is not a number"))?;
-    if n == 0 || i >= n {
-        return Err(format!("shard {i}/{n}: need 0 <= i < n"));
-    }
-    Ok((i, n))
 }
 
 fn split_label(spec: &str) -> String {
