@@ -6,20 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 use super::*;
-
-/// A deterministic pseudo-random stream (64-bit LCG), so that scenes are reproducible.
-struct Lcg(u64);
-
-impl Lcg {
-    fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-        ((self.0 >> 40) as f32) / ((1u64 << 24) as f32)
-    }
-    /// Uniform in [lo, hi).
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.next()
-    }
-}
+use crate::multimodal::synthetic::Lcg;
 
 /// A plausible scene: the ego driving straight at `speed`, a few neighbours, lanes, one
 /// crosswalk and two route lanes; plus the matching future targets `(80, 3)` and `(20, 80, 3)`.

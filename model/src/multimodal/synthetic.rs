@@ -4,15 +4,17 @@
 use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::*;
 
-/// 64-bit LCG, so that scenes are reproducible from a seed.
-struct Lcg(u64);
+/// 64-bit LCG, so that scenes are reproducible from a seed (also used by the GameFormer tests).
+pub(crate) struct Lcg(pub(crate) u64);
 
 impl Lcg {
-    fn unit(&mut self) -> f32 {
+    /// Uniform in [0, 1).
+    pub(crate) fn unit(&mut self) -> f32 {
         self.0 = self.0.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
         ((self.0 >> 40) as f32) / ((1u64 << 24) as f32)
     }
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
+    /// Uniform in [lo, hi).
+    pub(crate) fn range(&mut self, lo: f32, hi: f32) -> f32 {
         lo + (hi - lo) * self.unit()
     }
 }
