@@ -53,8 +53,18 @@ pub enum PostProcessMode {
 #[serde(default, deny_unknown_fields)]
 pub struct PostProcessConfig {
     pub mode: PostProcessMode,
-    /// Weight of `(S[k] − s_net[k])²` (1/m²).
+    /// Weight of `(S[k] − s_net[k])²` (1/m²): following the network's own speed profile step
+    /// by step. The reference keeps only the end condition below (0 here).
     pub tracking_weight: f64,
+    /// Weight of `(v[k] − v_max[k])²` (s²/m²), `v_max` looked up at the network's arc lengths:
+    /// the pull towards the speed limit of the reference's speed planner (0.3², its weights
+    /// multiply residuals).
+    pub speed_target_weight: f64,
+    /// Weight of the part of `|S[T−1] − s_net[T−1]|` beyond `end_tolerance_m` (1/m²; the
+    /// reference's end condition, 3.0²).
+    pub end_weight: f64,
+    /// Distance between the optimised and the network's final arc length that is free (m).
+    pub end_tolerance_m: f64,
     /// Weight of `a[k]²` (s⁴/m²).
     pub acceleration_weight: f64,
     /// Weight of `jerk[k]²` (s⁶/m²).
@@ -99,9 +109,12 @@ impl Default for PostProcessConfig {
     fn default() -> Self {
         Self {
             mode: PostProcessMode::Projected,
-            tracking_weight: 1.0,
-            acceleration_weight: 0.5,
-            jerk_weight: 0.05,
+            tracking_weight: 0.0,
+            speed_target_weight: 0.09,
+            end_weight: 9.0,
+            end_tolerance_m: 3.0,
+            acceleration_weight: 0.01,
+            jerk_weight: 1.0,
             min_acceleration: -4.0,
             max_acceleration: 2.4,
             max_lateral_acceleration: 3.0,
@@ -476,9 +489,9 @@ impl PostProcessor {
         upper: &[f64],
     ) -> Option<(Vec<f64>, bool)> {
         let cfg = &self.config;
-        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T].
-        let (speed_slack, occ_slack) = (T, 2 * T);
-        let mut qp = QpBuilder::new(3 * T);
+        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T], end slack 3T.
+        let (speed_slack, occ_slack, end_slack) = (T, 2 * T, 3 * T);
+        let mut qp = QpBuilder::new(3 * T + 1);
         let position = |k: isize| if k < 0 { Lin::constant(s0) } else { Lin::var(k as usize) };
         let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { position(k).diff_over(&position(k - 1), STEP_S) };
         let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { speed(k).diff_over(&speed(k - 1), STEP_S) };
@@ -487,7 +500,14 @@ impl PostProcessor {
             let (v, a) = (speed(ki), accel(ki));
             let jerk = a.diff_over(&accel(ki - 1), STEP_S);
             let target = if network_s[k].is_finite() { network_s[k] } else { s0 };
-            qp.square(cfg.tracking_weight, &Lin { terms: vec![(k, 1.0)], constant: -target });
+            if cfg.tracking_weight > 0.0 {
+                qp.square(cfg.tracking_weight, &Lin { terms: vec![(k, 1.0)], constant: -target });
+            }
+            if cfg.speed_target_weight > 0.0 {
+                let mut above = v.clone();
+                above.constant -= limits[k].max(0.0);
+                qp.square(cfg.speed_target_weight, &above);
+            }
             qp.square(cfg.acceleration_weight, &a);
             qp.square(cfg.jerk_weight, &jerk);
             // v ≥ 0, a_min ≤ a ≤ a_max.
@@ -507,11 +527,21 @@ impl PostProcessor {
             qp.penalty(occ_slack + k, cfg.occupancy_slack_weight, cfg.occupancy_slack_weight);
             qp.at_most(&Lin { terms: vec![(occ_slack + k, -1.0)], constant: 0.0 }, 0.0);
         }
+        // |S[T−1] − s_net[T−1]| ≤ tolerance + σ_e, σ_e ≥ 0, cost end_weight·σ_e².
+        let end_target = network_s[T - 1];
+        if cfg.end_weight > 0.0 && end_target.is_finite() {
+            let tol = cfg.end_tolerance_m.max(0.0);
+            qp.at_most(&Lin { terms: vec![(T - 1, 1.0), (end_slack, -1.0)], constant: 0.0 }, end_target + tol);
+            qp.at_most(&Lin { terms: vec![(T - 1, -1.0), (end_slack, -1.0)], constant: 0.0 }, tol - end_target);
+            qp.penalty(end_slack, 0.0, cfg.end_weight);
+        }
+        qp.at_most(&Lin { terms: vec![(end_slack, -1.0)], constant: 0.0 }, 0.0);
         let x = qp.solve(cfg.max_solver_iterations)?;
         if x.iter().any(|v| !v.is_finite()) {
             return None;
         }
-        let slack = x[T..].iter().any(|&v| v > 0.01);
+        // The end slack is a cost, not a violated limit.
+        let slack = x[T..end_slack].iter().any(|&v| v > 0.01);
         // The interior-point solution meets `v ≥ 0` only to its tolerance; make it exact.
         let mut s = x[..T].to_vec();
         let mut prev = s0;

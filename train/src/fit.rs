@@ -113,6 +113,8 @@ pub enum FitError {
     NoCheckpoint(PathBuf),
     #[error("checkpoint was trained on {found} samples/epoch, the data has {expected}")]
     DataChanged { found: usize, expected: usize },
+    #[error("{path}: the initial weights were made for another network ({found:?}), this run trains {expected:?}")]
+    InitMismatch { path: PathBuf, found: Box<GameFormerConfig>, expected: Box<GameFormerConfig> },
     #[error("non-finite loss at step {0}")]
     NonFinite(u64),
     #[error(transparent)]
@@ -185,6 +187,9 @@ pub struct TrainState {
     pub last_val: Option<ValMetrics>,
     pub config: FitConfig,
     pub model: GameFormerConfig,
+    /// Weights the run started from (`None`: seeded initialisation).
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 /// Statistics of one update.
@@ -280,8 +285,29 @@ impl Trainer {
             last_val: None,
             model: model_cfg,
             config: cfg.clone(),
+            init_from: None,
         };
         Ok(Self { vars, model, schedule: cfg.schedule(), opt, state, device: device.clone() })
+    }
+
+    /// A fresh run (new optimiser moments, schedule from step 0) whose network starts from the
+    /// weights in `dir` (a checkpoint directory with `model.safetensors` and `gameformer.json`),
+    /// e.g. to continue a short run on a larger dataset.
+    pub fn init_from(cfg: FitConfig, train_samples: usize, dir: &Path, device: &Device) -> Result<Self, FitError> {
+        let mut trainer = Self::new(cfg, train_samples, device)?;
+        let found: GameFormerConfig = read_json(&dir.join("gameformer.json"))?;
+        // Dropout is a training knob, not part of the weights.
+        let comparable = GameFormerConfig { dropout: trainer.state.model.dropout, ..found.clone() };
+        if comparable != trainer.state.model {
+            return Err(FitError::InitMismatch {
+                path: dir.to_path_buf(),
+                found: Box::new(found),
+                expected: Box::new(trainer.state.model.clone()),
+            });
+        }
+        trainer.vars.load(dir.join("model.safetensors"))?;
+        trainer.state.init_from = Some(dir.to_path_buf());
+        Ok(trainer)
     }
 
     /// Continues the run saved in `dir` (a `latest/` directory). `epochs`, when given, extends

@@ -83,8 +83,12 @@ struct FitArgs {
     #[arg(long)]
     stop_at_step: Option<u64>,
     /// Continue from `OUT/latest` (the stored configuration wins, except `--epochs`).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "init_from")]
     resume: bool,
+    /// Start a fresh run from the network weights of this checkpoint directory (for example
+    /// `OLD_OUT/best`) instead of a seeded initialisation.
+    #[arg(long)]
+    init_from: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -211,7 +215,13 @@ fn run_fit(a: FitArgs) -> Result<()> {
         if latest_checkpoint(&a.out).is_some() {
             bail!("{} already holds a run; pass --resume or choose another --out", a.out.display());
         }
-        Trainer::new(cfg, train.len(), &device)?
+        match &a.init_from {
+            Some(dir) => {
+                tracing::info!(from = %dir.display(), "initial weights");
+                Trainer::init_from(cfg, train.len(), dir, &device)?
+            }
+            None => Trainer::new(cfg, train.len(), &device)?,
+        }
     };
     let s = &trainer.state;
     tracing::info!(

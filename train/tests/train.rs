@@ -185,3 +185,26 @@ fn resume_continues_with_identical_parameters() {
     let log = std::fs::read_to_string(dir.path().join("train_log.jsonl")).unwrap();
     assert_eq!(log.lines().filter(|l| l.contains("\"kind\":\"val\"")).count(), 2);
 }
+
+#[test]
+fn init_from_starts_a_fresh_run_at_the_given_weights() {
+    let dev = Device::Cpu;
+    let data: Vec<Vec<u8>> = samples()[..4].iter().map(|s| encode_sample(s).unwrap()).collect();
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = Trainer::new(tiny_fit(1, 2), data.len(), &dev).unwrap();
+    first.run(dir.path(), &data, &data[..2], None, &mut |_, _, _| {}).unwrap();
+    let latest = latest_checkpoint(dir.path()).unwrap();
+
+    // Another seed would initialise differently; the loaded weights win.
+    let cfg = FitConfig { seed: 99, ..tiny_fit(2, 2) };
+    let second = Trainer::init_from(cfg.clone(), data.len(), &latest, &dev).unwrap();
+    assert_eq!(params(&first), params(&second));
+    assert_eq!((second.state.global_step, second.state.epoch), (0, 0));
+    assert_eq!(second.state.init_from.as_deref(), Some(latest.as_path()));
+    assert_ne!(params(&Trainer::new(cfg, data.len(), &dev).unwrap()), params(&second));
+
+    // Weights of another network size are refused with a typed error.
+    let other = FitConfig { preset: "cpu-default".into(), ..tiny_fit(1, 2) };
+    let err = Trainer::init_from(other, data.len(), &latest, &dev).err().expect("size mismatch accepted");
+    assert!(matches!(err, asyncdriver_train::fit::FitError::InitMismatch { .. }), "{err}");
+}
