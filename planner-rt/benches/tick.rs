@@ -206,7 +206,8 @@ fn main() -> anyhow::Result<()> {
     println!("{:<22} | {} | {} | {} | {}", "SceneFrame build", blank, blank, blank, cell(&probe.scene_ms));
     println!("{:<22} | {} | {} | {} | {}", "PDM-Closed (baseline)", blank, blank, blank, cell(&probe.pdm_ms));
     println!(
-        "knobs: post-process defaults (QP 240 variables, {} solves per tick), validator defaults; network errors {}",
+        "knobs: post-process defaults (QP {} variables, up to {} solves per tick), validator defaults; network errors {}",
+        asyncdriver_planner::postprocess::QP_VARIABLES,
         PostProcessor::default().config.iterations,
         probe.errors
     );

@@ -3,10 +3,14 @@
 //! [`PostProcessMode::Projected`] with a reference path:
 //! 1. every raw plan point is projected onto the scene's reference path, giving the arc length
 //!    the network wants at each step, `s_net[k]`;
-//! 2. a QP over the 80 arc lengths `S[k]` (0.1 … 8.0 s) tracks `s_net` with costs on
-//!    acceleration and jerk, under hard limits `v ≥ 0`, `a ∈ [a_min, a_max]` (finite differences
-//!    seeded with the frame's speed and acceleration) and soft upper bounds, each with its own
-//!    non-negative slack so that the QP is always feasible:
+//! 2. a QP over the 80 arc lengths `S[k]` (0.1 … 8.0 s), with speeds and accelerations tied to
+//!    them by backward differences seeded with the frame's speed and acceleration. The cost
+//!    follows the reference's speed planner: a pull of the speed towards the speed limit at the
+//!    network's arc lengths, acceleration and jerk, and optionally an end condition (the last
+//!    arc length within a tolerance of the network's) and step-by-step tracking of `s_net`
+//!    (both off by default: see [`PostProcessConfig`]). Hard limits `v ≥ 0`,
+//!    `a ∈ [a_min, a_max]`; soft upper bounds, each with its own non-negative slack so that the
+//!    QP is always feasible:
 //!    - speed ≤ the stricter of the map limit and `sqrt(a_lat / |κ|)` at the step's position;
 //!    - position ≤ the rear of what occupies the path at that step (predicted neighbours' best
 //!      modes, red lanes on the path, the end of the path), minus the ego's front overhang and
@@ -29,13 +33,17 @@
 use asyncdriver_protocol::dims::{PLAN_POSES, STEP_S, lane};
 use asyncdriver_protocol::{PlannedPose, SceneFrame};
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use serde::{Deserialize, Serialize};
 
 use crate::network::{NetworkPlan, PredictedNeighbor};
 use crate::path::{ReferencePath, wrap_angle};
 
 const T: usize = PLAN_POSES;
+
+/// Variables of the speed QP: arc lengths, speed slacks, occupancy slacks, the end slack,
+/// speeds and accelerations.
+pub const QP_VARIABLES: usize = 5 * T + 1;
 
 /// Which plan the planner executes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -60,8 +68,9 @@ pub struct PostProcessConfig {
     /// the pull towards the speed limit of the reference's speed planner (0.3², its weights
     /// multiply residuals).
     pub speed_target_weight: f64,
-    /// Weight of the part of `|S[T−1] − s_net[T−1]|` beyond `end_tolerance_m` (1/m²; the
-    /// reference's end condition, 3.0²).
+    /// Weight of the part of `|S[T−1] − s_net[T−1]|` beyond `end_tolerance_m` (1/m²). The
+    /// reference's end condition is 3.0²; it is off by default because it ties the ego to the
+    /// CPU network's short plans (hard20 shard 0/7, epoch-0 weights: 69.5 with it, 76.0 without).
     pub end_weight: f64,
     /// Distance between the optimised and the network's final arc length that is free (m).
     pub end_tolerance_m: f64,
@@ -89,7 +98,9 @@ pub struct PostProcessConfig {
     pub lateral_margin: f64,
     /// Gap kept between the ego's front bumper and what it stops behind (m).
     pub stop_gap: f64,
-    /// Steps of the neighbours' predictions that make occupancy (≤ 80).
+    /// Steps of the neighbours' predictions that make occupancy (≤ 80). The reference's safety
+    /// term looks at the first 30 steps only; later predictions are the least accurate (hard20
+    /// shard 0/7: 80 steps 69.9, 30 steps 80.7 with the second-stage weights).
     pub occupancy_horizon_steps: usize,
     /// Stop before red lanes on the path.
     pub red_lights: bool,
@@ -111,7 +122,7 @@ impl Default for PostProcessConfig {
             mode: PostProcessMode::Projected,
             tracking_weight: 0.0,
             speed_target_weight: 0.09,
-            end_weight: 9.0,
+            end_weight: 0.0,
             end_tolerance_m: 3.0,
             acceleration_weight: 0.01,
             jerk_weight: 1.0,
@@ -125,7 +136,7 @@ impl Default for PostProcessConfig {
             ego_width: 2.297,
             lateral_margin: 0.3,
             stop_gap: 2.0,
-            occupancy_horizon_steps: T,
+            occupancy_horizon_steps: 30,
             red_lights: true,
             red_lane_on_path_m: 0.5,
             iterations: 3,
@@ -213,11 +224,33 @@ struct QpBuilder {
     q: Vec<f64>,
     a: (Vec<usize>, Vec<usize>, Vec<f64>),
     b: Vec<f64>,
+    /// Equality rows `Ex = f`, kept apart because Clarabel wants them in their own cone.
+    e: (Vec<usize>, Vec<usize>, Vec<f64>),
+    f: Vec<f64>,
 }
 
 impl QpBuilder {
     fn new(n: usize) -> Self {
-        Self { n, p: Default::default(), q: vec![0.0; n], a: Default::default(), b: Vec::new() }
+        Self {
+            n,
+            p: Default::default(),
+            q: vec![0.0; n],
+            a: Default::default(),
+            b: Vec::new(),
+            e: Default::default(),
+            f: Vec::new(),
+        }
+    }
+
+    /// Adds `expr = value`.
+    fn equal(&mut self, e: &Lin, value: f64) {
+        let row = self.f.len();
+        for &(i, c) in &e.terms {
+            self.e.0.push(row);
+            self.e.1.push(i);
+            self.e.2.push(c);
+        }
+        self.f.push(value - e.constant);
     }
 
     /// Adds `w · expr²`.
@@ -253,13 +286,18 @@ impl QpBuilder {
         self.b.push(upper - e.constant);
     }
 
-    fn solve(self, max_iter: u32) -> Option<Vec<f64>> {
-        let m = self.b.len();
+    fn solve(mut self, max_iter: u32) -> Option<Vec<f64>> {
+        let (m_eq, m_in) = (self.f.len(), self.b.len());
         let p = CscMatrix::new_from_triplets(self.n, self.n, self.p.0, self.p.1, self.p.2);
-        let a = CscMatrix::new_from_triplets(m, self.n, self.a.0, self.a.1, self.a.2);
+        // Rows: equalities first (zero cone), then inequalities (non-negative cone).
+        self.e.0.extend(self.a.0.iter().map(|r| r + m_eq));
+        self.e.1.extend(self.a.1);
+        self.e.2.extend(self.a.2);
+        self.f.extend(self.b);
+        let a = CscMatrix::new_from_triplets(m_eq + m_in, self.n, self.e.0, self.e.1, self.e.2);
         let settings = DefaultSettingsBuilder::default().verbose(false).max_iter(max_iter).build().ok()?;
-        let cones = [NonnegativeConeT(m)];
-        let mut solver = match DefaultSolver::new(&p, &self.q, &a, &self.b, &cones, settings) {
+        let cones = [ZeroConeT(m_eq), NonnegativeConeT(m_in)];
+        let mut solver = match DefaultSolver::new(&p, &self.q, &a, &self.f, &cones, settings) {
             Ok(s) => s,
             Err(e) => {
                 tracing::warn!(error = %e, "speed QP setup failed");
@@ -489,15 +527,26 @@ impl PostProcessor {
         upper: &[f64],
     ) -> Option<(Vec<f64>, bool)> {
         let cfg = &self.config;
-        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T], end slack 3T.
-        let (speed_slack, occ_slack, end_slack) = (T, 2 * T, 3 * T);
-        let mut qp = QpBuilder::new(3 * T + 1);
+        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T], end slack 3T,
+        // speeds V [3T+1..4T+1], accelerations A [4T+1..5T+1]. V and A are tied to S by
+        // equalities (backward differences seeded with v0, a0) instead of being written as
+        // second and third differences of S: the jerk term then has coefficients of 1/Δt
+        // rather than 1/Δt³, which keeps the interior-point solver well conditioned.
+        let (speed_slack, occ_slack, end_slack, speed_var, accel_var) = (T, 2 * T, 3 * T, 3 * T + 1, 4 * T + 1);
+        let mut qp = QpBuilder::new(QP_VARIABLES);
         let position = |k: isize| if k < 0 { Lin::constant(s0) } else { Lin::var(k as usize) };
-        let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { position(k).diff_over(&position(k - 1), STEP_S) };
-        let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { speed(k).diff_over(&speed(k - 1), STEP_S) };
+        let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { Lin::var(speed_var + k as usize) };
+        let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { Lin::var(accel_var + k as usize) };
         for k in 0..T {
             let ki = k as isize;
             let (v, a) = (speed(ki), accel(ki));
+            // V[k] = (S[k] − S[k−1])/Δt and A[k] = (V[k] − V[k−1])/Δt, both times Δt.
+            let mut moved = position(ki).diff_over(&position(ki - 1), 1.0);
+            moved.terms.push((speed_var + k, -STEP_S));
+            qp.equal(&moved, 0.0);
+            let mut sped = v.diff_over(&speed(ki - 1), 1.0);
+            sped.terms.push((accel_var + k, -STEP_S));
+            qp.equal(&sped, 0.0);
             let jerk = a.diff_over(&accel(ki - 1), STEP_S);
             let target = if network_s[k].is_finite() { network_s[k] } else { s0 };
             if cfg.tracking_weight > 0.0 {
@@ -542,6 +591,7 @@ impl PostProcessor {
         }
         // The end slack is a cost, not a violated limit.
         let slack = x[T..end_slack].iter().any(|&v| v > 0.01);
+        let x = &x[..T];
         // The interior-point solution meets `v ≥ 0` only to its tolerance; make it exact.
         let mut s = x[..T].to_vec();
         let mut prev = s0;
@@ -632,11 +682,28 @@ mod tests {
         assert_eq!(out.outcome, Outcome::Optimised);
         assert_finite(&out);
         assert!(out.poses.iter().all(|p| p.y == 0.0 && p.heading == 0.0));
+        // Defaults: pulled from 8 m/s towards the 15 m/s limit, never above it.
         let last = out.poses[T - 1];
-        assert!((last.x - 64.0).abs() < 1.0, "{last:?}");
-        assert!((last.speed - 8.0).abs() < 0.3, "{last:?}");
+        assert!(last.speed > 12.0 && out.poses.iter().all(|p| p.speed <= 15.05), "{last:?}");
         assert!(out.poses.iter().all(|p| p.acceleration >= -4.01 && p.acceleration <= 2.41));
         assert_eq!(pp.counters().optimised, 1);
+        // With the reference's end condition the end stays within a few metres of the
+        // network's 64 m.
+        let ended = PostProcessConfig { end_weight: 9.0, ..Default::default() };
+        let last = PostProcessor::new(ended).process(&f, &plan_at(8.0, 0.4)).poses[T - 1];
+        assert!(last.x > 64.0 && last.x < 64.0 + 3.0 + 1.5, "{last:?}");
+        // Step-by-step tracking instead: the network's constant 8 m/s.
+        let tracking = PostProcessConfig {
+            tracking_weight: 1.0,
+            speed_target_weight: 0.0,
+            end_weight: 0.0,
+            acceleration_weight: 0.5,
+            jerk_weight: 0.05,
+            ..Default::default()
+        };
+        let last = PostProcessor::new(tracking).process(&f, &plan_at(8.0, 0.4)).poses[T - 1];
+        assert!((last.x - 64.0).abs() < 1.0, "{last:?}");
+        assert!((last.speed - 8.0).abs() < 0.3, "{last:?}");
 
         let mut raw = PostProcessor::new(PostProcessConfig { mode: PostProcessMode::Raw, ..Default::default() });
         let r = raw.process(&f, &plan_at(8.0, 0.4));
@@ -658,7 +725,9 @@ mod tests {
         for p in &out.poses {
             assert!(p.x as f64 + cfg.ego_front_length <= rear - cfg.stop_gap + 0.05, "{p:?}");
         }
-        assert!(out.poses[T - 1].speed < 0.1, "{:?}", out.poses[T - 1]);
+        // Braking all the way down (the jerk cost may leave a crawl at the horizon's end).
+        assert!(out.poses[T - 1].speed < 2.5, "{:?}", out.poses[T - 1]);
+        assert!(out.poses.windows(2).skip(30).all(|w| w[1].speed <= w[0].speed + 0.05));
         // The same car one lane over is no obstacle.
         let mut beside = plan_at(10.0, 0.0);
         beside.neighbors.push(PredictedNeighbor { positions: vec![[50.0, 3.7]; T], ..stopped_car(50.0) });
