@@ -2,14 +2,17 @@
 //! [`SceneFrame`].
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use asyncdriver_model::gameformer::model::EGO_AGENT;
-use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, SceneInputs};
+use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, SceneInputs, is_injection_variable};
 use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::{NEIGHBOR_PAST_STEPS, PLAN_POSES, neighbor};
-use candle_core::{D, DType, Device, IndexOp, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::safetensors::BufferedSafetensors;
+use candle_core::{D, DType, Device, IndexOp, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
 
 use crate::error::NetworkError;
 
@@ -59,12 +62,58 @@ pub enum WeightSource {
     Fresh,
 }
 
+/// What loading does with Adaptive Injection variables that the checkpoint lacks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MissingInjection {
+    /// Every variable of the network must be in the file.
+    #[default]
+    Error,
+    /// A checkpoint without any injection variable (a GameFormer-only planner, the starting
+    /// point of the paper's injection training) gets new blocks: gates exactly zero, so every
+    /// plan equals the plain network's, and randomly initialised projections. Only a file
+    /// with no injection variable at all qualifies: one with some of them must have all, and
+    /// every other variable must be present with its shape either way.
+    ZeroGates,
+}
+
+/// A safetensors file that supplies freshly initialised Adaptive Injection variables it does
+/// not hold (see [`MissingInjection::ZeroGates`]); every other lookup goes to the file.
+struct WithFreshInjection {
+    file: BufferedSafetensors,
+    /// Names of the variables initialised here, in lookup order.
+    initialised: Arc<Mutex<Vec<String>>>,
+}
+
+impl SimpleBackend for WithFreshInjection {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if is_injection_variable(name) && !self.file.contains_tensor(name) {
+            // The gate's hint is `Const(0)`: exact zeros, whatever the projections hold.
+            let fresh = h.var(s, dtype, dev)?.as_detached_tensor();
+            if let Ok(mut names) = self.initialised.lock() {
+                names.push(name.to_string());
+            }
+            return Ok(fresh);
+        }
+        SimpleBackend::get(&self.file, s, name, h, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.file.get_unchecked(name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.file.contains_tensor(name)
+    }
+}
+
 /// GameFormer ready for batch-1 inference on the CPU.
 #[derive(Debug, Clone)]
 pub struct PlanningNetwork {
     model: GameFormer,
     device: Device,
     source: WeightSource,
+    /// How many Adaptive Injection variables were initialised at load time rather than read.
+    initialised_injection: usize,
 }
 
 fn to_us(d: std::time::Duration) -> u32 {
@@ -82,18 +131,58 @@ impl PlanningNetwork {
     /// Loads `weights` (safetensors) for the configuration `cfg`. Every variable of the network
     /// must be in the file with its shape; nothing is initialised silently.
     pub fn load_with_config(weights: &Path, cfg: &GameFormerConfig) -> Result<Self, NetworkError> {
+        Self::load_with_options(weights, cfg, MissingInjection::Error)
+    }
+
+    /// Loads `weights` with the configuration found next to it, but with Adaptive Injection
+    /// Blocks whatever that configuration says: a GameFormer-only checkpoint gets zero-gated
+    /// blocks ([`MissingInjection::ZeroGates`]), one trained with injection keeps its own.
+    pub fn load_with_injection(weights: &Path) -> Result<Self, NetworkError> {
+        let cfg = GameFormerConfig { injection: true, ..find_config(weights)? };
+        Self::load_with_options(weights, &cfg, MissingInjection::ZeroGates)
+    }
+
+    /// Loads `weights` (safetensors) for `cfg`; `missing` says whether absent injection
+    /// variables are an error or start as zero-gated blocks. Any other absent or mis-shaped
+    /// variable is [`NetworkError::Mismatch`].
+    pub fn load_with_options(
+        weights: &Path,
+        cfg: &GameFormerConfig,
+        missing: MissingInjection,
+    ) -> Result<Self, NetworkError> {
         cfg.validate().map_err(NetworkError::Config)?;
         let bytes =
             std::fs::read(weights).map_err(|source| NetworkError::Io { path: weights.to_path_buf(), source })?;
         let device = Device::Cpu;
         // Parsing the header and the tensor table happens here; a truncated or garbled file
         // fails before any variable is looked up.
-        let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &device)
+        let file = BufferedSafetensors::new(bytes)
             .map_err(|source| NetworkError::Corrupted { path: weights.to_path_buf(), source })?;
+        let has_injection = file.tensors().iter().any(|(name, _)| is_injection_variable(name));
+        let initialised = Arc::new(Mutex::new(Vec::new()));
+        let backend: Box<dyn SimpleBackend> = if missing == MissingInjection::ZeroGates && !has_injection {
+            Box::new(WithFreshInjection { file, initialised: Arc::clone(&initialised) })
+        } else {
+            Box::new(file)
+        };
+        let vb = VarBuilder::from_backend(backend, DType::F32, device.clone());
         let model = GameFormer::load(vb, cfg)
             .map_err(|source| NetworkError::Mismatch { path: weights.to_path_buf(), source })?;
-        tracing::info!(path = %weights.display(), d_model = cfg.d_model, "GameFormer weights loaded");
-        Ok(Self { model, device, source: WeightSource::File(weights.to_path_buf()) })
+        let initialised_injection = initialised.lock().map_or(0, |names| names.len());
+        tracing::info!(
+            path = %weights.display(),
+            d_model = cfg.d_model,
+            injection = cfg.injection,
+            initialised_injection,
+            "GameFormer weights loaded"
+        );
+        if initialised_injection > 0 {
+            tracing::info!(
+                blocks = model.injections().len(),
+                "checkpoint without injection: Adaptive Injection Blocks added with zero gates (plans equal GameFormer's)"
+            );
+        }
+        Ok(Self { model, device, source: WeightSource::File(weights.to_path_buf()), initialised_injection })
     }
 
     /// Randomly initialised weights: for pipeline checks only, the plans mean nothing.
@@ -104,7 +193,7 @@ impl PlanningNetwork {
         let model =
             GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
         tracing::warn!("GameFormer with freshly initialised weights: its plans are meaningless");
-        Ok(Self { model, device, source: WeightSource::Fresh })
+        Ok(Self { model, device, source: WeightSource::Fresh, initialised_injection: 0 })
     }
 
     pub fn config(&self) -> &GameFormerConfig {
@@ -115,9 +204,22 @@ impl PlanningNetwork {
         &self.source
     }
 
+    /// Whether the network has Adaptive Injection Blocks, i.e. whether a feature can be
+    /// injected at all.
+    pub fn has_injection(&self) -> bool {
+        self.model.config().injection
+    }
+
+    /// Injection variables initialised at load time (zero gates) rather than read from the
+    /// checkpoint; 0 for a checkpoint trained with injection or one without any.
+    pub fn initialised_injection(&self) -> usize {
+        self.initialised_injection
+    }
+
     /// Plans one frame. `feature`: an instruction feature of `feature_dim` values (one token),
-    /// or `None` to plan without injection. The frame is taken as it is (validate frames that
-    /// come from another process first).
+    /// or `None` to plan without injection. A network without injection blocks checks the
+    /// feature but cannot use it (`used_feature` is false). The frame is taken as it is
+    /// (validate frames that come from another process first).
     pub fn plan(&self, frame: &SceneFrame, feature: Option<&[f32]>) -> Result<NetworkPlan, NetworkError> {
         let _span = tracing::debug_span!("network_plan", tick = frame.tick).entered();
         let cfg = self.model.config();
@@ -143,7 +245,7 @@ impl PlanningNetwork {
         Ok(NetworkPlan {
             plan,
             neighbors,
-            used_feature: feature.is_some(),
+            used_feature: feature.is_some() && cfg.injection,
             timing: NetworkTiming { inputs_us: to_us(inputs_done - started), forward_us: to_us(done - inputs_done) },
         })
     }
@@ -304,6 +406,94 @@ mod tests {
 
         std::fs::write(dir.path().join("config.toml"), "d_model = \"wide\"").unwrap();
         assert!(matches!(PlanningNetwork::load(&path), Err(NetworkError::BadConfig { .. })));
+    }
+
+    fn plan_bits(p: &NetworkPlan) -> Vec<u32> {
+        p.plan.iter().flatten().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn gameformer_only_checkpoint_gets_zero_gated_injection_and_plans_bit_identically() {
+        let dir = tempfile::tempdir().unwrap();
+        let plain_cfg = GameFormerConfig { injection: false, ..GameFormerConfig::tiny() };
+        let path = save_tiny(dir.path(), &plain_cfg);
+        std::fs::write(dir.path().join("gameformer.json"), serde_json::to_string(&plain_cfg).unwrap()).unwrap();
+
+        let plain = PlanningNetwork::load(&path).unwrap();
+        assert!(!plain.has_injection());
+        // Strict loading of the same file into an injection network fails: nothing silent.
+        let injected_cfg = GameFormerConfig { injection: true, ..plain_cfg.clone() };
+        let e = PlanningNetwork::load_with_config(&path, &injected_cfg).unwrap_err();
+        assert!(matches!(e, NetworkError::Mismatch { .. }), "{e}");
+
+        let injected = PlanningNetwork::load_with_injection(&path).unwrap();
+        assert!(injected.has_injection());
+        assert_eq!(injected.config(), &injected_cfg);
+        // 2 blocks per decoder level + level 0 + the planner's, each wq/wk/wv (weight, bias) + gate.
+        let blocks = 2 * plain_cfg.decoder_levels + 2;
+        assert_eq!(injected.initialised_injection(), blocks * 7);
+        assert!(
+            injected
+                .model
+                .injections()
+                .iter()
+                .all(|b| { b.gate().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() == 0.0 })
+        );
+
+        let f = frame_with_neighbor();
+        let feature: Vec<f32> = (0..plain_cfg.feature_dim).map(|i| 0.25 + i as f32 * 0.5).collect();
+        let reference = plain.plan(&f, None).unwrap();
+        let ignored = plain.plan(&f, Some(&feature)).unwrap();
+        assert!(!ignored.used_feature, "a network without injection cannot use a feature");
+        let with_feature = injected.plan(&f, Some(&feature)).unwrap();
+        assert!(with_feature.used_feature);
+        assert_eq!(plan_bits(&with_feature), plan_bits(&reference));
+        assert_eq!(plan_bits(&ignored), plan_bits(&reference));
+        assert_eq!(with_feature.neighbors, reference.neighbors);
+
+        // A checkpoint trained with injection keeps its own blocks.
+        let trained_dir = tempfile::tempdir().unwrap();
+        let trained = save_tiny(trained_dir.path(), &injected_cfg);
+        std::fs::write(trained_dir.path().join("gameformer.json"), serde_json::to_string(&injected_cfg).unwrap())
+            .unwrap();
+        assert_eq!(PlanningNetwork::load_with_injection(&trained).unwrap().initialised_injection(), 0);
+    }
+
+    #[test]
+    fn zero_gate_loading_still_refuses_other_missing_or_misshaped_variables() {
+        let dir = tempfile::tempdir().unwrap();
+        let plain_cfg = GameFormerConfig { injection: false, ..GameFormerConfig::tiny() };
+        let injected_cfg = GameFormerConfig { injection: true, ..plain_cfg.clone() };
+        let path = save_tiny(dir.path(), &plain_cfg);
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        let load = |tensors: &std::collections::HashMap<String, Tensor>, name: &str| {
+            let file = dir.path().join(name);
+            candle_core::safetensors::save(tensors, &file).unwrap();
+            PlanningNetwork::load_with_options(&file, &injected_cfg, MissingInjection::ZeroGates)
+        };
+        assert!(load(&tensors, "complete.safetensors").is_ok());
+
+        // A non-injection variable missing.
+        let victim = tensors.keys().find(|k| k.starts_with("planner.")).unwrap().clone();
+        let mut missing = tensors.clone();
+        missing.remove(&victim);
+        let e = load(&missing, "missing.safetensors").unwrap_err();
+        assert!(matches!(e, NetworkError::Mismatch { .. }), "{e}");
+
+        // One with the wrong shape.
+        let mut misshaped = tensors.clone();
+        misshaped.insert(victim.clone(), Tensor::zeros(7, DType::F32, &Device::Cpu).unwrap());
+        let e = load(&misshaped, "misshaped.safetensors").unwrap_err();
+        assert!(matches!(e, NetworkError::Mismatch { .. }), "{e}");
+
+        // Some injection variables but not all: not a GameFormer-only checkpoint, so not filled in.
+        let full = save_tiny(dir.path(), &injected_cfg);
+        let mut partial = candle_core::safetensors::load(&full, &Device::Cpu).unwrap();
+        let gate = partial.keys().find(|k| k.ends_with("injection.gate")).unwrap().clone();
+        partial.remove(&gate);
+        let e = load(&partial, "partial.safetensors").unwrap_err();
+        assert!(matches!(e, NetworkError::Mismatch { .. }), "{e}");
+        assert!(e.to_string().contains("partial.safetensors"), "{e}");
     }
 
     #[test]

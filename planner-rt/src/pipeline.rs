@@ -130,7 +130,7 @@ impl FramePlanner {
             Ok(net) => {
                 out.timing.preprocess_us = net.timing.inputs_us;
                 out.timing.inference_us = net.timing.forward_us;
-                if let Some(f) = feature {
+                if let (Some(f), true) = (feature, net.used_feature) {
                     out.flags |= plan_flags::USED_FEATURE;
                     out.feature_seq = f.seq;
                     out.feature_age_us = f.age_us;

@@ -286,16 +286,68 @@ fn wrong_fingerprint_and_wrong_width_are_not_injected() {
     assert_eq!(n(&stats, "injected"), 0);
 }
 
+#[test]
+fn gameformer_only_weights_never_count_as_injected_unless_injection_is_enabled() {
+    use asyncdriver_model::gameformer::GameFormerConfig;
+    let dir = tempfile::tempdir().unwrap();
+    // A GameFormer-only checkpoint that takes wire-wide features: only the missing blocks
+    // stand between a feature and the network.
+    let ckpt = dir.path().join("plain");
+    std::fs::create_dir(&ckpt).unwrap();
+    let cfg = GameFormerConfig {
+        injection: false,
+        feature_dim: asyncdriver_protocol::dims::FEATURE_DIM,
+        ..GameFormerConfig::tiny()
+    };
+    save_checkpoint(&ckpt, &cfg);
+    for (name, extra, injects) in [("plain", &[][..], false), ("injection", &["--injection"][..], true)] {
+        let prefix = unique_prefix(name);
+        let mut world = World::new(&prefix);
+        let mut args = vec!["--weights", ckpt.to_str().unwrap()];
+        args.extend(extra);
+        let planner = spawn_planner(dir.path(), name, &prefix, &args);
+        world.wait_for_planner(&planner);
+        let publisher = world.feature_publisher();
+        transport::publish(&publisher, &feature(30, 0)).unwrap();
+        if injects {
+            let seen = world.step_until(ANSWER_TIMEOUT, |p| injected(p).is_some());
+            assert_eq!(injected(seen.last().unwrap()), Some(30));
+        } else {
+            for _ in 0..5 {
+                let p = world.step();
+                assert_eq!(injected(&p), None);
+                assert_eq!((p.feature_seq, p.feature_age_us), (0, 0));
+            }
+        }
+        drop(publisher);
+        let (status, stats) = planner.stop();
+        assert!(status.success(), "exit {status}");
+        assert_eq!(stats["network"]["injection"], injects, "{stats:#}");
+        if injects {
+            assert!(n(&stats, "injected") >= 1, "{stats:#}");
+            assert!(n(&stats, "network.injection_initialised") > 0, "{stats:#}");
+            assert_eq!(n(&stats, "not_injected.network_has_no_injection"), 0, "{stats:#}");
+        } else {
+            assert_eq!(n(&stats, "injected"), 0, "{stats:#}");
+            assert!(n(&stats, "not_injected.network_has_no_injection") >= 5, "{stats:#}");
+        }
+    }
+}
+
 /// A randomly initialised tiny GameFormer saved as a checkpoint directory.
 fn save_tiny_checkpoint(dir: &Path) {
-    use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig};
+    save_checkpoint(dir, &asyncdriver_model::gameformer::GameFormerConfig::tiny());
+}
+
+/// A randomly initialised GameFormer of `cfg` saved as a checkpoint directory.
+fn save_checkpoint(dir: &Path, cfg: &asyncdriver_model::gameformer::GameFormerConfig) {
+    use asyncdriver_model::gameformer::GameFormer;
     use candle_core::{DType, Device};
     use candle_nn::{VarBuilder, VarMap};
-    let cfg = GameFormerConfig::tiny();
     let vm = VarMap::new();
-    GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg).unwrap();
+    GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg).unwrap();
     vm.save(dir.join("model.safetensors")).unwrap();
-    std::fs::write(dir.join("config.json"), serde_json::to_string(&cfg).unwrap()).unwrap();
+    std::fs::write(dir.join("config.json"), serde_json::to_string(cfg).unwrap()).unwrap();
 }
 
 #[test]

@@ -15,7 +15,7 @@ use candle_core::{D, IndexOp, Module, ModuleT, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 
 use super::config::GameFormerConfig;
-use super::injection::AdaptiveInjection;
+use super::injection::{AdaptiveInjection, INJECTION_SCOPE};
 use super::layers::{
     Activation, FeedForward, LayerNorm, Mlp2, MultiHeadAttention, atan, linear, linear_nd, mask_bias, softmax_last,
 };
@@ -28,7 +28,7 @@ const MIN_HEADING_DX_M: f64 = 1e-3;
 
 fn injection(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Option<AdaptiveInjection>> {
     if cfg.injection {
-        Ok(Some(AdaptiveInjection::load(vb.pp("injection"), cfg.d_model, cfg.feature_dim, cfg.heads)?))
+        Ok(Some(AdaptiveInjection::load(vb.pp(INJECTION_SCOPE), cfg.d_model, cfg.feature_dim, cfg.heads)?))
     } else {
         Ok(None)
     }

@@ -20,6 +20,15 @@ use candle_nn::{Linear, VarBuilder};
 
 use super::layers::{linear, softmax_last};
 
+/// Name of the variable scope of an Adaptive Injection Block inside the layer that owns it
+/// (`….injection.{wq,wk,wv}.{weight,bias}`, `….injection.gate`).
+pub const INJECTION_SCOPE: &str = "injection";
+
+/// Whether the variable `name` (a dotted path) belongs to an Adaptive Injection Block.
+pub fn is_injection_variable(name: &str) -> bool {
+    name.split('.').any(|part| part == INJECTION_SCOPE)
+}
+
 /// One Adaptive Injection Block.
 #[derive(Debug, Clone)]
 pub struct AdaptiveInjection {
@@ -95,6 +104,14 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    #[test]
+    fn injection_variables_are_recognised_by_their_scope() {
+        assert!(is_injection_variable("decoder.initial.query_encoder.injection.gate"));
+        assert!(is_injection_variable("planner.route_fusion.injection.wv.weight"));
+        assert!(!is_injection_variable("planner.route_fusion.attention.q_proj.weight"));
+        assert!(!is_injection_variable("decoder.injections_total"));
+    }
 
     fn block(vm: &VarMap) -> AdaptiveInjection {
         AdaptiveInjection::load(VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu), 8, 6, 2).unwrap()

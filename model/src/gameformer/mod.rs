@@ -33,7 +33,7 @@ pub mod planner;
 
 pub use config::{ConfigError, GameFormerConfig};
 pub use heads::{AlignmentHeads, AlignmentLabels, AlignmentOutputs};
-pub use injection::AdaptiveInjection;
+pub use injection::{AdaptiveInjection, is_injection_variable};
 pub use inputs::SceneInputs;
 pub use loss::{LossBreakdown, Targets, gameformer_loss};
 pub use model::{GameFormer, GameFormerOutput, LevelPrediction};

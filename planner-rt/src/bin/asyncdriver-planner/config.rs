@@ -64,6 +64,11 @@ pub struct DaemonConfig {
     pub fresh_weights: bool,
     /// Size of the network that `fresh_weights` builds.
     pub fresh_model: FreshModel,
+    /// Build the network with Adaptive Injection Blocks even when the checkpoint was trained
+    /// without them (a GameFormer-only planner): the missing blocks start with zero gates, so
+    /// the plans equal GameFormer's while features flow through. False: the checkpoint's own
+    /// configuration decides (the committed CPU-default weights have none).
+    pub injection: bool,
     /// Oldest instruction feature that is injected (ms); older ones are ignored.
     pub max_feature_age_ms: u64,
     /// Only inject features whose `model_fingerprint` equals this; unset accepts every
@@ -97,6 +102,7 @@ impl Default for DaemonConfig {
             weights: None,
             fresh_weights: false,
             fresh_model: FreshModel::Tiny,
+            injection: false,
             max_feature_age_ms: 2000,
             expected_fingerprint: None,
             tick_budget_ms: 100,
@@ -184,11 +190,12 @@ mod tests {
         assert_eq!(DaemonConfig::from_toml_str("").unwrap(), DaemonConfig::default());
         assert!(DaemonConfig::from_toml_str("max_feature_age = 3\n").is_err());
         let c = DaemonConfig::from_toml_str(
-            "mode = \"real-time\"\nmax_feature_age_ms = 500\nexpected_fingerprint = 42\n\
+            "mode = \"real-time\"\ninjection = true\nmax_feature_age_ms = 500\nexpected_fingerprint = 42\n\
              [postprocess]\nmode = \"raw\"\n[validator]\naction = \"comfortable_stop\"\n",
         )
         .unwrap();
         assert_eq!(c.mode, Mode::RealTime);
+        assert!(c.injection);
         assert_eq!(c.max_feature_age(), Duration::from_millis(500));
         assert_eq!(c.expected_fingerprint, Some(42));
         assert_eq!(c.postprocess.mode, PostProcessMode::Raw);

@@ -112,6 +112,7 @@ impl Daemon {
             max_age: cfg.max_feature_age(),
             expected_fingerprint: cfg.expected_fingerprint,
             network_feature_dim: network.config().feature_dim,
+            network_has_injection: network.has_injection(),
         };
         let now = Instant::now();
         let stats = DaemonStats {
@@ -135,6 +136,10 @@ impl Daemon {
             last_feature_age: None,
             degraded: false,
         }
+    }
+
+    pub fn network(&self) -> &PlanningNetwork {
+        &self.network
     }
 
     pub fn policy(&self) -> &FeaturePolicy {
@@ -273,7 +278,7 @@ impl Daemon {
             }
             Err(reason) => {
                 self.stats.not_injected[reason.index()] += 1;
-                if reason != Rejection::NoFeature {
+                if !reason.is_by_design() {
                     tracing::debug!(reason = reason.name(), "planning without the instruction feature");
                 }
                 None
@@ -427,7 +432,8 @@ impl Daemon {
     ///
     /// `fallbacks` counts ticks whose trajectory was a fallback plus ticks that planned
     /// without the feature although one was kept (stale, wrong model or size), as the
-    /// protocol defines it; the split is in the statistics file.
+    /// protocol defines it; a network without injection blocks is not a fallback. The split
+    /// is in the statistics file.
     fn publish_health(&mut self, ports: &mut Ports, state: HealthState) {
         self.last_health = Instant::now();
         let Some(publisher) = &ports.health else { return };
@@ -438,7 +444,8 @@ impl Daemon {
         h.uptime_us = self.started.elapsed().as_micros() as u64;
         h.ticks = s.ticks;
         h.deadline_misses = s.deadline_misses;
-        let feature_fallbacks = s.not_injected_total() - s.not_injected[Rejection::NoFeature.index()];
+        let feature_fallbacks: u64 =
+            Rejection::ALL.iter().filter(|r| !r.is_by_design()).map(|r| s.not_injected[r.index()]).sum();
         h.fallbacks = (s.fallback_ticks + feature_fallbacks).min(s.ticks);
         h.errors = s.errors;
         h.invalid_messages = s.frames_invalid + s.features_invalid;

@@ -51,6 +51,9 @@ struct Args {
     /// Network size for --fresh-weights.
     #[arg(long, value_enum)]
     fresh_model: Option<FreshModel>,
+    /// Adaptive Injection Blocks even for a checkpoint trained without them (zero gates).
+    #[arg(long)]
+    injection: bool,
     /// Oldest instruction feature that is injected (ms).
     #[arg(long)]
     max_feature_age_ms: Option<u64>,
@@ -103,6 +106,9 @@ impl Args {
         if let Some(v) = self.fresh_model {
             c.fresh_model = v;
         }
+        if self.injection {
+            c.injection = true;
+        }
         if let Some(v) = self.max_feature_age_ms {
             c.max_feature_age_ms = v;
         }
@@ -154,7 +160,7 @@ fn load_network(cfg: &DaemonConfig) -> Result<(PlanningNetwork, String)> {
             FreshModel::Paper => GameFormerConfig::paper(),
         };
         // Features on the wire are FEATURE_DIM wide; a network built here takes them.
-        let model = GameFormerConfig { feature_dim: FEATURE_DIM, ..base };
+        let model = GameFormerConfig { feature_dim: FEATURE_DIM, injection: base.injection || cfg.injection, ..base };
         tracing::warn!(size = ?cfg.fresh_model, "--fresh-weights: randomly initialised planner, its plans mean nothing");
         let net = PlanningNetwork::fresh(&model).context("building the fresh network")?;
         return Ok((net, format!("fresh:{:?}", cfg.fresh_model).to_lowercase()));
@@ -167,7 +173,8 @@ fn load_network(cfg: &DaemonConfig) -> Result<(PlanningNetwork, String)> {
             file.display()
         );
     }
-    let net = PlanningNetwork::load(&file).context("loading the planner weights")?;
+    let net = if cfg.injection { PlanningNetwork::load_with_injection(&file) } else { PlanningNetwork::load(&file) }
+        .context("loading the planner weights")?;
     Ok((net, file.display().to_string()))
 }
 
@@ -198,7 +205,11 @@ fn run(args: Args) -> Result<()> {
     let (network, weights_name) = load_network(&cfg)?;
     let mut ports = daemon::Ports::open(node, &prefix).context("opening the planner's services")?;
     let mut d = daemon::Daemon::new(cfg.clone(), network);
-    if d.policy().network_feature_dim != FEATURE_DIM {
+    if !d.policy().network_has_injection {
+        tracing::info!(
+            "the network has no Adaptive Injection Block: features are counted, never injected (--injection adds zero-gated blocks)"
+        );
+    } else if d.policy().network_feature_dim != FEATURE_DIM {
         tracing::warn!(
             network = d.policy().network_feature_dim,
             wire = FEATURE_DIM,
@@ -231,7 +242,11 @@ fn run(args: Args) -> Result<()> {
         "planner stopped"
     );
     if let Some(path) = &cfg.stats_out {
-        let json = s.to_json(cfg.mode.as_str(), &weights_name, cfg.tick_budget_ms, d.uptime().as_secs_f64());
+        let mut json = s.to_json(cfg.mode.as_str(), &weights_name, cfg.tick_budget_ms, d.uptime().as_secs_f64());
+        json["network"] = serde_json::json!({
+            "injection": d.network().has_injection(),
+            "injection_initialised": d.network().initialised_injection(),
+        });
         let text = serde_json::to_string_pretty(&json)?;
         std::fs::write(path, text).with_context(|| format!("writing statistics {}", path.display()))?;
     }

@@ -4,12 +4,14 @@
 //! feature (an invalid sample, e.g. one with NaN, is counted by the subscriber and never
 //! replaces the copy) and injects it only when all of these hold:
 //! 1. a feature has been received at all;
-//! 2. its `model_fingerprint` equals the configured `expected_fingerprint` (when one is set;
+//! 2. the loaded network has Adaptive Injection Blocks (a GameFormer-only checkpoint loaded
+//!    without `injection = true` has none: the feature is kept but cannot be used);
+//! 3. its `model_fingerprint` equals the configured `expected_fingerprint` (when one is set;
 //!    by default every fingerprint is accepted, including 0 = unknown);
-//! 3. the feature width the network was built for is the wire width
+//! 4. the feature width the network was built for is the wire width
 //!    ([`asyncdriver_protocol::dims::FEATURE_DIM`]); a checkpoint trained for another width
 //!    never gets one;
-//! 4. its age is at most `max_feature_age_ms`. The age is the larger of the time since this
+//! 5. its age is at most `max_feature_age_ms`. The age is the larger of the time since this
 //!    process received it and the wall-clock time since it was published: the first keeps
 //!    counting after the LLM daemon dies, the second catches an old sample handed over from a
 //!    publisher's history to a planner that just (re)started.
@@ -26,6 +28,8 @@ use std::time::Duration;
 pub enum Rejection {
     /// No valid feature has arrived yet.
     NoFeature,
+    /// The network has no Adaptive Injection Block to take a feature.
+    NoInjection,
     /// From a model other than the expected one.
     Fingerprint,
     /// The network takes features of another width.
@@ -35,12 +39,24 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    pub const ALL: [Rejection; 4] =
-        [Rejection::NoFeature, Rejection::Fingerprint, Rejection::FeatureSize, Rejection::Stale];
+    pub const ALL: [Rejection; 5] = [
+        Rejection::NoFeature,
+        Rejection::NoInjection,
+        Rejection::Fingerprint,
+        Rejection::FeatureSize,
+        Rejection::Stale,
+    ];
+
+    /// Whether the reason is the configuration rather than the feature (no LLM yet, or a
+    /// network that takes no feature): such ticks are not degraded ones.
+    pub fn is_by_design(self) -> bool {
+        matches!(self, Rejection::NoFeature | Rejection::NoInjection)
+    }
 
     pub fn name(self) -> &'static str {
         match self {
             Rejection::NoFeature => "no_feature",
+            Rejection::NoInjection => "network_has_no_injection",
             Rejection::Fingerprint => "fingerprint",
             Rejection::FeatureSize => "feature_size",
             Rejection::Stale => "stale",
@@ -59,6 +75,8 @@ pub struct FeaturePolicy {
     pub expected_fingerprint: Option<u64>,
     /// The feature width of the loaded network.
     pub network_feature_dim: usize,
+    /// Whether the loaded network has Adaptive Injection Blocks.
+    pub network_has_injection: bool,
 }
 
 /// A feature the tick may use, with its age.
@@ -83,6 +101,9 @@ impl FeaturePolicy {
     /// `Ok(age)` to inject, or the reason not to.
     pub fn decide(&self, candidate: Option<&Candidate>) -> Result<Duration, Rejection> {
         let Some(c) = candidate else { return Err(Rejection::NoFeature) };
+        if !self.network_has_injection {
+            return Err(Rejection::NoInjection);
+        }
         if self.expected_fingerprint.is_some_and(|fp| fp != c.feature.model_fingerprint) {
             return Err(Rejection::Fingerprint);
         }
@@ -115,6 +136,7 @@ mod tests {
             max_age: Duration::from_millis(500),
             expected_fingerprint: None,
             network_feature_dim: FEATURE_DIM,
+            network_has_injection: true,
         }
     }
 
@@ -131,6 +153,9 @@ mod tests {
         assert!(pinned_ok.decide(Some(&c)).is_ok());
         let narrow = FeaturePolicy { network_feature_dim: 12, ..p };
         assert_eq!(narrow.decide(Some(&c)), Err(Rejection::FeatureSize));
+        let plain = FeaturePolicy { network_has_injection: false, ..p };
+        assert_eq!(plain.decide(Some(&c)), Err(Rejection::NoInjection));
+        assert_eq!(plain.decide(None), Err(Rejection::NoFeature));
     }
 
     #[test]

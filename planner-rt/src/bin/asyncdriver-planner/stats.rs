@@ -154,7 +154,7 @@ pub struct DaemonStats {
     pub validator_failures: Vec<(&'static str, u64)>,
     pub injected: u64,
     /// Per [`Rejection`].
-    pub not_injected: [u64; 4],
+    pub not_injected: [u64; Rejection::ALL.len()],
     pub frames_received: u64,
     pub frames_invalid: u64,
     pub features_received: u64,
