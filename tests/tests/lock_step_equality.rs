@@ -4,15 +4,18 @@
 //! score the same. Lock-step makes the remote run independent of the machine's speed, so any
 //! difference is a difference of the two paths (frame conversion, planner state, tick offset).
 //!
-//! No LLM: without a feature the planner plans as GameFormer alone on both paths.
+//! The daemon runs the GameFormer-only weights with zero-gated injection blocks
+//! (`--injection`) and this test plays the LLM with one constant, non-zero feature that it
+//! injects on every tick; the in-process planner has no blocks and no feature. Equal results
+//! show the closed-loop equality of the two paths and that zero gates leave the plans alone.
 
 mod support;
 
 use asyncdriver_planner::sim_adapter::GameFormerPlanner;
 use asyncdriver_planner::{FramePlanner, PlannerConfig, PlanningNetwork};
-use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::services::Topic;
-use asyncdriver_protocol::transport::{NewestValue, Update};
+use asyncdriver_protocol::transport::{self, MessagePublisher, NewestValue, Update};
+use asyncdriver_protocol::{InstructionFeature, SceneFrame};
 use asyncdriver_sim::eval::evaluate_planner;
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
@@ -78,11 +81,35 @@ fn in_process(ty: usize, seed: u64) -> (ScenarioResult, EgoTrace) {
 fn lock_step_processes_score_and_drive_as_the_in_process_evaluation() {
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("equality");
+    let watch = Watch::new(&prefix);
+    // Republished with the same seq while the run lasts, as an LLM between two results would
+    // keep its newest one on the topic (a sample sent before a subscriber joins is not
+    // necessarily handed over).
+    let features: MessagePublisher<_, InstructionFeature> =
+        transport::open_publisher(&watch.node, &Topic::Feature.service_name(&prefix)).unwrap();
+    let mut feature = InstructionFeature::zeroed();
+    feature.seq = 42;
+    (feature.llm_start_us, feature.llm_end_us, feature.timestamp_us) = (unix_us(), unix_us(), unix_us());
+    for (i, v) in feature.feature.iter_mut().enumerate() {
+        *v = ((i % 11) as f32 - 5.0) * 0.2;
+    }
+    let mut last_feature_publish = std::time::Instant::now();
+    transport::publish(&features, &feature).unwrap();
     let mut planner = spawn_planner(
         dir.path(),
         "planner",
         &prefix,
-        &["--mode", "lock-step", "--weights", WEIGHTS, "--tick-budget-ms", "60000"],
+        &[
+            "--mode",
+            "lock-step",
+            "--weights",
+            WEIGHTS,
+            "--injection",
+            "--max-feature-age-ms",
+            "600000",
+            "--tick-budget-ms",
+            "60000",
+        ],
     );
     let specs: Vec<String> = SCENARIOS.iter().map(|(t, s)| format!("{t}:{s}")).collect();
     let spec_refs: Vec<&str> = specs.iter().map(String::as_str).collect();
@@ -97,10 +124,14 @@ fn lock_step_processes_score_and_drive_as_the_in_process_evaluation() {
     );
     // The frames the bridge publishes: ego pose per (scenario, tick). The bridge waits for
     // each answer, so polling every millisecond sees (nearly) every frame.
-    let watch = Watch::new(&prefix);
     let mut scenes = NewestValue::<_, SceneFrame>::open(&watch.node, &Topic::Scene.service_name(&prefix)).unwrap();
     let mut remote: Vec<EgoTrace> = Vec::new();
     let status = bridge.wait(LONG_WAIT, || {
+        if last_feature_publish.elapsed() >= std::time::Duration::from_millis(20) {
+            feature.timestamp_us = unix_us();
+            transport::publish(&features, &feature).unwrap();
+            last_feature_publish = std::time::Instant::now();
+        }
         if let Ok(Update::New) = scenes.poll()
             && let Some(f) = scenes.latest()
         {
@@ -117,6 +148,14 @@ fn lock_step_processes_score_and_drive_as_the_in_process_evaluation() {
     assert_eq!((misses, used), (0, frames), "bridge log:\n{}", bridge.log_text());
     let status = planner.terminate();
     assert!(status.success(), "planner exit {status}; log:\n{}", planner.log_text());
+    let stats = planner.stats_json();
+    // The first tick may come before the planner's subscriber has the feature; after that,
+    // every tick injects it (nothing is stale or refused).
+    assert_eq!(n(&stats, "ticks"), frames, "{stats:#}");
+    assert_eq!(n(&stats, "not_injected.total"), n(&stats, "not_injected.no_feature"), "{stats:#}");
+    assert!(n(&stats, "injected") * 2 >= frames, "{stats:#}");
+    assert!(n(&stats, "network.injection_initialised") > 0, "{stats:#}");
+    drop(features);
     let report = EvaluationReport::read(&dir.path().join("bridge-report.json")).unwrap();
     assert_eq!(report.scenarios.len(), SCENARIOS.len());
     assert_eq!(remote.len(), SCENARIOS.len(), "scenario starts seen: {}", remote.len());
