@@ -767,6 +767,24 @@ mod tests {
     }
 
     #[test]
+    fn a_follower_predicted_to_run_into_the_ego_does_not_stop_it() {
+        let f = straight_frame(0.0, 10.0);
+        let mut plan = plan_at(5.0, 0.0);
+        // Starts 8 m behind the ego's rear axle and is predicted to drive through it at 8 m/s.
+        let positions: Vec<[f32; 2]> = (0..T).map(|k| [-8.0 + 0.8 * (k + 1) as f32, 0.0]).collect();
+        plan.neighbors.push(PredictedNeighbor { positions, ..stopped_car(0.0) });
+        let out = PostProcessor::default().process(&f, &plan);
+        assert_eq!(out.outcome, Outcome::Optimised);
+        assert!(out.poses[T - 1].x > 20.0, "{:?}", out.poses[T - 1]);
+        // The same motion starting ahead of the ego is a lead car it stays behind.
+        let mut lead = plan_at(5.0, 0.0);
+        let positions: Vec<[f32; 2]> = (0..T).map(|k| [8.0 + 0.1 * (k + 1) as f32, 0.0]).collect();
+        lead.neighbors.push(PredictedNeighbor { positions, ..stopped_car(0.0) });
+        let out = PostProcessor::default().process(&f, &lead);
+        assert!(out.poses.iter().all(|p| p.x + 4.049 <= 16.0 - 2.25 + 0.05), "{:?}", out.poses[T - 1]);
+    }
+
+    #[test]
     fn speed_limit_and_curve_limit_are_respected() {
         let f = straight_frame(10.0, 10.0);
         let mut pp = PostProcessor::default();
