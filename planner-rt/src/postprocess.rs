@@ -220,6 +220,17 @@ impl Lin {
     }
 }
 
+/// Appends the row `expr (op) rhs` to a triplet matrix and its right-hand side.
+fn push_row(rows: &mut (Vec<usize>, Vec<usize>, Vec<f64>), rhs: &mut Vec<f64>, e: &Lin, value: f64) {
+    let row = rhs.len();
+    for &(i, c) in &e.terms {
+        rows.0.push(row);
+        rows.1.push(i);
+        rows.2.push(c);
+    }
+    rhs.push(value - e.constant);
+}
+
 /// Upper-triangular cost `½xᵀPx + qᵀx` and constraints `Ax ≤ b` being assembled.
 struct QpBuilder {
     n: usize,
@@ -247,13 +258,7 @@ impl QpBuilder {
 
     /// Adds `expr = value`.
     fn equal(&mut self, e: &Lin, value: f64) {
-        let row = self.f.len();
-        for &(i, c) in &e.terms {
-            self.e.0.push(row);
-            self.e.1.push(i);
-            self.e.2.push(c);
-        }
-        self.f.push(value - e.constant);
+        push_row(&mut self.e, &mut self.f, e, value);
     }
 
     /// Adds `w · expr²`.
@@ -280,13 +285,7 @@ impl QpBuilder {
 
     /// Adds `expr ≤ upper`.
     fn at_most(&mut self, e: &Lin, upper: f64) {
-        let row = self.b.len();
-        for &(i, c) in &e.terms {
-            self.a.0.push(row);
-            self.a.1.push(i);
-            self.a.2.push(c);
-        }
-        self.b.push(upper - e.constant);
+        push_row(&mut self.a, &mut self.b, e, upper);
     }
 
     fn solve(mut self, max_iter: u32) -> Option<Vec<f64>> {
