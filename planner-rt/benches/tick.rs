@@ -1,14 +1,16 @@
 //! Per-tick latency of the planner pipeline on closed-loop frames, beside PDM-Closed on the
 //! same ticks, all in one run. Prints one table (p50/p99 in ms).
 //!
-//! `cargo bench -p asyncdriver-planner --bench tick [-- --scenarios N --stride K]`
+//! `cargo bench -p asyncdriver-planner --bench tick [-- --scenarios N --stride K
+//! --weights planner-rt/weights/cpu-default/model.safetensors --configs trained,cpu_default]`
 //!
 //! PDM-Closed drives the ego (so the frames are those of a sensible closed loop); at every
 //! `stride`-th tick the probe also builds the `SceneFrame` and runs, for each variant
-//! (`cpu_default`/`paper` × without/with a random 256-d feature), scene → inputs, the network
-//! (encoder + decoder + planning head) and post-processing (projection, speed QP, validation).
-//! Weights are freshly initialised: latency does not depend on their values, but the QP sees
-//! meaningless network plans (it still solves the full problem every tick).
+//! (`trained` when `--weights` is given, `cpu_default`/`paper` freshly initialised; each
+//! without and with a random 256-d feature), scene → inputs, the network (encoder, then the
+//! decoder and planning head) and post-processing (projection, speed QP, validation). The network's cost
+//! does not depend on the weights' values; the post-processor's does (it sees the network's
+//! plans and predictions), so only the `trained` rows show the closed-loop QP cost.
 //!
 //! candle's CPU matmul sizes its rayon pool from `RAYON_NUM_THREADS` (unset: every core); set it
 //! to 1 to measure the one-core budget.
@@ -35,7 +37,8 @@ struct Variant {
     post: PostProcessor,
     validator: TrajectoryValidator,
     inputs_ms: Vec<f64>,
-    network_ms: Vec<f64>,
+    encode_ms: Vec<f64>,
+    decode_ms: Vec<f64>,
     post_ms: Vec<f64>,
     total_ms: Vec<f64>,
 }
@@ -94,7 +97,8 @@ impl Planner for Probe {
             v.validator.validate(&self.frame, &mut poses);
             let done = Instant::now();
             v.inputs_ms.push(plan.timing.inputs_us as f64 * 1e-3);
-            v.network_ms.push(plan.timing.forward_us as f64 * 1e-3);
+            v.encode_ms.push(plan.timing.encode_us as f64 * 1e-3);
+            v.decode_ms.push(plan.timing.decode_us as f64 * 1e-3);
             v.post_ms.push(ms(done - t_post));
             v.total_ms.push(ms(done - t));
         }
@@ -136,9 +140,23 @@ fn main() -> anyhow::Result<()> {
     let stride = arg(&args, "--stride", 3).max(1);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let feature: Vec<f32> = (0..FEATURE_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let mut variants = Vec::new();
+    let weights = args.iter().position(|a| a == "--weights").and_then(|i| args.get(i + 1)).cloned();
+    let only = args.iter().position(|a| a == "--configs").and_then(|i| args.get(i + 1)).cloned();
+    let mut networks = Vec::new();
+    if let Some(path) = &weights {
+        // Trained weights (given injection blocks with zero gates when they have none), so the
+        // post-processor sees the plans it sees in closed loop.
+        networks.push(("trained".to_string(), PlanningNetwork::load_with_injection(std::path::Path::new(path))?));
+    }
     for (cfg_name, cfg) in [("cpu_default", GameFormerConfig::cpu_default()), ("paper", GameFormerConfig::paper())] {
-        let network = PlanningNetwork::fresh(&cfg)?;
+        networks.push((cfg_name.to_string(), PlanningNetwork::fresh(&cfg)?));
+    }
+    if let Some(only) = &only {
+        let keep: Vec<&str> = only.split(',').collect();
+        networks.retain(|(name, _)| keep.contains(&name.as_str()));
+    }
+    let mut variants = Vec::new();
+    for (cfg_name, network) in networks {
         for with_feature in [false, true] {
             variants.push(Variant {
                 name: format!("{cfg_name}{}", if with_feature { " + feature" } else { "" }),
@@ -147,7 +165,8 @@ fn main() -> anyhow::Result<()> {
                 post: PostProcessor::default(),
                 validator: TrajectoryValidator::default(),
                 inputs_ms: Vec::new(),
-                network_ms: Vec::new(),
+                encode_ms: Vec::new(),
+                decode_ms: Vec::new(),
                 post_ms: Vec::new(),
                 total_ms: Vec::new(),
             });
@@ -182,32 +201,36 @@ fn main() -> anyhow::Result<()> {
         probe.scene_ms.len()
     );
     println!(
-        "hardware: {}, {} cores visible; RAYON_NUM_THREADS {threads}; fresh weights; f32 CPU; release={}",
+        "hardware: {}, {} cores visible; RAYON_NUM_THREADS {threads}; weights: {}; f32 CPU; release={}",
         cpu_model(),
         std::thread::available_parallelism().map_or(0, |n| n.get()),
+        weights.as_deref().map_or("fresh".to_string(), |w| format!("`trained` = {w}, others fresh")),
         !cfg!(debug_assertions)
     );
     println!(
-        "{:<22} | {:^15} | {:^15} | {:^15} | {:^15}",
-        "ms (p50 p99)", "scene→inputs", "network", "post-process", "total"
+        "{:<22} | {:^15} | {:^15} | {:^15} | {:^15} | {:^15}",
+        "ms (p50 p99)", "scene→inputs", "encode", "decode+head", "post-process", "total"
     );
-    println!("{}", "-".repeat(94));
+    println!("{}", "-".repeat(112));
     let blank = format!("{:>15}", "");
     for v in &probe.variants {
         println!(
-            "{:<22} | {} | {} | {} | {}",
+            "{:<22} | {} | {} | {} | {} | {}",
             v.name,
             cell(&v.inputs_ms),
-            cell(&v.network_ms),
+            cell(&v.encode_ms),
+            cell(&v.decode_ms),
             cell(&v.post_ms),
             cell(&v.total_ms)
         );
     }
-    println!("{:<22} | {} | {} | {} | {}", "SceneFrame build", blank, blank, blank, cell(&probe.scene_ms));
-    println!("{:<22} | {} | {} | {} | {}", "PDM-Closed (baseline)", blank, blank, blank, cell(&probe.pdm_ms));
+    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "SceneFrame build", cell(&probe.scene_ms));
+    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "PDM-Closed (baseline)", cell(&probe.pdm_ms));
     println!(
-        "knobs: post-process defaults (QP {} variables, up to {} solves per tick), validator defaults; network errors {}",
-        asyncdriver_planner::postprocess::QP_VARIABLES,
+        "knobs: post-process defaults (QP on a {:.1} s grid, ≤ {} variables, up to {} solves per tick), validator \
+         defaults; network errors {}",
+        0.1 * PostProcessor::default().config.qp_substeps as f64,
+        asyncdriver_planner::postprocess::QP_MAX_VARIABLES / PostProcessor::default().config.qp_substeps.max(1) + 1,
         PostProcessor::default().config.iterations,
         probe.errors
     );

@@ -38,8 +38,13 @@ pub struct PredictedNeighbor {
 pub struct NetworkTiming {
     /// SceneFrame (and feature) → tensors.
     pub inputs_us: u32,
-    /// Encoder + decoder + planning head, including reading the outputs back.
+    /// Encoder + decoder + planning head, including reading the outputs back
+    /// (`encode_us + decode_us`).
     pub forward_us: u32,
+    /// Scene encoder (agent LSTMs, map point nets, fusion transformer).
+    pub encode_us: u32,
+    /// Decoder levels, planning head and reading the outputs back.
+    pub decode_us: u32,
 }
 
 /// The network's answer to one frame, in the ego frame of the frame.
@@ -236,7 +241,11 @@ impl PlanningNetwork {
             None => None,
         };
         let inputs_done = Instant::now();
-        let out = self.model.forward_t(&inputs, feature.as_ref(), false).map_err(NetworkError::Forward)?;
+        // Masked map and route tokens are left out (same outputs as `forward_t`, test
+        // `unmasked_inference_equals_the_full_forward`): the cost follows the scene's content.
+        let enc = self.model.encode_unmasked(&inputs, feature.as_ref()).map_err(NetworkError::Forward)?;
+        let encode_done = Instant::now();
+        let out = self.model.decode_unmasked(&enc, &inputs, feature.as_ref()).map_err(NetworkError::Forward)?;
         let (plan, neighbors) = read_outputs(&out, frame, cfg).map_err(NetworkError::Forward)?;
         let done = Instant::now();
         if plan.iter().flatten().any(|v| !v.is_finite()) {
@@ -246,7 +255,12 @@ impl PlanningNetwork {
             plan,
             neighbors,
             used_feature: feature.is_some() && cfg.injection,
-            timing: NetworkTiming { inputs_us: to_us(inputs_done - started), forward_us: to_us(done - inputs_done) },
+            timing: NetworkTiming {
+                inputs_us: to_us(inputs_done - started),
+                forward_us: to_us(done - inputs_done),
+                encode_us: to_us(encode_done - inputs_done),
+                decode_us: to_us(done - encode_done),
+            },
         })
     }
 }
@@ -332,6 +346,7 @@ pub fn named_config(name: &str) -> Option<GameFormerConfig> {
     match name {
         "paper" => Some(GameFormerConfig::paper()),
         "cpu_default" | "cpu-default" => Some(GameFormerConfig::cpu_default()),
+        "cpu_small" | "cpu-small" => Some(GameFormerConfig::cpu_small()),
         "tiny" => Some(GameFormerConfig::tiny()),
         _ => None,
     }

@@ -3,18 +3,19 @@
 //! [`PostProcessMode::Projected`] with a reference path:
 //! 1. every raw plan point is projected onto the scene's reference path, giving the arc length
 //!    the network wants at each step, `s_net[k]`;
-//! 2. a QP over the 80 arc lengths `S[k]` (0.1 … 8.0 s), with speeds and accelerations tied to
+//! 2. a QP over the arc lengths `S[k]` (every 0.2 s up to 8.0 s by default, see
+//!    [`PostProcessConfig::qp_substeps`]), with speeds and accelerations tied to
 //!    them by backward differences seeded with the frame's speed and acceleration. The cost
 //!    follows the reference's speed planner: a pull of the speed towards the speed limit at the
 //!    network's arc lengths, acceleration and jerk, and optionally an end condition (the last
 //!    arc length within a tolerance of the network's) and step-by-step tracking of `s_net`
 //!    (both off by default: see [`PostProcessConfig`]). Hard limits `v ≥ 0`,
-//!    `a ∈ [a_min, a_max]`; soft upper bounds, each with its own non-negative slack so that the
-//!    QP is always feasible:
-//!    - speed ≤ the stricter of the map limit and `sqrt(a_lat / |κ|)` at the step's position;
-//!    - position ≤ the rear of what occupies the path at that step (predicted neighbours' best
-//!      modes, red lanes on the path, the end of the path), minus the ego's front overhang and
-//!      a gap;
+//!    `a ∈ [a_min, a_max]` and speed ≤ the stricter of the map limit and `sqrt(a_lat / |κ|)`
+//!    at the step's position (raised to the slowest speed that braking at `a_min` reaches,
+//!    where the limit is out of reach, so that the QP is always feasible); a soft upper bound
+//!    with its own non-negative slack: position ≤ the rear of what occupies the path at that
+//!    step (predicted neighbours' best modes, red lanes on the path, the end of the path),
+//!    minus the ego's front overhang and a gap;
 //! 3. the poses are the path sampled at the optimised `S[k]`.
 //!
 //! The speed limit is looked up at the network's `s_net` first and at the optimised `S` in
@@ -41,9 +42,9 @@ use crate::path::{ReferencePath, wrap_angle};
 
 const T: usize = PLAN_POSES;
 
-/// Variables of the speed QP: arc lengths, speed slacks, occupancy slacks, the end slack,
-/// speeds and accelerations.
-pub const QP_VARIABLES: usize = 5 * T + 1;
+/// Most variables of the speed QP (with `qp_substeps` 1): arc lengths, speeds and
+/// accelerations (3·T), one slack per step with an occupancy bound and the end slack.
+pub const QP_MAX_VARIABLES: usize = 4 * T + 1;
 
 /// Which plan the planner executes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -85,10 +86,8 @@ pub struct PostProcessConfig {
     pub max_lateral_acceleration: f64,
     /// Speed limit where neither the path point nor the frame has one (m/s).
     pub default_speed_limit: f64,
-    /// Linear and quadratic weight of the speed-limit slack (per m/s). Exact penalties: they
-    /// must exceed what tracking can gain from a violation (≲ 2·tracking_weight·120 m·8 s).
-    pub speed_slack_weight: f64,
-    /// Linear and quadratic weight of the occupancy slack (per m).
+    /// Linear and quadratic weight of the occupancy slack (per m). An exact penalty: it must
+    /// exceed what tracking can gain from a violation (≲ 2·tracking_weight·120 m·8 s).
     pub occupancy_slack_weight: f64,
     /// Rear axle to front bumper (m; Pacifica 4.049).
     pub ego_front_length: f64,
@@ -115,6 +114,10 @@ pub struct PostProcessConfig {
     pub iterations: usize,
     /// Interior-point iteration limit of each solve.
     pub max_solver_iterations: u32,
+    /// Output steps (0.1 s) per QP step: 1 solves on the output grid, 2 on a 0.2 s grid (a
+    /// QP of half the size), the steps in between taken from each interval's constant
+    /// acceleration. Must divide 80.
+    pub qp_substeps: usize,
     /// Deceleration of the fallback stop profile (m/s²).
     pub fallback_deceleration: f64,
 }
@@ -133,7 +136,6 @@ impl Default for PostProcessConfig {
             max_acceleration: 2.4,
             max_lateral_acceleration: 3.0,
             default_speed_limit: 15.0,
-            speed_slack_weight: 1.0e4,
             occupancy_slack_weight: 1.0e4,
             ego_front_length: 4.049,
             ego_width: 2.297,
@@ -144,6 +146,7 @@ impl Default for PostProcessConfig {
             red_lane_on_path_m: 0.5,
             iterations: 3,
             max_solver_iterations: 200,
+            qp_substeps: 2,
             fallback_deceleration: 3.0,
         }
     }
@@ -169,7 +172,8 @@ pub struct PostProcessCounters {
     pub no_path: u64,
     pub optimised: u64,
     pub fallbacks: u64,
-    /// Solves where an occupancy or speed slack was active (> 1 cm or 1 cm/s).
+    /// Solves where an occupancy slack was active (> 1 cm) or the speed limit was out of
+    /// braking reach (the bound was the braking envelope instead).
     pub slack_active: u64,
 }
 
@@ -540,7 +544,7 @@ impl PostProcessor {
     }
 
     /// Solves the speed QP; `None` when the solver fails. Returns the arc lengths and whether a
-    /// slack was active.
+    /// slack (or the braking envelope) was active.
     fn solve_speed(
         &self,
         s0: f64,
@@ -551,73 +555,107 @@ impl PostProcessor {
         upper: &[f64],
     ) -> Option<(Vec<f64>, bool)> {
         let cfg = &self.config;
-        // Variables: S[0..T], speed slacks [T..2T], occupancy slacks [2T..3T], end slack 3T,
-        // speeds V [3T+1..4T+1], accelerations A [4T+1..5T+1]. V and A are tied to S by
-        // equalities (backward differences seeded with v0, a0) instead of being written as
-        // second and third differences of S: the jerk term then has coefficients of 1/Δt
-        // rather than 1/Δt³, which keeps the interior-point solver well conditioned.
-        let (speed_slack, occ_slack, end_slack, speed_var, accel_var) = (T, 2 * T, 3 * T, 3 * T + 1, 4 * T + 1);
-        let mut qp = QpBuilder::new(QP_VARIABLES);
+        let m = cfg.qp_substeps.clamp(1, T);
+        if !T.is_multiple_of(m) {
+            tracing::warn!(qp_substeps = m, "qp_substeps does not divide the plan's steps");
+            return None;
+        }
+        let (n, dt) = (T / m, STEP_S * m as f64);
+        // Coarse step k ends at output step (k+1)·m − 1; limits and occupancy bounds are the
+        // strictest over the output steps it covers.
+        let strictest = |xs: &[f64], k: usize| xs[k * m..(k + 1) * m].iter().copied().fold(f64::INFINITY, f64::min);
+        let network_s: Vec<f64> = (0..n).map(|k| network_s[(k + 1) * m - 1]).collect();
+        let limits: Vec<f64> = (0..n).map(|k| strictest(limits, k)).collect();
+        let upper: Vec<f64> = (0..n).map(|k| strictest(upper, k)).collect();
+        // Variables: S[0..n], speeds V [n..2n], accelerations A [2n..3n], then one slack per
+        // step with a finite occupancy bound, then the end slack when the end condition is on.
+        // V and A are tied to S by equalities (backward differences seeded with v0, a0)
+        // instead of being written as second and third differences of S: the jerk term then
+        // has coefficients of 1/Δt rather than 1/Δt³, which keeps the interior-point solver
+        // well conditioned.
+        let (speed_var, accel_var) = (n, 2 * n);
+        let bounded: Vec<usize> = (0..n).filter(|&k| upper[k].is_finite()).collect();
+        let end_on = cfg.end_weight > 0.0 && network_s[n - 1].is_finite();
+        let end_slack = 3 * n + bounded.len();
+        let mut qp = QpBuilder::new(end_slack + usize::from(end_on));
         let position = |k: isize| if k < 0 { Lin::constant(s0) } else { Lin::var(k as usize) };
         let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { Lin::var(speed_var + k as usize) };
         let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { Lin::var(accel_var + k as usize) };
-        for k in 0..T {
+        // The speed limit is hard, but never below the slowest speed that braking at a_min
+        // from v0 can reach (so the QP is always feasible): where the limit is out of reach the
+        // ego brakes as hard as allowed, which is what an exact penalty on a slack gives too,
+        // at one variable and one row less per step.
+        let mut envelope_active = false;
+        for k in 0..n {
             let ki = k as isize;
             let (v, a) = (speed(ki), accel(ki));
-            // V[k] = (S[k] − S[k−1])/Δt and A[k] = (V[k] − V[k−1])/Δt, both times Δt.
+            // S[k] − S[k−1] = Δt·(V[k−1] + V[k])/2 and A[k] = (V[k] − V[k−1])/Δt: V is the
+            // speed at the end of each step and A the constant acceleration within it, exact
+            // for the motion that the output steps are sampled from.
             let mut moved = position(ki).diff_over(&position(ki - 1), 1.0);
-            moved.terms.push((speed_var + k, -STEP_S));
+            moved.terms.push((speed_var + k, -0.5 * dt));
+            if k == 0 {
+                moved.constant -= 0.5 * dt * v0;
+            } else {
+                moved.terms.push((speed_var + k - 1, -0.5 * dt));
+            }
             qp.equal(&moved, 0.0);
             let mut sped = v.diff_over(&speed(ki - 1), 1.0);
-            sped.terms.push((accel_var + k, -STEP_S));
+            sped.terms.push((accel_var + k, -dt));
             qp.equal(&sped, 0.0);
-            let jerk = a.diff_over(&accel(ki - 1), STEP_S);
+            let jerk = a.diff_over(&accel(ki - 1), dt);
             let target = if network_s[k].is_finite() { network_s[k] } else { s0 };
             if cfg.tracking_weight > 0.0 {
                 qp.square(cfg.tracking_weight, &Lin { terms: vec![(k, 1.0)], constant: -target });
             }
+            let limit = limits[k].max(0.0);
             if cfg.speed_target_weight > 0.0 {
                 let mut above = v.clone();
-                above.constant -= limits[k].max(0.0);
+                above.constant -= limit;
                 qp.square(cfg.speed_target_weight, &above);
             }
             qp.square(cfg.acceleration_weight, &a);
             qp.square(cfg.jerk_weight, &jerk);
-            // v ≥ 0, a_min ≤ a ≤ a_max.
+            // 0 ≤ v ≤ max(limit, slowest reachable), a_min ≤ a ≤ a_max.
+            let slowest = (v0 + cfg.min_acceleration * (k + 1) as f64 * dt).max(0.0);
+            envelope_active |= slowest > limit + 0.01;
             qp.at_most(&Lin::constant(0.0).diff_over(&v, 1.0), 0.0);
+            qp.at_most(&v, limit.max(slowest));
             qp.at_most(&a, cfg.max_acceleration);
             qp.at_most(&Lin::constant(0.0).diff_over(&a, 1.0), -cfg.min_acceleration);
-            // v − σ_v ≤ limit.
-            let mut soft_v = v.clone();
-            soft_v.terms.push((speed_slack + k, -1.0));
-            qp.at_most(&soft_v, limits[k].max(0.0));
-            qp.penalty(speed_slack + k, cfg.speed_slack_weight, cfg.speed_slack_weight);
-            qp.at_most(&Lin { terms: vec![(speed_slack + k, -1.0)], constant: 0.0 }, 0.0);
-            // S − σ_o ≤ upper.
-            if upper[k].is_finite() {
-                qp.at_most(&Lin { terms: vec![(k, 1.0), (occ_slack + k, -1.0)], constant: 0.0 }, upper[k]);
-            }
-            qp.penalty(occ_slack + k, cfg.occupancy_slack_weight, cfg.occupancy_slack_weight);
-            qp.at_most(&Lin { terms: vec![(occ_slack + k, -1.0)], constant: 0.0 }, 0.0);
         }
-        // |S[T−1] − s_net[T−1]| ≤ tolerance + σ_e, σ_e ≥ 0, cost end_weight·σ_e².
-        let end_target = network_s[T - 1];
-        if cfg.end_weight > 0.0 && end_target.is_finite() {
-            let tol = cfg.end_tolerance_m.max(0.0);
-            qp.at_most(&Lin { terms: vec![(T - 1, 1.0), (end_slack, -1.0)], constant: 0.0 }, end_target + tol);
-            qp.at_most(&Lin { terms: vec![(T - 1, -1.0), (end_slack, -1.0)], constant: 0.0 }, tol - end_target);
+        // S − σ_o ≤ upper, σ_o ≥ 0, exact penalty on σ_o.
+        for (i, &k) in bounded.iter().enumerate() {
+            let slack = 3 * n + i;
+            qp.at_most(&Lin { terms: vec![(k, 1.0), (slack, -1.0)], constant: 0.0 }, upper[k]);
+            qp.at_most(&Lin { terms: vec![(slack, -1.0)], constant: 0.0 }, 0.0);
+            qp.penalty(slack, cfg.occupancy_slack_weight, cfg.occupancy_slack_weight);
+        }
+        // |S[n−1] − s_net[T−1]| ≤ tolerance + σ_e, σ_e ≥ 0, cost end_weight·σ_e².
+        if end_on {
+            let (end_target, tol) = (network_s[n - 1], cfg.end_tolerance_m.max(0.0));
+            qp.at_most(&Lin { terms: vec![(n - 1, 1.0), (end_slack, -1.0)], constant: 0.0 }, end_target + tol);
+            qp.at_most(&Lin { terms: vec![(n - 1, -1.0), (end_slack, -1.0)], constant: 0.0 }, tol - end_target);
+            qp.at_most(&Lin { terms: vec![(end_slack, -1.0)], constant: 0.0 }, 0.0);
             qp.penalty(end_slack, 0.0, cfg.end_weight);
         }
-        qp.at_most(&Lin { terms: vec![(end_slack, -1.0)], constant: 0.0 }, 0.0);
         let x = qp.solve(cfg.max_solver_iterations)?;
         if x.iter().any(|v| !v.is_finite()) {
             return None;
         }
         // The end slack is a cost, not a violated limit.
-        let slack = x[T..end_slack].iter().any(|&v| v > 0.01);
-        let x = &x[..T];
+        let slack = envelope_active || x[3 * n..end_slack].iter().any(|&v| v > 0.01);
+        // Output steps: within QP step k the acceleration A[k] is constant from speed V[k−1].
+        let mut s = Vec::with_capacity(T);
+        for k in 0..n {
+            let (start, v_start) = if k == 0 { (s0, v0) } else { (x[k - 1], x[speed_var + k - 1]) };
+            let a = x[accel_var + k];
+            for sub in 1..=m {
+                let t = sub as f64 * STEP_S;
+                s.push(start + v_start * t + 0.5 * a * t * t);
+            }
+        }
         // The interior-point solution meets `v ≥ 0` only to its tolerance; make it exact.
-        let mut s = x[..T].to_vec();
         let mut prev = s0;
         for v in s.iter_mut() {
             *v = v.max(prev);
@@ -749,8 +787,9 @@ mod tests {
         for p in &out.poses {
             assert!(p.x as f64 + cfg.ego_front_length <= rear - cfg.stop_gap + 0.05, "{p:?}");
         }
-        // Braking all the way down (the jerk cost may leave a crawl at the horizon's end).
-        assert!(out.poses[T - 1].speed < 2.5, "{:?}", out.poses[T - 1]);
+        // Braking all the way down (the jerk cost may leave a crawl at the horizon's end:
+        // 2.55 m/s on the 0.2 s grid, below 2.5 on the 0.1 s one).
+        assert!(out.poses[T - 1].speed < 3.0, "{:?}", out.poses[T - 1]);
         assert!(out.poses.windows(2).skip(30).all(|w| w[1].speed <= w[0].speed + 0.05));
         // The same car one lane over is no obstacle.
         let mut beside = plan_at(10.0, 0.0);
@@ -761,8 +800,35 @@ mod tests {
         close.neighbors.push(stopped_car(12.0));
         let out = pp.process(&f, &close);
         assert_eq!(out.outcome, Outcome::Optimised);
-        assert!(out.poses.iter().all(|p| p.acceleration >= -4.01));
+        assert!(
+            out.poses.iter().all(|p| p.acceleration >= -4.01),
+            "{:?}",
+            out.poses.iter().map(|p| p.acceleration).collect::<Vec<_>>()
+        );
         assert!(pp.counters().slack_active >= 1);
+    }
+
+    #[test]
+    fn the_coarse_qp_grid_gives_the_fine_grids_motion() {
+        let f = straight_frame(8.0, 15.0);
+        let mut stop = plan_at(10.0, 0.0);
+        stop.neighbors.push(stopped_car(60.0));
+        for plan in [plan_at(10.0, 0.0), stop] {
+            let run = |qp_substeps: usize| {
+                let mut pp = PostProcessor::new(PostProcessConfig { qp_substeps, ..PostProcessConfig::default() });
+                let out = pp.process(&f, &plan);
+                assert_eq!(out.outcome, Outcome::Optimised);
+                out.poses
+            };
+            let (fine, coarse) = (run(1), run(2));
+            for (a, b) in fine.iter().zip(&coarse) {
+                assert!((a.x - b.x).abs() < 1.0 && (a.speed - b.speed).abs() < 0.5, "{a:?} vs {b:?}");
+                assert!(b.acceleration >= -4.01 && b.acceleration <= 2.41, "{b:?}");
+            }
+        }
+        // A grid that does not divide the plan is refused (comfortable stop, counted).
+        let mut pp = PostProcessor::new(PostProcessConfig { qp_substeps: 3, ..PostProcessConfig::default() });
+        assert_eq!(pp.process(&f, &plan_at(10.0, 0.0)).outcome, Outcome::Fallback);
     }
 
     #[test]

@@ -99,7 +99,7 @@ impl Default for FitConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum FitError {
-    #[error("unknown preset {0:?} (expected cpu-default, paper or tiny)")]
+    #[error("unknown preset {0:?} (expected cpu-default, cpu-small, paper or tiny)")]
     Preset(String),
     #[error("{what} must be positive")]
     Zero { what: &'static str },
@@ -128,6 +128,7 @@ impl FitConfig {
     pub fn model_config(&self) -> Result<GameFormerConfig, FitError> {
         let base = match self.preset.as_str() {
             "cpu-default" | "cpu_default" => GameFormerConfig::cpu_default(),
+            "cpu-small" | "cpu_small" => GameFormerConfig::cpu_small(),
             "paper" => GameFormerConfig::paper(),
             "tiny" => GameFormerConfig::tiny(),
             other => return Err(FitError::Preset(other.into())),

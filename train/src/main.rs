@@ -58,7 +58,7 @@ struct FitArgs {
     /// TOML file with [`FitConfig`] keys; flags below override it.
     #[arg(long)]
     config_file: Option<PathBuf>,
-    /// Network preset: cpu-default, paper or tiny.
+    /// Network preset: cpu-default, cpu-small, paper or tiny.
     #[arg(long)]
     config: Option<String>,
     #[arg(long)]

@@ -115,6 +115,22 @@ impl GameFormerConfig {
         }
     }
 
+    /// A narrower real-time configuration for a tick well inside 15 ms on one core: the
+    /// structure of [`Self::cpu_default`] at width 64 (the agent LSTMs, the fusion layers and
+    /// the map point nets scale with the square of the width), map point nets 32 → 64.
+    pub fn cpu_small() -> Self {
+        Self {
+            d_model: 64,
+            heads: 4,
+            ffn_dim: 128,
+            map_mlp_dims: [32, 64],
+            gmm_hidden: 192,
+            score_hidden: 32,
+            plan_hidden: 128,
+            ..Self::cpu_default()
+        }
+    }
+
     /// A very small configuration for tests (same structure, every width tiny).
     pub fn tiny() -> Self {
         Self {

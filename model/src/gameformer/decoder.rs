@@ -11,7 +11,7 @@
 //! the keys and mask, so here all `N·M` queries go through one call: same result, one launch.
 
 use asyncdriver_protocol::dims::STEP_S;
-use candle_core::{D, IndexOp, Module, ModuleT, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, D, DType, IndexOp, Layout, Module, ModuleT, Result, Shape, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 
 use super::config::GameFormerConfig;
@@ -182,6 +182,10 @@ impl FutureEncoder {
     /// atan2(dy, max(dx, 1 mm)). Gradients flow back into the previous level's trajectories, as
     /// in AsyncDriver's copy (upstream GameFormer detaches them).
     pub fn forward(&self, trajectories: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let untracked = [trajectories, current, self.fc1.weight(), self.fc2.weight()].iter().all(|x| !x.track_op());
+        if untracked && trajectories.device().is_cpu() && trajectories.dtype() == DType::F32 {
+            return self.forward_inference(trajectories, current);
+        }
         let (b, n, m, t, _) = trajectories.dims5()?;
         let start = current.reshape((b, n, 1, 1, 2))?.broadcast_as((b, n, m, 1, 2))?;
         let with_start = Tensor::cat(&[&start, trajectories], 3)?;
@@ -200,6 +204,73 @@ impl FutureEncoder {
             Some(bias) => pooled.broadcast_add(bias),
             None => Ok(pooled),
         }
+    }
+}
+
+impl FutureEncoder {
+    /// [`Self::forward`] when nothing needs a gradient, on the CPU: the per-step states are
+    /// made in one loop (instead of about forty tensor ops for the differences and the
+    /// polynomial arctangent) and the max over time reads the projection in place. Same
+    /// function; `atan` from the standard library (within 1e-6 of the polynomial).
+    fn forward_inference(&self, trajectories: &Tensor, current: &Tensor) -> Result<Tensor> {
+        let (b, n, m, t, c) = trajectories.dims5()?;
+        if c != 2 {
+            candle_core::bail!("future encoder: {c} channels, expected x, y");
+        }
+        let traj: Vec<f32> = trajectories.flatten_all()?.to_vec1()?;
+        let start: Vec<f32> = current.flatten_all()?.to_vec1()?;
+        let mut states = Vec::with_capacity(b * n * m * t * Self::STATE_CHANNELS);
+        let (step, min_dx) = (STEP_S as f32, MIN_HEADING_DX_M as f32);
+        for (row, xy) in traj.chunks_exact(t * 2).enumerate() {
+            let agent = row / m;
+            let (mut px, mut py) = (start[agent * 2], start[agent * 2 + 1]);
+            for p in xy.chunks_exact(2) {
+                let (dx, dy) = (p[0] - px, p[1] - py);
+                states.extend_from_slice(&[p[0], p[1], (dy / dx.max(min_dx)).atan(), dx / step, dy / step]);
+                (px, py) = (p[0], p[1]);
+            }
+        }
+        let states = Tensor::from_vec(states, (b * n * m * t, Self::STATE_CHANNELS), trajectories.device())?;
+        let hidden = self.fc1.forward(&states)?.relu()?;
+        let projected = hidden.matmul(&self.fc2.weight().t()?)?;
+        let pooled = projected.apply_op1_no_bwd(&MaxOverSteps { steps: t })?.reshape((b, n, m, ()))?;
+        match self.fc2.bias() {
+            Some(bias) => pooled.broadcast_add(bias),
+            None => Ok(pooled),
+        }
+    }
+}
+
+/// `(R·steps, D)` → `(R, D)`: the max over each run of `steps` consecutive rows (f32, CPU).
+struct MaxOverSteps {
+    steps: usize,
+}
+
+impl CustomOp1 for MaxOverSteps {
+    fn name(&self) -> &'static str {
+        "max-over-steps"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (rows, d) = layout.shape().dims2()?;
+        let Some((lo, hi)) = layout.contiguous_offsets() else {
+            candle_core::bail!("max-over-steps: input is not contiguous");
+        };
+        if self.steps == 0 || !rows.is_multiple_of(self.steps) {
+            candle_core::bail!("max-over-steps: {rows} rows are not runs of {}", self.steps);
+        }
+        let xs = &storage.as_slice::<f32>()?[lo..hi];
+        let mut out = Vec::with_capacity(rows / self.steps * d);
+        for run in xs.chunks_exact(self.steps * d) {
+            let mut best = run[..d].to_vec();
+            for row in run[d..].chunks_exact(d) {
+                for (b, x) in best.iter_mut().zip(row) {
+                    *b = b.max(*x);
+                }
+            }
+            out.extend_from_slice(&best);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows / self.steps, d))))
     }
 }
 

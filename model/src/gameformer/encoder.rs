@@ -84,6 +84,48 @@ impl VectorMapEncoder {
             .reshape((b, e * groups))?;
         Ok((tokens, mask))
     }
+
+    /// Batch of one: the groups that [`Self::forward_t`] does not mask (every point has
+    /// x ≠ 0), as indices `element·(P/group) + k`, in order; plus `always` when given (the
+    /// planner's first route token, which is never masked).
+    pub fn unmasked_groups(&self, xs: &Tensor, always: Option<u32>) -> Result<Vec<u32>> {
+        let (b, e, p, _) = xs.dims4()?;
+        if b != 1 {
+            candle_core::bail!("unmasked_groups: batch of {b}, expected 1");
+        }
+        let x: Vec<f32> = xs.i((0, .., .., dims::polyline::X))?.flatten_all()?.to_vec1()?;
+        let groups = (e * p / self.group) as u32;
+        Ok((0..groups)
+            .filter(|&g| {
+                Some(g) == always || {
+                    let start = g as usize * self.group;
+                    x[start..start + self.group].iter().all(|v| *v != 0.0)
+                }
+            })
+            .collect())
+    }
+
+    /// Batch of one, inference: the tokens of `groups` only (from [`Self::unmasked_groups`]),
+    /// `(1, E, P, D)` → `(1, G, d)`, equal to those rows of [`Self::forward_t`]'s tokens. The
+    /// masked groups are never looked at by the attention that follows, so skipping them saves
+    /// their MLP and their keys without changing any unmasked output.
+    pub fn forward_groups(&self, xs: &Tensor, groups: &[u32]) -> Result<Tensor> {
+        let (_, e, p, c) = xs.dims4()?;
+        let per_element = p / self.group;
+        let d = self.position.dim(1)?;
+        let dev = xs.device();
+        let index = Tensor::from_slice(groups, groups.len(), dev)?;
+        let position_index: Vec<u32> = groups.iter().map(|g| g % per_element as u32).collect();
+        let position = self
+            .position
+            .reshape((per_element, self.group, d))?
+            .index_select(&Tensor::from_vec(position_index, groups.len(), dev)?, 0)?;
+        let points = xs.reshape((e * per_element, self.group, c))?.index_select(&index, 0)?;
+        let h = linear_nd(&self.fc1, &points)?.relu()?;
+        let h = linear_nd(&self.fc2, &h)?.relu()?;
+        let h = (linear_nd(&self.fc3, &h)? + position)?;
+        h.max(1)?.unsqueeze(0)
+    }
 }
 
 /// `nn.TransformerEncoderLayer` (post-norm, GELU, dropout): `x = LN(x + Drop(SA(x)))`,
@@ -195,6 +237,82 @@ impl Encoder {
         let bias = mask_bias(&mask)?;
         for layer in &self.layers {
             encoding = layer.forward_t(&encoding, &bias, train)?;
+        }
+        Ok(EncoderOutput { current_states, encoding, mask })
+    }
+
+    /// `(N, T, C)` neighbour histories → `(N, d)`, running the LSTM once for all empty slots
+    /// (every value 0): its output on a zero history is the same for each of them, so it is
+    /// computed on one row and copied (same values as encoding every slot).
+    fn encode_neighbor_slots(&self, neighbors: &Tensor) -> Result<Tensor> {
+        let (n, t, c) = neighbors.dims3()?;
+        let values: Vec<f32> = neighbors.flatten_all()?.to_vec1()?;
+        let mut rows: Vec<u32> = Vec::with_capacity(n);
+        let mut empty_row = None;
+        let mut source = Vec::with_capacity(n);
+        for slot in 0..n {
+            let empty = values[slot * t * c..(slot + 1) * t * c].iter().all(|v| *v == 0.0);
+            if empty && let Some(row) = empty_row {
+                source.push(row);
+                continue;
+            }
+            let row = rows.len() as u32;
+            rows.push(slot as u32);
+            if empty {
+                empty_row = Some(row);
+            }
+            source.push(row);
+        }
+        if rows.len() == n {
+            return self.agent_encoder.forward(neighbors);
+        }
+        let dev = neighbors.device();
+        let encoded = self
+            .agent_encoder
+            .forward(&neighbors.index_select(&Tensor::from_vec(rows.clone(), rows.len(), dev)?, 0)?)?;
+        encoded.index_select(&Tensor::from_vec(source, n, dev)?, 0)
+    }
+
+    /// Batch of one, inference: as [`Self::forward_t`] without dropout, but the masked map
+    /// tokens are left out of the encoding (`(1, 21 + G, d)`, mask `(1, 21 + G)`). Actor tokens
+    /// all stay, in place, because the decoder reads the first agents by position. Every
+    /// unmasked token gets the value it has in the full encoding (up to summation order).
+    pub fn forward_unmasked(
+        &self,
+        ego: &Tensor,
+        neighbors: &Tensor,
+        lanes: &Tensor,
+        crosswalks: &Tensor,
+    ) -> Result<EncoderOutput> {
+        let _span = tracing::trace_span!("gameformer_encoder", unmasked = true).entered();
+        let (b, n, t, c) = neighbors.dims4()?;
+        if b != 1 {
+            candle_core::bail!("forward_unmasked: batch of {b}, expected 1");
+        }
+        let encoded_ego = self.ego_encoder.forward(ego)?.unsqueeze(1)?;
+        let encoded_neighbors = self.encode_neighbor_slots(&neighbors.reshape((n, t, c))?)?.unsqueeze(0)?;
+        let mut tokens = vec![encoded_ego, encoded_neighbors];
+
+        let ego_now = ego.i((.., t - 1, ..ACTOR_STATE_CHANNELS))?.unsqueeze(1)?;
+        let neighbors_now = neighbors.i((.., .., t - 1, ..ACTOR_STATE_CHANNELS))?;
+        let current_states = Tensor::cat(&[&ego_now, &neighbors_now], 1)?.contiguous()?;
+        let neighbor_mask = neighbors_now.sum(D::Minus1)?.eq(0.0)?.to_dtype(DType::F32)?;
+        let ego_mask = Tensor::zeros((1, 1), DType::F32, ego.device())?;
+
+        let mut map_tokens = 0;
+        for (encoder, xs) in [(&self.lane_encoder, lanes), (&self.crosswalk_encoder, crosswalks)] {
+            let groups = encoder.unmasked_groups(xs, None)?;
+            if !groups.is_empty() {
+                map_tokens += groups.len();
+                tokens.push(encoder.forward_groups(xs, &groups)?);
+            }
+        }
+        let mut encoding = Tensor::cat(&tokens, 1)?;
+        let map_mask = Tensor::zeros((1, map_tokens), DType::F32, ego.device())?;
+        let mask = Tensor::cat(&[&ego_mask, &neighbor_mask, &map_mask], 1)?.to_dtype(encoding.dtype())?;
+        let bias = mask_bias(&mask)?;
+        for layer in &self.layers {
+            encoding = layer.forward_t(&encoding, &bias, false)?;
         }
         Ok(EncoderOutput { current_states, encoding, mask })
     }

@@ -118,6 +118,119 @@ impl CustomOp3 for LstmCell {
     }
 }
 
+/// Inference: one layer's whole recurrence in plain loops, for weights that need no
+/// gradient. `x_gates (T, N, 4h)` (input projection plus both biases), `w_hh_t (h, 4h)`
+/// row-major → the last hidden state `(N, h)` and, when `keep_seq`, every step's `(T, N, h)`.
+///
+/// With tensor ops every step is a small matmul that re-packs the recurrent weights plus a
+/// handful of launches; here a step is a register-blocked pass over the weights and the cell
+/// update reads the gates where they were summed.
+fn recurrence(x_gates: &[f32], w_hh_t: &[f32], t: usize, n: usize, h: usize, keep_seq: bool) -> (Vec<f32>, Vec<f32>) {
+    // Hidden states padded to whole row blocks (the padding rows stay zero).
+    let padded = n.div_ceil(ROW_BLOCK) * ROW_BLOCK;
+    let mut hs = vec![0f32; padded * h];
+    let mut cs = vec![0f32; n * h];
+    let mut gates = vec![0f32; n * 4 * h];
+    let mut seq = Vec::with_capacity(if keep_seq { t * n * h } else { 0 });
+    for step in 0..t {
+        gates.copy_from_slice(&x_gates[step * n * 4 * h..(step + 1) * n * 4 * h]);
+        if step > 0 {
+            add_recurrent_gates(&hs, w_hh_t, n, h, &mut gates);
+        }
+        for row in 0..n {
+            let g = &gates[row * 4 * h..(row + 1) * 4 * h];
+            for j in 0..h {
+                let i = sigmoid(g[j]);
+                let f = sigmoid(g[h + j]);
+                let cell = fast_tanh(g[2 * h + j]);
+                let o = sigmoid(g[3 * h + j]);
+                let c = f * cs[row * h + j] + i * cell;
+                cs[row * h + j] = c;
+                hs[row * h + j] = o * fast_tanh(c);
+            }
+        }
+        if keep_seq {
+            seq.extend_from_slice(&hs[..n * h]);
+        }
+    }
+    hs.truncate(n * h);
+    (hs, seq)
+}
+
+/// Rows of the hidden state that share one pass over the weights.
+const ROW_BLOCK: usize = 4;
+/// Gate columns per register tile (two 256-bit registers of f32).
+const COL_BLOCK: usize = 16;
+
+/// `gates[r, j] += Σ_k hs[r, k] · w_t[k, j]` for `r < n`; `hs` holds `n` rounded up to
+/// [`ROW_BLOCK`] rows. Uses AVX2 + FMA where the CPU has them.
+fn add_recurrent_gates(hs: &[f32], w_t: &[f32], n: usize, h: usize, gates: &mut [f32]) {
+    let g = 4 * h;
+    assert!(hs.len() >= n.div_ceil(ROW_BLOCK) * ROW_BLOCK * h && w_t.len() == h * g && gates.len() >= n * g);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked above) and the lengths were checked.
+        unsafe { add_recurrent_gates_fma(hs, w_t, n, h, gates) };
+        return;
+    }
+    for r in 0..n {
+        for k in 0..h {
+            let x = hs[r * h + k];
+            for (gate, w) in gates[r * g..(r + 1) * g].iter_mut().zip(&w_t[k * g..(k + 1) * g]) {
+                *gate += x * w;
+            }
+        }
+    }
+}
+
+/// A 4-row × 16-column tile of gates in eight registers per pass over `k`, as a GEMM
+/// micro-kernel, without packing (the weights are already laid out as `(h, 4h)`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn add_recurrent_gates_fma(hs: &[f32], w_t: &[f32], n: usize, h: usize, gates: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let g = 4 * h;
+    let tiles = g / COL_BLOCK;
+    let (hp, wp) = (hs.as_ptr(), w_t.as_ptr());
+    for r0 in (0..n).step_by(ROW_BLOCK) {
+        let rows = ROW_BLOCK.min(n - r0);
+        for tile in 0..tiles {
+            let j = tile * COL_BLOCK;
+            let mut acc = [[_mm256_setzero_ps(); 2]; ROW_BLOCK];
+            for k in 0..h {
+                // SAFETY: k < h, j + 16 ≤ g, r0 + r < padded rows: inside the checked lengths.
+                let (w0, w1) = unsafe { (_mm256_loadu_ps(wp.add(k * g + j)), _mm256_loadu_ps(wp.add(k * g + j + 8))) };
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let x = _mm256_set1_ps(unsafe { *hp.add((r0 + r) * h + k) });
+                    acc_r[0] = _mm256_fmadd_ps(x, w0, acc_r[0]);
+                    acc_r[1] = _mm256_fmadd_ps(x, w1, acc_r[1]);
+                }
+            }
+            for (r, acc_r) in acc.iter().enumerate().take(rows) {
+                let out = &mut gates[(r0 + r) * g + j..(r0 + r) * g + j + COL_BLOCK];
+                let mut sums = [0f32; COL_BLOCK];
+                // SAFETY: `sums` holds 16 f32.
+                unsafe {
+                    _mm256_storeu_ps(sums.as_mut_ptr(), acc_r[0]);
+                    _mm256_storeu_ps(sums.as_mut_ptr().add(8), acc_r[1]);
+                }
+                for (o, s) in out.iter_mut().zip(sums) {
+                    *o += s;
+                }
+            }
+        }
+        // Columns beyond the last whole tile.
+        for r in r0..r0 + rows {
+            for k in 0..h {
+                let x = hs[r * h + k];
+                for jj in tiles * COL_BLOCK..g {
+                    gates[r * g + jj] += x * w_t[k * g + jj];
+                }
+            }
+        }
+    }
+}
+
 /// One cell update with tensor ops only (any device, any float dtype).
 fn cell_ops(xg: &Tensor, hg: &Tensor, c_prev: &Tensor) -> Result<(Tensor, Tensor)> {
     let h = c_prev.dim(1)?;
@@ -143,6 +256,9 @@ pub struct Lstm {
 
 #[derive(Debug, Clone)]
 struct LstmLayer {
+    /// `(h, 4h)` row-major copy of the transposed recurrent weights for the inference kernel,
+    /// when the weights are plain tensors (loaded for inference, not trainable variables).
+    w_hh_rows: Option<std::sync::Arc<Vec<f32>>>,
     /// `(D_in, 4h)`, a transposed view of the `(4h, D_in)` variable (shares its storage, so an
     /// optimiser's in-place update is seen).
     w_ih_t: Tensor,
@@ -165,7 +281,12 @@ impl Lstm {
                 let w_hh = vb.get_with_hints((4 * hidden, hidden), &format!("weight_hh_l{k}"), init)?;
                 let b_ih = vb.get_with_hints(4 * hidden, &format!("bias_ih_l{k}"), init)?;
                 let b_hh = vb.get_with_hints(4 * hidden, &format!("bias_hh_l{k}"), init)?;
-                Ok(LstmLayer { w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
+                let w_hh_rows = if w_hh.is_variable() || !w_hh.device().is_cpu() || w_hh.dtype() != DType::F32 {
+                    None
+                } else {
+                    Some(std::sync::Arc::new(w_hh.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?))
+                };
+                Ok(LstmLayer { w_hh_rows, w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
             })
             .collect::<Result<Vec<_>>>()?;
         if layers.is_empty() {
@@ -189,6 +310,17 @@ impl Lstm {
             // Input gates of every step in one matmul: (T, N, 4h).
             let x_gates =
                 seq.reshape((t * n, d_in))?.matmul(&layer.w_ih_t)?.broadcast_add(&bias)?.reshape((t, n, 4 * h_dim))?;
+            // The plain-loop recurrence when nothing needs a gradient (weights loaded for
+            // inference, an input that is not tracked).
+            if let (Some(w_hh), false, true, false) = (&layer.w_hh_rows, self.force_ops, fused, xs.track_op()) {
+                let x_gates = x_gates.flatten_all()?.to_vec1::<f32>()?;
+                let (last, outputs) = recurrence(&x_gates, w_hh, t, n, h_dim, keep_seq);
+                h = Tensor::from_vec(last, (n, h_dim), xs.device())?;
+                if keep_seq {
+                    seq = Tensor::from_vec(outputs, (t, n, h_dim), xs.device())?;
+                }
+                continue;
+            }
             h = Tensor::zeros((n, h_dim), xs.dtype(), xs.device())?;
             let mut c = h.clone();
             let mut outputs = Vec::with_capacity(if keep_seq { t } else { 0 });
@@ -253,6 +385,29 @@ mod tests {
             let h = lstm.forward_last(&Tensor::new(&[[[x]]], &dev).unwrap()).unwrap();
             let got = h.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
             assert!((got - expected).abs() < 1e-6, "force_ops {force_ops}: {got} vs {expected}");
+        }
+    }
+
+    #[test]
+    fn inference_kernel_matches_the_tensor_path() {
+        // Widths with and without a remainder of the 8-lane chunks, rows with and without a
+        // remainder of the 4-row blocks.
+        for (input, hidden, rows) in [(11, 16, 6), (3, 5, 4), (7, 20, 1)] {
+            let dev = Device::Cpu;
+            let vm = VarMap::new();
+            let trained = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), input, hidden, 2).unwrap();
+            // The same weights as plain tensors, as a safetensors checkpoint would give them.
+            let plain: std::collections::HashMap<String, Tensor> =
+                vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+            let inference = Lstm::load(VarBuilder::from_tensors(plain, DType::F32, &dev), input, hidden, 2).unwrap();
+            assert!(inference.layers.iter().all(|l| l.w_hh_rows.is_some()));
+            assert!(trained.layers.iter().all(|l| l.w_hh_rows.is_none()));
+            let x = Tensor::randn(0f32, 1.0, (rows, 9, input), &dev).unwrap();
+            let a = trained.forward_last(&x).unwrap();
+            let b = inference.forward_last(&x).unwrap();
+            let diff =
+                (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "({input}, {hidden}, {rows}): {diff}");
         }
     }
 

@@ -4,8 +4,8 @@ use candle_core::{IndexOp, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::GameFormerConfig;
-use super::decoder::Decoder;
-use super::encoder::Encoder;
+use super::decoder::{Decoder, LevelOutput};
+use super::encoder::{Encoder, EncoderOutput};
 use super::injection::AdaptiveInjection;
 use super::inputs::SceneInputs;
 use super::planner::NeuralPlanner;
@@ -79,6 +79,46 @@ impl GameFormer {
     /// injection (no LLM, or its feature too old). `train` enables dropout.
     pub fn forward_t(&self, inputs: &SceneInputs, feature: Option<&Tensor>, train: bool) -> Result<GameFormerOutput> {
         let _span = tracing::debug_span!("gameformer_forward").entered();
+        self.check_inputs(inputs, feature)?;
+        let enc = self.encoder.forward_t(
+            &inputs.ego_past,
+            &inputs.neighbors_past,
+            &inputs.lanes,
+            &inputs.crosswalks,
+            train,
+        )?;
+        let levels = self.decoder.forward_t(&enc.current_states, &enc.encoding, &enc.mask, feature, train)?;
+        let plan = self.planner.forward_t(&Self::ego_content(&levels)?, &inputs.route_lanes, feature, train)?;
+        Ok(Self::output(levels, plan))
+    }
+
+    /// Inference on a batch of one, first half: the scene encoding with the masked map tokens
+    /// left out ([`Encoder::forward_unmasked`]). With [`Self::decode_unmasked`] it gives
+    /// [`Self::forward_t`]`(…, false)`'s outputs up to summation order, at a cost that grows
+    /// with the map elements present instead of the padded maximum.
+    pub fn encode_unmasked(&self, inputs: &SceneInputs, feature: Option<&Tensor>) -> Result<EncoderOutput> {
+        let b = self.check_inputs(inputs, feature)?;
+        if b != 1 {
+            candle_core::bail!("encode_unmasked: batch of {b}, expected 1");
+        }
+        self.encoder.forward_unmasked(&inputs.ego_past, &inputs.neighbors_past, &inputs.lanes, &inputs.crosswalks)
+    }
+
+    /// Inference on a batch of one, second half: decoder levels and the planning head (masked
+    /// route tokens left out) on [`Self::encode_unmasked`]'s encoding.
+    pub fn decode_unmasked(
+        &self,
+        enc: &EncoderOutput,
+        inputs: &SceneInputs,
+        feature: Option<&Tensor>,
+    ) -> Result<GameFormerOutput> {
+        let levels = self.decoder.forward_t(&enc.current_states, &enc.encoding, &enc.mask, feature, false)?;
+        let plan = self.planner.forward_unmasked(&Self::ego_content(&levels)?, &inputs.route_lanes, feature)?;
+        Ok(Self::output(levels, plan))
+    }
+
+    /// Checks the input shapes and the feature's against the batch; returns the batch size.
+    fn check_inputs(&self, inputs: &SceneInputs, feature: Option<&Tensor>) -> Result<usize> {
         let b = inputs.check_shapes()?;
         if let Some(f) = feature {
             let (fb, _, fd) = f.dims3()?;
@@ -90,25 +130,24 @@ impl GameFormer {
                 );
             }
         }
-        let enc = self.encoder.forward_t(
-            &inputs.ego_past,
-            &inputs.neighbors_past,
-            &inputs.lanes,
-            &inputs.crosswalks,
-            train,
-        )?;
-        let levels = self.decoder.forward_t(&enc.current_states, &enc.encoding, &enc.mask, feature, train)?;
-        let ego_content = match levels.last() {
-            Some(last) => last.content.i((.., EGO_AGENT))?,
+        Ok(b)
+    }
+
+    /// The ego's content of the last level, `(B, M, d)`.
+    fn ego_content(levels: &[LevelOutput]) -> Result<Tensor> {
+        match levels.last() {
+            Some(last) => last.content.i((.., EGO_AGENT)),
             None => candle_core::bail!("decoder returned no level"),
-        };
-        let plan = self.planner.forward_t(&ego_content, &inputs.route_lanes, feature, train)?;
-        Ok(GameFormerOutput {
+        }
+    }
+
+    fn output(levels: Vec<LevelOutput>, plan: Tensor) -> GameFormerOutput {
+        GameFormerOutput {
             levels: levels
                 .into_iter()
                 .map(|l| LevelPrediction { trajectories: l.trajectories, scores: l.scores })
                 .collect(),
             plan,
-        })
+        }
     }
 }

@@ -68,4 +68,22 @@ impl NeuralPlanner {
         let fused = Tensor::cat(&[&env, &route_encoding], D::Minus1)?.squeeze(1)?;
         self.plan_decoder.forward_t(&fused, train)?.reshape((b, self.future_steps, PLAN_CHANNELS))
     }
+
+    /// Batch of one, inference: as [`Self::forward_t`] without dropout, with the masked route
+    /// tokens left out (same plan up to summation order).
+    pub fn forward_unmasked(
+        &self,
+        ego_content: &Tensor,
+        route_lanes: &Tensor,
+        feature: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let _span = tracing::trace_span!("gameformer_planner", unmasked = true).entered();
+        let groups = self.route_encoder.unmasked_groups(route_lanes, Some(0))?;
+        let route = self.route_encoder.forward_groups(route_lanes, &groups)?;
+        let mask = Tensor::zeros((1, groups.len()), route.dtype(), route.device())?;
+        let env = ego_content.max_keepdim(1)?;
+        let route_encoding = self.route_fusion.forward_t(&env, &route, &mask, feature, false)?;
+        let fused = Tensor::cat(&[&env, &route_encoding], D::Minus1)?.squeeze(1)?;
+        self.plan_decoder.forward_t(&fused, false)?.reshape((1, self.future_steps, PLAN_CHANNELS))
+    }
 }

@@ -279,3 +279,66 @@ fn thirty_adamw_steps_overfit_two_scenes() {
     let (ade, _) = loss::plan_displacement_errors(&out.plan, &targets.ego_future).unwrap();
     assert!(ade.is_finite());
 }
+
+#[test]
+fn unmasked_inference_equals_the_full_forward() {
+    let dev = Device::Cpu;
+    let cfg = GameFormerConfig::tiny();
+    let vm = VarMap::new();
+    let model = GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg).unwrap();
+    set_gates(&vm, 0.3);
+    for seed in [3, 11] {
+        let (mut frame, _, _) = synthetic_scene(seed);
+        // A lane with one missing point masks one of its groups only; a route lane that
+        // starts with a missing point masks the first route token, which the planner keeps.
+        frame.map_lanes[2][13][lane::X] = 0.0;
+        frame.route_lanes[0][0][polyline::X] = 0.0;
+        let inputs = SceneInputs::from_frame(&frame, &dev).unwrap();
+        let f = feature(&cfg, 1, 1, &dev);
+        for feature in [None, Some(&f)] {
+            let full = model.forward_t(&inputs, feature, false).unwrap();
+            let enc = model.encode_unmasked(&inputs, feature).unwrap();
+            // 21 actors + 5 lanes × 5 groups + 4 of the broken lane's + 3 crosswalk groups.
+            assert_eq!(enc.encoding.dim(1).unwrap(), 21 + 5 * 5 + 4 + 3);
+            let fast = model.decode_unmasked(&enc, &inputs, feature).unwrap();
+            let diff = outputs_diff(&fast, &full);
+            assert!(diff < 1e-4, "seed {seed}: {diff}");
+        }
+    }
+    // A scene without any map element still encodes (actors only).
+    let (mut frame, _, _) = synthetic_scene(5);
+    frame.map_lanes.as_flattened_mut().as_flattened_mut().fill(0.0);
+    frame.map_crosswalks.as_flattened_mut().as_flattened_mut().fill(0.0);
+    let inputs = SceneInputs::from_frame(&frame, &dev).unwrap();
+    let full = model.forward_t(&inputs, None, false).unwrap();
+    let enc = model.encode_unmasked(&inputs, None).unwrap();
+    assert_eq!(enc.encoding.dim(1).unwrap(), 21);
+    assert!(outputs_diff(&model.decode_unmasked(&enc, &inputs, None).unwrap(), &full) < 1e-4);
+    // Batches of more than one take the full path only.
+    let (two, _) = batch(&[1, 2], &dev);
+    assert!(model.encode_unmasked(&two, None).is_err());
+}
+
+#[test]
+fn inference_kernels_match_the_training_path() {
+    // The same weights as trainable variables (tensor-op paths) and as plain tensors, as a
+    // safetensors checkpoint gives them (LSTM recurrence and future-encoder kernels).
+    let dev = Device::Cpu;
+    let cfg = GameFormerConfig { d_model: 24, heads: 2, ..GameFormerConfig::tiny() };
+    let vm = VarMap::new();
+    let trainable = GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg).unwrap();
+    set_gates(&vm, 0.2);
+    let plain: std::collections::HashMap<String, Tensor> =
+        vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    let inference = GameFormer::load(VarBuilder::from_tensors(plain, DType::F32, &dev), &cfg).unwrap();
+    let f = feature(&cfg, 1, 1, &dev);
+    for seed in [4, 9] {
+        let (inputs, _) = batch(&[seed], &dev);
+        let reference = trainable.forward_t(&inputs, Some(&f), false).unwrap();
+        let full = inference.forward_t(&inputs, Some(&f), false).unwrap();
+        assert!(outputs_diff(&full, &reference) < 1e-4, "seed {seed}: {}", outputs_diff(&full, &reference));
+        let enc = inference.encode_unmasked(&inputs, Some(&f)).unwrap();
+        let fast = inference.decode_unmasked(&enc, &inputs, Some(&f)).unwrap();
+        assert!(outputs_diff(&fast, &reference) < 1e-4, "seed {seed}: {}", outputs_diff(&fast, &reference));
+    }
+}

@@ -320,7 +320,8 @@ impl Daemon {
         match planned {
             Ok(net) => {
                 self.stats.stage(Stage::Inputs, Duration::from_micros(net.timing.inputs_us as u64));
-                self.stats.stage(Stage::Network, Duration::from_micros(net.timing.forward_us as u64));
+                self.stats.stage(Stage::Encode, Duration::from_micros(net.timing.encode_us as u64));
+                self.stats.stage(Stage::Decode, Duration::from_micros(net.timing.decode_us as u64));
                 out.timing.preprocess_us = us_u32(feature_us).saturating_add(net.timing.inputs_us);
                 out.timing.inference_us = net.timing.forward_us;
                 if let (Some((_, seq, age)), true) = (&feature, net.used_feature) {

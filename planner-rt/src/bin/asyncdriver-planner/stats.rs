@@ -79,8 +79,10 @@ pub enum Stage {
     FeatureRead,
     /// SceneFrame (and feature) → tensors.
     Inputs,
-    /// The network's forward pass.
-    Network,
+    /// The network's scene encoder.
+    Encode,
+    /// The network's decoder levels and planning head.
+    Decode,
     /// Path projection and speed profile.
     PostProcess,
     /// The trajectory validator and the protocol check.
@@ -90,14 +92,22 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 6] =
-        [Stage::FeatureRead, Stage::Inputs, Stage::Network, Stage::PostProcess, Stage::Validate, Stage::Publish];
+    pub const ALL: [Stage; 7] = [
+        Stage::FeatureRead,
+        Stage::Inputs,
+        Stage::Encode,
+        Stage::Decode,
+        Stage::PostProcess,
+        Stage::Validate,
+        Stage::Publish,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
             Stage::FeatureRead => "feature_read",
             Stage::Inputs => "inputs",
-            Stage::Network => "network",
+            Stage::Encode => "encode",
+            Stage::Decode => "decode",
             Stage::PostProcess => "postprocess",
             Stage::Validate => "validate",
             Stage::Publish => "publish",
@@ -171,7 +181,7 @@ pub struct DaemonStats {
     pub idle_slots: u64,
     pub skipped_slots: u64,
     pub tick: Histogram,
-    pub stages: [Histogram; 6],
+    pub stages: [Histogram; Stage::ALL.len()],
     /// Age of the injected feature.
     pub feature_age: Histogram,
     pub last_error: String,
@@ -270,12 +280,12 @@ mod tests {
         let mut s = DaemonStats { ticks: 3, injected: 1, ..DaemonStats::default() };
         s.not_injected[Rejection::Stale.index()] = 2;
         s.fallbacks[Fallback::Stopped as usize] = 1;
-        s.stage(Stage::Network, Duration::from_millis(4));
+        s.stage(Stage::Encode, Duration::from_millis(4));
         let v = s.to_json("lock-step", "fresh", 100, 1.0);
         assert_eq!(v["not_injected"]["stale"], 2);
         assert_eq!(v["not_injected"]["total"], 2);
         assert_eq!(v["fallbacks"]["comfortable_stop"], 1);
-        assert!(v["stage_ms"]["network"]["p50"].as_f64().unwrap() > 3.9);
+        assert!(v["stage_ms"]["encode"]["p50"].as_f64().unwrap() > 3.9);
         for st in Stage::ALL {
             assert!(v["stage_ms"][st.name()].is_object());
         }
