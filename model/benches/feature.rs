@@ -27,7 +27,7 @@ use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline};
 use candle_core::Device;
 
 const THREAD_COUNTS: [usize; 2] = [1, 2];
-const MAP_TOKEN_SWEEP: [usize; 4] = [0, 32, 64, 236];
+const MAP_TOKEN_SWEEP: [usize; 5] = [0, 16, 32, 64, 236];
 const CHILD_FLAG: &str = "--feature-bench-child";
 const WARMUPS: usize = 1;
 const RUNS: usize = 7;

@@ -13,7 +13,14 @@ fn pipeline() -> Option<&'static FeaturePipeline> {
     PIPELINE
         .get_or_init(|| {
             let path = model_for_tests().unwrap_or_else(|e| panic!("{e}"))?;
-            Some(FeaturePipeline::with_fresh_adapters(FeatureConfig::default(), &path, 11).unwrap())
+            Some(
+                FeaturePipeline::with_fresh_adapters(
+                    FeatureConfig { map_tokens: 32, ..FeatureConfig::default() },
+                    &path,
+                    11,
+                )
+                .unwrap(),
+            )
         })
         .as_ref()
 }

@@ -524,3 +524,31 @@ fn killed_planner_costs_misses_and_a_restarted_one_resumes() {
     assert!(resumed > 0, "the restarted planner answered nothing");
     assert!(used >= 10, "used {used}");
 }
+
+#[test]
+fn real_time_slots_lock_onto_the_frames_phase() {
+    // A bridge at the planner's rate: with the phase lock each frame is planned soon after
+    // it is published and answered before the next one, whatever the start phase.
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = unique_prefix("phase");
+    let mut world = World::new(&prefix);
+    let planner = spawn_planner(dir.path(), "planner", &prefix, &["--fresh-weights", "--mode", "real-time"]);
+    world.wait_for_planner(&planner);
+    let period = Duration::from_millis(100);
+    let start = Instant::now() + Duration::from_millis(37);
+    let mut answered = Vec::new();
+    for k in 0..30u32 {
+        let at = start + period * k;
+        std::thread::sleep(at.saturating_duration_since(Instant::now()));
+        let seq = world.publish(|_| {});
+        let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
+        answered.push(answer.map(|p| p.timing.scene_wait_us));
+    }
+    let (status, stats) = planner.stop();
+    assert!(status.success());
+    assert!(n(&stats, "real_time.phase_shifts") >= 1, "{stats:#}");
+    // After the first few frames (the lock needs one frame), nearly every frame is answered
+    // within its period, having waited a few milliseconds for its slot at most.
+    let late: Vec<_> = answered[5..].iter().filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
+    assert!(late.len() <= 2, "late or unanswered: {late:?} of {answered:?}");
+}

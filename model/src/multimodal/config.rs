@@ -39,7 +39,9 @@ impl From<WeightModeSetting> for WeightMode {
 pub struct FeatureConfig {
     /// Map tokens spliced after `<map>`, at most [`MAX_MAP_TOKENS`]. The first `map_tokens`
     /// valid scene tokens in scene order are kept (see [`super::scene_tokens`]); the paper uses
-    /// all 236. Default 32: on one core the refresh then stays within 250 ms (`benches/feature.rs`).
+    /// all 236. Default 16: each map token costs a position of the 30-layer LLM at every
+    /// refresh (about 3 ms on one core here), and with 16 the one-core refresh of the default
+    /// prompt (16 + 48 positions after the cached prefix) is measured in `benches/feature.rs`.
     pub map_tokens: usize,
     /// CPU threads of the LLM. candle reads `RAYON_NUM_THREADS` (per matmul, and rayon once per
     /// process), so the daemon must export this value before it starts any computation; the
@@ -56,7 +58,7 @@ pub struct FeatureConfig {
 impl Default for FeatureConfig {
     fn default() -> Self {
         Self {
-            map_tokens: 32,
+            map_tokens: 16,
             threads: 1,
             weight_mode: WeightModeSetting::F32,
             max_instruction_bytes: 512,

@@ -30,9 +30,11 @@ pub const ROLE_LINE: &str = "You are the driver of an autonomous car. You are gi
 pub const MAP_OPEN: &str = "<map>";
 /// Closes the map section; starts the suffix.
 pub const MAP_CLOSE: &str = "</map>";
-/// The task sentence after the navigation instructions.
-pub const TASK_LINE: &str = "Understand the environment and the navigation instructions, and predict the future \
-                             waypoints of the ego car.";
+/// The task sentence after the navigation instructions. Short on purpose: it comes after the
+/// map, so every token of it is recomputed at every refresh (the first wording, "Understand
+/// the environment and the navigation instructions, and predict the future waypoints of the
+/// ego car.", cost 15 tokens more, about 45 ms per refresh on one core).
+pub const TASK_LINE: &str = "Predict the ego car's future waypoints.";
 /// Used when the instruction text is empty or blank (the reference's empty-path fallback).
 pub const EMPTY_INSTRUCTION: &str = "Keep going.";
 /// The token whose hidden state is read out (see the module docs).

@@ -55,7 +55,8 @@ pub struct SceneTokenizer {
 pub struct MapEmbeddings {
     /// `(1, k, d_llm)`, `None` when k = 0 (`map_tokens = 0`).
     pub embeddings: Option<Tensor>,
-    /// Indices of the kept tokens among the encoder's 236.
+    /// Indices of the kept tokens in the encoder's unmasked encoding (the 21 actor slots, then
+    /// the unmasked map tokens in scene order).
     pub kept: Vec<u32>,
     /// Valid (unmasked) tokens the scene had.
     pub valid: usize,
@@ -82,12 +83,14 @@ impl SceneTokenizer {
 
     /// One scene (batch 1) → selected, adapted map embeddings.
     pub fn encode(&self, inputs: &SceneInputs) -> Result<MapEmbeddings> {
-        let out = self.encoder.forward_t(
+        // The masked map tokens are left out before the fusion layers (the unmasked ones get
+        // the values they have in the full encoding, and keep their order), so the cost
+        // follows the scene instead of the padded 236.
+        let out = self.encoder.forward_unmasked(
             &inputs.ego_past,
             &inputs.neighbors_past,
             &inputs.lanes,
             &inputs.crosswalks,
-            false,
         )?;
         let mask = out.mask.i(0)?.to_vec1::<f32>()?;
         let valid = mask.iter().filter(|m| **m == 0.0).count();

@@ -78,6 +78,12 @@ pub struct DaemonConfig {
     pub tick_budget_ms: u64,
     /// Real-time mode: the timer period (ms).
     pub period_ms: u64,
+    /// Real-time mode: slots follow the frames' phase (ms; 0 = a free-running timer). A frame
+    /// that waited longer than this since its publication moves the next slot earlier by the
+    /// excess, and a slot that finds no new frame polls this long for one before it counts
+    /// idle. With a bridge publishing at the planner's rate, each frame is then planned within
+    /// this margin of its arrival instead of anywhere up to a period late.
+    pub phase_lock_ms: u64,
     /// Lock-step mode: sleep between polls for a new frame (µs). The bridge does not notify,
     /// so the daemon polls; this bounds the latency it adds.
     pub poll_us: u64,
@@ -107,6 +113,7 @@ impl Default for DaemonConfig {
             expected_fingerprint: None,
             tick_budget_ms: 100,
             period_ms: 100,
+            phase_lock_ms: 3,
             poll_us: 500,
             health_period_ms: 1000,
             compute_threads: 1,

@@ -5,7 +5,10 @@
 //! between polls through the termination-aware [`wait_or_shutdown`]; that bounds the latency
 //! it adds to `poll_us`. Real-time: on a fixed `period_ms` timer, planning the newest frame
 //! if one arrived since the last plan (a slot without one is counted idle; slots lost to a
-//! long tick are counted skipped and the timer re-synchronises instead of bursting).
+//! long tick are counted skipped and the timer re-synchronises instead of bursting). With
+//! `phase_lock_ms` the slots follow the frames' phase: a frame that waited for its slot moves
+//! the next slot earlier (counted `phase_shifts`), so a bridge at the same rate gets each
+//! answer a tick's time after its frame, not up to a period later.
 //!
 //! **One tick** (each a `tracing` span): feature read (poll, copy, [`FeaturePolicy`]) →
 //! inputs → network → post-processing → validation (the library's [`TrajectoryValidator`]
@@ -176,6 +179,8 @@ impl Daemon {
 
     fn run_real_time(&mut self, ports: &mut Ports) {
         let period = Duration::from_millis(self.cfg.period_ms);
+        let lock = Duration::from_millis(self.cfg.phase_lock_ms).min(period / 2);
+        let poll = Duration::from_micros(self.cfg.poll_us).min(MAX_IDLE_SLEEP);
         let mut next = Instant::now() + period;
         loop {
             // Sleep to the slot boundary in short steps (watchdog, health, signals).
@@ -189,14 +194,33 @@ impl Daemon {
                     return;
                 }
             }
-            let read_at = Instant::now();
-            if self.poll_scene(ports) {
-                self.tick(ports, read_at);
+            let slot = Instant::now();
+            let mut fresh = self.poll_scene(ports);
+            // A frame due about now may still be on its way: wait the lock margin for it.
+            while !fresh && slot.elapsed() < lock {
+                if wait_or_shutdown(&ports.node, poll) == Wait::Shutdown {
+                    return;
+                }
+                fresh = self.poll_scene(ports);
+            }
+            next += period;
+            if fresh {
+                let lag = ports.scenes.latest().map(|f| unix_time_us().saturating_sub(f.timestamp_us));
+                self.tick(ports, Instant::now());
+                // The frame waited `lag` for this slot: move the next slot earlier so that it
+                // opens `lock` after the next frame is expected (never into the past).
+                if let Some(lag) = lag.map(Duration::from_micros)
+                    && lock > Duration::ZERO
+                    && lag > lock
+                    && lag < period
+                {
+                    next = (next - (lag - lock)).max(Instant::now());
+                    self.stats.phase_shifts += 1;
+                }
             } else {
                 self.stats.idle_slots += 1;
                 self.idle(ports);
             }
-            next += period;
             let now = Instant::now();
             if now >= next {
                 // A tick overran whole slots: count them and start afresh rather than burst.

@@ -69,6 +69,9 @@ struct Args {
     /// Real-time timer period (ms).
     #[arg(long)]
     period_ms: Option<u64>,
+    /// Real-time phase lock margin (ms; 0 = free-running timer).
+    #[arg(long)]
+    phase_lock_ms: Option<u64>,
     /// Lock-step poll interval (µs).
     #[arg(long)]
     poll_us: Option<u64>,
@@ -120,6 +123,9 @@ impl Args {
         }
         if let Some(v) = self.tick_budget_ms {
             c.tick_budget_ms = v;
+        }
+        if let Some(v) = self.phase_lock_ms {
+            c.phase_lock_ms = v;
         }
         if let Some(v) = self.period_ms {
             c.period_ms = v;

@@ -180,6 +180,8 @@ pub struct DaemonStats {
     /// Real-time mode: timer slots without a new frame, and slots lost to overruns.
     pub idle_slots: u64,
     pub skipped_slots: u64,
+    /// Real-time slots moved earlier to follow the frames' phase.
+    pub phase_shifts: u64,
     pub tick: Histogram,
     pub stages: [Histogram; Stage::ALL.len()],
     /// Age of the injected feature.
@@ -235,7 +237,11 @@ impl DaemonStats {
             "not_injected": not_injected,
             "frames": { "received": self.frames_received, "invalid": self.frames_invalid },
             "features": { "received": self.features_received, "invalid": self.features_invalid },
-            "real_time": { "idle_slots": self.idle_slots, "skipped_slots": self.skipped_slots },
+            "real_time": {
+                "idle_slots": self.idle_slots,
+                "skipped_slots": self.skipped_slots,
+                "phase_shifts": self.phase_shifts,
+            },
             "tick_ms": self.tick.summary(),
             "stage_ms": stage_ms,
             "feature_age_ms": { "p50": self.feature_age.quantile_ms(0.5), "p99": self.feature_age.quantile_ms(0.99) },
