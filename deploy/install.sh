@@ -66,11 +66,11 @@ for conf in "$repo"/deploy/config/*; do
         render "$conf" >"$dest"
     fi
 done
-# The planner's committed CPU-default checkpoint (planner.toml points at this copy).
-weights_src="$repo/planner-rt/weights/cpu-default"
+# The planner's committed real-time checkpoint (planner.toml points at this copy).
+weights_src="$repo/planner-rt/weights/cpu-small"
 if [[ -f "$weights_src/model.safetensors" ]]; then
-    install -d "$root$statedir/planner/cpu-default"
-    install -m 0644 "$weights_src"/* "$root$statedir/planner/cpu-default/"
+    install -d "$root$statedir/planner/cpu-small"
+    install -m 0644 "$weights_src"/* "$root$statedir/planner/cpu-small/"
 else
     echo "install: $weights_src/model.safetensors not found; the planner will not start without --weights" >&2
 fi

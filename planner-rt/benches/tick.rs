@@ -2,11 +2,11 @@
 //! same ticks, all in one run. Prints one table (p50/p99 in ms).
 //!
 //! `cargo bench -p asyncdriver-planner --bench tick [-- --scenarios N --stride K
-//! --weights planner-rt/weights/cpu-default/model.safetensors --configs trained,cpu_default]`
+//! --weights planner-rt/weights/cpu-small/model.safetensors --configs trained,cpu_default]`
 //!
 //! PDM-Closed drives the ego (so the frames are those of a sensible closed loop); at every
 //! `stride`-th tick the probe also builds the `SceneFrame` and runs, for each variant
-//! (`trained` when `--weights` is given, `cpu_default`/`paper` freshly initialised; each
+//! (`trained` when `--weights` is given, `cpu_small`/`cpu_default`/`paper` freshly initialised; each
 //! without and with a random 256-d feature), scene → inputs, the network (encoder, then the
 //! decoder and planning head) and post-processing (projection, speed QP, validation). The network's cost
 //! does not depend on the weights' values; the post-processor's does (it sees the network's
@@ -148,7 +148,11 @@ fn main() -> anyhow::Result<()> {
         // post-processor sees the plans it sees in closed loop.
         networks.push(("trained".to_string(), PlanningNetwork::load_with_injection(std::path::Path::new(path))?));
     }
-    for (cfg_name, cfg) in [("cpu_default", GameFormerConfig::cpu_default()), ("paper", GameFormerConfig::paper())] {
+    for (cfg_name, cfg) in [
+        ("cpu_small", GameFormerConfig::cpu_small()),
+        ("cpu_default", GameFormerConfig::cpu_default()),
+        ("paper", GameFormerConfig::paper()),
+    ] {
         networks.push((cfg_name.to_string(), PlanningNetwork::fresh(&cfg)?));
     }
     if let Some(only) = &only {

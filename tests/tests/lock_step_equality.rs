@@ -28,8 +28,8 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 use support::*;
 
-/// The committed CPU-default checkpoint (the daemon's default weights).
-const WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../planner-rt/weights/cpu-default/model.safetensors");
+/// The committed real-time checkpoint (the daemon's default weights).
+const WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../planner-rt/weights/cpu-small/model.safetensors");
 /// `TYPE:SEED` of the scenarios, and how many iterations of each run.
 const SCENARIOS: [(usize, u64); 2] = [(0, 1), (3, 2)];
 const ITERATIONS: usize = 25;

@@ -35,7 +35,7 @@ struct Args {
     /// GameFormerConfig file (JSON or TOML).
     #[arg(long, conflicts_with = "model_size")]
     model_config: Option<PathBuf>,
-    /// A shipped GameFormerConfig: paper, cpu_default or tiny.
+    /// A shipped GameFormerConfig: paper, cpu_default, cpu_small or tiny.
     #[arg(long)]
     model_size: Option<String>,
     /// Planner configuration (TOML: [postprocess], [validator]).
@@ -93,7 +93,7 @@ fn model_config(args: &Args) -> Result<Option<GameFormerConfig>> {
     match &args.model_size {
         Some(name) => match named_config(name) {
             Some(cfg) => Ok(Some(cfg)),
-            None => bail!("unknown --model-size {name:?} (paper, cpu_default, tiny)"),
+            None => bail!("unknown --model-size {name:?} (paper, cpu_default, cpu_small, tiny)"),
         },
         None => Ok(None),
     }

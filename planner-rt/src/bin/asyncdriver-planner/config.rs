@@ -45,6 +45,7 @@ pub enum FreshModel {
     /// The test-sized network (fast on any build).
     #[default]
     Tiny,
+    CpuSmall,
     CpuDefault,
     Paper,
 }
@@ -125,8 +126,10 @@ impl Default for DaemonConfig {
     }
 }
 
-/// The committed CPU-default checkpoint, resolved at build time.
-pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-default");
+/// The committed real-time checkpoint (the `cpu-small` preset), resolved at build time. The
+/// wider `weights/cpu-default` scores the same in closed loop (hard20 91.25 vs 91.18) at about
+/// twice the tick.
+pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-small");
 /// Overrides [`DEFAULT_WEIGHTS_DIR`].
 pub const WEIGHTS_ENV: &str = "ASYNCDRIVER_PLANNER_WEIGHTS";
 /// Weights file name inside a checkpoint directory.
@@ -215,7 +218,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/config/planner.toml");
         let mut shipped = DaemonConfig::from_file(&path).unwrap();
         // The installed copy of the committed weights (install.sh fills in @STATEDIR@).
-        assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-default")));
+        assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-small")));
         assert_eq!(shipped, DaemonConfig::default());
     }
 

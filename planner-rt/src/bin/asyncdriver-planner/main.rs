@@ -162,6 +162,7 @@ fn load_network(cfg: &DaemonConfig) -> Result<(PlanningNetwork, String)> {
     if cfg.fresh_weights {
         let base = match cfg.fresh_model {
             FreshModel::Tiny => GameFormerConfig::tiny(),
+            FreshModel::CpuSmall => GameFormerConfig::cpu_small(),
             FreshModel::CpuDefault => GameFormerConfig::cpu_default(),
             FreshModel::Paper => GameFormerConfig::paper(),
         };
