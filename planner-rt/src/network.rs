@@ -195,8 +195,16 @@ impl PlanningNetwork {
         cfg.validate().map_err(NetworkError::Config)?;
         let device = Device::Cpu;
         let vm = VarMap::new();
+        GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
+        // The initialised values as plain tensors, as a checkpoint would give them: trainable
+        // variables would send the forward through the tensor-op paths that keep gradients,
+        // not the inference kernels, and misstate the cost of a loaded network.
+        let plain: std::collections::HashMap<String, Tensor> = match vm.data().lock() {
+            Ok(vars) => vars.iter().map(|(name, var)| (name.clone(), var.as_tensor().detach())).collect(),
+            Err(_) => return Err(NetworkError::Build(candle_core::Error::Msg("variable map poisoned".into()))),
+        };
         let model =
-            GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
+            GameFormer::load(VarBuilder::from_tensors(plain, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
         tracing::warn!("GameFormer with freshly initialised weights: its plans are meaningless");
         Ok(Self { model, device, source: WeightSource::Fresh, initialised_injection: 0 })
     }
