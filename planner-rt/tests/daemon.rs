@@ -528,7 +528,8 @@ fn killed_planner_costs_misses_and_a_restarted_one_resumes() {
 #[test]
 fn real_time_slots_lock_onto_the_frames_phase() {
     // A bridge at the planner's rate: with the phase lock each frame is planned soon after
-    // it is published and answered before the next one, whatever the start phase.
+    // it is published and answered before the next one, whatever the start phase, and again
+    // after a pause.
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("phase");
     let mut world = World::new(&prefix);
@@ -544,11 +545,26 @@ fn real_time_slots_lock_onto_the_frames_phase() {
         let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
         answered.push(answer.map(|p| p.timing.scene_wait_us));
     }
+    // A pause (as between two scenarios), then frames at another phase: the first one is
+    // planned on arrival, not at a slot of the old phase.
+    std::thread::sleep(Duration::from_millis(430));
+    let mut after_pause = Vec::new();
+    let start = Instant::now();
+    for k in 0..5u32 {
+        let at = start + period * k;
+        std::thread::sleep(at.saturating_duration_since(Instant::now()));
+        let seq = world.publish(|_| {});
+        let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
+        after_pause.push(answer.map(|p| p.timing.scene_wait_us));
+    }
     let (status, stats) = planner.stop();
     assert!(status.success());
-    assert!(n(&stats, "real_time.phase_shifts") >= 1, "{stats:#}");
+    assert!(n(&stats, "real_time.phase_shifts") >= 2, "{stats:#}");
+    assert!(n(&stats, "real_time.idle_slots") >= 3, "{stats:#}");
     // After the first few frames (the lock needs one frame), nearly every frame is answered
     // within its period, having waited a few milliseconds for its slot at most.
     let late: Vec<_> = answered[5..].iter().filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
     assert!(late.len() <= 2, "late or unanswered: {late:?} of {answered:?}");
+    let late: Vec<_> = after_pause.iter().filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
+    assert!(late.len() <= 1, "after the pause, late or unanswered: {late:?} of {after_pause:?}");
 }

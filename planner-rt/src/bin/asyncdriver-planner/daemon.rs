@@ -7,8 +7,9 @@
 //! if one arrived since the last plan (a slot without one is counted idle; slots lost to a
 //! long tick are counted skipped and the timer re-synchronises instead of bursting). With
 //! `phase_lock_ms` the slots follow the frames' phase: a frame that waited for its slot moves
-//! the next slot earlier (counted `phase_shifts`), so a bridge at the same rate gets each
-//! answer a tick's time after its frame, not up to a period later.
+//! the next slot earlier, and after a slot without a frame the first frame to arrive opens a
+//! slot at once (both counted `phase_shifts`), so a bridge at the same rate gets each answer a
+//! tick's time after its frame, not up to a period later.
 //!
 //! **One tick** (each a `tracing` span): feature read (poll, copy, [`FeaturePolicy`]) →
 //! inputs → network → post-processing → validation (the library's [`TrajectoryValidator`]
@@ -182,20 +183,36 @@ impl Daemon {
         let lock = Duration::from_millis(self.cfg.phase_lock_ms).min(period / 2);
         let poll = Duration::from_micros(self.cfg.poll_us).min(MAX_IDLE_SLEEP);
         let mut next = Instant::now() + period;
+        // The last slot found no frame: the frames stopped or their phase is unknown (start,
+        // a pause between scenarios), so the first one to arrive opens a slot at once.
+        // (Only with the phase lock; without it the timer runs free.)
+        let locking = lock > Duration::ZERO;
+        let mut waiting_for_frames = locking;
         loop {
-            // Sleep to the slot boundary in short steps (watchdog, health, signals).
+            // Sleep to the slot boundary in short steps (watchdog, health, signals); while
+            // waiting for frames, poll for one at the poll interval instead.
+            let mut fresh = false;
             loop {
                 let now = Instant::now();
                 if now >= next {
                     break;
                 }
                 self.idle(ports);
-                if wait_or_shutdown(&ports.node, (next - now).min(MAX_IDLE_SLEEP)) == Wait::Shutdown {
+                let step = if waiting_for_frames { poll } else { MAX_IDLE_SLEEP };
+                if wait_or_shutdown(&ports.node, (next - now).min(step)) == Wait::Shutdown {
                     return;
+                }
+                if waiting_for_frames && self.poll_scene(ports) {
+                    fresh = true;
+                    next = Instant::now();
+                    self.stats.phase_shifts += 1;
+                    break;
                 }
             }
             let slot = Instant::now();
-            let mut fresh = self.poll_scene(ports);
+            if !fresh {
+                fresh = self.poll_scene(ports);
+            }
             // A frame due about now may still be on its way: wait the lock margin for it.
             while !fresh && slot.elapsed() < lock {
                 if wait_or_shutdown(&ports.node, poll) == Wait::Shutdown {
@@ -221,6 +238,7 @@ impl Daemon {
                 self.stats.idle_slots += 1;
                 self.idle(ports);
             }
+            waiting_for_frames = locking && !fresh;
             let now = Instant::now();
             if now >= next {
                 // A tick overran whole slots: count them and start afresh rather than burst.
