@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result, bail};
 use asyncdriver_planner::{PlannerConfig, PostProcessConfig, ValidatorConfig};
+use asyncdriver_protocol::dims::PLAN_POSES;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -161,6 +162,11 @@ impl DaemonConfig {
         if self.fresh_weights && self.weights.is_some() {
             bail!("weights and fresh_weights exclude each other");
         }
+        let substeps = self.postprocess.qp_substeps;
+        if substeps == 0 || !PLAN_POSES.is_multiple_of(substeps) {
+            // Every tick would fall back to a comfortable stop: refuse the file instead.
+            bail!("postprocess.qp_substeps must divide the plan's {PLAN_POSES} steps (got {substeps})");
+        }
         Ok(())
     }
 
@@ -231,5 +237,10 @@ mod tests {
         let bad = DaemonConfig { fresh_weights: true, ..file };
         assert!(bad.check().is_err());
         assert!(DaemonConfig { period_ms: 0, ..DaemonConfig::default() }.check().is_err());
+        let mut coarse = DaemonConfig::default();
+        for (substeps, ok) in [(1, true), (2, true), (4, true), (0, false), (3, false)] {
+            coarse.postprocess.qp_substeps = substeps;
+            assert_eq!(coarse.check().is_ok(), ok, "qp_substeps {substeps}");
+        }
     }
 }
