@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use asyncdriver_model::gameformer::layers::untracked_tensors;
 use asyncdriver_model::gameformer::model::EGO_AGENT;
 use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, SceneInputs, is_injection_variable};
 use asyncdriver_protocol::SceneFrame;
@@ -199,10 +200,7 @@ impl PlanningNetwork {
         // The initialised values as plain tensors, as a checkpoint would give them: trainable
         // variables would send the forward through the tensor-op paths that keep gradients,
         // not the inference kernels, and misstate the cost of a loaded network.
-        let plain: std::collections::HashMap<String, Tensor> = match vm.data().lock() {
-            Ok(vars) => vars.iter().map(|(name, var)| (name.clone(), var.as_tensor().detach())).collect(),
-            Err(_) => return Err(NetworkError::Build(candle_core::Error::Msg("variable map poisoned".into()))),
-        };
+        let plain = untracked_tensors(&vm).map_err(NetworkError::Build)?;
         let model =
             GameFormer::load(VarBuilder::from_tensors(plain, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
         tracing::warn!("GameFormer with freshly initialised weights: its plans are meaningless");

@@ -5,7 +5,8 @@
 //!    the network wants at each step, `s_net[k]`;
 //! 2. a QP over the arc lengths `S[k]` (every 0.2 s up to 8.0 s by default, see
 //!    [`PostProcessConfig::qp_substeps`]), with speeds and accelerations tied to
-//!    them by backward differences seeded with the frame's speed and acceleration. The cost
+//!    them (trapezoidal positions, constant acceleration within a step) and seeded with the
+//!    frame's speed and acceleration. The cost
 //!    follows the reference's speed planner: a pull of the speed towards the speed limit at the
 //!    network's arc lengths, acceleration and jerk, and optionally an end condition (the last
 //!    arc length within a tolerance of the network's) and step-by-step tracking of `s_net`
@@ -149,6 +150,13 @@ impl Default for PostProcessConfig {
             qp_substeps: 2,
             fallback_deceleration: 3.0,
         }
+    }
+}
+
+impl PostProcessConfig {
+    /// Steps of the speed QP, `None` when `qp_substeps` does not divide the plan's steps.
+    pub fn qp_steps(&self) -> Option<usize> {
+        (self.qp_substeps > 0 && T.is_multiple_of(self.qp_substeps)).then(|| T / self.qp_substeps)
     }
 }
 
@@ -555,12 +563,12 @@ impl PostProcessor {
         upper: &[f64],
     ) -> Option<(Vec<f64>, bool)> {
         let cfg = &self.config;
-        let m = cfg.qp_substeps.clamp(1, T);
-        if !T.is_multiple_of(m) {
-            tracing::warn!(qp_substeps = m, "qp_substeps does not divide the plan's steps");
+        let Some(n) = cfg.qp_steps() else {
+            tracing::warn!(qp_substeps = cfg.qp_substeps, "qp_substeps does not divide the plan's steps");
             return None;
-        }
-        let (n, dt) = (T / m, STEP_S * m as f64);
+        };
+        let m = cfg.qp_substeps;
+        let dt = STEP_S * m as f64;
         // Coarse step k ends at output step (k+1)·m − 1; limits and occupancy bounds are the
         // strictest over the output steps it covers.
         let strictest = |xs: &[f64], k: usize| xs[k * m..(k + 1) * m].iter().copied().fold(f64::INFINITY, f64::min);

@@ -535,28 +535,25 @@ fn real_time_slots_lock_onto_the_frames_phase() {
     let mut world = World::new(&prefix);
     let planner = spawn_planner(dir.path(), "planner", &prefix, &["--fresh-weights", "--mode", "real-time"]);
     world.wait_for_planner(&planner);
+    // `frames` frames at 10 Hz from `start`; per frame the answer's wait for its slot (µs), if
+    // the answer came within the frame's period.
     let period = Duration::from_millis(100);
-    let start = Instant::now() + Duration::from_millis(37);
-    let mut answered = Vec::new();
-    for k in 0..30u32 {
-        let at = start + period * k;
-        std::thread::sleep(at.saturating_duration_since(Instant::now()));
-        let seq = world.publish(|_| {});
-        let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
-        answered.push(answer.map(|p| p.timing.scene_wait_us));
-    }
+    let mut publish_at_10_hz = |start: Instant, frames: u32| -> Vec<Option<u32>> {
+        (0..frames)
+            .map(|k| {
+                let at = start + period * k;
+                std::thread::sleep(at.saturating_duration_since(Instant::now()));
+                let seq = world.publish(|_| {});
+                let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
+                answer.map(|p| p.timing.scene_wait_us)
+            })
+            .collect()
+    };
+    let answered = publish_at_10_hz(Instant::now() + Duration::from_millis(37), 30);
     // A pause (as between two scenarios), then frames at another phase: the first one is
     // planned on arrival, not at a slot of the old phase.
     std::thread::sleep(Duration::from_millis(430));
-    let mut after_pause = Vec::new();
-    let start = Instant::now();
-    for k in 0..5u32 {
-        let at = start + period * k;
-        std::thread::sleep(at.saturating_duration_since(Instant::now()));
-        let seq = world.publish(|_| {});
-        let answer = world.answer(seq, (at + period).saturating_duration_since(Instant::now()));
-        after_pause.push(answer.map(|p| p.timing.scene_wait_us));
-    }
+    let after_pause = publish_at_10_hz(Instant::now(), 5);
     let (status, stats) = planner.stop();
     assert!(status.success());
     assert!(n(&stats, "real_time.phase_shifts") >= 2, "{stats:#}");

@@ -205,9 +205,7 @@ impl FutureEncoder {
             None => Ok(pooled),
         }
     }
-}
 
-impl FutureEncoder {
     /// [`Self::forward`] when nothing needs a gradient, on the CPU: the per-step states are
     /// made in one loop (instead of about forty tensor ops for the differences and the
     /// polynomial arctangent) and the max over time reads the projection in place. Same

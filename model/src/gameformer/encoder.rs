@@ -217,23 +217,18 @@ impl Encoder {
         let (b, n, t, c) = neighbors.dims4()?;
         let encoded_ego = self.ego_encoder.forward(ego)?.unsqueeze(1)?;
         let encoded_neighbors = self.agent_encoder.forward(&neighbors.reshape((b * n, t, c))?)?.reshape((b, n, ()))?;
-        let actors = Tensor::cat(&[&encoded_ego, &encoded_neighbors], 1)?;
-
-        let ego_now = ego.i((.., t - 1, ..ACTOR_STATE_CHANNELS))?.unsqueeze(1)?;
-        let neighbors_now = neighbors.i((.., .., t - 1, ..ACTOR_STATE_CHANNELS))?;
-        let current_states = Tensor::cat(&[&ego_now, &neighbors_now], 1)?.contiguous()?;
-        let neighbor_mask = neighbors_now.sum(D::Minus1)?.eq(0.0)?.to_dtype(DType::F32)?;
-        let ego_mask = Tensor::zeros((b, 1), DType::F32, ego.device())?;
-
+        let (current_states, actor_mask) = actor_states(ego, neighbors)?;
         let (lane_tokens, lane_mask) = self.lane_encoder.forward_t(lanes, train)?;
         let (crosswalk_tokens, crosswalk_mask) = self.crosswalk_encoder.forward_t(crosswalks, train)?;
+        let encoding = Tensor::cat(&[&encoded_ego, &encoded_neighbors, &lane_tokens, &crosswalk_tokens], 1)?;
+        let mask =
+            Tensor::cat(&[&actor_mask, &lane_mask.to_dtype(DType::F32)?, &crosswalk_mask.to_dtype(DType::F32)?], 1)?;
+        self.fuse(current_states, encoding, mask, train)
+    }
 
-        let mut encoding = Tensor::cat(&[&actors, &lane_tokens, &crosswalk_tokens], 1)?;
-        let mask = Tensor::cat(
-            &[&ego_mask, &neighbor_mask, &lane_mask.to_dtype(DType::F32)?, &crosswalk_mask.to_dtype(DType::F32)?],
-            1,
-        )?
-        .to_dtype(encoding.dtype())?;
+    /// The fusion layers over `encoding (B, S, d)` with padding `mask (B, S)`.
+    fn fuse(&self, current_states: Tensor, mut encoding: Tensor, mask: Tensor, train: bool) -> Result<EncoderOutput> {
+        let mask = mask.to_dtype(encoding.dtype())?;
         let bias = mask_bias(&mask)?;
         for layer in &self.layers {
             encoding = layer.forward_t(&encoding, &bias, train)?;
@@ -267,9 +262,8 @@ impl Encoder {
             return self.agent_encoder.forward(neighbors);
         }
         let dev = neighbors.device();
-        let encoded = self
-            .agent_encoder
-            .forward(&neighbors.index_select(&Tensor::from_vec(rows.clone(), rows.len(), dev)?, 0)?)?;
+        let encoded =
+            self.agent_encoder.forward(&neighbors.index_select(&Tensor::from_slice(&rows, rows.len(), dev)?, 0)?)?;
         encoded.index_select(&Tensor::from_vec(source, n, dev)?, 0)
     }
 
@@ -292,13 +286,7 @@ impl Encoder {
         let encoded_ego = self.ego_encoder.forward(ego)?.unsqueeze(1)?;
         let encoded_neighbors = self.encode_neighbor_slots(&neighbors.reshape((n, t, c))?)?.unsqueeze(0)?;
         let mut tokens = vec![encoded_ego, encoded_neighbors];
-
-        let ego_now = ego.i((.., t - 1, ..ACTOR_STATE_CHANNELS))?.unsqueeze(1)?;
-        let neighbors_now = neighbors.i((.., .., t - 1, ..ACTOR_STATE_CHANNELS))?;
-        let current_states = Tensor::cat(&[&ego_now, &neighbors_now], 1)?.contiguous()?;
-        let neighbor_mask = neighbors_now.sum(D::Minus1)?.eq(0.0)?.to_dtype(DType::F32)?;
-        let ego_mask = Tensor::zeros((1, 1), DType::F32, ego.device())?;
-
+        let (current_states, actor_mask) = actor_states(ego, neighbors)?;
         let mut map_tokens = 0;
         for (encoder, xs) in [(&self.lane_encoder, lanes), (&self.crosswalk_encoder, crosswalks)] {
             let groups = encoder.unmasked_groups(xs, None)?;
@@ -307,15 +295,22 @@ impl Encoder {
                 tokens.push(encoder.forward_groups(xs, &groups)?);
             }
         }
-        let mut encoding = Tensor::cat(&tokens, 1)?;
         let map_mask = Tensor::zeros((1, map_tokens), DType::F32, ego.device())?;
-        let mask = Tensor::cat(&[&ego_mask, &neighbor_mask, &map_mask], 1)?.to_dtype(encoding.dtype())?;
-        let bias = mask_bias(&mask)?;
-        for layer in &self.layers {
-            encoding = layer.forward_t(&encoding, &bias, false)?;
-        }
-        Ok(EncoderOutput { current_states, encoding, mask })
+        let mask = Tensor::cat(&[&actor_mask, &map_mask], 1)?;
+        self.fuse(current_states, Tensor::cat(&tokens, 1)?, mask, false)
     }
+}
+
+/// ego `(B, T, 7)`, neighbours `(B, N, T, 11)` → current states `(B, 1 + N, 5)` and the actor
+/// padding mask `(B, 1 + N)` (f32, 1.0 = padding; see [`Encoder::forward_t`] for the rule).
+fn actor_states(ego: &Tensor, neighbors: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (b, _, t, _) = neighbors.dims4()?;
+    let ego_now = ego.i((.., t - 1, ..ACTOR_STATE_CHANNELS))?.unsqueeze(1)?;
+    let neighbors_now = neighbors.i((.., .., t - 1, ..ACTOR_STATE_CHANNELS))?;
+    let current_states = Tensor::cat(&[&ego_now, &neighbors_now], 1)?.contiguous()?;
+    let neighbor_mask = neighbors_now.sum(D::Minus1)?.eq(0.0)?.to_dtype(DType::F32)?;
+    let ego_mask = Tensor::zeros((b, 1), DType::F32, ego.device())?;
+    Ok((current_states, Tensor::cat(&[&ego_mask, &neighbor_mask], 1)?))
 }
 
 #[cfg(test)]

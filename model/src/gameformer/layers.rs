@@ -248,6 +248,14 @@ pub fn atan(z: &Tensor) -> Result<Tensor> {
     outside.where_cond(&outer, &inner)
 }
 
+/// The current values of `vm`'s variables as plain tensors (sharing their storage), as a
+/// safetensors checkpoint would give them: a network built from these takes the inference
+/// kernels, which run only for tensors that track no gradient.
+pub fn untracked_tensors(vm: &candle_nn::VarMap) -> Result<std::collections::HashMap<String, Tensor>> {
+    let vars = vm.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
+    Ok(vars.iter().map(|(name, var)| (name.clone(), var.as_tensor().detach())).collect())
+}
+
 /// A linear layer on any number of leading dimensions `(…, in)` → `(…, out)`, as one matmul.
 pub fn linear_nd(layer: &Linear, xs: &Tensor) -> Result<Tensor> {
     let dims = xs.dims();

@@ -173,10 +173,24 @@ fn add_recurrent_gates(hs: &[f32], w_t: &[f32], n: usize, h: usize, gates: &mut 
         unsafe { add_recurrent_gates_fma(hs, w_t, n, h, gates) };
         return;
     }
-    for r in 0..n {
+    add_gate_columns(hs, w_t, 0..n, 0..g, h, gates);
+}
+
+/// The plain loop of [`add_recurrent_gates`] for rows `rows` and gate columns `cols`.
+fn add_gate_columns(
+    hs: &[f32],
+    w_t: &[f32],
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+    h: usize,
+    gates: &mut [f32],
+) {
+    let g = 4 * h;
+    for r in rows {
         for k in 0..h {
             let x = hs[r * h + k];
-            for (gate, w) in gates[r * g..(r + 1) * g].iter_mut().zip(&w_t[k * g..(k + 1) * g]) {
+            let weights = &w_t[k * g + cols.start..k * g + cols.end];
+            for (gate, w) in gates[r * g + cols.start..r * g + cols.end].iter_mut().zip(weights) {
                 *gate += x * w;
             }
         }
@@ -220,14 +234,7 @@ unsafe fn add_recurrent_gates_fma(hs: &[f32], w_t: &[f32], n: usize, h: usize, g
             }
         }
         // Columns beyond the last whole tile.
-        for r in r0..r0 + rows {
-            for k in 0..h {
-                let x = hs[r * h + k];
-                for jj in tiles * COL_BLOCK..g {
-                    gates[r * g + jj] += x * w_t[k * g + jj];
-                }
-            }
-        }
+        add_gate_columns(hs, w_t, r0..r0 + rows, tiles * COL_BLOCK..g, h, gates);
     }
 }
 
@@ -258,7 +265,7 @@ pub struct Lstm {
 struct LstmLayer {
     /// `(h, 4h)` row-major copy of the transposed recurrent weights for the inference kernel,
     /// when the weights are plain tensors (loaded for inference, not trainable variables).
-    w_hh_rows: Option<std::sync::Arc<Vec<f32>>>,
+    w_hh_t_host: Option<std::sync::Arc<Vec<f32>>>,
     /// `(D_in, 4h)`, a transposed view of the `(4h, D_in)` variable (shares its storage, so an
     /// optimiser's in-place update is seen).
     w_ih_t: Tensor,
@@ -281,12 +288,13 @@ impl Lstm {
                 let w_hh = vb.get_with_hints((4 * hidden, hidden), &format!("weight_hh_l{k}"), init)?;
                 let b_ih = vb.get_with_hints(4 * hidden, &format!("bias_ih_l{k}"), init)?;
                 let b_hh = vb.get_with_hints(4 * hidden, &format!("bias_hh_l{k}"), init)?;
-                let w_hh_rows = if w_hh.is_variable() || !w_hh.device().is_cpu() || w_hh.dtype() != DType::F32 {
+                // Same condition as at run time: a tensor that tracks no op needs no gradient.
+                let w_hh_t_host = if w_hh.track_op() || !w_hh.device().is_cpu() || w_hh.dtype() != DType::F32 {
                     None
                 } else {
                     Some(std::sync::Arc::new(w_hh.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?))
                 };
-                Ok(LstmLayer { w_hh_rows, w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
+                Ok(LstmLayer { w_hh_t_host, w_ih_t: w_ih.t()?, w_hh_t: w_hh.t()?, b_ih, b_hh })
             })
             .collect::<Result<Vec<_>>>()?;
         if layers.is_empty() {
@@ -312,7 +320,7 @@ impl Lstm {
                 seq.reshape((t * n, d_in))?.matmul(&layer.w_ih_t)?.broadcast_add(&bias)?.reshape((t, n, 4 * h_dim))?;
             // The plain-loop recurrence when nothing needs a gradient (weights loaded for
             // inference, an input that is not tracked).
-            if let (Some(w_hh), false, true, false) = (&layer.w_hh_rows, self.force_ops, fused, xs.track_op()) {
+            if let Some(w_hh) = layer.w_hh_t_host.as_deref().filter(|_| fused && !xs.track_op()) {
                 let x_gates = x_gates.flatten_all()?.to_vec1::<f32>()?;
                 let (last, outputs) = recurrence(&x_gates, w_hh, t, n, h_dim, keep_seq);
                 h = Tensor::from_vec(last, (n, h_dim), xs.device())?;
@@ -397,11 +405,10 @@ mod tests {
             let vm = VarMap::new();
             let trained = Lstm::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), input, hidden, 2).unwrap();
             // The same weights as plain tensors, as a safetensors checkpoint would give them.
-            let plain: std::collections::HashMap<String, Tensor> =
-                vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+            let plain = super::super::layers::untracked_tensors(&vm).unwrap();
             let inference = Lstm::load(VarBuilder::from_tensors(plain, DType::F32, &dev), input, hidden, 2).unwrap();
-            assert!(inference.layers.iter().all(|l| l.w_hh_rows.is_some()));
-            assert!(trained.layers.iter().all(|l| l.w_hh_rows.is_none()));
+            assert!(inference.layers.iter().all(|l| l.w_hh_t_host.is_some()));
+            assert!(trained.layers.iter().all(|l| l.w_hh_t_host.is_none()));
             let x = Tensor::randn(0f32, 1.0, (rows, 9, input), &dev).unwrap();
             let a = trained.forward_last(&x).unwrap();
             let b = inference.forward_last(&x).unwrap();

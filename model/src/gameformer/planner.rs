@@ -63,10 +63,7 @@ impl NeuralPlanner {
         let (b, k) = mask.dims2()?;
         let first_valid = Tensor::zeros((b, 1), mask.dtype(), mask.device())?;
         let mask = Tensor::cat(&[&first_valid, &mask.i((.., 1..k))?], 1)?;
-        let env = ego_content.max_keepdim(1)?;
-        let route_encoding = self.route_fusion.forward_t(&env, &route, &mask, feature, train)?;
-        let fused = Tensor::cat(&[&env, &route_encoding], D::Minus1)?.squeeze(1)?;
-        self.plan_decoder.forward_t(&fused, train)?.reshape((b, self.future_steps, PLAN_CHANNELS))
+        self.plan(ego_content, &route, &mask, feature, train)
     }
 
     /// Batch of one, inference: as [`Self::forward_t`] without dropout, with the masked route
@@ -81,9 +78,23 @@ impl NeuralPlanner {
         let groups = self.route_encoder.unmasked_groups(route_lanes, Some(0))?;
         let route = self.route_encoder.forward_groups(route_lanes, &groups)?;
         let mask = Tensor::zeros((1, groups.len()), route.dtype(), route.device())?;
+        self.plan(ego_content, &route, &mask, feature, false)
+    }
+
+    /// Route cross-attention and the plan MLP: ego content `(B, M, d)`, route tokens
+    /// `(B, K, d)` with padding `mask (B, K)` → plan `(B, T, 2)`.
+    fn plan(
+        &self,
+        ego_content: &Tensor,
+        route: &Tensor,
+        mask: &Tensor,
+        feature: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let b = ego_content.dim(0)?;
         let env = ego_content.max_keepdim(1)?;
-        let route_encoding = self.route_fusion.forward_t(&env, &route, &mask, feature, false)?;
+        let route_encoding = self.route_fusion.forward_t(&env, route, mask, feature, train)?;
         let fused = Tensor::cat(&[&env, &route_encoding], D::Minus1)?.squeeze(1)?;
-        self.plan_decoder.forward_t(&fused, false)?.reshape((1, self.future_steps, PLAN_CHANNELS))
+        self.plan_decoder.forward_t(&fused, train)?.reshape((b, self.future_steps, PLAN_CHANNELS))
     }
 }

@@ -328,8 +328,7 @@ fn inference_kernels_match_the_training_path() {
     let vm = VarMap::new();
     let trainable = GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg).unwrap();
     set_gates(&vm, 0.2);
-    let plain: std::collections::HashMap<String, Tensor> =
-        vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    let plain = layers::untracked_tensors(&vm).unwrap();
     let inference = GameFormer::load(VarBuilder::from_tensors(plain, DType::F32, &dev), &cfg).unwrap();
     let f = feature(&cfg, 1, 1, &dev);
     for seed in [4, 9] {

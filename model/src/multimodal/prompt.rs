@@ -33,7 +33,8 @@ pub const MAP_CLOSE: &str = "</map>";
 /// The task sentence after the navigation instructions. Short on purpose: it comes after the
 /// map, so every token of it is recomputed at every refresh (the first wording, "Understand
 /// the environment and the navigation instructions, and predict the future waypoints of the
-/// ego car.", cost 15 tokens more, about 45 ms per refresh on one core).
+/// ego car.", cost 10 tokens more: 58 instead of 48 after the map, about 30 ms per refresh on one
+/// core).
 pub const TASK_LINE: &str = "Predict the ego car's future waypoints.";
 /// Used when the instruction text is empty or blank (the reference's empty-path fallback).
 pub const EMPTY_INSTRUCTION: &str = "Keep going.";

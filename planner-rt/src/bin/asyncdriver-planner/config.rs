@@ -162,10 +162,12 @@ impl DaemonConfig {
         if self.fresh_weights && self.weights.is_some() {
             bail!("weights and fresh_weights exclude each other");
         }
-        let substeps = self.postprocess.qp_substeps;
-        if substeps == 0 || !PLAN_POSES.is_multiple_of(substeps) {
+        if self.postprocess.qp_steps().is_none() {
             // Every tick would fall back to a comfortable stop: refuse the file instead.
-            bail!("postprocess.qp_substeps must divide the plan's {PLAN_POSES} steps (got {substeps})");
+            bail!(
+                "postprocess.qp_substeps must divide the plan's {PLAN_POSES} steps (got {})",
+                self.postprocess.qp_substeps
+            );
         }
         Ok(())
     }
