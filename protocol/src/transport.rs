@@ -380,7 +380,13 @@ impl<S: Service, T: Message> QueuePublisher<S, T> {
         }
     }
 
-    /// Sends a copy of `msg`; returns how many subscribers it was delivered to.
+    /// Sends a copy of `msg`; returns how many connected subscribers it was delivered to.
+    ///
+    /// A full subscriber fails the send with [`TransportError::Undeliverable`] after the
+    /// timeout (iceoryx2's `DiscardDataAndFail` reports `UnableToDeliver` when any receiver
+    /// missed the sample; the queue test shows it). `Ok(0)` is not a loss: no subscriber was
+    /// connected yet, and the sample waits in the history for the next one to connect. Whether
+    /// it arrived is what [`Self::wait_for_acks`] tells.
     pub fn send(&self, msg: &T) -> Result<usize, TransportError> {
         let sample = self.publisher.loan_uninit().map_err(|e| TransportError::Loan(format!("{e:?}")))?;
         let started = Instant::now();

@@ -12,9 +12,14 @@
 //! bincode, LZ4-compressed with its size prepended (`lz4_flex::compress_prepend_size`). The
 //! blobs stay compressed in memory during training (a frame is 85 KiB raw, mostly zero padding).
 //!
+//! Augmentation: with [`DatasetSpec::augment`] set, training samples may get one extra copy with
+//! the ego's state perturbed ([`crate::augment`]); such a sample records its offset in
+//! [`Sample::perturbation`]. Validation samples are never perturbed.
+//!
 //! Seeds: training scenarios use their own base seed ([`DEFAULT_BASE_SEED`]) and skip every
 //! `(type, seed)` of the evaluation splits (`random20`, `hard20`, `hard20_candidates`).
 
+use crate::augment::{AugmentError, AugmentSpec, shift_pose};
 use crate::labels::{RawAlignmentLabels, alignment_labels};
 use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::{MAX_NEIGHBORS, PLAN_POSES};
@@ -25,7 +30,7 @@ use asyncdriver_sim::planner::PlannerInput;
 use asyncdriver_sim::scenario::{Scenario, ScenarioType};
 use asyncdriver_sim::scenarios::splits::load_split;
 use asyncdriver_sim::scenarios::{self, mix64};
-use asyncdriver_sim::state::{TrackedObject, VehicleParameters};
+use asyncdriver_sim::state::{EgoState, TrackedObject, VehicleParameters};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
@@ -40,7 +45,8 @@ pub const HISTORY_STATES: usize = scenarios::T0_INDEX + 1;
 /// Base seed of the training scenarios (distinct from every evaluation split's base).
 pub const DEFAULT_BASE_SEED: u64 = 0x0A5D_7A1E;
 /// Version of the shard and manifest layout.
-pub const DATASET_FORMAT_VERSION: u32 = 1;
+/// (2: [`Sample::perturbation`] and [`DatasetSpec::augment`].)
+pub const DATASET_FORMAT_VERSION: u32 = 2;
 /// First bytes of every shard file.
 pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 /// Evaluation splits whose scenarios never enter training.
@@ -62,6 +68,8 @@ pub enum DatasetError {
     Manifest { path: PathBuf, source: serde_json::Error },
     #[error("{path}: dataset format {found}, expected {DATASET_FORMAT_VERSION}")]
     Version { path: PathBuf, found: u32 },
+    #[error(transparent)]
+    Augment(#[from] AugmentError),
     #[error("evaluation split {name}: {reason}")]
     Split { name: String, reason: String },
 }
@@ -91,6 +99,9 @@ pub struct Sample {
     /// The routing-instruction label from the expert's next 8 s (`ins_wo_stop` form).
     pub instruction: String,
     pub labels: RawAlignmentLabels,
+    /// The ego-state offset `(dx, dy, dθ)` of a perturbed copy, in the expert's frame at the
+    /// current state (`None` for a sample of the logged expert).
+    pub perturbation: Option<[f32; 3]>,
 }
 
 impl Sample {
@@ -225,41 +236,102 @@ pub fn sample_steps(sc: &Scenario, stride: usize) -> Vec<usize> {
     (sc.t0_index..=last).step_by(stride).collect()
 }
 
-/// Cuts the samples of one scenario (see [`sample_steps`]).
-pub fn scenario_samples(sc: &Scenario, seed: u64, stride: usize, obs: &ObservationConfig) -> Vec<Sample> {
+/// Cuts the samples of one scenario (see [`sample_steps`]); with `augment`, each step may also
+/// give a perturbed copy right after its logged sample.
+pub fn scenario_samples(
+    sc: &Scenario,
+    seed: u64,
+    stride: usize,
+    obs: &ObservationConfig,
+    augment: Option<&AugmentSpec>,
+) -> Vec<Sample> {
     let _span = tracing::debug_span!("scenario_samples", scenario = %sc.name).entered();
-    let vehicle = VehicleParameters::PACIFICA;
-    let builder = ObservationBuilder::new(&sc.map, &sc.route_roadblocks, obs.clone());
-    let objects: Vec<Vec<TrackedObject>> = (0..sc.log_len()).map(|s| sc.objects_at(s)).collect();
-    let track_index: HashMap<u32, usize> = sc.agents.iter().enumerate().map(|(i, a)| (a.id, i)).collect();
-    let ty = sc.scenario_type.map_or(u8::MAX, |t| t.id() as u8);
+    let cutter = SampleCutter::new(sc, seed, obs);
     let mut out = Vec::new();
     for step in sample_steps(sc, stride) {
+        out.push(cutter.cut(step, None));
+        if let Some(offset) = augment.and_then(|a| a.draw(seed, step).map(|o| (a, o))) {
+            out.push(cutter.cut(step, Some(offset)));
+        }
+    }
+    out
+}
+
+/// What every sample of one scenario shares.
+struct SampleCutter<'a> {
+    sc: &'a Scenario,
+    seed: u64,
+    vehicle: VehicleParameters,
+    builder: ObservationBuilder<'a>,
+    objects: Vec<Vec<TrackedObject>>,
+    track_index: HashMap<u32, usize>,
+    scenario_type: u8,
+}
+
+impl<'a> SampleCutter<'a> {
+    fn new(sc: &'a Scenario, seed: u64, obs: &ObservationConfig) -> Self {
+        Self {
+            sc,
+            seed,
+            vehicle: VehicleParameters::PACIFICA,
+            builder: ObservationBuilder::new(&sc.map, &sc.route_roadblocks, obs.clone()),
+            objects: (0..sc.log_len()).map(|s| sc.objects_at(s)).collect(),
+            track_index: sc.agents.iter().enumerate().map(|(i, a)| (a.id, i)).collect(),
+            scenario_type: sc.scenario_type.map_or(u8::MAX, |t| t.id() as u8),
+        }
+    }
+
+    /// The sample at log step `step`: the logged expert's, or with `perturbed` the copy whose ego
+    /// is moved by the offset (history and target blended as [`crate::augment`] describes).
+    fn cut(&self, step: usize, perturbed: Option<(&AugmentSpec, Pose)>) -> Sample {
+        let sc = self.sc;
         let first = step.saturating_sub(HISTORY_STATES - 1);
+        let expert_anchor = sc.ego[step].rear_axle;
+        let ego_history: Vec<EgoState> = match perturbed {
+            None => sc.ego[first..=step].to_vec(),
+            Some((spec, offset)) => sc.ego[first..=step]
+                .iter()
+                .map(|e| {
+                    let w = spec.history_weight(sc.ego[step].time_s - e.time_s);
+                    EgoState { rear_axle: shift_pose(&expert_anchor, &offset, w, &e.rear_axle), ..*e }
+                })
+                .collect(),
+        };
         let lights = sc.lights_at(step);
         let input = PlannerInput {
             iteration: step - sc.t0_index,
-            ego_history: &sc.ego[first..=step],
-            object_history: &objects[first..=step],
+            ego_history: &ego_history,
+            object_history: &self.objects[first..=step],
             traffic_lights: &lights,
             map: &sc.map,
             route_roadblocks: &sc.route_roadblocks,
-            vehicle,
+            vehicle: self.vehicle,
         };
         let mut frame = SceneFrame::boxed_zeroed();
-        let ids = builder.fill_with_track_ids(&input, &mut frame);
-        let anchor = sc.ego[step].rear_axle;
+        let ids = self.builder.fill_with_track_ids(&input, &mut frame);
+        // The frame the sample is expressed in: the (possibly perturbed) current rear axle.
+        let anchor = ego_history[ego_history.len() - 1].rear_axle;
 
-        let future_poses: Vec<Pose> =
-            sc.ego[step + 1..=step + FUTURE_STEPS].iter().map(|e| anchor.to_local(&e.rear_axle)).collect();
-        let ego_future = future_poses.iter().map(|p| [p.x as f32, p.y as f32, p.heading as f32]).collect();
+        let expert_future = &sc.ego[step + 1..=step + FUTURE_STEPS];
+        let expert_local: Vec<Pose> = expert_future.iter().map(|e| expert_anchor.to_local(&e.rear_axle)).collect();
+        let ego_future = match perturbed {
+            None => expert_local.iter().map(|p| [p.x as f32, p.y as f32, p.heading as f32]).collect(),
+            Some((spec, offset)) => expert_future
+                .iter()
+                .map(|e| {
+                    let w = spec.future_weight(e.time_s - sc.ego[step].time_s);
+                    let p = anchor.to_local(&shift_pose(&expert_anchor, &offset, w, &e.rear_axle));
+                    [p.x as f32, p.y as f32, p.heading as f32]
+                })
+                .collect(),
+        };
 
         let rows = (frame.neighbor_count as usize).min(PREDICTED_NEIGHBORS).min(MAX_NEIGHBORS);
         let neighbor_track_ids = ids[..rows].to_vec();
         let mut neighbors_future = vec![[0f32; 3]; rows * FUTURE_STEPS];
         let mut neighbors_future_valid = vec![false; rows * FUTURE_STEPS];
         for (r, id) in neighbor_track_ids.iter().enumerate() {
-            let Some(track) = track_index.get(id).map(|&i| &sc.agents[i]) else { continue };
+            let Some(track) = self.track_index.get(id).map(|&i| &sc.agents[i]) else { continue };
             for k in 0..FUTURE_STEPS {
                 if let Some(state) = track.states.get(step + 1 + k).copied().flatten() {
                     let p = anchor.to_local(&state.center);
@@ -268,10 +340,10 @@ pub fn scenario_samples(sc: &Scenario, seed: u64, stride: usize, obs: &Observati
                 }
             }
         }
-        out.push(Sample {
+        Sample {
             scenario: sc.name.clone(),
-            scenario_type: ty,
-            seed,
+            scenario_type: self.scenario_type,
+            seed: self.seed,
             log_step: step as u32,
             frame,
             ego_future,
@@ -279,11 +351,12 @@ pub fn scenario_samples(sc: &Scenario, seed: u64, stride: usize, obs: &Observati
             neighbor_track_ids,
             neighbors_future,
             neighbors_future_valid,
-            instruction: instruction_label_from_future(&future_poses).to_text(),
-            labels: alignment_labels(sc, step, &vehicle),
-        });
+            // Labels describe what the expert did, perturbed or not.
+            instruction: instruction_label_from_future(&expert_local).to_text(),
+            labels: alignment_labels(sc, step, &self.vehicle),
+            perturbation: perturbed.map(|(_, o)| [o.x as f32, o.y as f32, o.heading as f32]),
+        }
     }
-    out
 }
 
 /// What [`build_dataset`] is asked for.
@@ -295,6 +368,9 @@ pub struct DatasetSpec {
     /// Every `val_every`-th scenario of a type is validation (10 → 90/10).
     pub val_every: usize,
     pub samples_per_shard: usize,
+    /// Perturbed copies of training samples (`None`: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<AugmentSpec>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -307,6 +383,9 @@ pub struct ShardEntry {
 pub struct PartManifest {
     pub scenarios: usize,
     pub samples: usize,
+    /// Of [`Self::samples`], the perturbed copies.
+    #[serde(default)]
+    pub perturbed: usize,
     pub shards: Vec<ShardEntry>,
 }
 
@@ -391,8 +470,9 @@ impl ShardWriter {
         }
     }
 
-    fn push(&mut self, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
+    fn push(&mut self, blobs: Vec<Vec<u8>>, perturbed: usize) -> Result<(), DatasetError> {
         self.manifest.scenarios += 1;
+        self.manifest.perturbed += perturbed;
         self.pending.extend(blobs);
         while self.pending.len() >= self.per_shard {
             let rest = self.pending.split_off(self.per_shard);
@@ -421,8 +501,9 @@ impl ShardWriter {
     }
 }
 
-/// One scenario's samples, each bincode-encoded, or the error that stopped its encoding.
-type EncodedSamples = Result<Vec<Vec<u8>>, DatasetError>;
+/// One scenario's samples, each bincode-encoded, and how many of them are perturbed copies; or
+/// the error that stopped their encoding.
+type EncodedSamples = Result<(Vec<Vec<u8>>, usize), DatasetError>;
 
 /// Generates the planned scenarios (rayon, in chunks so memory stays bounded and the output
 /// order is deterministic), cuts their samples and writes shards and the manifest to `dir`.
@@ -433,6 +514,9 @@ pub fn build_dataset(
     excluded: &HashSet<(ScenarioType, u64)>,
     progress: &(dyn Fn(&ScenarioRecord) + Sync),
 ) -> Result<Manifest, DatasetError> {
+    if let Some(a) = &spec.augment {
+        a.validate()?;
+    }
     std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io { path: dir.to_path_buf(), source })?;
     let (plan, excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
     let obs = ObservationConfig::training();
@@ -446,13 +530,15 @@ pub fn build_dataset(
             .map(|p| {
                 let (blobs, error) = match scenarios::generate(p.scenario_type, p.seed) {
                     Ok(sc) => {
-                        let blobs: Result<Vec<_>, _> =
-                            scenario_samples(&sc, p.seed, spec.stride, &obs).iter().map(encode_sample).collect();
-                        (blobs, None)
+                        let augment = spec.augment.as_ref().filter(|_| p.part == Part::Train);
+                        let samples = scenario_samples(&sc, p.seed, spec.stride, &obs, augment);
+                        let perturbed = samples.iter().filter(|s| s.perturbation.is_some()).count();
+                        let blobs: Result<Vec<_>, _> = samples.iter().map(encode_sample).collect();
+                        (blobs.map(|b| (b, perturbed)), None)
                     }
-                    Err(e) => (Ok(Vec::new()), Some(e.to_string())),
+                    Err(e) => (Ok((Vec::new(), 0)), Some(e.to_string())),
                 };
-                let samples = blobs.as_ref().map_or(0, |b| b.len());
+                let samples = blobs.as_ref().map_or(0, |(b, _)| b.len());
                 let record =
                     ScenarioRecord { scenario_type: p.scenario_type, seed: p.seed, part: p.part, samples, error };
                 progress(&record);
@@ -460,11 +546,11 @@ pub fn build_dataset(
             })
             .collect();
         for (record, blobs) in results {
-            let blobs = blobs?;
+            let (blobs, perturbed) = blobs?;
             if record.error.is_none() {
                 match record.part {
-                    Part::Train => train.push(blobs)?,
-                    Part::Val => val.push(blobs)?,
+                    Part::Train => train.push(blobs, perturbed)?,
+                    Part::Val => val.push(blobs, perturbed)?,
                 }
             }
             records.push(record);

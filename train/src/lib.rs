@@ -3,12 +3,15 @@
 //!
 //! - [`dataset`]: samples cut from generated scenarios (the simulator's observation builder on
 //!   the logged expert), compressed shards and their manifest; evaluation seeds are excluded.
+//! - [`augment`]: ego-state perturbation of training samples (a drift into an offset and a
+//!   target that returns to the expert).
 //! - [`labels`]: the Alignment Assistance labels stored with each sample for the LLM side.
 //! - [`batch`]: samples → [`asyncdriver_model::gameformer::SceneInputs`] and targets.
 //! - [`init`]: a seeded variable initialiser, so that a run is reproducible from its seed.
 //! - [`optim`]: AdamW with exportable moments, gradient-norm clipping, the step schedule.
 //! - [`fit`]: the training loop, validation and resumable checkpoints.
 
+pub mod augment;
 pub mod batch;
 pub mod dataset;
 pub mod fit;

@@ -1,6 +1,7 @@
 //! `asyncdriver-train`: build the imitation dataset, fit GameFormer, measure a training step.
 
 use anyhow::{Context, Result, bail};
+use asyncdriver_train::augment::AugmentSpec;
 use asyncdriver_train::dataset::{self, DEFAULT_BASE_SEED, DatasetSpec, Manifest, Part};
 use asyncdriver_train::fit::{FitConfig, Trainer, latest_checkpoint};
 use candle_core::Device;
@@ -46,6 +47,22 @@ struct DatasetArgs {
     /// Worker threads for scenario generation.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
+    /// Give training samples perturbed copies (ego-state augmentation) with this probability
+    /// (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    augment_probability: f64,
+    /// Standard deviation of the longitudinal offset of a perturbed copy (m).
+    #[arg(long, default_value_t = AugmentSpec::default().longitudinal_sigma_m)]
+    augment_longitudinal: f64,
+    /// Standard deviation of the lateral offset (m).
+    #[arg(long, default_value_t = AugmentSpec::default().lateral_sigma_m)]
+    augment_lateral: f64,
+    /// Standard deviation of the heading offset (rad).
+    #[arg(long, default_value_t = AugmentSpec::default().heading_sigma_rad)]
+    augment_heading: f64,
+    /// Seconds over which a perturbed copy's target returns to the expert's.
+    #[arg(long, default_value_t = AugmentSpec::default().return_horizon_s)]
+    augment_return: f64,
 }
 
 #[derive(clap::Args)]
@@ -140,6 +157,14 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         stride: a.stride,
         val_every: a.val_every,
         samples_per_shard: a.samples_per_shard,
+        augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
+            probability: a.augment_probability,
+            longitudinal_sigma_m: a.augment_longitudinal,
+            lateral_sigma_m: a.augment_lateral,
+            heading_sigma_rad: a.augment_heading,
+            return_horizon_s: a.augment_return,
+            ..AugmentSpec::default()
+        }),
     };
     let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len();
     let pb = ProgressBar::new(total as u64);
@@ -154,10 +179,11 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
     pb.finish();
     let failed = manifest.scenarios.iter().filter(|r| r.error.is_some()).count();
     println!(
-        "wrote {}: train {} samples / {} scenarios, val {} samples / {} scenarios, {failed} failed, \
+        "wrote {}: train {} samples ({} perturbed) / {} scenarios, val {} samples / {} scenarios, {failed} failed, \
          {} eval seeds skipped, {:.0} s",
         a.out.display(),
         manifest.train.samples,
+        manifest.train.perturbed,
         manifest.train.scenarios,
         manifest.val.samples,
         manifest.val.scenarios,

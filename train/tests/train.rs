@@ -5,6 +5,7 @@ use asyncdriver_protocol::dims::neighbor;
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::scenario::ScenarioType;
 use asyncdriver_sim::scenarios;
+use asyncdriver_train::augment::AugmentSpec;
 use asyncdriver_train::dataset::{
     self, DEFAULT_BASE_SEED, FUTURE_STEPS, Part, Sample, decode_sample, encode_sample, plan_scenarios, training_seed,
 };
@@ -21,7 +22,7 @@ fn samples() -> &'static [Sample] {
         let ty = ScenarioType::FollowingLaneWithLead;
         let seed = training_seed(DEFAULT_BASE_SEED, ty, 0);
         let sc = scenarios::generate(ty, seed).unwrap();
-        dataset::scenario_samples(&sc, seed, 10, &ObservationConfig::training())
+        dataset::scenario_samples(&sc, seed, 10, &ObservationConfig::training(), None)
     })
 }
 
@@ -207,4 +208,59 @@ fn init_from_starts_a_fresh_run_at_the_given_weights() {
     let other = FitConfig { preset: "cpu-default".into(), ..tiny_fit(1, 2) };
     let err = Trainer::init_from(other, data.len(), &latest, &dev).err().expect("size mismatch accepted");
     assert!(matches!(err, asyncdriver_train::fit::FitError::InitMismatch { .. }), "{err}");
+}
+
+/// A perturbed copy: the ego sits at the offset in the expert's frame, its history drifts into
+/// it, its target starts there and ends on the expert's; everything else is the same world seen
+/// from the moved ego.
+#[test]
+fn perturbed_copies_move_the_ego_and_return_to_the_expert() {
+    let ty = ScenarioType::FollowingLaneWithLead;
+    let seed = training_seed(DEFAULT_BASE_SEED, ty, 0);
+    let sc = scenarios::generate(ty, seed).unwrap();
+    let spec = AugmentSpec { probability: 1.0, ..AugmentSpec::default() };
+    let all = dataset::scenario_samples(&sc, seed, 10, &ObservationConfig::training(), Some(&spec));
+    let plain = samples();
+    assert_eq!(all.len(), 2 * plain.len());
+    for (pair, logged) in all.chunks(2).zip(plain) {
+        let (orig, copy) = (&pair[0], &pair[1]);
+        // The logged sample is unchanged by asking for copies.
+        assert_eq!(orig.perturbation, None);
+        assert_eq!(orig.ego_future, logged.ego_future);
+        assert_eq!(orig.frame.ego_pose_global, logged.frame.ego_pose_global);
+        let [dx, dy, dh] = copy.perturbation.expect("probability 1 gives a copy");
+        assert!(dx != 0.0 || dy != 0.0 || dh != 0.0);
+        assert_eq!((copy.log_step, &copy.instruction), (orig.log_step, &orig.instruction));
+
+        // The copy's ego pose is the expert's moved by the offset in the expert's frame.
+        let [ex, ey, eh] = orig.frame.ego_pose_global;
+        let [cx, cy, ch] = copy.frame.ego_pose_global;
+        let (lx, ly) = ((cx - ex) * eh.cos() + (cy - ey) * eh.sin(), -(cx - ex) * eh.sin() + (cy - ey) * eh.cos());
+        assert!((lx - dx as f64).abs() < 1e-4 && (ly - dy as f64).abs() < 1e-4, "{lx} {ly} vs {dx} {dy}");
+        assert!((ch - eh - dh as f64).abs() < 1e-4);
+
+        // The first target is within one step's travel of the moved ego; the last is the expert's
+        // end pose, seen from the moved ego.
+        let first = copy.ego_future[0];
+        let step_travel = orig.ego_future[0][0].hypot(orig.ego_future[0][1]) + 0.05;
+        assert!(first[0].hypot(first[1]) < step_travel + 0.1, "{first:?} vs {step_travel}");
+        let [fx, fy, fh] = *orig.ego_future.last().unwrap();
+        // Expert end pose in the world, then in the copy's frame.
+        let (wx, wy) =
+            (ex + fx as f64 * eh.cos() - fy as f64 * eh.sin(), ey + fx as f64 * eh.sin() + fy as f64 * eh.cos());
+        let (qx, qy) = ((wx - cx) * ch.cos() + (wy - cy) * ch.sin(), -(wx - cx) * ch.sin() + (wy - cy) * ch.cos());
+        let last = *copy.ego_future.last().unwrap();
+        assert!((last[0] as f64 - qx).abs() < 1e-3 && (last[1] as f64 - qy).abs() < 1e-3, "{last:?} vs {qx} {qy}");
+        assert!((last[2] as f64 - (fh as f64 - dh as f64)).abs() < 1e-3);
+
+        // The same neighbours are seen (the world did not move); rows are sorted by distance to
+        // the ego, so the moved ego may see them in another order.
+        let sorted = |ids: &[u32]| {
+            let mut v = ids.to_vec();
+            v.sort_unstable();
+            v
+        };
+        assert_eq!(sorted(&copy.neighbor_track_ids), sorted(&orig.neighbor_track_ids));
+        assert_eq!(copy.frame.neighbor_count, orig.frame.neighbor_count);
+    }
 }
