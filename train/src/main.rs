@@ -106,6 +106,9 @@ struct FitArgs {
     /// `OLD_OUT/best`) instead of a seeded initialisation.
     #[arg(long)]
     init_from: Option<PathBuf>,
+    /// Where the network trains: `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: DeviceChoice,
 }
 
 #[derive(clap::Args)]
@@ -122,6 +125,39 @@ struct BenchArgs {
     steps: usize,
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: DeviceChoice,
+}
+
+/// A `--device` value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum DeviceChoice {
+    Cpu,
+    Cuda(usize),
+}
+
+fn parse_device(s: &str) -> Result<DeviceChoice, String> {
+    match s {
+        "cpu" => Ok(DeviceChoice::Cpu),
+        "cuda" => Ok(DeviceChoice::Cuda(0)),
+        _ => match s.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(n)) => Ok(DeviceChoice::Cuda(n)),
+            _ => Err(format!("{s:?}: expected cpu, cuda or cuda:N")),
+        },
+    }
+}
+
+impl DeviceChoice {
+    /// The candle device; a CUDA choice in a build without the `cuda` feature is an error that
+    /// says so (candle's `NotCompiledWithCudaSupport`).
+    fn open(self) -> Result<Device> {
+        match self {
+            DeviceChoice::Cpu => Ok(Device::Cpu),
+            DeviceChoice::Cuda(n) => Device::new_cuda(n)
+                .with_context(|| format!("--device cuda:{n} (build with `--features cuda` on a machine with CUDA)")),
+        }
+    }
 }
 
 /// Compute threads: candle's matrix products read `RAYON_NUM_THREADS` on every call and its
@@ -220,7 +256,7 @@ fn fit_config(a: &FitArgs) -> Result<FitConfig> {
 fn run_fit(a: FitArgs) -> Result<()> {
     let cfg = fit_config(&a)?;
     set_threads(cfg.threads)?;
-    let device = Device::Cpu;
+    let device = a.device.open()?;
     let manifest = Manifest::read(&a.data)?;
     let load_started = Instant::now();
     let train = dataset::load_part(&a.data, &manifest, Part::Train)?;
@@ -287,12 +323,12 @@ fn run_fit(a: FitArgs) -> Result<()> {
 
 fn run_bench(a: BenchArgs) -> Result<()> {
     set_threads(a.threads)?;
-    let device = Device::Cpu;
+    let device = a.device.open()?;
     let manifest = Manifest::read(&a.data)?;
     let train = dataset::load_part(&a.data, &manifest, Part::Train)?;
     let samples = train.iter().take(a.batch.iter().copied().max().unwrap_or(1)).map(|b| dataset::decode_sample(b));
     let samples = samples.collect::<Result<Vec<_>, _>>()?;
-    println!("preset {}, {} compute thread(s), {}", a.config, a.threads, std::env::consts::ARCH);
+    println!("preset {}, {} compute thread(s), {}, device {:?}", a.config, a.threads, std::env::consts::ARCH, a.device);
     println!("{:>6} {:>12} {:>14}", "batch", "ms/step", "ms/sample");
     for &b in &a.batch {
         if b == 0 || b > samples.len() {
@@ -309,4 +345,23 @@ fn run_bench(a: BenchArgs) -> Result<()> {
         println!("{b:>6} {ms:>12.1} {:>14.2}", ms / b as f64);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_choices_parse() {
+        assert_eq!(parse_device("cpu"), Ok(DeviceChoice::Cpu));
+        assert_eq!(parse_device("cuda"), Ok(DeviceChoice::Cuda(0)));
+        assert_eq!(parse_device("cuda:2"), Ok(DeviceChoice::Cuda(2)));
+        assert!(parse_device("gpu").is_err() && parse_device("cuda:x").is_err());
+        assert!(matches!(DeviceChoice::Cpu.open(), Ok(Device::Cpu)));
+        #[cfg(not(feature = "cuda"))]
+        {
+            let err = DeviceChoice::Cuda(0).open().unwrap_err();
+            assert!(format!("{err:#}").contains("--features cuda"), "{err:#}");
+        }
+    }
 }
