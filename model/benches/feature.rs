@@ -5,7 +5,8 @@
 //! computed, each at 1 and 2 threads, ours (f32 weights) and llama.cpp (its Q4_1 kernels, via
 //! `scripts/bench/llama_cpp_prefill.py`, its own prefix reuse) on the same GGUF with the same
 //! token ids and thread count; (c) the full `FeaturePipeline::compute` (validate, tokenize,
-//! scene encoder, splice, LLM suffix, adapters, heads) for several `map_tokens` at 1 thread.
+//! scene encoder, splice, LLM suffix, adapters, heads) for several `map_tokens` at 1 thread on a
+//! full scene, and with the default `map_tokens` on sparser scenes.
 //!
 //! In (a) and (b) map tokens are stood in for by text tokens so that llama.cpp can run the same
 //! sequence; the transformer's cost does not depend on where an input embedding came from.
@@ -28,6 +29,9 @@ use candle_core::Device;
 
 const THREAD_COUNTS: [usize; 2] = [1, 2];
 const MAP_TOKEN_SWEEP: [usize; 5] = [0, 16, 32, 64, 236];
+/// (agents, lanes, crosswalks) of the sparser scenes timed with the default config; the valid
+/// scene tokens are 1 + agents + 5·lanes + 3·crosswalks (96 and 42 here, 236 for the full one).
+const SPARSER_SCENES: [(usize, usize, usize); 2] = [(10, 16, 2), (5, 6, 2)];
 const CHILD_FLAG: &str = "--feature-bench-child";
 const WARMUPS: usize = 1;
 const RUNS: usize = 7;
@@ -237,10 +241,18 @@ fn child(threads: usize) -> Result<(), BoxError> {
         join(&default_ids)
     );
 
-    // (c) the whole pipeline, 1 thread only; a full scene has 236 valid tokens.
+    // (c) the whole pipeline, 1 thread only: the map-token sweep on a full scene (236 valid
+    // tokens), then the default config on sparser scenes (the encoder's cost follows the valid
+    // tokens; the LLM's follows map_tokens only).
     if threads == 1 {
-        let frame = synthetic_frame(7, 20, 40, 5);
-        for map_tokens in MAP_TOKEN_SWEEP {
+        let dense = (20, 40, 5);
+        let runs = MAP_TOKEN_SWEEP
+            .iter()
+            .map(|&m| (m, dense))
+            .chain(SPARSER_SCENES.iter().map(|&scene| (FeatureConfig::default().map_tokens, scene)));
+        for (map_tokens, (neighbors, lanes, crosswalks)) in runs {
+            let frame = synthetic_frame(7, neighbors, lanes, crosswalks);
+            let scene = format!("{neighbors} agents, {lanes} lanes, {crosswalks} crosswalks");
             let cfg = FeatureConfig { map_tokens, ..FeatureConfig::default() };
             let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
                 1,
@@ -262,7 +274,7 @@ fn child(threads: usize) -> Result<(), BoxError> {
             }
             let t = tokens.ok_or("no run")?;
             println!(
-                "ROW\t(c) compute, map_tokens {map_tokens} [encoder p50 {:.1} ms, LLM p50 {:.1} ms]\t{threads}\t{}/{}\t{}",
+                "ROW\t(c) compute, map_tokens {map_tokens}, {scene} [encoder p50 {:.1} ms, LLM p50 {:.1} ms]\t{threads}\t{}/{}\t{}",
                 pct(&enc).0,
                 pct(&llm).0,
                 t.per_refresh(),
