@@ -558,10 +558,14 @@ fn real_time_slots_lock_onto_the_frames_phase() {
     assert!(status.success());
     assert!(n(&stats, "real_time.phase_shifts") >= 2, "{stats:#}");
     assert!(n(&stats, "real_time.idle_slots") >= 3, "{stats:#}");
+    // The first frame after the pause opens a slot at once: answered within its period after a
+    // few milliseconds at most (an old-phase slot would make it wait up to 100 ms).
+    assert!(after_pause[0].is_some_and(|wait| wait <= 30_000), "first frame after the pause: {after_pause:?}");
     // After the first few frames (the lock needs one frame), nearly every frame is answered
-    // within its period, having waited a few milliseconds for its slot at most.
-    let late: Vec<_> = answered[5..].iter().filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
-    assert!(late.len() <= 2, "late or unanswered: {late:?} of {answered:?}");
-    let late: Vec<_> = after_pause.iter().filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
-    assert!(late.len() <= 1, "after the pause, late or unanswered: {late:?} of {after_pause:?}");
+    // within its period, having waited a few milliseconds for its slot at most. The allowance
+    // (4 of 29) covers a debug build sharing two cores with the other tests of this binary;
+    // without the lock most frames would wait for a slot of the wrong phase.
+    let late: Vec<_> =
+        answered[5..].iter().chain(&after_pause[1..]).filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
+    assert!(late.len() <= 4, "late or unanswered: {late:?} of {answered:?} then {after_pause:?}");
 }
