@@ -209,8 +209,14 @@ fn real_time_mode_uses_the_newest_answer_each_slot() {
     assert_eq!(stats.frames_published, ticks(&sc));
     assert_eq!(stats.answers_used + stats.late_answers + stats.misses, ticks(&sc), "{stats:?}");
     assert!(stats.answers_used + stats.late_answers >= 1, "{stats:?}");
-    // A 100 ms slot per tick (lower bound only).
-    assert!(history.planning_time_s.iter().skip(1).all(|&t| t >= 0.05), "{:?}", history.planning_time_s);
+    // A 100 ms slot per tick (lower bound only). The bridge keeps a fixed-rate clock, so a slot
+    // that started late (a busy CI core) is shorter and the next ones make up for it: the
+    // median and the total are checked, not every slot.
+    let mut slots: Vec<f64> = history.planning_time_s.iter().skip(1).copied().collect();
+    slots.sort_by(f64::total_cmp);
+    let median = slots[slots.len() / 2];
+    let mean = slots.iter().sum::<f64>() / slots.len() as f64;
+    assert!(median >= 0.07 && mean >= 0.07, "{:?}", history.planning_time_s);
     assert!(terminate(child).success());
 }
 
