@@ -201,6 +201,14 @@ fn main() -> ExitCode {
     // SAFETY: nothing else runs yet (no logger, no iceoryx2 node, no rayon pool), so no other
     // thread can read the environment concurrently.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", settings.feature.threads.to_string()) };
+    // candle runs its elementwise kernels on a pool of its own whose idle workers spin; beside
+    // the matmul threads on a two-core machine they only compete (two threads: 235 → 175 ms per
+    // refresh with them off), so the elementwise work stays on the calling thread unless the
+    // environment says otherwise.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: as above, still before any other thread exists.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     init_logging(settings.log_format);
     match run(&cli, settings) {
         Ok(()) => ExitCode::SUCCESS,

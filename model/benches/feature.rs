@@ -4,7 +4,10 @@
 //! prefix reused and only the varying suffix (map tokens + instruction + task + read-out)
 //! computed, each at 1 and 2 threads, ours (f32 weights) and llama.cpp (its Q4_1 kernels, via
 //! `scripts/bench/llama_cpp_prefill.py`, its own prefix reuse) on the same GGUF with the same
-//! token ids and thread count; (c) the full `FeaturePipeline::compute` (validate, tokenize,
+//! token ids and thread count. Both produce the last position's output only (llama.cpp's last
+//! layer keeps just the output rows, ours is `forward_last_hidden`). The llama.cpp worker stays
+//! running and the two alternate run by run, so both see the same machine state (this VM's
+//! speed drifts by tens of percent within minutes). (c) the full `FeaturePipeline::compute` (validate, tokenize,
 //! scene encoder, splice, LLM suffix, adapters, heads) for several `map_tokens` at 1 thread on a
 //! full scene, and with the default `map_tokens` on sparser scenes.
 //!
@@ -13,11 +16,11 @@
 //!
 //! `cargo bench -p asyncdriver-model --bench feature` (needs the model: `scripts/fetch-model.sh`,
 //! and `python3` with `llama-cpp-python` for the baseline; `ASYNCDRIVER_PYTHON` picks the
-//! interpreter). Each thread count runs in a child process: candle reads `RAYON_NUM_THREADS` and
-//! rayon sizes its pool once per process.
+//! interpreter; `PYTHONPATH` reaches a llama-cpp-python built elsewhere). Each thread count runs
+//! in a child process: candle reads `RAYON_NUM_THREADS` and rayon sizes its pool once per process.
 
-use std::io::Write;
-use std::process::{Command, Stdio};
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use asyncdriver_model::llm::model_path::default_model_path;
@@ -74,6 +77,9 @@ fn run() -> Result<(), BoxError> {
         let out = Command::new(&exe)
             .args([CHILD_FLAG, &threads.to_string()])
             .env("RAYON_NUM_THREADS", threads.to_string())
+            // As the daemon sets it: candle's elementwise kernels stay on the calling thread
+            // (their spinning helper threads would compete with the matmul threads).
+            .env("CANDLE_NUM_THREADS", "1")
             .stderr(Stdio::inherit())
             .output()?;
         if !out.status.success() {
@@ -81,27 +87,31 @@ fn run() -> Result<(), BoxError> {
         }
         lines.extend(String::from_utf8(out.stdout)?.lines().map(str::to_string));
     }
-    // Child lines: ROW \t case \t threads \t tokens \t ms,ms,... [\t IDS \t prefix_len \t id,id,...]
+    // Child lines: ROW \t case \t threads \t tokens \t ours ms,ms,... \t llama.cpp ms,... or "-";
+    // LLAMA \t system info.
     let mut rows = Vec::new();
-    for line in lines.iter().filter(|l| l.starts_with("ROW\t")) {
+    let mut llama_info = None;
+    for line in &lines {
         let f: Vec<&str> = line.split('\t').collect();
-        let threads: usize = f[2].parse()?;
-        let ours: Vec<f64> = f[4].split(',').map(str::parse).collect::<Result<_, _>>()?;
-        let theirs = if f.len() > 7 {
-            let prefix_len: usize = f[6].parse()?;
-            let ids: Vec<u32> = f[7].split(',').map(str::parse).collect::<Result<_, _>>()?;
-            let cold = f[1].starts_with("(a)");
-            match llama_cpp(&model.display().to_string(), threads, &ids, prefix_len) {
-                Ok((c, w)) => Some(if cold { c } else { w }),
-                Err(e) => {
-                    eprintln!("llama.cpp baseline unavailable: {e}");
-                    None
-                }
+        match f.first() {
+            Some(&"LLAMA") => {
+                llama_info.get_or_insert_with(|| f.get(1).unwrap_or(&"").to_string());
             }
-        } else {
-            None
-        };
-        rows.push(Row { case: f[1].into(), threads, tokens: f[3].into(), ours, theirs });
+            Some(&"ROW") if f.len() >= 6 => {
+                let parse = |x: &str| -> Result<Vec<f64>, BoxError> {
+                    Ok(x.split(',').map(str::parse).collect::<Result<_, _>>()?)
+                };
+                let theirs = if f[5] == "-" { None } else { Some(parse(f[5])?) };
+                rows.push(Row {
+                    case: f[1].into(),
+                    threads: f[2].parse()?,
+                    tokens: f[3].into(),
+                    ours: parse(f[4])?,
+                    theirs,
+                });
+            }
+            _ => {}
+        }
     }
 
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
@@ -122,9 +132,15 @@ fn run() -> Result<(), BoxError> {
         if cfg!(debug_assertions) { "debug" } else { "release" }
     );
     println!("model: {}", model.display());
+    println!("ours: gemm f32 kernels {}", gemm_kernel());
+    match &llama_info {
+        Some(info) => println!("llama.cpp build: {info}"),
+        None => println!("llama.cpp: unavailable (see the messages above)"),
+    }
     println!(
         "knobs: ours = f32 weights (dequantized Q4_1), llama.cpp = Q4_1 kernels, f16 KV; default config map_tokens = {}, \
-         threads = {}, weight_mode = {:?}; {WARMUPS} warm-up + {RUNS} runs, p50 (p90); tokens = computed/prompt",
+         threads = {}, weight_mode = {:?}; {WARMUPS} warm-up + {RUNS} runs, ours and llama.cpp alternating run by run \
+         in (a)/(b); p50 (p90); tokens = computed/prompt",
         cfg.map_tokens, cfg.threads, cfg.weight_mode
     );
     println!("| case | threads | tokens | ours p50 (p90) ms | llama.cpp p50 (p90) ms | ours / llama.cpp |");
@@ -159,25 +175,111 @@ fn join<T: ToString>(xs: &[T]) -> String {
     xs.iter().map(T::to_string).collect::<Vec<_>>().join(",")
 }
 
-/// Runs the llama.cpp script; returns (cold, warm) milliseconds.
-fn llama_cpp(model: &str, threads: usize, ids: &[u32], prefix_len: usize) -> Result<(Vec<f64>, Vec<f64>), BoxError> {
-    let python = std::env::var("ASYNCDRIVER_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/bench/llama_cpp_prefill.py");
-    let mut child =
-        Command::new(python).arg(script).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn()?;
-    let req = serde_json::json!({
-        "model": model, "threads": threads, "ids": ids, "prefix_len": prefix_len, "warmups": WARMUPS, "runs": RUNS,
-    });
-    child.stdin.take().ok_or("no stdin")?.write_all(req.to_string().as_bytes())?;
-    let out = child.wait_with_output()?;
-    if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).into_owned().into());
+/// Which f32 microkernels `gemm` picks on this CPU (it dispatches at run time).
+fn gemm_kernel() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "AVX-512 (x86-v4)";
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            return "AVX2 + FMA";
+        }
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    let list = |k: &str| -> Result<Vec<f64>, BoxError> {
-        Ok(v[k].as_array().ok_or("bad JSON")?.iter().filter_map(serde_json::Value::as_f64).collect())
-    };
-    Ok((list("cold_ms")?, list("warm_ms")?))
+    "scalar or non-x86"
+}
+
+/// The llama.cpp worker (`scripts/bench/llama_cpp_prefill.py`), kept running beside our runs.
+struct LlamaCpp {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+impl LlamaCpp {
+    /// Starts the worker and loads `model` with `threads` threads; returns it and its build info.
+    fn start(model: &str, threads: usize, n_ctx: usize) -> Result<(Self, String), BoxError> {
+        let python = std::env::var("ASYNCDRIVER_PYTHON").unwrap_or_else(|_| "python3".into());
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/bench/llama_cpp_prefill.py");
+        let mut child = Command::new(python)
+            .arg(script)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()?;
+        let stdin = child.stdin.take().ok_or("no stdin")?;
+        let stdout = BufReader::new(child.stdout.take().ok_or("no stdout")?);
+        let mut worker = Self { child, stdin, stdout };
+        let v = worker.ask(serde_json::json!({"op": "load", "model": model, "threads": threads, "n_ctx": n_ctx}))?;
+        let info = v["system_info"].as_str().unwrap_or("unknown").to_string();
+        let version = v["version"].as_str().unwrap_or("?");
+        Ok((worker, format!("llama-cpp-python {version}; {info}")))
+    }
+
+    fn ask(&mut self, req: serde_json::Value) -> Result<serde_json::Value, BoxError> {
+        writeln!(self.stdin, "{req}")?;
+        self.stdin.flush()?;
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            return Err("the llama.cpp worker exited".into());
+        }
+        let v: serde_json::Value = serde_json::from_str(&line)?;
+        if let Some(e) = v["error"].as_str() {
+            return Err(e.to_string().into());
+        }
+        Ok(v)
+    }
+
+    /// Milliseconds of one timed request.
+    fn time(&mut self, req: serde_json::Value) -> Result<f64, BoxError> {
+        self.ask(req)?["ms"].as_f64().ok_or_else(|| "no time in the answer".into())
+    }
+}
+
+impl Drop for LlamaCpp {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Times `ours` and, when the worker is there, `theirs`, alternating run by run; a failing
+/// llama.cpp run drops the baseline for this row (reported) but keeps our figures.
+fn alternate(
+    worker: &mut Option<LlamaCpp>,
+    mut ours: impl FnMut() -> Result<f64, BoxError>,
+    theirs: impl Fn() -> serde_json::Value,
+) -> Result<(Vec<f64>, Option<Vec<f64>>), BoxError> {
+    let (mut a, mut b) = (Vec::new(), Some(Vec::new()));
+    for i in 0..WARMUPS + RUNS {
+        let t = ours()?;
+        if i >= WARMUPS {
+            a.push(t);
+        }
+        let Some(w) = worker.as_mut() else {
+            b = None;
+            continue;
+        };
+        match w.time(theirs()) {
+            Ok(t) => {
+                if i >= WARMUPS
+                    && let Some(b) = b.as_mut()
+                {
+                    b.push(t);
+                }
+            }
+            Err(e) => {
+                eprintln!("llama.cpp run failed: {e}");
+                b = None;
+            }
+        }
+    }
+    Ok((a, b))
+}
+
+fn row(label: &str, threads: usize, tokens: String, ours: &[f64], theirs: Option<&Vec<f64>>) {
+    let theirs = theirs.map_or_else(|| "-".to_string(), |t| join(t));
+    println!("ROW\t{label}\t{threads}\t{tokens}\t{}\t{theirs}", join(ours));
 }
 
 /// The benchmark prompt as ids: prefix, `map` filler tokens, the suffix for [`INSTRUCTION`].
@@ -206,40 +308,54 @@ fn child(threads: usize) -> Result<(), BoxError> {
     let default_ids = prompt_ids(&prompt, &tok, cfg.map_tokens)?;
     let base = default_ids.len() - cfg.map_tokens;
     let long_ids = prompt_ids(&prompt, &tok, 256usize.saturating_sub(base))?;
+    let mut worker = match LlamaCpp::start(&path.display().to_string(), threads, 512) {
+        Ok((w, info)) => {
+            println!("LLAMA\t{info}");
+            Some(w)
+        }
+        Err(e) => {
+            eprintln!("llama.cpp baseline unavailable: {e}");
+            None
+        }
+    };
     for (label, ids) in
         [("(a) cold prefill, default prompt", &default_ids), ("(a) cold prefill, 256 tokens", &long_ids)]
     {
         let embeds = model.embed_ids(ids)?;
-        let mut times = Vec::new();
-        for i in 0..WARMUPS + RUNS {
+        let ours = || -> Result<f64, BoxError> {
             let mut cache = model.new_cache();
             let t = Instant::now();
-            let h = model.forward_hidden(&embeds, 0, &mut cache)?;
-            let _last: Vec<f32> = h.get(0)?.get(ids.len() - 1)?.to_vec1()?;
-            if i >= WARMUPS {
-                times.push(ms(t.elapsed()));
-            }
-        }
-        println!("ROW\t{label}\t{threads}\t{}/{}\t{}\tIDS\t{p}\t{}", ids.len(), ids.len(), join(&times), join(ids));
+            let h = model.forward_last_hidden(&embeds, 0, &mut cache)?;
+            let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
+            Ok(ms(t.elapsed()))
+        };
+        let (a, b) = alternate(&mut worker, ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
+        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &a, b.as_ref());
     }
     let prefix = PrefixCache::new(&model, &default_ids[..p])?;
-    let mut times = Vec::new();
-    for i in 0..WARMUPS + RUNS {
+    if let Some(w) = worker.as_mut()
+        && let Err(e) = w.ask(serde_json::json!({"op": "prefix", "ids": &default_ids[..p]}))
+    {
+        eprintln!("llama.cpp prefix failed: {e}");
+        worker = None;
+    }
+    let ours = || -> Result<f64, BoxError> {
         let t = Instant::now();
         let suffix = model.embed_ids(&default_ids[p..])?;
-        let (h, _) = prefix.forward_suffix(&model, &suffix)?;
-        let _last: Vec<f32> = h.get(0)?.get(default_ids.len() - p - 1)?.to_vec1()?;
-        if i >= WARMUPS {
-            times.push(ms(t.elapsed()));
-        }
-    }
-    println!(
-        "ROW\t(b) warm refresh (prefix {p} cached)\t{threads}\t{}/{}\t{}\tIDS\t{p}\t{}",
-        default_ids.len() - p,
-        default_ids.len(),
-        join(&times),
-        join(&default_ids)
+        let (h, _) = prefix.forward_suffix_last(&model, &suffix)?;
+        let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
+        Ok(ms(t.elapsed()))
+    };
+    let (a, b) =
+        alternate(&mut worker, ours, || serde_json::json!({"op": "warm", "prefix_len": p, "ids": &default_ids[p..]}))?;
+    row(
+        &format!("(b) warm refresh (prefix {p} cached)"),
+        threads,
+        format!("{}/{}", default_ids.len() - p, default_ids.len()),
+        &a,
+        b.as_ref(),
     );
+    drop(worker);
 
     // (c) the whole pipeline, 1 thread only: the map-token sweep on a full scene (236 valid
     // tokens), then the default config on sparser scenes (the encoder's cost follows the valid
@@ -250,9 +366,19 @@ fn child(threads: usize) -> Result<(), BoxError> {
             .iter()
             .map(|&m| (m, dense))
             .chain(SPARSER_SCENES.iter().map(|&scene| (FeatureConfig::default().map_tokens, scene)));
+        // All configurations are built first and then run round-robin, one compute each per
+        // round, so that a drift of the machine's speed spreads over every row alike.
+        struct Case {
+            label: String,
+            frame: Box<asyncdriver_protocol::SceneFrame>,
+            pipe: FeaturePipeline,
+            total: Vec<f64>,
+            enc: Vec<f64>,
+            llm: Vec<f64>,
+            tokens: Option<asyncdriver_model::multimodal::TokenCounts>,
+        }
+        let mut cases = Vec::new();
         for (map_tokens, (neighbors, lanes, crosswalks)) in runs {
-            let frame = synthetic_frame(7, neighbors, lanes, crosswalks);
-            let scene = format!("{neighbors} agents, {lanes} lanes, {crosswalks} crosswalks");
             let cfg = FeatureConfig { map_tokens, ..FeatureConfig::default() };
             let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
                 1,
@@ -260,27 +386,36 @@ fn child(threads: usize) -> Result<(), BoxError> {
                 model.config().hidden_size,
                 &dev,
             )?;
-            let pipe = FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, &path)?;
-            let (mut total, mut enc, mut llm) = (Vec::new(), Vec::new(), Vec::new());
-            let mut tokens = None;
-            for i in 0..WARMUPS + RUNS {
-                let out = pipe.compute(&frame, INSTRUCTION)?;
+            cases.push(Case {
+                label: format!("map_tokens {map_tokens}, {neighbors} agents, {lanes} lanes, {crosswalks} crosswalks"),
+                frame: synthetic_frame(7, neighbors, lanes, crosswalks),
+                pipe: FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, &path)?,
+                total: Vec::new(),
+                enc: Vec::new(),
+                llm: Vec::new(),
+                tokens: None,
+            });
+        }
+        for i in 0..WARMUPS + RUNS {
+            for c in &mut cases {
+                let out = c.pipe.compute(&c.frame, INSTRUCTION)?;
                 if i >= WARMUPS {
-                    total.push(ms(out.timings.total));
-                    enc.push(ms(out.timings.scene_encode));
-                    llm.push(ms(out.timings.prefill));
+                    c.total.push(ms(out.timings.total));
+                    c.enc.push(ms(out.timings.scene_encode));
+                    c.llm.push(ms(out.timings.prefill));
                 }
-                tokens = Some(out.tokens);
+                c.tokens = Some(out.tokens);
             }
-            let t = tokens.ok_or("no run")?;
-            println!(
-                "ROW\t(c) compute, map_tokens {map_tokens}, {scene} [encoder p50 {:.1} ms, LLM p50 {:.1} ms]\t{threads}\t{}/{}\t{}",
-                pct(&enc).0,
-                pct(&llm).0,
-                t.per_refresh(),
-                t.total(),
-                join(&total)
+        }
+        for c in &cases {
+            let t = c.tokens.as_ref().ok_or("no run")?;
+            let label = format!(
+                "(c) compute, {} [encoder p50 {:.1} ms, LLM p50 {:.1} ms]",
+                c.label,
+                pct(&c.enc).0,
+                pct(&c.llm).0
             );
+            row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &c.total, None);
         }
     }
     std::io::stdout().flush()?;

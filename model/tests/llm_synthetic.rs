@@ -280,6 +280,36 @@ fn kv_cache_incremental_equals_full_and_prefix_cache_equals_uncached() {
 }
 
 #[test]
+fn last_position_forward_equals_the_last_row_in_every_weight_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = random_hf_weights(9, false);
+    let gguf = dir.path().join("tiny-q8.gguf");
+    write_gguf(&gguf, &weights, GgmlDType::Q8_0, "llama", None);
+    let tokens = ids(26);
+    // F32 runs the joined [q|k|v] / [gate|up] products, the other modes one product per part.
+    for mode in [WeightMode::F32, WeightMode::Quantized, WeightMode::F16] {
+        let model = LlamaModel::from_gguf(&gguf, mode, &Device::Cpu).unwrap();
+        let full = run(&model, &tokens);
+        let mut cache = model.new_cache();
+        let last = model.forward_last_hidden(&model.embed_ids(&tokens).unwrap(), 0, &mut cache).unwrap();
+        assert_eq!(last.dims(), &[1, 1, HIDDEN]);
+        assert!(max_abs_diff(&full.narrow(1, 25, 1).unwrap(), &last) <= 1e-5, "{mode:?}");
+        // The cache still holds every position: continuing from it matches the full run.
+        assert_eq!(cache.len(), 26);
+        let longer: Vec<u32> = tokens.iter().copied().chain([3, 4]).collect();
+        let next = model.forward_hidden(&model.embed_ids(&[3, 4]).unwrap(), 26, &mut cache).unwrap();
+        assert!(max_abs_diff(&run(&model, &longer).narrow(1, 26, 2).unwrap(), &next) <= 1e-4, "{mode:?}");
+        // From a cached prefix, and for a one-position suffix.
+        let prefix = PrefixCache::new(&model, &tokens[..20]).unwrap();
+        let (h, _) = prefix.forward_suffix_last(&model, &model.embed_ids(&tokens[20..]).unwrap()).unwrap();
+        assert!(max_abs_diff(&full.narrow(1, 25, 1).unwrap(), &h) <= 1e-4, "{mode:?}");
+        let prefix = PrefixCache::new(&model, &tokens[..25]).unwrap();
+        let (h, _) = prefix.forward_suffix_last(&model, &model.embed_ids(&tokens[25..]).unwrap()).unwrap();
+        assert!(max_abs_diff(&full.narrow(1, 25, 1).unwrap(), &h) <= 1e-4, "{mode:?}");
+    }
+}
+
+#[test]
 fn weight_modes_stay_close_to_f32() {
     let dir = tempfile::tempdir().unwrap();
     let weights = random_hf_weights(5, false);

@@ -25,7 +25,9 @@ impl Block {
         Self { attn_norm, attention, ffn_norm, mlp, rms_norm_eps }
     }
 
-    /// `x`: (b, t, d) → (b, t, d); see [`Attention::forward`] for the other arguments.
+    /// `x`: (b, t, d) → (b, t, d), or (b, 1, d) for the last position alone when `last_only`
+    /// (the cache still gets all t positions); see [`Attention::forward`] for the other arguments.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         x: &Tensor,
@@ -34,10 +36,14 @@ impl Block {
         mask: Option<&Tensor>,
         layer: usize,
         cache: &mut KvCache,
+        last_only: bool,
     ) -> Result<Tensor> {
         let _span = tracing::trace_span!("llm.block", layer).entered();
         let normed = candle_nn::ops::rms_norm(x, &self.attn_norm, self.rms_norm_eps)?;
-        let h = (x + self.attention.forward(&normed, rope, index_pos, mask, layer, cache)?)?;
+        let attn = self.attention.forward(&normed, rope, index_pos, mask, layer, cache, last_only)?;
+        let t = x.dim(1)?;
+        let residual = if last_only && t > 1 { x.narrow(1, t - 1, 1)? } else { x.clone() };
+        let h = (residual + attn)?;
         let normed = candle_nn::ops::rms_norm(&h, &self.ffn_norm, self.rms_norm_eps)?;
         Ok((&h + self.mlp.forward(&normed)?)?)
     }

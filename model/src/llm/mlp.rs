@@ -1,30 +1,29 @@
 //! SwiGLU feed-forward: down(silu(gate(x)) · up(x)).
 
-use candle_core::quantized::QMatMul;
-use candle_core::{Module, Tensor};
+use candle_core::Tensor;
 
 use super::error::Result;
+use super::linear::{Fused, Linear};
 
 /// The MLP of one block.
 #[derive(Debug, Clone)]
 pub struct Mlp {
-    /// (intermediate, d)
-    gate: QMatMul,
-    /// (intermediate, d)
-    up: QMatMul,
+    /// [gate | up]: (intermediate, d) each.
+    gate_up: Fused,
     /// (d, intermediate)
-    down: QMatMul,
+    down: Linear,
 }
 
 impl Mlp {
-    pub fn new(gate: QMatMul, up: QMatMul, down: QMatMul) -> Self {
-        Self { gate, up, down }
+    pub fn new(gate: Linear, up: Linear, down: Linear) -> Result<Self> {
+        Ok(Self { gate_up: Fused::new(vec![gate, up])?, down })
     }
 
     /// `x`: (b, t, d) → (b, t, d).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let gate = candle_nn::ops::silu(&self.gate.forward(x)?)?;
-        let up = self.up.forward(x)?;
-        Ok(self.down.forward(&(gate * up)?)?)
+        let [gate, up]: [Tensor; 2] =
+            self.gate_up.forward(x)?.try_into().map_err(|_| candle_core::Error::Msg("gate/up has two parts".into()))?;
+        let gate = candle_nn::ops::silu(&gate)?;
+        self.down.forward(&(gate * up)?)
     }
 }

@@ -10,6 +10,7 @@ use super::block::Block;
 use super::cache::KvCache;
 use super::config::LlamaConfig;
 use super::error::{LlmError, Result};
+use super::linear::Linear;
 use super::mlp::Mlp;
 use super::rope::RopeCache;
 use super::weights::{GgufWeights, SafetensorsWeights, TensorName, WeightMode, WeightSource};
@@ -84,21 +85,23 @@ impl LlamaModel {
             check(source, name)?;
             source.matrix(name, mode)
         };
+        let linear =
+            |source: &mut dyn WeightSource, name: TensorName| -> Result<Linear> { Linear::new(matrix(source, name)?) };
 
         let mut blocks = Vec::with_capacity(config.num_layers);
         for l in 0..config.num_layers {
             let attention = Attention::new(
-                matrix(source, TensorName::Q(l))?,
-                matrix(source, TensorName::K(l))?,
-                matrix(source, TensorName::V(l))?,
-                matrix(source, TensorName::O(l))?,
+                linear(source, TensorName::Q(l))?,
+                linear(source, TensorName::K(l))?,
+                linear(source, TensorName::V(l))?,
+                linear(source, TensorName::O(l))?,
                 &config,
-            );
+            )?;
             let mlp = Mlp::new(
-                matrix(source, TensorName::Gate(l))?,
-                matrix(source, TensorName::Up(l))?,
-                matrix(source, TensorName::Down(l))?,
-            );
+                linear(source, TensorName::Gate(l))?,
+                linear(source, TensorName::Up(l))?,
+                linear(source, TensorName::Down(l))?,
+            )?;
             check(source, TensorName::AttnNorm(l))?;
             check(source, TensorName::FfnNorm(l))?;
             blocks.push(Block::new(
@@ -177,6 +180,26 @@ impl LlamaModel {
     /// `index_pos` must equal `cache.len()`; it is passed explicitly so a caller that splices
     /// extra embeddings (map tokens) keeps its position bookkeeping visible.
     pub fn forward_hidden(&self, embeds: &Tensor, index_pos: usize, cache: &mut KvCache) -> Result<Tensor> {
+        self.forward_blocks(embeds, index_pos, cache, false)
+    }
+
+    /// [`Self::forward_hidden`] for the last position only: (b, t, d) → (b, 1, d).
+    ///
+    /// The feature is read at the last position, and in the last block no later computation
+    /// needs the other positions, so that block computes their keys and values (for the cache)
+    /// but attention output and MLP for the last position alone: 1/L of a refresh saved, the
+    /// same numbers as the last row of [`Self::forward_hidden`].
+    pub fn forward_last_hidden(&self, embeds: &Tensor, index_pos: usize, cache: &mut KvCache) -> Result<Tensor> {
+        self.forward_blocks(embeds, index_pos, cache, true)
+    }
+
+    fn forward_blocks(
+        &self,
+        embeds: &Tensor,
+        index_pos: usize,
+        cache: &mut KvCache,
+        last_only: bool,
+    ) -> Result<Tensor> {
         let (_, t, d) = embeds
             .dims3()
             .map_err(|_| LlmError::InputShape { found: embeds.dims().to_vec(), expected: "embeddings (b, t, d)" })?;
@@ -195,12 +218,21 @@ impl LlamaModel {
         if index_pos + t > self.rope.max_position() {
             return Err(LlmError::ContextOverflow { end: index_pos + t, max: self.rope.max_position() });
         }
-        let _span = tracing::debug_span!("llm.forward_hidden", t, index_pos).entered();
+        let _span = tracing::debug_span!("llm.forward_hidden", t, index_pos, last_only).entered();
         let mask = if t > 1 { Some(self.additive_mask(t, index_pos)?) } else { None };
         let embeds = embeds.to_dtype(DType::F32)?.contiguous()?;
         let mut x = embeds;
+        let last_layer = self.blocks.len().saturating_sub(1);
         for (layer, block) in self.blocks.iter().enumerate() {
-            x = block.forward(&x, &self.rope, index_pos, mask.as_ref(), layer, cache)?;
+            x = block.forward(
+                &x,
+                &self.rope,
+                index_pos,
+                mask.as_ref(),
+                layer,
+                cache,
+                last_only && layer == last_layer,
+            )?;
         }
         cache.advance(t);
         Ok(candle_nn::ops::rms_norm(&x, &self.output_norm, self.config.rms_norm_eps)?)

@@ -61,6 +61,14 @@ impl PrefixCache {
         Ok((hidden, cache))
     }
 
+    /// [`Self::forward_suffix`] returning the last position's hidden state only, (1, 1, d)
+    /// (see [`LlamaModel::forward_last_hidden`]).
+    pub fn forward_suffix_last(&self, model: &LlamaModel, suffix_embeds: &Tensor) -> Result<(Tensor, KvCache)> {
+        let mut cache = self.cache.clone();
+        let hidden = model.forward_last_hidden(suffix_embeds, self.len(), &mut cache)?;
+        Ok((hidden, cache))
+    }
+
     /// [`Self::forward_suffix`] for a full prompt given as ids that must start with the prefix.
     pub fn forward_prompt(&self, model: &LlamaModel, prompt_ids: &[u32]) -> Result<(Tensor, KvCache)> {
         if !self.serves(prompt_ids) || prompt_ids.len() == self.len() {

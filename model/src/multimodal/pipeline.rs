@@ -187,14 +187,14 @@ impl FeaturePipeline {
             }
             parts.push(text);
             let embeds = Tensor::cat(&parts, 1)?;
+            // Only the read-out position's hidden state is used.
             let hidden = if reuse_prefix {
-                self.prefix.forward_suffix(&self.llm, &embeds)?.0
+                self.prefix.forward_suffix_last(&self.llm, &embeds)?.0
             } else {
                 let mut cache = self.llm.new_cache();
-                self.llm.forward_hidden(&embeds, 0, &mut cache)?
+                self.llm.forward_last_hidden(&embeds, 0, &mut cache)?
             };
-            let last = hidden.dim(1)? - 1;
-            hidden.i((.., last, ..))?.contiguous()?
+            hidden.i((.., 0, ..))?.contiguous()?
         };
         let prefill = t.elapsed();
 

@@ -1,0 +1,285 @@
+//! A bias-free projection y = x·Wᵀ with an f32 CPU path of its own.
+//!
+//! candle's CPU matmul hands the whole product to one `gemm` call with rayon parallelism. For the
+//! short sequences of a feature refresh (tens of positions) that costs twice:
+//! - W as stored, (out, in) row-major, is the operand `gemm` packs into column panels, a strided
+//!   transpose of every weight on every call (a third of a 64-position refresh of the default
+//!   model went into it). Kept as Wᵀ, (in, out) row-major, the panels are plain copies.
+//! - `gemm` splits the work between threads so that each packs the *whole* weight, so a second
+//!   thread reads the same matrix again instead of half of it and a refresh barely speeds up.
+//!   Here each thread runs its own single-threaded `gemm` over a disjoint block of output
+//!   features, the split llama.cpp uses.
+//!
+//! Measured in `model/benches/feature.rs` (see the README for the figures).
+
+use candle_core::quantized::QMatMul;
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::error::Result;
+
+/// Output features per thread block are a multiple of this (two AVX-512 registers of f32).
+const BLOCK_ALIGN: usize = 32;
+
+/// The weight of one projection.
+#[derive(Debug, Clone)]
+pub enum Linear {
+    /// Wᵀ, (in, out) contiguous f32.
+    Transposed(Tensor),
+    /// Quantized or f16 weights keep candle's own kernels.
+    Kernel(QMatMul),
+}
+
+impl Linear {
+    /// Takes a loaded matrix (out, in); an f32 one is transposed once here.
+    pub fn new(matrix: QMatMul) -> Result<Self> {
+        always_pack_weight_panels();
+        Ok(match matrix {
+            QMatMul::Tensor(w) if w.dtype() == DType::F32 && w.rank() == 2 => Self::Transposed(w.t()?.contiguous()?),
+            other => Self::Kernel(other),
+        })
+    }
+
+    /// Output features.
+    pub fn out_features(&self) -> Result<usize> {
+        Ok(match self {
+            Self::Transposed(wt) => wt.dim(1)?,
+            Self::Kernel(QMatMul::QTensor(q)) => q.shape().dims2()?.0,
+            Self::Kernel(QMatMul::Tensor(w) | QMatMul::TensorF16(w)) => w.dim(0)?,
+        })
+    }
+
+    /// `x`: (…, in) → (…, out).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let _span = tracing::trace_span!("llm.linear").entered();
+        match self {
+            Self::Transposed(wt) => {
+                let dims = x.dims();
+                let inner = dims.last().copied().unwrap_or(0);
+                let rows = x.elem_count() / inner.max(1);
+                let mut out_dims = dims.to_vec();
+                if let Some(last) = out_dims.last_mut() {
+                    *last = wt.dim(1)?;
+                }
+                let x2 = x.reshape((rows, inner))?.contiguous()?;
+                let y = if x.device().is_cpu() && x.dtype() == DType::F32 {
+                    x2.apply_op2_no_bwd(wt, &BlockedMatmul)?
+                } else {
+                    x2.matmul(wt)?
+                };
+                Ok(y.reshape(out_dims)?)
+            }
+            Self::Kernel(q) => Ok(q.forward(x)?),
+        }
+    }
+}
+
+/// Makes single-threaded `gemm` calls pack their left operand whenever it is reused for more than
+/// one register block of columns (the default waits for 8 blocks, 48 columns).
+///
+/// Our calls hand `gemm` Wᵀ, which it reads as a column-major left operand; unpacked, its strided
+/// panels are read straight from memory, and a 32- or 48-position refresh took about 1.5–1.9×
+/// as long as with packing (64 positions already packed). The setting is process-wide; it only
+/// changes calls whose left operand is column-major after `gemm`'s own transposition (here Wᵀ,
+/// in candle e.g. the probs·v product of attention). candle's x·Wᵀ projections are packed either
+/// way, and packing only moves data, so no result changes.
+fn always_pack_weight_panels() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| gemm::set_lhs_packing_threshold_single_thread(1));
+}
+
+/// Projections of the same input that can run as one product: [q | k | v], [gate | up].
+#[derive(Debug, Clone)]
+pub enum Fused {
+    /// The parts' Wᵀ side by side, (in, Σ outᵢ), and each part's width.
+    Joined { linear: Linear, widths: Vec<usize> },
+    /// Parts that cannot be joined (quantized or f16 weights): one product each.
+    Parts(Vec<Linear>),
+}
+
+impl Fused {
+    /// Joins f32 parts into one weight; anything else stays a list.
+    pub fn new(parts: Vec<Linear>) -> Result<Self> {
+        let transposed: Option<Vec<&Tensor>> = parts
+            .iter()
+            .map(|p| match p {
+                Linear::Transposed(wt) => Some(wt),
+                Linear::Kernel(_) => None,
+            })
+            .collect();
+        Ok(match transposed {
+            Some(wts) if wts.len() > 1 => {
+                let widths = wts.iter().map(|w| w.dim(1)).collect::<candle_core::Result<Vec<_>>>()?;
+                Self::Joined { linear: Linear::Transposed(Tensor::cat(&wts, 1)?), widths }
+            }
+            _ => Self::Parts(parts),
+        })
+    }
+
+    /// `x`: (…, in) → one (…, outᵢ) per part (views into one product when joined).
+    pub fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        match self {
+            Self::Joined { linear, widths } => {
+                let y = linear.forward(x)?;
+                let last = y.rank() - 1;
+                let mut start = 0;
+                let mut out = Vec::with_capacity(widths.len());
+                for &w in widths {
+                    out.push(y.narrow(last, start, w)?);
+                    start += w;
+                }
+                Ok(out)
+            }
+            Self::Parts(parts) => parts.iter().map(|p| p.forward(x)).collect(),
+        }
+    }
+}
+
+/// x (m, k) · Wᵀ (k, n), both contiguous f32 → (m, n), output columns split between threads.
+struct BlockedMatmul;
+
+/// The output pointer shared by threads that write disjoint column blocks.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: each thread writes only its own columns [n0, n0 + nc) of every row.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The first element of column `n0` (a method, so closures capture the whole `Send` wrapper).
+    ///
+    /// # Safety
+    /// `n0` must lie inside the output buffer.
+    unsafe fn column(self, n0: usize) -> *mut f32 {
+        // SAFETY: the caller keeps n0 inside the buffer.
+        unsafe { self.0.add(n0) }
+    }
+}
+
+impl CustomOp2 for BlockedMatmul {
+    fn name(&self) -> &'static str {
+        "blocked-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (m, k) = l1.shape().dims2()?;
+        let (k2, n) = l2.shape().dims2()?;
+        if k != k2 {
+            candle_core::bail!("blocked-matmul: x has {k} columns, Wᵀ has {k2} rows");
+        }
+        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("blocked-matmul needs contiguous operands");
+        };
+        let x = &s1.as_slice::<f32>()?[x0..x1];
+        let wt = &s2.as_slice::<f32>()?[w0..w1];
+        let mut out = vec![0f32; m * n];
+        // One block of whole aligned groups per thread.
+        let threads = rayon::current_num_threads().max(1);
+        let per_block = n.div_ceil(BLOCK_ALIGN).div_ceil(threads).max(1) * BLOCK_ALIGN;
+        let blocks: Vec<(usize, usize)> = (0..n).step_by(per_block).map(|n0| (n0, per_block.min(n - n0))).collect();
+        let dst = OutPtr(out.as_mut_ptr());
+        let run = |&(n0, nc): &(usize, usize)| {
+            // SAFETY: `x` is m×k and `wt` k×n, both contiguous and in bounds for columns
+            // n0..n0+nc; the destination block (m × nc at column n0, row stride n) lies inside
+            // `out`, and no other block writes it.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    nc,
+                    k,
+                    dst.column(n0),
+                    1,
+                    n as isize,
+                    false,
+                    x.as_ptr(),
+                    1,
+                    k as isize,
+                    wt.as_ptr().add(n0),
+                    1,
+                    n as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        };
+        if blocks.len() > 1 {
+            blocks.par_iter().for_each(run);
+        } else {
+            blocks.iter().for_each(run);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, IndexOp};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn blocked_matmul_equals_candles_product() {
+        let dev = Device::Cpu;
+        // 100 outputs: not a multiple of the block alignment, so the last block is short.
+        let w = Tensor::randn(0f32, 1.0, (100, 48), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 48), &dev).unwrap();
+        let expected = QMatMul::Tensor(w.clone()).forward(&x).unwrap();
+        let linear = Linear::new(QMatMul::Tensor(w.clone())).unwrap();
+        assert!(matches!(linear, Linear::Transposed(_)));
+        assert_eq!(linear.out_features().unwrap(), 100);
+        let got = linear.forward(&x).unwrap();
+        assert_eq!(got.dims(), &[2, 5, 100]);
+        assert!(max_diff(&got, &expected) < 1e-4);
+        // One entry by hand.
+        let row: Vec<f32> = x.i((1, 3)).unwrap().to_vec1().unwrap();
+        let w97: Vec<f32> = w.i(97).unwrap().to_vec1().unwrap();
+        let dot: f32 = row.iter().zip(&w97).map(|(a, b)| a * b).sum();
+        assert!((dot - got.i((1, 3, 97)).unwrap().to_scalar::<f32>().unwrap()).abs() < 1e-4);
+        // A single position (the decode case) from a strided view.
+        let one = x.i((.., 4..5, ..)).unwrap();
+        let expected = QMatMul::Tensor(w).forward(&one.contiguous().unwrap()).unwrap();
+        assert!(max_diff(&linear.forward(&one).unwrap(), &expected) < 1e-4);
+    }
+
+    #[test]
+    fn joined_projections_equal_the_separate_ones() {
+        let dev = Device::Cpu;
+        let ws: Vec<Tensor> = [40, 8, 8].iter().map(|&n| Tensor::randn(0f32, 1.0, (n, 16), &dev).unwrap()).collect();
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 16), &dev).unwrap();
+        let parts: Vec<Linear> = ws.iter().map(|w| Linear::new(QMatMul::Tensor(w.clone())).unwrap()).collect();
+        let fused = Fused::new(parts).unwrap();
+        assert!(matches!(fused, Fused::Joined { .. }));
+        let outs = fused.forward(&x).unwrap();
+        assert_eq!(outs.len(), 3);
+        for (w, y) in ws.iter().zip(&outs) {
+            let expected = QMatMul::Tensor(w.clone()).forward(&x).unwrap();
+            assert_eq!(y.dims(), expected.dims());
+            assert!(max_diff(y, &expected) < 1e-4);
+        }
+    }
+
+    #[test]
+    fn blocks_split_between_threads_give_the_same_product() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (200, 64), &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (1, 7, 64), &dev).unwrap();
+        let linear = Linear::new(QMatMul::Tensor(w.clone())).unwrap();
+        let expected = QMatMul::Tensor(w).forward(&x).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        let got = pool.install(|| linear.forward(&x)).unwrap();
+        assert!(max_diff(&got, &expected) < 1e-4);
+    }
+}
