@@ -33,19 +33,12 @@ pub enum Linear {
 impl Linear {
     /// Takes a loaded matrix (out, in); an f32 one is transposed once here.
     pub fn new(matrix: QMatMul) -> Result<Self> {
-        always_pack_weight_panels();
         Ok(match matrix {
-            QMatMul::Tensor(w) if w.dtype() == DType::F32 && w.rank() == 2 => Self::Transposed(w.t()?.contiguous()?),
+            QMatMul::Tensor(w) if w.dtype() == DType::F32 && w.rank() == 2 => {
+                always_pack_weight_panels();
+                Self::Transposed(w.t()?.contiguous()?)
+            }
             other => Self::Kernel(other),
-        })
-    }
-
-    /// Output features.
-    pub fn out_features(&self) -> Result<usize> {
-        Ok(match self {
-            Self::Transposed(wt) => wt.dim(1)?,
-            Self::Kernel(QMatMul::QTensor(q)) => q.shape().dims2()?.0,
-            Self::Kernel(QMatMul::Tensor(w) | QMatMul::TensorF16(w)) => w.dim(0)?,
         })
     }
 
@@ -239,7 +232,6 @@ mod tests {
         let expected = QMatMul::Tensor(w.clone()).forward(&x).unwrap();
         let linear = Linear::new(QMatMul::Tensor(w.clone())).unwrap();
         assert!(matches!(linear, Linear::Transposed(_)));
-        assert_eq!(linear.out_features().unwrap(), 100);
         let got = linear.forward(&x).unwrap();
         assert_eq!(got.dims(), &[2, 5, 100]);
         assert!(max_diff(&got, &expected) < 1e-4);
