@@ -15,12 +15,27 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 const PLANNER_BIN: &str = env!("CARGO_BIN_EXE_asyncdriver-planner");
 /// Generous bounds for a debug build on a shared 2-core box; nothing asserts on speed.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// The tests of this binary run in parallel and each spawns daemons; on a 2-core machine a
+/// debug-built planner beside them can take longer than a 100 ms period per tick. Tests that
+/// only check what is answered share the cores ([`share_cores`]); the one that checks when
+/// (the real-time phase lock) runs alone ([`cores_alone`]).
+static CORES: RwLock<()> = RwLock::new(());
+
+fn share_cores() -> RwLockReadGuard<'static, ()> {
+    CORES.read().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn cores_alone() -> RwLockWriteGuard<'static, ()> {
+    CORES.write().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 fn unique_prefix(tag: &str) -> String {
     static COUNTER: AtomicUsize = AtomicUsize::new(0);
@@ -198,6 +213,7 @@ fn injected(p: &PlannedTrajectory) -> Option<u64> {
 
 #[test]
 fn fresh_features_are_injected_stale_ones_are_not_and_injection_resumes() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("age");
     let mut world = World::new(&prefix);
@@ -246,6 +262,7 @@ fn fresh_features_are_injected_stale_ones_are_not_and_injection_resumes() {
 
 #[test]
 fn wrong_fingerprint_and_wrong_width_are_not_injected() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     // Pinned fingerprint: 5 is accepted, 6 is not.
     let prefix = unique_prefix("fp");
@@ -288,6 +305,7 @@ fn wrong_fingerprint_and_wrong_width_are_not_injected() {
 
 #[test]
 fn gameformer_only_weights_never_count_as_injected_unless_injection_is_enabled() {
+    let _cores = share_cores();
     use asyncdriver_model::gameformer::GameFormerConfig;
     let dir = tempfile::tempdir().unwrap();
     // A GameFormer-only checkpoint that takes wire-wide features: only the missing blocks
@@ -352,6 +370,7 @@ fn save_checkpoint(dir: &Path, cfg: &asyncdriver_model::gameformer::GameFormerCo
 
 #[test]
 fn bad_scenes_are_not_answered_and_every_answer_is_valid() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("badscene");
     let mut world = World::new(&prefix);
@@ -378,6 +397,7 @@ fn bad_scenes_are_not_answered_and_every_answer_is_valid() {
 
 #[test]
 fn missing_and_corrupt_weights_are_one_clear_error() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     let run = |args: &[&str]| {
         let out = Command::new(PLANNER_BIN)
@@ -461,6 +481,7 @@ fn wait_exit(child: &mut Child, timeout: Duration, what: &str) -> ExitStatus {
 
 #[test]
 fn bridge_run_completes_without_misses() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("bridge");
     let planner = spawn_planner(dir.path(), "planner", &prefix, &["--fresh-weights", "--mode", "lock-step"]);
@@ -482,6 +503,7 @@ fn bridge_run_completes_without_misses() {
 
 #[test]
 fn killed_planner_costs_misses_and_a_restarted_one_resumes() {
+    let _cores = share_cores();
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("kill");
     let first = spawn_planner(dir.path(), "first", &prefix, &["--fresh-weights"]);
@@ -527,6 +549,7 @@ fn killed_planner_costs_misses_and_a_restarted_one_resumes() {
 
 #[test]
 fn real_time_slots_lock_onto_the_frames_phase() {
+    let _cores = cores_alone();
     // A bridge at the planner's rate: with the phase lock each frame is planned soon after
     // it is published and answered before the next one, whatever the start phase, and again
     // after a pause.
