@@ -2,14 +2,15 @@
 //!
 //! (a) cold prefill of the whole prompt from an empty KV cache, (b) warm refresh: the cached
 //! prefix reused and only the varying suffix (map tokens + instruction + task + read-out)
-//! computed, each at 1 and 2 threads, ours (f32 weights) and llama.cpp (its Q4_1 kernels, via
+//! computed, each at 1 and 2 threads, ours (f32 weights, and bf16 on AMX tiles where the CPU has
+//! them) and llama.cpp (its Q4_1 kernels, via
 //! `scripts/bench/llama_cpp_prefill.py`, its own prefix reuse) on the same GGUF with the same
 //! token ids and thread count. Both produce the last position's output only (llama.cpp's last
 //! layer keeps just the output rows, ours is `forward_last_hidden`). The llama.cpp worker stays
-//! running and the two alternate run by run, so both see the same machine state (this VM's
+//! running and ours and theirs alternate run by run, so all see the same machine state (this VM's
 //! speed drifts by tens of percent within minutes). (c) the full `FeaturePipeline::compute` (validate, tokenize,
 //! scene encoder, splice, LLM suffix, adapters, heads) for several `map_tokens` at 1 thread on a
-//! full scene, and with the default `map_tokens` on sparser scenes.
+//! full scene, and with the default `map_tokens` on sparser scenes, in each of our weight modes.
 //!
 //! In (a) and (b) map tokens are stood in for by text tokens so that llama.cpp can run the same
 //! sequence; the transformer's cost does not depend on where an input embedding came from.
@@ -27,7 +28,7 @@ use asyncdriver_model::llm::model_path::default_model_path;
 use asyncdriver_model::llm::{LlamaModel, LlmTokenizer, PrefixCache, WeightMode};
 use asyncdriver_model::multimodal::prompt::PromptBuilder;
 use asyncdriver_model::multimodal::synthetic::synthetic_frame;
-use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline};
+use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline, WeightModeSetting};
 use candle_core::Device;
 
 const THREAD_COUNTS: [usize; 2] = [1, 2];
@@ -45,13 +46,21 @@ const FILLER: &str = "a cyclist ahead on the right, lane 2 merges in 35.5 m, lig
 
 type BoxError = Box<dyn std::error::Error>;
 
-/// One measured row: label, threads, computed tokens / prompt tokens, ours, llama.cpp (ms).
+/// One measured row: label, threads, computed tokens / prompt tokens, ours per weight mode (absent
+/// where the host lacks the mode), llama.cpp (ms).
 struct Row {
     case: String,
     threads: usize,
     tokens: String,
-    ours: Vec<f64>,
+    ours: Vec<Option<Vec<f64>>>,
     theirs: Option<Vec<f64>>,
+}
+
+/// Our weight modes in the table's column order; Bf16 runs only where AMX tiles exist.
+const MODES: [(WeightMode, &str); 2] = [(WeightMode::F32, "f32"), (WeightMode::Bf16, "bf16 AMX")];
+
+fn mode_runs_here(mode: WeightMode) -> bool {
+    mode != WeightMode::Bf16 || asyncdriver_model::llm::amx::available()
 }
 
 fn main() {
@@ -87,7 +96,8 @@ fn run() -> Result<(), BoxError> {
         }
         lines.extend(String::from_utf8(out.stdout)?.lines().map(str::to_string));
     }
-    // Child lines: ROW \t case \t threads \t tokens \t ours ms,ms,... \t llama.cpp ms,... or "-";
+    // Child lines: ROW \t case \t threads \t tokens \t ours ms,ms,... per mode, ";"-separated, "-" for
+    // a mode not run \t llama.cpp ms,... or "-";
     // LLAMA \t system info.
     let mut rows = Vec::new();
     let mut llama_info = None;
@@ -102,13 +112,11 @@ fn run() -> Result<(), BoxError> {
                     Ok(x.split(',').map(str::parse).collect::<Result<_, _>>()?)
                 };
                 let theirs = if f[5] == "-" { None } else { Some(parse(f[5])?) };
-                rows.push(Row {
-                    case: f[1].into(),
-                    threads: f[2].parse()?,
-                    tokens: f[3].into(),
-                    ours: parse(f[4])?,
-                    theirs,
-                });
+                let ours = f[4]
+                    .split(';')
+                    .map(|m| if m == "-" { Ok(None) } else { parse(m).map(Some) })
+                    .collect::<Result<Vec<_>, _>>()?;
+                rows.push(Row { case: f[1].into(), threads: f[2].parse()?, tokens: f[3].into(), ours, theirs });
             }
             _ => {}
         }
@@ -132,29 +140,56 @@ fn run() -> Result<(), BoxError> {
         if cfg!(debug_assertions) { "debug" } else { "release" }
     );
     println!("model: {}", model.display());
-    println!("ours: gemm f32 kernels {}", gemm_kernel());
+    println!(
+        "ours: f32 = gemm kernels {}; bf16 = AMX tiles {}",
+        gemm_kernel(),
+        if asyncdriver_model::llm::amx::available() { "(tdpbf16ps)" } else { "unavailable on this host (not run)" }
+    );
     match &llama_info {
         Some(info) => println!("llama.cpp build: {info}"),
         None => println!("llama.cpp: unavailable (see the messages above)"),
     }
     println!(
-        "knobs: ours = f32 weights (dequantized Q4_1), llama.cpp = Q4_1 kernels, f16 KV; default config map_tokens = {}, \
-         threads = {}, weight_mode = {:?}; {WARMUPS} warm-up + {RUNS} runs, ours and llama.cpp alternating run by run \
-         in (a)/(b); p50 (p90); tokens = computed/prompt",
-        cfg.map_tokens, cfg.threads, cfg.weight_mode
+        "knobs: ours = Q4_1 dequantized to f32 (f32: f32 products; bf16: rounded to bf16, f32 sums), \
+         llama.cpp = Q4_1 kernels, f16 KV; default config map_tokens = {}, threads = {}, weight_mode = {:?} (here: {:?}); \
+         {WARMUPS} warm-up + {RUNS} runs, our modes and llama.cpp alternating run by run in (a)/(b), (c) round-robin; \
+         p50 (p90); tokens = computed/prompt",
+        cfg.map_tokens,
+        cfg.threads,
+        cfg.weight_mode,
+        WeightMode::from(cfg.weight_mode)
     );
-    println!("| case | threads | tokens | ours p50 (p90) ms | llama.cpp p50 (p90) ms | ours / llama.cpp |");
-    println!("|---|---|---|---|---|---|");
+    let names: Vec<&str> = MODES.iter().map(|m| m.1).collect();
+    println!(
+        "| case | threads | tokens | {} | llama.cpp p50 (p90) ms | {} |",
+        names.iter().map(|n| format!("ours {n} p50 (p90) ms")).collect::<Vec<_>>().join(" | "),
+        names.iter().map(|n| format!("{n} / llama.cpp")).collect::<Vec<_>>().join(" | ")
+    );
+    println!("|---|---|---|{}---|{}", "---|".repeat(names.len()), "---|".repeat(names.len()));
     for r in rows {
-        let (o50, o90) = pct(&r.ours);
-        let (theirs, ratio) = match &r.theirs {
-            Some(t) => {
-                let (t50, t90) = pct(t);
-                (format!("{t50:.1} ({t90:.1})"), format!("{:.2}", o50 / t50))
-            }
-            None => ("—".into(), "—".into()),
-        };
-        println!("| {} | {} | {} | {o50:.1} ({o90:.1}) | {theirs} | {ratio} |", r.case, r.threads, r.tokens);
+        let p50s: Vec<Option<f64>> = r.ours.iter().map(|o| o.as_ref().map(|o| pct(o).0)).collect();
+        let ours: Vec<String> = r
+            .ours
+            .iter()
+            .map(|o| o.as_ref().map_or("—".into(), |o| format!("{:.1} ({:.1})", pct(o).0, pct(o).1)))
+            .collect();
+        let t50 = r.theirs.as_ref().map(|t| pct(t).0);
+        let theirs = r.theirs.as_ref().map_or("—".into(), |t| format!("{:.1} ({:.1})", pct(t).0, pct(t).1));
+        let ratios: Vec<String> = p50s
+            .iter()
+            .map(|o| match (o, t50) {
+                (Some(o), Some(t)) => format!("{:.2}", o / t),
+                _ => "—".into(),
+            })
+            .collect();
+        println!(
+            "| {} | {} | {} | {} | {theirs} | {} |",
+            r.case,
+            r.threads,
+            r.tokens,
+            ours.join(" | "),
+            ratios.join(" | ")
+        );
     }
     Ok(())
 }
@@ -243,18 +278,26 @@ impl Drop for LlamaCpp {
     }
 }
 
-/// Times `ours` and, when the worker is there, `theirs`, alternating run by run; a failing
-/// llama.cpp run drops the baseline for this row (reported) but keeps our figures.
+/// Times (ms) of each of our runs, and of llama.cpp's when it ran.
+type Timings = (Vec<Vec<f64>>, Option<Vec<f64>>);
+
+/// A timed run of ours: milliseconds.
+type OurRun<'a> = Box<dyn FnMut() -> Result<f64, BoxError> + 'a>;
+
+/// Times each of `ours` and, when the worker is there, `theirs`, alternating run by run; a
+/// failing llama.cpp run drops the baseline for this row (reported) but keeps our figures.
 fn alternate(
     worker: &mut Option<LlamaCpp>,
-    mut ours: impl FnMut() -> Result<f64, BoxError>,
+    ours: &mut [OurRun<'_>],
     theirs: impl Fn() -> serde_json::Value,
-) -> Result<(Vec<f64>, Option<Vec<f64>>), BoxError> {
-    let (mut a, mut b) = (Vec::new(), Some(Vec::new()));
+) -> Result<Timings, BoxError> {
+    let (mut a, mut b) = (vec![Vec::new(); ours.len()], Some(Vec::new()));
     for i in 0..WARMUPS + RUNS {
-        let t = ours()?;
-        if i >= WARMUPS {
-            a.push(t);
+        for (times, run) in a.iter_mut().zip(ours.iter_mut()) {
+            let t = run()?;
+            if i >= WARMUPS {
+                times.push(t);
+            }
         }
         let Some(w) = worker.as_mut() else {
             b = None;
@@ -277,9 +320,16 @@ fn alternate(
     Ok((a, b))
 }
 
-fn row(label: &str, threads: usize, tokens: String, ours: &[f64], theirs: Option<&Vec<f64>>) {
+/// `ours`: per entry of [`MODES`], the times of that mode or `None` where it did not run.
+fn row(label: &str, threads: usize, tokens: String, ours: &[Option<Vec<f64>>], theirs: Option<&Vec<f64>>) {
     let theirs = theirs.map_or_else(|| "-".to_string(), |t| join(t));
-    println!("ROW\t{label}\t{threads}\t{tokens}\t{}\t{theirs}", join(ours));
+    let ours: Vec<String> = ours.iter().map(|o| o.as_ref().map_or_else(|| "-".to_string(), |o| join(o))).collect();
+    println!("ROW\t{label}\t{threads}\t{tokens}\t{}\t{theirs}", ours.join(";"));
+}
+
+/// Spreads the times of the modes that ran back over [`MODES`] (`None` for the others).
+fn per_mode(ran: &[WeightMode], mut times: Vec<Vec<f64>>) -> Vec<Option<Vec<f64>>> {
+    MODES.iter().map(|(m, _)| ran.iter().position(|r| r == m).map(|i| std::mem::take(&mut times[i]))).collect()
 }
 
 /// The benchmark prompt as ids: prefix, `map` filler tokens, the suffix for [`INSTRUCTION`].
@@ -301,7 +351,13 @@ fn child(threads: usize) -> Result<(), BoxError> {
     let cfg = FeatureConfig::default();
     let tok = LlmTokenizer::from_gguf_file(&path)?;
     let prompt = PromptBuilder::new(tok.clone(), cfg.max_instruction_bytes)?;
-    let model = LlamaModel::from_gguf(&path, WeightMode::F32, &dev)?;
+    let mut models = Vec::new();
+    for (mode, _) in MODES {
+        if mode_runs_here(mode) {
+            models.push((mode, LlamaModel::from_gguf(&path, mode, &dev)?));
+        }
+    }
+    let ran: Vec<WeightMode> = models.iter().map(|(m, _)| *m).collect();
     let p = prompt.prefix_ids().len();
 
     // (a)/(b) at the default map_tokens, and a 256-token cold prompt (the paper-sized budget).
@@ -321,45 +377,56 @@ fn child(threads: usize) -> Result<(), BoxError> {
     for (label, ids) in
         [("(a) cold prefill, default prompt", &default_ids), ("(a) cold prefill, 256 tokens", &long_ids)]
     {
-        let embeds = model.embed_ids(ids)?;
-        let ours = || -> Result<f64, BoxError> {
-            let mut cache = model.new_cache();
-            let t = Instant::now();
-            let h = model.forward_last_hidden(&embeds, 0, &mut cache)?;
-            let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
-            Ok(ms(t.elapsed()))
-        };
-        let (a, b) = alternate(&mut worker, ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
-        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &a, b.as_ref());
+        let mut ours: Vec<OurRun<'_>> = Vec::new();
+        for (_, model) in &models {
+            let embeds = model.embed_ids(ids)?;
+            ours.push(Box::new(move || {
+                let mut cache = model.new_cache();
+                let t = Instant::now();
+                let h = model.forward_last_hidden(&embeds, 0, &mut cache)?;
+                let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
+                Ok(ms(t.elapsed()))
+            }));
+        }
+        let (a, b) = alternate(&mut worker, &mut ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
+        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &per_mode(&ran, a), b.as_ref());
     }
-    let prefix = PrefixCache::new(&model, &default_ids[..p])?;
     if let Some(w) = worker.as_mut()
         && let Err(e) = w.ask(serde_json::json!({"op": "prefix", "ids": &default_ids[..p]}))
     {
         eprintln!("llama.cpp prefix failed: {e}");
         worker = None;
     }
-    let ours = || -> Result<f64, BoxError> {
-        let t = Instant::now();
-        let suffix = model.embed_ids(&default_ids[p..])?;
-        let (h, _) = prefix.forward_suffix_last(&model, &suffix)?;
-        let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
-        Ok(ms(t.elapsed()))
-    };
-    let (a, b) =
-        alternate(&mut worker, ours, || serde_json::json!({"op": "warm", "prefix_len": p, "ids": &default_ids[p..]}))?;
+    let mut ours: Vec<OurRun<'_>> = Vec::new();
+    for (_, model) in &models {
+        let prefix = PrefixCache::new(model, &default_ids[..p])?;
+        let suffix_ids = &default_ids[p..];
+        ours.push(Box::new(move || {
+            let t = Instant::now();
+            let suffix = model.embed_ids(suffix_ids)?;
+            let (h, _) = prefix.forward_suffix_last(model, &suffix)?;
+            let _last: Vec<f32> = h.get(0)?.get(0)?.to_vec1()?;
+            Ok(ms(t.elapsed()))
+        }));
+    }
+    let (a, b) = alternate(
+        &mut worker,
+        &mut ours,
+        || serde_json::json!({"op": "warm", "prefix_len": p, "ids": &default_ids[p..]}),
+    )?;
+    drop(ours);
     row(
         &format!("(b) warm refresh (prefix {p} cached)"),
         threads,
         format!("{}/{}", default_ids.len() - p, default_ids.len()),
-        &a,
+        &per_mode(&ran, a),
         b.as_ref(),
     );
     drop(worker);
 
     // (c) the whole pipeline, 1 thread only: the map-token sweep on a full scene (236 valid
     // tokens), then the default config on sparser scenes (the encoder's cost follows the valid
-    // tokens; the LLM's follows map_tokens only).
+    // tokens; the LLM's follows map_tokens only), one pipeline per weight mode.
     if threads == 1 {
         let dense = (20, 40, 5);
         let runs = MAP_TOKEN_SWEEP
@@ -368,54 +435,69 @@ fn child(threads: usize) -> Result<(), BoxError> {
             .chain(SPARSER_SCENES.iter().map(|&scene| (FeatureConfig::default().map_tokens, scene)));
         // All configurations are built first and then run round-robin, one compute each per
         // round, so that a drift of the machine's speed spreads over every row alike.
-        struct Case {
-            label: String,
-            frame: Box<asyncdriver_protocol::SceneFrame>,
+        struct Timed {
             pipe: FeaturePipeline,
             total: Vec<f64>,
             enc: Vec<f64>,
             llm: Vec<f64>,
+        }
+        struct Case {
+            label: String,
+            frame: Box<asyncdriver_protocol::SceneFrame>,
+            modes: Vec<Timed>,
             tokens: Option<asyncdriver_model::multimodal::TokenCounts>,
         }
         let mut cases = Vec::new();
         for (map_tokens, (neighbors, lanes, crosswalks)) in runs {
-            let cfg = FeatureConfig { map_tokens, ..FeatureConfig::default() };
-            let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
-                1,
-                &cfg.map_encoder(),
-                model.config().hidden_size,
-                &dev,
-            )?;
+            let mut modes = Vec::new();
+            for (mode, model) in &models {
+                let weight_mode = match mode {
+                    WeightMode::Bf16 => WeightModeSetting::Bf16,
+                    _ => WeightModeSetting::F32,
+                };
+                let cfg = FeatureConfig { map_tokens, weight_mode, ..FeatureConfig::default() };
+                let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
+                    1,
+                    &cfg.map_encoder(),
+                    model.config().hidden_size,
+                    &dev,
+                )?;
+                let pipe = FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, &path)?;
+                modes.push(Timed { pipe, total: Vec::new(), enc: Vec::new(), llm: Vec::new() });
+            }
             cases.push(Case {
                 label: format!("map_tokens {map_tokens}, {neighbors} agents, {lanes} lanes, {crosswalks} crosswalks"),
                 frame: synthetic_frame(7, neighbors, lanes, crosswalks),
-                pipe: FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, &path)?,
-                total: Vec::new(),
-                enc: Vec::new(),
-                llm: Vec::new(),
+                modes,
                 tokens: None,
             });
         }
         for i in 0..WARMUPS + RUNS {
             for c in &mut cases {
-                let out = c.pipe.compute(&c.frame, INSTRUCTION)?;
-                if i >= WARMUPS {
-                    c.total.push(ms(out.timings.total));
-                    c.enc.push(ms(out.timings.scene_encode));
-                    c.llm.push(ms(out.timings.prefill));
+                for m in &mut c.modes {
+                    let out = m.pipe.compute(&c.frame, INSTRUCTION)?;
+                    if i >= WARMUPS {
+                        m.total.push(ms(out.timings.total));
+                        m.enc.push(ms(out.timings.scene_encode));
+                        m.llm.push(ms(out.timings.prefill));
+                    }
+                    c.tokens = Some(out.tokens);
                 }
-                c.tokens = Some(out.tokens);
             }
         }
         for c in &cases {
             let t = c.tokens.as_ref().ok_or("no run")?;
-            let label = format!(
-                "(c) compute, {} [encoder p50 {:.1} ms, LLM p50 {:.1} ms]",
-                c.label,
-                pct(&c.enc).0,
-                pct(&c.llm).0
-            );
-            row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &c.total, None);
+            let parts: Vec<String> = ran
+                .iter()
+                .zip(&c.modes)
+                .map(|(mode, m)| {
+                    let name = MODES.iter().find(|x| x.0 == *mode).map_or("?", |x| x.1);
+                    format!("{name}: encoder {:.1}, LLM {:.1}", pct(&m.enc).0, pct(&m.llm).0)
+                })
+                .collect();
+            let label = format!("(c) compute, {} [p50 ms {}]", c.label, parts.join("; "));
+            let totals = c.modes.iter().map(|m| m.total.clone()).collect();
+            row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(&ran, totals), None);
         }
     }
     std::io::stdout().flush()?;

@@ -279,6 +279,28 @@ fn kv_cache_incremental_equals_full_and_prefix_cache_equals_uncached() {
     assert!(matches!(model.forward_hidden(&long, 0, &mut model.new_cache()), Err(LlmError::ContextOverflow { .. })));
 }
 
+/// Every weight mode this host runs: Bf16 needs AMX tiles (elsewhere loading it is an error).
+fn weight_modes_here() -> Vec<WeightMode> {
+    let mut modes = vec![WeightMode::F32, WeightMode::Quantized, WeightMode::F16];
+    if asyncdriver_model::llm::amx::available() {
+        modes.push(WeightMode::Bf16);
+    } else {
+        eprintln!("AMX bf16 not available here: weight mode Bf16 is not exercised");
+    }
+    modes
+}
+
+#[test]
+fn bf16_mode_without_amx_is_a_clear_error() {
+    if asyncdriver_model::llm::amx::available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let gguf = dir.path().join("tiny-q8.gguf");
+    write_gguf(&gguf, &random_hf_weights(3, false), GgmlDType::Q8_0, "llama", None);
+    assert!(matches!(LlamaModel::from_gguf(&gguf, WeightMode::Bf16, &Device::Cpu), Err(LlmError::Unsupported(_))));
+}
+
 #[test]
 fn last_position_forward_equals_the_last_row_in_every_weight_mode() {
     let dir = tempfile::tempdir().unwrap();
@@ -286,8 +308,9 @@ fn last_position_forward_equals_the_last_row_in_every_weight_mode() {
     let gguf = dir.path().join("tiny-q8.gguf");
     write_gguf(&gguf, &weights, GgmlDType::Q8_0, "llama", None);
     let tokens = ids(26);
-    // F32 runs the joined [q|k|v] / [gate|up] products, the other modes one product per part.
-    for mode in [WeightMode::F32, WeightMode::Quantized, WeightMode::F16] {
+    // F32 and Bf16 (AMX tiles, where the host has them) run the joined [q|k|v] / [gate|up]
+    // products, the other modes one product per part.
+    for mode in weight_modes_here() {
         let model = LlamaModel::from_gguf(&gguf, mode, &Device::Cpu).unwrap();
         let full = run(&model, &tokens);
         let mut cache = model.new_cache();
@@ -318,7 +341,7 @@ fn weight_modes_stay_close_to_f32() {
     let dev = Device::Cpu;
     let tokens = ids(17);
     let f32_h = run(&LlamaModel::from_gguf(&gguf, WeightMode::F32, &dev).unwrap(), &tokens);
-    for mode in [WeightMode::Quantized, WeightMode::F16] {
+    for mode in weight_modes_here().into_iter().filter(|&m| m != WeightMode::F32) {
         let model = LlamaModel::from_gguf(&gguf, mode, &dev).unwrap();
         let h = run(&model, &tokens);
         let cos = min_cosine(&f32_h, &h);

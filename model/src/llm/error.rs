@@ -64,6 +64,9 @@ pub enum LlmError {
     /// The input tensor does not have the shape the call expects.
     #[error("bad input shape {found:?}: {expected}")]
     InputShape { found: Vec<usize>, expected: &'static str },
+    /// The CPU or the kernel lacks what a requested compute path needs.
+    #[error("unsupported on this host: {0}")]
+    Unsupported(String),
     /// A candle operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

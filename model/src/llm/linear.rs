@@ -16,7 +16,9 @@ use candle_core::quantized::QMatMul;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::error::Result;
+use super::amx::{PackedBf16, TileMatmul};
+use super::error::{LlmError, Result};
+use std::sync::Arc;
 
 /// Output features per thread block are a multiple of this (two AVX-512 registers of f32).
 const BLOCK_ALIGN: usize = 32;
@@ -26,6 +28,8 @@ const BLOCK_ALIGN: usize = 32;
 pub enum Linear {
     /// Wᵀ, (in, out) contiguous f32.
     Transposed(Tensor),
+    /// W rounded to bf16 and packed for AMX tiles ([`WeightMode::Bf16`](super::WeightMode::Bf16)).
+    Tiles(Arc<PackedBf16>),
     /// Quantized or f16 weights keep candle's own kernels.
     Kernel(QMatMul),
 }
@@ -42,10 +46,33 @@ impl Linear {
         })
     }
 
+    /// Takes a loaded f32 matrix (out, in) and packs it for AMX tiles (bf16).
+    pub fn tiles(matrix: QMatMul) -> Result<Self> {
+        match matrix {
+            QMatMul::Tensor(w) if w.dtype() == DType::F32 && w.rank() == 2 => {
+                let (n, k) = w.dims2()?;
+                let values = w.flatten_all()?.to_vec1::<f32>()?;
+                Ok(Self::Tiles(Arc::new(PackedBf16::pack(&values, n, k)?)))
+            }
+            _ => Err(LlmError::Unsupported("bf16 tiles are packed from a dense f32 (out, in) matrix".into())),
+        }
+    }
+
     /// `x`: (…, in) → (…, out).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let _span = tracing::trace_span!("llm.linear").entered();
         match self {
+            Self::Tiles(packed) => {
+                let dims = x.dims();
+                let inner = dims.last().copied().unwrap_or(0);
+                let rows = x.elem_count() / inner.max(1);
+                let mut out_dims = dims.to_vec();
+                if let Some(last) = out_dims.last_mut() {
+                    *last = packed.out_features();
+                }
+                let x2 = x.reshape((rows, inner))?.contiguous()?.to_dtype(DType::F32)?;
+                Ok(x2.apply_op1_no_bwd(&TileMatmul(packed))?.reshape(out_dims)?)
+            }
             Self::Transposed(wt) => {
                 let dims = x.dims();
                 let inner = dims.last().copied().unwrap_or(0);
@@ -91,13 +118,26 @@ pub enum Fused {
 }
 
 impl Fused {
-    /// Joins f32 parts into one weight; anything else stays a list.
+    /// Joins f32 or tile parts into one weight; anything else stays a list.
     pub fn new(parts: Vec<Linear>) -> Result<Self> {
+        let tiles: Option<Vec<&PackedBf16>> = parts
+            .iter()
+            .map(|p| match p {
+                Linear::Tiles(t) => Some(t.as_ref()),
+                _ => None,
+            })
+            .collect();
+        if let Some(tiles) = tiles.filter(|t| t.len() > 1)
+            && let Some(stacked) = PackedBf16::stack(&tiles)
+        {
+            let widths = tiles.iter().map(|t| t.out_features()).collect();
+            return Ok(Self::Joined { linear: Linear::Tiles(Arc::new(stacked)), widths });
+        }
         let transposed: Option<Vec<&Tensor>> = parts
             .iter()
             .map(|p| match p {
                 Linear::Transposed(wt) => Some(wt),
-                Linear::Kernel(_) => None,
+                Linear::Tiles(_) | Linear::Kernel(_) => None,
             })
             .collect();
         Ok(match transposed {

@@ -6,6 +6,7 @@
 //! - [`PrefixCache`]: computes a fixed prompt prefix once and reuses its KV cache.
 //! - [`model_path`]: where the default model lives and the policy for tests that need it.
 
+pub mod amx;
 mod attention;
 mod block;
 mod cache;

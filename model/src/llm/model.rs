@@ -69,6 +69,11 @@ impl LlamaModel {
     ) -> Result<Self> {
         config.rope = source.rope();
         config.validate()?;
+        if mode == WeightMode::Bf16 && !super::amx::available() {
+            return Err(LlmError::Unsupported(
+                "weight mode bf16 needs AMX-BF16 tiles (a Sapphire Rapids or later CPU, Linux ≥ 5.16)".into(),
+            ));
+        }
         let check = |source: &dyn WeightSource, name: TensorName| -> Result<()> {
             let found = source.stored_shape(name)?;
             let expected = name.shape(&config);
@@ -85,8 +90,12 @@ impl LlamaModel {
             check(source, name)?;
             source.matrix(name, mode)
         };
-        let linear =
-            |source: &mut dyn WeightSource, name: TensorName| -> Result<Linear> { Linear::new(matrix(source, name)?) };
+        let linear = |source: &mut dyn WeightSource, name: TensorName| -> Result<Linear> {
+            match mode {
+                WeightMode::Bf16 => Linear::tiles(matrix(source, name)?),
+                _ => Linear::new(matrix(source, name)?),
+            }
+        };
 
         let mut blocks = Vec::with_capacity(config.num_layers);
         for l in 0..config.num_layers {
@@ -120,7 +129,8 @@ impl LlamaModel {
         let lm_head = match (tied_embeddings, mode) {
             (false, _) => matrix(source, TensorName::Output)?,
             // Share the f32 table instead of holding a second copy.
-            (true, WeightMode::F32) => QMatMul::Tensor(table.clone()),
+            // (Bf16 too: the head is not on the feature's path.)
+            (true, WeightMode::F32 | WeightMode::Bf16) => QMatMul::Tensor(table.clone()),
             (true, _) => matrix(source, TensorName::TokenEmbedding)?,
         };
         let embedding = candle_nn::Embedding::new(table, config.hidden_size);

@@ -28,6 +28,11 @@ pub enum WeightMode {
     Quantized,
     /// Hold matrices as f16 (`QMatMul::TensorF16`); activations are cast for each matmul.
     F16,
+    /// Round the projection matrices to bf16 and pack them for Intel AMX tiles; activations are
+    /// rounded to bf16 per product, sums stay f32 ([`super::amx`]). Half the memory of f32 and
+    /// several times its speed on one core; needs a CPU with AMX-BF16 (Sapphire Rapids or
+    /// later) and a kernel that grants it, else loading fails with [`super::LlmError::Unsupported`].
+    Bf16,
 }
 
 /// Logical tensor names of the llama architecture; `usize` is the block index.
@@ -196,7 +201,8 @@ impl WeightSource for GgufWeights {
         Ok(match mode {
             // Dense storage has nothing to gain from the quantized kernel path.
             WeightMode::Quantized if !already_dense => QMatMul::QTensor(Arc::new(qt)),
-            WeightMode::Quantized | WeightMode::F32 => QMatMul::Tensor(qt.dequantize(&self.device)?),
+            // Bf16: the projection packs the f32 matrix itself (`Linear::tiles`).
+            WeightMode::Quantized | WeightMode::F32 | WeightMode::Bf16 => QMatMul::Tensor(qt.dequantize(&self.device)?),
             WeightMode::F16 => QMatMul::TensorF16(qt.dequantize_f16(&self.device)?),
         })
     }
@@ -279,7 +285,7 @@ impl WeightSource for SafetensorsWeights {
     fn matrix(&mut self, name: TensorName, mode: WeightMode) -> Result<QMatMul> {
         let t = self.get(name)?;
         match mode {
-            WeightMode::F32 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
+            WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
             WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
             WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "safetensors" }),
         }

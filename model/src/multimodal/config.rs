@@ -13,9 +13,14 @@ pub const MAX_MAP_TOKENS: usize = 236;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum WeightModeSetting {
-    /// Dequantized to f32 at load (fastest on CPU).
+    /// bf16 tiles where the CPU has AMX-BF16 (several times faster on one core, see
+    /// [`crate::llm::amx`]), f32 everywhere else.
     #[default]
+    Auto,
+    /// Dequantized to f32 at load (the fastest path without AMX).
     F32,
+    /// bf16 on AMX tiles; loading fails on a host without them.
+    Bf16,
     /// f16 matrices.
     F16,
     /// The GGUF's quantized blocks (small, slow in candle for Q4_1).
@@ -23,9 +28,12 @@ pub enum WeightModeSetting {
 }
 
 impl From<WeightModeSetting> for WeightMode {
+    /// `Auto` is decided here, on the host that loads the model.
     fn from(s: WeightModeSetting) -> Self {
         match s {
-            WeightModeSetting::F32 => WeightMode::F32,
+            WeightModeSetting::Auto if crate::llm::amx::available() => WeightMode::Bf16,
+            WeightModeSetting::Auto | WeightModeSetting::F32 => WeightMode::F32,
+            WeightModeSetting::Bf16 => WeightMode::Bf16,
             WeightModeSetting::F16 => WeightMode::F16,
             WeightModeSetting::Quantized => WeightMode::Quantized,
         }
@@ -47,7 +55,7 @@ pub struct FeatureConfig {
     /// process), so the daemon must export this value before it starts any computation; the
     /// pipeline warns when the environment disagrees. Default 1: the planner keeps the other core.
     pub threads: usize,
-    /// How the LLM's weights are held. Default f32.
+    /// How the LLM's weights are held. Default `auto`: bf16 tiles on AMX hosts, f32 elsewhere.
     pub weight_mode: WeightModeSetting,
     /// Longest instruction text accepted (UTF-8 bytes); longer text is an error, not truncated.
     pub max_instruction_bytes: usize,
@@ -60,7 +68,7 @@ impl Default for FeatureConfig {
         Self {
             map_tokens: 16,
             threads: 1,
-            weight_mode: WeightModeSetting::F32,
+            weight_mode: WeightModeSetting::Auto,
             max_instruction_bytes: 512,
             map_encoder_layers: 3,
         }
@@ -110,6 +118,10 @@ mod tests {
         assert_eq!(cfg.map_tokens, 64);
         assert_eq!(WeightMode::from(cfg.weight_mode), WeightMode::Quantized);
         assert_eq!(cfg.threads, 1);
+        let cfg: FeatureConfig = toml::from_str("weight_mode = \"bf16\"").unwrap();
+        assert_eq!(WeightMode::from(cfg.weight_mode), WeightMode::Bf16);
+        let expected_auto = if crate::llm::amx::available() { WeightMode::Bf16 } else { WeightMode::F32 };
+        assert_eq!(WeightMode::from(FeatureConfig::default().weight_mode), expected_auto);
         assert!(toml::from_str::<FeatureConfig>("map_token = 3").is_err(), "typo must be refused");
         let cfg = FeatureConfig { map_tokens: 237, ..FeatureConfig::default() };
         assert!(matches!(cfg.validate(), Err(FeatureError::Config(_))));

@@ -131,7 +131,8 @@ impl FeaturePipeline {
         hash.write(&adapters.content_hash().to_le_bytes());
         // Knobs that change the output for the same weights.
         hash.write(&(config.map_tokens as u64).to_le_bytes());
-        hash.write(format!("{:?}", config.weight_mode).as_bytes());
+        // The mode the model was loaded with (`auto` is resolved per host).
+        hash.write(format!("{:?}", llm.weight_mode()).as_bytes());
         let fingerprint =
             ModelFingerprint { hash: hash.finish(), name: format!("{}+{}", stem(model_path), adapters.short_name()) };
         tracing::info!(fingerprint = %format!("{:016x}", fingerprint.hash), name = %fingerprint.name,
