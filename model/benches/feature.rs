@@ -59,8 +59,13 @@ struct Row {
 /// Our weight modes in the table's column order; Bf16 runs only where AMX tiles exist.
 const MODES: [(WeightMode, &str); 2] = [(WeightMode::F32, "f32"), (WeightMode::Bf16, "bf16 AMX")];
 
+/// Modes the host can run; `ASYNCDRIVER_BENCH_MODES=f32` (or `bf16`, comma-separated) keeps some.
 fn mode_runs_here(mode: WeightMode) -> bool {
-    mode != WeightMode::Bf16 || asyncdriver_model::llm::amx::available()
+    let wanted = std::env::var("ASYNCDRIVER_BENCH_MODES").map_or(true, |list| {
+        let name = if mode == WeightMode::Bf16 { "bf16" } else { "f32" };
+        list.split(',').any(|m| m.trim() == name)
+    });
+    wanted && (mode != WeightMode::Bf16 || asyncdriver_model::llm::amx::available())
 }
 
 fn main() {

@@ -2,6 +2,7 @@
 
 use candle_core::Tensor;
 
+use super::elementwise;
 use super::error::Result;
 use super::linear::{Fused, Linear};
 
@@ -21,9 +22,18 @@ impl Mlp {
 
     /// `x`: (b, t, d) → (b, t, d).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let [gate, up]: [Tensor; 2] =
-            self.gate_up.forward(x)?.try_into().map_err(|_| candle_core::Error::Msg("gate/up has two parts".into()))?;
-        let gate = candle_nn::ops::silu(&gate)?;
-        self.down.forward(&(gate * up)?)
+        let hidden = match &self.gate_up {
+            // One product [gate | up] → one fused pass.
+            Fused::Joined { linear, .. } => elementwise::swiglu(&linear.forward(x)?)?,
+            Fused::Parts(_) => {
+                let [gate, up]: [Tensor; 2] = self
+                    .gate_up
+                    .forward(x)?
+                    .try_into()
+                    .map_err(|_| candle_core::Error::Msg("gate/up has two parts".into()))?;
+                (candle_nn::ops::silu(&gate)? * up)?
+            }
+        };
+        self.down.forward(&hidden)
     }
 }

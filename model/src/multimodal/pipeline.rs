@@ -136,7 +136,8 @@ impl FeaturePipeline {
         let fingerprint =
             ModelFingerprint { hash: hash.finish(), name: format!("{}+{}", stem(model_path), adapters.short_name()) };
         tracing::info!(fingerprint = %format!("{:016x}", fingerprint.hash), name = %fingerprint.name,
-            prefix_tokens = prefix.len(), map_tokens = config.map_tokens, "feature pipeline ready");
+            prefix_tokens = prefix.len(), map_tokens = config.map_tokens, weight_mode = ?llm.weight_mode(),
+            "feature pipeline ready");
         Ok(Self { config, llm, prompt, scene, readout, adapters, prefix, fingerprint })
     }
 
