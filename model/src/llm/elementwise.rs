@@ -42,7 +42,7 @@ pub fn exp(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
     // n ∈ [−126, 128], applied in two halves so that each factor is a normal float. 2^m for an
     // integer-valued m: m + 127 + 2²³ holds m + 127 in its low mantissa bits.
