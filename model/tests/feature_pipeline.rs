@@ -5,9 +5,13 @@ use std::sync::OnceLock;
 
 use asyncdriver_model::llm::model_path::model_for_tests;
 use asyncdriver_model::multimodal::synthetic::synthetic_frame;
-use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, FeatureError, FeaturePipeline};
+use asyncdriver_model::multimodal::{
+    AdapterWeights, FeatureConfig, FeatureError, FeatureOutput, FeaturePipeline, WeightModeSetting,
+};
 
-/// One pipeline for every test of this file (loading the model is the slow part).
+/// One pipeline for every test of this file but the bf16 one (loading the model is the slow
+/// part). f32 weights, whatever `auto` would pick on this host: the exactness checks below need
+/// the f32 products.
 fn pipeline() -> Option<&'static FeaturePipeline> {
     static PIPELINE: OnceLock<Option<FeaturePipeline>> = OnceLock::new();
     PIPELINE
@@ -15,7 +19,7 @@ fn pipeline() -> Option<&'static FeaturePipeline> {
             let path = model_for_tests().unwrap_or_else(|e| panic!("{e}"))?;
             Some(
                 FeaturePipeline::with_fresh_adapters(
-                    FeatureConfig { map_tokens: 32, ..FeatureConfig::default() },
+                    FeatureConfig { map_tokens: 32, weight_mode: WeightModeSetting::F32, ..FeatureConfig::default() },
                     &path,
                     11,
                 )
@@ -45,6 +49,46 @@ fn prefix_reuse_equals_the_uncached_computation() {
     assert!(dh <= 1e-5 * hidden_scale.max(1.0), "hidden differs by {dh}");
     assert!(df <= 1e-5, "feature differs by {df}");
     assert!(hidden_scale > 0.0);
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| f64::from(*x) * f64::from(*y)).sum();
+    let norm = |v: &[f32]| v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    dot / (norm(a) * norm(b))
+}
+
+/// The bf16 tile mode (AMX hosts only) rounds every activation to 8 mantissa bits before each
+/// projection. The cached and the uncached computation sum attention over different lengths, so
+/// their f32 results differ in the last bits (about 1e-6 relative, see the test above), and such a
+/// difference can flip a bf16 rounding: the two agree to the bf16 step, not bit for bit. Measured
+/// here: max |Δ| hidden 0.21 at max |h| 16.1, cosine 0.99997, while another instruction gives
+/// cosine 0.9984 (50 times as far from 1). For comparison, bf16 against llama.cpp: cosine ≥ 0.997.
+#[test]
+fn prefix_reuse_matches_the_uncached_computation_to_the_bf16_step() {
+    if !asyncdriver_model::llm::amx::available() {
+        eprintln!("AMX bf16 not available here: weight mode bf16 is not exercised");
+        return;
+    }
+    let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };
+    let cfg = FeatureConfig { map_tokens: 32, weight_mode: WeightModeSetting::Bf16, ..FeatureConfig::default() };
+    let p = FeaturePipeline::with_fresh_adapters(cfg, &path, 11).unwrap();
+    assert_eq!(p.llm().weight_mode(), asyncdriver_model::llm::WeightMode::Bf16);
+    let frame = synthetic_frame(5, 6, 8, 1);
+    let text = "go straight in 20.01 meters. turn left in 12.3 meters. ";
+    let cached: FeatureOutput = p.compute(&frame, text).unwrap();
+    let uncached = p.compute_uncached(&frame, text).unwrap();
+    let hidden_scale = uncached.last_hidden.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let dh = max_abs_diff(&cached.last_hidden, &uncached.last_hidden);
+    let cos = cosine(&cached.last_hidden, &uncached.last_hidden);
+    eprintln!("bf16: max |Δ| hidden {dh:e} (max |h| {hidden_scale}), cosine {cos:.7}");
+    assert!(cos >= 0.9999, "cosine {cos}");
+    assert!(dh <= 5e-2 * hidden_scale, "hidden differs by {dh}");
+    // And a different instruction moves the feature far more than the rounding does.
+    let other = p.compute(&frame, "turn right in 5.0 meters. ").unwrap();
+    let d_other = max_abs_diff(&other.last_hidden, &cached.last_hidden);
+    let cos_other = cosine(&other.last_hidden, &cached.last_hidden);
+    eprintln!("bf16: another instruction: max |Δ| hidden {d_other:e}, cosine {cos_other:.7}");
+    assert!(1.0 - cos_other > 10.0 * (1.0 - cos), "the rounding noise is not small beside a real change");
 }
 
 #[test]

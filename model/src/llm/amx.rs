@@ -270,10 +270,12 @@ unsafe fn kernel(
                     "tilezero tmm3",
                     options(nostack, nomem, preserves_flags)
                 );
+                // The second row/column block's pointers may lie past the buffers when there is
+                // no second block: `wrapping_add`, and they are only dereferenced when there is.
                 let a0 = a.as_ptr().add(mb * TILE_ROWS * k_pad);
-                let a1 = a0.add(TILE_ROWS * k_pad);
+                let a1 = a0.wrapping_add(TILE_ROWS * k_pad);
                 let bt0 = b.as_ptr().add(nb * k_blocks * TILE_ELEMS);
-                let bt1 = bt0.add(k_blocks * TILE_ELEMS);
+                let bt1 = bt0.wrapping_add(k_blocks * TILE_ELEMS);
                 for kb in 0..k_blocks {
                     asm!(
                         "tileloadd tmm4, [{a} + {s}*1]",
@@ -289,7 +291,7 @@ unsafe fn kernel(
                         asm!(
                             "tileloadd tmm7, [{b} + {bs}*1]",
                             "tdpbf16ps tmm1, tmm4, tmm7",
-                            b = in(reg) bt1.add(kb * TILE_ELEMS),
+                            b = in(reg) bt1.wrapping_add(kb * TILE_ELEMS),
                             bs = in(reg) b_stride,
                             options(nostack, readonly, preserves_flags)
                         );
@@ -298,7 +300,7 @@ unsafe fn kernel(
                         asm!(
                             "tileloadd tmm5, [{a} + {s}*1]",
                             "tdpbf16ps tmm2, tmm5, tmm6",
-                            a = in(reg) a1.add(kb * TILE_K),
+                            a = in(reg) a1.wrapping_add(kb * TILE_K),
                             s = in(reg) a_stride,
                             options(nostack, readonly, preserves_flags)
                         );
@@ -308,15 +310,15 @@ unsafe fn kernel(
                     }
                 }
                 let c0 = c.get().add(mb * TILE_ROWS * n_pad + nb * TILE_N);
-                let c1 = c0.add(TILE_ROWS * n_pad);
+                let c1 = c0.wrapping_add(TILE_ROWS * n_pad);
                 asm!("tilestored [{c} + {s}*1], tmm0", c = in(reg) c0, s = in(reg) c_stride, options(nostack, preserves_flags));
                 if two_n {
-                    asm!("tilestored [{c} + {s}*1], tmm1", c = in(reg) c0.add(TILE_N), s = in(reg) c_stride, options(nostack, preserves_flags));
+                    asm!("tilestored [{c} + {s}*1], tmm1", c = in(reg) c0.wrapping_add(TILE_N), s = in(reg) c_stride, options(nostack, preserves_flags));
                 }
                 if two_m {
                     asm!("tilestored [{c} + {s}*1], tmm2", c = in(reg) c1, s = in(reg) c_stride, options(nostack, preserves_flags));
                     if two_n {
-                        asm!("tilestored [{c} + {s}*1], tmm3", c = in(reg) c1.add(TILE_N), s = in(reg) c_stride, options(nostack, preserves_flags));
+                        asm!("tilestored [{c} + {s}*1], tmm3", c = in(reg) c1.wrapping_add(TILE_N), s = in(reg) c_stride, options(nostack, preserves_flags));
                     }
                 }
                 mb += 2;

@@ -1,19 +1,18 @@
-//! The two element-wise steps of a block that call `exp`: SwiGLU's SiLU and attention's softmax,
-//! as fused CPU ops with a vectorising `exp`.
+//! SwiGLU as one fused CPU op with a vectorising `exp`.
 //!
-//! candle's CPU `silu` and `softmax_last_dim` call libm's scalar `expf` per element (and SwiGLU
-//! ran as separate passes over strided views of the joined [gate | up] product); in a bf16 refresh
-//! on AMX the two were about a fifth of the time (perf: softmax 10.5 %, silu 8.6 % of a bench
-//! run). Here each is one fused op, and [`exp`] is branch-free f32 arithmetic that LLVM compiles
-//! to 16-lane AVX-512 (or 8-lane AVX2) code in the functions built for those features, chosen at
-//! run time. A 64 × 1536 SwiGLU took 0.065 ms instead of 0.25–0.5 ms.
+//! candle's CPU `silu` calls libm's scalar `expf` per element, and SwiGLU ran as separate passes
+//! over strided views of the joined [gate | up] product (perf: silu 8.6 % of a bf16 bench run on
+//! AMX). Here it is one pass, and [`exp`] is branch-free f32 arithmetic that LLVM compiles to
+//! 16-lane AVX-512 (or 8-lane AVX2) code in the function built for those features, chosen at run
+//! time: a 64 × 1536 SwiGLU took 0.065 ms instead of 0.25–0.5 ms.
+//!
+//! Attention's softmax stays candle's (10.5 % of the same run): a fused one with lane-wise partial
+//! sums made a KV-cached continuation and the longer uncached forward differ in the last bits,
+//! which an f16 model's activation rounding amplified to 1e-3 (candle's: bit for bit equal there).
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 
 use super::error::Result;
-
-/// Lanes of the partial sums and maxima (one AVX-512 register of f32).
-const LANES: usize = 16;
 
 /// e^x for f32, Cephes' `expf` scheme: x = n·ln2 + r with |r| ≤ ln2/2, e^r by a polynomial, 2ⁿ
 /// put into the exponent bits. Relative error below 4·10⁻⁷ on [−87, 88]; below that the result
@@ -85,38 +84,6 @@ dispatch!(swiglu_rows(joined: &[f32], out: &mut [f32], width: usize) {
     }
 });
 
-// Maximum and sum run over LANES partial results (float reductions do not vectorise otherwise:
-// their order is part of the result), then over the lanes.
-dispatch!(softmax_rows(data: &mut [f32], width: usize) {
-    for row in data.chunks_exact_mut(width) {
-        let mut lanes = [f32::NEG_INFINITY; LANES];
-        let mut chunks = row.chunks_exact(LANES);
-        for c in &mut chunks {
-            for (m, &v) in lanes.iter_mut().zip(c) {
-                *m = if v > *m { v } else { *m };
-            }
-        }
-        let max = chunks.remainder().iter().chain(&lanes).copied().fold(f32::NEG_INFINITY, f32::max);
-        // A row of −∞ only (nothing visible) gives 0s instead of NaN.
-        let max = if max == f32::NEG_INFINITY { 0.0 } else { max };
-        for v in row.iter_mut() {
-            *v = exp(*v - max);
-        }
-        let mut sums = [0f32; LANES];
-        let mut chunks = row.chunks_exact(LANES);
-        for c in &mut chunks {
-            for (s, &v) in sums.iter_mut().zip(c) {
-                *s += v;
-            }
-        }
-        let sum: f32 = chunks.remainder().iter().sum::<f32>() + sums.iter().sum::<f32>();
-        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-        for v in row.iter_mut() {
-            *v *= inv;
-        }
-    }
-});
-
 /// silu(gate) · up over the joined product [gate | up]: (…, 2·w) → (…, w).
 struct SwiGlu;
 
@@ -148,27 +115,6 @@ impl CustomOp1 for SwiGlu {
     }
 }
 
-/// Softmax over the last dimension.
-struct SoftmaxLastDim;
-
-impl CustomOp1 for SoftmaxLastDim {
-    fn name(&self) -> &'static str {
-        "softmax-last-dim"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let Some(&width) = layout.shape().dims().last() else { candle_core::bail!("softmax needs a rank ≥ 1 input") };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("softmax needs a contiguous input")
-        };
-        let mut data = storage.as_slice::<f32>()?[start..end].to_vec();
-        if width > 0 {
-            softmax_rows(&mut data, width);
-        }
-        Ok((CpuStorage::F32(data), layout.shape().clone()))
-    }
-}
-
 /// `joined`: (…, 2·w) = [gate | up] → silu(gate) · up, (…, w). f32 on the CPU takes the fused
 /// op, anything else candle's own ops.
 pub fn swiglu(joined: &Tensor) -> Result<Tensor> {
@@ -179,14 +125,6 @@ pub fn swiglu(joined: &Tensor) -> Result<Tensor> {
     let gate = joined.narrow(candle_core::D::Minus1, 0, width)?;
     let up = joined.narrow(candle_core::D::Minus1, width, width)?;
     Ok((candle_nn::ops::silu(&gate)? * up)?)
-}
-
-/// Softmax over the last dimension; f32 on the CPU takes the fused op.
-pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 {
-        return Ok(x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)?);
-    }
-    Ok(candle_nn::ops::softmax_last_dim(x)?)
 }
 
 #[cfg(test)]
@@ -226,27 +164,5 @@ mod tests {
         assert_eq!(got.dims(), &[2, 5, 37]);
         assert!(max_diff(&got, &expected) < 1e-5);
         assert!(swiglu(&Tensor::zeros((2, 3), DType::F32, &dev).unwrap().narrow(1, 0, 3).unwrap()).is_err());
-    }
-
-    #[test]
-    fn fused_softmax_equals_candles_with_a_mask_and_strides() {
-        let dev = Device::Cpu;
-        // Rows of 11 and 40: below and above the lane count, with remainders.
-        for len in [11, 40] {
-            let scores = Tensor::randn(0f32, 4.0, (1, 3, 6, len), &dev).unwrap();
-            let mask = candle_transformers::utils::build_causal_mask(6, len - 6, &dev).unwrap();
-            let neg = Tensor::full(f32::NEG_INFINITY, mask.shape(), &dev).unwrap();
-            let zero = Tensor::zeros(mask.shape(), DType::F32, &dev).unwrap();
-            let scores = scores.broadcast_add(&mask.where_cond(&neg, &zero).unwrap()).unwrap();
-            let expected = candle_nn::ops::softmax_last_dim(&scores).unwrap();
-            assert!(max_diff(&softmax_last_dim(&scores).unwrap(), &expected) < 1e-6);
-            let t = scores.transpose(2, 3).unwrap();
-            let expected = candle_nn::ops::softmax_last_dim(&t.contiguous().unwrap()).unwrap();
-            assert!(max_diff(&softmax_last_dim(&t).unwrap(), &expected) < 1e-6);
-        }
-        // A fully masked row gives zeros, not NaN.
-        let all_masked = Tensor::full(f32::NEG_INFINITY, (1, 5), &dev).unwrap();
-        let p: Vec<f32> = softmax_last_dim(&all_masked).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        assert!(p.iter().all(|&v| v == 0.0), "{p:?}");
     }
 }
