@@ -151,8 +151,8 @@ impl PackedBf16 {
 
     /// x (m, k) row-major f32 → x·Wᵀ (m, n) f32, output blocks split between rayon's threads.
     ///
-    /// # Panics
-    /// Never on shapes (checked, an error); the caller must have checked [`available`].
+    /// # Errors
+    /// `x` not (m, k), or a host without AMX tiles ([`available`] is false).
     pub fn matmul(&self, x: &[f32], m: usize) -> Result<Vec<f32>> {
         if x.len() != m * self.k {
             return Err(LlmError::InputShape { found: vec![x.len(), m, self.k], expected: "x (m, k) for x·Wᵀ" });

@@ -10,6 +10,9 @@
 //!   Here each thread runs its own single-threaded `gemm` over a disjoint block of output
 //!   features, the split llama.cpp uses.
 //!
+//! On CPUs with AMX-BF16, weight mode `Bf16` replaces this path by bf16 tile products
+//! ([`super::amx`], `Linear::Tiles`), which join [q | k | v] and [gate | up] the same way.
+//!
 //! Measured in `model/benches/feature.rs` (see the README for the figures).
 
 use candle_core::quantized::QMatMul;
@@ -63,25 +66,12 @@ impl Linear {
         let _span = tracing::trace_span!("llm.linear").entered();
         match self {
             Self::Tiles(packed) => {
-                let dims = x.dims();
-                let inner = dims.last().copied().unwrap_or(0);
-                let rows = x.elem_count() / inner.max(1);
-                let mut out_dims = dims.to_vec();
-                if let Some(last) = out_dims.last_mut() {
-                    *last = packed.out_features();
-                }
-                let x2 = x.reshape((rows, inner))?.contiguous()?.to_dtype(DType::F32)?;
+                let (x2, out_dims) = as_rows(x, packed.out_features())?;
+                let x2 = x2.to_dtype(DType::F32)?;
                 Ok(x2.apply_op1_no_bwd(&TileMatmul(packed))?.reshape(out_dims)?)
             }
             Self::Transposed(wt) => {
-                let dims = x.dims();
-                let inner = dims.last().copied().unwrap_or(0);
-                let rows = x.elem_count() / inner.max(1);
-                let mut out_dims = dims.to_vec();
-                if let Some(last) = out_dims.last_mut() {
-                    *last = wt.dim(1)?;
-                }
-                let x2 = x.reshape((rows, inner))?.contiguous()?;
+                let (x2, out_dims) = as_rows(x, wt.dim(1)?)?;
                 let y = if x.device().is_cpu() && x.dtype() == DType::F32 {
                     x2.apply_op2_no_bwd(wt, &BlockedMatmul)?
                 } else {
@@ -92,6 +82,18 @@ impl Linear {
             Self::Kernel(q) => Ok(q.forward(x)?),
         }
     }
+}
+
+/// `x` (…, in) as a contiguous (rows, in) matrix, and the dims of the (…, out) result.
+fn as_rows(x: &Tensor, out_features: usize) -> Result<(Tensor, Vec<usize>)> {
+    let dims = x.dims();
+    let inner = dims.last().copied().unwrap_or(0);
+    let rows = x.elem_count() / inner.max(1);
+    let mut out_dims = dims.to_vec();
+    if let Some(last) = out_dims.last_mut() {
+        *last = out_features;
+    }
+    Ok((x.reshape((rows, inner))?.contiguous()?, out_dims))
 }
 
 /// Makes single-threaded `gemm` calls pack their left operand whenever it is reused for more than
