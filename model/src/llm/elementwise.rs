@@ -51,38 +51,39 @@ pub fn exp(x: f32) -> f32 {
     if underflow { 0.0 } else { e }
 }
 
-/// Defines `fn $name` that runs `$body` compiled for the best vector extension this CPU has.
-macro_rules! dispatch {
-    ($name:ident ( $($arg:ident : $ty:ty),* ) $body:block) => {
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn avx512($($arg: $ty),*) $body
-                #[target_feature(enable = "avx2,fma")]
-                fn avx2($($arg: $ty),*) $body
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA.
-                    return unsafe { avx2($($arg),*) };
-                }
+/// silu(g) · u row by row over [gate | up] rows of `2·width`, compiled for the best vector
+/// extension this CPU has (the loop is the same; the target features let LLVM widen it).
+fn swiglu_rows(joined: &[f32], out: &mut [f32], width: usize) {
+    #[inline(always)]
+    fn rows(joined: &[f32], out: &mut [f32], width: usize) {
+        for (row, dst) in joined.chunks_exact(2 * width).zip(out.chunks_exact_mut(width)) {
+            let (gate, up) = row.split_at(width);
+            for ((d, &g), &u) in dst.iter_mut().zip(gate).zip(up) {
+                *d = g / (1.0 + exp(-g)) * u;
             }
-            $body
-        }
-    };
-}
-
-dispatch!(swiglu_rows(joined: &[f32], out: &mut [f32], width: usize) {
-    for (row, dst) in joined.chunks_exact(2 * width).zip(out.chunks_exact_mut(width)) {
-        let (gate, up) = row.split_at(width);
-        for ((d, &g), &u) in dst.iter_mut().zip(gate).zip(up) {
-            *d = g / (1.0 + exp(-g)) * u;
         }
     }
-});
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(joined: &[f32], out: &mut [f32], width: usize) {
+            rows(joined, out, width)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(joined: &[f32], out: &mut [f32], width: usize) {
+            rows(joined, out, width)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { avx512(joined, out, width) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { avx2(joined, out, width) };
+        }
+    }
+    rows(joined, out, width)
+}
 
 /// silu(gate) · up over the joined product [gate | up]: (…, 2·w) → (…, w).
 struct SwiGlu;
