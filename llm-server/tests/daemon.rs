@@ -6,6 +6,7 @@
 //! `asyncdriver-ctl` is another package's binary: it is taken from the same target directory
 //! as this test (`cargo test --workspace` builds it; alone, run `cargo build -p asyncdriver-ctl`).
 
+use asyncdriver_llm::instructions::InstructionState;
 use asyncdriver_model::llm::model_path;
 use asyncdriver_model::multimodal::synthetic::synthetic_frame;
 use asyncdriver_protocol::services::Topic;
@@ -300,6 +301,12 @@ fn bad_scenes_command_floods_and_oversize_text_never_stop_the_daemon() {
     .unwrap();
     let kinds = [InstructionKind::TurnLeft, InstructionKind::Stop, InstructionKind::Resume, InstructionKind::Say];
     let (mut delivered, mut undeliverable, mut last_delivered) = (0u64, 0u64, 0u64);
+    // The daemon's rules replayed on what it received: the same routing scene, then every
+    // delivered command in order. Its text is what the feature must carry, whichever commands the
+    // queue refused under the flood.
+    let mut expected = InstructionState::new();
+    expected.set_scene(&scene(valid, valid - 1));
+    let mut delivered_seqs = Vec::new();
     for seq in 1..=1000u64 {
         let kind = kinds[seq as usize % kinds.len()];
         let words = format!("flood message {seq}");
@@ -316,6 +323,8 @@ fn bad_scenes_command_floods_and_oversize_text_never_stop_the_daemon() {
             Ok(1) => {
                 delivered += 1;
                 last_delivered = seq;
+                delivered_seqs.push(seq);
+                expected.apply(&cmd, unix_us());
             }
             Ok(_) | Err(TransportError::Undeliverable { .. }) => undeliverable += 1,
             Err(e) => panic!("{e}"),
@@ -323,13 +332,31 @@ fn bad_scenes_command_floods_and_oversize_text_never_stop_the_daemon() {
     }
     eprintln!("flood: {delivered} delivered, {undeliverable} undeliverable, last delivered {last_delivered}");
     assert_eq!(delivered + undeliverable, 1000);
+    assert!(delivered > 0, "the queue refused every command of the flood");
     let acked = queue.wait_for_acks(&world.node, last_delivered, FEATURE_TIMEOUT, Duration::from_millis(5)).unwrap();
     assert!(matches!(acked, transport::AckOutcome::Acknowledged(1)), "{acked:?}; log:\n{}", daemon.log());
     let flooded = world.wait_feature(&daemon, |f| f.applied_command_seq == last_delivered);
-    // Seq 1000 is a `say` (1000 % 4 == 0): appended verbatim to the routing text.
-    if last_delivered == 1000 {
-        assert!(text(&flooded).ends_with("flood message 1000"), "{}", text(&flooded));
-    }
+    assert_eq!(expected.last_applied_seq(), last_delivered);
+    assert_eq!(text(&flooded), expected.text(), "after {delivered} delivered commands");
+    // The same from the documented table alone: a stop (newer than the last resume) replaces
+    // everything but the words, else the newest turn replaces the routing text; the newest `say`
+    // goes at the end.
+    let newest = |kind: InstructionKind| {
+        delivered_seqs.iter().rev().copied().find(|&seq| kinds[seq as usize % kinds.len()] == kind)
+    };
+    let stopped = newest(InstructionKind::Stop) > newest(InstructionKind::Resume);
+    let head = if stopped {
+        "stop."
+    } else if newest(InstructionKind::TurnLeft).is_some() {
+        "turn left in 20.0 meters."
+    } else {
+        "go straight in 29.7 meters."
+    };
+    let documented = match newest(InstructionKind::Say) {
+        Some(seq) => format!("{head} flood message {seq}"),
+        None => head.to_string(),
+    };
+    assert_eq!(text(&flooded), documented);
 
     assert!(daemon.terminate().success(), "log:\n{}", daemon.log());
     let stats = daemon.stats_json();

@@ -95,6 +95,7 @@ fn main() -> anyhow::Result<()> {
                 map: &map,
                 route_roadblocks: &route,
                 vehicle,
+                commands: &[],
             };
             let t = Instant::now();
             let trajectory = planner.compute_trajectory(&input)?;

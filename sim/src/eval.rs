@@ -1,11 +1,13 @@
 //! Batch evaluation: planners × scenarios in closed loop, in parallel, with sharding.
 
+use crate::command::ScenarioCommand;
 use crate::history::SimulationHistory;
 use crate::metrics;
 use crate::observation::ObservationConfig;
 use crate::planner::Planner;
 use crate::planners::frame_idm::{FrameIdmAdapter, FrameIdmParams, FrameIdmPlanner};
 use crate::planners::idm::IdmPlanner;
+use crate::planners::instructed_pdm::InstructedPdmClosed;
 use crate::planners::log_replay::LogReplayPlanner;
 use crate::planners::pdm_closed::PdmClosedPlanner;
 use crate::report::ScenarioResult;
@@ -27,6 +29,8 @@ pub enum PlannerKind {
     PdmClosed,
     /// IDM along the `SceneFrame`'s reference path, seeing only the frame (the bridge's planner).
     FrameIdm,
+    /// PDM-Closed reading the operator's commands (the compliance rule anchor).
+    PdmClosedInstructed,
 }
 
 impl PlannerKind {
@@ -39,6 +43,7 @@ impl PlannerKind {
             PlannerKind::Idm => "idm",
             PlannerKind::PdmClosed => "pdm-closed",
             PlannerKind::FrameIdm => "frame-idm",
+            PlannerKind::PdmClosedInstructed => "pdm-closed-instructed",
         }
     }
 
@@ -52,6 +57,7 @@ impl PlannerKind {
                 FrameIdmPlanner::new(FrameIdmParams::default()),
                 ObservationConfig::simulation(),
             )),
+            PlannerKind::PdmClosedInstructed => Box::new(InstructedPdmClosed::default()),
         }
     }
 }
@@ -102,6 +108,7 @@ pub enum EvalError {
 #[derive(Debug, Clone)]
 enum ScenarioRef {
     Generated { ty: crate::scenario::ScenarioType, seed: u64 },
+    Instructed { ty: crate::scenario::ScenarioType, seed: u64, commands: Vec<ScenarioCommand> },
     File(PathBuf),
 }
 
@@ -113,6 +120,9 @@ impl ScenarioRef {
                 seed: *seed,
                 reason: e.to_string(),
             }),
+            ScenarioRef::Instructed { ty, seed, commands } => scenarios::instructed::instruct(*ty, *seed, commands)
+                .map(|i| i.instructed)
+                .map_err(|reason| EvalError::Generate { ty: ty.name().to_string(), seed: *seed, reason }),
             ScenarioRef::File(p) => Ok(Scenario::read(p)?),
         }
     }
@@ -120,9 +130,14 @@ impl ScenarioRef {
 
 fn scenario_refs(set: &ScenarioSet) -> Result<Vec<ScenarioRef>, EvalError> {
     match set {
-        ScenarioSet::Split(split) => {
-            Ok(split.scenarios.iter().map(|e| ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed }).collect())
-        }
+        ScenarioSet::Split(split) => Ok(split
+            .scenarios
+            .iter()
+            .map(|e| match e.commands.is_empty() {
+                true => ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed },
+                false => ScenarioRef::Instructed { ty: e.scenario_type, seed: e.seed, commands: e.commands.clone() },
+            })
+            .collect()),
         ScenarioSet::Dir(dir) => {
             let rd = std::fs::read_dir(dir).map_err(|source| EvalError::Io { path: dir.clone(), source })?;
             let mut files: Vec<PathBuf> = rd
@@ -156,7 +171,8 @@ pub fn evaluate_planner(
         reason: e.to_string(),
     })?;
     let evaluation = metrics::evaluate(&history, scenario, &cfg.vehicle);
-    let result = ScenarioResult::from_history(scenario, &history, evaluation.scores);
+    let mut result = ScenarioResult::from_history(scenario, &history, evaluation.scores);
+    result.compliance = metrics::compliance::judge(&history, scenario, &evaluation);
     Ok((result, history))
 }
 

@@ -7,7 +7,8 @@
 //!
 //! Module map (data → simulation → judgement):
 //! - [`geometry`], [`map`], [`state`], [`scenario`]: the world model and its file format.
-//! - [`trajectory`], [`planner`]: what planners receive and return.
+//! - [`trajectory`], [`planner`]: what planners receive and return; [`command`]: operator
+//!   commands of instructed scenarios.
 //! - [`ego`]: LQR tracker and kinematic bicycle (nuPlan's two-stage controller).
 //! - [`agents`]: reactive IDM agents and log replay of everything else.
 //! - [`simulation`]: the closed loop, recording a [`history::SimulationHistory`].
@@ -19,6 +20,7 @@
 
 pub mod agents;
 pub mod bridge;
+pub mod command;
 pub mod ego;
 pub mod eval;
 pub mod geometry;

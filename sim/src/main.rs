@@ -44,6 +44,9 @@ enum Command {
     Instructions(cli::eval::InstructionsArgs),
     /// Make the hard20 split: PDM-Closed on 100 candidates per type, keep the 20 lowest per type.
     MakeSplit(cli::eval::MakeSplitArgs),
+    /// Make the `instruct` split: instructed scenarios per command family (stop, resume,
+    /// set-speed, misleading), kept where the command is feasible and the instructed expert obeys.
+    MakeInstructSplit(cli::eval::MakeInstructSplitArgs),
     /// Generate scenarios: one (`--type`, `--seed`, `--out`) or a whole split (`--split`, `--out-dir`).
     Generate(cli::generate::GenerateArgs),
     /// Import recorded scenarios (Waymo Open Motion, Argoverse 2, CommonRoad) as scenario files.
@@ -109,6 +112,7 @@ fn main() -> Result<()> {
         Command::Eval(args) => cli::eval::run_eval(args),
         Command::Render(args) => cli::eval::run_render(args),
         Command::MakeSplit(args) => cli::eval::run_make_split(args),
+        Command::MakeInstructSplit(args) => cli::eval::run_make_instruct_split(args),
         Command::Instructions(args) => cli::eval::run_instructions(args),
         Command::Serve(args) => cli::serve::run(args),
     }

@@ -940,6 +940,7 @@ mod tests {
             map,
             route_roadblocks: route,
             vehicle: VehicleParameters::PACIFICA,
+            commands: &[],
         }
     }
 

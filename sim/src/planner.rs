@@ -1,5 +1,6 @@
 //! The one interface every planner implements.
 
+use crate::command::{ActiveCommands, ScenarioCommand};
 use crate::map::{LaneId, Map, RoadblockId};
 use crate::state::{EgoState, SignalState, TrackedObject, VehicleParameters};
 use crate::trajectory::Trajectory;
@@ -26,9 +27,17 @@ pub struct PlannerInput<'a> {
     pub map: &'a Map,
     pub route_roadblocks: &'a [RoadblockId],
     pub vehicle: VehicleParameters,
+    /// Operator commands issued up to now, in issue order (empty without an operator). The
+    /// holds in force: [`ActiveCommands::at`] with the current ego time.
+    pub commands: &'a [ScenarioCommand],
 }
 
 impl PlannerInput<'_> {
+    /// The operator's holds in force now.
+    pub fn active_commands(&self) -> ActiveCommands<'_> {
+        ActiveCommands::at(self.commands, self.current_ego().time_s)
+    }
+
     pub fn current_ego(&self) -> &EgoState {
         self.ego_history.last().expect("history buffer is never empty")
     }

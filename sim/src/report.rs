@@ -8,6 +8,7 @@
 
 use crate::history::{PlannerFaults, SimulationHistory};
 use crate::metrics::MetricScores;
+use crate::metrics::compliance::ComplianceResult;
 use crate::scenario::{Scenario, ScenarioType};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, btree_map::Entry};
@@ -37,6 +38,9 @@ pub struct ScenarioResult {
     pub planning_ms_p50: f64,
     pub planning_ms_p99: f64,
     pub planning_ms_max: f64,
+    /// The operator-command verdict of an instructed scenario (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compliance: Option<ComplianceResult>,
 }
 
 impl ScenarioResult {
@@ -54,6 +58,7 @@ impl ScenarioResult {
             planning_ms_p50: quantile(&ms, MEDIAN_QUANTILE),
             planning_ms_p99: quantile(&ms, TAIL_QUANTILE),
             planning_ms_max: ms.iter().copied().fold(0.0, f64::max),
+            compliance: None,
         }
     }
 
@@ -406,6 +411,54 @@ impl EvaluationReport {
         out
     }
 
+    /// Per planner and command family (instructed scenarios only): success, time to comply
+    /// p50 / p90 over the successes, comfort, at-fault collisions and the nuPlan score of the
+    /// same runs (against the instructed expert). `misleading` counts a safe refusal as success.
+    pub fn table_compliance(&self) -> String {
+        let header = [
+            "Planner",
+            "Command",
+            "N",
+            "Success %",
+            "Comply p50 s",
+            "Comply p90 s",
+            "Comfort",
+            "At-fault coll.",
+            "Score",
+        ];
+        let mut groups: BTreeMap<(String, String), Vec<&ScenarioResult>> = BTreeMap::new();
+        for r in &self.scenarios {
+            if let Some(c) = &r.compliance {
+                groups.entry((r.planner.clone(), c.family.clone())).or_default().push(r);
+            }
+        }
+        let rows = groups
+            .into_iter()
+            .map(|((planner, family), rs)| {
+                let n = rs.len() as f64;
+                let ok = rs.iter().filter(|r| r.compliance.as_ref().is_some_and(|c| c.complied)).count();
+                let times: Vec<f64> =
+                    rs.iter().filter_map(|r| r.compliance.as_ref().and_then(|c| c.time_to_comply_s)).collect();
+                let q = |p: f64| if times.is_empty() { "-".to_string() } else { format!("{:.1}", quantile(&times, p)) };
+                let comfort = rs.iter().map(|r| r.metrics.ego_is_comfortable).sum::<f64>() / n;
+                let at_fault = rs.iter().filter(|r| r.metrics.no_ego_at_fault_collisions < 1.0).count();
+                let score = rs.iter().map(|r| r.score).sum::<f64>() / n;
+                vec![
+                    planner,
+                    family,
+                    rs.len().to_string(),
+                    format!("{:.1}", PERCENT * ok as f64 / n),
+                    q(MEDIAN_QUANTILE),
+                    q(0.9),
+                    percent(comfort),
+                    at_fault.to_string(),
+                    percent(score),
+                ]
+            })
+            .collect();
+        format_table(&header.map(String::from), rows)
+    }
+
     /// Per planner: fault counts and planning latency.
     pub fn table_faults(&self) -> String {
         let header = ["Planner", "Invalid traj.", "Errors", "Faulty scen.", "p50 ms", "p99 ms", "max ms"];
@@ -437,7 +490,12 @@ impl fmt::Display for EvaluationReport {
         writeln!(f, "\nScore per scenario type (x100)")?;
         f.write_str(&self.table_per_type())?;
         writeln!(f, "\nFaults and planning latency")?;
-        f.write_str(&self.table_faults())
+        f.write_str(&self.table_faults())?;
+        if self.scenarios.iter().any(|r| r.compliance.is_some()) {
+            writeln!(f, "\nOperator-command compliance (instructed scenarios)")?;
+            f.write_str(&self.table_compliance())?;
+        }
+        Ok(())
     }
 }
 
@@ -481,6 +539,7 @@ fn is_finite(r: &ScenarioResult) -> bool {
         r.planning_ms_p50,
         r.planning_ms_p99,
         r.planning_ms_max,
+        r.compliance.as_ref().and_then(|c| c.time_to_comply_s).unwrap_or(0.0),
     ]
     .iter()
     .all(|v| v.is_finite())
@@ -548,6 +607,7 @@ mod tests {
             planning_ms_p50: p99 / 2.0,
             planning_ms_p99: p99,
             planning_ms_max: p99 + 1.0,
+            compliance: None,
         }
     }
 

@@ -13,13 +13,18 @@
 //! frame (x east, y north), headings radians CCW, times seconds, speeds m/s. See the README
 //! section "Scenario files" for the field list.
 
+use crate::command::ScenarioCommand;
 use crate::map::{LaneId, Map, MapError, RoadblockId};
 use crate::state::{AgentKind, AgentState, EgoState, SignalState, TrackedObject};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-pub const FORMAT_VERSION: u32 = 1;
+/// Version written. Version 2 added [`Scenario::commands`]; version-1 JSON files (no commands)
+/// are still read, version-1 `.bin` files are not (bincode has no defaults: regenerate them).
+pub const FORMAT_VERSION: u32 = 2;
+/// Oldest JSON version read.
+pub const OLDEST_JSON_VERSION: u32 = 1;
 
 /// The 14 nuPlan challenge scenario types, with the ids AsyncDriver's evaluation uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -167,6 +172,10 @@ pub struct Scenario {
     /// Notes on derived or missing content (importers flag defaults here).
     #[serde(default)]
     pub notes: Vec<String>,
+    /// Operator commands issued during the scenario, in issue order (version 2; empty for an
+    /// uninstructed scenario). The expert log is the instructed expert's drive.
+    #[serde(default)]
+    pub commands: Vec<ScenarioCommand>,
 }
 
 /// A scenario file that could not be read.
@@ -270,6 +279,14 @@ impl Scenario {
                 return Err(format!("traffic light of lane {} has {} states, log has {n}", t.lane, t.states.len()));
             }
         }
+        let mut last_t = f64::NEG_INFINITY;
+        for c in &self.commands {
+            c.validate()?;
+            if c.t_cmd < last_t {
+                return Err(format!("command {} at {} s comes before the previous one at {last_t} s", c.kind, c.t_cmd));
+            }
+            last_t = c.t_cmd;
+        }
         for &r in &self.route_roadblocks {
             if r >= self.map.roadblocks.len() {
                 return Err(format!("route refers to missing roadblock {r}"));
@@ -291,10 +308,13 @@ impl Scenario {
                 }
                 let h: Header =
                     serde_json::from_slice(&bytes).map_err(|source| ScenarioReadError::Json { path: p(), source })?;
-                if h.format_version != FORMAT_VERSION {
+                if !(OLDEST_JSON_VERSION..=FORMAT_VERSION).contains(&h.format_version) {
                     return Err(ScenarioReadError::Version { path: p(), found: h.format_version });
                 }
-                serde_json::from_slice(&bytes).map_err(|source| ScenarioReadError::Json { path: p(), source })?
+                let mut sc: Scenario =
+                    serde_json::from_slice(&bytes).map_err(|source| ScenarioReadError::Json { path: p(), source })?;
+                sc.format_version = FORMAT_VERSION;
+                sc
             }
             Some("bin") => {
                 let (sc, _): (Scenario, usize) = bincode::serde::decode_from_slice(&bytes, bincode::config::standard())

@@ -200,6 +200,9 @@ pub fn run_scenario(
         let _it_span = tracing::debug_span!("iteration", iteration).entered();
         let lights = scenario.lights_at(scenario.log_step(iteration));
         let objects_now = object_buffer.as_slice().last().cloned().unwrap_or_default();
+        // Commands reach the planner at their issue time, never earlier.
+        let now_s = ego.time_s;
+        let issued = scenario.commands.partition_point(|c| c.t_cmd <= now_s + 1e-9);
         let started = Instant::now();
         let result = {
             let input = PlannerInput {
@@ -210,6 +213,7 @@ pub fn run_scenario(
                 map: &scenario.map,
                 route_roadblocks: &scenario.route_roadblocks,
                 vehicle,
+                commands: &scenario.commands[..issued],
             };
             planner.compute_trajectory(&input)
         };
@@ -330,6 +334,7 @@ mod tests {
             traffic_lights: vec![],
             route_roadblocks: vec![0],
             notes: vec![],
+            commands: vec![],
         };
         sc.validate().expect("test scenario is valid");
         sc

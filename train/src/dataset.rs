@@ -306,6 +306,7 @@ impl<'a> SampleCutter<'a> {
             map: &sc.map,
             route_roadblocks: &sc.route_roadblocks,
             vehicle: self.vehicle,
+            commands: &[],
         };
         let mut frame = SceneFrame::boxed_zeroed();
         let ids = self.builder.fill_with_track_ids(&input, &mut frame);

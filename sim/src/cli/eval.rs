@@ -212,6 +212,53 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
 }
 
 #[derive(clap::Args)]
+pub struct MakeInstructSplitArgs {
+    /// Scenarios kept per command family (stop, resume, set-speed, misleading).
+    #[arg(long, default_value_t = 50)]
+    pub per_family: usize,
+    #[arg(long, default_value_t = scenarios::instructed::INSTRUCT_BASE_SEED)]
+    pub base_seed: u64,
+    /// Output split file (default: sim/splits/instruct.toml).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+}
+
+/// The `instruct` split: instructed candidates per command family, kept where feasible.
+pub fn run_make_instruct_split(args: MakeInstructSplitArgs) -> Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.jobs.max(1)).build()?;
+    let bar = indicatif::ProgressBar::new((args.per_family * scenarios::instructed::Family::ALL.len()) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} kept {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let done_before = std::sync::Mutex::new(0usize);
+    let started = std::time::Instant::now();
+    let split = pool.install(|| {
+        scenarios::instructed::make_split(args.base_seed, args.per_family, &|family, kept, tried| {
+            let families_done = scenarios::instructed::Family::ALL.iter().position(|f| *f == family).unwrap_or(0);
+            let mut d = done_before.lock().unwrap_or_else(|e| e.into_inner());
+            *d = families_done * args.per_family + kept;
+            bar.set_position(*d as u64);
+            bar.set_message(format!("{family:?}: {kept} of {tried} tried"));
+        })
+    });
+    bar.finish_and_clear();
+    let split = split.map_err(anyhow::Error::msg)?;
+    let out = args.out.unwrap_or_else(|| Path::new(splits::SPLITS_DIR).join("instruct.toml"));
+    splits::write_split(&out, &split)?;
+    println!(
+        "wrote {} ({} scenarios) in {:.1} s with {} jobs",
+        out.display(),
+        split.scenarios.len(),
+        started.elapsed().as_secs_f64(),
+        args.jobs
+    );
+    Ok(())
+}
+
+#[derive(clap::Args)]
 pub struct InstructionsArgs {
     /// A scenario file, or `TYPE:SEED` for a generated one.
     pub scenario: String,

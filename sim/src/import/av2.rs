@@ -527,6 +527,7 @@ fn assemble(
         traffic_lights: vec![],
         route_roadblocks: vec![],
         notes: all_notes,
+        commands: vec![],
     };
     finish_scenario(path, sc)
 }

@@ -565,6 +565,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         traffic_lights,
         route_roadblocks: vec![],
         notes: all_notes,
+        commands: vec![],
     };
     finish_scenario(path, sc)
 }

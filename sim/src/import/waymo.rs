@@ -593,6 +593,7 @@ fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, 
         traffic_lights,
         route_roadblocks: vec![],
         notes: all_notes,
+        commands: vec![],
     };
     finish_scenario(path, sc)
 }

@@ -9,6 +9,7 @@
 //! Lane-aware metrics share a [`route::LaneContext`] (which lane objects the ego centre and
 //! corners occupy per step), computed once per history as nuPlan's `ego_lane_change` metric does.
 
+pub mod compliance;
 pub mod conformance;
 pub mod drivable_area_compliance;
 pub mod driving_direction_compliance;
@@ -308,6 +309,7 @@ mod tests {
             traffic_lights: vec![],
             route_roadblocks: vec![0],
             notes: vec![],
+            commands: vec![],
         }
     }
 

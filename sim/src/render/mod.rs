@@ -694,6 +694,7 @@ mod tests {
             traffic_lights,
             route_roadblocks: vec![0, 1, 2],
             notes: vec![],
+            commands: vec![],
         };
         sc.validate().unwrap();
         sc

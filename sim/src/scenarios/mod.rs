@@ -16,6 +16,7 @@
 
 pub mod classify;
 pub mod driver;
+pub mod instructed;
 pub mod roads;
 pub mod splits;
 pub mod traffic;

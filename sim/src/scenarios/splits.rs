@@ -8,6 +8,7 @@
 //!   on which PDM scores lowest).
 
 use super::mix64;
+use crate::command::ScenarioCommand;
 use crate::scenario::ScenarioType;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -18,15 +19,19 @@ pub const HARD20_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0100;
 pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
 
 /// One scenario of a split.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SplitEntry {
     #[serde(rename = "type")]
     pub scenario_type: ScenarioType,
     pub seed: u64,
+    /// Operator commands: the entry is the instructed version of `(type, seed)`
+    /// ([`super::instructed::instruct`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub commands: Vec<ScenarioCommand>,
 }
 
 /// A named list of scenarios to generate.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Split {
     pub name: String,
     #[serde(default)]
@@ -58,7 +63,7 @@ pub enum SplitError {
 }
 
 /// Seeds are kept below 2³² so that every TOML reader (64-bit signed integers) round-trips them.
-fn derived_seed(base: u64, ty: ScenarioType, index: usize) -> u64 {
+pub(crate) fn derived_seed(base: u64, ty: ScenarioType, index: usize) -> u64 {
     mix64(base ^ mix64(((ty.id() as u64) << 20) | index as u64)) & 0xFFFF_FFFF
 }
 
@@ -66,7 +71,13 @@ fn derived_seed(base: u64, ty: ScenarioType, index: usize) -> u64 {
 pub fn seeded_split(name: &str, description: &str, base: u64, per_type: usize) -> Split {
     let scenarios = ScenarioType::ALL
         .into_iter()
-        .flat_map(|ty| (0..per_type).map(move |i| SplitEntry { scenario_type: ty, seed: derived_seed(base, ty, i) }))
+        .flat_map(|ty| {
+            (0..per_type).map(move |i| SplitEntry {
+                scenario_type: ty,
+                seed: derived_seed(base, ty, i),
+                commands: vec![],
+            })
+        })
         .collect();
     Split { name: name.into(), description: description.into(), base_seed: Some(base), scenarios }
 }
@@ -103,7 +114,7 @@ pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Re
             .iter()
             .zip(scores)
             .filter(|(e, _)| e.scenario_type == ty)
-            .map(|(e, s)| (*s, *e))
+            .map(|(e, s)| (*s, e.clone()))
             .collect();
         of_type.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.seed.cmp(&b.1.seed)));
         scenarios.extend(of_type.into_iter().take(per_type).map(|x| x.1));
@@ -187,11 +198,11 @@ mod tests {
             description: String::new(),
             base_seed: None,
             scenarios: vec![
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5 },
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3 },
-                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 9 },
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 1 },
-                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 2 },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5, commands: vec![] },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3, commands: vec![] },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 9, commands: vec![] },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 1, commands: vec![] },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 2, commands: vec![] },
             ],
         };
         let hard = select_hardest(&cand, &[0.5, 0.5, 0.9, 0.7, 0.1], 2).unwrap();

@@ -10,6 +10,7 @@
 
 use super::driver::{ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate};
 use super::roads::{smooth_heading, smooth_pose};
+use crate::command::{ActiveCommands, ScenarioCommand, stopping_distance};
 use crate::geometry::{OrientedBox, Polyline, Pose};
 use crate::map::{LaneId, Map};
 use crate::scenario::{AgentTrack, TrafficLightTrack};
@@ -25,6 +26,8 @@ const PREVIEW_STEP: f64 = 3.0;
 const LEADER_RANGE: f64 = 150.0;
 /// Deceleration up to which a driver stops for a yellow light (m/s²).
 const YELLOW_STOP_DECEL: f64 = 2.5;
+/// Beyond the comfortable stopping distance, room for the jerk-limited onset of braking (m).
+const COMMAND_STOP_MARGIN: f64 = 2.0;
 /// Prediction horizon and step for pedestrian conflicts (s).
 const PED_HORIZON: f64 = 4.0;
 /// Lateral reach (m) from a vehicle's lane within which a pedestrian on a zebra counts as
@@ -183,6 +186,11 @@ pub struct Vehicle {
     pub side_lanes: Vec<Option<LaneId>>,
     /// Whether the vehicle takes part in car following (shoulder cyclists do not).
     pub interacts: bool,
+    /// Operator commands this vehicle obeys (the instructed expert, vehicle 0): a `stop` places a
+    /// stop point a comfortable stopping distance ahead of where the command finds it and holds
+    /// it until `resume` or its TTL; `set-speed` replaces the desired speed (the speed limit
+    /// still caps it); manoeuvre commands are not driven by the rollout.
+    pub commands: Vec<ScenarioCommand>,
 }
 
 impl Vehicle {
@@ -204,6 +212,7 @@ impl Vehicle {
             lateral: LateralPlan::default(),
             side_lanes: vec![],
             interacts: true,
+            commands: vec![],
         }
     }
 
@@ -212,6 +221,9 @@ impl Vehicle {
             Model::Idm(p) => p.v_des,
             Model::Expert(p) => p.idm.v_des,
         };
+        if let Some(target) = ActiveCommands::at(&self.commands, t).target_speed() {
+            return target;
+        }
         self.speed_schedule.iter().rev().find(|(t0, _)| t >= *t0).map_or(base, |x| x.1)
     }
 }
@@ -423,6 +435,8 @@ impl World {
             })
             .collect();
         let mut committed: Vec<Option<usize>> = vec![None; nv];
+        // Front-bumper arc length of each vehicle's commanded stop point while a stop holds.
+        let mut commanded_stop: Vec<Option<f64>> = vec![None; nv];
         let mut ped_cache: Vec<Vec<AgentState>> = Vec::new();
         let kerbs: Vec<Vec<(f64, OrientedBox)>> = self.pedestrians.iter().map(|p| p.kerb_points(map)).collect();
         let mut walked = vec![0.0; self.pedestrians.len()];
@@ -505,6 +519,16 @@ impl World {
                 for sc in &veh.stops {
                     if t < sc.until && front < sc.s + 0.5 {
                         stops.push(sc.s - front);
+                    }
+                }
+                if !veh.commands.is_empty() {
+                    // Fixed where the command finds the vehicle (`t` is the log time).
+                    if ActiveCommands::at(&veh.commands, t + 1e-9).stop.is_some() {
+                        let at =
+                            *commanded_stop[i].get_or_insert(front + stopping_distance(st.v) + COMMAND_STOP_MARGIN);
+                        stops.push(at - front);
+                    } else {
+                        commanded_stop[i] = None;
                     }
                 }
                 if veh.interacts {

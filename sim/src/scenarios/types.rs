@@ -166,6 +166,7 @@ pub fn assemble(ty: ScenarioType, seed: u64, draft: Draft) -> Result<Scenario, S
         traffic_lights,
         route_roadblocks,
         notes,
+        commands: vec![],
     })
 }
 

@@ -96,6 +96,8 @@ pub struct PdmClosedPlanner {
     simulator: ProposalSimulator,
     scorer: PdmScorer,
     decision: PdmDecision,
+    /// Operator speed target (m/s) below the lane's limit; `None` = the limit alone.
+    speed_cap: Option<f64>,
 }
 
 impl Default for PdmClosedPlanner {
@@ -120,7 +122,14 @@ impl PdmClosedPlanner {
             drivable: DrivableAreaMap::default(),
             observation: Observation::default(),
             decision: PdmDecision::default(),
+            speed_cap: None,
         }
+    }
+
+    /// Caps the IDM targets at `cap` (m/s) from the next call on (an operator's `set-speed`;
+    /// the lane's limit still wins when lower).
+    pub fn set_speed_cap(&mut self, cap: Option<f64>) {
+        self.speed_cap = cap;
     }
 
     pub fn config(&self) -> &PdmConfig {
@@ -220,7 +229,12 @@ impl PdmClosedPlanner {
             }
             self.generator.set_paths(path);
         }
-        self.generator.idm_mut().update(map.lane(start).speed_limit);
+        let limit = map.lane(start).speed_limit;
+        let target = match (limit, self.speed_cap) {
+            (Some(l), Some(c)) => Some(l.min(c)),
+            (l, c) => l.or(c),
+        };
+        self.generator.idm_mut().update(target);
 
         // 3. Unroll proposals.
         self.generator.generate(&ego, &self.observation, &self.rings, &vehicle);
@@ -353,6 +367,7 @@ mod tests {
                 map,
                 route_roadblocks: &route,
                 vehicle,
+                commands: &[],
             };
             let trajectory = planner.compute_trajectory(&input).expect("PDM plans on a valid map");
             assert_eq!(trajectory.states.len(), 81);
@@ -477,6 +492,7 @@ mod tests {
             traffic_lights: vec![],
             route_roadblocks: vec![0, 1, 2, 3],
             notes: vec![],
+            commands: vec![],
         };
         scenario.validate().expect("valid scenario");
         let mut planner = PdmClosedPlanner::default();
@@ -515,6 +531,7 @@ mod tests {
             map: &map,
             route_roadblocks: &route,
             vehicle,
+            commands: &[],
         };
         assert!(matches!(planner.score_trajectories(&map, &[vec![ego; 41]]), Err(PdmError::NotPlanned)));
         planner.compute_trajectory(&input).expect("plans");
