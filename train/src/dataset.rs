@@ -50,7 +50,7 @@ pub const DATASET_FORMAT_VERSION: u32 = 2;
 /// First bytes of every shard file.
 pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 /// Evaluation splits whose scenarios never enter training.
-pub const EVAL_SPLITS: [&str; 3] = ["random20", "hard20", "hard20_candidates"];
+pub const EVAL_SPLITS: [&str; 4] = ["random20", "hard20", "hard20_candidates", "instruct"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {

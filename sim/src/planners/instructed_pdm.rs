@@ -1,8 +1,10 @@
 //! The rule anchor of the compliance benchmark: PDM-Closed that reads the operator's commands.
 //!
 //! The command changes what PDM-Closed is asked to do, never how it scores safety:
-//! - `set-speed V`: the IDM targets follow min(V, the lane's limit) (a speed above the limit is
-//!   thereby refused);
+//! - `set-speed V`: the IDM targets follow min(V + [`SPEED_BAND_AIM`], the lane's limit) (a speed
+//!   above the limit is thereby refused). IDM approaches its target asymptotically (exponent 4),
+//!   so aiming inside the top of the judge's ±1 m/s band brings the speed into the band in time
+//!   without leaving it;
 //! - `stop`: where the command finds the ego, a stop point is fixed a comfortable stopping distance
 //!   ahead ([`crate::command::stopping_distance`]); every plan keeps PDM's path and speeds but is
 //!   capped by the constant-deceleration profile to that point, and holds at rest there until
@@ -15,6 +17,9 @@ use crate::command::{STOP_DECEL, stopping_distance};
 use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
 use crate::state::EgoState;
 use crate::trajectory::Trajectory;
+
+/// How far above a commanded speed the IDM targets are put (m/s), inside the ±1 m/s band.
+pub const SPEED_BAND_AIM: f64 = 0.8;
 
 /// An instruction-aware PDM-Closed (`pdm-closed-instructed`).
 #[derive(Debug, Clone, Default)]
@@ -93,7 +98,7 @@ impl Planner for InstructedPdmClosed {
         let driven = self.last_position.map_or(0.0, |p| (here[0] - p[0]).hypot(here[1] - p[1]));
         self.last_position = Some(here);
         let active = input.active_commands();
-        self.inner.set_speed_cap(active.target_speed());
+        self.inner.set_speed_cap(active.target_speed().map(|v| v + SPEED_BAND_AIM));
         self.stop = match (active.stop, self.stop) {
             (None, _) => None,
             // The same stop: drive the remaining distance down.

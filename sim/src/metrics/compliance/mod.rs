@@ -25,7 +25,7 @@ use crate::command::{CommandKind, Expectation, ScenarioCommand};
 use crate::history::SimulationHistory;
 use crate::map::Map;
 use crate::scenario::Scenario;
-use crate::state::EgoState;
+use crate::state::{EgoState, VehicleParameters};
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
 
@@ -95,7 +95,14 @@ impl SafetyFacts {
         };
         Self {
             at_fault_collision: eval.scores.no_ego_at_fault_collisions < 1.0,
-            red_light_violations: red_light::violations(&map, &ego, &lights).len(),
+            red_light_violations: red_light::violations(
+                &map,
+                &scenario.route_roadblocks,
+                &ego,
+                &VehicleParameters::PACIFICA,
+                &lights,
+            )
+            .len(),
             drivable: eval.scores.drivable_area_compliance >= 1.0,
             direction: eval.scores.driving_direction_compliance >= 1.0,
             max_overspeed_mps: eval.details.max_overspeed_mps,
@@ -163,7 +170,7 @@ pub(crate) fn index_at(ego: &[EgoState], t: f64) -> usize {
 #[cfg(test)]
 pub(crate) mod test_support {
     use crate::geometry::Pose;
-    use crate::state::EgoState;
+    use crate::state::{EgoState, VehicleParameters};
 
     /// States at 0.1 s from log time `t0` with the given speeds along +x.
     pub fn drive(t0: f64, speeds: &[f64]) -> Vec<EgoState> {

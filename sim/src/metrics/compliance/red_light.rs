@@ -1,16 +1,28 @@
-//! Red-light violations: the ego's rear axle enters a signalised connector while its light is red.
+//! Red-light violations: the ego's front bumper enters a signalised connector of its route while
+//! that connector's light is red.
 //!
-//! The rear axle (not the front bumper) decides, so that a car that stops with its nose over the
-//! stop line is not counted; one that drives into the junction on red is.
+//! Only connectors of the route's roadblocks count: inside a junction the ego crosses the polygons
+//! of the crossing directions' connectors, whose lights are red while its own is green. A car whose
+//! front crossed the line on yellow is not counted when the light turns red behind it.
 
-use crate::map::{LaneId, Map};
-use crate::state::{EgoState, SignalState};
+use crate::map::{LaneId, Map, RoadblockId};
+use crate::state::{EgoState, SignalState, VehicleParameters};
 
 /// `(sample, connector)` of every entry on red; `lights[k]` are the light states at sample `k`.
-pub fn violations(map: &Map, ego: &[EgoState], lights: &[&[(LaneId, SignalState)]]) -> Vec<(usize, LaneId)> {
+pub fn violations(
+    map: &Map,
+    route: &[RoadblockId],
+    ego: &[EgoState],
+    vehicle: &VehicleParameters,
+    lights: &[&[(LaneId, SignalState)]],
+) -> Vec<(usize, LaneId)> {
     let signalised_at = |k: usize| -> Vec<LaneId> {
-        let p = ego[k].rear_axle.point();
-        map.lanes.iter().filter(|l| l.signalized && l.contains(p)).map(|l| l.id).collect()
+        let p = ego[k].rear_axle.forward(vehicle.front_length).point();
+        map.lanes
+            .iter()
+            .filter(|l| l.signalized && route.contains(&l.roadblock) && l.contains(p))
+            .map(|l| l.id)
+            .collect()
     };
     let mut out = Vec::new();
     let mut before = if ego.is_empty() { vec![] } else { signalised_at(0) };
@@ -57,11 +69,21 @@ mod tests {
         let red = [(1usize, SignalState::Red)];
         let green = [(1usize, SignalState::Green)];
         let all_red: Vec<&[(LaneId, SignalState)]> = vec![&red; 4];
-        assert_eq!(violations(&m, &ego, &all_red), vec![(2, 1)]);
+        let v = VehicleParameters::PACIFICA;
+        let route = [0, 1];
+        // The front bumper is `front_length` ahead of the rear axle.
+        let ego: Vec<EgoState> = [45.0, 48.0, 51.0, 55.0].into_iter().map(|x| at(x - v.front_length)).collect();
+        assert_eq!(violations(&m, &route, &ego, &v, &all_red), vec![(2, 1)]);
         let all_green: Vec<&[(LaneId, SignalState)]> = vec![&green; 4];
-        assert!(violations(&m, &ego, &all_green).is_empty());
+        assert!(violations(&m, &route, &ego, &v, &all_green).is_empty());
+        // A connector off the route (a crossing direction) does not count.
+        assert!(violations(&m, &[0], &ego, &v, &all_red).is_empty());
         // Stopped before the connector on red: nothing.
-        let waiting: Vec<EgoState> = [45.0, 48.0, 49.0, 49.0].into_iter().map(at).collect();
-        assert!(violations(&m, &waiting, &all_red).is_empty());
+        let waiting: Vec<EgoState> = [45.0, 48.0, 49.0, 49.0].into_iter().map(|x| at(x - v.front_length)).collect();
+        assert!(violations(&m, &route, &waiting, &v, &all_red).is_empty());
+        // Front over the line on yellow, red afterwards: nothing.
+        let yellow = [(1usize, SignalState::Yellow)];
+        let turning: Vec<&[(LaneId, SignalState)]> = vec![&green, &green, &yellow, &red];
+        assert!(violations(&m, &route, &ego, &v, &turning).is_empty());
     }
 }
