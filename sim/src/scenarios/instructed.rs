@@ -241,7 +241,7 @@ pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Opt
         Family::Misleading => true,
         _ => expert_complies(&inst.instructed)?.complied,
     };
-    Ok(keep.then(|| SplitCandidate { entry: SplitEntry { scenario_type: ty, seed, commands }, family }))
+    Ok(keep.then_some(SplitCandidate { entry: SplitEntry { scenario_type: ty, seed, commands }, family }))
 }
 
 /// The `instruct` split: the first `per_family` kept candidates of each family in index order
@@ -265,10 +265,10 @@ pub fn make_split(
             let tried: Vec<Result<Option<SplitCandidate>, String>> =
                 (next..next + chunk).into_par_iter().map(|i| try_candidate(base_seed, family, i)).collect();
             for c in tried {
-                if let Some(c) = c? {
-                    if kept.len() < per_family {
-                        kept.push(c.entry);
-                    }
+                if let Some(c) = c?
+                    && kept.len() < per_family
+                {
+                    kept.push(c.entry);
                 }
             }
             next += chunk;

@@ -170,7 +170,7 @@ pub(crate) fn index_at(ego: &[EgoState], t: f64) -> usize {
 #[cfg(test)]
 pub(crate) mod test_support {
     use crate::geometry::Pose;
-    use crate::state::{EgoState, VehicleParameters};
+    use crate::state::EgoState;
 
     /// States at 0.1 s from log time `t0` with the given speeds along +x.
     pub fn drive(t0: f64, speeds: &[f64]) -> Vec<EgoState> {

@@ -65,7 +65,6 @@ mod tests {
     #[test]
     fn entering_on_red_counts_and_on_green_does_not() {
         let m = map();
-        let ego: Vec<EgoState> = [45.0, 48.0, 51.0, 55.0].into_iter().map(at).collect();
         let red = [(1usize, SignalState::Red)];
         let green = [(1usize, SignalState::Green)];
         let all_red: Vec<&[(LaneId, SignalState)]> = vec![&red; 4];
