@@ -18,6 +18,9 @@ use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput}
 use crate::state::EgoState;
 use crate::trajectory::Trajectory;
 
+/// Hardest deceleration the stop cap itself asks for (m/s², under nuPlan's comfort bound 4.05).
+pub const CAP_DECEL_LIMIT: f64 = 4.0;
+
 /// How far above a commanded speed the IDM targets are put (m/s), inside the ±1 m/s band.
 pub const SPEED_BAND_AIM: f64 = 0.8;
 
@@ -63,7 +66,10 @@ pub fn cap_by_stop(traj: &Trajectory, ego: &EgoState, remaining: f64) -> Traject
     let (mut s, mut v) = (0.0, ego.speed().min(cap(0.0).max(0.0)));
     for k in 1..states.len() {
         let dt = states[k].time_s - states[k - 1].time_s;
-        let v_next = states[k].speed().min(cap(s)).max(0.0);
+        // The sampled profile's last step would brake harder than its rate: never more than the
+        // comfort bound from the cap (PDM's own plan may still brake harder).
+        let capped = cap(s).max(v - CAP_DECEL_LIMIT * dt);
+        let v_next = states[k].speed().min(capped).max(0.0);
         s = (s + 0.5 * (v + v_next) * dt).min(arc[arc.len() - 1]);
         let a = (v_next - v) / dt;
         v = v_next;
