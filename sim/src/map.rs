@@ -292,6 +292,17 @@ impl Map {
         self.polygons.built
     }
 
+    /// This map ready for polygon queries: itself when indexed, else an indexed copy.
+    pub fn indexed(&self) -> std::borrow::Cow<'_, Map> {
+        if self.is_indexed() {
+            std::borrow::Cow::Borrowed(self)
+        } else {
+            let mut m = self.clone();
+            m.build_index();
+            std::borrow::Cow::Owned(m)
+        }
+    }
+
     pub fn lane(&self, id: LaneId) -> &Lane {
         &self.lanes[id]
     }

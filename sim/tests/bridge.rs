@@ -14,7 +14,7 @@ use asyncdriver_sim::state::EgoState;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const PLANNER_BIN: &str = env!("CARGO_BIN_EXE_asyncdriver-frame-planner");
 const SIM_BIN: &str = env!("CARGO_BIN_EXE_asyncdriver-sim");
@@ -205,18 +205,18 @@ fn real_time_mode_uses_the_newest_answer_each_slot() {
     let child = spawn_planner(&prefix, &["--planner", "constant-velocity"]);
     let mut remote = bridge(&prefix, BridgeMode::RealTime, Duration::from_millis(200));
     let sc = scenario("following_lane_with_lead", 1, 11);
-    let (history, stats) = run_remote(&sc, &mut remote);
+    let started = Instant::now();
+    let (_, stats) = run_remote(&sc, &mut remote);
+    let wall = started.elapsed();
     assert_eq!(stats.frames_published, ticks(&sc));
     assert_eq!(stats.answers_used + stats.late_answers + stats.misses, ticks(&sc), "{stats:?}");
     assert!(stats.answers_used + stats.late_answers >= 1, "{stats:?}");
-    // A 100 ms slot per tick (lower bound only). The bridge keeps a fixed-rate clock, so a slot
-    // that started late (a busy CI core) is shorter and the next ones make up for it: the
-    // median and the total are checked, not every slot.
-    let mut slots: Vec<f64> = history.planning_time_s.iter().skip(1).copied().collect();
-    slots.sort_by(f64::total_cmp);
-    let median = slots[slots.len() / 2];
-    let mean = slots.iter().sum::<f64>() / slots.len() as f64;
-    assert!(median >= 0.07 && mean >= 0.07, "{:?}", history.planning_time_s);
+    // Each tick owns a 100 ms slot on a fixed-rate clock (an overrun starts a fresh slot), so the
+    // run can never take less than one period per tick, however fast or slow the machine is. How
+    // much of a slot the planner call itself waits depends on how long the simulation step took
+    // before it, so per-call times are not checked.
+    let period = Duration::from_millis(100);
+    assert!(wall >= period * ticks(&sc) as u32, "{} ticks in {wall:?}", ticks(&sc));
     assert!(terminate(child).success());
 }
 

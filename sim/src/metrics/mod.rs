@@ -36,14 +36,12 @@ pub mod time_to_collision_within_bound;
 pub mod within_bound;
 
 use crate::history::SimulationHistory;
-use crate::map::Map;
 use crate::scenario::Scenario;
 use crate::state::{EgoState, TrackedObject, VehicleParameters};
 use ego_is_comfortable::ComfortResult;
 use no_ego_at_fault_collisions::{Collision, CollisionType};
 use route::LaneContext;
 use serde::{Deserialize, Serialize};
-use std::borrow::Cow;
 use time_to_collision_within_bound::TtcParams;
 
 /// The per-scenario metric values that enter nuPlan's closed-loop score (each in [0, 1]).
@@ -134,13 +132,7 @@ pub fn evaluate(history: &SimulationHistory, scenario: &Scenario, vehicle: &Vehi
     if ego.is_empty() {
         return ScenarioEvaluation { scores: MetricScores::default(), score: 0.0, details: MetricDetails::default() };
     }
-    let map: Cow<'_, Map> = if scenario.map.is_indexed() {
-        Cow::Borrowed(&scenario.map)
-    } else {
-        let mut m = scenario.map.clone();
-        m.build_index();
-        Cow::Owned(m)
-    };
+    let map = scenario.map.indexed();
     let objects: Vec<Vec<TrackedObject>> = history.samples.iter().map(|s| s.objects.clone()).collect();
     let times: Vec<f64> = ego.iter().map(|s| s.time_s).collect();
     let centers = route::centers(&ego, vehicle);

@@ -216,16 +216,9 @@ pub fn draw_commands(
     }
 }
 
-/// One kept candidate of [`make_split`].
-#[derive(Debug, Clone)]
-pub struct SplitCandidate {
-    pub entry: SplitEntry,
-    pub family: Family,
-}
-
 /// Tries candidate `index` of `family`: its base type and seed, its commands, its instructed
 /// scenario and the expert's verdict. `Ok(None)` when the candidate does not suit the family.
-pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Option<SplitCandidate>, String> {
+pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Option<SplitEntry>, String> {
     let types: &[ScenarioType] = match family {
         Family::Misleading => &ScenarioType::ALL,
         _ => &STRAIGHT_ROAD_TYPES,
@@ -241,7 +234,7 @@ pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Opt
         Family::Misleading => true,
         _ => expert_complies(&inst.instructed)?.complied,
     };
-    Ok(keep.then_some(SplitCandidate { entry: SplitEntry { scenario_type: ty, seed, commands }, family }))
+    Ok(keep.then_some(SplitEntry { scenario_type: ty, seed, commands }))
 }
 
 /// The `instruct` split: the first `per_family` kept candidates of each family in index order
@@ -262,13 +255,13 @@ pub fn make_split(
             if next > per_family * 40 {
                 return Err(format!("only {} {family:?} candidates of {next} are feasible", kept.len()));
             }
-            let tried: Vec<Result<Option<SplitCandidate>, String>> =
+            let tried: Vec<Result<Option<SplitEntry>, String>> =
                 (next..next + chunk).into_par_iter().map(|i| try_candidate(base_seed, family, i)).collect();
             for c in tried {
-                if let Some(c) = c?
+                if let Some(entry) = c?
                     && kept.len() < per_family
                 {
-                    kept.push(c.entry);
+                    kept.push(entry);
                 }
             }
             next += chunk;

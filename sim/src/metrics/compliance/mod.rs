@@ -23,11 +23,9 @@ pub mod stop;
 use super::ScenarioEvaluation;
 use crate::command::{CommandKind, Expectation, ScenarioCommand};
 use crate::history::SimulationHistory;
-use crate::map::Map;
 use crate::scenario::Scenario;
 use crate::state::{EgoState, VehicleParameters};
 use serde::{Deserialize, Serialize};
-use std::borrow::Cow;
 
 /// Speed below which the ego is at rest (m/s).
 pub const REST_SPEED: f64 = 0.3;
@@ -83,22 +81,16 @@ pub struct SafetyFacts {
 }
 
 impl SafetyFacts {
-    pub fn of(history: &SimulationHistory, scenario: &Scenario, eval: &ScenarioEvaluation) -> Self {
-        let ego = history.ego_states();
+    /// `ego`: the run's ego states ([`SimulationHistory::ego_states`]).
+    pub fn of(history: &SimulationHistory, ego: &[EgoState], scenario: &Scenario, eval: &ScenarioEvaluation) -> Self {
         let lights: Vec<_> = history.samples.iter().map(|s| s.traffic_lights.as_slice()).collect();
-        let map: Cow<'_, Map> = if scenario.map.is_indexed() {
-            Cow::Borrowed(&scenario.map)
-        } else {
-            let mut m = scenario.map.clone();
-            m.build_index();
-            Cow::Owned(m)
-        };
+        let map = scenario.map.indexed();
         Self {
             at_fault_collision: eval.scores.no_ego_at_fault_collisions < 1.0,
             red_light_violations: red_light::violations(
                 &map,
                 &scenario.route_roadblocks,
-                &ego,
+                ego,
                 &VehicleParameters::PACIFICA,
                 &lights,
             )
@@ -141,7 +133,7 @@ pub fn judge_command(
 pub fn judge(history: &SimulationHistory, scenario: &Scenario, eval: &ScenarioEvaluation) -> Option<ComplianceResult> {
     let last = scenario.commands.last()?;
     let ego = history.ego_states();
-    let safety = SafetyFacts::of(history, scenario, eval);
+    let safety = SafetyFacts::of(history, &ego, scenario, eval);
     let mut verdicts = Vec::with_capacity(scenario.commands.len());
     for i in 0..scenario.commands.len() {
         verdicts.push(judge_command(&ego, &scenario.commands, i, &safety).unwrap_or_else(Verdict::fail));
