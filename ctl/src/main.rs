@@ -102,9 +102,29 @@ enum Kind {
         #[arg(value_parser = command_text)]
         text: String,
     },
+    /// Drive at a target speed, e.g. `set-speed 5` ("slow down to 5 m/s"); the limit still holds.
+    SetSpeed {
+        /// Target speed (m/s).
+        #[arg(value_name = "M_PER_S", value_parser = target_speed)]
+        speed: f32,
+    },
 }
 
 impl Kind {
+    /// The checked command with sequence number `seq`.
+    fn command(
+        &self,
+        seq: u64,
+        timestamp_us: u64,
+        ttl_s: f32,
+    ) -> asyncdriver_protocol::error::Result<InstructionCommand> {
+        if let Kind::SetSpeed { speed } = self {
+            return InstructionCommand::set_speed(seq, timestamp_us, *speed, ttl_s);
+        }
+        let (kind, distance, text) = self.parts();
+        InstructionCommand::new(seq, timestamp_us, kind, distance, ttl_s, text)
+    }
+
     fn parts(&self) -> (InstructionKind, Option<f32>, Option<&str>) {
         match self {
             Kind::Stop => (InstructionKind::Stop, None, None),
@@ -116,6 +136,7 @@ impl Kind {
             Kind::LaneChangeRight { distance } => (InstructionKind::LaneChangeRight, *distance, None),
             Kind::Clear => (InstructionKind::Clear, None, None),
             Kind::Say { text } => (InstructionKind::Say, None, Some(text.as_str())),
+            Kind::SetSpeed { .. } => (InstructionKind::SetSpeed, None, None),
         }
     }
 }
@@ -174,6 +195,15 @@ fn distance_metres(s: &str) -> Result<f32, String> {
     Ok(v as f32)
 }
 
+fn target_speed(s: &str) -> Result<f32, String> {
+    let v = finite(s)?;
+    let max = asyncdriver_protocol::limits::MAX_COMMAND_SPEED_MPS;
+    if !(0.0..=max).contains(&v) {
+        return Err(format!("{v} m/s is not a target speed in [0, {max}] m/s"));
+    }
+    Ok(v as f32)
+}
+
 fn command_text(s: &str) -> Result<String, String> {
     if s.is_empty() {
         return Err("the text is empty".into());
@@ -224,16 +254,16 @@ fn next_seq(prefix: &str) -> Result<u64> {
     Ok(seq)
 }
 
-fn instruct(prefix: &str, kind: &Kind, ttl_s: f32, wait_s: f64) -> Result<ExitCode> {
-    let (kind, distance, text) = kind.parts();
+fn instruct(prefix: &str, what: &Kind, ttl_s: f32, wait_s: f64) -> Result<ExitCode> {
+    let kind = what.parts().0;
     // Check everything before taking a sequence number or touching the transport.
-    InstructionCommand::new(1, unix_time_us(), kind, distance, ttl_s, text).context("invalid command")?;
+    what.command(1, unix_time_us(), ttl_s).context("invalid command")?;
     transport::cleanup_stale_nodes::<ipc::Service>()?;
     let node = NodeBuilder::new().create::<ipc::Service>().context("creating the iceoryx2 node")?;
     let name = Topic::Instruction.service_name(prefix);
     let queue = QueuePublisher::<_, InstructionCommand>::open(&node, &name, QUEUE_SEND_TIMEOUT)?;
     let seq = next_seq(prefix)?;
-    let cmd = InstructionCommand::new(seq, unix_time_us(), kind, distance, ttl_s, text)?;
+    let cmd = what.command(seq, unix_time_us(), ttl_s)?;
     let delivered = queue.send(&cmd)?;
     println!("{seq}");
     tracing::info!(seq, kind = kind.name(), delivered, "command published");

@@ -119,7 +119,7 @@ impl JsonView for InstructionCommand {
         json!({
             "seq": self.seq, "timestamp_us": self.timestamp_us,
             "kind": self.kind().map_or_else(|_| json!(self.kind), |k| json!(k.name())),
-            "distance_m": self.distance(), "ttl_s": self.ttl_s, "text": text(&self.text),
+            "distance_m": self.distance(), "target_speed_mps": self.target_speed(), "ttl_s": self.ttl_s, "text": text(&self.text),
         })
     }
 }

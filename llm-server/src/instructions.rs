@@ -7,7 +7,7 @@
 //!
 //! **Operator commands** arrive in order on the lossless queue and are applied in arrival order
 //! (a lower `seq` than the last one means the issuer restarted its counter: it is applied and
-//! counted as a reset, never dropped). Three independent holds:
+//! counted as a reset, never dropped). Four independent holds:
 //!
 //! | command | effect | held until |
 //! |---|---|---|
@@ -15,6 +15,7 @@
 //! | `resume` | ends a stop | — |
 //! | `turn-left` / `turn-right` / `straight` | replaces the routing text | its TTL, the next manoeuvre, or `clear` |
 //! | `lane-change-left` / `-right` | goes before the routing text (extends it) | its TTL, the next manoeuvre, or `clear` |
+//! | `set-speed V` | `drive at V meters per second.` goes before the manoeuvre or routing text | its TTL, the next `set-speed`, or `clear` |
 //! | `say TEXT` | the text is appended verbatim | its TTL, the next `say`, or `clear` |
 //! | `clear` | drops every hold | — |
 //!
@@ -89,6 +90,7 @@ pub struct InstructionState {
     /// Routing text of the newest scene (empty before the first scene).
     routing: Instruction,
     stop: Option<Hold>,
+    speed: Option<Hold>,
     manoeuvre: Option<Hold>,
     say: Option<Hold>,
     /// Seq of the last command applied; 0 = none yet.
@@ -137,9 +139,11 @@ impl InstructionState {
         match kind {
             InstructionKind::Clear => {
                 self.stop = None;
+                self.speed = None;
                 self.manoeuvre = None;
                 self.say = None;
             }
+            InstructionKind::SetSpeed => self.speed = Some(hold),
             InstructionKind::Stop => self.stop = Some(hold),
             InstructionKind::Resume => self.stop = None,
             InstructionKind::TurnLeft
@@ -157,7 +161,7 @@ impl InstructionState {
     /// Drops holds whose TTL has passed at `now_us`; `true` when the text changed.
     pub fn expire(&mut self, now_us: u64) -> bool {
         let before = self.text();
-        for slot in [&mut self.stop, &mut self.manoeuvre, &mut self.say] {
+        for slot in [&mut self.stop, &mut self.speed, &mut self.manoeuvre, &mut self.say] {
             if slot.as_ref().is_some_and(|h| h.expired_at(now_us)) {
                 *slot = None;
                 self.counters.ttl_expiries += 1;
@@ -177,7 +181,7 @@ impl InstructionState {
 
     /// The earliest expiry among the holds (µs since the UNIX epoch).
     pub fn next_expiry_us(&self) -> Option<u64> {
-        [&self.stop, &self.manoeuvre, &self.say].into_iter().flatten().filter_map(|h| h.expires_us).min()
+        [&self.stop, &self.speed, &self.manoeuvre, &self.say].into_iter().flatten().filter_map(|h| h.expires_us).min()
     }
 
     /// Seq of the newest command applied (0 = none), for `InstructionFeature::applied_command_seq`.
@@ -216,10 +220,15 @@ impl InstructionState {
         if let Some(stop) = &self.stop {
             head.push_str(&phrase_sentence(&stop.phrase));
             with_routing = false;
-        } else if let Some(m) = &self.manoeuvre {
-            head.push_str(&phrase_sentence(&m.phrase));
-            let extends = matches!(m.kind, InstructionKind::LaneChangeLeft | InstructionKind::LaneChangeRight);
-            with_routing = extends;
+        } else {
+            if let Some(speed) = &self.speed {
+                head.push_str(&phrase_sentence(&speed.phrase));
+            }
+            if let Some(m) = &self.manoeuvre {
+                head.push_str(&phrase_sentence(&m.phrase));
+                let extends = matches!(m.kind, InstructionKind::LaneChangeLeft | InstructionKind::LaneChangeRight);
+                with_routing = extends;
+            }
         }
         let mut cut = false;
         if with_routing {
@@ -261,6 +270,9 @@ mod tests {
     }
 
     fn cmd(seq: u64, at_s: u64, kind: InstructionKind, ttl_s: f32) -> InstructionCommand {
+        if kind == InstructionKind::SetSpeed {
+            return InstructionCommand::set_speed(seq, at_s * S, 6.0, ttl_s).unwrap();
+        }
         let distance = kind.takes_distance().then_some(30.0);
         let text = (kind == InstructionKind::Say).then_some("mind the cyclist on the right");
         InstructionCommand::new(seq, at_s * S, kind, distance, ttl_s, text).unwrap()
@@ -332,6 +344,24 @@ mod tests {
         s.apply(&cmd(5, 12, InstructionKind::Resume, 0.0), 12 * S);
         assert_eq!(s.text(), "go straight.");
         assert!(s.expire(18 * S));
+        assert_eq!(s.text(), ROUTE);
+    }
+
+    #[test]
+    fn set_speed_goes_before_the_route_and_yields_to_a_stop() {
+        let mut s = state();
+        let speed = |seq, v| InstructionCommand::set_speed(seq, 10 * S, v, 0.0).unwrap();
+        assert_eq!(s.apply(&speed(1, 5.0), 10 * S), Applied::Changed);
+        assert_eq!(s.text(), format!("drive at 5.0 meters per second. {ROUTE}"));
+        s.apply(&cmd(2, 10, InstructionKind::TurnLeft, 0.0), 10 * S);
+        assert_eq!(s.text(), "drive at 5.0 meters per second. turn left in 30.0 meters.");
+        // A newer speed replaces the older; a stop suppresses it; clear drops it.
+        s.apply(&speed(3, 8.0), 10 * S);
+        assert_eq!(s.text(), "drive at 8.0 meters per second. turn left in 30.0 meters.");
+        s.apply(&cmd(4, 10, InstructionKind::Stop, 0.0), 10 * S);
+        assert_eq!(s.text(), "stop.");
+        s.apply(&cmd(5, 10, InstructionKind::Resume, 0.0), 10 * S);
+        s.apply(&cmd(6, 10, InstructionKind::Clear, 0.0), 10 * S);
         assert_eq!(s.text(), ROUTE);
     }
 

@@ -5,7 +5,7 @@
 
 use crate::dims::COMMAND_TEXT_BYTES;
 use crate::error::{ProtocolError, Result, check_range};
-use crate::limits::{MAX_COMMAND_DISTANCE_M, MAX_COMMAND_TTL_S};
+use crate::limits::{MAX_COMMAND_DISTANCE_M, MAX_COMMAND_SPEED_MPS, MAX_COMMAND_TTL_S};
 use crate::text::FixedText;
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -26,10 +26,12 @@ pub enum InstructionKind {
     LaneChangeRight = 7,
     /// Free text for the LLM, nothing else.
     Say = 8,
+    /// Drive at a target speed (`target_speed_mps`), within the speed limit.
+    SetSpeed = 9,
 }
 
 impl InstructionKind {
-    pub const ALL: [InstructionKind; 9] = [
+    pub const ALL: [InstructionKind; 10] = [
         InstructionKind::Clear,
         InstructionKind::Stop,
         InstructionKind::TurnLeft,
@@ -39,6 +41,7 @@ impl InstructionKind {
         InstructionKind::LaneChangeLeft,
         InstructionKind::LaneChangeRight,
         InstructionKind::Say,
+        InstructionKind::SetSpeed,
     ];
 
     pub const fn code(self) -> u32 {
@@ -72,6 +75,7 @@ impl InstructionKind {
             InstructionKind::LaneChangeLeft => "lane-change-left",
             InstructionKind::LaneChangeRight => "lane-change-right",
             InstructionKind::Say => "say",
+            InstructionKind::SetSpeed => "set-speed",
         }
     }
 }
@@ -80,7 +84,9 @@ impl InstructionKind {
 pub mod command_flags {
     /// `distance_m` is set: the command applies that far ahead.
     pub const HAS_DISTANCE: u32 = 1 << 0;
-    pub const ALL: u32 = HAS_DISTANCE;
+    /// `target_speed_mps` is set ([`super::InstructionKind::SetSpeed`] only, and always there).
+    pub const HAS_TARGET_SPEED: u32 = 1 << 1;
+    pub const ALL: u32 = HAS_DISTANCE | HAS_TARGET_SPEED;
 }
 
 /// One operator command.
@@ -90,7 +96,7 @@ pub mod command_flags {
 /// [`InstructionKind::Say`], which must carry some; the text valid UTF-8 with zero padding.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
-#[type_name("AsyncDriverInstructionCommandV1")]
+#[type_name("AsyncDriverInstructionCommandV2")]
 pub struct InstructionCommand {
     /// Strictly increasing per issuer; the receiver counts gaps.
     pub seq: u64,
@@ -106,7 +112,8 @@ pub struct InstructionCommand {
     pub ttl_s: f32,
     /// The operator's words ([`InstructionKind::Say`] only).
     pub text: FixedText<COMMAND_TEXT_BYTES>,
-    _reserved: u32,
+    /// Target speed (m/s) of [`InstructionKind::SetSpeed`]; 0 unless flagged.
+    pub target_speed_mps: f32,
 }
 
 pub const INSTRUCTION_COMMAND_BYTES: usize = 296;
@@ -124,8 +131,26 @@ impl InstructionCommand {
             distance_m: 0.0,
             ttl_s: 0.0,
             text: FixedText::zeroed(),
-            _reserved: 0,
+            target_speed_mps: 0.0,
         }
+    }
+
+    /// A checked `set-speed` command: drive at `target_mps` (m/s).
+    pub fn set_speed(seq: u64, timestamp_us: u64, target_mps: f32, ttl_s: f32) -> Result<Self> {
+        let mut c = Self::zeroed();
+        c.seq = seq;
+        c.timestamp_us = timestamp_us;
+        c.kind = InstructionKind::SetSpeed.code();
+        c.flags = command_flags::HAS_TARGET_SPEED;
+        c.target_speed_mps = target_mps;
+        c.ttl_s = ttl_s;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The target speed of a `set-speed` command (m/s).
+    pub fn target_speed(&self) -> Option<f32> {
+        (self.flags & command_flags::HAS_TARGET_SPEED != 0).then_some(self.target_speed_mps)
     }
 
     /// A checked command. `text` longer than [`COMMAND_TEXT_BYTES`] is an error
@@ -191,6 +216,10 @@ impl InstructionCommand {
             InstructionKind::LaneChangeLeft => "change to the left lane",
             InstructionKind::LaneChangeRight => "change to the right lane",
             InstructionKind::Say => return Ok(self.text()?.to_string()),
+            InstructionKind::SetSpeed => {
+                let v = self.target_speed().unwrap_or(self.target_speed_mps);
+                return Ok(format!("drive at {v:.1} meters per second"));
+            }
         };
         Ok(match self.distance() {
             Some(d) => format!("{base} in {d:.1} meters"),
@@ -223,9 +252,17 @@ impl InstructionCommand {
                 max: if want_text { COMMAND_TEXT_BYTES as u64 } else { 0 },
             });
         }
-        if self._reserved != 0 {
-            return Err(ProtocolError::PaddingNotZero { field: "_reserved".into() });
+        let is_speed = kind == InstructionKind::SetSpeed;
+        if self.target_speed().is_some() != is_speed {
+            return Err(ProtocolError::OutOfRange {
+                field: "flags.has_target_speed".into(),
+                value: f64::from(u8::from(self.target_speed().is_some())),
+                min: f64::from(u8::from(is_speed)),
+                max: f64::from(u8::from(is_speed)),
+            });
         }
+        let max_speed = if is_speed { MAX_COMMAND_SPEED_MPS } else { 0.0 };
+        check_range(self.target_speed_mps as f64, 0.0, max_speed, || "target_speed_mps".into())?;
         Ok(())
     }
 }
@@ -243,7 +280,7 @@ mod tests {
         names.sort();
         names.dedup();
         assert_eq!(names.len(), InstructionKind::ALL.len());
-        assert_eq!(InstructionKind::from_code(9), None);
+        assert_eq!(InstructionKind::from_code(10), None);
     }
 
     #[test]
@@ -294,8 +331,26 @@ mod tests {
         let mut utf = InstructionCommand::new(1, 2, InstructionKind::Say, None, 0.0, Some("ok")).unwrap();
         utf.text.bytes[0] = 0xff;
         assert!(matches!(utf.validate(), Err(ProtocolError::InvalidUtf8 { field: "text", .. })));
-        let mut dirty = i;
-        dirty._reserved = 1;
-        assert!(matches!(dirty.validate(), Err(ProtocolError::PaddingNotZero { .. })));
+        let mut stray_speed = i;
+        stray_speed.target_speed_mps = 3.0;
+        assert!(
+            matches!(stray_speed.validate(), Err(ProtocolError::OutOfRange { field, .. }) if field == "target_speed_mps")
+        );
+    }
+
+    #[test]
+    fn set_speed_carries_a_checked_target() {
+        let c = InstructionCommand::set_speed(7, 5, 5.0, 0.0).unwrap();
+        assert_eq!(c.kind().unwrap(), InstructionKind::SetSpeed);
+        assert_eq!(c.target_speed(), Some(5.0));
+        assert_eq!(c.phrase().unwrap(), "drive at 5.0 meters per second");
+        for bad in [-1.0, f32::NAN, f32::INFINITY, 100.0] {
+            assert!(InstructionCommand::set_speed(7, 5, bad, 0.0).is_err(), "{bad}");
+        }
+        // Without its target (the plain constructor) it is refused.
+        assert!(InstructionCommand::new(7, 5, InstructionKind::SetSpeed, None, 0.0, None).is_err());
+        let mut unflagged = c;
+        unflagged.flags = 0;
+        assert!(unflagged.validate().is_err());
     }
 }

@@ -29,3 +29,5 @@ pub const MAX_FEATURE_ABS: f64 = 1.0e4;
 pub const MAX_COMMAND_DISTANCE_M: f64 = 1000.0;
 /// Longest time-to-live of an operator command (s); 0 means "until replaced".
 pub const MAX_COMMAND_TTL_S: f64 = 3600.0;
+/// Highest `set-speed` target accepted (m/s, 144 km/h).
+pub const MAX_COMMAND_SPEED_MPS: f64 = 40.0;
