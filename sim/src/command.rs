@@ -99,7 +99,8 @@ pub struct ScenarioCommand {
     /// Log time at which the operator issues it (s, the scenario's clock).
     pub t_cmd: f64,
     /// `set-speed` target (m/s).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    // No `skip_serializing_if` here or below: bincode files need every field written.
+    #[serde(default)]
     pub target_speed: Option<f64>,
     /// How long it holds (s); 0 = until replaced.
     #[serde(default)]
@@ -107,7 +108,7 @@ pub struct ScenarioCommand {
     #[serde(default)]
     pub expectation: Expectation,
     /// Why it is to be refused, or what the generator derived.
-    #[serde(default, skip_serializing_if = "String::is_empty")]
+    #[serde(default)]
     pub note: String,
 }
 

@@ -4,6 +4,7 @@
 
 use asyncdriver_sim::command::{CommandKind, Expectation};
 use asyncdriver_sim::eval::{self, EvalOptions, PlannerKind, ScenarioSet};
+use asyncdriver_sim::scenario::Scenario;
 use asyncdriver_sim::scenarios::instructed::{self, expert_complies};
 use asyncdriver_sim::scenarios::splits::{self, Split};
 use asyncdriver_sim::simulation::SimulationConfig;
@@ -59,6 +60,16 @@ fn instructed_experts_obey_and_the_originals_do_not() {
     let mut originals_refused = 0;
     for e in &split.scenarios {
         let inst = instructed::instruct(e.scenario_type, e.seed, &e.commands).expect("instructed scenario generates");
+        // Both file formats keep the commands.
+        let dir = std::env::temp_dir().join(format!("instruct-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for ext in ["json", "bin"] {
+            let path = dir.join(format!("{}.{ext}", inst.instructed.name));
+            inst.instructed.write(&path).unwrap();
+            let back = Scenario::read(&path).unwrap();
+            assert_eq!(back.commands, e.commands, "{ext}");
+            std::fs::remove_file(&path).ok();
+        }
         let verdict = expert_complies(&inst.instructed).unwrap();
         assert!(verdict.complied, "{}: {verdict:?}", inst.instructed.name);
         // The original drive judged against the same commands.

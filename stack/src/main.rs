@@ -9,7 +9,9 @@ mod processes;
 
 use anyhow::{Context, Result, bail};
 use asyncdriver_sim::eval::{self, ScenarioSet};
+use asyncdriver_sim::metrics::compliance;
 use asyncdriver_sim::report::EvaluationReport;
+use asyncdriver_sim::scenarios::instructed;
 use clap::Parser;
 use processes::{Member, binary};
 use std::collections::BTreeMap;
@@ -83,14 +85,17 @@ fn main() -> Result<()> {
         Some(d) => d.clone(),
         None => std::env::current_exe()?.parent().context("the runner's own directory")?.to_path_buf(),
     };
-    let scenarios =
-        if args.scenarios.is_empty() { split_scenarios(&args.split, args.per_type)? } else { args.scenarios.clone() };
-    if scenarios.is_empty() {
-        bail!("no scenarios selected");
-    }
     let label = Path::new(&args.split).file_stem().and_then(|s| s.to_str()).unwrap_or("stack").to_string();
     let out_dir = args.out_dir.clone().unwrap_or_else(|| PathBuf::from(format!("out/stack-{label}")));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let scenarios = if args.scenarios.is_empty() {
+        split_scenarios(&args.split, args.per_type, &out_dir.join("scenarios"))?
+    } else {
+        args.scenarios.clone()
+    };
+    if scenarios.is_empty() {
+        bail!("no scenarios selected");
+    }
     let prefix = format!("asyncdriver-stack-{}", std::process::id());
     let report_path = out_dir.join("report.json");
     let planner_stats = out_dir.join("planner-stats.json");
@@ -174,6 +179,10 @@ fn main() -> Result<()> {
     println!("{}", report.table_metrics());
     println!("{}", report.table_per_type());
     println!("{}", report.table_faults());
+    if report.scenarios.iter().any(|r| r.compliance.is_some()) {
+        println!("== operator-command compliance (commands sent over the instruction topic)\n");
+        println!("{}", report.table_compliance());
+    }
     println!("== latency summary\n");
     print_stats("asyncdriver-planner", &planner_stats, planner_status.success());
     if let Some(status) = llm_status {
@@ -193,20 +202,38 @@ fn path_arg(p: &Path) -> String {
 }
 
 /// `TYPE:SEED` (or file paths) of the first `per_type` scenarios of each type in the split.
-fn split_scenarios(spec: &str, per_type: usize) -> Result<Vec<String>> {
+/// Instructed entries are grouped by command family instead of type, and written as scenario
+/// files into `instructed_dir` (the bridge then publishes their commands on the instruction topic).
+fn split_scenarios(spec: &str, per_type: usize, instructed_dir: &Path) -> Result<Vec<String>> {
     match eval::resolve_set(spec).map_err(anyhow::Error::msg)? {
         ScenarioSet::Split(split) => {
-            let mut taken: BTreeMap<usize, usize> = BTreeMap::new();
-            Ok(split
-                .scenarios
-                .iter()
-                .filter(|e| {
-                    let n = taken.entry(e.scenario_type.id()).or_default();
-                    *n += 1;
-                    per_type == 0 || *n <= per_type
-                })
-                .map(|e| format!("{}:{}", e.scenario_type.name(), e.seed))
-                .collect())
+            let mut taken: BTreeMap<String, usize> = BTreeMap::new();
+            let mut out = Vec::new();
+            for e in &split.scenarios {
+                let group = match e.commands.last() {
+                    Some(c) => compliance::family(c),
+                    None => e.scenario_type.name().to_string(),
+                };
+                let n = taken.entry(group).or_default();
+                *n += 1;
+                if per_type != 0 && *n > per_type {
+                    continue;
+                }
+                if e.commands.is_empty() {
+                    out.push(format!("{}:{}", e.scenario_type.name(), e.seed));
+                    continue;
+                }
+                let sc = instructed::instruct(e.scenario_type, e.seed, &e.commands)
+                    .map_err(anyhow::Error::msg)
+                    .with_context(|| format!("instructed {}:{}", e.scenario_type.name(), e.seed))?
+                    .instructed;
+                std::fs::create_dir_all(instructed_dir)
+                    .with_context(|| format!("creating {}", instructed_dir.display()))?;
+                let path = instructed_dir.join(format!("{}.bin", sc.name));
+                sc.write(&path)?;
+                out.push(path_arg(&path));
+            }
+            Ok(out)
         }
         ScenarioSet::Dir(dir) => {
             let mut files: Vec<String> = std::fs::read_dir(&dir)
@@ -275,14 +302,31 @@ mod tests {
 
     #[test]
     fn split_selection_takes_the_first_per_type_in_order() {
-        let all = split_scenarios("random20", 0).unwrap();
+        let dir = std::env::temp_dir();
+        let all = split_scenarios("random20", 0, &dir).unwrap();
         assert_eq!(all.len(), 280);
-        let one = split_scenarios("random20", 1).unwrap();
+        let one = split_scenarios("random20", 1, &dir).unwrap();
         assert_eq!(one.len(), 14);
         assert_eq!(one[0], all[0]);
         assert!(one.iter().all(|s| s.contains(':')));
-        let two = split_scenarios("random20", 2).unwrap();
+        let two = split_scenarios("random20", 2, &dir).unwrap();
         assert_eq!(two.len(), 28);
+    }
+
+    #[test]
+    fn instructed_entries_are_taken_per_family_as_files() {
+        let dir = tempfile_dir("instructed");
+        let one = split_scenarios("instruct", 1, &dir).unwrap();
+        assert_eq!(one.len(), 4, "{one:?}");
+        for path in &one {
+            let sc = asyncdriver_sim::scenario::Scenario::read(Path::new(path)).unwrap();
+            assert!(!sc.commands.is_empty(), "{path}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    fn tempfile_dir(tag: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("asyncdriver-stack-test-{tag}-{}", std::process::id()))
     }
 
     #[test]

@@ -3,10 +3,35 @@
 //! One conversion for every path a plan can take (in-process adapter, process bridge), so that
 //! the two give bitwise the same trajectories for the same plan.
 
+use crate::command::{CommandKind, ScenarioCommand};
 use crate::geometry::Pose;
 use crate::state::EgoState;
 use crate::trajectory::{STEP_S, Trajectory};
-use asyncdriver_protocol::{PlannedPose, PlannedTrajectory};
+use asyncdriver_protocol::error::ProtocolError;
+use asyncdriver_protocol::{InstructionCommand, InstructionKind, PlannedPose, PlannedTrajectory};
+
+/// The wire form of a scenario's operator command, as `asyncdriver-ctl` would send it (no
+/// distance: manoeuvres apply at the next opportunity).
+pub fn instruction_command(
+    c: &ScenarioCommand,
+    seq: u64,
+    timestamp_us: u64,
+) -> Result<InstructionCommand, ProtocolError> {
+    let ttl = c.ttl_s as f32;
+    let kind = match c.kind {
+        CommandKind::SetSpeed => {
+            return InstructionCommand::set_speed(seq, timestamp_us, c.target_speed.unwrap_or(f64::NAN) as f32, ttl);
+        }
+        CommandKind::Stop => InstructionKind::Stop,
+        CommandKind::Resume => InstructionKind::Resume,
+        CommandKind::TurnLeft => InstructionKind::TurnLeft,
+        CommandKind::TurnRight => InstructionKind::TurnRight,
+        CommandKind::GoStraight => InstructionKind::GoStraight,
+        CommandKind::ChangeLaneLeft => InstructionKind::LaneChangeLeft,
+        CommandKind::ChangeLaneRight => InstructionKind::LaneChangeRight,
+    };
+    InstructionCommand::new(seq, timestamp_us, kind, None, ttl, None)
+}
 
 /// Turns a plan made in the ego frame of `anchor` (the state the answered scene was built
 /// from) into a global trajectory: the first state is `anchor` itself, pose `k` (0-based) of the

@@ -14,6 +14,11 @@
 //! (`validate()` fails, or they answer a frame never published), stale answers and misses while
 //! no planner is connected (it died or never came) are counted separately.
 //!
+//! Operator commands of an instructed scenario are published on `<prefix>/instruction` (the
+//! lossless queue `asyncdriver-ctl` uses) at the first tick at or after their time, before that
+//! tick's frame; a scenario that sent commands is followed by a `clear` at the next scenario's
+//! start. Each is logged with its sequence number and counted in [`BridgeStats`].
+//!
 //! The ports live on iceoryx2's `ipc_threadsafe` service variant: same shared memory and wire
 //! layout as `ipc::Service` (the planner process uses that one), but its ports are `Send`, which
 //! the [`Planner`] trait requires.
@@ -24,15 +29,18 @@
 //! fails at once, so a run ends within a few simulation steps.
 
 use super::BridgeError;
-use super::convert::plan_to_trajectory;
+use super::convert::{instruction_command, plan_to_trajectory};
 use crate::observation::{ObservationBuilder, ObservationConfig};
 use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
 use crate::report::quantile;
 use crate::state::EgoState;
 use crate::trajectory::Trajectory;
+use asyncdriver_protocol::error::ProtocolError;
 use asyncdriver_protocol::services::{DEFAULT_PREFIX, Topic};
-use asyncdriver_protocol::transport::{self, MessagePublisher, MessageSubscriber, NEWEST_ONLY};
-use asyncdriver_protocol::{PlannedTrajectory, SceneFrame};
+use asyncdriver_protocol::transport::{
+    self, MessagePublisher, MessageSubscriber, NEWEST_ONLY, QUEUE_SEND_TIMEOUT, QueuePublisher,
+};
+use asyncdriver_protocol::{InstructionCommand, InstructionKind, PlannedTrajectory, SceneFrame};
 use iceoryx2::node::{Node, NodeBuilder, NodeWaitFailure};
 use iceoryx2::prelude::{PortFactory, ServiceName, ipc_threadsafe};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -130,6 +138,10 @@ pub struct BridgeStats {
     pub stale_answers: u64,
     /// Real-time ticks whose slot had already ended when the tick started.
     pub overruns: u64,
+    /// Operator commands published on the instruction queue (scenario commands and clears).
+    pub commands_published: u64,
+    /// Of those, deliveries to receivers (summed over receivers; 0 when none was connected).
+    pub command_deliveries: u64,
     /// A SIGINT/SIGTERM ended the run early.
     pub terminated: bool,
     /// Scene published → its answer received.
@@ -148,6 +160,8 @@ impl BridgeStats {
         self.invalid_answers += other.invalid_answers;
         self.stale_answers += other.stale_answers;
         self.overruns += other.overruns;
+        self.commands_published += other.commands_published;
+        self.command_deliveries += other.command_deliveries;
         self.terminated |= other.terminated;
     }
 }
@@ -219,6 +233,14 @@ pub struct RemotePlanner {
     /// The answer to the frame being waited for arrived and was invalid (lock-step: no point
     /// waiting further, a planner answers each frame once).
     own_rejected: bool,
+    /// The instruction queue, opened at the first command.
+    instructions: Option<QueuePublisher<SimService, InstructionCommand>>,
+    /// Sequence number of the next command (increasing over the bridge's life).
+    next_command_seq: u64,
+    /// Commands of the current scenario already published.
+    commands_sent: usize,
+    /// The previous scenario left commands in force at the receivers.
+    commands_to_clear: bool,
 }
 
 fn open_service<T: asyncdriver_protocol::Message>(
@@ -271,7 +293,32 @@ impl RemotePlanner {
             all_round_trip_s: Vec::new(),
             terminated,
             own_rejected: false,
+            instructions: None,
+            next_command_seq: 1,
+            commands_sent: 0,
+            commands_to_clear: false,
         })
+    }
+
+    /// Publishes one operator command on the instruction queue (opened on first use).
+    fn publish_command(
+        &mut self,
+        make: impl FnOnce(u64, u64) -> Result<InstructionCommand, ProtocolError>,
+    ) -> Result<(), BridgeError> {
+        if self.instructions.is_none() {
+            let name = Topic::Instruction.service_name(&self.cfg.service_prefix);
+            self.instructions = Some(QueuePublisher::open(&self.node, &name, QUEUE_SEND_TIMEOUT)?);
+        }
+        let seq = self.next_command_seq;
+        let cmd = make(seq, unix_time_us()).map_err(|e| BridgeError::Setup(format!("operator command: {e}")))?;
+        let queue = self.instructions.as_ref().ok_or_else(|| BridgeError::Setup("instruction queue".into()))?;
+        queue.update_connections()?;
+        let delivered = queue.send(&cmd)?;
+        self.next_command_seq += 1;
+        self.stats.commands_published += 1;
+        self.stats.command_deliveries += delivered as u64;
+        tracing::info!(seq, kind = cmd.kind().map_or("?", |k| k.name()), delivered, "operator command published");
+        Ok(())
     }
 
     pub fn config(&self) -> &BridgeConfig {
@@ -504,12 +551,24 @@ impl Planner for RemotePlanner {
         self.pending.clear();
         self.newest_used = self.next_seq.saturating_sub(1);
         self.slot_end = None;
+        self.commands_sent = 0;
+        if std::mem::take(&mut self.commands_to_clear) {
+            self.publish_command(|seq, now| InstructionCommand::new(seq, now, InstructionKind::Clear, None, 0.0, None))
+                .map_err(|e| PlannerError::Failed(e.to_string()))?;
+        }
         Ok(())
     }
 
     fn compute_trajectory(&mut self, input: &PlannerInput) -> Result<Trajectory, PlannerError> {
         if self.terminated {
             return Err(PlannerError::Failed("terminated by signal".into()));
+        }
+        // Commands issued by now reach the receivers before this tick's frame.
+        while let Some(c) = input.commands.get(self.commands_sent) {
+            self.publish_command(|seq, now| instruction_command(c, seq, now))
+                .map_err(|e| PlannerError::Failed(e.to_string()))?;
+            self.commands_sent += 1;
+            self.commands_to_clear = true;
         }
         let mut frame = std::mem::replace(&mut self.frame, SceneFrame::boxed_zeroed());
         ObservationBuilder::new(input.map, input.route_roadblocks, self.cfg.observation.clone())

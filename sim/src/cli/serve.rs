@@ -89,7 +89,9 @@ pub fn run(args: ServeArgs) -> Result<()> {
             break;
         }
         let evaluation = metrics::evaluate(&history, sc, &sim.vehicle);
-        results.push(ScenarioResult::from_history(sc, &history, evaluation.scores));
+        let mut result = ScenarioResult::from_history(sc, &history, evaluation.scores);
+        result.compliance = metrics::compliance::judge(&history, sc, &evaluation);
+        results.push(result);
         eprintln!("{}: score {:.3}, {} misses", sc.name, evaluation.score, stats.misses);
         per_scenario.push((sc.name.clone(), stats));
     }
