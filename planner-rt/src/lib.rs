@@ -16,6 +16,7 @@ pub mod path;
 pub mod pipeline;
 pub mod postprocess;
 pub mod sim_adapter;
+pub mod stop_guard;
 pub mod validator;
 
 pub use error::NetworkError;

@@ -6,9 +6,14 @@
 //! topic. The bridge tests need `target/<profile>/asyncdriver-sim` (built by
 //! `cargo test --workspace`, or `cargo build -p asyncdriver-sim`).
 
+use asyncdriver_planner::stop_guard::StopGuard;
 use asyncdriver_protocol::services::Topic;
-use asyncdriver_protocol::transport::{self, MessagePublisher, NewestValue};
-use asyncdriver_protocol::{InstructionFeature, PlannedTrajectory, SceneFrame, plan_flags};
+use asyncdriver_protocol::transport::{
+    self, AckOutcome, MessagePublisher, NewestValue, QUEUE_SEND_TIMEOUT, QueuePublisher,
+};
+use asyncdriver_protocol::{
+    InstructionCommand, InstructionFeature, InstructionKind, PlannedTrajectory, SceneFrame, plan_flags,
+};
 use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::prelude::ipc;
 use serde_json::Value;
@@ -591,4 +596,44 @@ fn real_time_slots_lock_onto_the_frames_phase() {
     let late: Vec<_> =
         answered[5..].iter().chain(&after_pause[1..]).filter(|a| a.is_none_or(|wait| wait > 30_000)).collect();
     assert!(late.len() <= 4, "late or unanswered: {late:?} of {answered:?} then {after_pause:?}");
+}
+
+#[test]
+fn the_stop_guard_holds_an_operator_stop_until_resume() {
+    let _cores = share_cores();
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = unique_prefix("guard");
+    let mut world = World::new(&prefix);
+    world.frame.ego_speed = 10.0;
+    world.frame.ego_velocity = [10.0, 0.0];
+    let planner = spawn_planner(dir.path(), "planner", &prefix, &["--fresh-weights", "--stop-guard"]);
+    world.wait_for_planner(&planner);
+    let queue = QueuePublisher::<_, InstructionCommand>::open(
+        &world.node,
+        &Topic::Instruction.service_name(&prefix),
+        QUEUE_SEND_TIMEOUT,
+    )
+    .unwrap();
+    let send = |world: &World, seq, kind| {
+        let cmd = InstructionCommand::new(seq, now_us(), kind, None, 0.0, None).unwrap();
+        queue.send(&cmd).unwrap();
+        let acked = queue.wait_for_acks(&world.node, seq, ANSWER_TIMEOUT, Duration::from_millis(2)).unwrap();
+        assert!(matches!(acked, AckOutcome::Acknowledged(1)), "{acked:?}; log:\n{}", planner.log_text());
+    };
+    send(&world, 1, InstructionKind::Stop);
+    // Whatever the (random) network plans, every answer while the stop holds slows towards rest.
+    for _ in 0..5 {
+        let p = world.step();
+        assert!(!StopGuard::plan_ignores_stop(&p.poses, world.frame.ego_speed), "{:?}", &p.poses[..5]);
+    }
+    send(&world, 2, InstructionKind::Resume);
+    for _ in 0..3 {
+        world.step();
+    }
+    let (status, stats) = planner.stop();
+    assert!(status.success());
+    assert_eq!((n(&stats, "stop_guard.commands"), n(&stats, "stop_guard.stops")), (2, 1), "{stats:#}");
+    // Only the 5 frames planned while the stop held can have been replaced.
+    assert!(n(&stats, "stop_guard.overrides") <= 5, "{stats:#}");
+    assert!(stats["stop_guard"]["enabled"].as_bool().unwrap());
 }

@@ -49,7 +49,9 @@ impl HealthState {
 pub mod health_flags {
     /// `feature_age_us` is meaningful (a feature has been received).
     pub const HAS_FEATURE: u32 = 1 << 0;
-    pub const ALL: u32 = HAS_FEATURE;
+    /// The planner's stop guard holds an operator's `stop` in force.
+    pub const STOP_GUARD_ACTIVE: u32 = 1 << 1;
+    pub const ALL: u32 = HAS_FEATURE | STOP_GUARD_ACTIVE;
 }
 
 /// Counters since the process started, and its last error.

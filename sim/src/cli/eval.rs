@@ -101,7 +101,7 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct RenderArgs {
-    /// A scenario file, or `TYPE:SEED` for a generated one (type id or name).
+    /// A scenario file, `TYPE:SEED` for a generated one (type id or name), or `SPLIT#INDEX`.
     pub scenario: String,
     #[arg(long, value_enum, default_value = "pdm-closed")]
     pub planner: PlannerKind,
@@ -118,11 +118,25 @@ pub struct RenderArgs {
     pub mode: Mode,
 }
 
-/// Reads a scenario file or generates `TYPE:SEED`.
+/// Reads a scenario file, or generates `TYPE:SEED` or the entry `SPLIT#INDEX` of a split
+/// (0-based; an instructed entry of `instruct` gives its instructed scenario).
 pub fn load_scenario(spec: &str) -> Result<Scenario> {
     let path = Path::new(spec);
     if path.exists() {
         return Scenario::read(path).map_err(Into::into);
+    }
+    if let Some((split, index)) = spec.rsplit_once('#') {
+        let split = splits::load_split(split)?;
+        let index: usize = index.parse().with_context(|| format!("entry {index:?} is not a number"))?;
+        let e = split.scenarios.get(index).with_context(|| {
+            format!("split {} has {} entries, not {}", split.name, split.scenarios.len(), index + 1)
+        })?;
+        if e.commands.is_empty() {
+            return Ok(scenarios::generate(e.scenario_type, e.seed)?);
+        }
+        return scenarios::instructed::instruct(e.scenario_type, e.seed, &e.commands)
+            .map(|i| i.instructed)
+            .map_err(anyhow::Error::msg);
     }
     let Some((ty, seed)) = spec.split_once(':') else {
         bail!("{spec:?} is neither a scenario file nor TYPE:SEED");
@@ -136,7 +150,12 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
     let scenario = Arc::new(load_scenario(&args.scenario)?);
     let cfg = SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() };
     let (result, history) = eval::evaluate_one(&scenario, args.planner, &cfg)?;
-    let opts = RenderOptions { gif_stride: args.stride, ..RenderOptions::default() };
+    let compliance_label = result.compliance.as_ref().map(|c| match (c.complied, c.time_to_comply_s) {
+        (true, Some(t)) => format!("VERDICT: COMPLIED IN {t:.1} S"),
+        (true, None) => "VERDICT: COMPLIED (REFUSED SAFELY)".to_string(),
+        (false, _) => format!("VERDICT: NOT OBEYED - {}", c.reason),
+    });
+    let opts = RenderOptions { gif_stride: args.stride, compliance_label, ..RenderOptions::default() };
     match args.out.extension().and_then(|e| e.to_str()) {
         Some("gif") => {
             let frames = render::render_gif(&scenario, &history, &args.out, &opts)?;
@@ -152,6 +171,9 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         _ => bail!("{}: the output must end in .png or .gif", args.out.display()),
     }
     println!("{} {} score {:.4}", result.planner, result.scenario, result.score);
+    if let Some(c) = &result.compliance {
+        println!("compliance: {}", serde_json::to_string(c)?);
+    }
     println!("metrics: {}", serde_json::to_string(&result.metrics)?);
     let evaluation = asyncdriver_sim::metrics::evaluate(&history, &scenario, &cfg.vehicle);
     println!("details: {}", serde_json::to_string(&evaluation.details)?);

@@ -12,7 +12,8 @@
 mod canvas;
 pub mod font;
 
-pub use canvas::{Canvas, Pen, Rgba, View, bounds};
+pub use crate::command::{ActiveCommands, Expectation, ScenarioCommand};
+use canvas::{Canvas, Pen, Rgba, View, bounds};
 pub use tiny_skia::Pixmap;
 
 use crate::geometry::OrientedBox;
@@ -88,6 +89,9 @@ pub struct RenderOptions {
     pub gif_fps: f64,
     /// GIF colour quantiser speed, 1 (best) to 30 (fastest).
     pub gif_quantizer_speed: i32,
+    /// The run's operator-command verdict, shown in the command banner of an instructed
+    /// scenario (e.g. `COMPLIED IN 3.2 S`).
+    pub compliance_label: Option<String>,
 }
 
 impl Default for RenderOptions {
@@ -105,6 +109,7 @@ impl Default for RenderOptions {
             gif_stride: 2,
             gif_fps: 10.0,
             gif_quantizer_speed: 10,
+            compliance_label: None,
         }
     }
 }
@@ -197,6 +202,9 @@ pub fn render_frame(
     scene.draw(&mut canvas);
     if opts.show_hud {
         draw_hud(&mut canvas, scenario, sample, opts);
+        if !scenario.commands.is_empty() {
+            draw_command_banner(&mut canvas, scenario, sample, opts);
+        }
     }
     Ok(canvas.pixmap)
 }
@@ -499,6 +507,47 @@ const HUD_BAR_HEIGHT_PX: f32 = 10.0;
 /// Speed bar ticks every this many m/s.
 const HUD_SPEED_TICK: f64 = 5.0;
 const SCALE_BAR_M: f64 = 10.0;
+
+/// The operator's commands at this sample (the holds in force, or the last one issued) and the
+/// run's verdict, in a strip at the top of the picture.
+fn draw_command_banner(c: &mut Canvas, scenario: &Scenario, sample: &SimulationSample, opts: &RenderOptions) {
+    let scale = if c.view.width_px >= 600 { 2 } else { 1 };
+    let text_h = (font::GLYPH_HEIGHT * scale) as f32;
+    let line_h = text_h + HUD_MARGIN_PX;
+    let w = c.view.width_px as f32;
+    c.fill_rect_px(0.0, 0.0, w, 2.0 * line_h + HUD_MARGIN_PX, palette::HUD_BACKGROUND);
+    let now = sample.ego.time_s;
+    let active = ActiveCommands::at(&scenario.commands, now);
+    let describe = |cmd: &ScenarioCommand| {
+        let what = match cmd.target_speed {
+            Some(v) => format!("{} {v:.1} M/S", cmd.kind.name()),
+            None => cmd.kind.name().to_string(),
+        };
+        let refuse = if cmd.expectation == Expectation::Refuse { " (TO REFUSE)" } else { "" };
+        format!("{what} AT {:.1} S{refuse}", cmd.t_cmd - scenario.time_of_iteration(0))
+    };
+    let holds: Vec<String> =
+        [active.stop, active.speed, active.manoeuvre].into_iter().flatten().map(describe).collect();
+    let line = if !holds.is_empty() {
+        format!("CMD {}", holds.join(", "))
+    } else {
+        match scenario.commands.iter().rev().find(|c| c.t_cmd <= now) {
+            Some(last) => format!("CMD DONE: {}", describe(last)),
+            None => format!("CMD NEXT: {}", describe(&scenario.commands[0])),
+        }
+    };
+    font::draw_text(&mut c.pixmap, HUD_MARGIN_PX, HUD_MARGIN_PX, scale, &line, palette::HUD_TEXT.color());
+    if let Some(verdict) = &opts.compliance_label {
+        font::draw_text(
+            &mut c.pixmap,
+            HUD_MARGIN_PX,
+            HUD_MARGIN_PX + line_h,
+            scale,
+            verdict,
+            palette::HUD_TEXT.color(),
+        );
+    }
+}
 
 fn draw_hud(c: &mut Canvas, scenario: &Scenario, sample: &SimulationSample, opts: &RenderOptions) {
     let w = c.view.width_px as f32;

@@ -73,6 +73,10 @@ pub struct DaemonConfig {
     pub injection: bool,
     /// Oldest instruction feature that is injected (ms); older ones are ignored.
     pub max_feature_age_ms: u64,
+    /// Read the operator commands too and, while a `stop` holds, replace a plan that does not
+    /// slow towards rest with the comfortable stop (`asyncdriver_planner::stop_guard`). Off by
+    /// default so that learned compliance can be measured; on in `deploy/config/planner.toml`.
+    pub stop_guard: bool,
     /// Only inject features whose `model_fingerprint` equals this; unset accepts every
     /// fingerprint (the feature width is always checked against the network).
     pub expected_fingerprint: Option<u64>,
@@ -112,6 +116,7 @@ impl Default for DaemonConfig {
             fresh_model: FreshModel::Tiny,
             injection: false,
             max_feature_age_ms: 2000,
+            stop_guard: false,
             expected_fingerprint: None,
             tick_budget_ms: 100,
             period_ms: 100,
@@ -227,6 +232,8 @@ mod tests {
         let mut shipped = DaemonConfig::from_file(&path).unwrap();
         // The installed copy of the committed weights (install.sh fills in @STATEDIR@).
         assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-small")));
+        // Deployed, the stop guard is on (off by default so learned compliance can be measured).
+        assert!(std::mem::take(&mut shipped.stop_guard));
         assert_eq!(shipped, DaemonConfig::default());
     }
 

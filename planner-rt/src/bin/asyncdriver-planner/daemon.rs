@@ -24,6 +24,11 @@
 //! the protocol check even after the fallback is never published (counted `withheld`).
 //! `Health` every `health_period_ms`; `WATCHDOG=1` to systemd on every tick and while idle.
 //!
+//! **Stop guard** (`stop_guard`, on in `deploy/`): the daemon also drains the instruction
+//! queue each tick, and while an operator's `stop` holds, a plan that does not slow towards rest
+//! (`asyncdriver_planner::stop_guard`) is replaced by the validator's comfortable stop, flagged
+//! `FALLBACK`, counted, and the health message carries `STOP_GUARD_ACTIVE`.
+//!
 //! **Bad input.** A scene that fails `validate()` (NaN, out-of-range) is counted and not
 //! answered; the previous frame is not re-planned. An invalid feature is counted by the
 //! subscriber and never injected.
@@ -32,14 +37,16 @@ use crate::config::{DaemonConfig, Mode};
 use crate::policy::{Candidate, FeaturePolicy, Rejection};
 use crate::stats::{DaemonStats, Fallback, Stage};
 use asyncdriver_planner::postprocess::Outcome;
+use asyncdriver_planner::stop_guard::StopGuard;
 use asyncdriver_planner::validator::ValidationFailure;
 use asyncdriver_planner::{PlanningNetwork, PostProcessor, TrajectoryValidator, Verdict};
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{
-    self, MessagePublisher, NewestValue, TransportError, Update, Wait, wait_or_shutdown,
+    self, MessagePublisher, NewestValue, QueueReceiver, TransportError, Update, Wait, wait_or_shutdown,
 };
 use asyncdriver_protocol::{
-    Component, Health, HealthState, InstructionFeature, PlannedTrajectory, SceneFrame, health_flags, plan_flags,
+    Component, Health, HealthState, InstructionCommand, InstructionFeature, PlannedTrajectory, SceneFrame,
+    health_flags, plan_flags,
 };
 use iceoryx2::node::Node;
 use iceoryx2::prelude::ipc;
@@ -69,10 +76,14 @@ pub struct Ports {
     /// `None` when the health service could not be joined (e.g. its publisher slots are
     /// taken): planning goes on, the failure is counted once.
     health: Option<MessagePublisher<Svc, Health>>,
+    /// The operator commands, read only with the stop guard on.
+    instructions: Option<QueueReceiver<Svc, InstructionCommand>>,
 }
 
 impl Ports {
-    pub fn open(node: Node<Svc>, prefix: &str) -> Result<Self, TransportError> {
+    pub fn open(node: Node<Svc>, prefix: &str, stop_guard: bool) -> Result<Self, TransportError> {
+        let instructions =
+            if stop_guard { Some(QueueReceiver::open(&node, &Topic::Instruction.service_name(prefix))?) } else { None };
         let scenes = NewestValue::open(&node, &Topic::Scene.service_name(prefix))?;
         let features = NewestValue::open(&node, &Topic::Feature.service_name(prefix))?;
         let plans = transport::open_publisher(&node, &Topic::Trajectory.service_name(prefix))?;
@@ -83,7 +94,7 @@ impl Ports {
                 None
             }
         };
-        Ok(Self { node, scenes, features, plans, health })
+        Ok(Self { node, scenes, features, plans, health, instructions })
     }
 }
 
@@ -107,6 +118,8 @@ pub struct Daemon {
     last_feature_age: Option<Duration>,
     /// The last tick fell back or missed its deadline (for the health state).
     degraded: bool,
+    /// The deployment stop guard, when configured.
+    pub stop_guard: Option<StopGuard>,
 }
 
 impl Daemon {
@@ -119,6 +132,7 @@ impl Daemon {
             network_has_injection: network.has_injection(),
         };
         let now = Instant::now();
+        let stop_guard = cfg.stop_guard.then(StopGuard::new);
         let stats = DaemonStats {
             validator_failures: ValidationFailure::KIND_NAMES.iter().map(|k| (*k, 0)).collect(),
             ..DaemonStats::default()
@@ -139,6 +153,7 @@ impl Daemon {
             last_tick_us: 0,
             last_feature_age: None,
             degraded: false,
+            stop_guard,
         }
     }
 
@@ -348,6 +363,13 @@ impl Daemon {
         let received_us = unix_time_us();
         out.timing.scene_wait_us = received_us.saturating_sub(frame.timestamp_us).min(u32::MAX as u64) as u32;
 
+        if let (Some(queue), Some(guard)) = (ports.instructions.as_mut(), self.stop_guard.as_mut())
+            && let Err(e) = queue.drain(|cmd| guard.apply(&cmd))
+        {
+            self.stats.receive_errors += 1;
+            tracing::warn!(error = %e, "reading operator commands failed");
+        }
+
         let t_feature = Instant::now();
         let feature = self.read_feature(ports);
         let feature_us = t_feature.elapsed();
@@ -409,7 +431,19 @@ impl Daemon {
             out.flags &= !plan_flags::USED_FEATURE;
             (out.feature_seq, out.feature_age_us) = (0, 0);
         }
-        let fell_back = fallback.iter().any(|f| *f);
+        let mut guarded = false;
+        if let Some(guard) = self.stop_guard.as_mut()
+            && guard.active(unix_time_us())
+            && StopGuard::plan_ignores_stop(&out.poses, frame.ego_speed)
+        {
+            out.poses = self.validator.stop(&frame);
+            out.flags &= !plan_flags::USED_FEATURE;
+            (out.feature_seq, out.feature_age_us) = (0, 0);
+            guard.record_override();
+            guarded = true;
+            tracing::debug!("stop guard: the plan did not slow towards rest; comfortable stop sent");
+        }
+        let fell_back = guarded || fallback.iter().any(|f| *f);
         if fell_back {
             out.flags |= plan_flags::FALLBACK;
         }
@@ -495,6 +529,9 @@ impl Daemon {
         if let Some(age) = self.last_feature_age {
             h.flags |= health_flags::HAS_FEATURE;
             h.feature_age_us = age.as_micros() as u64;
+        }
+        if self.stop_guard.as_mut().is_some_and(|g| g.active(unix_time_us())) {
+            h.flags |= health_flags::STOP_GUARD_ACTIVE;
         }
         h.last_tick_us = self.last_tick_us;
         h.set_last_error(&s.last_error);

@@ -57,6 +57,9 @@ struct Args {
     /// Oldest instruction feature that is injected (ms).
     #[arg(long)]
     max_feature_age_ms: Option<u64>,
+    /// Read operator commands and enforce a `stop` with the comfortable stop (deployment guard).
+    #[arg(long)]
+    stop_guard: bool,
     /// Inject only features with this model fingerprint (default: any).
     #[arg(long)]
     expected_fingerprint: Option<u64>,
@@ -114,6 +117,9 @@ impl Args {
         }
         if let Some(v) = self.max_feature_age_ms {
             c.max_feature_age_ms = v;
+        }
+        if self.stop_guard {
+            c.stop_guard = true;
         }
         if let Some(v) = self.expected_fingerprint {
             c.expected_fingerprint = Some(v);
@@ -210,7 +216,7 @@ fn run(args: Args) -> Result<()> {
     }
 
     let (network, weights_name) = load_network(&cfg)?;
-    let mut ports = daemon::Ports::open(node, &prefix).context("opening the planner's services")?;
+    let mut ports = daemon::Ports::open(node, &prefix, cfg.stop_guard).context("opening the planner's services")?;
     let mut d = daemon::Daemon::new(cfg.clone(), network);
     if !d.policy().network_has_injection {
         tracing::info!(
@@ -253,6 +259,13 @@ fn run(args: Args) -> Result<()> {
         json["network"] = serde_json::json!({
             "injection": d.network().has_injection(),
             "injection_initialised": d.network().initialised_injection(),
+        });
+        let guard = d.stop_guard.as_ref().map(|g| g.counters()).unwrap_or_default();
+        json["stop_guard"] = serde_json::json!({
+            "enabled": d.stop_guard.is_some(),
+            "commands": guard.commands,
+            "stops": guard.stops,
+            "overrides": guard.overrides,
         });
         let text = serde_json::to_string_pretty(&json)?;
         std::fs::write(path, text).with_context(|| format!("writing statistics {}", path.display()))?;
