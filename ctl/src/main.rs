@@ -5,6 +5,7 @@
 //!   (`--wait`): a sample lives in its publisher's shared memory, so leaving earlier could lose it.
 //! - `echo TOPIC [--count N] [--full]` prints messages as JSON lines.
 //! - `monitor [--duration S]` prints per-topic rate, publish→receive latency and age every second.
+//! - `record --out F.mcap [--duration S] [--full]` writes every topic into an MCAP file.
 //!
 //! Sequence numbers come from a counter file, `<iceoryx2 root>/asyncdriver-ctl/<prefix>.seq`,
 //! read and advanced under an exclusive file lock. So they increase by exactly one across
@@ -13,6 +14,7 @@
 //! receiver counts a sequence reset but still takes the command.
 
 mod monitor;
+mod record;
 mod view;
 
 use anyhow::{Context, Result, bail};
@@ -60,6 +62,18 @@ enum Command {
         #[arg(long)]
         count: Option<u64>,
         /// Stop after this long (s).
+        #[arg(long, value_parser = non_negative_seconds)]
+        duration: Option<f64>,
+        /// Include the big arrays instead of summaries.
+        #[arg(long)]
+        full: bool,
+    },
+    /// Record every topic into an MCAP file (JSON messages, one channel per topic; Foxglove opens it).
+    Record {
+        /// Output file (.mcap).
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this long (s); runs until SIGINT/SIGTERM otherwise.
         #[arg(long, value_parser = non_negative_seconds)]
         duration: Option<f64>,
         /// Include the big arrays instead of summaries.
@@ -293,6 +307,9 @@ fn main() -> ExitCode {
             view::echo(&cli.prefix, *topic, *count, duration.map(Duration::from_secs_f64), *full)
         }
         Command::Monitor { duration } => monitor::run(&cli.prefix, duration.map(Duration::from_secs_f64)),
+        Command::Record { out, duration, full } => {
+            record::run(&cli.prefix, out, duration.map(Duration::from_secs_f64), *full)
+        }
     };
     match result {
         Ok(code) => code,

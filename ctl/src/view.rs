@@ -139,7 +139,7 @@ impl JsonView for Health {
 }
 
 /// One JSON line: the view plus the receive time and the validation verdict.
-fn line<T: JsonView>(msg: &T, full: bool) -> Value {
+pub fn line<T: JsonView>(msg: &T, full: bool) -> Value {
     let mut v = msg.json(full);
     v["received_us"] = json!(unix_time_us());
     v["valid"] = match msg.validate() {

@@ -67,6 +67,10 @@ fn bad_input_is_a_usage_error_and_publishes_nothing() {
         os(&["instruct", "say", &long]),
         os(&["instruct", "say", ""]),
         os(&["instruct", "stop", "--in", "3"]),
+        os(&["instruct", "set-speed"]),
+        os(&["instruct", "set-speed", "-1"]),
+        os(&["instruct", "set-speed", "NaN"]),
+        os(&["instruct", "set-speed", "99"]),
         os(&["bogus"]),
         vec!["instruct".into(), "say".into(), std::ffi::OsString::from_vec(vec![b'h', 0xff, b'i'])],
     ];
@@ -82,7 +86,11 @@ fn bad_input_is_a_usage_error_and_publishes_nothing() {
 fn commands_are_published_acknowledged_and_numbered_in_order() {
     let p = prefix("good");
     let mut seqs = Vec::new();
-    for args in [os(&["instruct", "turn-left", "--in", "30", "--ttl", "5"]), os(&["instruct", "say", "mind the bus"])] {
+    for args in [
+        os(&["instruct", "turn-left", "--in", "30", "--ttl", "5"]),
+        os(&["instruct", "say", "mind the bus"]),
+        os(&["instruct", "set-speed", "5"]),
+    ] {
         let (out, got) = with_receiver(&p, &args);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let seq: u64 = String::from_utf8(out.stdout).unwrap().trim().parse().unwrap();
@@ -94,7 +102,63 @@ fn commands_are_published_acknowledged_and_numbered_in_order() {
     assert_eq!(seqs[0].1.distance(), Some(30.0));
     assert_eq!(seqs[0].1.ttl_s, 5.0);
     assert_eq!(seqs[1].1.text().unwrap(), "mind the bus");
+    assert_eq!(seqs[2].1.target_speed(), Some(5.0));
+    assert_eq!(seqs[2].1.phrase().unwrap(), "drive at 5.0 meters per second");
     // Nobody listening: published, but not acknowledged within the wait.
     let out = ctl(&prefix("alone"), &["instruct".as_ref(), "stop".as_ref(), "--wait".as_ref(), "0.05".as_ref()]);
     assert_eq!(out.status.code(), Some(3));
+}
+
+#[test]
+fn record_writes_every_topic_into_an_mcap_file() {
+    use asyncdriver_protocol::transport::{self, AckOutcome, QUEUE_SEND_TIMEOUT, QueuePublisher};
+    use asyncdriver_protocol::{InstructionKind, SceneFrame};
+    let p = prefix("record");
+    let dir = std::env::temp_dir().join(&p);
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("run.mcap");
+    let mut recorder = Command::new(env!("CARGO_BIN_EXE_asyncdriver-ctl"))
+        .env("ASYNCDRIVER_SERVICE_PREFIX", &p)
+        .args(["record", "--duration", "60", "--out"])
+        .arg(&file)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let queue =
+        QueuePublisher::<_, InstructionCommand>::open(&node, &Topic::Instruction.service_name(&p), QUEUE_SEND_TIMEOUT)
+            .unwrap();
+    let scenes = transport::open_publisher::<_, SceneFrame>(&node, &Topic::Scene.service_name(&p)).unwrap();
+    // The recorder is up once it acknowledges a command (it reads the queue losslessly).
+    let stop = InstructionCommand::new(1, 1, InstructionKind::Stop, None, 0.0, None).unwrap();
+    queue.send(&stop).unwrap();
+    let acked = queue.wait_for_acks(&node, 1, Duration::from_secs(30), Duration::from_millis(2)).unwrap();
+    assert!(matches!(acked, AckOutcome::Acknowledged(1)), "{acked:?}");
+    let mut frame = SceneFrame::boxed_zeroed();
+    for seq in 1..=5 {
+        frame.seq = seq;
+        transport::publish(&scenes, &frame).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(Command::new("kill").arg("-TERM").arg(recorder.id().to_string()).status().unwrap().success());
+    let out = recorder.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let summary = String::from_utf8_lossy(&out.stdout).into_owned();
+    let bytes = std::fs::read(&file).unwrap();
+    let mut per_topic: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.message_encoding, "json");
+        assert_eq!(m.channel.schema.as_ref().unwrap().encoding, "jsonschema");
+        per_topic.entry(m.channel.topic.clone()).or_default().push(serde_json::from_slice(&m.data).unwrap());
+    }
+    assert_eq!(per_topic["/instruction"].len(), 1, "{summary}");
+    assert_eq!(per_topic["/instruction"][0]["kind"], "stop");
+    // Newest-value sampling: at least the last scene, never more than were sent.
+    let scenes_seen = per_topic["/scene"].len();
+    assert!((1..=5).contains(&scenes_seen), "{summary}");
+    assert_eq!(per_topic["/scene"].last().unwrap()["seq"], 5);
+    assert!(summary.contains(&format!("/scene: {scenes_seen} messages")), "{summary}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -264,8 +264,19 @@ impl Daemon {
         }
     }
 
-    /// Watchdog and health duties of a loop iteration without a tick.
+    /// Stop guard: takes the operator commands that arrived (and acknowledges them).
+    fn read_commands(&mut self, ports: &mut Ports) {
+        if let (Some(queue), Some(guard)) = (ports.instructions.as_mut(), self.stop_guard.as_mut())
+            && let Err(e) = queue.drain(|cmd| guard.apply(&cmd))
+        {
+            self.stats.receive_errors += 1;
+            tracing::warn!(error = %e, "reading operator commands failed");
+        }
+    }
+
+    /// Watchdog, health and command duties of a loop iteration without a tick.
     fn idle(&mut self, ports: &mut Ports) {
+        self.read_commands(ports);
         if self.last_watchdog.elapsed() >= IDLE_WATCHDOG {
             self.watchdog();
         }
@@ -363,12 +374,7 @@ impl Daemon {
         let received_us = unix_time_us();
         out.timing.scene_wait_us = received_us.saturating_sub(frame.timestamp_us).min(u32::MAX as u64) as u32;
 
-        if let (Some(queue), Some(guard)) = (ports.instructions.as_mut(), self.stop_guard.as_mut())
-            && let Err(e) = queue.drain(|cmd| guard.apply(&cmd))
-        {
-            self.stats.receive_errors += 1;
-            tracing::warn!(error = %e, "reading operator commands failed");
-        }
+        self.read_commands(ports);
 
         let t_feature = Instant::now();
         let feature = self.read_feature(ports);
