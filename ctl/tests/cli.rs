@@ -117,7 +117,7 @@ fn record_writes_every_topic_into_an_mcap_file() {
     let dir = std::env::temp_dir().join(&p);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("run.mcap");
-    let mut recorder = Command::new(env!("CARGO_BIN_EXE_asyncdriver-ctl"))
+    let recorder = Command::new(env!("CARGO_BIN_EXE_asyncdriver-ctl"))
         .env("ASYNCDRIVER_SERVICE_PREFIX", &p)
         .args(["record", "--duration", "60", "--out"])
         .arg(&file)

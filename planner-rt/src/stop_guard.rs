@@ -70,7 +70,8 @@ impl StopGuard {
         poses.iter().enumerate().any(|(k, p)| {
             let t = (k + 1) as f32 * POSE_DT;
             let allowed = (v0 - GUARD_DECEL * t).max(0.0) + SPEED_TOLERANCE_MPS;
-            !(p.speed <= allowed)
+            // A NaN speed is never within the profile.
+            p.speed.is_nan() || p.speed > allowed
         })
     }
 

@@ -12,10 +12,10 @@
 mod canvas;
 pub mod font;
 
-pub use crate::command::{ActiveCommands, Expectation, ScenarioCommand};
-use canvas::{Canvas, Pen, Rgba, View, bounds};
+pub use canvas::{Canvas, Pen, Rgba, View, bounds};
 pub use tiny_skia::Pixmap;
 
+use crate::command::{ActiveCommands, Expectation, ScenarioCommand};
 use crate::geometry::OrientedBox;
 use crate::history::{SimulationHistory, SimulationSample};
 use crate::map::{LaneId, LaneKind};
