@@ -43,8 +43,9 @@ fn tiny_fit(epochs: usize, batch: usize) -> FitConfig {
 #[test]
 fn dataset_excludes_eval_seeds() {
     let excluded = dataset::eval_exclusions().unwrap();
-    // random20 (280) and hard20_candidates (1400) are disjoint; hard20 is a subset of the latter.
-    assert_eq!(excluded.len(), 14 * 20 + 14 * 100);
+    // random20 (280), hard20_candidates (1400) and instruct (200) are disjoint; hard20 is a
+    // subset of the candidates.
+    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 200);
     let (plan, skipped) = plan_scenarios(DEFAULT_BASE_SEED, 50, 10, &excluded);
     assert_eq!(plan.len(), 14 * 50);
     assert_eq!(skipped, 0);
