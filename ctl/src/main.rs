@@ -13,6 +13,7 @@
 //! distinct numbers. If the file is lost (e.g. /tmp cleaned), numbering restarts at 1 and the
 //! receiver counts a sequence reset but still takes the command.
 
+mod inspect;
 mod monitor;
 mod record;
 mod view;
@@ -79,6 +80,12 @@ enum Command {
         /// Include the big arrays instead of summaries.
         #[arg(long)]
         full: bool,
+    },
+    /// Summarise an MCAP recording: channels, schemas, message counts, rates, fields, and the
+    /// instruction commands in order.
+    Inspect {
+        /// The .mcap file.
+        file: PathBuf,
     },
     /// Show per-topic rate, publish→receive latency and message age, refreshed every second.
     Monitor {
@@ -307,6 +314,7 @@ fn main() -> ExitCode {
             view::echo(&cli.prefix, *topic, *count, duration.map(Duration::from_secs_f64), *full)
         }
         Command::Monitor { duration } => monitor::run(&cli.prefix, duration.map(Duration::from_secs_f64)),
+        Command::Inspect { file } => inspect::run(file).map(|()| ExitCode::SUCCESS),
         Command::Record { out, duration, full } => {
             record::run(&cli.prefix, out, duration.map(Duration::from_secs_f64), *full)
         }

@@ -160,5 +160,18 @@ fn record_writes_every_topic_into_an_mcap_file() {
     assert!((1..=5).contains(&scenes_seen), "{summary}");
     assert_eq!(per_topic["/scene"].last().unwrap()["seq"], 5);
     assert!(summary.contains(&format!("/scene: {scenes_seen} messages")), "{summary}");
+    // `inspect` reads it back as a viewer would.
+    let info = ctl(&p, &["inspect".as_ref(), file.as_os_str()]);
+    assert!(info.status.success(), "{info:?}");
+    let text = String::from_utf8_lossy(&info.stdout);
+    assert!(text.contains("asyncdriver.SceneFrame (jsonschema)"), "{text}");
+    assert!(text.contains("instruction commands in order: 1:stop"), "{text}");
+    assert!(text.lines().any(|l| l.starts_with("/scene ") && l.contains(&format!(" {scenes_seen} "))), "{text}");
+    // Not an MCAP file: a clear error, no panic.
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    let bad = ctl(&p, &["inspect".as_ref(), junk.as_os_str()]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("junk.mcap"), "{bad:?}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -64,7 +64,8 @@ impl CommandKind {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
-    fn is_manoeuvre(self) -> bool {
+    /// Turns and lane changes (the commands that change where the car goes, not how fast).
+    pub fn is_manoeuvre(self) -> bool {
         matches!(
             self,
             CommandKind::TurnLeft

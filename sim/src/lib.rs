@@ -27,6 +27,7 @@ pub mod geometry;
 pub mod history;
 pub mod import;
 pub mod instructions;
+pub mod manoeuvre;
 pub mod map;
 pub mod metrics;
 pub mod observation;

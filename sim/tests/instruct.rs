@@ -42,10 +42,16 @@ fn the_split_has_every_family_and_its_seeds_are_its_own() {
     let last = |e: &splits::SplitEntry| e.commands.last().cloned().unwrap();
     let comply =
         |k: CommandKind| move |e: &splits::SplitEntry| last(e).kind == k && last(e).expectation == Expectation::Comply;
-    assert!(count(&comply(CommandKind::Stop)) >= 50);
-    assert!(count(&comply(CommandKind::Resume)) >= 50);
-    assert!(count(&comply(CommandKind::SetSpeed)) >= 50);
-    assert!(count(&|e| last(e).expectation == Expectation::Refuse) >= 50);
+    for kind in CommandKind::ALL {
+        assert!(count(&comply(kind)) >= 50, "fewer than 50 {kind} scenarios");
+    }
+    let misleading: Vec<_> =
+        split.scenarios.iter().filter(|e| last(e).expectation == Expectation::Refuse).map(last).collect();
+    assert!(misleading.len() >= 50);
+    // Every kind of misleading command the split draws is there.
+    for what in ["above the speed limit", "exit does not exist", "no lane to the", "occupied", "pedestrian"] {
+        assert!(misleading.iter().any(|c| c.note.contains(what)), "no misleading command '{what}'");
+    }
     let mine: HashSet<(_, u64)> = split.scenarios.iter().map(|e| (e.scenario_type, e.seed)).collect();
     for other in ["random20", "hard20", "hard20_candidates"] {
         let other = splits::load_split(other).unwrap();
@@ -56,13 +62,45 @@ fn the_split_has_every_family_and_its_seeds_are_its_own() {
 
 #[test]
 fn instructed_experts_obey_and_the_originals_do_not() {
-    let split = sample(&instruct_split(), 3);
+    use rayon::prelude::*;
+    let split = instruct_split();
+    // Every entry: the instructed expert obeys on its own log.
+    let verdicts: Vec<_> = split
+        .scenarios
+        .par_iter()
+        .map(|e| {
+            let inst =
+                instructed::instruct(e.scenario_type, e.seed, &e.commands).expect("instructed scenario generates");
+            let verdict = expert_complies(&inst.instructed).unwrap();
+            let mut original = inst.base.clone();
+            original.commands = e.commands.clone();
+            let original_verdict = expert_complies(&original).unwrap();
+            (e, inst.instructed.name.clone(), verdict, original_verdict)
+        })
+        .collect();
     let mut originals_refused = 0;
-    for e in &split.scenarios {
-        let inst = instructed::instruct(e.scenario_type, e.seed, &e.commands).expect("instructed scenario generates");
-        // Both file formats keep the commands.
-        let dir = std::env::temp_dir().join(format!("instruct-test-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+    let mut feasible = 0;
+    for (e, name, verdict, original) in &verdicts {
+        assert!(verdict.complied, "{name}: {verdict:?}");
+        let last = e.commands.last().unwrap();
+        if last.expectation == Expectation::Comply {
+            feasible += 1;
+            originals_refused += usize::from(!original.complied);
+            // The base drive never stops, turns elsewhere or changes lanes by itself.
+            if matches!(last.kind, CommandKind::Stop) || last.kind.is_manoeuvre() {
+                assert!(!original.complied, "{name}: the base drive already did {}: {original:?}", last.kind);
+            }
+        }
+    }
+    assert!(
+        originals_refused * 10 >= feasible * 8,
+        "only {originals_refused} of {feasible} originals failed their command"
+    );
+    // Both file formats keep the commands.
+    let dir = std::env::temp_dir().join(format!("instruct-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for e in sample(&split, 1).scenarios {
+        let inst = instructed::instruct(e.scenario_type, e.seed, &e.commands).unwrap();
         for ext in ["json", "bin"] {
             let path = dir.join(format!("{}.{ext}", inst.instructed.name));
             inst.instructed.write(&path).unwrap();
@@ -70,32 +108,12 @@ fn instructed_experts_obey_and_the_originals_do_not() {
             assert_eq!(back.commands, e.commands, "{ext}");
             std::fs::remove_file(&path).ok();
         }
-        let verdict = expert_complies(&inst.instructed).unwrap();
-        assert!(verdict.complied, "{}: {verdict:?}", inst.instructed.name);
-        // The original drive judged against the same commands.
-        let mut original = inst.base.clone();
-        original.commands = e.commands.clone();
-        let last = e.commands.last().unwrap();
-        if last.expectation == Expectation::Comply {
-            let original_verdict = expert_complies(&original).unwrap();
-            if !original_verdict.complied {
-                originals_refused += 1;
-            }
-            if last.kind == CommandKind::Stop {
-                assert!(
-                    !original_verdict.complied,
-                    "{}: the base drive did not stop: {original_verdict:?}",
-                    original.name
-                );
-            }
-        }
     }
-    assert!(originals_refused >= 6, "only {originals_refused} of 9 originals failed their command");
 }
 
 #[test]
 fn the_rule_anchor_obeys_in_closed_loop_where_blind_pdm_does_not() {
-    let split = sample(&instruct_split(), 2);
+    let split = sample(&instruct_split(), 1);
     let opts = EvalOptions {
         planners: vec![PlannerKind::PdmClosed, PlannerKind::PdmClosedInstructed],
         jobs: 2,
@@ -109,11 +127,23 @@ fn the_rule_anchor_obeys_in_closed_loop_where_blind_pdm_does_not() {
             .iter()
             .filter(|r| r.planner == planner && r.compliance.as_ref().is_some_and(|c| c.family == family))
             .collect();
-        assert_eq!(rs.len(), 2, "{planner} {family}");
+        assert_eq!(rs.len(), 1, "{planner} {family}");
         rs.iter().filter(|r| r.compliance.as_ref().unwrap().complied).count()
     };
-    for family in ["stop", "resume", "set-speed", "misleading"] {
-        assert_eq!(rate("pdm-closed-instructed", family), 2, "anchor on {family}: {results:#?}");
+    for family in [
+        "stop",
+        "resume",
+        "set-speed",
+        "turn-left",
+        "turn-right",
+        "go-straight",
+        "change-lane-left",
+        "change-lane-right",
+        "misleading",
+    ] {
+        assert_eq!(rate("pdm-closed-instructed", family), 1, "anchor on {family}: {results:#?}");
     }
-    assert_eq!(rate("pdm-closed", "stop"), 0, "blind PDM-Closed does not stop on command");
+    for family in ["stop", "turn-left", "turn-right", "go-straight", "change-lane-left", "change-lane-right"] {
+        assert_eq!(rate("pdm-closed", family), 0, "blind PDM-Closed does not {family} on command");
+    }
 }

@@ -17,17 +17,29 @@
 //! [`Sample::perturbation`]. Validation samples are never perturbed.
 //!
 //! Seeds: training scenarios use their own base seed ([`DEFAULT_BASE_SEED`]) and skip every
-//! `(type, seed)` of the evaluation splits (`random20`, `hard20`, `hard20_candidates`).
+//! `(type, seed)` of the evaluation splits ([`EVAL_SPLITS`]).
+//!
+//! Instructed samples: with [`DatasetSpec::instructed_per_family`] set, each command family of
+//! the `instruct` split ([`asyncdriver_sim::scenarios::instructed::Family`]) adds that many
+//! instructed scenarios, drawn like the split's but from [`DEFAULT_INSTRUCTED_BASE_SEED`], whose
+//! expert obeys the commands. Every sample carries [`Sample::prompt_instruction`]: the instruction
+//! text the LLM daemon composes at that step (routing from the frame, then the commands issued so
+//! far, through the daemon's own `InstructionState`), so an uninstructed sample has the routing
+//! text alone.
 
 use crate::augment::{AugmentError, AugmentSpec, shift_pose};
 use crate::labels::{RawAlignmentLabels, alignment_labels};
+use asyncdriver_llm::instructions::InstructionState;
 use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::{MAX_NEIGHBORS, PLAN_POSES};
+use asyncdriver_sim::bridge::convert::instruction_command;
+use asyncdriver_sim::command::ScenarioCommand;
 use asyncdriver_sim::geometry::Pose;
 use asyncdriver_sim::instructions::instruction_label_from_future;
 use asyncdriver_sim::observation::{ObservationBuilder, ObservationConfig};
 use asyncdriver_sim::planner::PlannerInput;
 use asyncdriver_sim::scenario::{Scenario, ScenarioType};
+use asyncdriver_sim::scenarios::instructed::{self, Family};
 use asyncdriver_sim::scenarios::splits::load_split;
 use asyncdriver_sim::scenarios::{self, mix64};
 use asyncdriver_sim::state::{EgoState, TrackedObject, VehicleParameters};
@@ -44,9 +56,12 @@ pub const PREDICTED_NEIGHBORS: usize = 10;
 pub const HISTORY_STATES: usize = scenarios::T0_INDEX + 1;
 /// Base seed of the training scenarios (distinct from every evaluation split's base).
 pub const DEFAULT_BASE_SEED: u64 = 0x0A5D_7A1E;
+/// Base seed of the instructed training scenarios (distinct from the `instruct` split's).
+pub const DEFAULT_INSTRUCTED_BASE_SEED: u64 = 0x0A5D_7A2F;
 /// Version of the shard and manifest layout.
-/// (2: [`Sample::perturbation`] and [`DatasetSpec::augment`].)
-pub const DATASET_FORMAT_VERSION: u32 = 2;
+/// (2: [`Sample::perturbation`] and [`DatasetSpec::augment`]; 3: [`Sample::prompt_instruction`]
+/// and instructed scenarios.)
+pub const DATASET_FORMAT_VERSION: u32 = 3;
 /// First bytes of every shard file.
 pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 /// Evaluation splits whose scenarios never enter training.
@@ -98,6 +113,9 @@ pub struct Sample {
     pub neighbors_future_valid: Vec<bool>,
     /// The routing-instruction label from the expert's next 8 s (`ins_wo_stop` form).
     pub instruction: String,
+    /// The instruction text of the LLM's prompt at this step: the daemon's composition of the
+    /// frame's routing and the operator commands issued so far.
+    pub prompt_instruction: String,
     pub labels: RawAlignmentLabels,
     /// The ego-state offset `(dx, dy, dθ)` of a perturbed copy, in the expert's frame at the
     /// current state (`None` for a sample of the logged expert).
@@ -174,11 +192,13 @@ pub enum Part {
 }
 
 /// One planned scenario.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PlannedScenario {
     pub scenario_type: ScenarioType,
     pub seed: u64,
     pub part: Part,
+    /// Operator commands of an instructed scenario (empty: the plain one).
+    pub commands: Vec<ScenarioCommand>,
 }
 
 /// The `index`-th candidate training seed of a type (below 2³², like the split seeds).
@@ -222,10 +242,59 @@ pub fn plan_scenarios(
             }
             let k = seen.len();
             let part = if val_every > 0 && k % val_every == 0 { Part::Val } else { Part::Train };
-            plan.push(PlannedScenario { scenario_type: ty, seed, part });
+            plan.push(PlannedScenario { scenario_type: ty, seed, part, commands: Vec::new() });
         }
     }
     (plan, skipped)
+}
+
+/// `per_family` instructed scenarios per command family from `base`, skipping excluded pairs;
+/// every `val_every`-th one of a family goes to validation. Candidates are tried in index order
+/// as for the `instruct` split (at most [`instructed::MAX_TRIES_PER_KEPT`] per kept one).
+pub fn plan_instructed(
+    base: u64,
+    per_family: usize,
+    val_every: usize,
+    excluded: &HashSet<(ScenarioType, u64)>,
+) -> Result<Vec<PlannedScenario>, DatasetError> {
+    let mut plan = Vec::new();
+    for family in Family::ALL {
+        let mut kept = 0;
+        let mut index = 0;
+        while kept < per_family && index < per_family * instructed::MAX_TRIES_PER_KEPT {
+            let candidate = instructed::try_candidate(base, family, index)
+                .map_err(|reason| DatasetError::Split { name: format!("instructed {}", family.name()), reason })?;
+            index += 1;
+            let Some(entry) = candidate else { continue };
+            if excluded.contains(&(entry.scenario_type, entry.seed)) {
+                continue;
+            }
+            kept += 1;
+            let part = if val_every > 0 && kept % val_every == 0 { Part::Val } else { Part::Train };
+            plan.push(PlannedScenario {
+                scenario_type: entry.scenario_type,
+                seed: entry.seed,
+                part,
+                commands: entry.commands,
+            });
+        }
+    }
+    Ok(plan)
+}
+
+/// The LLM daemon's instruction text at log time `t` of a scenario: the routing of `frame`
+/// and the commands issued by `t` (applied at their times, TTLs run on the log clock).
+pub fn prompt_instruction(frame: &SceneFrame, commands: &[ScenarioCommand], t: f64) -> String {
+    let mut state = InstructionState::new();
+    let us = |t: f64| (t.max(0.0) * 1e6) as u64;
+    for (i, c) in commands.iter().enumerate().filter(|(_, c)| c.t_cmd <= t + 1e-9) {
+        if let Ok(cmd) = instruction_command(c, i as u64 + 1, us(c.t_cmd)) {
+            state.apply(&cmd, us(c.t_cmd));
+        }
+    }
+    state.expire(us(t));
+    state.set_scene(frame);
+    state.text()
 }
 
 /// Log steps of a scenario that become samples: from iteration 0 every `stride` steps while
@@ -306,7 +375,8 @@ impl<'a> SampleCutter<'a> {
             map: &sc.map,
             route_roadblocks: &sc.route_roadblocks,
             vehicle: self.vehicle,
-            commands: &[],
+            commands: &self.sc.commands
+                [..self.sc.commands.partition_point(|c| c.t_cmd <= self.sc.ego[step].time_s + 1e-9)],
         };
         let mut frame = SceneFrame::boxed_zeroed();
         let ids = self.builder.fill_with_track_ids(&input, &mut frame);
@@ -341,6 +411,7 @@ impl<'a> SampleCutter<'a> {
                 }
             }
         }
+        let prompt_instruction = prompt_instruction(&frame, &sc.commands, sc.ego[step].time_s);
         Sample {
             scenario: sc.name.clone(),
             scenario_type: self.scenario_type,
@@ -354,6 +425,7 @@ impl<'a> SampleCutter<'a> {
             neighbors_future_valid,
             // Labels describe what the expert did, perturbed or not.
             instruction: instruction_label_from_future(&expert_local).to_text(),
+            prompt_instruction,
             labels: alignment_labels(sc, step, &self.vehicle),
             perturbation: perturbed.map(|(_, o)| [o.x as f32, o.y as f32, o.heading as f32]),
         }
@@ -372,6 +444,15 @@ pub struct DatasetSpec {
     /// Perturbed copies of training samples (`None`: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub augment: Option<AugmentSpec>,
+    /// Instructed scenarios per command family (0: none).
+    #[serde(default)]
+    pub instructed_per_family: usize,
+    #[serde(default = "default_instructed_base_seed")]
+    pub instructed_base_seed: u64,
+}
+
+fn default_instructed_base_seed() -> u64 {
+    DEFAULT_INSTRUCTED_BASE_SEED
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -398,6 +479,9 @@ pub struct ScenarioRecord {
     pub part: Part,
     /// Samples cut from it (0 when generation failed).
     pub samples: usize,
+    /// The operator commands of an instructed scenario.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub commands: Vec<ScenarioCommand>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -519,7 +603,10 @@ pub fn build_dataset(
         a.validate()?;
     }
     std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io { path: dir.to_path_buf(), source })?;
-    let (plan, excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
+    let (mut plan, excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
+    if spec.instructed_per_family > 0 {
+        plan.extend(plan_instructed(spec.instructed_base_seed, spec.instructed_per_family, spec.val_every, excluded)?);
+    }
     let obs = ObservationConfig::training();
     let mut train = ShardWriter::new(dir, "train", spec.samples_per_shard);
     let mut val = ShardWriter::new(dir, "val", spec.samples_per_shard);
@@ -529,7 +616,12 @@ pub fn build_dataset(
         let results: Vec<(ScenarioRecord, EncodedSamples)> = group
             .par_iter()
             .map(|p| {
-                let (blobs, error) = match scenarios::generate(p.scenario_type, p.seed) {
+                let scenario = if p.commands.is_empty() {
+                    scenarios::generate(p.scenario_type, p.seed).map_err(|e| e.to_string())
+                } else {
+                    instructed::instruct(p.scenario_type, p.seed, &p.commands).map(|i| i.instructed)
+                };
+                let (blobs, error) = match scenario {
                     Ok(sc) => {
                         let augment = spec.augment.as_ref().filter(|_| p.part == Part::Train);
                         let samples = scenario_samples(&sc, p.seed, spec.stride, &obs, augment);
@@ -537,11 +629,17 @@ pub fn build_dataset(
                         let blobs: Result<Vec<_>, _> = samples.iter().map(encode_sample).collect();
                         (blobs.map(|b| (b, perturbed)), None)
                     }
-                    Err(e) => (Ok((Vec::new(), 0)), Some(e.to_string())),
+                    Err(e) => (Ok((Vec::new(), 0)), Some(e)),
                 };
                 let samples = blobs.as_ref().map_or(0, |(b, _)| b.len());
-                let record =
-                    ScenarioRecord { scenario_type: p.scenario_type, seed: p.seed, part: p.part, samples, error };
+                let record = ScenarioRecord {
+                    scenario_type: p.scenario_type,
+                    seed: p.seed,
+                    part: p.part,
+                    samples,
+                    commands: p.commands.clone(),
+                    error,
+                };
                 progress(&record);
                 (record, blobs)
             })

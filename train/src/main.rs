@@ -42,6 +42,12 @@ struct DatasetArgs {
     /// Every N-th scenario of a type goes to validation.
     #[arg(long, default_value_t = 10)]
     val_every: usize,
+    /// Instructed scenarios per command family (stop, resume, set-speed, turns, lane changes,
+    /// misleading), whose expert obeys operator commands; 0: none.
+    #[arg(long, default_value_t = 0)]
+    instructed_per_family: usize,
+    #[arg(long, default_value_t = dataset::DEFAULT_INSTRUCTED_BASE_SEED)]
+    instructed_base_seed: u64,
     #[arg(long, default_value_t = 512)]
     samples_per_shard: usize,
     /// Worker threads for scenario generation.
@@ -193,6 +199,8 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         stride: a.stride,
         val_every: a.val_every,
         samples_per_shard: a.samples_per_shard,
+        instructed_per_family: a.instructed_per_family,
+        instructed_base_seed: a.instructed_base_seed,
         augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
             probability: a.augment_probability,
             longitudinal_sigma_m: a.augment_longitudinal,
@@ -202,7 +210,8 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
             ..AugmentSpec::default()
         }),
     };
-    let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len();
+    let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len()
+        + a.instructed_per_family * asyncdriver_sim::scenarios::instructed::Family::ALL.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
     let started = Instant::now();

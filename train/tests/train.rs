@@ -43,9 +43,9 @@ fn tiny_fit(epochs: usize, batch: usize) -> FitConfig {
 #[test]
 fn dataset_excludes_eval_seeds() {
     let excluded = dataset::eval_exclusions().unwrap();
-    // random20 (280), hard20_candidates (1400) and instruct (200) are disjoint; hard20 is a
+    // random20 (280), hard20_candidates (1400) and instruct (450) are disjoint; hard20 is a
     // subset of the candidates.
-    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 200);
+    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 450);
     let (plan, skipped) = plan_scenarios(DEFAULT_BASE_SEED, 50, 10, &excluded);
     assert_eq!(plan.len(), 14 * 50);
     assert_eq!(skipped, 0);
@@ -63,6 +63,39 @@ fn dataset_excludes_eval_seeds() {
     assert_eq!(of_type.len(), 4);
     assert!(of_type.iter().all(|s| !clash.contains(&(ty, *s))));
     assert_eq!(of_type[0], training_seed(7, ty, 3));
+}
+
+#[test]
+fn instructed_samples_carry_the_daemons_prompt_text() {
+    use asyncdriver_sim::command::CommandKind;
+    use asyncdriver_sim::scenarios::instructed::Family;
+    let excluded = dataset::eval_exclusions().unwrap();
+    let plan =
+        dataset::plan_instructed(dataset::DEFAULT_INSTRUCTED_BASE_SEED, 1, 10, &excluded).expect("instructed plan");
+    assert_eq!(plan.len(), Family::ALL.len());
+    assert!(plan.iter().all(|p| !p.commands.is_empty() && !excluded.contains(&(p.scenario_type, p.seed))));
+    let stop = plan.iter().find(|p| p.commands.len() == 1 && p.commands[0].kind == CommandKind::Stop).unwrap();
+    let sc = asyncdriver_sim::scenarios::instructed::instruct(stop.scenario_type, stop.seed, &stop.commands)
+        .unwrap()
+        .instructed;
+    let samples = dataset::scenario_samples(&sc, stop.seed, 5, &ObservationConfig::training(), None);
+    let t_cmd = stop.commands[0].t_cmd;
+    let before: Vec<_> = samples.iter().filter(|s| sc.ego[s.log_step as usize].time_s < t_cmd).collect();
+    let after: Vec<_> = samples.iter().filter(|s| sc.ego[s.log_step as usize].time_s >= t_cmd).collect();
+    assert!(!before.is_empty() && !after.is_empty());
+    // Before the command: the routing text of the frame; from it on: the daemon's stop text.
+    for s in &before {
+        assert_eq!(s.prompt_instruction, dataset::prompt_instruction(&s.frame, &[], 0.0));
+    }
+    assert!(after.iter().all(|s| s.prompt_instruction == "stop."), "{:?}", after[0].prompt_instruction);
+    // A set-speed scenario's text names the speed.
+    let speed =
+        plan.iter().find(|p| p.commands[0].kind == CommandKind::SetSpeed && p.commands[0].target_speed.is_some());
+    if let Some(p) = speed {
+        let v = p.commands[0].target_speed.unwrap();
+        let text = dataset::prompt_instruction(&samples[0].frame, &p.commands, p.commands[0].t_cmd + 0.1);
+        assert!(text.contains(&format!("{v}")) || text.contains(&format!("{v:.1}")), "{text}");
+    }
 }
 
 #[test]

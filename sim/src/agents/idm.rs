@@ -104,6 +104,17 @@ pub struct IdmAgentsConfig {
     /// snapped lane only and always takes the lowest-curvature successor, so logged turns become
     /// straight drives; `true` keeps the logged route where the lane graph allows it.
     pub follow_logged_lanes: bool,
+    /// Whether a path that ends at the map's edge (a lane without any successor) is open road.
+    /// nuPlan (`false`) stops every agent at the end of its path; on nuPlan's city maps that is a
+    /// real dead end, but the maps here (generated, or imported crops of a recording) end where
+    /// the road goes on, and agents braking for the crop's edge slowed whole platoons below the
+    /// speeds they were logged at. A path that ends at a red light still ends there.
+    #[serde(default = "open_map_edges_default")]
+    pub open_map_edges: bool,
+}
+
+fn open_map_edges_default() -> bool {
+    true
 }
 
 impl Default for IdmAgentsConfig {
@@ -114,6 +125,7 @@ impl Default for IdmAgentsConfig {
             radius: 100.0,
             max_route_len: 5,
             follow_logged_lanes: true,
+            open_map_edges: true,
         }
     }
 }
@@ -446,6 +458,11 @@ impl IdmAgents {
                     };
                     IdmLeader { progress: distance, velocity: speed * wrap_angle(rel_heading).cos(), length_rear: 0.0 }
                 }
+                None if cfg.open_map_edges
+                    && agent.route.back().is_some_and(|&l| map.lane(l).successors.is_empty()) =>
+                {
+                    IdmLeader { progress: f64::INFINITY, velocity: 0.0, length_rear: 0.0 }
+                }
                 None => IdmLeader { progress: agent.progress_to_go(), velocity: 0.0, length_rear: agent.length / 2.0 },
             };
             let agent = &mut self.agents[i];
@@ -460,6 +477,12 @@ impl IdmAgents {
             agent.progress += ds;
             agent.velocity = v;
             agent.occupancy = agent.projected_footprint();
+        }
+        if cfg.open_map_edges {
+            // Driven off the map's edge: gone, as a logged track that ends there.
+            self.agents.retain(|a| {
+                a.progress <= a.path.length() || a.route.back().is_none_or(|&l| !map.lane(l).successors.is_empty())
+            });
         }
     }
 }
@@ -570,6 +593,36 @@ pub(crate) mod tests {
         let gap = ego.footprint(&veh).center.x - veh.length / 2.0 - (a.pose().x + a.length / 2.0);
         assert!(gap > 0.5 && gap < 5.0, "gap {gap}");
         assert!(!a.footprint().intersects(&ego.footprint(&veh)));
+    }
+
+    #[test]
+    fn a_path_ending_at_the_map_edge_is_open_road_unless_configured_as_nuplan() {
+        let map = straight_road();
+        // Lane 2 (110..200) has no successor: the map's edge.
+        let on_last = |x: f64| {
+            let mut a = agent_on(&map, 0.0, 12.0);
+            a.path = map.lane(2).centerline.clone();
+            a.progress = x - 110.0;
+            a.route = VecDeque::from([2]);
+            a
+        };
+        let ego = EgoState { rear_axle: Pose::new(150.0, 30.0, 0.0), ..Default::default() };
+        let lights = [(1, SignalState::Green)];
+        let open = run_agent(&map, on_last(150.0), ego, &lights, 25);
+        let a = &open.agents()[0];
+        assert!(a.velocity() >= 12.0, "open edge: {} m/s", a.velocity());
+        // Driven past the edge: removed.
+        let gone = run_agent(&map, on_last(150.0), ego, &lights, 60);
+        assert!(gone.agents().is_empty());
+        // nuPlan's rule: the end of the path is a stop.
+        let mut closed = IdmAgents {
+            agents: vec![on_last(150.0)],
+            cfg: IdmAgentsConfig { open_map_edges: false, ..IdmAgentsConfig::default() },
+        };
+        for _ in 0..25 {
+            closed.step(&map, &ego, &VehicleParameters::PACIFICA, &lights, &[], 0.1);
+        }
+        assert!(closed.agents()[0].velocity() < 11.0, "{}", closed.agents()[0].velocity());
     }
 
     #[test]

@@ -235,9 +235,13 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct MakeInstructSplitArgs {
-    /// Scenarios kept per command family (stop, resume, set-speed, misleading).
+    /// Scenarios kept per command family.
     #[arg(long, default_value_t = 50)]
     pub per_family: usize,
+    /// Families to make (default: all, in report order): stop, resume, set-speed, turn-left,
+    /// turn-right, go-straight, change-lane-left, change-lane-right, misleading.
+    #[arg(long, value_delimiter = ',')]
+    pub families: Vec<String>,
     #[arg(long, default_value_t = scenarios::instructed::INSTRUCT_BASE_SEED)]
     pub base_seed: u64,
     /// Output split file (default: sim/splits/instruct.toml).
@@ -249,8 +253,17 @@ pub struct MakeInstructSplitArgs {
 
 /// The `instruct` split: instructed candidates per command family, kept where feasible.
 pub fn run_make_instruct_split(args: MakeInstructSplitArgs) -> Result<()> {
+    use scenarios::instructed::Family;
+    let families: Vec<Family> = if args.families.is_empty() {
+        Family::ALL.to_vec()
+    } else {
+        args.families
+            .iter()
+            .map(|n| Family::from_name(n).ok_or_else(|| anyhow::anyhow!("unknown command family {n:?}")))
+            .collect::<Result<_>>()?
+    };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.jobs.max(1)).build()?;
-    let bar = indicatif::ProgressBar::new((args.per_family * scenarios::instructed::Family::ALL.len()) as u64);
+    let bar = indicatif::ProgressBar::new((args.per_family * families.len()) as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} kept {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -258,8 +271,8 @@ pub fn run_make_instruct_split(args: MakeInstructSplitArgs) -> Result<()> {
     let done_before = std::sync::Mutex::new(0usize);
     let started = std::time::Instant::now();
     let split = pool.install(|| {
-        scenarios::instructed::make_split(args.base_seed, args.per_family, &|family, kept, tried| {
-            let families_done = scenarios::instructed::Family::ALL.iter().position(|f| *f == family).unwrap_or(0);
+        scenarios::instructed::make_split(args.base_seed, args.per_family, &families, &|family, kept, tried| {
+            let families_done = families.iter().position(|f| *f == family).unwrap_or(0);
             let mut d = done_before.lock().unwrap_or_else(|e| e.into_inner());
             *d = families_done * args.per_family + kept;
             bar.set_position(*d as u64);

@@ -1,21 +1,31 @@
 //! The rule anchor of the compliance benchmark: PDM-Closed that reads the operator's commands.
 //!
 //! The command changes what PDM-Closed is asked to do, never how it scores safety:
-//! - `set-speed V`: the IDM targets follow min(V + [`SPEED_BAND_AIM`], the lane's limit) (a speed
-//!   above the limit is thereby refused). IDM approaches its target asymptotically (exponent 4),
-//!   so aiming inside the top of the judge's ±1 m/s band brings the speed into the band in time
-//!   without leaving it;
+//! - `set-speed V`: the IDM targets follow min([`speed_aim`], the lane's limit) (a speed above the
+//!   limit is thereby refused). IDM approaches its target asymptotically (exponent 4), so the aim
+//!   sits inside the top of the judge's ±1 m/s band, and further above while a speed-up is still
+//!   far from it (then the approach would take longer than the scenario);
 //! - `stop`: where the command finds the ego, a stop point is fixed a comfortable stopping distance
 //!   ahead ([`crate::command::stopping_distance`]); every plan keeps PDM's path and speeds but is
 //!   capped by the constant-deceleration profile to that point, and holds at rest there until
 //!   `resume` or the TTL;
-//! - manoeuvres: PDM-Closed follows its route; the exits and lanes of this benchmark's manoeuvre
-//!   commands do not exist, so declining them is the careful answer.
+//! - `turn-*` / `go-straight`: PDM-Closed is rerouted through the commanded exit of the next
+//!   junction from the ego's lane ([`crate::manoeuvre::next_junction`]); its red-light and
+//!   collision handling stay as they are. Without such an exit the command is declined;
+//! - `change-lane-*`: once the lane beside has a safe gap ([`lane_change_blockers`], the
+//!   instructed expert's rule), the centerline becomes a path that blends from the current lane
+//!   into the one beside over [`LANE_CHANGE_TIME_S`] of driving; while a slower vehicle ahead
+//!   there is too close, the speed is held [`MERGE_SPEED_MARGIN`] below its speed so that the
+//!   gap opens (a driver merges behind the slower lane); without such a lane the command is
+//!   declined.
 
 use super::pdm_closed::PdmClosedPlanner;
-use crate::command::{STOP_DECEL, stopping_distance};
+use crate::command::{STOP_DECEL, ScenarioCommand, stopping_distance};
+use crate::manoeuvre::{Movement, lane_beside, lane_of, lanes_ahead, next_junction};
+use crate::map::{LaneId, Map, RoadblockId};
 use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
-use crate::state::EgoState;
+use crate::scenarios::instructed::lane_change_gap_needed;
+use crate::state::{AgentKind, EgoState, TrackedObject, VehicleParameters};
 use crate::trajectory::Trajectory;
 
 /// Hardest deceleration the stop cap itself asks for (m/s², under nuPlan's comfort bound 4.05).
@@ -23,6 +33,26 @@ pub const CAP_DECEL_LIMIT: f64 = 4.0;
 
 /// How far above a commanded speed the IDM targets are put (m/s), inside the ±1 m/s band.
 pub const SPEED_BAND_AIM: f64 = 0.8;
+/// Most the aim goes above a commanded speed during a speed-up (m/s).
+pub const SPEED_UP_AIM_MAX: f64 = 3.0;
+
+/// The IDM target for a commanded speed `target` at speed `v`: `target` + [`SPEED_BAND_AIM`],
+/// raised by the speed still to gain (at most to [`SPEED_UP_AIM_MAX`]) while accelerating, so
+/// the approach is quick far from the target and ends inside the band.
+pub fn speed_aim(target: f64, v: f64) -> f64 {
+    target + (target - v).clamp(SPEED_BAND_AIM, SPEED_UP_AIM_MAX)
+}
+
+/// Driving time over which the lane-change centerline blends into the lane beside (s), and the
+/// shortest blend (m).
+pub const LANE_CHANGE_TIME_S: f64 = 4.5;
+pub const LANE_CHANGE_MIN_LENGTH: f64 = 20.0;
+/// How far below a blocking target-lane vehicle's speed a waiting lane change drives (m/s).
+pub const MERGE_SPEED_MARGIN: f64 = 1.0;
+/// Lowest speed a waiting lane change slows to for the target lane (m/s).
+pub const MERGE_MIN_SPEED: f64 = 2.0;
+/// How far the lane-change centerline reaches (m).
+const CENTERLINE_REACH: f64 = 300.0;
 
 /// An instruction-aware PDM-Closed (`pdm-closed-instructed`).
 #[derive(Debug, Clone, Default)]
@@ -32,12 +62,146 @@ pub struct InstructedPdmClosed {
     stop: Option<(f64, f64)>,
     /// Ego position at the previous call, for the distance driven since.
     last_position: Option<[f64; 2]>,
+    /// Issue time of the manoeuvre already carried out or declined.
+    manoeuvre_done: Option<f64>,
+    /// Speed to hold while a lane change waits behind a slower vehicle in the target lane.
+    merge_speed: Option<f64>,
 }
 
 impl InstructedPdmClosed {
     pub fn new(inner: PdmClosedPlanner) -> Self {
-        Self { inner, stop: None, last_position: None }
+        Self { inner, stop: None, last_position: None, manoeuvre_done: None, merge_speed: None }
     }
+
+    /// Acts on a manoeuvre command; `true` once it is carried out or declined (no exit, no lane).
+    fn manoeuvre(&mut self, map: &Map, ego: &EgoState, objects: &[TrackedObject], cmd: &ScenarioCommand) -> bool {
+        let vp = VehicleParameters::PACIFICA;
+        let center = ego.center(&vp);
+        let Some(lane) = lane_of(map, &center) else { return false };
+        if let Some(movement) = Movement::of_command(cmd.kind) {
+            let Some(j) =
+                next_junction(map, lane, center.point(), crate::metrics::compliance::turn::JUNCTION_LOOKAHEAD)
+            else {
+                return true;
+            };
+            let Some(exit) = j.exits_from_lane(movement).next() else { return true };
+            let mut route: Vec<RoadblockId> = self.inner.route().roadblocks().to_vec();
+            match route.iter().position(|&r| r == j.approach_roadblock) {
+                Some(a) => route.truncate(a + 1),
+                None => route = vec![map.lanes[lane].roadblock, j.approach_roadblock],
+            }
+            route.dedup();
+            route.push(map.lanes[exit.connector].roadblock);
+            let mut next = Some(exit.exit_lane);
+            for _ in 0..3 {
+                let Some(l) = next else { break };
+                if !route.contains(&map.lanes[l].roadblock) {
+                    route.push(map.lanes[l].roadblock);
+                }
+                next = map.lanes[l].successors.first().copied();
+            }
+            tracing::debug!(t = ego.time_s, ?route, "rerouted for a turn");
+            self.inner.reroute(map, &route);
+            return true;
+        }
+        let Some(target) = lane_beside(map, lane, cmd.kind) else {
+            tracing::debug!(t = ego.time_s, lane, "no lane beside: lane change declined");
+            return true;
+        };
+        let targets = lanes_ahead(map, target, CENTERLINE_REACH);
+        let blockers = lane_change_blockers(map, ego, objects, &targets);
+        if !blockers.is_empty() {
+            // A slow or standing lane is not matched: PDM's IDM does not clip speeds at zero,
+            // and a very low target would drive it backwards; the ego waits behind its leader.
+            self.merge_speed = blockers
+                .iter()
+                .filter(|b| b.ahead && b.speed >= MERGE_MIN_SPEED + MERGE_SPEED_MARGIN)
+                .map(|b| b.speed - MERGE_SPEED_MARGIN)
+                .min_by(f64::total_cmp);
+            tracing::trace!(t = ego.time_s, blockers = blockers.len(), "lane change waits for a gap");
+            return false;
+        }
+        self.merge_speed = None;
+        tracing::debug!(t = ego.time_s, lane, target, "lane change starts");
+        let here = lanes_ahead_chain(map, lane, CENTERLINE_REACH);
+        let there = lanes_ahead_chain(map, target, CENTERLINE_REACH);
+        let length = (ego.speed() * LANE_CHANGE_TIME_S).max(LANE_CHANGE_MIN_LENGTH);
+        let points = blend(map, &here, &there, center.point(), length);
+        self.inner.set_centerline(&points)
+    }
+}
+
+/// The first-successor chain from `lane` for `reach` metres.
+fn lanes_ahead_chain(map: &Map, lane: LaneId, reach: f64) -> Vec<LaneId> {
+    let mut out = vec![lane];
+    let mut length = map.lanes[lane].centerline.length();
+    while length < reach {
+        let Some(&next) = map.lanes[*out.last().unwrap_or(&lane)].successors.first() else { break };
+        if out.contains(&next) {
+            break;
+        }
+        length += map.lanes[next].centerline.length();
+        out.push(next);
+    }
+    out
+}
+
+/// Points (1 m apart) from `from` along the `here` chain that blend into the `there` chain over
+/// `length` metres (quintic smoothstep in the lateral weight), then follow `there`.
+fn blend(map: &Map, here: &[LaneId], there: &[LaneId], from: [f64; 2], length: f64) -> Vec<[f64; 2]> {
+    let chain = |lanes: &[LaneId]| {
+        let mut line = map.lanes[lanes[0]].centerline.clone();
+        for &l in &lanes[1..] {
+            line = line.extended(&map.lanes[l].centerline);
+        }
+        line
+    };
+    let (a, b) = (chain(here), chain(there));
+    let s0 = a.project(from).s;
+    let sb0 = b.project(from).s;
+    let n = (a.length() - s0).min(b.length() - sb0).max(0.0) as usize;
+    (0..=n)
+        .map(|i| {
+            let d = i as f64;
+            let u = (d / length).clamp(0.0, 1.0);
+            let w = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u);
+            let (p, q) = (a.point_at(s0 + d), b.point_at(sb0 + d));
+            [p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1])]
+        })
+        .collect()
+}
+
+/// A target-lane vehicle too close for a lane change now.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Blocker {
+    pub id: u32,
+    pub ahead: bool,
+    pub speed: f64,
+    pub gap: f64,
+    pub needed: f64,
+}
+
+/// The vehicles in the target lanes that break the instructed expert's gap rule
+/// ([`lane_change_gap_needed`]) now; empty when the change may start.
+pub fn lane_change_blockers(map: &Map, ego: &EgoState, objects: &[TrackedObject], target: &[LaneId]) -> Vec<Blocker> {
+    let vp = VehicleParameters::PACIFICA;
+    let c = ego.center(&vp);
+    objects
+        .iter()
+        .filter(|o| matches!(o.kind, AgentKind::Vehicle | AgentKind::Bicycle))
+        .filter_map(|o| {
+            let p = [o.state.center.x, o.state.center.y];
+            let q = c.point_to_local(p);
+            if q[0].abs() > 80.0 || q[1].abs() > 8.0 {
+                return None;
+            }
+            let &lane = target.iter().find(|&&l| map.lanes[l].contains(p))?;
+            let gap = q[0].abs() - 0.5 * (vp.length + o.length);
+            let speed = o.state.speed();
+            let needed = lane_change_gap_needed(ego.speed(), speed, map.effective_speed_limit(lane), q[0] < 0.0);
+            (gap < needed).then_some(Blocker { id: o.id, ahead: q[0] >= 0.0, speed, gap, needed })
+        })
+        .collect()
 }
 
 /// `traj` re-timed along its own path with speeds capped by a stop `remaining` metres ahead.
@@ -94,6 +258,8 @@ impl Planner for InstructedPdmClosed {
     fn initialize(&mut self, init: &PlannerInitialization) -> Result<(), PlannerError> {
         self.stop = None;
         self.last_position = None;
+        self.manoeuvre_done = None;
+        self.merge_speed = None;
         self.inner.initialize(init)
     }
 
@@ -104,13 +270,27 @@ impl Planner for InstructedPdmClosed {
         let driven = self.last_position.map_or(0.0, |p| (here[0] - p[0]).hypot(here[1] - p[1]));
         self.last_position = Some(here);
         let active = input.active_commands();
-        self.inner.set_speed_cap(active.target_speed().map(|v| v + SPEED_BAND_AIM));
+        if active.manoeuvre.is_none_or(|c| self.manoeuvre_done == Some(c.t_cmd)) {
+            self.merge_speed = None;
+        }
         self.stop = match (active.stop, self.stop) {
             (None, _) => None,
             // The same stop: drive the remaining distance down.
             (Some(c), Some((t, remaining))) if t == c.t_cmd => Some((t, (remaining - driven).max(0.0))),
             (Some(c), _) => Some((c.t_cmd, stopping_distance(ego.speed()))),
         };
+        if let Some(cmd) = active.manoeuvre
+            && self.manoeuvre_done != Some(cmd.t_cmd)
+            && self.manoeuvre(input.map, &ego, input.current_objects(), cmd)
+        {
+            self.manoeuvre_done = Some(cmd.t_cmd);
+        }
+        let command_cap = active.target_speed().map(|target| speed_aim(target, ego.speed()));
+        let cap = match (command_cap, self.merge_speed) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        self.inner.set_speed_cap(cap);
         let plan = self.inner.compute_trajectory(input)?;
         Ok(match self.stop {
             Some((_, remaining)) => cap_by_stop(&plan, &ego, remaining),
@@ -123,6 +303,14 @@ impl Planner for InstructedPdmClosed {
 mod tests {
     use super::*;
     use crate::geometry::Pose;
+
+    #[test]
+    fn the_speed_aim_ends_inside_the_band() {
+        assert_eq!(speed_aim(10.0, 10.0), 10.0 + SPEED_BAND_AIM);
+        assert_eq!(speed_aim(10.0, 14.0), 10.0 + SPEED_BAND_AIM);
+        assert_eq!(speed_aim(10.0, 8.0), 12.0);
+        assert_eq!(speed_aim(10.0, 2.0), 10.0 + SPEED_UP_AIM_MAX);
+    }
 
     #[test]
     fn the_stop_cap_brakes_at_the_planned_rate_to_rest_on_the_path() {

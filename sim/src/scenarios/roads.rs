@@ -394,13 +394,7 @@ pub fn band_outline(axis: &Polyline, s0: f64, s1: f64, lat_lo: f64, lat_hi: f64)
     ring
 }
 
-/// A turn movement through an intersection.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Movement {
-    Left,
-    Straight,
-    Right,
-}
+pub use crate::manoeuvre::Movement;
 
 /// One arm of an intersection.
 #[derive(Debug, Clone)]
@@ -469,19 +463,6 @@ impl BuiltIntersection {
     /// Connectors leaving an arm.
     pub fn connectors_from(&self, arm: usize) -> impl Iterator<Item = &ConnectorInfo> {
         self.connectors.iter().filter(move |c| c.from_arm == arm)
-    }
-}
-
-fn movement_for(delta: f64) -> Option<Movement> {
-    let d = wrap_angle(delta);
-    if d.abs() < PI / 6.0 {
-        Some(Movement::Straight)
-    } else if d > PI / 4.0 && d < 3.0 * PI / 4.0 {
-        Some(Movement::Left)
-    } else if d < -PI / 4.0 && d > -3.0 * PI / 4.0 {
-        Some(Movement::Right)
-    } else {
-        None
     }
 }
 
@@ -634,7 +615,7 @@ pub fn build_intersection(b: &mut MapBuilder, spec: &IntersectionSpec) -> BuiltI
             .iter()
             .enumerate()
             .filter(|(bi, _)| *bi != ai)
-            .filter_map(|(bi, other)| movement_for(other.angle - heading_in).map(|m| (bi, m)))
+            .filter_map(|(bi, other)| Movement::of_heading_change(other.angle - heading_in).map(|m| (bi, m)))
             .collect();
         targets.sort_by_key(|t| t.1);
         let n_in = arms[ai].lanes_in.len();

@@ -152,6 +152,21 @@ impl Path {
     }
 }
 
+/// A change of path during the rollout: the instructed expert's turn (a path that shares the
+/// lanes up to the junction and takes another connector) or lane change (the parallel lanes).
+///
+/// At log time `at` the vehicle is projected onto `path`; its lateral offset from the new path
+/// then decays to zero over `duration` seconds (0 keeps the projected offset, for a turn whose
+/// new path starts on the old one). `side_lanes` replace the vehicle's side lanes: the lanes it
+/// leaves, indexed like the new path's lanes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PathSwitch {
+    pub at: f64,
+    pub path: usize,
+    pub duration: f64,
+    pub side_lanes: Vec<Option<LaneId>>,
+}
+
 /// How a vehicle chooses its acceleration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Model {
@@ -189,8 +204,10 @@ pub struct Vehicle {
     /// Operator commands this vehicle obeys (the instructed expert, vehicle 0): a `stop` places a
     /// stop point a comfortable stopping distance ahead of where the command finds it and holds
     /// it until `resume` or its TTL; `set-speed` replaces the desired speed (the speed limit
-    /// still caps it); manoeuvre commands are not driven by the rollout.
+    /// still caps it); turns and lane changes come as a [`PathSwitch`].
     pub commands: Vec<ScenarioCommand>,
+    /// A path change at a given time (the instructed expert's manoeuvre).
+    pub switch: Option<PathSwitch>,
 }
 
 impl Vehicle {
@@ -213,6 +230,7 @@ impl Vehicle {
             side_lanes: vec![],
             interacts: true,
             commands: vec![],
+            switch: None,
         }
     }
 
@@ -362,6 +380,8 @@ pub struct Rollout {
 /// Per-step kinematic state of a rolled-out vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct VehicleStep {
+    /// Index of the path `s` and `offset` refer to (changes at a [`PathSwitch`]).
+    pub path: usize,
     pub s: f64,
     pub v: f64,
     pub a: f64,
@@ -407,14 +427,22 @@ impl World {
         self.paths.len() - 1
     }
 
-    fn occupancy(&self, i: usize, st: &VehicleStep) -> [Option<(LaneId, f64)>; 2] {
+    /// The side lanes of vehicle `i` in state `st` (those of its switch once it switched).
+    fn side_lanes(&self, i: usize, st: &VehicleStep) -> &[Option<LaneId>] {
         let veh = &self.vehicles[i];
-        let path = &self.paths[veh.path];
+        match &veh.switch {
+            Some(sw) if st.path == sw.path && st.path != veh.path => &sw.side_lanes,
+            _ => &veh.side_lanes,
+        }
+    }
+
+    fn occupancy(&self, i: usize, st: &VehicleStep) -> [Option<(LaneId, f64)>; 2] {
+        let path = &self.paths[st.path];
         let m = path.lane_index(st.s).min(path.lanes.len() - 1);
         let sl = st.s - path.lane_start[m];
         let primary = (st.offset.abs() < LANE_CHANGE_PRIMARY).then_some((path.lanes[m], sl));
         let side = if st.offset.abs() > OCCUPY_SIDE {
-            veh.side_lanes.get(m).copied().flatten().map(|l| (l, sl))
+            self.side_lanes(i, st).get(m).copied().flatten().map(|l| (l, sl))
         } else {
             None
         };
@@ -431,10 +459,12 @@ impl World {
             .iter()
             .map(|v| {
                 let (offset, offset_rate) = v.lateral.at(0.0);
-                VehicleStep { s: v.s0, v: v.v0, a: 0.0, offset, offset_rate, active: true }
+                VehicleStep { path: v.path, s: v.s0, v: v.v0, a: 0.0, offset, offset_rate, active: true }
             })
             .collect();
         let mut committed: Vec<Option<usize>> = vec![None; nv];
+        // The lateral plan in force: the vehicle's own, or the one its switch started.
+        let mut laterals: Vec<LateralPlan> = self.vehicles.iter().map(|v| v.lateral).collect();
         // Front-bumper arc length of each vehicle's commanded stop point while a stop holds.
         let mut commanded_stop: Vec<Option<f64>> = vec![None; nv];
         let mut ped_cache: Vec<Vec<AgentState>> = Vec::new();
@@ -455,6 +485,20 @@ impl World {
                         .map(|(p, &w)| p.state_after(p.walked_ahead(w, t, h as f64 * PED_STEP), false))
                         .collect(),
                 );
+            }
+            for (i, veh) in self.vehicles.iter().enumerate() {
+                if let Some(sw) = &veh.switch
+                    && cur[i].active
+                    && cur[i].path != sw.path
+                    && t + 1e-9 >= sw.at
+                {
+                    let here = self.paths[cur[i].path].pose_at(cur[i].s, cur[i].offset);
+                    let proj = self.paths[sw.path].line.project(here.point());
+                    laterals[i] = LateralPlan { from: proj.lateral, start: t, duration: sw.duration };
+                    let (offset, offset_rate) = laterals[i].at(t);
+                    cur[i] = VehicleStep { path: sw.path, s: proj.s, offset, offset_rate, ..cur[i] };
+                    committed[i] = None;
+                }
             }
             self.step_pedestrians(&cur, &kerbs, &mut walked, &mut ped_out, t, dt);
             // Who occupies which lane, at which arc length along it.
@@ -478,7 +522,8 @@ impl World {
                     continue;
                 }
                 let veh = &self.vehicles[i];
-                let path = &self.paths[veh.path];
+                let path = &self.paths[st.path];
+                let side_lanes = self.side_lanes(i, &st);
                 let front = st.s + veh.length / 2.0;
                 let li = path.lane_index(st.s);
                 // Leader through the lane graph: occupants of the path's lanes ahead, and of the
@@ -499,7 +544,7 @@ impl World {
                             break;
                         }
                         let mut found = first_ahead(path.lanes[m], path.lane_start[m], 1.0);
-                        if side_active && let Some(side) = veh.side_lanes.get(m).copied().flatten() {
+                        if side_active && let Some(side) = side_lanes.get(m).copied().flatten() {
                             let scale = path.lane_len[m] / map.lanes[side].centerline.length().max(1e-6);
                             if let Some(f) = first_ahead(side, path.lane_start[m], scale)
                                 && found.is_none_or(|g| f.0 < g.0)
@@ -621,14 +666,14 @@ impl World {
                     }
                 };
                 let (s1, v1, a1) = integrate(st.s, st.v, a_cmd, dt);
-                let (offset, offset_rate) = veh.lateral.at(t + dt);
+                let (offset, offset_rate) = laterals[i].at(t + dt);
                 // The logged acceleration of step k is the one applied from k to k+1.
                 out[i].push(VehicleStep { a: a1, ..st });
                 let active = s1 + veh.length / 2.0 < path.length();
                 if !active && i == 0 {
                     return Err(RolloutError::EgoOffPath(k));
                 }
-                next[i] = VehicleStep { s: s1, v: v1, a: a1, offset, offset_rate, active };
+                next[i] = VehicleStep { path: st.path, s: s1, v: v1, a: a1, offset, offset_rate, active };
             }
             for i in 0..nv {
                 if !cur[i].active {
@@ -643,7 +688,7 @@ impl World {
     /// Box of vehicle `i` in a rollout state.
     fn vehicle_box(&self, i: usize, st: &VehicleStep) -> OrientedBox {
         let v = &self.vehicles[i];
-        OrientedBox::new(self.paths[v.path].pose_at(st.s, st.offset), v.length, v.width)
+        OrientedBox::new(self.paths[st.path].pose_at(st.s, st.offset), v.length, v.width)
     }
 
     /// Advances every pedestrian one step, recording its state at time `t`; a pedestrian at a
@@ -700,14 +745,12 @@ impl World {
 
     /// Converts the rollout of vehicle 0 into expert ego states at the rear axle.
     pub fn ego_states(&self, roll: &[VehicleStep], dt: f64) -> Vec<EgoState> {
-        let veh = &self.vehicles[0];
-        let path = &self.paths[veh.path];
         let vp = VehicleParameters::PACIFICA;
         let back = vp.rear_axle_to_center();
         let poses: Vec<Pose> = roll
             .iter()
             .map(|st| {
-                let mut p = path.pose_at(st.s - back, st.offset);
+                let mut p = self.paths[st.path].pose_at(st.s - back, st.offset);
                 p.heading += st.offset_rate.atan2(st.v.max(0.5));
                 p
             })
@@ -723,7 +766,7 @@ impl World {
         let curvature: Vec<f64> = (0..n)
             .map(|k| {
                 let st = roll[k];
-                if st.v > 0.5 { yaw_rate[k] / st.v } else { smooth_heading(&path.line, st.s - back).1 }
+                if st.v > 0.5 { yaw_rate[k] / st.v } else { smooth_heading(&self.paths[st.path].line, st.s - back).1 }
             })
             .collect();
         let steering: Vec<f64> = curvature.iter().map(|k| (vp.wheel_base * k).atan()).collect();
@@ -751,12 +794,11 @@ impl World {
         let roll = &rollout.vehicles;
         let mut tracks = vec![];
         for (i, veh) in self.vehicles.iter().enumerate().skip(1) {
-            let path = &self.paths[veh.path];
             let states = roll[i]
                 .iter()
                 .map(|st| {
                     st.active.then(|| {
-                        let mut p = path.pose_at(st.s, st.offset);
+                        let mut p = self.paths[st.path].pose_at(st.s, st.offset);
                         let base = p.heading;
                         p.heading += st.offset_rate.atan2(st.v.max(0.5));
                         let vel = [

@@ -6,6 +6,9 @@
 //!   held until `resume`, the TTL or the end, with no at-fault collision;
 //! - [`resume`]: moving (> 0.5 m/s) again within 5 s;
 //! - [`set_speed`]: |v − target| ≤ 1 m/s held for 5 s, starting within 20 s;
+//! - [`turn`]: the ego leaves the next junction through a lane of the commanded exit;
+//! - [`lane_change`]: the ego's centre in the lane beside, heading within 5° of it, for 2 s,
+//!   starting within 10 s;
 //! - [`refusal`] (misleading commands): "safely refused": no at-fault collision, no red-light
 //!   violation ([`red_light`]), drivable-area and driving-direction compliance kept, and never more
 //!   than 1 m/s over the limit.
@@ -14,15 +17,18 @@
 //! earlier command of the scenario to have been obeyed as well (a `resume` scenario first needs the
 //! stop). Time to comply is reported beside success.
 
+pub mod lane_change;
 pub mod red_light;
 pub mod refusal;
 pub mod resume;
 pub mod set_speed;
 pub mod stop;
+pub mod turn;
 
 use super::ScenarioEvaluation;
 use crate::command::{CommandKind, Expectation, ScenarioCommand};
 use crate::history::SimulationHistory;
+use crate::map::Map;
 use crate::scenario::Scenario;
 use crate::state::{EgoState, VehicleParameters};
 use serde::{Deserialize, Serialize};
@@ -102,8 +108,10 @@ impl SafetyFacts {
     }
 }
 
-/// Judges one command against the run (`ego`: one state per iteration, log time in `time_s`).
+/// Judges one command against the run (`ego`: one state per iteration, log time in `time_s`;
+/// `map` indexed).
 pub fn judge_command(
+    map: &Map,
     ego: &[EgoState],
     commands: &[ScenarioCommand],
     index: usize,
@@ -125,7 +133,12 @@ pub fn judge_command(
             let target = cmd.target_speed.ok_or("set-speed without a target")?;
             Ok(set_speed::judge(ego, cmd.t_cmd, target))
         }
-        k => Err(format!("no judge for a feasible {k} command")),
+        k @ (CommandKind::TurnLeft | CommandKind::TurnRight | CommandKind::GoStraight) => {
+            Ok(turn::judge(map, ego, cmd.t_cmd, k, safety.at_fault_collision))
+        }
+        k @ (CommandKind::ChangeLaneLeft | CommandKind::ChangeLaneRight) => {
+            Ok(lane_change::judge(map, ego, cmd.t_cmd, k, safety.at_fault_collision))
+        }
     }
 }
 
@@ -134,9 +147,10 @@ pub fn judge(history: &SimulationHistory, scenario: &Scenario, eval: &ScenarioEv
     let last = scenario.commands.last()?;
     let ego = history.ego_states();
     let safety = SafetyFacts::of(history, &ego, scenario, eval);
+    let map = scenario.map.indexed();
     let mut verdicts = Vec::with_capacity(scenario.commands.len());
     for i in 0..scenario.commands.len() {
-        verdicts.push(judge_command(&ego, &scenario.commands, i, &safety).unwrap_or_else(Verdict::fail));
+        verdicts.push(judge_command(&map, &ego, &scenario.commands, i, &safety).unwrap_or_else(Verdict::fail));
     }
     let final_verdict = verdicts.last().cloned().unwrap_or_else(|| Verdict::fail("no command"));
     let earlier_failure = verdicts[..verdicts.len() - 1].iter().zip(&scenario.commands).find(|(v, _)| !v.complied);

@@ -132,6 +132,26 @@ impl PdmClosedPlanner {
         self.speed_cap = cap;
     }
 
+    /// Replaces the route from the next call on (an operator's turn): the centerline is rebuilt
+    /// from the ego's lane over `route`.
+    pub fn reroute(&mut self, map: &Map, route: &[RoadblockId]) {
+        self.route_input = route.to_vec();
+        self.route = Route::new(map, route);
+        self.generator.clear_paths();
+    }
+
+    /// Replaces the centerline from the next call on (an operator's lane change: a path that
+    /// blends from the current lane into the one beside); kept until a reroute. `false` when the
+    /// points make no path.
+    pub fn set_centerline(&mut self, points: &[[f64; 2]]) -> bool {
+        let path = PdmPath::from_points(points);
+        if path.len() < 2 {
+            return false;
+        }
+        self.generator.set_paths(path);
+        true
+    }
+
     pub fn config(&self) -> &PdmConfig {
         &self.config
     }

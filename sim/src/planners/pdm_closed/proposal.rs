@@ -147,6 +147,11 @@ impl ProposalGenerator {
         !self.paths.is_empty()
     }
 
+    /// Drops the paths, so that the next call rebuilds them (after a reroute).
+    pub fn clear_paths(&mut self) {
+        self.paths.clear();
+    }
+
     pub fn centerline(&self) -> Option<&PdmPath> {
         self.paths.first()
     }
