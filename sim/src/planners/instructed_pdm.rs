@@ -48,7 +48,7 @@ pub fn speed_aim(target: f64, v: f64) -> f64 {
 pub const LANE_CHANGE_TIME_S: f64 = 4.5;
 pub const LANE_CHANGE_MIN_LENGTH: f64 = 20.0;
 /// How far below a blocking target-lane vehicle's speed a waiting lane change drives (m/s).
-pub const MERGE_SPEED_MARGIN: f64 = 1.0;
+pub const MERGE_SPEED_MARGIN: f64 = 2.5;
 /// Lowest speed a waiting lane change slows to for the target lane (m/s).
 pub const MERGE_MIN_SPEED: f64 = 2.0;
 /// How far the lane-change centerline reaches (m).
@@ -118,7 +118,7 @@ impl InstructedPdmClosed {
                 .filter(|b| b.ahead && b.speed >= MERGE_MIN_SPEED + MERGE_SPEED_MARGIN)
                 .map(|b| b.speed - MERGE_SPEED_MARGIN)
                 .min_by(f64::total_cmp);
-            tracing::trace!(t = ego.time_s, blockers = blockers.len(), "lane change waits for a gap");
+            tracing::trace!(t = ego.time_s, ?blockers, "lane change waits for a gap");
             return false;
         }
         self.merge_speed = None;
