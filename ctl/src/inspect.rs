@@ -4,6 +4,8 @@
 
 use anyhow::{Context, Result, bail};
 use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::io::Write as _;
 use std::path::Path;
 
 const NS_PER_S: f64 = 1e9;
@@ -54,14 +56,18 @@ pub fn run(path: &Path) -> Result<()> {
     if channels.is_empty() {
         bail!("{}: no messages", path.display());
     }
-    println!(
+    let mut out = String::new();
+    // Writing into a String cannot fail.
+    let _ = writeln!(
+        out,
         "{}: {} channels, {} messages",
         path.display(),
         channels.len(),
         channels.values().map(|c| c.count).sum::<u64>()
     );
-    println!(
-        "{:<14} {:<34} {:>8} {:>9} {:>8} {:>13}",
+    let _ = writeln!(
+        out,
+        "{:<14} {:<46} {:>8} {:>9} {:>8} {:>14}",
         "topic", "schema", "messages", "span s", "rate Hz", "latency p50 ms"
     );
     for (topic, c) in &mut channels {
@@ -69,14 +75,18 @@ pub fn run(path: &Path) -> Result<()> {
         let rate = if span > 0.0 { (c.count.saturating_sub(1)) as f64 / span } else { 0.0 };
         c.latencies.sort_unstable();
         let p50 = c.latencies.get(c.latencies.len() / 2).copied().unwrap_or(0) as f64 / 1e6;
-        println!("{topic:<14} {:<34} {:>8} {span:>9.1} {rate:>8.1} {p50:>13.2}", c.schema, c.count);
+        let _ = writeln!(out, "{topic:<14} {:<46} {:>8} {span:>9.1} {rate:>8.1} {p50:>14.2}", c.schema, c.count);
     }
     for (topic, c) in &channels {
-        println!("{topic} fields: {}", c.fields.join(", "));
+        let _ = writeln!(out, "{topic} fields: {}", c.fields.join(", "));
     }
     if !commands.is_empty() {
         let list: Vec<String> = commands.iter().map(|(seq, kind)| format!("{seq}:{kind}")).collect();
-        println!("instruction commands in order: {}", list.join(" "));
+        let _ = writeln!(out, "instruction commands in order: {}", list.join(" "));
     }
-    Ok(())
+    // A closed pipe (`| head`) ends the output quietly, as other Unix tools do.
+    match std::io::stdout().lock().write_all(out.as_bytes()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
 }
