@@ -317,11 +317,15 @@ mod tests {
     fn instructed_entries_are_taken_per_family_as_files() {
         let dir = tempfile_dir("instructed");
         let one = split_scenarios("instruct", 1, &dir).unwrap();
-        assert_eq!(one.len(), 4, "{one:?}");
+        // One per command family: the eight commands and the misleading ones.
+        assert_eq!(one.len(), 9, "{one:?}");
+        let mut families = std::collections::BTreeSet::new();
         for path in &one {
             let sc = asyncdriver_sim::scenario::Scenario::read(Path::new(path)).unwrap();
-            assert!(!sc.commands.is_empty(), "{path}");
+            let last = sc.commands.last().unwrap_or_else(|| panic!("{path} has no command"));
+            families.insert(compliance::family(last));
         }
+        assert_eq!(families.len(), 9, "{families:?}");
         std::fs::remove_dir_all(&dir).ok();
     }
 
