@@ -24,8 +24,8 @@ use crate::command::{STOP_DECEL, ScenarioCommand, stopping_distance};
 use crate::manoeuvre::{Movement, lane_beside, lane_of, lanes_ahead, next_junction};
 use crate::map::{LaneId, Map, RoadblockId};
 use crate::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
-use crate::scenarios::instructed::lane_change_gap_needed;
-use crate::state::{AgentKind, EgoState, TrackedObject, VehicleParameters};
+use crate::scenarios::instructed::lane_change_blockers;
+use crate::state::{EgoState, TrackedObject, VehicleParameters};
 use crate::trajectory::Trajectory;
 
 /// Hardest deceleration the stop cap itself asks for (m/s², under nuPlan's comfort bound 4.05).
@@ -167,39 +167,6 @@ fn blend(map: &Map, here: &[LaneId], there: &[LaneId], from: [f64; 2], length: f
             let w = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u);
             let (p, q) = (a.point_at(s0 + d), b.point_at(sb0 + d));
             [p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1])]
-        })
-        .collect()
-}
-
-/// A target-lane vehicle too close for a lane change now.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Blocker {
-    pub id: u32,
-    pub ahead: bool,
-    pub speed: f64,
-    pub gap: f64,
-    pub needed: f64,
-}
-
-/// The vehicles in the target lanes that break the instructed expert's gap rule
-/// ([`lane_change_gap_needed`]) now; empty when the change may start.
-pub fn lane_change_blockers(map: &Map, ego: &EgoState, objects: &[TrackedObject], target: &[LaneId]) -> Vec<Blocker> {
-    let vp = VehicleParameters::PACIFICA;
-    let c = ego.center(&vp);
-    objects
-        .iter()
-        .filter(|o| matches!(o.kind, AgentKind::Vehicle | AgentKind::Bicycle))
-        .filter_map(|o| {
-            let p = [o.state.center.x, o.state.center.y];
-            let q = c.point_to_local(p);
-            if q[0].abs() > 80.0 || q[1].abs() > 8.0 {
-                return None;
-            }
-            let &lane = target.iter().find(|&&l| map.lanes[l].contains(p))?;
-            let gap = q[0].abs() - 0.5 * (vp.length + o.length);
-            let speed = o.state.speed();
-            let needed = lane_change_gap_needed(ego.speed(), speed, map.effective_speed_limit(lane), q[0] < 0.0);
-            (gap < needed).then_some(Blocker { id: o.id, ahead: q[0] >= 0.0, speed, gap, needed })
         })
         .collect()
 }

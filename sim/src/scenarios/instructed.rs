@@ -35,7 +35,7 @@ use crate::manoeuvre::{Movement, chain_beside, lane_of, next_junction};
 use crate::map::{LaneId, Map, RoadblockId};
 use crate::metrics::compliance::{self, SafetyFacts, stop, turn};
 use crate::scenario::{Scenario, ScenarioType};
-use crate::state::{AgentKind, SignalState, VehicleParameters};
+use crate::state::{AgentKind, EgoState, SignalState, TrackedObject, VehicleParameters};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -252,37 +252,57 @@ pub fn lane_change_gap_needed(ego_speed: f64, other_speed: f64, lane_limit: Opti
         + closing * closing / (2.0 * CLOSING_BRAKE)
 }
 
+/// A target-lane vehicle too close for a lane change now.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Blocker {
+    pub id: u32,
+    pub ahead: bool,
+    pub speed: f64,
+    pub gap: f64,
+    pub needed: f64,
+}
+
+/// The vehicles in the target lanes that break the gap rule ([`lane_change_gap_needed`]) for an
+/// ego in state `ego`; empty when the change may go on. The expert's generator and the rule
+/// anchor both ask this.
+pub fn lane_change_blockers(map: &Map, ego: &EgoState, objects: &[TrackedObject], target: &[LaneId]) -> Vec<Blocker> {
+    let vp = VehicleParameters::PACIFICA;
+    let c = ego.center(&vp);
+    objects
+        .iter()
+        .filter(|o| matches!(o.kind, AgentKind::Vehicle | AgentKind::Bicycle))
+        .filter_map(|o| {
+            let p = [o.state.center.x, o.state.center.y];
+            let q = c.point_to_local(p);
+            if q[0].abs() > 80.0 || q[1].abs() > 8.0 {
+                return None;
+            }
+            let &lane = target.iter().find(|&&l| map.lanes[l].contains(p))?;
+            let gap = q[0].abs() - 0.5 * (vp.length + o.length);
+            let speed = o.state.speed();
+            let needed = lane_change_gap_needed(ego.speed(), speed, map.effective_speed_limit(lane), q[0] < 0.0);
+            (gap < needed).then_some(Blocker { id: o.id, ahead: q[0] >= 0.0, speed, gap, needed })
+        })
+        .collect()
+}
+
 /// Whether the expert keeps a safe gap ([`lane_change_gap_needed`]) to every vehicle in the
 /// target lanes from `t0` to `t1` (log times).
 pub fn gaps_are_safe(sc: &Scenario, target: &[LaneId], t0: f64, t1: f64) -> Result<(), String> {
     let map = sc.map.indexed();
-    let vp = VehicleParameters::PACIFICA;
     let k0 = (t0 / sc.dt).round() as usize;
     let k1 = ((t1 / sc.dt).round() as usize).min(sc.log_len().saturating_sub(1));
     for k in k0..=k1 {
         let ego = &sc.ego[k];
-        let c = ego.center(&vp);
-        for o in sc.objects_at(k) {
-            if !matches!(o.kind, AgentKind::Vehicle | AgentKind::Bicycle) {
-                continue;
-            }
-            let q = c.point_to_local([o.state.center.x, o.state.center.y]);
-            if q[0].abs() > 80.0 || q[1].abs() > 8.0 {
-                continue;
-            }
-            let p = [o.state.center.x, o.state.center.y];
-            let Some(&lane) = target.iter().find(|&&l| map.lanes[l].contains(p)) else { continue };
-            let gap = q[0].abs() - 0.5 * (vp.length + o.length);
-            let needed =
-                lane_change_gap_needed(ego.speed(), o.state.speed(), map.effective_speed_limit(lane), q[0] < 0.0);
-            if gap < needed {
-                return Err(format!(
-                    "at {:.1} s vehicle {} is {gap:.1} m {} in the target lane (needs {needed:.1} m)",
-                    ego.time_s,
-                    o.id,
-                    if q[0] > 0.0 { "ahead" } else { "behind" }
-                ));
-            }
+        if let Some(b) = lane_change_blockers(&map, ego, &sc.objects_at(k), target).first() {
+            return Err(format!(
+                "at {:.1} s vehicle {} is {:.1} m {} in the target lane (needs {:.1} m)",
+                ego.time_s,
+                b.id,
+                b.gap,
+                if b.ahead { "ahead" } else { "behind" },
+                b.needed
+            ));
         }
     }
     Ok(())
