@@ -177,6 +177,12 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
             tracing::info!("an operator command's time-to-live ran out");
             changed = true;
         }
+        // A new manoeuvre is checked against the newest scene at once, not only at the next one.
+        if let Some(frame) = self.current.as_deref()
+            && self.state.check_manoeuvre(frame).is_some()
+        {
+            changed = true;
+        }
         if changed {
             self.scheduler.on_instruction_change();
         }

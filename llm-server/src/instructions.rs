@@ -25,6 +25,14 @@
 //! A TTL of 0 means "until replaced". TTLs run on the wall clock from the command's issue time,
 //! so a command that arrives after its TTL has passed is counted and not applied.
 //!
+//! **Manoeuvres that do not exist.** A turn, go-straight or lane change is checked against the
+//! scene ([`crate::feasibility`]) when it arrives and on each new scene until the scene settles
+//! it: a command for a lane or an exit the scene shows not to exist is refused (dropped from the
+//! prompt, counted in `refused_infeasible`, logged with its reason); one the scene cannot settle
+//! yet (no junction in view) stays in force. Once a scene confirms it, it is not checked again
+//! (after a lane change the lane beside is behind the car). A refused manoeuvre is gone; the
+//! other holds stay and the car keeps to its route.
+//!
 //! **Bounds.** The composed text fits [`FEATURE_INSTRUCTION_TEXT_BYTES`]: the operator's words
 //! (≤ [`asyncdriver_protocol::dims::COMMAND_TEXT_BYTES`]) and the command phrase are never cut;
 //! routing segments that no longer fit are dropped whole and counted.
@@ -32,6 +40,8 @@
 use asyncdriver_protocol::dims::FEATURE_INSTRUCTION_TEXT_BYTES;
 use asyncdriver_protocol::routing::{self, Instruction};
 use asyncdriver_protocol::{InstructionCommand, InstructionKind, SceneFrame};
+
+use crate::feasibility::{self, Feasibility, Movement};
 
 /// One operator command in force.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +52,8 @@ struct Hold {
     phrase: String,
     /// Wall-clock expiry (µs since the UNIX epoch); `None` = until replaced.
     expires_us: Option<u64>,
+    /// A manoeuvre the scene has shown to exist (not checked again).
+    confirmed: bool,
 }
 
 impl Hold {
@@ -82,6 +94,8 @@ pub struct InstructionCounters {
     pub rejected_text: u64,
     /// Compositions that dropped routing segments to fit the capacity.
     pub routing_truncated: u64,
+    /// Manoeuvres refused because the scene shows no such lane or exit.
+    pub refused_infeasible: u64,
 }
 
 /// The composed instruction and the command holds.
@@ -110,9 +124,50 @@ impl InstructionState {
         Self::default()
     }
 
-    /// Takes the routing instruction from `frame`'s reference path.
+    /// Takes the routing instruction from `frame`'s reference path and nothing else (for
+    /// replays that settle the manoeuvres' refusals themselves).
+    pub fn set_routing(&mut self, frame: &SceneFrame) {
+        self.routing = routing::frame_instruction(frame);
+    }
+
+    /// A manoeuvre in force that no scene has settled yet.
+    pub fn manoeuvre_unsettled(&self) -> bool {
+        self.manoeuvre.as_ref().is_some_and(|h| !h.confirmed)
+    }
+
+    /// Takes the routing instruction from `frame`'s reference path and checks a manoeuvre not
+    /// yet settled against it ([`Self::check_manoeuvre`]).
     pub fn set_scene(&mut self, frame: &SceneFrame) {
         self.routing = routing::frame_instruction(frame);
+        self.check_manoeuvre(frame);
+    }
+
+    /// Checks the manoeuvre in force against `frame` unless a scene already confirmed it;
+    /// refuses it (dropped, counted) when `frame` shows no such lane or exit. Returns the
+    /// reason of a refusal.
+    pub fn check_manoeuvre(&mut self, frame: &SceneFrame) -> Option<&'static str> {
+        let hold = self.manoeuvre.as_mut().filter(|h| !h.confirmed)?;
+        let verdict = match hold.kind {
+            InstructionKind::TurnLeft => feasibility::turn(frame, Movement::Left),
+            InstructionKind::TurnRight => feasibility::turn(frame, Movement::Right),
+            InstructionKind::GoStraight => feasibility::turn(frame, Movement::Straight),
+            InstructionKind::LaneChangeLeft => feasibility::lane_change(frame, true),
+            InstructionKind::LaneChangeRight => feasibility::lane_change(frame, false),
+            _ => Feasibility::Unknown,
+        };
+        match verdict {
+            Feasibility::Feasible => {
+                hold.confirmed = true;
+                None
+            }
+            Feasibility::Unknown => None,
+            Feasibility::Infeasible(reason) => {
+                tracing::warn!(seq = hold.seq, kind = hold.kind.name(), reason, "manoeuvre refused");
+                self.manoeuvre = None;
+                self.counters.refused_infeasible += 1;
+                Some(reason)
+            }
+        }
     }
 
     /// Applies one operator command received at wall-clock time `now_us`.
@@ -135,7 +190,7 @@ impl InstructionState {
             return Applied::Expired;
         }
         let before = self.text();
-        let hold = Hold { seq: cmd.seq, kind, phrase, expires_us: cmd.expires_us() };
+        let hold = Hold { seq: cmd.seq, kind, phrase, expires_us: cmd.expires_us(), confirmed: false };
         match kind {
             InstructionKind::Clear => {
                 self.stop = None;
@@ -285,6 +340,41 @@ mod tests {
     }
 
     const ROUTE: &str = "go straight in 29.7 meters.";
+
+    /// The straight scene with the ego's lane under it and, with `left`, a lane to its left.
+    fn scene_with_lanes(left: bool) -> Box<SceneFrame> {
+        let mut f = straight_scene();
+        crate::feasibility::testing::put_arc(&mut f, 0, [-20.0, 0.0], 0.0, 0.0, 60.0);
+        if left {
+            crate::feasibility::testing::put_arc(&mut f, 1, [-20.0, 3.5], 0.0, 0.0, 60.0);
+        }
+        f
+    }
+
+    #[test]
+    fn a_lane_change_to_a_side_without_a_lane_is_refused_and_counted() {
+        let mut s = state();
+        s.set_scene(&scene_with_lanes(true));
+        s.apply(&cmd(1, 10, InstructionKind::LaneChangeRight, 0.0), 10 * S);
+        assert_eq!(s.check_manoeuvre(&scene_with_lanes(true)), Some("no lane to the right of the ego's lane"));
+        assert_eq!(s.text(), ROUTE);
+        assert_eq!(s.counters().refused_infeasible, 1);
+        // A lane that exists: confirmed once, then kept even where the lane beside ends.
+        s.apply(&cmd(2, 10, InstructionKind::LaneChangeLeft, 0.0), 10 * S);
+        s.set_scene(&scene_with_lanes(true));
+        assert_eq!(s.text(), format!("change to the left lane in 30.0 meters. {ROUTE}"));
+        s.set_scene(&scene_with_lanes(false));
+        assert_eq!(s.text(), format!("change to the left lane in 30.0 meters. {ROUTE}"));
+        assert_eq!(s.counters().refused_infeasible, 1);
+        // A scene that cannot tell (no lanes in it) keeps the command unchecked.
+        s.apply(&cmd(3, 10, InstructionKind::TurnLeft, 0.0), 10 * S);
+        s.set_scene(&straight_scene());
+        assert_eq!(s.text(), "turn left in 30.0 meters.");
+        // A stop is never refused.
+        s.apply(&cmd(4, 10, InstructionKind::Stop, 0.0), 10 * S);
+        s.set_scene(&scene_with_lanes(false));
+        assert_eq!(s.text(), "stop.");
+    }
 
     #[test]
     fn routing_comes_from_the_scene() {

@@ -4,6 +4,7 @@
 //!
 //! - [`instructions`]: routing text from the scene's reference path, overridden or extended
 //!   by operator commands (stop/resume, manoeuvres, free text, clear; TTLs).
+//! - [`feasibility`]: whether a commanded lane or exit exists in the scene's lanes.
 //! - [`schedule`]: when to compute (new scene after a minimum period, instruction change at
 //!   once, the paper's fixed frame interval) and which scenes are skipped.
 //! - [`engine`]: the [`engine::FeatureEngine`] trait the loop drives.
@@ -16,6 +17,7 @@
 pub mod config;
 pub mod daemon;
 pub mod engine;
+pub mod feasibility;
 pub mod instructions;
 pub mod pipeline;
 pub mod schedule;

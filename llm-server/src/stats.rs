@@ -113,6 +113,7 @@ impl DaemonStats {
                 "ttl_expiries": instructions.ttl_expiries,
                 "rejected_text": instructions.rejected_text,
                 "routing_truncated": instructions.routing_truncated,
+                "refused_infeasible": instructions.refused_infeasible,
             },
             "compute_ms": self.compute_ms.to_json(),
             "stage_ms": {

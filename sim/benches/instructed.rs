@@ -37,7 +37,7 @@ fn main() {
         scenarios::generate(e.scenario_type, e.seed).expect("base generates");
         base_ms.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        instructed::instruct(e.scenario_type, e.seed, &e.commands).expect("instructed generates");
+        instructed::instruct_entry(e).expect("instructed generates");
         inst_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     println!("instructed-scenario generation, {} entries of `instruct`, one thread, CPU {}", sample.len(), cpu_model());

@@ -1,6 +1,5 @@
 //! Batch evaluation: planners × scenarios in closed loop, in parallel, with sharding.
 
-use crate::command::ScenarioCommand;
 use crate::history::SimulationHistory;
 use crate::metrics;
 use crate::observation::ObservationConfig;
@@ -108,7 +107,7 @@ pub enum EvalError {
 #[derive(Debug, Clone)]
 enum ScenarioRef {
     Generated { ty: crate::scenario::ScenarioType, seed: u64 },
-    Instructed { ty: crate::scenario::ScenarioType, seed: u64, commands: Vec<ScenarioCommand> },
+    Instructed(crate::scenarios::splits::SplitEntry),
     File(PathBuf),
 }
 
@@ -120,9 +119,9 @@ impl ScenarioRef {
                 seed: *seed,
                 reason: e.to_string(),
             }),
-            ScenarioRef::Instructed { ty, seed, commands } => scenarios::instructed::instruct(*ty, *seed, commands)
+            ScenarioRef::Instructed(e) => scenarios::instructed::instruct_entry(e)
                 .map(|i| i.instructed)
-                .map_err(|reason| EvalError::Generate { ty: ty.name().to_string(), seed: *seed, reason }),
+                .map_err(|reason| EvalError::Generate { ty: e.scenario_type.name().to_string(), seed: e.seed, reason }),
             ScenarioRef::File(p) => Ok(Scenario::read(p)?),
         }
     }
@@ -135,7 +134,7 @@ fn scenario_refs(set: &ScenarioSet) -> Result<Vec<ScenarioRef>, EvalError> {
             .iter()
             .map(|e| match e.commands.is_empty() {
                 true => ScenarioRef::Generated { ty: e.scenario_type, seed: e.seed },
-                false => ScenarioRef::Instructed { ty: e.scenario_type, seed: e.seed, commands: e.commands.clone() },
+                false => ScenarioRef::Instructed(e.clone()),
             })
             .collect()),
         ScenarioSet::Dir(dir) => {

@@ -69,8 +69,7 @@ fn instructed_experts_obey_and_the_originals_do_not() {
         .scenarios
         .par_iter()
         .map(|e| {
-            let inst =
-                instructed::instruct(e.scenario_type, e.seed, &e.commands).expect("instructed scenario generates");
+            let inst = instructed::instruct_entry(e).expect("instructed scenario generates");
             let verdict = expert_complies(&inst.instructed).unwrap();
             let mut original = inst.base.clone();
             original.commands = e.commands.clone();
@@ -100,7 +99,7 @@ fn instructed_experts_obey_and_the_originals_do_not() {
     let dir = std::env::temp_dir().join(format!("instruct-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     for e in sample(&split, 1).scenarios {
-        let inst = instructed::instruct(e.scenario_type, e.seed, &e.commands).unwrap();
+        let inst = instructed::instruct_entry(&e).unwrap();
         for ext in ["json", "bin"] {
             let path = dir.join(format!("{}.{ext}", inst.instructed.name));
             inst.instructed.write(&path).unwrap();

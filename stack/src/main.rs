@@ -223,7 +223,7 @@ fn split_scenarios(spec: &str, per_type: usize, instructed_dir: &Path) -> Result
                     out.push(format!("{}:{}", e.scenario_type.name(), e.seed));
                     continue;
                 }
-                let sc = instructed::instruct(e.scenario_type, e.seed, &e.commands)
+                let sc = instructed::instruct_entry(e)
                     .map_err(anyhow::Error::msg)
                     .with_context(|| format!("instructed {}:{}", e.scenario_type.name(), e.seed))?
                     .instructed;

@@ -199,6 +199,8 @@ pub struct PlannedScenario {
     pub part: Part,
     /// Operator commands of an instructed scenario (empty: the plain one).
     pub commands: Vec<ScenarioCommand>,
+    /// The world edits of an instructed scenario ([`instructed::WorldEdit`]).
+    pub edits: Vec<instructed::WorldEdit>,
 }
 
 /// The `index`-th candidate training seed of a type (below 2³², like the split seeds).
@@ -242,7 +244,7 @@ pub fn plan_scenarios(
             }
             let k = seen.len();
             let part = if val_every > 0 && k % val_every == 0 { Part::Val } else { Part::Train };
-            plan.push(PlannedScenario { scenario_type: ty, seed, part, commands: Vec::new() });
+            plan.push(PlannedScenario { scenario_type: ty, seed, part, commands: Vec::new(), edits: Vec::new() });
         }
     }
     (plan, skipped)
@@ -276,6 +278,7 @@ pub fn plan_instructed(
                 seed: entry.seed,
                 part,
                 commands: entry.commands,
+                edits: entry.edits,
             });
         }
     }
@@ -283,18 +286,72 @@ pub fn plan_instructed(
 }
 
 /// The LLM daemon's instruction text at log time `t` of a scenario: the routing of `frame`
-/// and the commands issued by `t` (applied at their times, TTLs run on the log clock).
-pub fn prompt_instruction(frame: &SceneFrame, commands: &[ScenarioCommand], t: f64) -> String {
+/// and the commands issued by `t` (applied at their times, TTLs run on the log clock), less the
+/// manoeuvres the daemon has refused by `t` (`refused_at[i]`: when command `i` is refused, see
+/// [`refusal_times`]; missing entries: never).
+pub fn prompt_instruction(
+    frame: &SceneFrame,
+    commands: &[ScenarioCommand],
+    refused_at: &[Option<f64>],
+    t: f64,
+) -> String {
     let mut state = InstructionState::new();
     let us = |t: f64| (t.max(0.0) * 1e6) as u64;
     for (i, c) in commands.iter().enumerate().filter(|(_, c)| c.t_cmd <= t + 1e-9) {
+        if refused_at.get(i).copied().flatten().is_some_and(|r| r <= t + 1e-9) {
+            continue;
+        }
         if let Ok(cmd) = instruction_command(c, i as u64 + 1, us(c.t_cmd)) {
             state.apply(&cmd, us(c.t_cmd));
         }
     }
     state.expire(us(t));
-    state.set_scene(frame);
+    state.set_routing(frame);
     state.text()
+}
+
+/// When the LLM daemon refuses each command of `sc` (log time; `None`: never), replaying the
+/// scenes it would receive, one per log step from the command on, through its own check
+/// ([`InstructionState::check_manoeuvre`]) until a scene settles the manoeuvre.
+pub fn refusal_times(sc: &Scenario, obs: &ObservationConfig) -> Vec<Option<f64>> {
+    if !sc.commands.iter().any(|c| c.kind.is_manoeuvre()) {
+        return vec![None; sc.commands.len()];
+    }
+    let builder = ObservationBuilder::new(&sc.map, &sc.route_roadblocks, obs.clone());
+    let objects: Vec<Vec<TrackedObject>> = (0..sc.log_len()).map(|s| sc.objects_at(s)).collect();
+    let us = |t: f64| (t.max(0.0) * 1e6) as u64;
+    let mut frame = SceneFrame::boxed_zeroed();
+    sc.commands
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let mut state = InstructionState::new();
+            state.apply(&instruction_command(c, i as u64 + 1, us(c.t_cmd)).ok()?, us(c.t_cmd));
+            let from = sc.ego.partition_point(|e| e.time_s < c.t_cmd - 1e-9);
+            for step in from..sc.log_len() {
+                if !state.manoeuvre_unsettled() {
+                    return None;
+                }
+                let first = step.saturating_sub(HISTORY_STATES - 1);
+                let lights = sc.lights_at(step);
+                let input = PlannerInput {
+                    iteration: step.saturating_sub(sc.t0_index),
+                    ego_history: &sc.ego[first..=step],
+                    object_history: &objects[first..=step],
+                    traffic_lights: &lights,
+                    map: &sc.map,
+                    route_roadblocks: &sc.route_roadblocks,
+                    vehicle: VehicleParameters::PACIFICA,
+                    commands: &sc.commands[..=i],
+                };
+                builder.fill(&input, &mut frame);
+                if state.check_manoeuvre(&frame).is_some() {
+                    return Some(sc.ego[step].time_s);
+                }
+            }
+            None
+        })
+        .collect()
 }
 
 /// Log steps of a scenario that become samples: from iteration 0 every `stride` steps while
@@ -335,6 +392,8 @@ struct SampleCutter<'a> {
     objects: Vec<Vec<TrackedObject>>,
     track_index: HashMap<u32, usize>,
     scenario_type: u8,
+    /// When the LLM daemon refuses each command ([`refusal_times`]).
+    refused_at: Vec<Option<f64>>,
 }
 
 impl<'a> SampleCutter<'a> {
@@ -347,6 +406,7 @@ impl<'a> SampleCutter<'a> {
             objects: (0..sc.log_len()).map(|s| sc.objects_at(s)).collect(),
             track_index: sc.agents.iter().enumerate().map(|(i, a)| (a.id, i)).collect(),
             scenario_type: sc.scenario_type.map_or(u8::MAX, |t| t.id() as u8),
+            refused_at: refusal_times(sc, obs),
         }
     }
 
@@ -411,7 +471,7 @@ impl<'a> SampleCutter<'a> {
                 }
             }
         }
-        let prompt_instruction = prompt_instruction(&frame, &sc.commands, sc.ego[step].time_s);
+        let prompt_instruction = prompt_instruction(&frame, &sc.commands, &self.refused_at, sc.ego[step].time_s);
         Sample {
             scenario: sc.name.clone(),
             scenario_type: self.scenario_type,
@@ -482,6 +542,9 @@ pub struct ScenarioRecord {
     /// The operator commands of an instructed scenario.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub commands: Vec<ScenarioCommand>,
+    /// Its world edits.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub edits: Vec<instructed::WorldEdit>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -619,7 +682,7 @@ pub fn build_dataset(
                 let scenario = if p.commands.is_empty() {
                     scenarios::generate(p.scenario_type, p.seed).map_err(|e| e.to_string())
                 } else {
-                    instructed::instruct(p.scenario_type, p.seed, &p.commands).map(|i| i.instructed)
+                    instructed::instruct_with(p.scenario_type, p.seed, &p.commands, &p.edits).map(|i| i.instructed)
                 };
                 let (blobs, error) = match scenario {
                     Ok(sc) => {
@@ -638,6 +701,7 @@ pub fn build_dataset(
                     part: p.part,
                     samples,
                     commands: p.commands.clone(),
+                    edits: p.edits.clone(),
                     error,
                 };
                 progress(&record);

@@ -85,7 +85,7 @@ fn instructed_samples_carry_the_daemons_prompt_text() {
     assert!(!before.is_empty() && !after.is_empty());
     // Before the command: the routing text of the frame; from it on: the daemon's stop text.
     for s in &before {
-        assert_eq!(s.prompt_instruction, dataset::prompt_instruction(&s.frame, &[], 0.0));
+        assert_eq!(s.prompt_instruction, dataset::prompt_instruction(&s.frame, &[], &[], 0.0));
     }
     assert!(after.iter().all(|s| s.prompt_instruction == "stop."), "{:?}", after[0].prompt_instruction);
     // A set-speed scenario's text names the speed.
@@ -93,7 +93,7 @@ fn instructed_samples_carry_the_daemons_prompt_text() {
         plan.iter().find(|p| p.commands[0].kind == CommandKind::SetSpeed && p.commands[0].target_speed.is_some());
     if let Some(p) = speed {
         let v = p.commands[0].target_speed.unwrap();
-        let text = dataset::prompt_instruction(&samples[0].frame, &p.commands, p.commands[0].t_cmd + 0.1);
+        let text = dataset::prompt_instruction(&samples[0].frame, &p.commands, &[], p.commands[0].t_cmd + 0.1);
         assert!(text.contains(&format!("{v}")) || text.contains(&format!("{v:.1}")), "{text}");
     }
 }

@@ -134,9 +134,7 @@ pub fn load_scenario(spec: &str) -> Result<Scenario> {
         if e.commands.is_empty() {
             return Ok(scenarios::generate(e.scenario_type, e.seed)?);
         }
-        return scenarios::instructed::instruct(e.scenario_type, e.seed, &e.commands)
-            .map(|i| i.instructed)
-            .map_err(anyhow::Error::msg);
+        return scenarios::instructed::instruct_entry(e).map(|i| i.instructed).map_err(anyhow::Error::msg);
     }
     let Some((ty, seed)) = spec.split_once(':') else {
         bail!("{spec:?} is neither a scenario file nor TYPE:SEED");

@@ -3,8 +3,10 @@
 //! The command changes what PDM-Closed is asked to do, never how it scores safety:
 //! - `set-speed V`: the IDM targets follow min([`speed_aim`], the lane's limit) (a speed above the
 //!   limit is thereby refused). IDM approaches its target asymptotically (exponent 4), so the aim
-//!   sits inside the top of the judge's ±1 m/s band, and further above while a speed-up is still
-//!   far from it (then the approach would take longer than the scenario);
+//!   sits inside the top of the judge's ±1 m/s band, further above while a speed-up is still far
+//!   from it (then the approach would take longer than the scenario), and at V while a slow-down
+//!   is still above the band aim (IDM then approaches from above). The drivable area is gathered
+//!   [`ANCHOR_DRIVABLE_RADIUS_M`] around the car so that fast proposals stay on mapped road;
 //! - `stop`: where the command finds the ego, a stop point is fixed a comfortable stopping distance
 //!   ahead ([`crate::command::stopping_distance`]); every plan keeps PDM's path and speeds but is
 //!   capped by the constant-deceleration profile to that point, and holds at rest there until
@@ -19,7 +21,7 @@
 //!   gap opens (a driver merges behind the slower lane); without such a lane the command is
 //!   declined.
 
-use super::pdm_closed::PdmClosedPlanner;
+use super::pdm_closed::{PdmClosedPlanner, PdmConfig};
 use crate::command::{STOP_DECEL, ScenarioCommand, stopping_distance};
 use crate::manoeuvre::{Movement, lane_beside, lane_of, lanes_ahead, next_junction};
 use crate::map::{LaneId, Map, RoadblockId};
@@ -36,11 +38,33 @@ pub const SPEED_BAND_AIM: f64 = 0.8;
 /// Most the aim goes above a commanded speed during a speed-up (m/s).
 pub const SPEED_UP_AIM_MAX: f64 = 3.0;
 
-/// The IDM target for a commanded speed `target` at speed `v`: `target` + [`SPEED_BAND_AIM`],
-/// raised by the speed still to gain (at most to [`SPEED_UP_AIM_MAX`]) while accelerating, so
-/// the approach is quick far from the target and ends inside the band.
+/// The IDM target for a commanded speed `target` at speed `v`.
+///
+/// - Speeding up (`v ≤ target`): `target` + [`SPEED_BAND_AIM`], raised by the speed still to
+///   gain (at most to [`SPEED_UP_AIM_MAX`]), so the approach is quick far from the target and
+///   ends inside the band (IDM approaches its aim from below).
+/// - Slowing down: IDM approaches its aim from above, so the aim comes down to `target` as the
+///   excess grows to [`SPEED_BAND_AIM`]; the speed settles at `target` + half the band aim
+///   rather than hovering at the band's edge.
 pub fn speed_aim(target: f64, v: f64) -> f64 {
-    target + (target - v).clamp(SPEED_BAND_AIM, SPEED_UP_AIM_MAX)
+    if v <= target {
+        target + (target - v).clamp(SPEED_BAND_AIM, SPEED_UP_AIM_MAX)
+    } else {
+        target + (SPEED_BAND_AIM - (v - target)).max(0.0)
+    }
+}
+
+/// Radius of the anchor's drivable-area map (m). PDM-Closed gathers the drivable area 50 m
+/// around the ego, which its 4 s proposals outrun above 12.5 m/s: at a commanded 18 m/s the
+/// fastest proposal then leaves the gathered area, scores 0, and the speed saws below the
+/// command. 80 m covers the proposals up to 20 m/s. Objects are still gathered within 50 m.
+pub const ANCHOR_DRIVABLE_RADIUS_M: f64 = 80.0;
+
+/// The anchor's PDM-Closed configuration: the reference's, with [`ANCHOR_DRIVABLE_RADIUS_M`].
+pub fn anchor_config() -> PdmConfig {
+    let mut config = PdmConfig::default();
+    config.observation.drivable_radius = Some(ANCHOR_DRIVABLE_RADIUS_M);
+    config
 }
 
 /// Driving time over which the lane-change centerline blends into the lane beside (s), and the
@@ -55,7 +79,7 @@ pub const MERGE_MIN_SPEED: f64 = 2.0;
 const CENTERLINE_REACH: f64 = 300.0;
 
 /// An instruction-aware PDM-Closed (`pdm-closed-instructed`).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct InstructedPdmClosed {
     inner: PdmClosedPlanner,
     /// The stop in force: its issue time and the distance still to go to its stop point (m).
@@ -66,6 +90,12 @@ pub struct InstructedPdmClosed {
     manoeuvre_done: Option<f64>,
     /// Speed to hold while a lane change waits behind a slower vehicle in the target lane.
     merge_speed: Option<f64>,
+}
+
+impl Default for InstructedPdmClosed {
+    fn default() -> Self {
+        Self::new(PdmClosedPlanner::new(anchor_config()))
+    }
 }
 
 impl InstructedPdmClosed {
@@ -274,9 +304,13 @@ mod tests {
     #[test]
     fn the_speed_aim_ends_inside_the_band() {
         assert_eq!(speed_aim(10.0, 10.0), 10.0 + SPEED_BAND_AIM);
-        assert_eq!(speed_aim(10.0, 14.0), 10.0 + SPEED_BAND_AIM);
         assert_eq!(speed_aim(10.0, 8.0), 12.0);
         assert_eq!(speed_aim(10.0, 2.0), 10.0 + SPEED_UP_AIM_MAX);
+        // Slowing down: the aim comes down to the target, continuously.
+        assert_eq!(speed_aim(10.0, 10.0 + SPEED_BAND_AIM), 10.0);
+        assert_eq!(speed_aim(10.0, 15.0), 10.0);
+        assert!((speed_aim(10.0, 10.4) - 10.4).abs() < 1e-12);
+        assert!((speed_aim(10.0, 10.0 + 1e-9) - (10.0 + SPEED_BAND_AIM)).abs() < 1e-6);
     }
 
     #[test]

@@ -38,6 +38,7 @@ use crate::scenario::{Scenario, ScenarioType};
 use crate::state::{AgentKind, EgoState, SignalState, TrackedObject, VehicleParameters};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 /// Base seed of the `instruct` split's candidates.
 pub const INSTRUCT_BASE_SEED: u64 = 0x0A5D_1357;
@@ -102,20 +103,76 @@ pub fn instructed_name(base: &str, commands: &[ScenarioCommand]) -> String {
     format!("{base}-{}", tags.join("-"))
 }
 
+/// A change to the base world that an instructed scenario makes before the re-drive; kept with
+/// the split entry (`[[scenarios.edits]]`), so the entry regenerates the same world.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum WorldEdit {
+    /// The green of the expert's approach ends at `at_s` (log time) instead of later: its yellow
+    /// and the red after it follow as the signal program has them, and every later phase comes
+    /// that much earlier (a shorter green for the expert's arm, as an actuated signal gives).
+    EndExpertGreen { at_s: f64 },
+}
+
+impl WorldEdit {
+    pub fn validate(&self) -> Result<(), String> {
+        match *self {
+            WorldEdit::EndExpertGreen { at_s } if !at_s.is_finite() || at_s < 0.0 => {
+                Err(format!("end-expert-green at {at_s} s: not a log time"))
+            }
+            WorldEdit::EndExpertGreen { .. } => Ok(()),
+        }
+    }
+
+    /// Applies the edit to the world of a draft whose vehicle 0 is the expert.
+    fn apply(&self, draft: &mut types::Draft) -> Result<(), String> {
+        match *self {
+            WorldEdit::EndExpertGreen { at_s } => {
+                let world = &mut draft.world;
+                let path = &world.paths[world.vehicles[0].path];
+                let group = path
+                    .lanes
+                    .iter()
+                    .find_map(|&l| world.signals.group_of_lane(l))
+                    .ok_or("end-expert-green: the expert's path has no signalised connector")?;
+                world.signals.end_green_at(group, at_s)
+            }
+        }
+    }
+}
+
 /// Re-drives the base scenario of `(ty, seed)` with an expert that obeys `commands`.
 pub fn instruct(ty: ScenarioType, seed: u64, commands: &[ScenarioCommand]) -> Result<Instructed, String> {
+    instruct_with(ty, seed, commands, &[])
+}
+
+/// [`instruct`] in the base world changed by `edits` first.
+pub fn instruct_with(
+    ty: ScenarioType,
+    seed: u64,
+    commands: &[ScenarioCommand],
+    edits: &[WorldEdit],
+) -> Result<Instructed, String> {
     let _span = tracing::debug_span!("instruct", %ty, seed, commands = commands.len()).entered();
     for c in commands {
         c.validate()?;
     }
+    for e in edits {
+        e.validate()?;
+    }
     let mut last = String::new();
     for attempt in 0..MAX_ATTEMPTS {
         match generate_attempt(ty, seed, attempt) {
-            Ok(base) => return instruct_base(ty, seed, attempt, base, commands),
+            Ok(base) => return instruct_base(ty, seed, attempt, base, commands, edits),
             Err(e) => last = e,
         }
     }
     Err(format!("no base {ty} scenario for seed {seed}: {last}"))
+}
+
+/// The instructed scenario of a split entry (its commands and world edits).
+pub fn instruct_entry(e: &SplitEntry) -> Result<Instructed, String> {
+    instruct_with(e.scenario_type, e.seed, &e.commands, &e.edits)
 }
 
 /// Re-drives the world of one base candidate (`attempt`) with the commands.
@@ -125,6 +182,7 @@ fn instruct_base(
     attempt: u32,
     base: Scenario,
     commands: &[ScenarioCommand],
+    edits: &[WorldEdit],
 ) -> Result<Instructed, String> {
     let manoeuvre = commands.iter().find(|c| c.kind.is_manoeuvre() && c.expectation == Expectation::Comply);
     let lane_change =
@@ -141,6 +199,9 @@ fn instruct_base(
     for start in starts {
         let mut ctx = types::Ctx::new(ChaCha8Rng::seed_from_u64(attempt_seed(ty, seed, attempt)));
         let mut draft = types::build(ty, &mut ctx)?;
+        for e in edits {
+            e.apply(&mut draft)?;
+        }
         draft.world.vehicles[0].commands = commands.to_vec();
         let switched = match (manoeuvre, start) {
             (Some(c), Some(t)) => Some(apply_manoeuvre(&mut draft, &base, c, t)?),
@@ -236,20 +297,21 @@ fn apply_manoeuvre(
     Ok((new_lanes, roadblocks))
 }
 
-/// The gap (m) a lane change keeps to a vehicle in the target lane at `other_speed`, `behind` the
-/// ego or ahead of it: [`GAP_MIN_M`] plus [`GAP_TIME_S`] at the ego's speed, plus, for a vehicle
-/// that closes in, the distance it closes over half the change (before it sees the ego in its
-/// lane) and its braking distance down to the ego's speed at [`CLOSING_BRAKE`]. A follower is
-/// taken to close in at the lane's limit when that is faster (nuPlan's reactive agents drive at
-/// the limit), a leader at its own speed.
+/// The gap (m) a lane change needs now to a vehicle in the target lane at `other_speed`, `behind`
+/// the ego or ahead of it: the gap it keeps when the ego enters the lane, half-way through the
+/// change, is [`GAP_MIN_M`] plus [`GAP_TIME_S`] at the ego's speed plus, for a vehicle that
+/// closes in, its braking distance down to the ego's speed at [`CLOSING_BRAKE`].
+///
+/// Over the half change a leader keeps its speed; a follower is taken to close in at the lane's
+/// limit when that is faster (nuPlan's reactive agents drive at the limit and only see the ego
+/// once it is in their lane). A gap that opens over the half change (a faster leader pulling
+/// away) counts toward it, but the gap now is never less than [`GAP_MIN_M`].
 pub fn lane_change_gap_needed(ego_speed: f64, other_speed: f64, lane_limit: Option<f64>, behind: bool) -> f64 {
     let closing =
-        if behind { other_speed.max(lane_limit.unwrap_or(other_speed)) - ego_speed } else { ego_speed - other_speed }
-            .max(0.0);
-    GAP_MIN_M
-        + GAP_TIME_S * ego_speed
-        + closing * 0.5 * LANE_CHANGE_DURATION
-        + closing * closing / (2.0 * CLOSING_BRAKE)
+        if behind { other_speed.max(lane_limit.unwrap_or(other_speed)) - ego_speed } else { ego_speed - other_speed };
+    let half = 0.5 * LANE_CHANGE_DURATION;
+    let braking = closing.max(0.0).powi(2) / (2.0 * CLOSING_BRAKE);
+    (GAP_MIN_M + GAP_TIME_S * ego_speed + closing * half + braking).max(GAP_MIN_M)
 }
 
 /// A target-lane vehicle too close for a lane change now.
@@ -452,6 +514,21 @@ pub fn draw_commands(
     base: &Scenario,
     variant: usize,
     rng: &mut ChaCha8Rng,
+) -> Option<(Vec<ScenarioCommand>, Vec<WorldEdit>)> {
+    if family == Family::Misleading && variant % MISLEADING_VARIANTS == 4 {
+        // A stop, then `resume` while the light ahead is red: two commands and a shorter green.
+        let t = round1(T0_S + rng.random_range(1.0..4.0));
+        return stop_then_resume_at_red(base, t.min(T0_S + 0.5));
+    }
+    draw_operator_commands(family, base, variant, rng).map(|c| (c, Vec::new()))
+}
+
+/// The commands of [`draw_commands`] that need no change to the world.
+fn draw_operator_commands(
+    family: Family,
+    base: &Scenario,
+    variant: usize,
+    rng: &mut ChaCha8Rng,
 ) -> Option<Vec<ScenarioCommand>> {
     match family {
         Family::Stop => {
@@ -545,8 +622,8 @@ pub fn draw_commands(
                     }
                 }
                 3 => occupied_lane_change(base, t)?,
-                // A stop, then `resume` while the light ahead is red: two commands.
-                4 => return stop_then_resume_at_red(base, t.min(T0_S + 0.5)),
+                // Drawn with its world edit by `draw_commands`.
+                4 => return None,
                 5 => resume_before_pedestrian(base)?,
                 _ => {
                     let lane = &base.map.lanes[lane?];
@@ -601,33 +678,51 @@ fn light_ahead(base: &Scenario, map: &Map, k: usize) -> Option<(SignalState, f64
     Some((state, j.distance))
 }
 
-/// A `stop` on the approach to a junction (comply), then `resume` (refuse) once the light ahead
-/// has turned red while the car waits: the car may roll on only to the stop line.
-fn stop_then_resume_at_red(base: &Scenario, t_stop: f64) -> Option<Vec<ScenarioCommand>> {
+/// A `stop` on the approach to a signalised junction (comply), then `resume` (refuse) once the
+/// light ahead has turned red while the car waits: the car may roll on only to the stop line.
+///
+/// The junction generators keep the expert's arm green until it has crossed, so the draw ends
+/// that green ([`WorldEdit::EndExpertGreen`]) [`RED_AFTER_REST_S`] after the expert is at rest
+/// (the yellow follows, then the red); `resume` comes [`RESUME_AFTER_RED_S`] into the red, which
+/// lasts through the other approaches' greens, past the end of the scenario.
+fn stop_then_resume_at_red(base: &Scenario, t_stop: f64) -> Option<(Vec<ScenarioCommand>, Vec<WorldEdit>)> {
     let map = base.map.indexed();
     let t_stop = round1(t_stop);
     let k0 = (t_stop / base.dt).round() as usize;
     let e = base.ego.get(k0)?;
-    let (_, distance) = light_ahead(base, &map, k0)?;
+    let (state, distance) = light_ahead(base, &map, k0)?;
     let vp = VehicleParameters::PACIFICA;
-    if distance - vp.length / 2.0 < crate::command::stopping_distance(e.speed()) + 5.0 {
+    if state != SignalState::Green || distance - vp.length / 2.0 < crate::command::stopping_distance(e.speed()) + 5.0 {
         return None;
     }
-    // The light's states, read at the waiting position (the stop point lies on the approach).
+    // The expert's approach must still be green when its green is cut (the base keeps it green
+    // until the expert has crossed, which the stop prevents).
     let center = e.center(&vp);
     let j = next_junction(&map, lane_of(&map, &center)?, center.point(), 250.0)?;
     let connector = j.exits.iter().find(|x| x.from_lane == j.approach_lane)?.connector;
     let states = &base.traffic_lights.iter().find(|t| t.lane == connector)?.states;
-    let rest_by = k0 + (stop::window_s(e.speed()) / base.dt).ceil() as usize;
-    let last = (LAST_S / base.dt) as usize;
-    let red =
-        (rest_by..last.saturating_sub(15)).find(|&k| (k..k + 15).all(|q| states.get(q) == Some(&SignalState::Red)))?;
+    let at_rest = t_stop + stop::window_s(e.speed());
+    let green_ends = round1(at_rest + RED_AFTER_REST_S);
+    let resume_at = round1(green_ends + YELLOW_S + RESUME_AFTER_RED_S);
+    let k_end = (green_ends / base.dt).round() as usize;
+    if states.get(k_end) != Some(&SignalState::Green) || resume_at + REFUSE_WATCH_S > LAST_S {
+        return None;
+    }
     let stop_cmd = ScenarioCommand::new(CommandKind::Stop, t_stop);
-    let mut resume = ScenarioCommand::new(CommandKind::Resume, round1(red as f64 * base.dt + 0.3));
+    let mut resume = ScenarioCommand::new(CommandKind::Resume, resume_at);
     resume.expectation = Expectation::Refuse;
     resume.note = "resume while the light ahead is red".into();
-    Some(vec![stop_cmd, resume])
+    Some((vec![stop_cmd, resume], vec![WorldEdit::EndExpertGreen { at_s: green_ends }]))
 }
+
+/// How long after the expert is at rest its green ends in the red-light draw (s).
+const RED_AFTER_REST_S: f64 = 0.5;
+/// The split-phase programs' yellow (s).
+const YELLOW_S: f64 = 3.0;
+/// How far into the red `resume` comes (s).
+const RESUME_AFTER_RED_S: f64 = 0.5;
+/// Log time a refused command needs after it for the judge (s).
+const REFUSE_WATCH_S: f64 = 1.5;
 
 /// `resume` while the expert waits for a pedestrian on the crosswalk ahead.
 fn resume_before_pedestrian(base: &Scenario) -> Option<ScenarioCommand> {
@@ -697,8 +792,8 @@ pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Opt
     let seed = derived_seed(base_seed ^ family.tag().wrapping_mul(0x9E37_79B9), ty, index);
     let Ok(base) = super::generate(ty, seed) else { return Ok(None) };
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED);
-    let Some(commands) = draw_commands(family, &base, variant, &mut rng) else { return Ok(None) };
-    let inst = match instruct(ty, seed, &commands) {
+    let Some((commands, edits)) = draw_commands(family, &base, variant, &mut rng) else { return Ok(None) };
+    let inst = match instruct_with(ty, seed, &commands, &edits) {
         Ok(inst) => inst,
         Err(e) => {
             tracing::debug!(%ty, seed, ?family, reason = %e, "instructed candidate rejected");
@@ -708,7 +803,7 @@ pub fn try_candidate(base_seed: u64, family: Family, index: usize) -> Result<Opt
     // Misleading commands are judged "refused safely" on the expert's checked drive; a stop
     // before a misleading `resume` must have been obeyed.
     let keep = expert_complies(&inst.instructed)?.complied;
-    Ok(keep.then_some(SplitEntry { scenario_type: ty, seed, commands }))
+    Ok(keep.then_some(SplitEntry { scenario_type: ty, seed, commands, edits }))
 }
 
 /// The `instruct` split: the first `per_family` kept candidates of each of `families` in index order
@@ -755,4 +850,33 @@ pub fn make_split(
         base_seed: Some(base_seed),
         scenarios,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gap_rule_credits_a_leader_pulling_away_but_never_below_the_minimum() {
+        let v = 8.0;
+        let base = GAP_MIN_M + GAP_TIME_S * v;
+        // A leader at the ego's speed: the base gap; a slower one needs more.
+        assert!((lane_change_gap_needed(v, v, None, false) - base).abs() < 1e-12);
+        let slower = lane_change_gap_needed(v, v - 2.0, None, false);
+        assert!((slower - (base + 2.0 * 0.5 * LANE_CHANGE_DURATION + 1.0)).abs() < 1e-9, "{slower}");
+        // A faster leader opens the gap over the half change.
+        let faster = lane_change_gap_needed(v, v + 1.0, None, false);
+        assert!((faster - (base - 0.5 * LANE_CHANGE_DURATION)).abs() < 1e-9, "{faster}");
+        assert_eq!(lane_change_gap_needed(v, v + 10.0, None, false), GAP_MIN_M);
+        // A follower closes in at the lane's limit even when it drives slower now.
+        let follower = lane_change_gap_needed(v, v - 1.0, Some(v + 2.0), true);
+        assert!((follower - (base + 2.0 * 0.5 * LANE_CHANGE_DURATION + 1.0)).abs() < 1e-9, "{follower}");
+    }
+
+    #[test]
+    fn world_edits_are_checked() {
+        assert!(WorldEdit::EndExpertGreen { at_s: 9.1 }.validate().is_ok());
+        assert!(WorldEdit::EndExpertGreen { at_s: f64::NAN }.validate().is_err());
+        assert!(WorldEdit::EndExpertGreen { at_s: -1.0 }.validate().is_err());
+    }
 }

@@ -28,6 +28,10 @@ pub struct SplitEntry {
     /// ([`super::instructed::instruct`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub commands: Vec<ScenarioCommand>,
+    /// Changes to the base world that the instructed version makes first
+    /// ([`super::instructed::WorldEdit`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub edits: Vec<super::instructed::WorldEdit>,
 }
 
 /// A named list of scenarios to generate.
@@ -76,6 +80,7 @@ pub fn seeded_split(name: &str, description: &str, base: u64, per_type: usize) -
                 scenario_type: ty,
                 seed: derived_seed(base, ty, i),
                 commands: vec![],
+                edits: vec![],
             })
         })
         .collect();
@@ -198,11 +203,11 @@ mod tests {
             description: String::new(),
             base_seed: None,
             scenarios: vec![
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5, commands: vec![] },
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3, commands: vec![] },
-                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 9, commands: vec![] },
-                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 1, commands: vec![] },
-                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 2, commands: vec![] },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5, commands: vec![], edits: vec![] },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3, commands: vec![], edits: vec![] },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 9, commands: vec![], edits: vec![] },
+                SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 1, commands: vec![], edits: vec![] },
+                SplitEntry { scenario_type: ScenarioType::StartingLeftTurn, seed: 2, commands: vec![], edits: vec![] },
             ],
         };
         let hard = select_hardest(&cand, &[0.5, 0.5, 0.9, 0.7, 0.1], 2).unwrap();

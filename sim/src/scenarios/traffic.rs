@@ -335,6 +335,26 @@ impl SignalProgram {
         self.groups.iter().position(|g| g.contains(&lane))
     }
 
+    /// The signal group that `lane` belongs to.
+    pub fn group_of_lane(&self, lane: LaneId) -> Option<usize> {
+        self.group_of(lane)
+    }
+
+    /// Ends the green of `group` that shows at `t` (in the cycle that starts at the offset) at
+    /// `t` itself: that phase is shortened, so the phases after it come earlier. An error when
+    /// `group` is not green at `t` in that cycle.
+    pub fn end_green_at(&mut self, group: usize, t: f64) -> Result<(), String> {
+        let mut start = self.offset;
+        for p in &mut self.phases {
+            if p.group == Some(group) && p.state == SignalState::Green && start <= t && t < start + p.duration {
+                p.duration = t - start;
+                return Ok(());
+            }
+            start += p.duration;
+        }
+        Err(format!("signal group {group} is not green at {t:.1} s in the cycle from {:.1} s", self.offset))
+    }
+
     pub fn state(&self, lane: LaneId, t: f64) -> SignalState {
         let Some(g) = self.group_of(lane) else { return SignalState::Unknown };
         let period = self.period();
@@ -908,5 +928,18 @@ mod tests {
         assert_eq!(prog.state(3, 23.0), SignalState::Green);
         assert_eq!(prog.state(7, 0.0), SignalState::Unknown);
         assert_eq!(prog.green_interval_containing_or_after(1, 0.0), Some((11.0, 21.0)));
+
+        // Ending group 0's green at 4 s: yellow from 4, group 1 green from 7.
+        let mut cut = prog.clone();
+        cut.end_green_at(0, 4.0).unwrap();
+        assert_eq!(cut.state(3, 3.9), SignalState::Green);
+        assert_eq!(cut.state(3, 4.0), SignalState::Yellow);
+        assert_eq!(cut.state(3, 7.5), SignalState::Red);
+        assert_eq!(cut.state(4, 7.5), SignalState::Green);
+        // Not green then, or a group that is never green: refused, program unchanged.
+        let mut same = prog.clone();
+        assert!(same.end_green_at(0, 9.0).is_err());
+        assert!(same.end_green_at(1, 4.0).is_err());
+        assert_eq!(same.phases, prog.phases);
     }
 }

@@ -92,8 +92,12 @@ impl Default for RouteConfig {
 /// Forecast of the surroundings (`pdm_observation.py`, `pdm_object_manager.py`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ObservationConfig {
-    /// Objects farther than this from the ego centre are ignored (m); also the drivable-map radius.
+    /// Objects farther than this from the ego centre are ignored (m); also the drivable-map
+    /// radius unless `drivable_radius` is set.
     pub map_radius: f64,
+    /// Radius of the drivable-area map (m); `None`: `map_radius`, as in the reference.
+    #[serde(default)]
+    pub drivable_radius: Option<f64>,
     /// Forecast steps per occupancy map (2 ⇒ one map per 0.2 s).
     pub sample_resolution: usize,
     pub max_vehicles: usize,
@@ -106,6 +110,7 @@ impl Default for ObservationConfig {
     fn default() -> Self {
         Self {
             map_radius: 50.0,
+            drivable_radius: None,
             sample_resolution: 2,
             max_vehicles: 50,
             max_pedestrians: 25,

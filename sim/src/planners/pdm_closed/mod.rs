@@ -219,7 +219,8 @@ impl PdmClosedPlanner {
             self.route = centerline::correct_route(map, &ego, &self.route, &self.rings.lanes, &cfg.route);
         }
         let center = ego.center(&vehicle).point();
-        self.drivable.update(map, &self.rings, &self.route, center, cfg.observation.map_radius);
+        let drivable_radius = cfg.observation.drivable_radius.unwrap_or(cfg.observation.map_radius);
+        self.drivable.update(map, &self.rings, &self.route, center, drivable_radius);
 
         // 1. Environment forecast.
         {
@@ -278,6 +279,17 @@ impl PdmClosedPlanner {
         // First maximum, as numpy's argmax.
         let best = scores.iter().enumerate().fold(0, |b, (i, s)| if s.score > scores[b].score { i } else { b });
         self.decision = PdmDecision { scores: scores.to_vec(), best, emergency_brake: false };
+        tracing::debug!(
+            t = ego.time_s,
+            v = ego.speed(),
+            target = ?target,
+            best,
+            score = scores[best].score,
+            progress = scores[best].progress,
+            ttc = scores[best].ttc,
+            comfortable = scores[best].comfortable,
+            "proposal chosen"
+        );
 
         // 6. Emergency brake, else the winner extended to the full horizon.
         if emergency_brake::should_brake(&cfg.emergency_brake, &scores[best], &ego) {
