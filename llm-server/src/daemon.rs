@@ -10,7 +10,7 @@
 //! new sample either way).
 
 use crate::engine::{EngineError, FeatureEngine};
-use crate::instructions::{Applied, InstructionState};
+use crate::instructions::{Applied, InstructionState, Refusal};
 use crate::schedule::{SceneStamp, ScheduleConfig, Scheduler, Trigger};
 use crate::stats::DaemonStats;
 use asyncdriver_protocol::FixedText;
@@ -139,7 +139,9 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
                     tracing::debug!(seq = frame.seq, "stale scene skipped");
                     return;
                 }
-                self.state.set_scene(frame);
+                if let Some(r) = self.state.set_scene(frame) {
+                    log_refusal(&r);
+                }
                 match &mut self.current {
                     Some(kept) => **kept = *frame,
                     None => self.current = Some(Box::new(*frame)),
@@ -178,9 +180,8 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
             changed = true;
         }
         // A new manoeuvre is checked against the newest scene at once, not only at the next one.
-        if let Some(frame) = self.current.as_deref()
-            && self.state.check_manoeuvre(frame).is_some()
-        {
+        if let Some(r) = self.current.as_deref().and_then(|frame| self.state.check_manoeuvre(frame)) {
+            log_refusal(&r);
             changed = true;
         }
         if changed {
@@ -286,6 +287,11 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
     pub fn node(&self) -> &Node<S> {
         &self.node
     }
+}
+
+/// A refused manoeuvre in the daemon's log (the operator's view of it).
+fn log_refusal(r: &Refusal) {
+    tracing::warn!(seq = r.seq, kind = r.kind.name(), reason = r.reason, "manoeuvre refused");
 }
 
 #[cfg(test)]

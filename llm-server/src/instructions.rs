@@ -75,6 +75,16 @@ pub enum Applied {
     Invalid,
 }
 
+/// A manoeuvre refused because the scene shows no such lane or exit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refusal {
+    /// Seq of the refused command.
+    pub seq: u64,
+    pub kind: InstructionKind,
+    /// Why, for the log.
+    pub reason: &'static str,
+}
+
 /// Counters of the instruction state (for `--stats-out`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct InstructionCounters {
@@ -137,15 +147,15 @@ impl InstructionState {
 
     /// Takes the routing instruction from `frame`'s reference path and checks a manoeuvre not
     /// yet settled against it ([`Self::check_manoeuvre`]).
-    pub fn set_scene(&mut self, frame: &SceneFrame) {
+    pub fn set_scene(&mut self, frame: &SceneFrame) -> Option<Refusal> {
         self.routing = routing::frame_instruction(frame);
-        self.check_manoeuvre(frame);
+        self.check_manoeuvre(frame)
     }
 
     /// Checks the manoeuvre in force against `frame` unless a scene already confirmed it;
-    /// refuses it (dropped, counted) when `frame` shows no such lane or exit. Returns the
-    /// reason of a refusal.
-    pub fn check_manoeuvre(&mut self, frame: &SceneFrame) -> Option<&'static str> {
+    /// refuses it (dropped, counted) when `frame` shows no such lane or exit, and returns what
+    /// was refused (the caller logs it).
+    pub fn check_manoeuvre(&mut self, frame: &SceneFrame) -> Option<Refusal> {
         let hold = self.manoeuvre.as_mut().filter(|h| !h.confirmed)?;
         let verdict = match hold.kind {
             InstructionKind::TurnLeft => feasibility::turn(frame, Movement::Left),
@@ -162,10 +172,10 @@ impl InstructionState {
             }
             Feasibility::Unknown => None,
             Feasibility::Infeasible(reason) => {
-                tracing::warn!(seq = hold.seq, kind = hold.kind.name(), reason, "manoeuvre refused");
+                let refusal = Refusal { seq: hold.seq, kind: hold.kind, reason };
                 self.manoeuvre = None;
                 self.counters.refused_infeasible += 1;
-                Some(reason)
+                Some(refusal)
             }
         }
     }
@@ -356,7 +366,8 @@ mod tests {
         let mut s = state();
         s.set_scene(&scene_with_lanes(true));
         s.apply(&cmd(1, 10, InstructionKind::LaneChangeRight, 0.0), 10 * S);
-        assert_eq!(s.check_manoeuvre(&scene_with_lanes(true)), Some("no lane to the right of the ego's lane"));
+        let refusal = s.check_manoeuvre(&scene_with_lanes(true)).expect("refused");
+        assert_eq!((refusal.seq, refusal.reason), (1, "no lane to the right of the ego's lane"));
         assert_eq!(s.text(), ROUTE);
         assert_eq!(s.counters().refused_infeasible, 1);
         // A lane that exists: confirmed once, then kept even where the lane beside ends.
