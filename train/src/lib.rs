@@ -18,3 +18,4 @@ pub mod fit;
 pub mod init;
 pub mod labels;
 pub mod optim;
+pub mod qa;

@@ -25,6 +25,32 @@ enum Command {
     Fit(FitArgs),
     /// Time training steps on a dataset (prints a table; nothing is saved).
     Bench(BenchArgs),
+    /// Generate Planning-QA pairs (JSON lines) from generated and instructed scenes and print
+    /// their distribution and the majority-class baseline.
+    Qa(QaArgs),
+}
+
+#[derive(clap::Args)]
+struct QaArgs {
+    /// Output file (JSON lines, one pair each).
+    #[arg(long)]
+    out: PathBuf,
+    /// Plain scenarios per type.
+    #[arg(long, default_value_t = 20)]
+    per_type: usize,
+    /// Instructed scenarios per command family.
+    #[arg(long, default_value_t = 10)]
+    instructed_per_family: usize,
+    /// One scene every K log steps.
+    #[arg(long, default_value_t = 10)]
+    stride: usize,
+    #[arg(long, default_value_t = DEFAULT_BASE_SEED)]
+    base_seed: u64,
+    #[arg(long, default_value_t = dataset::DEFAULT_INSTRUCTED_BASE_SEED)]
+    instructed_base_seed: u64,
+    /// Worker threads.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
 }
 
 #[derive(clap::Args)]
@@ -185,6 +211,7 @@ fn main() -> Result<()> {
         .init();
     match Cli::parse().command {
         Command::Dataset(a) => run_dataset(a),
+        Command::Qa(a) => run_qa(a),
         Command::Fit(a) => run_fit(a),
         Command::Bench(a) => run_bench(a),
     }
@@ -233,6 +260,58 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         manifest.val.samples,
         manifest.val.scenarios,
         manifest.excluded_skipped,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn run_qa(a: QaArgs) -> Result<()> {
+    use asyncdriver_train::qa;
+    use rayon::prelude::*;
+    use std::io::Write;
+    set_threads(a.jobs.max(1))?;
+    let started = Instant::now();
+    let plan = qa::plan(a.base_seed, a.per_type, a.instructed_base_seed, a.instructed_per_family)?;
+    let pb = ProgressBar::new(plan.len() as u64);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
+    let file = std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    let mut dist = qa::Distribution::default();
+    let (mut pairs, mut failed) = (0usize, 0usize);
+    // Chunks in plan order, so the file does not depend on the thread count.
+    for chunk in plan.chunks(4 * a.jobs.max(1)) {
+        let results: Vec<_> = chunk.par_iter().map(|p| (p, qa::scenario_pairs(p, a.stride))).collect();
+        for (p, r) in results {
+            pb.inc(1);
+            match r {
+                Ok(list) => {
+                    for pair in list {
+                        dist.add(&pair);
+                        serde_json::to_writer(&mut out, &pair)?;
+                        out.write_all(b"\n")?;
+                        pairs += 1;
+                    }
+                }
+                Err(e) => {
+                    failed += 1;
+                    pb.println(format!("{} seed {}: {e}", p.scenario_type, p.seed));
+                }
+            }
+        }
+    }
+    out.flush()?;
+    pb.finish_and_clear();
+    println!("{}", dist.table());
+    println!("majority-class baseline (share of the most frequent answer, all parts):");
+    for family in qa::QaFamily::ALL.into_iter().filter(|f| f.is_categorical()) {
+        if let Some((answer, share)) = dist.majority_share(family) {
+            println!("  {:<22} {:>5.1} %  ({answer})", family.name(), 100.0 * share);
+        }
+    }
+    println!(
+        "wrote {}: {pairs} pairs from {} scenarios ({failed} failed) in {:.1} s",
+        a.out.display(),
+        plan.len() - failed,
         started.elapsed().as_secs_f64()
     );
     Ok(())
