@@ -10,11 +10,11 @@
 //!
 //! | family | question gives | answer | kind |
 //! |---|---|---|---|
-//! | `waypoints-instruction` | 8 waypoints (0.5 s) | routing and velocity command | categorical |
-//! | `waypoints-control` | 8 waypoints | speed and acceleration now | numeric |
-//! | `instruction-waypoints` | speed and the instruction | 8 waypoints | numeric |
+//! | `waypoints-instruction` | 16 waypoints (0.5 s) | routing and velocity command | categorical |
+//! | `waypoints-control` | 16 waypoints | speed and acceleration now | numeric |
+//! | `instruction-waypoints` | speed and the instruction | 16 waypoints | numeric |
 //! | `instruction-control` | speed and the instruction | acceleration now, speed in 2 s | numeric |
-//! | `control-waypoints` | speed, acceleration, yaw rate, routing | 8 waypoints | numeric |
+//! | `control-waypoints` | speed, acceleration, yaw rate, routing | 16 waypoints | numeric |
 //! | `control-instruction` | speed, acceleration in 0.5 s | velocity command | categorical |
 //! | `light` | — | the light ahead: red, yellow, green, mixed, none | categorical |
 //! | `lead-vehicle` | — | `none`, or gap and speed of the vehicle ahead in the lane | numeric |
@@ -23,7 +23,7 @@
 //! | `command` | the operator's words | what the car must do now (up to [`COMMAND_WINDOW_S`] after it) | categorical |
 //!
 //! **Rules** (documented constants below): waypoints are the expert's rear-axle positions in
-//! the current ego frame every 0.5 s for 4 s, to 0.1 m. The routing command is the first turn of
+//! the current ego frame every 0.5 s for 8 s, to 0.1 m. The routing command is the first turn of
 //! the training label of the next 8 s ([`asyncdriver_protocol::routing::instruction_label_from_future`]),
 //! else `go straight`. The velocity command follows the Alignment Assistance label
 //! (fact sheet §1.4): `stop` when the expert is below [`STOP_SPEED`] 0.5 s ahead, else the sign
@@ -51,8 +51,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt;
 
-/// Waypoints in a question or answer: every [`WAYPOINT_STEP`] log steps (0.5 s) for 4 s.
-pub const WAYPOINTS: usize = 8;
+/// Waypoints in a question or answer: every [`WAYPOINT_STEP`] log steps (0.5 s) for 8 s, the
+/// span the routing command is read from (16 × 0.5 s, as the reference's re-planning prompt asks).
+pub const WAYPOINTS: usize = 16;
 pub const WAYPOINT_STEP: usize = 5;
 /// Below this speed (m/s) 0.5 s ahead the velocity command is `stop`.
 pub const STOP_SPEED: f64 = 0.3;
@@ -250,6 +251,9 @@ fn waypoint_text(points: &[[f64; 2]]) -> String {
     parts.join(", ")
 }
 
+/// The waypoints span exactly the future the planner dataset keeps, and the routing label reads.
+const _: () = assert!(WAYPOINTS * WAYPOINT_STEP == dataset::FUTURE_STEPS);
+
 /// The expert's facts at `step` (its future must reach 8 s further).
 fn facts(sc: &Scenario, step: usize) -> Facts {
     let now = sc.ego[step];
@@ -386,7 +390,7 @@ fn command_answer(c: &ScenarioCommand) -> String {
 }
 
 const WAYPOINT_INTRO: &str = "The ego car will pass these waypoints (x ahead, y left, meters, every 0.5 s):";
-const WAYPOINT_ASK: &str = "Where will the ego car be every 0.5 s for the next 4 s?";
+const WAYPOINT_ASK: &str = "Where will the ego car be every 0.5 s for the next 8 s?";
 
 /// The pairs of one scene: every family that applies there.
 pub fn scene_pairs(sc: &Scenario, plan: &PlannedScenario, step: usize) -> Vec<QaPair> {
