@@ -277,6 +277,7 @@ fn run_qa(a: QaArgs) -> Result<()> {
     let file = std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut out = std::io::BufWriter::new(file);
     let mut dist = qa::Distribution::default();
+    let (mut train, mut test) = (Vec::new(), Vec::new());
     let (mut pairs, mut failed) = (0usize, 0usize);
     // Chunks in plan order, so the file does not depend on the thread count.
     for chunk in plan.chunks(4 * a.jobs.max(1)) {
@@ -290,6 +291,11 @@ fn run_qa(a: QaArgs) -> Result<()> {
                         serde_json::to_writer(&mut out, &pair)?;
                         out.write_all(b"\n")?;
                         pairs += 1;
+                        match pair.part {
+                            qa::QaPart::Train => train.push(pair),
+                            qa::QaPart::Test => test.push(pair),
+                            qa::QaPart::Val => {}
+                        }
                     }
                 }
                 Err(e) => {
@@ -302,10 +308,12 @@ fn run_qa(a: QaArgs) -> Result<()> {
     out.flush()?;
     pb.finish_and_clear();
     println!("{}", dist.table());
-    println!("majority-class baseline (share of the most frequent answer, all parts):");
-    for family in qa::QaFamily::ALL.into_iter().filter(|f| f.is_categorical()) {
-        if let Some((answer, share)) = dist.majority_share(family) {
-            println!("  {:<22} {:>5.1} %  ({answer})", family.name(), 100.0 * share);
+    println!("majority-class baseline: each family answered with its most frequent training answer, scored on test");
+    let baseline = qa::majority_baseline(&train, &test);
+    for family in qa::QaFamily::ALL {
+        if let (Some(share), Some(&(_, n))) = (baseline.share(family), baseline.per_family.get(&family)) {
+            let most = dist.majority_share(family).map(|(a, _)| a).unwrap_or_default();
+            println!("  {:<22} {:>5.1} % of {n:>5}  (most frequent overall: {most})", family.name(), 100.0 * share);
         }
     }
     println!(

@@ -409,7 +409,7 @@ pub fn scene_pairs(sc: &Scenario, plan: &PlannedScenario, step: usize) -> Vec<Qa
         (
             QaFamily::WaypointsControl,
             format!("{WAYPOINT_INTRO} {wp}. What are its speed and acceleration now?"),
-            format!("speed {:.1} m/s, acceleration {:.1} m/s^2.", f.speed, f.accel),
+            format!("speed {:.1} m/s, acceleration {:.1} m/s².", f.speed, f.accel),
             vec![f.speed, f.accel],
         ),
         (
@@ -425,13 +425,13 @@ pub fn scene_pairs(sc: &Scenario, plan: &PlannedScenario, step: usize) -> Vec<Qa
                  speed in 2 s?",
                 f.speed
             ),
-            format!("acceleration {:.1} m/s^2, speed in 2 s {:.1} m/s.", f.accel, f.speed_in_2s),
+            format!("acceleration {:.1} m/s², then {:.1} m/s two seconds later.", f.accel, f.speed_in_2s),
             vec![f.accel, f.speed_in_2s],
         ),
         (
             QaFamily::ControlWaypoints,
             format!(
-                "The ego car drives at {:.1} m/s, acceleration {:.1} m/s^2, yaw rate {:.2} rad/s, and will {}. \
+                "The ego car drives at {:.1} m/s, acceleration {:.1} m/s², yaw rate {:.2} rad/s, and will {}. \
                  {WAYPOINT_ASK}",
                 f.speed, f.accel, f.yaw_rate, f.routing
             ),
@@ -441,7 +441,7 @@ pub fn scene_pairs(sc: &Scenario, plan: &PlannedScenario, step: usize) -> Vec<Qa
         (
             QaFamily::ControlInstruction,
             format!(
-                "The ego car drives at {:.1} m/s with acceleration {:.1} m/s^2. Which speed command does it follow?",
+                "The ego car drives at {:.1} m/s with acceleration {:.1} m/s². Which speed command does it follow?",
                 f.speed, f.accel
             ),
             format!("{}.", f.velocity),
@@ -598,6 +598,117 @@ impl Distribution {
     }
 }
 
+/// The numbers in a text, in order (`-0.4`, `12`, `3.5`; anything else separates them).
+pub fn numbers_in(text: &str) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut current = String::new();
+    let flush = |current: &mut String, out: &mut Vec<f64>| {
+        let t = current.trim_end_matches('.');
+        if t.chars().any(|c| c.is_ascii_digit())
+            && let Ok(v) = t.parse::<f64>()
+        {
+            out.push(v);
+        }
+        current.clear();
+    };
+    for c in text.chars() {
+        let starts_negative = c == '-' && current.is_empty();
+        if c.is_ascii_digit() || c == '.' && !current.is_empty() || starts_negative {
+            current.push(c);
+        } else {
+            flush(&mut current, &mut out);
+        }
+    }
+    flush(&mut current, &mut out);
+    out
+}
+
+/// A categorical answer as compared: lower case, words only.
+fn normalised(text: &str) -> String {
+    text.trim().trim_end_matches('.').to_lowercase().split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// Whether `answer` (a model's text) answers `pair` right: the same words for a categorical
+/// family; for a numeric one the same count of numbers within [`TOLERANCES`] (waypoints: mean
+/// distance), and for `lead-vehicle` `none` exactly when there is none.
+pub fn is_correct(pair: &QaPair, answer: &str) -> bool {
+    if pair.family.is_categorical() {
+        return normalised(answer) == normalised(&pair.answer);
+    }
+    let got = numbers_in(answer);
+    let want = &pair.numbers;
+    if pair.family == QaFamily::LeadVehicle && want.is_empty() {
+        return normalised(answer) == "none";
+    }
+    if got.len() != want.len() {
+        return false;
+    }
+    match pair.family {
+        QaFamily::InstructionWaypoints | QaFamily::ControlWaypoints => {
+            let n = want.len() / 2;
+            let ade = (0..n).map(|k| (got[2 * k] - want[2 * k]).hypot(got[2 * k + 1] - want[2 * k + 1])).sum::<f64>()
+                / n.max(1) as f64;
+            ade <= TOLERANCES.waypoints_ade
+        }
+        // speed, acceleration
+        QaFamily::WaypointsControl => {
+            (got[0] - want[0]).abs() <= TOLERANCES.speed && (got[1] - want[1]).abs() <= TOLERANCES.accel
+        }
+        // acceleration, speed in 2 s
+        QaFamily::InstructionControl => {
+            (got[0] - want[0]).abs() <= TOLERANCES.accel && (got[1] - want[1]).abs() <= TOLERANCES.speed
+        }
+        // gap, speed
+        QaFamily::LeadVehicle => {
+            (got[0] - want[0]).abs() <= TOLERANCES.gap && (got[1] - want[1]).abs() <= TOLERANCES.speed
+        }
+        _ => false,
+    }
+}
+
+/// Accuracy per family of a set of answers.
+#[derive(Debug, Default, Clone)]
+pub struct Accuracy {
+    /// `family → (right, asked)`.
+    pub per_family: BTreeMap<QaFamily, (usize, usize)>,
+}
+
+impl Accuracy {
+    pub fn add(&mut self, family: QaFamily, right: bool) {
+        let e = self.per_family.entry(family).or_default();
+        e.0 += usize::from(right);
+        e.1 += 1;
+    }
+
+    /// Share right in `family` (None when nothing was asked).
+    pub fn share(&self, family: QaFamily) -> Option<f64> {
+        self.per_family.get(&family).filter(|(_, n)| *n > 0).map(|&(r, n)| r as f64 / n as f64)
+    }
+}
+
+/// The majority-class baseline on `test`: every pair answered with the most frequent answer
+/// text of its family in `train`, scored by [`is_correct`] (for a numeric family that constant
+/// is, e.g., the standing car's waypoints, right within tolerance wherever the car stands).
+pub fn majority_baseline(train: &[QaPair], test: &[QaPair]) -> Accuracy {
+    let mut counts: BTreeMap<(QaFamily, String), usize> = BTreeMap::new();
+    for p in train {
+        *counts.entry((p.family, normalised(&p.answer))).or_default() += 1;
+    }
+    let mut best: BTreeMap<QaFamily, (usize, String)> = BTreeMap::new();
+    for ((f, a), n) in counts {
+        let e = best.entry(f).or_insert((0, String::new()));
+        if n > e.0 {
+            *e = (n, a);
+        }
+    }
+    let mut acc = Accuracy::default();
+    for p in test {
+        let guess = best.get(&p.family).map(|(_, a)| a.as_str()).unwrap_or("");
+        acc.add(p.family, is_correct(p, guess));
+    }
+    acc
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -611,6 +722,60 @@ mod tests {
         assert!((800..1200).contains(&n[&QaPart::Test]), "{n:?}");
         assert!((800..1200).contains(&n[&QaPart::Val]), "{n:?}");
         assert_eq!(qa_part(42), qa_part(42));
+    }
+
+    fn pair(family: QaFamily, answer: &str, numbers: Vec<f64>) -> QaPair {
+        QaPair {
+            scenario_type: ScenarioType::ChangingLane,
+            seed: 1,
+            commands: vec![],
+            edits: vec![],
+            log_step: 20,
+            part: QaPart::Test,
+            family,
+            question: String::new(),
+            answer: answer.into(),
+            numbers,
+        }
+    }
+
+    #[test]
+    fn numbers_are_read_from_text() {
+        assert_eq!(numbers_in("speed 7.3 m/s, acceleration -0.4 m/s²."), vec![7.3, -0.4]);
+        assert_eq!(numbers_in("(4.4, 0.0), (8.7, -1.25)."), vec![4.4, 0.0, 8.7, -1.25]);
+        assert_eq!(numbers_in("none."), Vec::<f64>::new());
+    }
+
+    #[test]
+    fn answers_are_scored_within_tolerance() {
+        let p = pair(QaFamily::Light, "red.", vec![]);
+        assert!(is_correct(&p, " Red "));
+        assert!(!is_correct(&p, "green."));
+        // Numbers: the exponent in "m/s²" is not an answer number, so compare only the answer's.
+        let c = pair(QaFamily::WaypointsControl, "speed 7.3 m/s, acceleration -0.4 m/s².", vec![7.3, -0.4]);
+        assert!(is_correct(&c, "speed 7.6 m/s, acceleration -0.1 m/s."));
+        assert!(!is_correct(&c, "speed 8.0 m/s, acceleration -0.4 m/s."));
+        let w = pair(QaFamily::ControlWaypoints, "", vec![1.0, 0.0, 2.0, 0.0]);
+        assert!(is_correct(&w, "(1.5, 0.0), (2.5, 0.5)"));
+        assert!(!is_correct(&w, "(3.0, 0.0), (4.0, 0.0)"));
+        assert!(!is_correct(&w, "(1.0, 0.0)"), "a point missing");
+        let none = pair(QaFamily::LeadVehicle, "none.", vec![]);
+        assert!(is_correct(&none, "none") && !is_correct(&none, "10.0 m ahead at 3.0 m/s."));
+        let lead = pair(QaFamily::LeadVehicle, "", vec![10.0, 3.0]);
+        assert!(is_correct(&lead, "11.5 m ahead at 3.2 m/s.") && !is_correct(&lead, "none."));
+    }
+
+    #[test]
+    fn the_majority_baseline_answers_the_most_frequent_training_answer() {
+        let train = vec![
+            pair(QaFamily::Pedestrian, "no.", vec![]),
+            pair(QaFamily::Pedestrian, "no.", vec![]),
+            pair(QaFamily::Pedestrian, "yes.", vec![]),
+        ];
+        let test = vec![pair(QaFamily::Pedestrian, "no.", vec![]), pair(QaFamily::Pedestrian, "yes.", vec![])];
+        let acc = majority_baseline(&train, &test);
+        assert_eq!(acc.share(QaFamily::Pedestrian), Some(0.5));
+        assert_eq!(acc.share(QaFamily::Light), None);
     }
 
     #[test]

@@ -31,6 +31,13 @@ fn pairs_follow_the_rules_and_name_their_scene() {
     }
     assert!(pairs.iter().all(|p| p.family != QaFamily::Command), "no command in a plain scene");
     assert!(pairs.iter().all(|p| p.answer.ends_with('.') && p.part == qa::qa_part(11)));
+    // Every reference answer scores as right, and its numbers are the answer's own.
+    for p in &pairs {
+        assert!(qa::is_correct(p, &p.answer), "{p:?}");
+        if !p.family.is_categorical() {
+            assert_eq!(qa::numbers_in(&p.answer), p.numbers, "{p:?}");
+        }
+    }
     // Waypoint answers are the expert's positions every 0.5 s in its own frame.
     for p in pairs.iter().filter(|p| p.family == QaFamily::InstructionWaypoints) {
         let step = p.log_step as usize;
