@@ -14,6 +14,7 @@ mod config;
 pub mod elementwise;
 mod error;
 mod linear;
+pub mod lora;
 mod mlp;
 mod model;
 pub mod model_path;
@@ -33,4 +34,6 @@ pub use model::LlamaModel;
 pub use prefix::PrefixCache;
 pub use rope::RopeCache;
 pub use tokenizer::{ChatMessage, LlmTokenizer, chatml};
-pub use weights::{GgufWeights, SafetensorsWeights, TensorName, WeightMode, WeightSource, permute_qk_hf_to_gguf};
+pub use weights::{
+    GgufWeights, MemoryWeights, SafetensorsWeights, TensorName, WeightMode, WeightSource, permute_qk_hf_to_gguf,
+};

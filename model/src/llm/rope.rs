@@ -47,6 +47,19 @@ impl RopeCache {
         })
     }
 
+    /// `(cos, sin)` rows for positions `index_pos..index_pos + t`, each (t, head_dim / 2).
+    pub fn tables(&self, index_pos: usize, t: usize) -> Result<(Tensor, Tensor)> {
+        if index_pos + t > self.max_position {
+            return Err(LlmError::ContextOverflow { end: index_pos + t, max: self.max_position });
+        }
+        Ok((self.cos.narrow(0, index_pos, t)?, self.sin.narrow(0, index_pos, t)?))
+    }
+
+    /// The q/k layout the tables rotate.
+    pub fn variant(&self) -> RopeVariant {
+        self.variant
+    }
+
     /// Longest sequence the table covers.
     pub fn max_position(&self) -> usize {
         self.max_position

@@ -36,7 +36,7 @@ pub enum WeightMode {
 }
 
 /// Logical tensor names of the llama architecture; `usize` is the block index.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TensorName {
     TokenEmbedding,
     OutputNorm,
@@ -288,6 +288,60 @@ impl WeightSource for SafetensorsWeights {
             WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
             WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
             WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "safetensors" }),
+        }
+    }
+
+    fn dense_f32(&mut self, name: TensorName) -> Result<Tensor> {
+        Ok(self.get(name)?.to_dtype(DType::F32)?)
+    }
+}
+
+/// A checkpoint held in memory, by tensor name (tests, and weights with merged LoRA adapters).
+#[derive(Debug, Clone)]
+pub struct MemoryWeights {
+    tensors: std::collections::HashMap<TensorName, Tensor>,
+    rope: RopeVariant,
+}
+
+impl MemoryWeights {
+    /// An empty checkpoint whose q/k rows are stored for `rope`.
+    pub fn new(rope: RopeVariant) -> Self {
+        Self { tensors: std::collections::HashMap::new(), rope }
+    }
+
+    /// Adds or replaces one tensor.
+    pub fn insert(&mut self, name: TensorName, tensor: Tensor) {
+        self.tensors.insert(name, tensor);
+    }
+
+    fn get(&self, name: TensorName) -> Result<&Tensor> {
+        self.tensors.get(&name).ok_or_else(|| LlmError::MissingTensor { name: name.hf() })
+    }
+}
+
+impl WeightSource for MemoryWeights {
+    fn kind(&self) -> &'static str {
+        "memory"
+    }
+
+    fn rope(&self) -> RopeVariant {
+        self.rope
+    }
+
+    fn contains(&self, name: TensorName) -> bool {
+        self.tensors.contains_key(&name)
+    }
+
+    fn stored_shape(&self, name: TensorName) -> Result<Vec<usize>> {
+        Ok(self.get(name)?.dims().to_vec())
+    }
+
+    fn matrix(&mut self, name: TensorName, mode: WeightMode) -> Result<QMatMul> {
+        let t = self.get(name)?;
+        match mode {
+            WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
+            WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
+            WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "memory" }),
         }
     }
 

@@ -1,0 +1,449 @@
+//! A trainable llama forward with LoRA adapters (fact sheet §9: rank 8, α 32, on all seven
+//! projections q, k, v, o, gate, up, down).
+//!
+//! The daemons' forward ([`super::LlamaModel`]) runs fused custom kernels that have no
+//! gradients. This one is built from candle's primitive tensor ops only (matmul, exp, sums,
+//! narrow/cat), so candle's autograd reaches every LoRA factor and whatever feeds the input
+//! embeddings (the map adapter, when map tokens are spliced in):
+//!
+//! ```text
+//! y = x·Wᵀ + (α / r) · (x·Aᵀ)·Bᵀ        W (out, in) frozen f32, A (r, in), B (out, r) trained
+//! ```
+//!
+//! - The base weights are dense f32 constants, dequantized once from any [`WeightSource`].
+//! - B starts at zero, so a fresh adapter is the base model exactly. A starts uniform in
+//!   ±1/√in (PEFT's Kaiming-uniform bound), from a seed.
+//! - [`LoraLlama::merged_weights`] folds W + (α/r)·B·A into a [`MemoryWeights`] checkpoint that
+//!   [`super::LlamaModel::from_source`] loads. The inference path then gives the trained model's
+//!   features with its own fast kernels.
+//!
+//! No KV cache: training sequences are short prompts processed whole.
+
+use candle_core::quantized::QMatMul;
+use candle_core::{D, DType, Device, Tensor, Var};
+
+use super::config::{LlamaConfig, RopeVariant};
+use super::error::{LlmError, Result};
+use super::rope::RopeCache;
+use super::weights::{MemoryWeights, TensorName, WeightMode, WeightSource};
+
+/// Rank and scale of the adapters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoraConfig {
+    /// r.
+    pub rank: usize,
+    /// α; the update is scaled by α / r.
+    pub alpha: f64,
+    /// Seed of A's initial values.
+    pub seed: u64,
+}
+
+impl Default for LoraConfig {
+    fn default() -> Self {
+        Self { rank: 8, alpha: 32.0, seed: 7 }
+    }
+}
+
+/// One adapted projection.
+#[derive(Debug, Clone)]
+pub struct LoraLinear {
+    /// Wᵀ, (in, out), frozen.
+    w_t: Tensor,
+    /// A, (r, in).
+    a: Var,
+    /// B, (out, r).
+    b: Var,
+    scale: f64,
+}
+
+/// splitmix64: a small seeded generator for A's initial values (the model crate has no `rand`).
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl LoraLinear {
+    /// `w`: the frozen (out, in) weight; `stream`: the seed of this projection's A.
+    fn new(w: &Tensor, cfg: &LoraConfig, stream: u64) -> Result<Self> {
+        let (out, inp) = w.dims2()?;
+        let bound = 1.0 / (inp as f64).sqrt();
+        let mut state = cfg.seed ^ stream.wrapping_mul(0xD6E8_FEB8_6659_FD93);
+        let values: Vec<f32> = (0..cfg.rank * inp)
+            .map(|_| ((splitmix(&mut state) >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) * bound)
+            .map(|v| v as f32)
+            .collect();
+        let device = w.device();
+        Ok(Self {
+            w_t: w.t()?.contiguous()?,
+            a: Var::from_tensor(&Tensor::from_vec(values, (cfg.rank, inp), device)?)?,
+            b: Var::zeros((out, cfg.rank), DType::F32, device)?,
+            scale: cfg.alpha / cfg.rank as f64,
+        })
+    }
+
+    /// (b, t, in) → (b, t, out).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let base = x.broadcast_matmul(&self.w_t)?;
+        let update = x.broadcast_matmul(&self.a.as_tensor().t()?)?.broadcast_matmul(&self.b.as_tensor().t()?)?;
+        Ok((base + (update * self.scale)?)?)
+    }
+
+    /// W + (α/r)·B·A, (out, in).
+    pub fn merged(&self) -> Result<Tensor> {
+        let delta = (self.b.as_tensor().matmul(self.a.as_tensor())? * self.scale)?;
+        Ok((self.w_t.t()? + delta)?.contiguous()?)
+    }
+
+    /// A and B.
+    pub fn vars(&self) -> [&Var; 2] {
+        [&self.a, &self.b]
+    }
+}
+
+/// A block's tensor name for a layer index (`TensorName::Q`, …).
+type NameOf = fn(usize) -> TensorName;
+
+/// The seven adapted projections of one block.
+#[derive(Debug, Clone)]
+struct LoraBlock {
+    attn_norm: Tensor,
+    ffn_norm: Tensor,
+    q: LoraLinear,
+    k: LoraLinear,
+    v: LoraLinear,
+    o: LoraLinear,
+    gate: LoraLinear,
+    up: LoraLinear,
+    down: LoraLinear,
+}
+
+impl LoraBlock {
+    fn projections(&self) -> [(NameOf, &LoraLinear); 7] {
+        [
+            (TensorName::Q, &self.q),
+            (TensorName::K, &self.k),
+            (TensorName::V, &self.v),
+            (TensorName::O, &self.o),
+            (TensorName::Gate, &self.gate),
+            (TensorName::Up, &self.up),
+            (TensorName::Down, &self.down),
+        ]
+    }
+}
+
+/// RMSNorm from primitive ops: x / √(mean(x²) + ε) · w.
+fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> Result<Tensor> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    Ok(x.broadcast_div(&(ms + eps as f64)?.sqrt()?)?.broadcast_mul(w)?)
+}
+
+/// Softmax over the last axis from primitive ops (the row maximum is a constant shift).
+fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    let shifted = x.broadcast_sub(&x.max_keepdim(D::Minus1)?.detach())?;
+    let e = shifted.exp()?;
+    Ok(e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?)
+}
+
+/// x · sigmoid(x).
+fn silu(x: &Tensor) -> Result<Tensor> {
+    Ok((x / (x.neg()?.exp()? + 1.0)?)?)
+}
+
+/// Rope on (b, h, t, d) with (t, d/2) tables, in either q/k layout.
+fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor, variant: RopeVariant) -> Result<Tensor> {
+    let (b, h, t, d) = x.dims4()?;
+    let half = d / 2;
+    let (cos, sin) = (cos.reshape((1, 1, t, half))?, sin.reshape((1, 1, t, half))?);
+    Ok(match variant {
+        RopeVariant::RotateHalf => {
+            let (x1, x2) = (x.narrow(3, 0, half)?, x.narrow(3, half, half)?);
+            let r1 = (x1.broadcast_mul(&cos)? - x2.broadcast_mul(&sin)?)?;
+            let r2 = (x2.broadcast_mul(&cos)? + x1.broadcast_mul(&sin)?)?;
+            Tensor::cat(&[r1, r2], 3)?
+        }
+        RopeVariant::Interleaved => {
+            let pairs = x.reshape((b, h, t, half, 2))?;
+            let (even, odd) = (pairs.narrow(4, 0, 1)?.squeeze(4)?, pairs.narrow(4, 1, 1)?.squeeze(4)?);
+            let r_even = (even.broadcast_mul(&cos)? - odd.broadcast_mul(&sin)?)?;
+            let r_odd = (even.broadcast_mul(&sin)? + odd.broadcast_mul(&cos)?)?;
+            Tensor::stack(&[r_even, r_odd], 4)?.reshape((b, h, t, d))?
+        }
+    })
+}
+
+/// The llama forward with LoRA adapters (see the module docs).
+#[derive(Debug, Clone)]
+pub struct LoraLlama {
+    config: LlamaConfig,
+    /// (vocab, d), frozen.
+    embedding: Tensor,
+    /// (vocab, d) output head; the embedding table when tied.
+    head: Tensor,
+    tied_embeddings: bool,
+    blocks: Vec<LoraBlock>,
+    output_norm: Tensor,
+    rope: RopeCache,
+    lora: LoraConfig,
+    device: Device,
+}
+
+impl LoraLlama {
+    /// Loads the base weights from `source` (dequantized to f32) and gives every projection a
+    /// fresh adapter.
+    pub fn from_source(
+        source: &mut dyn WeightSource,
+        mut config: LlamaConfig,
+        lora: LoraConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        config.rope = source.rope();
+        config.validate()?;
+        if lora.rank == 0 {
+            return Err(LlmError::Unsupported("LoRA rank 0".into()));
+        }
+        let dense = |source: &mut dyn WeightSource, name: TensorName| -> Result<Tensor> {
+            let found = source.stored_shape(name)?;
+            let expected = name.shape(&config);
+            if found != expected {
+                return Err(LlmError::TensorShape { name: name.hf(), found, expected });
+            }
+            match source.matrix(name, WeightMode::F32)? {
+                QMatMul::Tensor(w) => Ok(w.to_device(device)?),
+                _ => Err(LlmError::Unsupported(format!("{} is not dense f32 after loading", name.hf()))),
+            }
+        };
+        let mut blocks = Vec::with_capacity(config.num_layers);
+        for l in 0..config.num_layers {
+            let stream = |k: u64| (l as u64) * 8 + k;
+            let adapt = |w: Tensor, k| LoraLinear::new(&w, &lora, stream(k));
+            blocks.push(LoraBlock {
+                attn_norm: source.dense_f32(TensorName::AttnNorm(l))?.to_device(device)?,
+                ffn_norm: source.dense_f32(TensorName::FfnNorm(l))?.to_device(device)?,
+                q: adapt(dense(source, TensorName::Q(l))?, 0)?,
+                k: adapt(dense(source, TensorName::K(l))?, 1)?,
+                v: adapt(dense(source, TensorName::V(l))?, 2)?,
+                o: adapt(dense(source, TensorName::O(l))?, 3)?,
+                gate: adapt(dense(source, TensorName::Gate(l))?, 4)?,
+                up: adapt(dense(source, TensorName::Up(l))?, 5)?,
+                down: adapt(dense(source, TensorName::Down(l))?, 6)?,
+            });
+        }
+        let embedding = source.dense_f32(TensorName::TokenEmbedding)?.to_device(device)?;
+        let tied_embeddings = !source.contains(TensorName::Output);
+        let head = if tied_embeddings { embedding.clone() } else { dense(source, TensorName::Output)? };
+        Ok(Self {
+            output_norm: source.dense_f32(TensorName::OutputNorm)?.to_device(device)?,
+            rope: RopeCache::new(&config, device)?,
+            config,
+            embedding,
+            head,
+            tied_embeddings,
+            blocks,
+            lora,
+            device: device.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &LlamaConfig {
+        &self.config
+    }
+
+    pub fn lora_config(&self) -> &LoraConfig {
+        &self.lora
+    }
+
+    /// One sequence of ids → embeddings (1, t, d).
+    pub fn embed_ids(&self, ids: &[u32]) -> Result<Tensor> {
+        let ids = Tensor::new(ids, &self.device)?;
+        Ok(self.embedding.index_select(&ids, 0)?.unsqueeze(0)?)
+    }
+
+    /// Post-norm hidden states (b, t, d) of a whole sequence of embeddings (b, t, d) from
+    /// position 0, with the causal mask.
+    pub fn forward_hidden(&self, embeds: &Tensor) -> Result<Tensor> {
+        let (b, t, d) = embeds.dims3()?;
+        if d != self.config.hidden_size || t == 0 {
+            return Err(LlmError::InputShape { found: embeds.dims().to_vec(), expected: "embeddings (b, t ≥ 1, d)" });
+        }
+        let c = &self.config;
+        let (cos, sin) = self.rope.tables(0, t)?;
+        let blocked = candle_transformers::utils::build_causal_mask(t, 0, &self.device)?;
+        let mask = blocked.where_cond(
+            &Tensor::full(f32::NEG_INFINITY, (t, t), &self.device)?,
+            &Tensor::zeros((t, t), DType::F32, &self.device)?,
+        )?;
+        let split = |y: Tensor, heads: usize| -> Result<Tensor> {
+            Ok(y.reshape((b, t, heads, c.head_dim))?.transpose(1, 2)?.contiguous()?)
+        };
+        let n_rep = c.num_heads / c.num_kv_heads;
+        let scale = 1.0 / (c.head_dim as f64).sqrt();
+        let mut x = embeds.to_dtype(DType::F32)?;
+        for block in &self.blocks {
+            let h = rms_norm(&x, &block.attn_norm, c.rms_norm_eps)?;
+            let q = rope(&split(block.q.forward(&h)?, c.num_heads)?, &cos, &sin, c.rope)?;
+            let k = rope(&split(block.k.forward(&h)?, c.num_kv_heads)?, &cos, &sin, c.rope)?;
+            let v = split(block.v.forward(&h)?, c.num_kv_heads)?;
+            let k = candle_transformers::utils::repeat_kv(k, n_rep)?;
+            let v = candle_transformers::utils::repeat_kv(v, n_rep)?;
+            let scores = (q.matmul(&k.t()?)? * scale)?.broadcast_add(&mask)?;
+            let attn = softmax_last(&scores)?.matmul(&v)?.transpose(1, 2)?.reshape((b, t, c.num_heads * c.head_dim))?;
+            x = (x + block.o.forward(&attn)?)?;
+            let h = rms_norm(&x, &block.ffn_norm, c.rms_norm_eps)?;
+            let hidden = (silu(&block.gate.forward(&h)?)? * block.up.forward(&h)?)?;
+            x = (x + block.down.forward(&hidden)?)?;
+        }
+        rms_norm(&x, &self.output_norm, c.rms_norm_eps)
+    }
+
+    /// Hidden states (b, t, d) → logits (b, t, vocab).
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        Ok(hidden.broadcast_matmul(&self.head.t()?)?)
+    }
+
+    /// Every trained variable (A and B of each projection of each block, in block order).
+    pub fn trainable(&self) -> Vec<Var> {
+        self.blocks.iter().flat_map(|b| b.projections().map(|(_, p)| p.vars().map(Var::clone))).flatten().collect()
+    }
+
+    /// The base checkpoint with every adapter merged, for [`super::LlamaModel::from_source`].
+    pub fn merged_weights(&self) -> Result<MemoryWeights> {
+        let mut out = MemoryWeights::new(self.config.rope);
+        out.insert(TensorName::TokenEmbedding, self.embedding.clone());
+        out.insert(TensorName::OutputNorm, self.output_norm.clone());
+        if !self.tied_embeddings {
+            out.insert(TensorName::Output, self.head.clone());
+        }
+        for (l, block) in self.blocks.iter().enumerate() {
+            out.insert(TensorName::AttnNorm(l), block.attn_norm.clone());
+            out.insert(TensorName::FfnNorm(l), block.ffn_norm.clone());
+            for (name, p) in block.projections() {
+                out.insert(name(l), p.merged()?);
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::llm::LlamaModel;
+
+    /// A small random checkpoint: 2 blocks, d 32, 4 heads over 2 kv heads, vocab 50.
+    fn tiny(rope: RopeVariant, tied: bool) -> (MemoryWeights, LlamaConfig) {
+        let config = LlamaConfig {
+            vocab_size: 50,
+            hidden_size: 32,
+            intermediate_size: 48,
+            num_layers: 2,
+            num_heads: 4,
+            num_kv_heads: 2,
+            head_dim: 8,
+            rope_theta: 10_000.0,
+            rms_norm_eps: 1e-5,
+            max_position: 64,
+            rope,
+        };
+        let mut state = 99u64;
+        let mut w = MemoryWeights::new(rope);
+        let mut names = vec![TensorName::TokenEmbedding, TensorName::OutputNorm];
+        if !tied {
+            names.push(TensorName::Output);
+        }
+        for l in 0..config.num_layers {
+            names.extend([
+                TensorName::AttnNorm(l),
+                TensorName::FfnNorm(l),
+                TensorName::Q(l),
+                TensorName::K(l),
+                TensorName::V(l),
+                TensorName::O(l),
+                TensorName::Gate(l),
+                TensorName::Up(l),
+                TensorName::Down(l),
+            ]);
+        }
+        for name in names {
+            let shape = name.shape(&config);
+            let n: usize = shape.iter().product();
+            let norm = shape.len() == 1;
+            let values: Vec<f32> = (0..n)
+                .map(|_| {
+                    let u = (splitmix(&mut state) >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0;
+                    if norm { 1.0 + 0.1 * u } else { 0.3 * u }
+                })
+                .collect();
+            w.insert(name, Tensor::from_vec(values, shape, &Device::Cpu).unwrap());
+        }
+        (w, config)
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    const IDS: [u32; 7] = [3, 17, 42, 8, 8, 29, 1];
+
+    #[test]
+    fn a_fresh_adapter_is_the_inference_model_in_both_rope_layouts() {
+        for (rope, tied) in [(RopeVariant::RotateHalf, true), (RopeVariant::Interleaved, false)] {
+            let (mut w, config) = tiny(rope, tied);
+            let lora = LoraLlama::from_source(&mut w, config.clone(), LoraConfig::default(), &Device::Cpu).unwrap();
+            let model = LlamaModel::from_source(&mut w, config, WeightMode::F32, &Device::Cpu).unwrap();
+            let embeds = model.embed_ids(&IDS).unwrap();
+            let want = model.forward_hidden(&embeds, 0, &mut model.new_cache()).unwrap();
+            let got = lora.forward_hidden(&lora.embed_ids(&IDS).unwrap()).unwrap();
+            assert!(max_abs_diff(&got, &want) < 1e-4, "{rope:?}: {}", max_abs_diff(&got, &want));
+            let logits = (lora.logits(&got).unwrap(), model.logits(&want).unwrap());
+            assert!(max_abs_diff(&logits.0, &logits.1) < 1e-3, "{rope:?} logits");
+        }
+    }
+
+    #[test]
+    fn gradients_reach_every_factor_and_merged_weights_give_the_same_forward() {
+        let (mut w, config) = tiny(RopeVariant::RotateHalf, true);
+        let lora = LoraLlama::from_source(&mut w, config.clone(), LoraConfig::default(), &Device::Cpu).unwrap();
+        let vars = lora.trainable();
+        assert_eq!(vars.len(), 2 * 7 * config.num_layers);
+        // One SGD step on a next-token loss moves B off zero.
+        let embeds = lora.embed_ids(&IDS[..6]).unwrap();
+        let logits = lora.logits(&lora.forward_hidden(&embeds).unwrap()).unwrap().squeeze(0).unwrap();
+        let target = Tensor::new(&IDS[1..], &Device::Cpu).unwrap();
+        let loss = candle_nn::loss::cross_entropy(&logits, &target).unwrap();
+        let grads = loss.backward().unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("no gradient for variable {i}"));
+            if i % 2 == 1 {
+                // dL/dB = (α/r)·(dL/dy)ᵀ·(x·Aᵀ) ≠ 0 even at B = 0.
+                assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "B {i}");
+            }
+            v.set(&(v.as_tensor() - (g * 0.5).unwrap()).unwrap()).unwrap();
+        }
+        let trained = lora.forward_hidden(&embeds).unwrap();
+        let mut merged = lora.merged_weights().unwrap();
+        let model = LlamaModel::from_source(&mut merged, config, WeightMode::F32, &Device::Cpu).unwrap();
+        let base = LlamaModel::from_source(&mut w, lora.config().clone(), WeightMode::F32, &Device::Cpu).unwrap();
+        let after = model.forward_hidden(&embeds, 0, &mut model.new_cache()).unwrap();
+        let before = base.forward_hidden(&embeds, 0, &mut base.new_cache()).unwrap();
+        assert!(max_abs_diff(&trained, &after) < 1e-4, "merged: {}", max_abs_diff(&trained, &after));
+        assert!(max_abs_diff(&trained, &before) > 1e-3, "the step changed nothing");
+        let loss_after = candle_nn::loss::cross_entropy(&lora.logits(&trained).unwrap().squeeze(0).unwrap(), &target)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(loss_after < loss.to_scalar::<f32>().unwrap(), "the step did not lower the loss");
+    }
+
+    #[test]
+    fn bad_checkpoints_are_refused() {
+        let (mut w, mut config) = tiny(RopeVariant::RotateHalf, true);
+        config.hidden_size = 40;
+        assert!(LoraLlama::from_source(&mut w, config, LoraConfig::default(), &Device::Cpu).is_err());
+        let (mut w, config) = tiny(RopeVariant::RotateHalf, true);
+        let zero = LoraConfig { rank: 0, ..LoraConfig::default() };
+        assert!(LoraLlama::from_source(&mut w, config, zero, &Device::Cpu).is_err());
+    }
+}

@@ -1,0 +1,28 @@
+//! The LoRA training forward on the real SmolLM2 GGUF: a fresh adapter gives the inference
+//! path's hidden states (both dequantized to f32). Needs the model (`scripts/fetch-model.sh`).
+
+use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
+use asyncdriver_model::llm::model_path::model_for_tests;
+use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlamaModel, TensorName, WeightMode, WeightSource};
+use candle_core::Device;
+
+#[test]
+fn a_fresh_adapter_on_smollm2_gives_the_inference_hidden_states() {
+    let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };
+    let device = Device::Cpu;
+    let mut source = GgufWeights::open(&path, &device).unwrap();
+    let vocab = source.stored_shape(TensorName::TokenEmbedding).unwrap()[0];
+    let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab).unwrap();
+    let lora = LoraLlama::from_source(&mut source, config, LoraConfig::default(), &device).unwrap();
+    let model = LlamaModel::from_gguf(&path, WeightMode::F32, &device).unwrap();
+    let ids = [1u32, 9690, 198, 2683, 359, 253, 15081, 2343, 30, 2, 198, 1];
+    let embeds = model.embed_ids(&ids).unwrap();
+    let want = model.forward_hidden(&embeds, 0, &mut model.new_cache()).unwrap();
+    let got = lora.forward_hidden(&lora.embed_ids(&ids).unwrap()).unwrap();
+    let diff =
+        (&got - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    println!("max |Δ| {diff:e} of max |h| {scale}");
+    assert!(diff <= 1e-3 * scale.max(1.0), "max |Δ| {diff} of {scale}");
+    assert_eq!(lora.trainable().len(), 2 * 7 * lora.config().num_layers);
+}
