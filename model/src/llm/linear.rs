@@ -256,10 +256,72 @@ impl CustomOp2 for BlockedMatmul {
     }
 }
 
+/// x·Wᵀ with W frozen, for training: the blocked product forward, and a backward that forms
+/// the input's gradient only (grad·W). candle's own matmul backward also forms the weight's
+/// gradient, a second product as large as the forward, wasted on a frozen weight.
+struct FrozenMatmul {
+    /// W, (out, in) contiguous: the right operand of grad·W.
+    w: Tensor,
+}
+
+impl CustomOp2 for FrozenMatmul {
+    fn name(&self) -> &'static str {
+        "frozen-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        BlockedMatmul.cpu_fwd(s1, l1, s2, l2)
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _wt: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let dx = grad.contiguous()?.apply_op2_no_bwd(&self.w, &BlockedMatmul)?;
+        Ok((Some(dx), None))
+    }
+}
+
+/// `x` (…, in) · Wᵀ with `wt` = Wᵀ (in, out) and `w` = W (out, in), both contiguous f32 on the
+/// CPU: gradients flow to `x` only ([`FrozenMatmul`]). Elsewhere, candle's matmul.
+pub(crate) fn frozen_projection(x: &Tensor, wt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let (x2, out_dims) = as_rows(x, wt.dim(1)?)?;
+    let y = if x.device().is_cpu() && x.dtype() == DType::F32 {
+        x2.apply_op2(wt, FrozenMatmul { w: w.clone() })?
+    } else {
+        x2.matmul(wt)?
+    };
+    Ok(y.reshape(out_dims)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, IndexOp};
+
+    #[test]
+    fn the_frozen_projection_has_candles_input_gradient_and_none_for_the_weight() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (70, 24), &dev).unwrap();
+        let x = candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 24), &dev).unwrap()).unwrap();
+        let wt = w.t().unwrap().contiguous().unwrap();
+        let y = frozen_projection(x.as_tensor(), &wt, &w).unwrap();
+        let expected = x.as_tensor().broadcast_matmul(&wt).unwrap();
+        assert!(max_diff(&y, &expected) < 1e-4);
+        let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let g_expected = expected.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, b) = (g.get(x.as_tensor()).unwrap(), g_expected.get(x.as_tensor()).unwrap());
+        assert!(max_diff(a, b) < 1e-3, "{}", max_diff(a, b));
+    }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()

@@ -10,7 +10,10 @@
 //! y = x·Wᵀ + (α / r) · (x·Aᵀ)·Bᵀ        W (out, in) frozen f32, A (r, in), B (out, r) trained
 //! ```
 //!
-//! - The base weights are dense f32 constants, dequantized once from any [`WeightSource`].
+//! - The base weights are dense f32 constants, dequantized once from any [`WeightSource`]. Their
+//!   products run the inference path's blocked kernel with a backward that forms only the
+//!   input's gradient (candle's matmul would also form the frozen weight's), at the cost of
+//!   holding W beside Wᵀ.
 //! - B starts at zero, so a fresh adapter is the base model exactly. A starts uniform in
 //!   ±1/√in (PEFT's Kaiming-uniform bound), from a seed.
 //! - [`LoraLlama::merged_weights`] folds W + (α/r)·B·A into a [`MemoryWeights`] checkpoint that
@@ -49,6 +52,8 @@ impl Default for LoraConfig {
 pub struct LoraLinear {
     /// Wᵀ, (in, out), frozen.
     w_t: Tensor,
+    /// W, (out, in), frozen: the backward's operand ([`super::linear::frozen_projection`]).
+    w: Tensor,
     /// A, (r, in).
     a: Var,
     /// B, (out, r).
@@ -78,6 +83,7 @@ impl LoraLinear {
         let device = w.device();
         Ok(Self {
             w_t: w.t()?.contiguous()?,
+            w: w.contiguous()?,
             a: Var::from_tensor(&Tensor::from_vec(values, (cfg.rank, inp), device)?)?,
             b: Var::zeros((out, cfg.rank), DType::F32, device)?,
             scale: cfg.alpha / cfg.rank as f64,
@@ -86,7 +92,7 @@ impl LoraLinear {
 
     /// (b, t, in) → (b, t, out).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let base = x.broadcast_matmul(&self.w_t)?;
+        let base = super::linear::frozen_projection(x, &self.w_t, &self.w)?;
         let update = x.broadcast_matmul(&self.a.as_tensor().t()?)?.broadcast_matmul(&self.b.as_tensor().t()?)?;
         Ok((base + (update * self.scale)?)?)
     }
