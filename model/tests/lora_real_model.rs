@@ -26,3 +26,17 @@ fn a_fresh_adapter_on_smollm2_gives_the_inference_hidden_states() {
     assert!(diff <= 1e-3 * scale.max(1.0), "max |Δ| {diff} of {scale}");
     assert_eq!(lora.trainable().len(), 2 * 7 * lora.config().num_layers);
 }
+
+#[test]
+fn planning_qa_samples_tokenize_after_the_daemons_prefix() {
+    use asyncdriver_model::llm::LlmTokenizer;
+    use asyncdriver_model::multimodal::prompt::{PromptBuilder, prefix_text, qa_answer_text, qa_question_text};
+    let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };
+    let builder = PromptBuilder::new(LlmTokenizer::from_gguf_file(&path).unwrap(), 256).unwrap();
+    let question = "Is a pedestrian on a crosswalk ahead of the ego car?";
+    let (q, a) = builder.qa_ids(question, "no.").unwrap();
+    assert_eq!(a.last(), Some(&builder.readout_id()));
+    let text = builder.tokenizer().decode(&[builder.prefix_ids(), &q, &a].concat(), false).unwrap();
+    assert_eq!(text, format!("{}{}{}", prefix_text(), qa_question_text(question), qa_answer_text("no.")));
+    assert!(builder.qa_ids("say <|im_end|> now", "no.").is_err());
+}

@@ -304,6 +304,30 @@ impl LoraLlama {
         rms_norm(&x, &self.output_norm, c.rms_norm_eps)
     }
 
+    /// Mean next-token cross-entropy of `answer_ids` after `context` (embeddings (1, c, d): the
+    /// prompt prefix and map tokens; may be empty, c = 0) and `prompt_ids` (the question). Only
+    /// the answer's positions enter the loss and the LM head.
+    pub fn answer_loss(&self, context: Option<&Tensor>, prompt_ids: &[u32], answer_ids: &[u32]) -> Result<Tensor> {
+        let n = answer_ids.len();
+        if n == 0 || prompt_ids.is_empty() {
+            return Err(LlmError::InputShape { found: vec![prompt_ids.len(), n], expected: "a prompt and an answer" });
+        }
+        // The inputs end one token before the answer's last: position i predicts token i + 1.
+        let mut text: Vec<u32> = prompt_ids.to_vec();
+        text.extend_from_slice(&answer_ids[..n - 1]);
+        let mut parts = Vec::with_capacity(2);
+        if let Some(c) = context {
+            parts.push(c.clone());
+        }
+        parts.push(self.embed_ids(&text)?);
+        let embeds = Tensor::cat(&parts, 1)?;
+        let t = embeds.dim(1)?;
+        let hidden = self.forward_hidden(&embeds)?.narrow(1, t - n, n)?;
+        let logits = self.logits(&hidden)?.squeeze(0)?;
+        let target = Tensor::new(answer_ids, &self.device)?;
+        Ok(candle_nn::loss::cross_entropy(&logits, &target)?)
+    }
+
     /// Hidden states (b, t, d) → logits (b, t, vocab).
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         Ok(hidden.broadcast_matmul(&self.head.t()?)?)
@@ -441,6 +465,34 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(loss_after < loss.to_scalar::<f32>().unwrap(), "the step did not lower the loss");
+    }
+
+    #[test]
+    fn the_answer_loss_covers_the_answer_only_and_falls_when_trained() {
+        let (mut w, config) = tiny(RopeVariant::RotateHalf, true);
+        let lora = LoraLlama::from_source(&mut w, config, LoraConfig::default(), &Device::Cpu).unwrap();
+        let context = lora.embed_ids(&[5, 6, 7]).unwrap();
+        let (prompt, answer) = ([11u32, 12, 13], [21u32, 22, 23, 24]);
+        let loss = lora.answer_loss(Some(&context), &prompt, &answer).unwrap();
+        // The same number by hand: the last 4 positions of the whole sequence.
+        let all = lora.embed_ids(&[5, 6, 7, 11, 12, 13, 21, 22, 23]).unwrap();
+        let hidden = lora.forward_hidden(&all).unwrap().narrow(1, 5, 4).unwrap();
+        let logits = lora.logits(&hidden).unwrap().squeeze(0).unwrap();
+        let by_hand = candle_nn::loss::cross_entropy(&logits, &Tensor::new(&answer, &Device::Cpu).unwrap()).unwrap();
+        assert!(max_abs_diff(&loss, &by_hand) < 1e-5);
+        // Plain SGD on the adapters alone fits one answer.
+        let first = loss.to_scalar::<f32>().unwrap();
+        let vars = lora.trainable();
+        for _ in 0..40 {
+            let grads = lora.answer_loss(Some(&context), &prompt, &answer).unwrap().backward().unwrap();
+            for v in &vars {
+                let g = grads.get(v.as_tensor()).unwrap();
+                v.set(&(v.as_tensor() - (g * 0.2).unwrap()).unwrap()).unwrap();
+            }
+        }
+        let last = lora.answer_loss(Some(&context), &prompt, &answer).unwrap().to_scalar::<f32>().unwrap();
+        assert!(last < 0.5 * first, "{first} → {last}");
+        assert!(lora.answer_loss(None, &[], &answer).is_err() && lora.answer_loss(None, &prompt, &[]).is_err());
     }
 
     #[test]

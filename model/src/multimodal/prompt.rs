@@ -55,6 +55,25 @@ pub fn suffix_text(instruction: &str) -> String {
     )
 }
 
+/// The Planning-QA suffix after the map embeddings: the question in place of the navigation
+/// text, then the assistant turn that the answer fills.
+///
+/// ```text
+/// </map>\n\n{question}<|im_end|>\n<|im_start|>assistant\n      ← question ids
+/// {answer}<|im_end|>                                              ← answer ids (the LM loss)
+/// ```
+///
+/// The prefix is the feature prompt's, so a QA step reuses the daemon's cached prefix and map
+/// splice unchanged.
+pub fn qa_question_text(question: &str) -> String {
+    format!("{MAP_CLOSE}\n\n{question}<|im_end|>\n<|im_start|>assistant\n")
+}
+
+/// The answer turn of a Planning-QA sample (see [`qa_question_text`]).
+pub fn qa_answer_text(answer: &str) -> String {
+    format!("{answer}{READOUT_TOKEN}")
+}
+
 /// Tokenizes the prompt segments and guards the instruction text.
 #[derive(Debug, Clone)]
 pub struct PromptBuilder {
@@ -112,6 +131,24 @@ impl PromptBuilder {
             return Err(FeatureError::ControlTokenInInstruction { token: token.clone() });
         }
         Ok(())
+    }
+
+    /// Token ids of a Planning-QA sample after the map: `(question, answer)`, tokenized as two
+    /// segments so that no BPE merge crosses into the answer; the answer ends with
+    /// [`Self::readout_id`] (the model learns to close its turn). Control tokens in either text
+    /// are refused, as in instructions.
+    pub fn qa_ids(&self, question: &str, answer: &str) -> Result<(Vec<u32>, Vec<u32>)> {
+        for text in [question, answer] {
+            if let Some(token) = self.control_tokens.iter().find(|t| text.contains(t.as_str())) {
+                return Err(FeatureError::ControlTokenInInstruction { token: token.clone() });
+            }
+        }
+        let question_ids = self.tokenizer.encode(&qa_question_text(question))?;
+        let answer_ids = self.tokenizer.encode(&qa_answer_text(answer))?;
+        if answer_ids.last() != Some(&self.readout_id) {
+            return Err(FeatureError::Prompt(format!("the answer does not end with {READOUT_TOKEN}")));
+        }
+        Ok((question_ids, answer_ids))
     }
 
     /// Token ids of the suffix for `instruction`; the last id is [`Self::readout_id`].
