@@ -10,7 +10,10 @@
 //! - [`init`]: a seeded variable initialiser, so that a run is reproducible from its seed.
 //! - [`optim`]: AdamW with exportable moments, gradient-norm clipping, the step schedule.
 //! - [`fit`]: the training loop, validation and resumable checkpoints.
+//! - [`qa`]: Planning-QA pairs about simulator scenes, their scorer and the majority baseline.
+//! - [`align`]: stage A of the LLM side, LoRA and map-side training on Planning-QA.
 
+pub mod align;
 pub mod augment;
 pub mod batch;
 pub mod dataset;

@@ -28,6 +28,39 @@ enum Command {
     /// Generate Planning-QA pairs (JSON lines) from generated and instructed scenes and print
     /// their distribution and the majority-class baseline.
     Qa(QaArgs),
+    /// Stage A: align the LLM (LoRA) and the map encoder and adapter on Planning-QA pairs, with
+    /// resumable checkpoints.
+    Align(AlignArgs),
+}
+
+#[derive(clap::Args)]
+struct AlignArgs {
+    /// Planning-QA pairs (`asyncdriver-train qa --out …`); the training part is used.
+    #[arg(long)]
+    qa: PathBuf,
+    /// Run directory (`latest/`, `train_log.jsonl`).
+    #[arg(long)]
+    out: PathBuf,
+    /// The LLM (GGUF); default: the fetched default model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Updates in total.
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    map_tokens: Option<usize>,
+    /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
+    #[arg(long)]
+    resume: bool,
+    /// CPU threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -212,6 +245,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Dataset(a) => run_dataset(a),
         Command::Qa(a) => run_qa(a),
+        Command::Align(a) => run_align(a),
         Command::Fit(a) => run_fit(a),
         Command::Bench(a) => run_bench(a),
     }
@@ -262,6 +296,92 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         manifest.excluded_skipped,
         started.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+fn run_align(a: AlignArgs) -> Result<()> {
+    use asyncdriver_train::align::{self, AlignSpec, Aligner};
+    use asyncdriver_train::qa::{QaPair, QaPart};
+    use std::io::{BufRead, Write};
+    set_threads(a.threads.max(1))?;
+    let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
+    let file = std::fs::File::open(&a.qa).with_context(|| format!("opening {}", a.qa.display()))?;
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let pair: QaPair =
+            serde_json::from_str(&line?).with_context(|| format!("{} line {}", a.qa.display(), i + 1))?;
+        match pair.part {
+            QaPart::Train => train.push(pair),
+            QaPart::Val => val.push(pair),
+            QaPart::Test => {}
+        }
+    }
+    if train.is_empty() {
+        bail!("{} has no training pairs", a.qa.display());
+    }
+    let latest = a.out.join("latest");
+    let mut aligner = if a.resume {
+        Aligner::resume(&model, &latest).with_context(|| format!("resuming from {}", latest.display()))?
+    } else {
+        let mut spec = AlignSpec::default();
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
+        }
+        set!(lr, checkpoint_every, seed, map_tokens);
+        Aligner::new(&model, spec)?
+    };
+    let steps = a.steps.unwrap_or(aligner.state().spec.steps);
+    let spec = aligner.state().spec.clone();
+    let groups = align::by_family(&train);
+    // A fixed validation probe: the first two pairs of every family.
+    let probe: Vec<&QaPair> = align::by_family(&val).values().flat_map(|v| v.iter().take(2).copied()).collect();
+    std::fs::create_dir_all(&a.out)?;
+    let log_path = a.out.join("train_log.jsonl");
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path)?;
+    println!(
+        "align: {} training pairs in {} families, {} validation probes; steps {}..{steps}, lr {}, map tokens {}, LoRA r {} α {}, {} thread(s)",
+        train.len(),
+        groups.len(),
+        probe.len(),
+        aligner.state().step,
+        spec.lr,
+        spec.map_tokens,
+        spec.lora_rank,
+        spec.lora_alpha,
+        a.threads
+    );
+    let pb = ProgressBar::new(steps);
+    pb.set_position(aligner.state().step);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps {elapsed} eta {eta} {msg}")?);
+    let validate = |aligner: &Aligner| -> Result<f64> {
+        let mut sum = 0.0;
+        for p in &probe {
+            sum += f64::from(aligner.loss(p)?.0.to_scalar::<f32>()?);
+        }
+        Ok(if probe.is_empty() { f64::NAN } else { sum / probe.len() as f64 })
+    };
+    while aligner.state().step < steps {
+        let step = aligner.state().step;
+        let Some(pair) = align::pair_for_step(&groups, spec.seed, step) else { bail!("no pairs") };
+        let entry = aligner.step(pair)?;
+        serde_json::to_writer(&mut log, &entry)?;
+        log.write_all(b"\n")?;
+        pb.set_position(entry.step);
+        pb.set_message(format!("loss ema {:.3}", aligner.state().loss_ema.unwrap_or(f64::NAN)));
+        if entry.step % spec.checkpoint_every == 0 || entry.step == steps {
+            aligner.save(&latest)?;
+            let val_loss = validate(&aligner)?;
+            pb.println(format!(
+                "step {}: loss ema {:.4}, validation loss {val_loss:.4} (checkpoint written)",
+                entry.step,
+                aligner.state().loss_ema.unwrap_or(f64::NAN)
+            ));
+            serde_json::to_writer(&mut log, &serde_json::json!({ "step": entry.step, "validation_loss": val_loss }))?;
+            log.write_all(b"\n")?;
+        }
+    }
+    pb.finish();
+    println!("align: {} steps done; checkpoint in {}", aligner.state().step, latest.display());
     Ok(())
 }
 

@@ -335,7 +335,55 @@ impl LoraLlama {
 
     /// Every trained variable (A and B of each projection of each block, in block order).
     pub fn trainable(&self) -> Vec<Var> {
-        self.blocks.iter().flat_map(|b| b.projections().map(|(_, p)| p.vars().map(Var::clone))).flatten().collect()
+        self.named_vars().into_iter().map(|(_, v)| v).collect()
+    }
+
+    /// The trained variables by name, `lora.{layer}.{projection}.{a|b}` (the projection by its
+    /// HF name: `q_proj`, …, `down_proj`), in block order.
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let mut out = Vec::with_capacity(self.blocks.len() * 14);
+        for (l, block) in self.blocks.iter().enumerate() {
+            for (name, p) in block.projections() {
+                let hf = name(l).hf();
+                let proj = hf.trim_end_matches(".weight").rsplit('.').next().unwrap_or("proj").to_string();
+                let [a, b] = p.vars();
+                out.push((format!("lora.{l}.{proj}.a"), a.clone()));
+                out.push((format!("lora.{l}.{proj}.b"), b.clone()));
+            }
+        }
+        out
+    }
+
+    /// Writes the adapters (A and B of every projection) to a safetensors file.
+    pub fn save_adapters(&self, path: &std::path::Path) -> Result<()> {
+        let tensors: std::collections::HashMap<String, Tensor> =
+            self.named_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+        Ok(candle_core::safetensors::save(&tensors, path)?)
+    }
+
+    /// Loads adapters written by [`Self::save_adapters`]: every variable must be there with its
+    /// shape, and nothing else.
+    pub fn load_adapters(&self, path: &std::path::Path) -> Result<()> {
+        let mut stored = candle_core::safetensors::load(path, &self.device)?;
+        let vars = self.named_vars();
+        for (name, var) in &vars {
+            let t = stored.remove(name).ok_or_else(|| LlmError::MissingTensor { name: name.clone() })?;
+            if t.dims() != var.dims() {
+                return Err(LlmError::TensorShape {
+                    name: name.clone(),
+                    found: t.dims().to_vec(),
+                    expected: var.dims().to_vec(),
+                });
+            }
+            var.set(&t.to_dtype(DType::F32)?)?;
+        }
+        if let Some(extra) = stored.keys().next() {
+            return Err(LlmError::Unsupported(format!(
+                "{} holds {extra}, which these adapters do not have",
+                path.display()
+            )));
+        }
+        Ok(())
     }
 
     /// The base checkpoint with every adapter merged, for [`super::LlamaModel::from_source`].
@@ -493,6 +541,37 @@ mod tests {
         let last = lora.answer_loss(Some(&context), &prompt, &answer).unwrap().to_scalar::<f32>().unwrap();
         assert!(last < 0.5 * first, "{first} → {last}");
         assert!(lora.answer_loss(None, &[], &answer).is_err() && lora.answer_loss(None, &prompt, &[]).is_err());
+    }
+
+    #[test]
+    fn adapters_round_trip_through_a_file_and_foreign_ones_are_refused() {
+        let (mut w, config) = tiny(RopeVariant::RotateHalf, true);
+        let a = LoraLlama::from_source(&mut w, config.clone(), LoraConfig::default(), &Device::Cpu).unwrap();
+        let b = LoraLlama::from_source(
+            &mut w,
+            config.clone(),
+            LoraConfig { seed: 8, ..LoraConfig::default() },
+            &Device::Cpu,
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lora.safetensors");
+        for v in a.trainable() {
+            v.set(&(v.as_tensor() + 0.25).unwrap()).unwrap();
+        }
+        a.save_adapters(&path).unwrap();
+        b.load_adapters(&path).unwrap();
+        for ((na, va), (nb, vb)) in a.named_vars().iter().zip(b.named_vars().iter()) {
+            assert_eq!(na, nb);
+            assert!(max_abs_diff(va.as_tensor(), vb.as_tensor()) == 0.0, "{na}");
+        }
+        assert!(a.named_vars()[0].0 == "lora.0.q_proj.a");
+        // Rank 4 adapters do not load into rank 8 ones.
+        let small =
+            LoraLlama::from_source(&mut w, config, LoraConfig { rank: 4, ..LoraConfig::default() }, &Device::Cpu)
+                .unwrap();
+        small.save_adapters(&path).unwrap();
+        assert!(b.load_adapters(&path).is_err());
     }
 
     #[test]
