@@ -5,9 +5,14 @@
 //! prompt prefix exactly as the feature pipeline splices them. The next-token loss covers the
 //! answer tokens only ([`LoraLlama::answer_loss`]).
 //!
-//! - **Trained:** the LoRA factors of the LLM, the map encoder and the map adapter, with AdamW.
-//! - **Not yet:** the feature adapter and the alignment heads, so the five Alignment Assistance
-//!   losses are not part of this stage yet.
+//! - **The Alignment Assistance heads** (fact sheet §1.4) read the hidden state of the daemon's
+//!   own feature prompt for the same scene: prefix, map tokens, and the navigation text the
+//!   daemon composes there ([`crate::dataset::prompt_instruction`]), read out at its last token.
+//!   Their five terms and the waypoint term enter the loss at [`ALIGNMENT_WEIGHT`] and
+//!   [`WAYPOINT_WEIGHT`] (the paper's weights in its fine-tuning stage). A scene with no lane
+//!   under the car has no adjacent-lane label and leaves the heads out of that step.
+//! - **Trained:** the LoRA factors of the LLM, the map encoder, the map adapter and the heads,
+//!   with AdamW. The feature adapter gets no gradient here: stage B trains it.
 //! - **Sampling:** the families in turn, so the skewed scene-grounded families are not drowned
 //!   by the six conversions. A pair is drawn at random within its family (seeded).
 //!
@@ -15,13 +20,17 @@
 //! feature pipeline's checkpoint format), `optimizer.safetensors` and `state.json`, plus
 //! `train_log.jsonl`, one line per step. `--resume` continues from `latest/`.
 
+use crate::labels::{RawAlignmentLabels, alignment_labels};
 use crate::optim::{AdamW, AdamWParams};
 use crate::qa::{QaFamily, QaPair};
-use asyncdriver_model::gameformer::SceneInputs;
+use asyncdriver_model::gameformer::{AlignmentHeads, AlignmentLabels, SceneInputs};
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlmTokenizer, TensorName, WeightSource};
+use asyncdriver_model::multimodal::adapters::Readout;
 use asyncdriver_model::multimodal::scene_tokens::SceneTokenizer;
 use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, PromptBuilder};
+use asyncdriver_sim::scenario::Scenario;
+use asyncdriver_sim::state::VehicleParameters;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
@@ -50,6 +59,11 @@ pub enum AlignError {
 }
 
 pub type Result<T, E = AlignError> = std::result::Result<T, E>;
+
+/// Weight of the five alignment terms in the loss.
+pub const ALIGNMENT_WEIGHT: f64 = 0.5;
+/// Weight of the heads' waypoint term.
+pub const WAYPOINT_WEIGHT: f64 = 0.5;
 
 /// The knobs of a run (stored in `state.json`; a resumed run keeps them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,7 +116,12 @@ pub struct AlignState {
 pub struct StepLog {
     pub step: u64,
     pub family: QaFamily,
+    /// Total loss.
     pub loss: f64,
+    /// The answer tokens' next-token loss.
+    pub lm_loss: f64,
+    /// The five alignment terms and the waypoint term (absent where the scene has no label).
+    pub heads_loss: Option<f64>,
     pub grad_norm: f64,
     pub answer_tokens: usize,
     pub map_tokens: usize,
@@ -114,6 +133,7 @@ pub struct Aligner {
     lora: LoraLlama,
     adapters: AdapterWeights,
     scene: SceneTokenizer,
+    readout: Readout,
     prompt: PromptBuilder,
     prefix_embeds: Tensor,
     optimizer: AdamW,
@@ -140,7 +160,8 @@ impl Aligner {
         let adapters = AdapterWeights::fresh(spec.seed, &features.map_encoder(), d, &device)?;
         // The scene modules over the variables themselves (not detached): gradients reach them.
         let vb = VarBuilder::from_varmap(adapters.vars(), DType::F32, &device);
-        let scene = SceneTokenizer::load(vb, &features.map_encoder(), d, spec.map_tokens)?;
+        let scene = SceneTokenizer::load(vb.clone(), &features.map_encoder(), d, spec.map_tokens)?;
+        let readout = Readout::load(vb, d)?;
         let prompt = PromptBuilder::new(LlmTokenizer::from_gguf_file(model_path)?, features.max_instruction_bytes)?;
         let prefix_embeds = lora.embed_ids(prompt.prefix_ids())?;
         // One optimizer over the LoRA factors and the adapters' variables.
@@ -162,6 +183,7 @@ impl Aligner {
             lora,
             adapters,
             scene,
+            readout,
             prompt,
             prefix_embeds,
             optimizer,
@@ -174,11 +196,9 @@ impl Aligner {
         &self.state
     }
 
-    /// The context embeddings of a pair: the prompt prefix, then its scene's map tokens.
-    fn context(&self, pair: &QaPair) -> Result<(Tensor, usize)> {
-        let sc = pair.scenario().map_err(AlignError::Scene)?;
-        let frame = pair.scene_frame(&sc);
-        let inputs = SceneInputs::from_frame(&frame, &self.device).map_err(|e| AlignError::Scene(e.to_string()))?;
+    /// The context embeddings of a scene: the prompt prefix, then its map tokens.
+    fn context(&self, frame: &asyncdriver_protocol::SceneFrame) -> Result<(Tensor, usize)> {
+        let inputs = SceneInputs::from_frame(frame, &self.device).map_err(|e| AlignError::Scene(e.to_string()))?;
         let map = self.scene.encode(&inputs)?;
         let k = map.kept.len();
         Ok(match map.embeddings {
@@ -187,17 +207,51 @@ impl Aligner {
         })
     }
 
-    /// The answer loss of one pair (no update).
+    /// The answer loss of one pair (no update): `(loss, answer tokens, map tokens)`.
     pub fn loss(&self, pair: &QaPair) -> Result<(Tensor, usize, usize)> {
-        let (context, map_tokens) = self.context(pair)?;
+        let sc = pair.scenario().map_err(AlignError::Scene)?;
+        let frame = pair.scene_frame(&sc);
+        let (context, map_tokens) = self.context(&frame)?;
         let (question, answer) = self.prompt.qa_ids(&pair.question, &pair.answer)?;
         Ok((self.lora.answer_loss(Some(&context), &question, &answer)?, answer.len(), map_tokens))
     }
 
-    /// One AdamW update on one pair.
+    /// The heads' loss on the daemon's feature prompt for the pair's scene, or `None` where the
+    /// scene has no adjacent-lane label.
+    fn heads_loss(
+        &self,
+        pair: &QaPair,
+        sc: &Scenario,
+        frame: &asyncdriver_protocol::SceneFrame,
+        context: &Tensor,
+    ) -> Result<Option<Tensor>> {
+        let step = pair.log_step as usize;
+        let raw = alignment_labels(sc, step, &VehicleParameters::PACIFICA);
+        let Some(labels) = label_tensors(&raw, sc, step, &self.device)? else { return Ok(None) };
+        let refused = crate::dataset::refusal_times(sc, &asyncdriver_sim::observation::ObservationConfig::training());
+        let text = crate::dataset::prompt_instruction(frame, &sc.commands, &refused, sc.ego[step].time_s);
+        let suffix = self.lora.embed_ids(&self.prompt.suffix_ids(&text)?)?;
+        let embeds = Tensor::cat(&[context, &suffix], 1)?;
+        let t = embeds.dim(1)?;
+        let hidden = self.lora.forward_hidden(&embeds)?.narrow(1, t - 1, 1)?.squeeze(1)?;
+        let out = self.readout.heads.forward_t(&hidden, true)?;
+        let losses = AlignmentHeads::loss(&out, &labels)?;
+        Ok(Some(((losses.alignment * ALIGNMENT_WEIGHT)? + (losses.waypoints * WAYPOINT_WEIGHT)?)?))
+    }
+
+    /// One AdamW update on one pair: its answer loss plus the heads' loss on its scene.
     pub fn step(&mut self, pair: &QaPair) -> Result<StepLog> {
         let started = std::time::Instant::now();
-        let (loss, answer_tokens, map_tokens) = self.loss(pair)?;
+        let sc = pair.scenario().map_err(AlignError::Scene)?;
+        let frame = pair.scene_frame(&sc);
+        let (context, map_tokens) = self.context(&frame)?;
+        let (question, answer) = self.prompt.qa_ids(&pair.question, &pair.answer)?;
+        let lm = self.lora.answer_loss(Some(&context), &question, &answer)?;
+        let heads = self.heads_loss(pair, &sc, &frame, &context)?;
+        let loss = match &heads {
+            Some(h) => (&lm + h)?,
+            None => lm.clone(),
+        };
         let grads = loss.backward()?;
         let grad_norm = self.optimizer.grad_norm(&grads)?;
         let scale = crate::optim::clip_factor(grad_norm, self.state.spec.max_grad_norm);
@@ -209,8 +263,10 @@ impl Aligner {
             step: self.state.step,
             family: pair.family,
             loss: value,
+            lm_loss: f64::from(lm.to_scalar::<f32>()?),
+            heads_loss: heads.map(|h| h.to_scalar::<f32>().map(f64::from)).transpose()?,
             grad_norm,
-            answer_tokens,
+            answer_tokens: answer.len(),
             map_tokens,
             seconds: started.elapsed().as_secs_f64(),
         })
@@ -274,4 +330,36 @@ pub fn by_family(pairs: &[QaPair]) -> BTreeMap<QaFamily, Vec<&QaPair>> {
         out.entry(p.family).or_default().push(p);
     }
     out
+}
+
+/// The heads' targets as tensors (batch 1): one-hot classes, the expert's 8 s future in the
+/// current ego frame; `None` without an adjacent-lane label.
+fn label_tensors(
+    raw: &RawAlignmentLabels,
+    sc: &Scenario,
+    step: usize,
+    device: &Device,
+) -> Result<Option<AlignmentLabels>> {
+    let Some([left, right]) = raw.adjacent_lanes else { return Ok(None) };
+    let one_hot = |k: u8, n: usize| -> Result<Tensor> {
+        let v: Vec<f32> = (0..n).map(|i| if i == k as usize { 1.0 } else { 0.0 }).collect();
+        Ok(Tensor::from_vec(v, (1, n), device)?)
+    };
+    let flag = |b: bool| if b { 1.0f32 } else { 0.0 };
+    let anchor = sc.ego[step].rear_axle;
+    let last = sc.ego.len() - 1;
+    let future: Vec<f32> = (1..=crate::dataset::FUTURE_STEPS)
+        .flat_map(|k| {
+            let p = anchor.to_local(&sc.ego[(step + k).min(last)].rear_axle);
+            [p.x as f32, p.y as f32]
+        })
+        .collect();
+    Ok(Some(AlignmentLabels {
+        ego_motion: Tensor::from_vec(raw.ego_motion.to_vec(), (1, 4), device)?,
+        adjacent_lanes: Tensor::from_vec(vec![flag(left), flag(right)], (1, 2), device)?,
+        acceleration: one_hot(raw.acceleration, 3)?,
+        lane_change: Tensor::from_vec(vec![flag(raw.lane_change)], (1, 1), device)?,
+        traffic_light: one_hot(raw.traffic_light, 4)?,
+        ego_future: Tensor::from_vec(future, (1, crate::dataset::FUTURE_STEPS, 2), device)?,
+    }))
 }

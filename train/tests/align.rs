@@ -1,5 +1,6 @@
-//! Stage A on the real SmolLM2 model: steps on one Planning-QA pair lower its answer loss, and a
-//! run resumes from its checkpoint where it stopped. Needs the model (`scripts/fetch-model.sh`).
+//! Stage A on the real SmolLM2 model: steps on one Planning-QA pair lower its answer loss, the
+//! heads' loss on the scene's feature prompt is part of each step, and a run resumes from its
+//! checkpoint where it stopped. Needs the model (`scripts/fetch-model.sh`).
 
 use asyncdriver_model::llm::model_path::model_for_tests;
 use asyncdriver_sim::scenario::ScenarioType;
@@ -25,6 +26,9 @@ fn alignment_steps_fit_a_pair_and_resume_from_the_checkpoint() {
     for _ in 0..4 {
         let log = aligner.step(pair).unwrap();
         assert!(log.loss.is_finite() && log.map_tokens > 0 && log.answer_tokens >= 2, "{log:?}");
+        // The heads read the daemon's feature prompt of the same scene (a lane is under the car).
+        let heads = log.heads_loss.expect("the heads' loss");
+        assert!(heads.is_finite() && (log.loss - log.lm_loss - heads).abs() < 1e-3, "{log:?}");
     }
     let after = aligner.loss(pair).unwrap().0.to_scalar::<f32>().unwrap();
     assert!(after < 0.5 * before, "answer loss {before} → {after}");
