@@ -8,9 +8,11 @@
 //! - **The Alignment Assistance heads** (fact sheet §1.4) read the hidden state of the daemon's
 //!   own feature prompt for the same scene: prefix, map tokens, and the navigation text the
 //!   daemon composes there ([`crate::dataset::prompt_instruction`]), read out at its last token.
-//!   Their five terms and the waypoint term enter the loss at [`ALIGNMENT_WEIGHT`] and
-//!   [`WAYPOINT_WEIGHT`] (the paper's weights in its fine-tuning stage). A scene with no lane
-//!   under the car has no adjacent-lane label and leaves the heads out of that step.
+//!   Their five terms enter the loss at `alignment_weight` (default 0.5, the paper's weight in
+//!   its fine-tuning stage) and the heads' own waypoint term at `waypoint_weight` (default 0:
+//!   an 8 s plan in metres outweighs the answer loss tenfold untrained, and the plan is stage
+//!   B's business). A scene with no lane under the car has no adjacent-lane label and leaves the
+//!   heads out of that step.
 //! - **Trained:** the LoRA factors of the LLM, the map encoder, the map adapter and the heads,
 //!   with AdamW. The feature adapter gets no gradient here: stage B trains it.
 //! - **Sampling:** the families in turn, so the skewed scene-grounded families are not drowned
@@ -60,11 +62,6 @@ pub enum AlignError {
 
 pub type Result<T, E = AlignError> = std::result::Result<T, E>;
 
-/// Weight of the five alignment terms in the loss.
-pub const ALIGNMENT_WEIGHT: f64 = 0.5;
-/// Weight of the heads' waypoint term.
-pub const WAYPOINT_WEIGHT: f64 = 0.5;
-
 /// The knobs of a run (stored in `state.json`; a resumed run keeps them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AlignSpec {
@@ -82,6 +79,16 @@ pub struct AlignSpec {
     pub map_tokens: usize,
     pub lora_rank: usize,
     pub lora_alpha: f64,
+    /// Weight of the five alignment terms.
+    #[serde(default = "default_alignment_weight")]
+    pub alignment_weight: f64,
+    /// Weight of the heads' waypoint term.
+    #[serde(default)]
+    pub waypoint_weight: f64,
+}
+
+fn default_alignment_weight() -> f64 {
+    0.5
 }
 
 impl Default for AlignSpec {
@@ -97,6 +104,8 @@ impl Default for AlignSpec {
             map_tokens: FeatureConfig::default().map_tokens,
             lora_rank: lora.rank,
             lora_alpha: lora.alpha,
+            alignment_weight: default_alignment_weight(),
+            waypoint_weight: 0.0,
         }
     }
 }
@@ -236,7 +245,8 @@ impl Aligner {
         let hidden = self.lora.forward_hidden(&embeds)?.narrow(1, t - 1, 1)?.squeeze(1)?;
         let out = self.readout.heads.forward_t(&hidden, true)?;
         let losses = AlignmentHeads::loss(&out, &labels)?;
-        Ok(Some(((losses.alignment * ALIGNMENT_WEIGHT)? + (losses.waypoints * WAYPOINT_WEIGHT)?)?))
+        let spec = &self.state.spec;
+        Ok(Some(((losses.alignment * spec.alignment_weight)? + (losses.waypoints * spec.waypoint_weight)?)?))
     }
 
     /// One AdamW update on one pair: its answer loss plus the heads' loss on its scene.
