@@ -822,8 +822,13 @@ mod tests {
         panic!("the parent never stopped this child");
     }
 
+    /// The tests that clean up stale nodes run one at a time: a cleanup is machine-wide, so one
+    /// test's cleanup would remove another's deliberately killed child before it looks.
+    static CLEANUP_SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     #[test]
     fn sigkilled_publisher_is_cleaned_up_and_replaced() {
+        let _serial = CLEANUP_SERIAL.lock().unwrap_or_else(|e| e.into_inner());
         let name = Topic::Feature.service_name(&unique_prefix("kill"));
         let mut child = spawn_child("sleep", &name);
         let child_node = u128::from_str_radix(&read_key(&mut child, "node_id"), 16).unwrap();
@@ -849,6 +854,7 @@ mod tests {
 
     #[test]
     fn sigterm_ends_the_wait_loop_cleanly() {
+        let _serial = CLEANUP_SERIAL.lock().unwrap_or_else(|e| e.into_inner());
         let name = Topic::Feature.service_name(&unique_prefix("term"));
         let mut child = spawn_child("wait", &name);
         let child_node = u128::from_str_radix(&read_key(&mut child, "node_id"), 16).unwrap();
