@@ -221,8 +221,14 @@ impl Aligner {
         let sc = pair.scenario().map_err(AlignError::Scene)?;
         let frame = pair.scene_frame(&sc);
         let (context, map_tokens) = self.context(&frame)?;
+        let (loss, answer_tokens) = self.answer_loss(pair, &context)?;
+        Ok((loss, answer_tokens, map_tokens))
+    }
+
+    /// The answer loss of `pair` after `context`, and its answer's token count.
+    fn answer_loss(&self, pair: &QaPair, context: &Tensor) -> Result<(Tensor, usize)> {
         let (question, answer) = self.prompt.qa_ids(&pair.question, &pair.answer)?;
-        Ok((self.lora.answer_loss(Some(&context), &question, &answer)?, answer.len(), map_tokens))
+        Ok((self.lora.answer_loss(Some(context), &question, &answer)?, answer.len()))
     }
 
     /// The heads' loss on the daemon's feature prompt for the pair's scene, or `None` where the
@@ -255,8 +261,7 @@ impl Aligner {
         let sc = pair.scenario().map_err(AlignError::Scene)?;
         let frame = pair.scene_frame(&sc);
         let (context, map_tokens) = self.context(&frame)?;
-        let (question, answer) = self.prompt.qa_ids(&pair.question, &pair.answer)?;
-        let lm = self.lora.answer_loss(Some(&context), &question, &answer)?;
+        let (lm, answer_tokens) = self.answer_loss(pair, &context)?;
         let heads = self.heads_loss(pair, &sc, &frame, &context)?;
         let loss = match &heads {
             Some(h) => (&lm + h)?,
@@ -276,7 +281,7 @@ impl Aligner {
             lm_loss: f64::from(lm.to_scalar::<f32>()?),
             heads_loss: heads.map(|h| h.to_scalar::<f32>().map(f64::from)).transpose()?,
             grad_norm,
-            answer_tokens: answer.len(),
+            answer_tokens,
             map_tokens,
             seconds: started.elapsed().as_secs_f64(),
         })

@@ -283,16 +283,21 @@ impl WeightSource for SafetensorsWeights {
     }
 
     fn matrix(&mut self, name: TensorName, mode: WeightMode) -> Result<QMatMul> {
-        let t = self.get(name)?;
-        match mode {
-            WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
-            WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
-            WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "safetensors" }),
-        }
+        dense_matrix(self.get(name)?, mode, "safetensors")
     }
 
     fn dense_f32(&mut self, name: TensorName) -> Result<Tensor> {
         Ok(self.get(name)?.to_dtype(DType::F32)?)
+    }
+}
+
+/// A dense stored matrix held as `mode` says; quantizing at load is not offered (`source_kind`
+/// names the source in the error).
+fn dense_matrix(t: &Tensor, mode: WeightMode, source_kind: &'static str) -> Result<QMatMul> {
+    match mode {
+        WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
+        WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
+        WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind }),
     }
 }
 
@@ -337,12 +342,7 @@ impl WeightSource for MemoryWeights {
     }
 
     fn matrix(&mut self, name: TensorName, mode: WeightMode) -> Result<QMatMul> {
-        let t = self.get(name)?;
-        match mode {
-            WeightMode::F32 | WeightMode::Bf16 => Ok(QMatMul::Tensor(t.to_dtype(DType::F32)?)),
-            WeightMode::F16 => Ok(QMatMul::TensorF16(t.to_dtype(DType::F16)?)),
-            WeightMode::Quantized => Err(LlmError::UnsupportedWeightMode { mode, source_kind: "memory" }),
-        }
+        dense_matrix(self.get(name)?, mode, "memory")
     }
 
     fn dense_f32(&mut self, name: TensorName) -> Result<Tensor> {
