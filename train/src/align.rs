@@ -16,7 +16,11 @@
 //! - **Trained:** the LoRA factors of the LLM, the map encoder, the map adapter and the heads,
 //!   with AdamW. The feature adapter gets no gradient here: stage B trains it.
 //! - **Sampling:** the families in turn, so the skewed scene-grounded families are not drowned
-//!   by the six conversions. A pair is drawn at random within its family (seeded).
+//!   by the six conversions. Within a family an answer class is drawn with probability ∝ √count
+//!   (a red light, 0.2 % of the `light` answers, comes up in 3 % of its steps; uniform classes
+//!   would replay its handful of scenes), then a pair of that class (seeded).
+//! - **Text-only ablation** (`text_only`): the same recipe with no map tokens spliced in, so the
+//!   model sees the question alone; the QA table's lower bound for the scene-grounded families.
 //!
 //! A run directory holds `latest/` with `lora.safetensors`, `adapters.safetensors` (in the
 //! feature pipeline's checkpoint format), `optimizer.safetensors` and `state.json`, plus
@@ -85,6 +89,9 @@ pub struct AlignSpec {
     /// Weight of the heads' waypoint term.
     #[serde(default)]
     pub waypoint_weight: f64,
+    /// No map tokens: the prompt's `<map></map>` stays empty (the text-only ablation).
+    #[serde(default)]
+    pub text_only: bool,
 }
 
 fn default_alignment_weight() -> f64 {
@@ -106,6 +113,7 @@ impl Default for AlignSpec {
             lora_alpha: lora.alpha,
             alignment_weight: default_alignment_weight(),
             waypoint_weight: 0.0,
+            text_only: false,
         }
     }
 }
@@ -207,6 +215,9 @@ impl Aligner {
 
     /// The context embeddings of a scene: the prompt prefix, then its map tokens.
     fn context(&self, frame: &asyncdriver_protocol::SceneFrame) -> Result<(Tensor, usize)> {
+        if self.state.spec.text_only {
+            return Ok((self.prefix_embeds.clone(), 0));
+        }
         let inputs = SceneInputs::from_frame(frame, &self.device).map_err(|e| AlignError::Scene(e.to_string()))?;
         let map = self.scene.encode(&inputs)?;
         let k = map.kept.len();
@@ -322,20 +333,34 @@ impl Aligner {
     }
 }
 
-/// The pair of step `step` (0-based): the families present in turn, a seeded draw within one.
-pub fn pair_for_step<'a>(
-    by_family: &'a BTreeMap<QaFamily, Vec<&'a QaPair>>,
-    seed: u64,
-    step: u64,
-) -> Option<&'a QaPair> {
-    let families: Vec<&QaFamily> = by_family.keys().collect();
+/// Training pairs by family, and within a family by answer class ([`QaPair::answer_class`]).
+pub type ClassGroups<'a> = BTreeMap<QaFamily, Vec<Vec<&'a QaPair>>>;
+
+/// The pair of step `step` (0-based): the families present in turn; within one, a class drawn
+/// with probability ∝ √(its pairs), then a pair of it (seeded by `seed` and `step`).
+pub fn pair_for_step<'a>(groups: &ClassGroups<'a>, seed: u64, step: u64) -> Option<&'a QaPair> {
+    let families: Vec<&QaFamily> = groups.keys().collect();
     if families.is_empty() {
         return None;
     }
     let family = families[(step % families.len() as u64) as usize];
-    let list = &by_family[family];
+    let classes = &groups[family];
+    let weights: Vec<f64> = classes.iter().map(|c| (c.len() as f64).sqrt()).collect();
+    let total: f64 = weights.iter().sum();
+    if total <= 0.0 {
+        return None;
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    list.get(rng.random_range(0..list.len())).copied()
+    let mut draw = rng.random::<f64>() * total;
+    let mut class = &classes[classes.len() - 1];
+    for (c, w) in classes.iter().zip(&weights) {
+        if draw < *w {
+            class = c;
+            break;
+        }
+        draw -= w;
+    }
+    class.get(rng.random_range(0..class.len().max(1))).copied()
 }
 
 /// The training pairs grouped by family.
@@ -345,6 +370,15 @@ pub fn by_family(pairs: &[QaPair]) -> BTreeMap<QaFamily, Vec<&QaPair>> {
         out.entry(p.family).or_default().push(p);
     }
     out
+}
+
+/// The training pairs grouped by family and answer class (classes in name order).
+pub fn by_class(pairs: &[QaPair]) -> ClassGroups<'_> {
+    let mut nested: BTreeMap<QaFamily, BTreeMap<String, Vec<&QaPair>>> = BTreeMap::new();
+    for p in pairs {
+        nested.entry(p.family).or_default().entry(p.answer_class()).or_default().push(p);
+    }
+    nested.into_iter().map(|(f, classes)| (f, classes.into_values().collect())).collect()
 }
 
 /// The heads' targets as tensors (batch 1): one-hot classes, the expert's 8 s future in the

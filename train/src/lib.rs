@@ -12,6 +12,7 @@
 //! - [`fit`]: the training loop, validation and resumable checkpoints.
 //! - [`qa`]: Planning-QA pairs about simulator scenes, their scorer and the majority baseline.
 //! - [`align`]: stage A of the LLM side, LoRA and map-side training on Planning-QA.
+//! - [`qa_eval`]: Planning-QA accuracy of a model through the daemon's inference path.
 
 pub mod align;
 pub mod augment;
@@ -22,3 +23,4 @@ pub mod init;
 pub mod labels;
 pub mod optim;
 pub mod qa;
+pub mod qa_eval;

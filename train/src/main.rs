@@ -31,6 +31,42 @@ enum Command {
     /// Stage A: align the LLM (LoRA) and the map encoder and adapter on Planning-QA pairs, with
     /// resumable checkpoints.
     Align(AlignArgs),
+    /// Planning-QA accuracy per family on the test scenes: the majority-class baseline, the base
+    /// LLM with fresh adapters, and stage-A runs (a text-only run is asked without map tokens),
+    /// side by side on one sample.
+    QaEval(QaEvalArgs),
+}
+
+#[derive(clap::Args)]
+struct QaEvalArgs {
+    /// Planning-QA pairs (`asyncdriver-train qa --out …`); the test part is asked, the training
+    /// part gives the majority baseline.
+    #[arg(long)]
+    qa: PathBuf,
+    /// The LLM (GGUF); default: the fetched default model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// A stage-A run directory (its `latest/`); repeatable.
+    #[arg(long)]
+    run: Vec<PathBuf>,
+    /// Leave out the base LLM with fresh adapters.
+    #[arg(long)]
+    no_fresh: bool,
+    /// Test pairs asked per family.
+    #[arg(long, default_value_t = 40)]
+    per_family: usize,
+    /// Seed of the sample order and of the fresh adapters.
+    #[arg(long, default_value_t = 11)]
+    seed: u64,
+    /// Longest answer decoded, in tokens.
+    #[arg(long, default_value_t = 200)]
+    max_tokens: usize,
+    /// Write every answer and the per-class recall here (JSON).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// CPU threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -55,6 +91,9 @@ struct AlignArgs {
     seed: Option<u64>,
     #[arg(long)]
     map_tokens: Option<usize>,
+    /// The text-only ablation: no map tokens in the prompt.
+    #[arg(long)]
+    text_only: bool,
     /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
     #[arg(long)]
     resume: bool,
@@ -246,6 +285,7 @@ fn main() -> Result<()> {
         Command::Dataset(a) => run_dataset(a),
         Command::Qa(a) => run_qa(a),
         Command::Align(a) => run_align(a),
+        Command::QaEval(a) => run_qa_eval(a),
         Command::Fit(a) => run_fit(a),
         Command::Bench(a) => run_bench(a),
     }
@@ -328,24 +368,26 @@ fn run_align(a: AlignArgs) -> Result<()> {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
         set!(lr, checkpoint_every, seed, map_tokens);
+        spec.text_only = a.text_only;
         Aligner::new(&model, spec)?
     };
     let steps = a.steps.unwrap_or(aligner.state().spec.steps);
     let spec = aligner.state().spec.clone();
-    let groups = align::by_family(&train);
+    let groups = align::by_class(&train);
     // A fixed validation probe: the first two pairs of every family.
     let probe: Vec<&QaPair> = align::by_family(&val).values().flat_map(|v| v.iter().take(2).copied()).collect();
     std::fs::create_dir_all(&a.out)?;
     let log_path = a.out.join("train_log.jsonl");
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path)?;
     println!(
-        "align: {} training pairs in {} families, {} validation probes; steps {}..{steps}, lr {}, map tokens {}, LoRA r {} α {}, {} thread(s)",
+        "align: {} training pairs in {} families, {} validation probes; steps {}..{steps}, lr {}, map tokens {}{}, LoRA r {} α {}, {} thread(s)",
         train.len(),
         groups.len(),
         probe.len(),
         aligner.state().step,
         spec.lr,
         spec.map_tokens,
+        if spec.text_only { " (text-only: none spliced)" } else { "" },
         spec.lora_rank,
         spec.lora_alpha,
         a.threads
@@ -382,6 +424,98 @@ fn run_align(a: AlignArgs) -> Result<()> {
     }
     pb.finish();
     println!("align: {} steps done; checkpoint in {}", aligner.state().step, latest.display());
+    Ok(())
+}
+
+fn run_qa_eval(a: QaEvalArgs) -> Result<()> {
+    use asyncdriver_train::qa::{self, QaPair, QaPart};
+    use asyncdriver_train::qa_eval::{self, Answerer, Scores};
+    use std::io::BufRead;
+    set_threads(a.threads.max(1))?;
+    let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
+    let file = std::fs::File::open(&a.qa).with_context(|| format!("opening {}", a.qa.display()))?;
+    let mut pairs = Vec::new();
+    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
+        let pair: QaPair =
+            serde_json::from_str(&line?).with_context(|| format!("{} line {}", a.qa.display(), i + 1))?;
+        pairs.push(pair);
+    }
+    let sample = qa_eval::test_sample(&pairs, a.per_family, a.seed);
+    if sample.is_empty() {
+        bail!("{} has no test pairs", a.qa.display());
+    }
+    let train: Vec<QaPair> = pairs.iter().filter(|p| p.part == QaPart::Train).cloned().collect();
+    let sampled: Vec<QaPair> = sample.iter().map(|p| (*p).clone()).collect();
+    let majority = qa::majority_baseline(&train, &sampled);
+    let mut answerers = Vec::new();
+    if !a.no_fresh {
+        answerers.push(Answerer::fresh(&model, a.seed)?);
+    }
+    for run in &a.run {
+        answerers.push(Answerer::of_run(&model, run).with_context(|| format!("loading run {}", run.display()))?);
+    }
+    println!(
+        "qa-eval: {} test pairs ({} per family at most, seed {}), {} model(s), greedy decoding up to {} tokens, {} thread(s)",
+        sample.len(),
+        a.per_family,
+        a.seed,
+        answerers.len(),
+        a.max_tokens,
+        a.threads
+    );
+    let mut scores: Vec<Scores> = Vec::new();
+    for answerer in &answerers {
+        let pb = ProgressBar::new(sample.len() as u64);
+        pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} pairs {elapsed} eta {eta} {msg}")?);
+        pb.set_message(answerer.name.clone());
+        let started = std::time::Instant::now();
+        let mut s = Scores::default();
+        for pair in &sample {
+            s.add(pair, answerer.answer(pair, a.max_tokens)?);
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        println!(
+            "{}: {} ({}) answered {} pairs in {:.0} s",
+            answerer.name,
+            answerer.weights_name(),
+            if answerer.name.starts_with("text-only") { "no map tokens" } else { "map tokens" },
+            sample.len(),
+            started.elapsed().as_secs_f64()
+        );
+        scores.push(s);
+    }
+    let mut columns: Vec<(&str, &qa::Accuracy)> = vec![("majority class", &majority)];
+    for (answerer, s) in answerers.iter().zip(&scores) {
+        columns.push((answerer.name.as_str(), &s.accuracy));
+    }
+    println!("\n{}", qa_eval::table(&columns));
+    for (answerer, s) in answerers.iter().zip(&scores) {
+        let recall: Vec<String> = s
+            .recall
+            .iter()
+            .filter(|((f, _), _)| f.is_categorical())
+            .map(|((f, c), (r, n))| format!("{f}/{c} {r}/{n}"))
+            .collect();
+        println!("recall per class, {}: {}", answerer.name, recall.join(", "));
+    }
+    if let Some(out) = &a.out {
+        let record: Vec<serde_json::Value> = answerers
+            .iter()
+            .zip(&scores)
+            .map(|(answerer, s)| {
+                serde_json::json!({
+                    "model": answerer.name,
+                    "weights": answerer.weights_name(),
+                    "recall": s.recall.iter().map(|((f, c), (r, n))| serde_json::json!({"family": f, "class": c, "right": r, "asked": n})).collect::<Vec<_>>(),
+                    "answers": s.answered,
+                })
+            })
+            .collect();
+        std::fs::write(out, serde_json::to_vec_pretty(&record)?)
+            .with_context(|| format!("writing {}", out.display()))?;
+        println!("answers written to {}", out.display());
+    }
     Ok(())
 }
 

@@ -198,6 +198,18 @@ pub struct QaPair {
 }
 
 impl QaPair {
+    /// The answer's class: the answer itself for a categorical family, else `numeric` (or
+    /// `none` where no vehicle leads).
+    pub fn answer_class(&self) -> String {
+        if self.family.is_categorical() {
+            self.answer.trim_end_matches('.').to_string()
+        } else if self.family == QaFamily::LeadVehicle && self.numbers.is_empty() {
+            "none".into()
+        } else {
+            "numeric".into()
+        }
+    }
+
     /// The scenario the pair is about, regenerated.
     pub fn scenario(&self) -> Result<Scenario, String> {
         if self.commands.is_empty() {
@@ -555,14 +567,7 @@ pub struct Distribution {
 impl Distribution {
     pub fn add(&mut self, p: &QaPair) {
         *self.per_part.entry((p.family, p.part)).or_default() += 1;
-        let class = if p.family.is_categorical() {
-            p.answer.trim_end_matches('.').to_string()
-        } else if p.family == QaFamily::LeadVehicle && p.numbers.is_empty() {
-            "none".into()
-        } else {
-            "numeric".into()
-        };
-        *self.answers.entry((p.family, class)).or_default() += 1;
+        *self.answers.entry((p.family, p.answer_class())).or_default() += 1;
     }
 
     /// Share of the most frequent answer of a categorical family (the majority-class baseline).

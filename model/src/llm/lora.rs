@@ -354,17 +354,29 @@ impl LoraLlama {
         out
     }
 
-    /// Writes the adapters (A and B of every projection) to a safetensors file.
+    /// Writes the adapters (A and B of every projection) to a safetensors file, with the rank
+    /// and α as one-element tensors [`RANK_KEY`] and [`ALPHA_KEY`] (a merge needs the scale).
     pub fn save_adapters(&self, path: &std::path::Path) -> Result<()> {
-        let tensors: std::collections::HashMap<String, Tensor> =
+        let mut tensors: std::collections::HashMap<String, Tensor> =
             self.named_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
+        tensors.insert(RANK_KEY.into(), Tensor::new(&[self.lora.rank as f32], &self.device)?);
+        tensors.insert(ALPHA_KEY.into(), Tensor::new(&[self.lora.alpha as f32], &self.device)?);
         Ok(candle_core::safetensors::save(&tensors, path)?)
     }
 
     /// Loads adapters written by [`Self::save_adapters`]: every variable must be there with its
-    /// shape, and nothing else.
+    /// shape, rank and α must be this model's, and nothing else may be there.
     pub fn load_adapters(&self, path: &std::path::Path) -> Result<()> {
         let mut stored = candle_core::safetensors::load(path, &self.device)?;
+        let (rank, alpha) = stored_rank_alpha(&mut stored, path)?;
+        if rank != self.lora.rank || (alpha - self.lora.alpha).abs() > 1e-6 * alpha.abs().max(1.0) {
+            return Err(LlmError::Unsupported(format!(
+                "{} holds adapters of rank {rank}, α {alpha}; this model has rank {}, α {}",
+                path.display(),
+                self.lora.rank,
+                self.lora.alpha
+            )));
+        }
         let vars = self.named_vars();
         for (name, var) in &vars {
             let t = stored.remove(name).ok_or_else(|| LlmError::MissingTensor { name: name.clone() })?;
@@ -403,6 +415,105 @@ impl LoraLlama {
         }
         Ok(out)
     }
+}
+
+/// Key of the rank in an adapter file.
+pub const RANK_KEY: &str = "lora.rank";
+/// Key of α in an adapter file.
+pub const ALPHA_KEY: &str = "lora.alpha";
+
+/// Removes and reads the rank and α entries of an adapter file's tensors.
+fn stored_rank_alpha(
+    stored: &mut std::collections::HashMap<String, Tensor>,
+    path: &std::path::Path,
+) -> Result<(usize, f64)> {
+    let mut scalar = |key: &str| -> Result<f64> {
+        let t = stored
+            .remove(key)
+            .ok_or_else(|| LlmError::MissingTensor { name: format!("{key} in {}", path.display()) })?;
+        let v: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        match v.as_slice() {
+            [x] if x.is_finite() && *x > 0.0 => Ok(f64::from(*x)),
+            _ => Err(LlmError::Unsupported(format!("{} has a bad {key}: {v:?}", path.display()))),
+        }
+    };
+    let rank = scalar(RANK_KEY)?;
+    let alpha = scalar(ALPHA_KEY)?;
+    if rank.fract() != 0.0 {
+        return Err(LlmError::Unsupported(format!("{} has a fractional rank {rank}", path.display())));
+    }
+    Ok((rank as usize, alpha))
+}
+
+/// The checkpoint of `source` with the adapters of the file at `path` (written by
+/// [`LoraLlama::save_adapters`]) merged in: W + (α/r)·B·A for every adapted projection, the
+/// other tensors as stored (f32). Every projection of every block must have its A and B with
+/// shapes that fit `config`, and the file may hold nothing else; otherwise loading fails.
+///
+/// This is what the inference path loads to run an aligned model with its own kernels, without
+/// building the training model (which holds W and Wᵀ).
+pub fn merge_adapters(
+    source: &mut dyn WeightSource,
+    config: &LlamaConfig,
+    path: &std::path::Path,
+) -> Result<MemoryWeights> {
+    let mut stored = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let (rank, alpha) = stored_rank_alpha(&mut stored, path)?;
+    let scale = alpha / rank as f64;
+    let mut out = MemoryWeights::new(source.rope());
+    out.insert(TensorName::TokenEmbedding, source.dense_f32(TensorName::TokenEmbedding)?);
+    out.insert(TensorName::OutputNorm, source.dense_f32(TensorName::OutputNorm)?);
+    if source.contains(TensorName::Output) {
+        out.insert(TensorName::Output, source.dense_f32(TensorName::Output)?);
+    }
+    let names: [NameOf; 7] = [
+        TensorName::Q,
+        TensorName::K,
+        TensorName::V,
+        TensorName::O,
+        TensorName::Gate,
+        TensorName::Up,
+        TensorName::Down,
+    ];
+    for l in 0..config.num_layers {
+        out.insert(TensorName::AttnNorm(l), source.dense_f32(TensorName::AttnNorm(l))?);
+        out.insert(TensorName::FfnNorm(l), source.dense_f32(TensorName::FfnNorm(l))?);
+        for name in names {
+            let expected = name(l).shape(config);
+            let w = source.dense_f32(name(l))?;
+            if w.dims() != expected.as_slice() {
+                return Err(LlmError::TensorShape { name: name(l).hf(), found: w.dims().to_vec(), expected });
+            }
+            let hf = name(l).hf();
+            let proj = hf.trim_end_matches(".weight").rsplit('.').next().unwrap_or("proj").to_string();
+            let mut take = |part: &str, shape: [usize; 2]| -> Result<Tensor> {
+                let key = format!("lora.{l}.{proj}.{part}");
+                let t = stored
+                    .remove(&key)
+                    .ok_or_else(|| LlmError::MissingTensor { name: format!("{key} in {}", path.display()) })?;
+                if t.dims() != shape {
+                    return Err(LlmError::TensorShape {
+                        name: key,
+                        found: t.dims().to_vec(),
+                        expected: shape.to_vec(),
+                    });
+                }
+                Ok(t.to_dtype(DType::F32)?)
+            };
+            let a = take("a", [rank, expected[1]])?;
+            let b = take("b", [expected[0], rank])?;
+            let merged = (w + (b.matmul(&a)? * scale)?)?;
+            out.insert(name(l), merged.contiguous()?);
+        }
+    }
+    if let Some(extra) = stored.keys().next() {
+        return Err(LlmError::Unsupported(format!(
+            "{} holds {extra}, which a model of {} blocks does not have",
+            path.display(),
+            config.num_layers
+        )));
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -572,6 +683,49 @@ mod tests {
                 .unwrap();
         small.save_adapters(&path).unwrap();
         assert!(b.load_adapters(&path).is_err());
+    }
+
+    #[test]
+    fn merging_an_adapter_file_equals_the_training_models_merge_and_bad_files_are_refused() {
+        for (rope, tied) in [(RopeVariant::RotateHalf, true), (RopeVariant::Interleaved, false)] {
+            let (mut w, config) = tiny(rope, tied);
+            let lora = LoraLlama::from_source(&mut w, config.clone(), LoraConfig::default(), &Device::Cpu).unwrap();
+            for (i, v) in lora.trainable().iter().enumerate() {
+                v.set(&(v.as_tensor() + 0.01 * (i % 5) as f64).unwrap()).unwrap();
+            }
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("lora.safetensors");
+            lora.save_adapters(&path).unwrap();
+            let mut from_file = merge_adapters(&mut w, &config, &path).unwrap();
+            let mut in_memory = lora.merged_weights().unwrap();
+            let a = LlamaModel::from_source(&mut from_file, config.clone(), WeightMode::F32, &Device::Cpu).unwrap();
+            let b = LlamaModel::from_source(&mut in_memory, config.clone(), WeightMode::F32, &Device::Cpu).unwrap();
+            let embeds = a.embed_ids(&IDS).unwrap();
+            let ha = a.forward_hidden(&embeds, 0, &mut a.new_cache()).unwrap();
+            let hb = b.forward_hidden(&embeds, 0, &mut b.new_cache()).unwrap();
+            assert!(max_abs_diff(&ha, &hb) < 1e-5, "{rope:?}: {}", max_abs_diff(&ha, &hb));
+            let trained = lora.forward_hidden(&lora.embed_ids(&IDS).unwrap()).unwrap();
+            assert!(max_abs_diff(&ha, &trained) < 1e-4, "{rope:?}: merged vs training forward");
+
+            // A file missing one factor, one with a stray tensor, one for fewer blocks.
+            let mut stored = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+            let bad = dir.path().join("bad.safetensors");
+            let b0 = stored.remove("lora.1.down_proj.b").unwrap();
+            candle_core::safetensors::save(&stored, &bad).unwrap();
+            let err = merge_adapters(&mut w, &config, &bad).unwrap_err().to_string();
+            assert!(err.contains("lora.1.down_proj.b"), "{err}");
+            stored.insert("lora.1.down_proj.b".into(), b0);
+            stored.insert("lora.2.q_proj.a".into(), Tensor::zeros((8, 32), DType::F32, &Device::Cpu).unwrap());
+            candle_core::safetensors::save(&stored, &bad).unwrap();
+            let err = merge_adapters(&mut w, &config, &bad).unwrap_err().to_string();
+            assert!(err.contains("lora.2.q_proj.a"), "{err}");
+            stored.remove("lora.2.q_proj.a");
+            stored.remove(ALPHA_KEY);
+            candle_core::safetensors::save(&stored, &bad).unwrap();
+            assert!(merge_adapters(&mut w, &config, &bad).is_err(), "no α");
+            std::fs::write(&bad, b"not a safetensors file").unwrap();
+            assert!(merge_adapters(&mut w, &config, &bad).is_err(), "garbage");
+        }
     }
 
     #[test]

@@ -19,7 +19,10 @@ use super::fingerprint::{Fnv64, ModelFingerprint, hash_llm_file, stem};
 use super::prompt::PromptBuilder;
 use super::scene_tokens::SceneTokenizer;
 use crate::gameformer::SceneInputs;
-use crate::llm::{LlamaModel, LlmTokenizer, PrefixCache, WeightMode};
+use crate::llm::lora::merge_adapters;
+use crate::llm::{
+    GgufWeights, LlamaConfig, LlamaModel, LlmError, LlmTokenizer, PrefixCache, TensorName, WeightMode, WeightSource,
+};
 
 /// Token counts of one prompt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,6 +94,25 @@ impl FeaturePipeline {
         Self::from_parts(config, llm, tokenizer, adapters, model_path)
     }
 
+    /// Loads the GGUF LLM at `model_path` with the LoRA adapters of `lora` merged into its
+    /// weights ([`crate::llm::lora::merge_adapters`]), and the adapter checkpoint at
+    /// `checkpoint`: the aligned model of stage A, run by the inference kernels. The fingerprint
+    /// covers the LoRA file too. A quantized weight mode is refused (the merged weights are
+    /// dense).
+    pub fn load_aligned(config: FeatureConfig, model_path: &Path, checkpoint: &Path, lora: &Path) -> Result<Self> {
+        config.validate()?;
+        let _span =
+            tracing::info_span!("feature.load_aligned", path = %model_path.display(), lora = %lora.display()).entered();
+        let mut source = GgufWeights::open(model_path, &Device::Cpu)?;
+        let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
+        let llm_config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
+        let mut merged = merge_adapters(&mut source, &llm_config, lora)?;
+        let llm = LlamaModel::from_source(&mut merged, llm_config, WeightMode::from(config.weight_mode), &Device::Cpu)?;
+        let tokenizer = LlmTokenizer::from_gguf_file(model_path)?;
+        let adapters = AdapterWeights::load(checkpoint, &config.map_encoder(), llm.config().hidden_size, llm.device())?;
+        Self::assemble(config, llm, tokenizer, adapters, model_path, Some(lora))
+    }
+
     /// Loads the LLM and initialises the adapters, encoder and heads afresh from `seed`. The
     /// feature is then meaningless to a trained planner; this exists for training from scratch
     /// and for measurements, must be asked for explicitly, and logs a warning.
@@ -109,6 +131,18 @@ impl FeaturePipeline {
         tokenizer: LlmTokenizer,
         adapters: AdapterWeights,
         model_path: &Path,
+    ) -> Result<Self> {
+        Self::assemble(config, llm, tokenizer, adapters, model_path, None)
+    }
+
+    /// [`Self::from_parts`]; `lora`: the LoRA file merged into `llm`, for the fingerprint.
+    fn assemble(
+        config: FeatureConfig,
+        llm: LlamaModel,
+        tokenizer: LlmTokenizer,
+        adapters: AdapterWeights,
+        model_path: &Path,
+        lora: Option<&Path>,
     ) -> Result<Self> {
         config.validate()?;
         let env_threads = FeatureConfig::threads_from_env();
@@ -129,12 +163,24 @@ impl FeaturePipeline {
         let mut hash = Fnv64::new();
         hash_llm_file(model_path, &mut hash)?;
         hash.write(&adapters.content_hash().to_le_bytes());
+        let lora_name = match lora {
+            Some(path) => {
+                let bytes =
+                    std::fs::read(path).map_err(|source| LlmError::Read { path: path.to_path_buf(), source })?;
+                hash.write(b"lora");
+                hash.write(&bytes);
+                format!("+lora:{}", stem(path))
+            }
+            None => String::new(),
+        };
         // Knobs that change the output for the same weights.
         hash.write(&(config.map_tokens as u64).to_le_bytes());
         // The mode the model was loaded with (`auto` is resolved per host).
         hash.write(format!("{:?}", llm.weight_mode()).as_bytes());
-        let fingerprint =
-            ModelFingerprint { hash: hash.finish(), name: format!("{}+{}", stem(model_path), adapters.short_name()) };
+        let fingerprint = ModelFingerprint {
+            hash: hash.finish(),
+            name: format!("{}{lora_name}+{}", stem(model_path), adapters.short_name()),
+        };
         tracing::info!(fingerprint = %format!("{:016x}", fingerprint.hash), name = %fingerprint.name,
             prefix_tokens = prefix.len(), map_tokens = config.map_tokens, weight_mode = ?llm.weight_mode(),
             "feature pipeline ready");
@@ -217,6 +263,37 @@ impl FeaturePipeline {
             tokens,
             timings: StageTimings { tokenize, scene_encode, prefill, adapters, total: start.elapsed() },
         })
+    }
+
+    /// The LLM's greedy answer to a Planning-QA `question` about `frame`, in the layout it was
+    /// trained on ([`super::prompt::qa_question_text`]): the cached prefix, the scene's map
+    /// tokens (none when `frame` is `None`: the text-only ablation), the question, then tokens
+    /// decoded one at a time with the KV cache until the read-out token `<|im_end|>` or
+    /// `max_tokens`.
+    pub fn answer(&self, frame: Option<&SceneFrame>, question: &str, max_tokens: usize) -> Result<String> {
+        let _span = tracing::debug_span!("feature.answer", text_only = frame.is_none()).entered();
+        let question_ids = self.prompt.qa_question_ids(question)?;
+        let mut parts: Vec<Tensor> = Vec::with_capacity(2);
+        if let Some(frame) = frame {
+            frame.validate().map_err(FeatureError::InvalidScene)?;
+            let inputs = SceneInputs::from_frame(frame, self.llm.device())?;
+            if let Some(m) = self.scene.encode(&inputs)?.embeddings {
+                parts.push(m);
+            }
+        }
+        parts.push(self.llm.embed_ids(&question_ids)?);
+        let (mut hidden, mut cache) = self.prefix.forward_suffix_last(&self.llm, &Tensor::cat(&parts, 1)?)?;
+        let mut out: Vec<u32> = Vec::new();
+        while out.len() < max_tokens {
+            let next = self.llm.logits(&hidden)?.flatten_all()?.argmax(0)?.to_scalar::<u32>()?;
+            if next == self.prompt.readout_id() {
+                break;
+            }
+            out.push(next);
+            let embed = self.llm.embed_ids(&[next])?;
+            hidden = self.llm.forward_last_hidden(&embed, cache.len(), &mut cache)?;
+        }
+        Ok(self.prompt.tokenizer().decode(&out, true)?)
     }
 
     /// Writes the adapter, encoder and head weights (for training).

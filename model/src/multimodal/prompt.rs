@@ -138,17 +138,23 @@ impl PromptBuilder {
     /// [`Self::readout_id`] (the model learns to close its turn). Control tokens in either text
     /// are refused, as in instructions.
     pub fn qa_ids(&self, question: &str, answer: &str) -> Result<(Vec<u32>, Vec<u32>)> {
-        for text in [question, answer] {
-            if let Some(token) = self.control_tokens.iter().find(|t| text.contains(t.as_str())) {
-                return Err(FeatureError::ControlTokenInInstruction { token: token.clone() });
-            }
+        if let Some(token) = self.control_tokens.iter().find(|t| answer.contains(t.as_str())) {
+            return Err(FeatureError::ControlTokenInInstruction { token: token.clone() });
         }
-        let question_ids = self.tokenizer.encode(&qa_question_text(question))?;
+        let question_ids = self.qa_question_ids(question)?;
         let answer_ids = self.tokenizer.encode(&qa_answer_text(answer))?;
         if answer_ids.last() != Some(&self.readout_id) {
             return Err(FeatureError::Prompt(format!("the answer does not end with {READOUT_TOKEN}")));
         }
         Ok((question_ids, answer_ids))
+    }
+
+    /// Token ids of a Planning-QA question after the map (the first half of [`Self::qa_ids`]).
+    pub fn qa_question_ids(&self, question: &str) -> Result<Vec<u32>> {
+        if let Some(token) = self.control_tokens.iter().find(|t| question.contains(t.as_str())) {
+            return Err(FeatureError::ControlTokenInInstruction { token: token.clone() });
+        }
+        Ok(self.tokenizer.encode(&qa_question_text(question))?)
     }
 
     /// Token ids of the suffix for `instruction`; the last id is [`Self::readout_id`].
