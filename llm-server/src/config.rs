@@ -28,6 +28,8 @@ pub struct FileConfig {
     pub model: Option<PathBuf>,
     /// Safetensors checkpoint of the map encoder, adapters and heads.
     pub adapters: Option<PathBuf>,
+    /// LoRA factors of the LLM (stage A), merged into its weights at load; needs `adapters`.
+    pub lora: Option<PathBuf>,
     /// Run with freshly initialised adapters instead of a checkpoint (explicit; logged).
     pub fresh_adapters: bool,
     /// Seed of the fresh initialisation.
@@ -51,6 +53,7 @@ impl Default for FileConfig {
             service_prefix: None,
             model: None,
             adapters: None,
+            lora: None,
             fresh_adapters: false,
             fresh_seed: 0,
             min_period_ms: DEFAULT_MIN_PERIOD.as_millis() as u64,
@@ -92,6 +95,12 @@ impl FileConfig {
         }
         if self.fresh_adapters && self.adapters.is_some() {
             return Err(ConfigError::Invalid("both an adapters checkpoint and fresh_adapters are set".into()));
+        }
+        if self.lora.is_some() && self.adapters.is_none() {
+            return Err(ConfigError::Invalid(
+                "LoRA factors without their adapters checkpoint: the map side was trained with them (set adapters)"
+                    .into(),
+            ));
         }
         if !self.fresh_adapters && self.adapters.is_none() {
             return Err(ConfigError::Invalid(
@@ -140,6 +149,16 @@ mod tests {
         assert!(c.validate().is_err());
         let c = FileConfig { fresh_adapters: true, poll_ms: 0, ..FileConfig::default() };
         assert!(c.validate().is_err());
+        // LoRA factors belong to an adapters checkpoint of the same run.
+        let lora_alone =
+            FileConfig { fresh_adapters: true, lora: Some("l.safetensors".into()), ..FileConfig::default() };
+        assert!(matches!(lora_alone.validate(), Err(ConfigError::Invalid(m)) if m.contains("adapters")));
+        let aligned = FileConfig {
+            adapters: Some("a.safetensors".into()),
+            lora: Some("l.safetensors".into()),
+            ..FileConfig::default()
+        };
+        aligned.validate().unwrap();
     }
 
     #[test]

@@ -43,6 +43,9 @@ struct Cli {
     /// Safetensors checkpoint of the map encoder, adapters and heads.
     #[arg(long, conflicts_with = "fresh_adapters")]
     adapters: Option<PathBuf>,
+    /// LoRA factors of the LLM (stage A; safetensors), merged into the weights at load.
+    #[arg(long, conflicts_with = "fresh_adapters")]
+    lora: Option<PathBuf>,
     /// Run with freshly initialised, untrained adapters (explicit; logged and counted).
     #[arg(long)]
     fresh_adapters: bool,
@@ -92,9 +95,13 @@ impl Cli {
             c.adapters = Some(v.clone());
             c.fresh_adapters = false;
         }
+        if let Some(v) = &self.lora {
+            c.lora = Some(v.clone());
+        }
         if self.fresh_adapters {
             c.fresh_adapters = true;
             c.adapters = None;
+            c.lora = None;
         }
         if let Some(v) = self.fresh_seed {
             c.fresh_seed = v;
@@ -152,9 +159,10 @@ fn run(cli: &Cli, settings: FileConfig) -> Result<()> {
             model_path::ENV_MODEL
         );
     }
-    let adapters = match &settings.adapters {
-        Some(path) => AdapterSource::Checkpoint(path),
-        None => {
+    let adapters = match (&settings.adapters, &settings.lora) {
+        (Some(adapters), Some(lora)) => AdapterSource::Aligned { adapters, lora },
+        (Some(path), None) => AdapterSource::Checkpoint(path),
+        (None, _) => {
             tracing::warn!(
                 seed = settings.fresh_seed,
                 "--fresh-adapters: the published features come from UNTRAINED adapters"

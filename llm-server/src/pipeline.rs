@@ -9,6 +9,11 @@ use std::path::Path;
 #[derive(Debug, Clone, PartialEq)]
 pub enum AdapterSource<'a> {
     Checkpoint(&'a Path),
+    /// A stage-A checkpoint: the adapters and the LoRA factors merged into the LLM's weights.
+    Aligned {
+        adapters: &'a Path,
+        lora: &'a Path,
+    },
     /// Freshly initialised from this seed (explicit; the feature carries no learned meaning).
     Fresh {
         seed: u64,
@@ -26,6 +31,7 @@ impl PipelineEngine {
     pub fn load(config: FeatureConfig, model: &Path, adapters: AdapterSource<'_>) -> Result<Self, FeatureError> {
         let pipeline = match adapters {
             AdapterSource::Checkpoint(path) => FeaturePipeline::load(config, model, path)?,
+            AdapterSource::Aligned { adapters, lora } => FeaturePipeline::load_aligned(config, model, adapters, lora)?,
             AdapterSource::Fresh { seed } => FeaturePipeline::with_fresh_adapters(config, model, seed)?,
         };
         let name = pipeline.fingerprint().name.clone();

@@ -126,8 +126,40 @@ impl DaemonStats {
             "fresh_adapters": u8::from(self.fresh_adapters),
             "model_fingerprint": format!("{:016x}", self.model_fingerprint),
             "model_name": self.model_name,
+            "process_cpu_s": process_cpu_seconds().map(|c| json!({
+                "user": c.user,
+                "system": c.system,
+                "total": c.user + c.system,
+            })),
         })
     }
+}
+
+/// CPU time this process has used so far, all threads together (seconds).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CpuSeconds {
+    pub user: f64,
+    pub system: f64,
+}
+
+/// Linux's `USER_HZ`: the unit of the times in `/proc/*/stat` (100 on every architecture Linux
+/// runs on; `sysconf(_SC_CLK_TCK)` reports the same constant).
+const USER_HZ: f64 = 100.0;
+
+/// The process's own CPU time from `/proc/self/stat` (`utime`, `stime`: every thread, living
+/// and exited), or `None` where that file is missing or unreadable (not Linux).
+pub fn process_cpu_seconds() -> Option<CpuSeconds> {
+    parse_proc_stat(&std::fs::read_to_string("/proc/self/stat").ok()?)
+}
+
+/// `utime` and `stime` (fields 14 and 15) of a `/proc/PID/stat` line. The command name (field
+/// 2) is in parentheses and may hold spaces, so fields are counted after its closing one.
+fn parse_proc_stat(line: &str) -> Option<CpuSeconds> {
+    let rest = &line[line.rfind(')')? + 1..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // After the name: state is field 3, so utime (14) and stime (15) are at 11 and 12.
+    let ticks = |i: usize| fields.get(i)?.parse::<u64>().ok();
+    Some(CpuSeconds { user: ticks(11)? as f64 / USER_HZ, system: ticks(12)? as f64 / USER_HZ })
 }
 
 /// Writes `value` to `path` (through a temporary file and a rename, so that a reader never
@@ -145,6 +177,18 @@ pub fn write_json(path: &Path, value: &Value) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cpu_time_is_read_from_proc_stat_lines() {
+        let line = "4242 (asyncdriver (llm)) S 1 4242 4242 0 -1 4194560 1234 0 0 0 250 37 0 0 20 0 3 0 99 0 0";
+        assert_eq!(parse_proc_stat(line), Some(CpuSeconds { user: 2.5, system: 0.37 }));
+        assert_eq!(parse_proc_stat("garbage"), None);
+        assert_eq!(parse_proc_stat("1 (x) S 1 2"), None);
+        if cfg!(target_os = "linux") {
+            let spent = process_cpu_seconds().expect("/proc/self/stat on Linux");
+            assert!(spent.user >= 0.0 && spent.system >= 0.0);
+        }
+    }
 
     #[test]
     fn percentiles_are_nearest_rank_and_windowed() {

@@ -163,9 +163,11 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> AlignError + '_ {
 }
 
 impl Aligner {
-    /// Fresh adapters and LoRA factors over the GGUF model at `model_path`.
-    pub fn new(model_path: &Path, spec: AlignSpec) -> Result<Self> {
-        let device = Device::Cpu;
+    /// Fresh adapters and LoRA factors over the GGUF model at `model_path`, on `device` (CPU,
+    /// or a CUDA device in a build with candle's CUDA backend; the frozen projections then run
+    /// candle's matmul).
+    pub fn new(model_path: &Path, spec: AlignSpec, device: &Device) -> Result<Self> {
+        let device = device.clone();
         let mut source = GgufWeights::open(model_path, &device)?;
         let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
         let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
@@ -310,10 +312,10 @@ impl Aligner {
     }
 
     /// A run continued from a directory written by [`Self::save`] (its stored spec wins).
-    pub fn resume(model_path: &Path, dir: &Path) -> Result<Self> {
+    pub fn resume(model_path: &Path, dir: &Path, device: &Device) -> Result<Self> {
         let state_path = dir.join("state.json");
         let state: AlignState = serde_json::from_slice(&std::fs::read(&state_path).map_err(io(&state_path))?)?;
-        let mut aligner = Self::new(model_path, state.spec.clone())?;
+        let mut aligner = Self::new(model_path, state.spec.clone(), device)?;
         aligner.lora.load_adapters(&dir.join("lora.safetensors"))?;
         let stored = candle_core::safetensors::load(dir.join("adapters.safetensors"), &aligner.device)?;
         let vars = aligner

@@ -203,6 +203,17 @@ pub struct PlannedScenario {
     pub edits: Vec<instructed::WorldEdit>,
 }
 
+impl PlannedScenario {
+    /// The scenario, generated (and instructed, for one with commands).
+    pub fn scenario(&self) -> Result<Scenario, String> {
+        if self.commands.is_empty() {
+            scenarios::generate(self.scenario_type, self.seed).map_err(|e| e.to_string())
+        } else {
+            instructed::instruct_with(self.scenario_type, self.seed, &self.commands, &self.edits).map(|i| i.instructed)
+        }
+    }
+}
+
 /// The `index`-th candidate training seed of a type (below 2³², like the split seeds).
 pub fn training_seed(base: u64, ty: ScenarioType, index: u64) -> u64 {
     mix64(base ^ mix64(0x7A1E_0000_0000_0000 ^ ((ty.id() as u64) << 40) ^ index)) & 0xFFFF_FFFF
@@ -381,6 +392,44 @@ pub fn scenario_samples(
         }
     }
     out
+}
+
+/// A sample and what the LLM daemon saw `age` log steps earlier: that scene's frame and prompt
+/// instruction (stage B trains on features as old as the asynchronous daemon delivers them).
+#[derive(Debug, Clone)]
+pub struct StaleView {
+    pub sample: Sample,
+    /// Log steps between the scene the feature is of and the sample's (0: the same scene).
+    pub age: usize,
+    pub frame: Box<SceneFrame>,
+    pub prompt_instruction: String,
+}
+
+/// The logged samples of one scenario (no perturbed copies), each with the scene `age(step)`
+/// log steps earlier (clamped to the first sample step).
+pub fn scenario_samples_with_stale(
+    sc: &Scenario,
+    seed: u64,
+    stride: usize,
+    obs: &ObservationConfig,
+    age: impl Fn(usize) -> usize,
+) -> Vec<StaleView> {
+    let _span = tracing::debug_span!("scenario_samples_with_stale", scenario = %sc.name).entered();
+    let cutter = SampleCutter::new(sc, seed, obs);
+    sample_steps(sc, stride)
+        .into_iter()
+        .map(|step| {
+            let earlier = step.saturating_sub(age(step)).max(sc.t0_index);
+            let sample = cutter.cut(step, None);
+            let (frame, prompt_instruction) = if earlier == step {
+                (sample.frame.clone(), sample.prompt_instruction.clone())
+            } else {
+                let old = cutter.cut(earlier, None);
+                (old.frame, old.prompt_instruction)
+            };
+            StaleView { sample, age: step - earlier, frame, prompt_instruction }
+        })
+        .collect()
 }
 
 /// What every sample of one scenario shares.
@@ -679,12 +728,7 @@ pub fn build_dataset(
         let results: Vec<(ScenarioRecord, EncodedSamples)> = group
             .par_iter()
             .map(|p| {
-                let scenario = if p.commands.is_empty() {
-                    scenarios::generate(p.scenario_type, p.seed).map_err(|e| e.to_string())
-                } else {
-                    instructed::instruct_with(p.scenario_type, p.seed, &p.commands, &p.edits).map(|i| i.instructed)
-                };
-                let (blobs, error) = match scenario {
+                let (blobs, error) = match p.scenario() {
                     Ok(sc) => {
                         let augment = spec.augment.as_ref().filter(|_| p.part == Part::Train);
                         let samples = scenario_samples(&sc, p.seed, spec.stride, &obs, augment);

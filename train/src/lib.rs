@@ -12,6 +12,7 @@
 //! - [`fit`]: the training loop, validation and resumable checkpoints.
 //! - [`qa`]: Planning-QA pairs about simulator scenes, their scorer and the majority baseline.
 //! - [`align`]: stage A of the LLM side, LoRA and map-side training on Planning-QA.
+//! - [`inject`]: stage B, the planner fine-tuned with injection on cached LLM hidden states.
 //! - [`qa_eval`]: Planning-QA accuracy of a model through the daemon's inference path.
 
 pub mod align;
@@ -20,6 +21,7 @@ pub mod batch;
 pub mod dataset;
 pub mod fit;
 pub mod init;
+pub mod inject;
 pub mod labels;
 pub mod optim;
 pub mod qa;

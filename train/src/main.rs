@@ -35,6 +35,51 @@ enum Command {
     /// LLM with fresh adapters, and stage-A runs (a text-only run is asked without map tokens),
     /// side by side on one sample.
     QaEval(QaEvalArgs),
+    /// Stage B: fine-tune the planner with injection on features of the stage-A LLM (cached on
+    /// disk), 0 … max-age frames old, on plain and instructed scenes; exports the planner and
+    /// the adapters checkpoint with the trained Feature Adapter.
+    Inject(InjectArgs),
+}
+
+#[derive(clap::Args)]
+struct InjectArgs {
+    /// The GameFormer-only checkpoint directory (`model.safetensors`, `gameformer.json`).
+    #[arg(long, default_value = "planner-rt/weights/cpu-default")]
+    planner: PathBuf,
+    /// The stage-A run directory (its `latest/` LoRA and adapters).
+    #[arg(long)]
+    align: PathBuf,
+    /// Run directory (`latest/`, `train_log.jsonl`, `export/`).
+    #[arg(long)]
+    out: PathBuf,
+    /// Hidden-state cache directory (one file per model fingerprint).
+    #[arg(long, default_value = "out/hidden-cache")]
+    cache: PathBuf,
+    /// The LLM (GGUF); default: the fetched default model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Plain scenarios per type.
+    #[arg(long, default_value_t = 8)]
+    per_type: usize,
+    /// Instructed scenarios per command family.
+    #[arg(long, default_value_t = 10)]
+    instructed_per_family: usize,
+    #[arg(long)]
+    max_age: Option<usize>,
+    #[arg(long)]
+    stride: Option<usize>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Continue from `OUT/latest` (its stored settings win, except `--epochs`).
+    #[arg(long)]
+    resume: bool,
+    /// CPU threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(clap::Args)]
@@ -94,6 +139,9 @@ struct AlignArgs {
     /// The text-only ablation: no map tokens in the prompt.
     #[arg(long)]
     text_only: bool,
+    /// `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    device: DeviceChoice,
     /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
     #[arg(long)]
     resume: bool,
@@ -286,6 +334,7 @@ fn main() -> Result<()> {
         Command::Qa(a) => run_qa(a),
         Command::Align(a) => run_align(a),
         Command::QaEval(a) => run_qa_eval(a),
+        Command::Inject(a) => run_inject(a),
         Command::Fit(a) => run_fit(a),
         Command::Bench(a) => run_bench(a),
     }
@@ -360,8 +409,9 @@ fn run_align(a: AlignArgs) -> Result<()> {
         bail!("{} has no training pairs", a.qa.display());
     }
     let latest = a.out.join("latest");
+    let device = a.device.open()?;
     let mut aligner = if a.resume {
-        Aligner::resume(&model, &latest).with_context(|| format!("resuming from {}", latest.display()))?
+        Aligner::resume(&model, &latest, &device).with_context(|| format!("resuming from {}", latest.display()))?
     } else {
         let mut spec = AlignSpec::default();
         macro_rules! set {
@@ -369,7 +419,7 @@ fn run_align(a: AlignArgs) -> Result<()> {
         }
         set!(lr, checkpoint_every, seed, map_tokens);
         spec.text_only = a.text_only;
-        Aligner::new(&model, spec)?
+        Aligner::new(&model, spec, &device)?
     };
     let steps = a.steps.unwrap_or(aligner.state().spec.steps);
     let spec = aligner.state().spec.clone();
@@ -424,6 +474,143 @@ fn run_align(a: AlignArgs) -> Result<()> {
     }
     pb.finish();
     println!("align: {} steps done; checkpoint in {}", aligner.state().step, latest.display());
+    Ok(())
+}
+
+fn run_inject(a: InjectArgs) -> Result<()> {
+    use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline};
+    use asyncdriver_train::inject::{self, HiddenCache, InjectSpec, InjectTrainer};
+    use asyncdriver_train::qa_eval::RunCheckpoint;
+    use std::io::Write;
+    set_threads(a.threads.max(1))?;
+    let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
+    let latest = a.out.join("latest");
+    let mut spec = InjectSpec::default();
+    if a.resume {
+        let text = std::fs::read_to_string(latest.join("state.json"))
+            .with_context(|| format!("resuming from {}", latest.display()))?;
+        let state: inject::InjectState = serde_json::from_str(&text)?;
+        spec = state.spec;
+    } else {
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
+        }
+        set!(max_age, stride, epochs, batch, lr);
+    }
+    if let Some(e) = a.epochs {
+        spec.epochs = e;
+    }
+    let stage_a = RunCheckpoint::of_run(&a.align)?;
+    if stage_a.text_only {
+        bail!("{} is a text-only run; stage B needs the aligned model with map tokens", a.align.display());
+    }
+    let config =
+        FeatureConfig { map_tokens: stage_a.map_tokens, threads: a.threads.max(1), ..FeatureConfig::default() };
+    let pipeline = FeaturePipeline::load_aligned(config, &model, &stage_a.adapters, &stage_a.lora)?;
+    let d = pipeline.llm().config().hidden_size;
+    let mut cache = HiddenCache::open(&a.cache, pipeline.fingerprint().hash, d)?;
+    let excluded = dataset::eval_exclusions()?;
+    let (mut plans, _) = dataset::plan_scenarios(DEFAULT_BASE_SEED, a.per_type, 10, &excluded);
+    plans.extend(dataset::plan_instructed(
+        dataset::DEFAULT_INSTRUCTED_BASE_SEED,
+        a.instructed_per_family,
+        10,
+        &excluded,
+    )?);
+    println!(
+        "inject: {} scenarios ({} per type, {} instructed per family), features 0..={} steps old, LLM {} ({} cached hidden states)",
+        plans.len(),
+        a.per_type,
+        a.instructed_per_family,
+        spec.max_age,
+        pipeline.fingerprint().name,
+        cache.len()
+    );
+    let pb = ProgressBar::new(plans.len() as u64);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    let mut computed = 0;
+    for plan in &plans {
+        let (samples, n) = inject::scenario_inject_samples(plan, &spec, &pipeline, &mut cache)?;
+        computed += n;
+        match plan.part {
+            Part::Train => train.extend(samples),
+            Part::Val => val.extend(samples),
+        }
+        pb.inc(1);
+        pb.set_message(format!("{computed} hidden states computed"));
+    }
+    pb.finish_and_clear();
+    println!(
+        "inject: {} training and {} validation samples; {computed} hidden states computed, the rest cached",
+        train.len(),
+        val.len()
+    );
+    if train.is_empty() {
+        bail!("no training samples");
+    }
+    let mut trainer = if a.resume {
+        InjectTrainer::resume(&latest, d)?
+    } else {
+        InjectTrainer::new(&a.planner, &stage_a.adapters, d, spec.clone())?
+    };
+    trainer.state.spec.epochs = spec.epochs;
+    std::fs::create_dir_all(&a.out)?;
+    let log_path = a.out.join("train_log.jsonl");
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path)?;
+    let before = (trainer.evaluate(&val, true)?, trainer.evaluate(&val, false)?);
+    println!(
+        "start: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} without; largest |tanh(gate)| {:.4}",
+        before.0.loss, before.0.plan_ade, before.1.loss, before.0.max_gate
+    );
+    let steps_per_epoch = train.len().div_ceil(spec.batch);
+    let total = (steps_per_epoch * spec.epochs) as u64;
+    let pb = ProgressBar::new(total);
+    pb.set_position(trainer.state.step);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps {elapsed} eta {eta} {msg}")?);
+    while trainer.state.epoch < spec.epochs {
+        let epoch = trainer.state.epoch;
+        let order = asyncdriver_train::fit::epoch_order(train.len(), spec.seed, epoch);
+        let done_in_epoch = (trainer.state.step as usize).saturating_sub(epoch * steps_per_epoch);
+        for chunk in order.chunks(spec.batch).skip(done_in_epoch) {
+            let batch: Vec<&inject::InjectSample> = chunk.iter().map(|&i| &train[i]).collect();
+            let stats = trainer.step(&batch)?;
+            serde_json::to_writer(
+                &mut log,
+                &serde_json::json!({"step": trainer.state.step, "epoch": epoch, "train": stats}),
+            )?;
+            log.write_all(b"\n")?;
+            pb.inc(1);
+            pb.set_message(format!("loss {:.3} gate {:.4}", stats.loss, stats.max_gate));
+        }
+        trainer.state.epoch += 1;
+        let with = trainer.evaluate(&val, true)?;
+        let without = trainer.evaluate(&val, false)?;
+        trainer.save(&latest)?;
+        pb.println(format!(
+            "epoch {}: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} ({:.3} m) without; largest |tanh(gate)| {:.4}",
+            epoch + 1,
+            with.loss,
+            with.plan_ade,
+            without.loss,
+            without.plan_ade,
+            with.max_gate
+        ));
+        serde_json::to_writer(
+            &mut log,
+            &serde_json::json!({"epoch": epoch + 1, "val_injected": with, "val_blind": without}),
+        )?;
+        log.write_all(b"\n")?;
+    }
+    pb.finish();
+    let export = a.out.join("export");
+    trainer.export(&export.join("planner"), &export.join("llm-adapters.safetensors"))?;
+    println!(
+        "inject: done; the planner is in {}, the adapters checkpoint {} (with LoRA {})",
+        export.join("planner").display(),
+        export.join("llm-adapters.safetensors").display(),
+        stage_a.lora.display()
+    );
     Ok(())
 }
 

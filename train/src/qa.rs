@@ -212,11 +212,14 @@ impl QaPair {
 
     /// The scenario the pair is about, regenerated.
     pub fn scenario(&self) -> Result<Scenario, String> {
-        if self.commands.is_empty() {
-            scenarios::generate(self.scenario_type, self.seed).map_err(|e| e.to_string())
-        } else {
-            instructed::instruct_with(self.scenario_type, self.seed, &self.commands, &self.edits).map(|i| i.instructed)
+        dataset::PlannedScenario {
+            scenario_type: self.scenario_type,
+            seed: self.seed,
+            part: dataset::Part::Train,
+            commands: self.commands.clone(),
+            edits: self.edits.clone(),
         }
+        .scenario()
     }
 
     /// The `SceneFrame` the LLM sees with the question (training observation, the logged expert).

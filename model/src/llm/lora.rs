@@ -367,7 +367,8 @@ impl LoraLlama {
     /// Loads adapters written by [`Self::save_adapters`]: every variable must be there with its
     /// shape, rank and α must be this model's, and nothing else may be there.
     pub fn load_adapters(&self, path: &std::path::Path) -> Result<()> {
-        let mut stored = candle_core::safetensors::load(path, &self.device)?;
+        let mut stored = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| LlmError::InvalidSafetensors { path: path.to_path_buf(), reason: e.to_string() })?;
         let (rank, alpha) = stored_rank_alpha(&mut stored, path)?;
         if rank != self.lora.rank || (alpha - self.lora.alpha).abs() > 1e-6 * alpha.abs().max(1.0) {
             return Err(LlmError::Unsupported(format!(
@@ -457,7 +458,8 @@ pub fn merge_adapters(
     config: &LlamaConfig,
     path: &std::path::Path,
 ) -> Result<MemoryWeights> {
-    let mut stored = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let mut stored = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| LlmError::InvalidSafetensors { path: path.to_path_buf(), reason: e.to_string() })?;
     let (rank, alpha) = stored_rank_alpha(&mut stored, path)?;
     let scale = alpha / rank as f64;
     let mut out = MemoryWeights::new(source.rope());

@@ -1,0 +1,523 @@
+//! Stage B of the LLM side: the planner fine-tuned with injection (paper §3.4, fact sheet §3.3,
+//! §3.5, §9).
+//!
+//! The LLM is frozen after stage A, so what reaches the planner is its read-out hidden state
+//! for each scene, which is computed once by the daemon's own [`FeaturePipeline`] and cached on
+//! disk ([`HiddenCache`], keyed by scene, prompt and model fingerprint). Trained here: the whole
+//! GameFormer (as the reference's final stage does) with its Adaptive Injection Blocks, which
+//! start from the GameFormer-only weights with zero gates, and the Feature Adapter (LLM hidden
+//! → 256-d feature), which starts from the stage-A checkpoint.
+//!
+//! - **Loss:** GameFormer's imitation loss (level-k + planning, [`gameformer_loss`]). The
+//!   Alignment Assistance terms of the paper's final stage train the heads on the LLM's hidden
+//!   state; with the LLM frozen they cannot move the planner, and stage A trained them.
+//! - **Asynchrony:** each sample's feature is of the scene `age` log steps earlier, `age` drawn
+//!   uniformly in `0..=max_age` per sample (seeded), with that scene's prompt: the planner learns
+//!   to use a feature that is not of this frame.
+//!
+//! A run directory holds `latest/` (`model.safetensors` + `gameformer.json` in the planner's
+//! checkpoint layout, `feature_adapter.safetensors`, `optimizer.safetensors`, `state.json`),
+//! `train_log.jsonl`, and after [`InjectTrainer::export`] the deployable pair: the planner
+//! directory and an adapters checkpoint (stage A's with the trained Feature Adapter).
+
+use crate::batch::Batch;
+use crate::dataset::{PlannedScenario, Sample, StaleView, scenario_samples_with_stale};
+use crate::init::SeededVarMap;
+use crate::optim::{AdamW, AdamWParams, clip_factor};
+use asyncdriver_model::gameformer::loss::plan_displacement_errors;
+use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, gameformer_loss, is_injection_variable};
+use asyncdriver_model::multimodal::FeaturePipeline;
+use asyncdriver_model::multimodal::adapters::FeatureAdapter;
+use asyncdriver_protocol::SceneFrame;
+use asyncdriver_sim::observation::ObservationConfig;
+use asyncdriver_sim::scenarios::mix64;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+/// Errors of stage B.
+#[derive(Debug, thiserror::Error)]
+pub enum InjectError {
+    #[error("tensor: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("feature pipeline: {0}")]
+    Feature(#[from] asyncdriver_model::multimodal::FeatureError),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
+    #[error("scenario {name}: {reason}")]
+    Scenario { name: String, reason: String },
+    #[error("no training samples")]
+    NoData,
+    #[error("non-finite loss at step {0}")]
+    NonFinite(u64),
+}
+
+pub type Result<T, E = InjectError> = std::result::Result<T, E>;
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> InjectError + '_ {
+    move |source| InjectError::Io { path: path.to_path_buf(), source }
+}
+
+/// The knobs of a run (kept in `state.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InjectSpec {
+    /// Features are `0..=max_age` log steps (0.1 s each) old.
+    pub max_age: usize,
+    /// One sample every `stride` log steps.
+    pub stride: usize,
+    pub batch: usize,
+    pub epochs: usize,
+    /// AdamW learning rate (constant; the run is a short fine-tuning).
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    /// Seed of the ages, the sample order and the new injection blocks.
+    pub seed: u64,
+}
+
+impl Default for InjectSpec {
+    fn default() -> Self {
+        Self { max_age: 10, stride: 10, batch: 16, epochs: 4, lr: 1e-4, weight_decay: 0.01, grad_clip: 5.0, seed: 3407 }
+    }
+}
+
+/// The age of the feature of the sample at `step` of scenario `seed`: uniform in `0..=max_age`.
+pub fn feature_age(seed: u64, step: usize, max_age: usize) -> usize {
+    (mix64(seed ^ mix64(0xA6E0_0000 ^ step as u64)) % (max_age as u64 + 1)) as usize
+}
+
+/// The read-out hidden states of the daemon's pipeline, on disk: one append-only file per model
+/// fingerprint, `DIR/{fingerprint:016x}.hidden`, of records `key (u64 LE) · d × f32 LE`. A torn
+/// last record (a run killed mid-write) is dropped at open.
+pub struct HiddenCache {
+    path: PathBuf,
+    dim: usize,
+    map: HashMap<u64, Vec<f32>>,
+    file: std::fs::File,
+    /// Records dropped at open because the file ended inside one.
+    pub torn: usize,
+}
+
+impl HiddenCache {
+    /// Opens (or creates) the cache of `fingerprint` under `dir` for hidden states of width `dim`.
+    pub fn open(dir: &Path, fingerprint: u64, dim: usize) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join(format!("{fingerprint:016x}.hidden"));
+        let record = 8 + 4 * dim;
+        let mut bytes = Vec::new();
+        if path.exists() {
+            std::fs::File::open(&path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(io(&path))?;
+        }
+        let whole = bytes.len() / record * record;
+        let torn = usize::from(whole != bytes.len());
+        let mut map = HashMap::with_capacity(whole / record);
+        for rec in bytes[..whole].chunks_exact(record) {
+            let key = u64::from_le_bytes(rec[..8].try_into().unwrap_or_default());
+            let values: Vec<f32> =
+                rec[8..].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            map.insert(key, values);
+        }
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
+        if torn > 0 {
+            file.set_len(whole as u64).map_err(io(&path))?;
+            tracing::warn!(path = %path.display(), "hidden-state cache ended inside a record; the torn record was dropped");
+        }
+        Ok(Self { path, dim, map, file, torn })
+    }
+
+    /// The key of a scene and prompt: FNV-1a over the frame's encoding and the prompt text.
+    pub fn key(frame: &SceneFrame, prompt: &str) -> u64 {
+        let mut h = asyncdriver_model::multimodal::fingerprint::Fnv64::new();
+        let bytes = bincode::encode_to_vec(frame, bincode::config::standard()).unwrap_or_default();
+        h.write(&bytes);
+        h.write(&[0xFF]);
+        h.write(prompt.as_bytes());
+        h.finish()
+    }
+
+    pub fn get(&self, key: u64) -> Option<&[f32]> {
+        self.map.get(&key).map(Vec::as_slice)
+    }
+
+    pub fn len(&self) -> usize {
+        self.map.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.map.is_empty()
+    }
+
+    /// Stores one hidden state (appended to the file at once).
+    pub fn insert(&mut self, key: u64, hidden: &[f32]) -> Result<()> {
+        if hidden.len() != self.dim {
+            return Err(InjectError::Checkpoint {
+                path: self.path.clone(),
+                reason: format!("a hidden state of width {} in a cache of width {}", hidden.len(), self.dim),
+            });
+        }
+        let mut rec = Vec::with_capacity(8 + 4 * self.dim);
+        rec.extend_from_slice(&key.to_le_bytes());
+        for v in hidden {
+            rec.extend_from_slice(&v.to_le_bytes());
+        }
+        self.file.write_all(&rec).map_err(io(&self.path))?;
+        self.map.insert(key, hidden.to_vec());
+        Ok(())
+    }
+}
+
+/// One stage-B sample: the imitation sample and the LLM hidden state of its (possibly older)
+/// scene.
+#[derive(Debug, Clone)]
+pub struct InjectSample {
+    pub sample: Sample,
+    pub hidden: Vec<f32>,
+    /// Log steps between the feature's scene and the sample's.
+    pub age: usize,
+}
+
+/// The samples of one planned scenario with their hidden states, from the cache or computed by
+/// `pipeline` (and cached). Returns the samples and how many hidden states were computed.
+pub fn scenario_inject_samples(
+    plan: &PlannedScenario,
+    spec: &InjectSpec,
+    pipeline: &FeaturePipeline,
+    cache: &mut HiddenCache,
+) -> Result<(Vec<InjectSample>, usize)> {
+    let sc = plan.scenario().map_err(|reason| InjectError::Scenario { name: format!("{plan:?}"), reason })?;
+    let views: Vec<StaleView> =
+        scenario_samples_with_stale(&sc, plan.seed, spec.stride, &ObservationConfig::training(), |step| {
+            feature_age(plan.seed, step, spec.max_age)
+        });
+    let mut computed = 0;
+    let mut out = Vec::with_capacity(views.len());
+    for view in views {
+        let key = HiddenCache::key(&view.frame, &view.prompt_instruction);
+        let hidden = match cache.get(key) {
+            Some(h) => h.to_vec(),
+            None => {
+                let h = pipeline.compute(&view.frame, &view.prompt_instruction)?.last_hidden;
+                cache.insert(key, &h)?;
+                computed += 1;
+                h
+            }
+        };
+        out.push(InjectSample { sample: view.sample, hidden, age: view.age });
+    }
+    Ok((out, computed))
+}
+
+/// Where a run is (`state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct InjectState {
+    pub spec: InjectSpec,
+    pub step: u64,
+    pub epoch: usize,
+    pub model: GameFormerConfig,
+    /// The GameFormer-only checkpoint the planner started from.
+    pub planner_from: PathBuf,
+    /// The stage-A adapters checkpoint the Feature Adapter started from.
+    pub adapters_from: PathBuf,
+}
+
+/// Losses of one update or one evaluation.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct InjectStats {
+    pub loss: f64,
+    pub level_k: f64,
+    pub planning: f64,
+    pub plan_ade: f64,
+    pub plan_fde: f64,
+    pub grad_norm: f64,
+    /// Largest |tanh(gate)| over every block and head.
+    pub max_gate: f64,
+}
+
+/// The network, Feature Adapter and optimiser of a stage-B run.
+pub struct InjectTrainer {
+    /// GameFormer's variables (names as in the planner's checkpoint).
+    planner_vars: VarMap,
+    /// The Feature Adapter's (`linear.*`... as under `feature_adapter.` in an adapters file).
+    adapter_vars: VarMap,
+    model: GameFormer,
+    adapter: FeatureAdapter,
+    opt: AdamW,
+    pub state: InjectState,
+    device: Device,
+}
+
+/// Reads `dir/gameformer.json`.
+fn read_config(dir: &Path) -> Result<GameFormerConfig> {
+    let path = dir.join("gameformer.json");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    serde_json::from_str(&text).map_err(|e| InjectError::Checkpoint { path, reason: e.to_string() })
+}
+
+/// Sets every variable of `vars` from `file`'s tensor of the same name (prefixed by `prefix`);
+/// a variable the file lacks is an error unless `may_lack(name)`. Returns how many were absent.
+fn set_from_file(vars: &VarMap, file: &Path, prefix: &str, may_lack: impl Fn(&str) -> bool) -> Result<usize> {
+    let stored = candle_core::safetensors::load(file, &Device::Cpu)?;
+    let data = vars.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let mut absent = 0;
+    for (name, var) in data.iter() {
+        match stored.get(&format!("{prefix}{name}")) {
+            Some(t) if t.dims() == var.dims() => var.set(&t.to_dtype(DType::F32)?.to_device(var.device())?)?,
+            Some(t) => {
+                return Err(InjectError::Checkpoint {
+                    path: file.to_path_buf(),
+                    reason: format!("{prefix}{name} has shape {:?}, the network {:?}", t.dims(), var.dims()),
+                });
+            }
+            None if may_lack(name) => absent += 1,
+            None => {
+                return Err(InjectError::Checkpoint {
+                    path: file.to_path_buf(),
+                    reason: format!("{prefix}{name} is missing"),
+                });
+            }
+        }
+    }
+    Ok(absent)
+}
+
+impl InjectTrainer {
+    /// A run whose planner starts from the GameFormer-only checkpoint `planner_dir`
+    /// (`model.safetensors`, `gameformer.json`; new injection blocks with zero gates) and whose
+    /// Feature Adapter starts from the adapters checkpoint `adapters` (for an LLM of width
+    /// `llm_dim`).
+    pub fn new(planner_dir: &Path, adapters: &Path, llm_dim: usize, spec: InjectSpec) -> Result<Self> {
+        let device = Device::Cpu;
+        let cfg = GameFormerConfig { injection: true, ..read_config(planner_dir)? };
+        let planner_vars = VarMap::new();
+        let model = GameFormer::load(SeededVarMap::builder(&planner_vars, spec.seed, DType::F32, &device), &cfg)?;
+        let weights = planner_dir.join("model.safetensors");
+        let absent = set_from_file(&planner_vars, &weights, "", is_injection_variable)?;
+        if absent == 0 {
+            tracing::info!(path = %weights.display(), "the planner checkpoint already has injection blocks; their gates are kept");
+        }
+        let adapter_vars = VarMap::new();
+        let adapter = FeatureAdapter::load(VarBuilder::from_varmap(&adapter_vars, DType::F32, &device), llm_dim)?;
+        set_from_file(&adapter_vars, adapters, "feature_adapter.", |_| false)?;
+        let opt = Self::optimizer(&planner_vars, &adapter_vars, &spec)?;
+        let state = InjectState {
+            spec,
+            step: 0,
+            epoch: 0,
+            model: cfg,
+            planner_from: planner_dir.to_path_buf(),
+            adapters_from: adapters.to_path_buf(),
+        };
+        Ok(Self { planner_vars, adapter_vars, model, adapter, opt, state, device })
+    }
+
+    fn optimizer(planner: &VarMap, adapter: &VarMap, spec: &InjectSpec) -> Result<AdamW> {
+        let all = VarMap::new();
+        {
+            let mut data = all.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+            for (prefix, vars) in [("planner.", planner), ("feature_adapter.", adapter)] {
+                let src = vars.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+                for (name, var) in src.iter() {
+                    data.insert(format!("{prefix}{name}"), var.clone());
+                }
+            }
+        }
+        Ok(AdamW::new(&all, AdamWParams { weight_decay: spec.weight_decay, ..AdamWParams::default() })?)
+    }
+
+    /// Continues the run saved in `dir` (a `latest/` directory).
+    pub fn resume(dir: &Path, llm_dim: usize) -> Result<Self> {
+        let path = dir.join("state.json");
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        let state: InjectState = serde_json::from_str(&text)
+            .map_err(|e| InjectError::Checkpoint { path: path.clone(), reason: e.to_string() })?;
+        let device = Device::Cpu;
+        let planner_vars = VarMap::new();
+        let model =
+            GameFormer::load(SeededVarMap::builder(&planner_vars, state.spec.seed, DType::F32, &device), &state.model)?;
+        set_from_file(&planner_vars, &dir.join("model.safetensors"), "", |_| false)?;
+        let adapter_vars = VarMap::new();
+        let adapter = FeatureAdapter::load(VarBuilder::from_varmap(&adapter_vars, DType::F32, &device), llm_dim)?;
+        set_from_file(&adapter_vars, &dir.join("feature_adapter.safetensors"), "feature_adapter.", |_| false)?;
+        let mut opt = Self::optimizer(&planner_vars, &adapter_vars, &state.spec)?;
+        opt.load(&dir.join("optimizer.safetensors"), state.step, &device)?;
+        Ok(Self { planner_vars, adapter_vars, model, adapter, opt, state, device })
+    }
+
+    /// `(B, 1, 256)` features of a batch's hidden states.
+    fn features(&self, samples: &[&InjectSample]) -> Result<Tensor> {
+        let d = samples.first().map_or(0, |s| s.hidden.len());
+        let flat: Vec<f32> = samples.iter().flat_map(|s| s.hidden.iter().copied()).collect();
+        let hidden = Tensor::from_vec(flat, (samples.len(), d), &self.device)?;
+        Ok(self.adapter.forward(&hidden)?.unsqueeze(1)?)
+    }
+
+    fn batch(&self, samples: &[&InjectSample]) -> Result<Batch> {
+        let plain: Vec<Sample> = samples.iter().map(|s| s.sample.clone()).collect();
+        Ok(Batch::from_samples(&plain, &self.device)?)
+    }
+
+    /// Largest |tanh(gate)| of the network's blocks.
+    pub fn max_gate(&self) -> Result<f64> {
+        let mut m = 0f64;
+        for block in self.model.injections() {
+            let g = block.gate().tanh()?.abs()?.max_all()?.to_scalar::<f32>()?;
+            m = m.max(f64::from(g));
+        }
+        Ok(m)
+    }
+
+    /// One AdamW update on `samples`.
+    pub fn step(&mut self, samples: &[&InjectSample]) -> Result<InjectStats> {
+        let _span = tracing::debug_span!("inject_step", step = self.state.step).entered();
+        let batch = self.batch(samples)?;
+        let feature = self.features(samples)?;
+        let out = self.model.forward_t(&batch.inputs, Some(&feature), true)?;
+        let loss = gameformer_loss(&out, &batch.targets)?;
+        let total = f64::from(loss.total.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+        if !total.is_finite() {
+            return Err(InjectError::NonFinite(self.state.step));
+        }
+        let grads = loss.total.backward()?;
+        let grad_norm = self.opt.grad_norm(&grads)?;
+        self.opt.step(&grads, self.state.spec.lr, clip_factor(grad_norm, self.state.spec.grad_clip))?;
+        self.state.step += 1;
+        let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets.ego_future)?;
+        Ok(InjectStats {
+            loss: total,
+            level_k: f64::from(loss.level_k.to_dtype(DType::F32)?.to_scalar::<f32>()?),
+            planning: f64::from(loss.planning.to_dtype(DType::F32)?.to_scalar::<f32>()?),
+            plan_ade: f64::from(ade),
+            plan_fde: f64::from(fde),
+            grad_norm,
+            max_gate: self.max_gate()?,
+        })
+    }
+
+    /// Mean losses and plan errors over `samples` (dropout off), with the feature injected or,
+    /// with `inject = false`, without it (the same weights planning blind).
+    pub fn evaluate(&self, samples: &[InjectSample], inject: bool) -> Result<InjectStats> {
+        let mut m = InjectStats::default();
+        let mut n = 0usize;
+        for chunk in samples.chunks(32) {
+            let refs: Vec<&InjectSample> = chunk.iter().collect();
+            let batch = self.batch(&refs)?;
+            let feature = if inject { Some(self.features(&refs)?) } else { None };
+            let out = self.model.forward_t(&batch.inputs, feature.as_ref(), false)?;
+            let loss = gameformer_loss(&out, &batch.targets)?;
+            let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets.ego_future)?;
+            let w = chunk.len() as f64;
+            m.loss += w * f64::from(loss.total.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+            m.level_k += w * f64::from(loss.level_k.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+            m.planning += w * f64::from(loss.planning.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+            m.plan_ade += w * f64::from(ade);
+            m.plan_fde += w * f64::from(fde);
+            n += chunk.len();
+        }
+        if n > 0 {
+            for v in [&mut m.loss, &mut m.level_k, &mut m.planning, &mut m.plan_ade, &mut m.plan_fde] {
+                *v /= n as f64;
+            }
+        }
+        m.max_gate = self.max_gate()?;
+        Ok(m)
+    }
+
+    /// Writes `dir/` (replacing it): the planner's checkpoint files, the Feature Adapter, the
+    /// optimizer moments and `state.json`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let tmp = dir.with_extension("tmp");
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        self.planner_vars.save(tmp.join("model.safetensors"))?;
+        self.save_adapter(&tmp.join("feature_adapter.safetensors"))?;
+        self.opt.save(&tmp.join("optimizer.safetensors"))?;
+        let write = |name: &str, bytes: Vec<u8>| -> Result<()> {
+            let p = tmp.join(name);
+            std::fs::write(&p, bytes).map_err(io(&p))
+        };
+        write("gameformer.json", serde_json::to_vec_pretty(&self.state.model).unwrap_or_default())?;
+        write("state.json", serde_json::to_vec_pretty(&self.state).unwrap_or_default())?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(io(dir))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(io(&tmp))?;
+        Ok(())
+    }
+
+    fn adapter_tensors(&self) -> Result<HashMap<String, Tensor>> {
+        let data =
+            self.adapter_vars.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        Ok(data.iter().map(|(k, v)| (format!("feature_adapter.{k}"), v.as_tensor().clone())).collect())
+    }
+
+    fn save_adapter(&self, path: &Path) -> Result<()> {
+        Ok(candle_core::safetensors::save(&self.adapter_tensors()?, path)?)
+    }
+
+    /// The deployable pair: `planner_dir/` (`model.safetensors`, `gameformer.json`) and
+    /// `adapters` (the stage-A adapters checkpoint this run started from, with the trained
+    /// Feature Adapter in place of its own).
+    pub fn export(&self, planner_dir: &Path, adapters: &Path) -> Result<()> {
+        std::fs::create_dir_all(planner_dir).map_err(io(planner_dir))?;
+        self.planner_vars.save(planner_dir.join("model.safetensors"))?;
+        let cfg_path = planner_dir.join("gameformer.json");
+        std::fs::write(&cfg_path, serde_json::to_vec_pretty(&self.state.model).unwrap_or_default())
+            .map_err(io(&cfg_path))?;
+        let mut tensors = candle_core::safetensors::load(&self.state.adapters_from, &Device::Cpu)?;
+        for (name, t) in self.adapter_tensors()? {
+            if tensors.insert(name.clone(), t).is_none() {
+                return Err(InjectError::Checkpoint {
+                    path: self.state.adapters_from.clone(),
+                    reason: format!("has no {name} to replace"),
+                });
+            }
+        }
+        Ok(candle_core::safetensors::save(&tensors, adapters)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ages_stay_in_range_and_cover_it() {
+        let ages: Vec<usize> = (0..400).map(|s| feature_age(7, s, 10)).collect();
+        assert!(ages.iter().all(|&a| a <= 10));
+        for a in 0..=10 {
+            assert!(ages.contains(&a), "age {a} never drawn");
+        }
+        assert!((0..100).all(|s| feature_age(7, s, 0) == 0));
+        assert_eq!(feature_age(7, 3, 10), feature_age(7, 3, 10));
+    }
+
+    #[test]
+    fn the_cache_survives_a_reopen_and_drops_a_torn_record() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = SceneFrame::boxed_zeroed();
+        let (k1, k2) = (HiddenCache::key(&frame, "go"), HiddenCache::key(&frame, "stop"));
+        assert_ne!(k1, k2);
+        {
+            let mut c = HiddenCache::open(dir.path(), 0xAB, 3).unwrap();
+            c.insert(k1, &[1.0, 2.0, 3.0]).unwrap();
+            c.insert(k2, &[4.0, 5.0, 6.0]).unwrap();
+            assert!(c.insert(7, &[1.0]).is_err(), "wrong width");
+        }
+        let path = dir.path().join(format!("{:016x}.hidden", 0xABu64));
+        let len = std::fs::metadata(&path).unwrap().len();
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_len(len - 5).unwrap();
+        let c = HiddenCache::open(dir.path(), 0xAB, 3).unwrap();
+        assert_eq!((c.len(), c.torn), (1, 1));
+        assert_eq!(c.get(k1), Some(&[1.0f32, 2.0, 3.0][..]));
+        assert!(c.get(k2).is_none());
+        assert!(HiddenCache::open(dir.path(), 0xCD, 3).unwrap().is_empty(), "another fingerprint, another file");
+    }
+}
