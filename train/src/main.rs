@@ -417,7 +417,7 @@ fn run_align(a: AlignArgs) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
-        set!(lr, checkpoint_every, seed, map_tokens);
+        set!(steps, lr, checkpoint_every, seed, map_tokens);
         spec.text_only = a.text_only;
         Aligner::new(&model, spec, &device)?
     };
