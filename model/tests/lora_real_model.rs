@@ -88,8 +88,7 @@ fn trained_adapters_merged_into_the_daemons_pipeline_give_the_training_forwards_
     let bytes = std::fs::read(&lora_path).unwrap();
     std::fs::write(&lora_path, &bytes[..bytes.len() / 2]).unwrap();
     let err = FeaturePipeline::load_aligned(FeatureConfig::default(), &path, &adapters_path, &lora_path)
-        .err()
-        .expect("a truncated LoRA file must fail")
+        .expect_err("a truncated LoRA file must fail")
         .to_string();
     assert!(err.contains("lora.safetensors") && err.contains("truncated"), "{err}");
 }

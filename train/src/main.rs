@@ -43,8 +43,9 @@ enum Command {
 
 #[derive(clap::Args)]
 struct InjectArgs {
-    /// The GameFormer-only checkpoint directory (`model.safetensors`, `gameformer.json`).
-    #[arg(long, default_value = "planner-rt/weights/cpu-default")]
+    /// The GameFormer-only checkpoint directory (`model.safetensors`, `gameformer.json`); the
+    /// default is the planner daemon's committed weights.
+    #[arg(long, default_value = "planner-rt/weights/cpu-small")]
     planner: PathBuf,
     /// The stage-A run directory (its `latest/` LoRA and adapters).
     #[arg(long)]
@@ -58,10 +59,10 @@ struct InjectArgs {
     /// The LLM (GGUF); default: the fetched default model.
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Plain scenarios per type.
-    #[arg(long, default_value_t = 8)]
+    /// Plain scenarios per type (every 10th is validation).
+    #[arg(long, default_value_t = 10)]
     per_type: usize,
-    /// Instructed scenarios per command family.
+    /// Instructed scenarios per command family (every 10th is validation).
     #[arg(long, default_value_t = 10)]
     instructed_per_family: usize,
     #[arg(long)]
@@ -548,6 +549,9 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     );
     if train.is_empty() {
         bail!("no training samples");
+    }
+    if val.is_empty() {
+        bail!("no validation samples: every 10th scenario of a type is validation, so ask for --per-type 10 or more");
     }
     let mut trainer = if a.resume {
         InjectTrainer::resume(&latest, d)?

@@ -151,6 +151,9 @@ pub fn mean_share(acc: &Accuracy, keep: impl Fn(QaFamily) -> bool) -> Option<f64
     (!shares.is_empty()).then(|| shares.iter().sum::<f64>() / shares.len() as f64)
 }
 
+/// Selects families (for the table's means).
+type FamilyFilter = fn(QaFamily) -> bool;
+
 /// The accuracy table: one row per family, one column per model (percent), then the means of
 /// the categorical, numeric and scene-grounded families.
 pub fn table(columns: &[(&str, &Accuracy)]) -> String {
@@ -179,7 +182,7 @@ pub fn table(columns: &[(&str, &Accuracy)]) -> String {
         }
         out.push('\n');
     }
-    let means: [(&str, fn(QaFamily) -> bool); 3] = [
+    let means: [(&str, FamilyFilter); 3] = [
         ("mean, categorical", QaFamily::is_categorical),
         ("mean, numeric", |f| !f.is_categorical()),
         ("mean, scene-grounded", QaFamily::is_scene_grounded),
