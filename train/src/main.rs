@@ -110,7 +110,7 @@ struct QaEvalArgs {
     /// Write every answer and the per-class recall here (JSON).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// CPU threads.
+    /// CPU threads (the models answer side by side, each on its own thread).
     #[arg(long, default_value_t = 1)]
     threads: usize,
 }
@@ -146,7 +146,7 @@ struct AlignArgs {
     /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
     #[arg(long)]
     resume: bool,
-    /// CPU threads.
+    /// CPU threads (the models answer side by side, one thread each).
     #[arg(long, default_value_t = 1)]
     threads: usize,
 }
@@ -654,25 +654,44 @@ fn run_qa_eval(a: QaEvalArgs) -> Result<()> {
         a.max_tokens,
         a.threads
     );
+    // Each model answers on its own thread (the models are independent; with `--threads` equal
+    // to the model count every one has a core).
+    let bars = indicatif::MultiProgress::new();
+    let style = ProgressStyle::with_template("{bar:40} {pos}/{len} pairs {elapsed} eta {eta} {msg}")?;
+    let results: Vec<Result<(Scores, f64)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = answerers
+            .iter()
+            .map(|answerer| {
+                let pb = bars.add(ProgressBar::new(sample.len() as u64));
+                pb.set_style(style.clone());
+                pb.set_message(answerer.name.clone());
+                let sample = &sample;
+                scope.spawn(move || -> Result<(Scores, f64)> {
+                    let started = std::time::Instant::now();
+                    let mut s = Scores::default();
+                    for pair in sample {
+                        s.add(pair, answerer.answer(pair, a.max_tokens)?);
+                        pb.inc(1);
+                    }
+                    pb.finish_and_clear();
+                    Ok((s, started.elapsed().as_secs_f64()))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an answering thread panicked"))))
+            .collect()
+    });
     let mut scores: Vec<Scores> = Vec::new();
-    for answerer in &answerers {
-        let pb = ProgressBar::new(sample.len() as u64);
-        pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} pairs {elapsed} eta {eta} {msg}")?);
-        pb.set_message(answerer.name.clone());
-        let started = std::time::Instant::now();
-        let mut s = Scores::default();
-        for pair in &sample {
-            s.add(pair, answerer.answer(pair, a.max_tokens)?);
-            pb.inc(1);
-        }
-        pb.finish_and_clear();
+    for (answerer, result) in answerers.iter().zip(results) {
+        let (s, seconds) = result?;
         println!(
-            "{}: {} ({}) answered {} pairs in {:.0} s",
+            "{}: {} ({}) answered {} pairs in {seconds:.0} s",
             answerer.name,
             answerer.weights_name(),
             if answerer.name.starts_with("text-only") { "no map tokens" } else { "map tokens" },
             sample.len(),
-            started.elapsed().as_secs_f64()
         );
         scores.push(s);
     }
