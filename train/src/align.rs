@@ -34,7 +34,7 @@ use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlmTokenizer, TensorName, WeightSource};
 use asyncdriver_model::multimodal::adapters::Readout;
 use asyncdriver_model::multimodal::scene_tokens::SceneTokenizer;
-use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, PromptBuilder};
+use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, MapEncoderWidth, PromptBuilder};
 use asyncdriver_sim::scenario::Scenario;
 use asyncdriver_sim::state::VehicleParameters;
 use candle_core::{DType, Device, Tensor};
@@ -92,6 +92,33 @@ pub struct AlignSpec {
     /// No map tokens: the prompt's `<map></map>` stays empty (the text-only ablation).
     #[serde(default)]
     pub text_only: bool,
+    /// Fusion layers and width of the LLM's scene encoder.
+    #[serde(default = "default_map_encoder_layers")]
+    pub map_encoder_layers: usize,
+    #[serde(default)]
+    pub map_encoder_width: MapEncoderWidth,
+    /// A GameFormer checkpoint directory whose `encoder.*` weights seed the scene encoder (the
+    /// reference initialises its map encoder from the pretrained GameFormer); `None`: seeded
+    /// random values.
+    #[serde(default)]
+    pub map_encoder_from: Option<std::path::PathBuf>,
+}
+
+fn default_map_encoder_layers() -> usize {
+    FeatureConfig::default().map_encoder_layers
+}
+
+impl AlignSpec {
+    /// The feature pipeline's configuration this run's checkpoint is for (map tokens and the
+    /// scene encoder's shape; the other knobs at their defaults).
+    pub fn feature_config(&self) -> FeatureConfig {
+        FeatureConfig {
+            map_tokens: self.map_tokens,
+            map_encoder_layers: self.map_encoder_layers,
+            map_encoder_width: self.map_encoder_width,
+            ..FeatureConfig::default()
+        }
+    }
 }
 
 fn default_alignment_weight() -> f64 {
@@ -114,6 +141,9 @@ impl Default for AlignSpec {
             alignment_weight: default_alignment_weight(),
             waypoint_weight: 0.0,
             text_only: false,
+            map_encoder_layers: default_map_encoder_layers(),
+            map_encoder_width: MapEncoderWidth::Paper,
+            map_encoder_from: None,
         }
     }
 }
@@ -174,9 +204,12 @@ impl Aligner {
         let lora_cfg = LoraConfig { rank: spec.lora_rank, alpha: spec.lora_alpha, seed: spec.seed };
         let lora = LoraLlama::from_source(&mut source, config, lora_cfg, &device)?;
         let d = lora.config().hidden_size;
-        let features = FeatureConfig { map_tokens: spec.map_tokens, ..FeatureConfig::default() };
+        let features = spec.feature_config();
         features.validate()?;
         let adapters = AdapterWeights::fresh(spec.seed, &features.map_encoder(), d, &device)?;
+        if let Some(dir) = &spec.map_encoder_from {
+            seed_map_encoder(&adapters, dir)?;
+        }
         // The scene modules over the variables themselves (not detached): gradients reach them.
         let vb = VarBuilder::from_varmap(adapters.vars(), DType::F32, &device);
         let scene = SceneTokenizer::load(vb.clone(), &features.map_encoder(), d, spec.map_tokens)?;
@@ -338,6 +371,41 @@ impl Aligner {
 /// Training pairs by family, and within a family by answer class ([`QaPair::answer_class`]).
 pub type ClassGroups<'a> = BTreeMap<QaFamily, Vec<Vec<&'a QaPair>>>;
 
+/// Sets every `map_encoder.*` variable of `adapters` from the `encoder.*` tensor of the same
+/// name in `dir/model.safetensors` (a GameFormer checkpoint whose encoder has the same shape).
+fn seed_map_encoder(adapters: &AdapterWeights, dir: &Path) -> Result<()> {
+    let path = dir.join("model.safetensors");
+    let stored = candle_core::safetensors::load(&path, &Device::Cpu)?;
+    let vars = adapters.vars().data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let mut seeded = 0;
+    for (name, var) in vars.iter() {
+        let Some(rest) = name.strip_prefix("map_encoder.") else { continue };
+        let key = format!("encoder.{rest}");
+        let t = stored
+            .get(&key)
+            .ok_or_else(|| AlignError::Scene(format!("{} has no {key} for the scene encoder", path.display())))?;
+        if t.dims() != var.dims() {
+            return Err(AlignError::Scene(format!(
+                "{key} in {} has shape {:?}, the scene encoder {:?} (map_encoder_width / layers differ)",
+                path.display(),
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t.to_dtype(DType::F32)?.to_device(var.device())?)?;
+        seeded += 1;
+    }
+    let in_file = stored.keys().filter(|k| k.starts_with("encoder.")).count();
+    if seeded == 0 || seeded != in_file {
+        return Err(AlignError::Scene(format!(
+            "{} has {in_file} encoder tensors, the scene encoder {seeded}: not the same encoder",
+            path.display()
+        )));
+    }
+    tracing::info!(path = %path.display(), tensors = seeded, "scene encoder seeded from a GameFormer checkpoint");
+    Ok(())
+}
+
 /// The pair of step `step` (0-based): the families present in turn; within one, a class drawn
 /// with probability ∝ √(its pairs), then a pair of it (seeded by `seed` and `step`).
 pub fn pair_for_step<'a>(groups: &ClassGroups<'a>, seed: u64, step: u64) -> Option<&'a QaPair> {
@@ -413,4 +481,56 @@ fn label_tensors(
         traffic_light: one_hot(raw.traffic_light, 4)?,
         ego_future: Tensor::from_vec(future, (1, crate::dataset::FUTURE_STEPS, 2), device)?,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig};
+
+    /// A GameFormer checkpoint directory with `encoder_layers` layers of the cpu-small width.
+    fn planner_dir(dir: &Path, encoder_layers: usize) -> std::path::PathBuf {
+        let cfg = GameFormerConfig { encoder_layers, ..GameFormerConfig::cpu_small() };
+        let vars = VarMap::new();
+        GameFormer::load(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu), &cfg).unwrap();
+        let out = dir.join(format!("planner-{encoder_layers}"));
+        std::fs::create_dir_all(&out).unwrap();
+        vars.save(out.join("model.safetensors")).unwrap();
+        out
+    }
+
+    #[test]
+    fn the_scene_encoder_is_seeded_from_a_planner_encoder_of_the_same_shape_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let features = FeatureConfig {
+            map_encoder_width: MapEncoderWidth::CpuSmall,
+            map_encoder_layers: 2,
+            ..FeatureConfig::default()
+        };
+        let adapters = AdapterWeights::fresh(1, &features.map_encoder(), 16, &Device::Cpu).unwrap();
+        let two = planner_dir(dir.path(), 2);
+        seed_map_encoder(&adapters, &two).unwrap();
+        let stored = candle_core::safetensors::load(two.join("model.safetensors"), &Device::Cpu).unwrap();
+        let vars = adapters.vars().data().lock().unwrap().clone();
+        let mut compared = 0;
+        for (name, var) in &vars {
+            if let Some(rest) = name.strip_prefix("map_encoder.") {
+                let diff = (var.as_tensor() - &stored[&format!("encoder.{rest}")]).unwrap().abs().unwrap();
+                assert_eq!(diff.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{name}");
+                compared += 1;
+            }
+        }
+        assert!(compared > 10, "{compared}");
+        assert!(vars.keys().any(|k| k.starts_with("map_adapter.")), "the map adapter stays fresh");
+        // One layer more or fewer in the file, or another width: refused.
+        for bad in [planner_dir(dir.path(), 1), planner_dir(dir.path(), 3)] {
+            let err = seed_map_encoder(&adapters, &bad).unwrap_err().to_string();
+            assert!(err.contains("encoder"), "{err}");
+        }
+        let paper = AdapterWeights::fresh(1, &FeatureConfig::default().map_encoder(), 16, &Device::Cpu).unwrap();
+        let err = seed_map_encoder(&paper, &two).unwrap_err().to_string();
+        assert!(err.contains("shape") || err.contains("has no"), "{err}");
+        assert_eq!(MapEncoderWidth::matching(&GameFormerConfig::cpu_default()), Some(MapEncoderWidth::CpuDefault));
+        assert_eq!(MapEncoderWidth::matching(&GameFormerConfig::tiny()), None);
+    }
 }

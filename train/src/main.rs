@@ -140,6 +140,10 @@ struct AlignArgs {
     /// The text-only ablation: no map tokens in the prompt.
     #[arg(long)]
     text_only: bool,
+    /// Seed the LLM's scene encoder with the encoder of this GameFormer checkpoint directory
+    /// (its width and layer count then set the scene encoder's).
+    #[arg(long)]
+    map_encoder_from: Option<PathBuf>,
     /// `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`.
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     device: DeviceChoice,
@@ -420,6 +424,17 @@ fn run_align(a: AlignArgs) -> Result<()> {
         }
         set!(steps, lr, checkpoint_every, seed, map_tokens);
         spec.text_only = a.text_only;
+        if let Some(dir) = &a.map_encoder_from {
+            let path = dir.join("gameformer.json");
+            let cfg: asyncdriver_model::gameformer::GameFormerConfig = serde_json::from_str(
+                &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+            )
+            .with_context(|| format!("parsing {}", path.display()))?;
+            spec.map_encoder_width = asyncdriver_model::multimodal::MapEncoderWidth::matching(&cfg)
+                .with_context(|| format!("{}: the encoder matches no scene-encoder width", path.display()))?;
+            spec.map_encoder_layers = cfg.encoder_layers;
+            spec.map_encoder_from = Some(dir.clone());
+        }
         Aligner::new(&model, spec, &device)?
     };
     let steps = a.steps.unwrap_or(aligner.state().spec.steps);
@@ -505,8 +520,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     if stage_a.text_only {
         bail!("{} is a text-only run; stage B needs the aligned model with map tokens", a.align.display());
     }
-    let config =
-        FeatureConfig { map_tokens: stage_a.map_tokens, threads: a.threads.max(1), ..FeatureConfig::default() };
+    let config = FeatureConfig { threads: a.threads.max(1), ..stage_a.features.clone() };
     let pipeline = FeaturePipeline::load_aligned(config, &model, &stage_a.adapters, &stage_a.lora)?;
     let d = pipeline.llm().config().hidden_size;
     let mut cache = HiddenCache::open(&a.cache, pipeline.fingerprint().hash, d)?;

@@ -43,7 +43,8 @@ pub struct Answerer {
 pub struct RunCheckpoint {
     pub lora: PathBuf,
     pub adapters: PathBuf,
-    pub map_tokens: usize,
+    /// The pipeline configuration the checkpoint is for (map tokens, scene encoder).
+    pub features: FeatureConfig,
     pub text_only: bool,
     pub step: u64,
 }
@@ -59,7 +60,7 @@ impl RunCheckpoint {
         Ok(Self {
             lora: latest.join("lora.safetensors"),
             adapters: latest.join("adapters.safetensors"),
-            map_tokens: state.spec.map_tokens,
+            features: state.spec.feature_config(),
             text_only: state.spec.text_only,
             step: state.step,
         })
@@ -76,8 +77,7 @@ impl Answerer {
     /// A stage-A run's checkpoint, merged; a text-only run is asked without map tokens.
     pub fn of_run(model: &Path, run: &Path) -> Result<Self, EvalError> {
         let ckpt = RunCheckpoint::of_run(run)?;
-        let config = FeatureConfig { map_tokens: ckpt.map_tokens, ..FeatureConfig::default() };
-        let pipeline = FeaturePipeline::load_aligned(config, model, &ckpt.adapters, &ckpt.lora)?;
+        let pipeline = FeaturePipeline::load_aligned(ckpt.features.clone(), model, &ckpt.adapters, &ckpt.lora)?;
         let kind = if ckpt.text_only { "text-only (no map tokens)" } else { "aligned" };
         Ok(Self { name: format!("{kind}, {} steps", ckpt.step), pipeline, text_only: ckpt.text_only })
     }

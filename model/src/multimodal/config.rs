@@ -40,6 +40,39 @@ impl From<WeightModeSetting> for WeightMode {
     }
 }
 
+/// Width of the LLM's own scene encoder: a GameFormer encoder of one of the planner presets.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapEncoderWidth {
+    /// The paper's (d = 256, 8 heads).
+    #[default]
+    Paper,
+    /// The `cpu-default` planner's (d = 128): its trained encoder can seed this one.
+    CpuDefault,
+    /// The `cpu-small` planner's (d = 64).
+    CpuSmall,
+}
+
+impl MapEncoderWidth {
+    /// The preset whose encoder dimensions this width takes.
+    pub fn preset(self) -> GameFormerConfig {
+        match self {
+            MapEncoderWidth::Paper => GameFormerConfig::paper(),
+            MapEncoderWidth::CpuDefault => GameFormerConfig::cpu_default(),
+            MapEncoderWidth::CpuSmall => GameFormerConfig::cpu_small(),
+        }
+    }
+
+    /// The width whose encoder has the dimensions of `cfg`'s, if any.
+    pub fn matching(cfg: &GameFormerConfig) -> Option<Self> {
+        [MapEncoderWidth::Paper, MapEncoderWidth::CpuDefault, MapEncoderWidth::CpuSmall].into_iter().find(|w| {
+            let p = w.preset();
+            (p.d_model, p.heads, p.ffn_dim, p.map_mlp_dims, p.map_group)
+                == (cfg.d_model, cfg.heads, cfg.ffn_dim, cfg.map_mlp_dims, cfg.map_group)
+        })
+    }
+}
+
 /// Knobs of [`super::FeaturePipeline`]. Every field has a default (`#[serde(default)]`), so an
 /// empty TOML table is the default configuration; unknown keys are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,6 +94,9 @@ pub struct FeatureConfig {
     pub max_instruction_bytes: usize,
     /// Fusion transformer layers of the LLM's own scene encoder (reference: 3).
     pub map_encoder_layers: usize,
+    /// Width of that encoder (reference: the paper's; a planner preset's lets a trained
+    /// planner encoder seed it). The adapters checkpoint must have been trained with it.
+    pub map_encoder_width: MapEncoderWidth,
 }
 
 impl Default for FeatureConfig {
@@ -71,6 +107,7 @@ impl Default for FeatureConfig {
             weight_mode: WeightModeSetting::Auto,
             max_instruction_bytes: 512,
             map_encoder_layers: 3,
+            map_encoder_width: MapEncoderWidth::Paper,
         }
     }
 }
@@ -93,10 +130,10 @@ impl FeatureConfig {
         Ok(())
     }
 
-    /// The LLM's scene encoder: the paper's GameFormer encoder (d = 256, 8 heads) with
-    /// `map_encoder_layers` fusion layers.
+    /// The LLM's scene encoder: a GameFormer encoder of `map_encoder_width` (default the
+    /// paper's, d = 256, 8 heads) with `map_encoder_layers` fusion layers.
     pub fn map_encoder(&self) -> GameFormerConfig {
-        GameFormerConfig { encoder_layers: self.map_encoder_layers, ..GameFormerConfig::paper() }
+        GameFormerConfig { encoder_layers: self.map_encoder_layers, ..self.map_encoder_width.preset() }
     }
 
     /// The thread count `RAYON_NUM_THREADS` asks for, if set.

@@ -23,7 +23,7 @@ pub mod scene_tokens;
 pub mod synthetic;
 
 pub use checkpoint::{AdapterOrigin, AdapterWeights};
-pub use config::{FeatureConfig, MAX_MAP_TOKENS, WeightModeSetting};
+pub use config::{FeatureConfig, MAX_MAP_TOKENS, MapEncoderWidth, WeightModeSetting};
 pub use error::{FeatureError, Result};
 pub use fingerprint::ModelFingerprint;
 pub use pipeline::{FeatureOutput, FeaturePipeline, StageTimings, TokenCounts};
