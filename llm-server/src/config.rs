@@ -2,7 +2,7 @@
 //! flags. `deploy/config/llm.toml` documents every key with its default.
 
 use crate::daemon::{DEFAULT_POLL, LoopConfig};
-use crate::schedule::{DEFAULT_MIN_PERIOD, ScheduleConfig};
+use crate::schedule::{DEFAULT_MIN_PERIOD, EventThresholds, ScheduleConfig};
 use asyncdriver_model::multimodal::FeatureConfig;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -38,6 +38,11 @@ pub struct FileConfig {
     pub min_period_ms: u64,
     /// The paper's fixed interval: compute on scene ticks 0, N, 2N, … (0 = off).
     pub frame_interval: u64,
+    /// Event-triggered features: only when the scene changed beyond the default thresholds
+    /// (see `schedule.rs`) or the last one is `event_max_silence_ms` old.
+    pub event_triggered: bool,
+    /// The event mode's keep-alive (ms); keep it below the planner's `max_feature_age_ms`.
+    pub event_max_silence_ms: u64,
     /// Longest sleep of one loop pass (ms, 1–1000): the watchdog ping period while idle.
     pub poll_ms: u64,
     pub log_format: LogFormat,
@@ -58,6 +63,8 @@ impl Default for FileConfig {
             fresh_seed: 0,
             min_period_ms: DEFAULT_MIN_PERIOD.as_millis() as u64,
             frame_interval: 0,
+            event_triggered: false,
+            event_max_silence_ms: EventThresholds::default().max_silence.as_millis() as u64,
             poll_ms: DEFAULT_POLL.as_millis() as u64,
             log_format: LogFormat::Text,
             stats_out: None,
@@ -96,6 +103,12 @@ impl FileConfig {
         if self.fresh_adapters && self.adapters.is_some() {
             return Err(ConfigError::Invalid("both an adapters checkpoint and fresh_adapters are set".into()));
         }
+        if self.event_triggered && self.frame_interval > 0 {
+            return Err(ConfigError::Invalid("event_triggered and frame_interval exclude each other".into()));
+        }
+        if self.event_triggered && self.event_max_silence_ms == 0 {
+            return Err(ConfigError::Invalid("event_max_silence_ms must be positive".into()));
+        }
         if self.lora.is_some() && self.adapters.is_none() {
             return Err(ConfigError::Invalid(
                 "LoRA factors without their adapters checkpoint: the map side was trained with them (set adapters)"
@@ -116,6 +129,10 @@ impl FileConfig {
             schedule: ScheduleConfig {
                 min_period: Duration::from_millis(self.min_period_ms),
                 frame_interval: (self.frame_interval > 0).then_some(self.frame_interval),
+                event: self.event_triggered.then(|| EventThresholds {
+                    max_silence: Duration::from_millis(self.event_max_silence_ms),
+                    ..EventThresholds::default()
+                }),
             },
             poll: Duration::from_millis(self.poll_ms),
             max_features: None,
@@ -159,6 +176,17 @@ mod tests {
             ..FileConfig::default()
         };
         aligned.validate().unwrap();
+    }
+
+    #[test]
+    fn event_triggering_excludes_the_frame_interval_and_needs_a_keep_alive() {
+        let base = FileConfig { fresh_adapters: true, event_triggered: true, ..FileConfig::default() };
+        base.validate().unwrap();
+        let event = base.loop_config().schedule.event.expect("event mode");
+        assert_eq!(event.max_silence, Duration::from_millis(1500));
+        assert!(FileConfig { frame_interval: 3, ..base.clone() }.validate().is_err());
+        assert!(FileConfig { event_max_silence_ms: 0, ..base.clone() }.validate().is_err());
+        assert!(FileConfig::default().loop_config().schedule.event.is_none());
     }
 
     #[test]

@@ -11,7 +11,7 @@
 
 use crate::engine::{EngineError, FeatureEngine};
 use crate::instructions::{Applied, InstructionState, Refusal};
-use crate::schedule::{SceneStamp, ScheduleConfig, Scheduler, Trigger};
+use crate::schedule::{SceneSignature, SceneStamp, ScheduleConfig, Scheduler, Trigger};
 use crate::stats::DaemonStats;
 use asyncdriver_protocol::FixedText;
 use asyncdriver_protocol::services::Topic;
@@ -139,6 +139,9 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
                     tracing::debug!(seq = frame.seq, "stale scene skipped");
                     return;
                 }
+                if let Some(thresholds) = self.scheduler.config().event {
+                    self.scheduler.on_scene_signature(SceneSignature::of(frame, &thresholds));
+                }
                 if let Some(r) = self.state.set_scene(frame) {
                     log_refusal(&r);
                 }
@@ -202,6 +205,8 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
             Trigger::NewScene => self.stats.triggered_new_scene += 1,
             Trigger::InstructionChange => self.stats.triggered_instruction_change += 1,
             Trigger::FrameInterval => self.stats.triggered_frame_interval += 1,
+            Trigger::SceneChange => self.stats.triggered_scene_change += 1,
+            Trigger::KeepAlive => self.stats.triggered_keep_alive += 1,
         }
         let output = match self.engine.compute(frame, &text) {
             Ok(o) => o,
@@ -388,7 +393,7 @@ mod tests {
 
     #[test]
     fn features_carry_scene_instruction_and_command() {
-        let mut r = rig("basic", ScheduleConfig { min_period: Duration::ZERO, frame_interval: None });
+        let mut r = rig("basic", ScheduleConfig { min_period: Duration::ZERO, ..ScheduleConfig::default() });
         transport::publish(&r.scenes, &scene(7, 70)).unwrap();
         let f = r.next_feature();
         assert_eq!((f.seq, f.source_scene_seq, f.source_scene_tick), (1, 7, 70));
@@ -412,7 +417,7 @@ mod tests {
     fn invalid_scene_is_counted_and_the_next_valid_one_computed() {
         let mut bad = scene(1, 10);
         bad.ego_speed = f32::NAN;
-        let mut r2 = rig("nan2", ScheduleConfig { min_period: Duration::ZERO, frame_interval: None });
+        let mut r2 = rig("nan2", ScheduleConfig { min_period: Duration::ZERO, ..ScheduleConfig::default() });
         transport::publish(&r2.scenes, &bad).unwrap();
         r2.daemon.cfg.max_features = Some(1);
         r2.daemon.take_scene();
@@ -424,7 +429,7 @@ mod tests {
 
     #[test]
     fn engine_failures_skip_and_refused_free_text_is_dropped() {
-        let mut r = rig("fail", ScheduleConfig { min_period: Duration::ZERO, frame_interval: None });
+        let mut r = rig("fail", ScheduleConfig { min_period: Duration::ZERO, ..ScheduleConfig::default() });
         let mut fast = scene(1, 10);
         fast.ego_speed = 55.0; // valid, but this engine refuses it
         transport::publish(&r.scenes, &fast).unwrap();
@@ -441,7 +446,14 @@ mod tests {
 
     #[test]
     fn frame_interval_mode_computes_only_on_multiples() {
-        let mut r = rig("interval", ScheduleConfig { min_period: Duration::from_secs(60), frame_interval: Some(5) });
+        let mut r = rig(
+            "interval",
+            ScheduleConfig {
+                min_period: Duration::from_secs(60),
+                frame_interval: Some(5),
+                ..ScheduleConfig::default()
+            },
+        );
         for tick in 1..5 {
             transport::publish(&r.scenes, &scene(tick, tick)).unwrap();
             r.daemon.take_scene();

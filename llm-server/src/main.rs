@@ -58,6 +58,9 @@ struct Cli {
     /// The paper's fixed interval: compute on scene ticks 0, N, 2N, … (0 = off).
     #[arg(long)]
     frame_interval: Option<u64>,
+    /// Event-triggered features (scene change beyond thresholds, or the keep-alive).
+    #[arg(long, conflicts_with = "frame_interval")]
+    event_triggered: bool,
     /// Map tokens spliced into the prompt (≤ 236).
     #[arg(long)]
     map_tokens: Option<usize>,
@@ -108,6 +111,9 @@ impl Cli {
         }
         if let Some(v) = self.min_period_ms {
             c.min_period_ms = v;
+        }
+        if self.event_triggered {
+            c.event_triggered = true;
         }
         if let Some(v) = self.frame_interval {
             c.frame_interval = v;

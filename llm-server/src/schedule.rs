@@ -10,27 +10,116 @@
 //!   scenes whose tick is a multiple of N (0, N, 2N, …), with no period; other ticks are
 //!   counted as off-interval. A multiple that arrives while a computation runs is missed, as
 //!   it would be on a vehicle.
+//! - **Event-triggered** (`--event-triggered`): a scene is computed only when it differs from
+//!   the last computed one beyond [`EventThresholds`] (the ego moved or changed speed, the
+//!   light ahead or the routing manoeuvre changed, agents came close or left), or when the last
+//!   feature is `max_silence` old (a keep-alive below the planner's feature age limit, so that
+//!   a quiet scene does not switch injection off); other scenes are counted as unchanged. The
+//!   minimum period still applies.
 //!
 //! Skips: no scene yet → wait; an invalid scene (failed `validate()`) → counted by the caller
 //! ([`Scheduler::note_invalid`]), the previous valid scene stays in use; a scene published
 //! before the last computed one (by wall clock) → counted as stale, never computed.
 
 use asyncdriver_protocol::SceneFrame;
+use asyncdriver_protocol::dims::{lane, neighbor};
 use std::time::{Duration, Instant};
 
 /// Default minimum time between two scene-triggered computations.
 pub const DEFAULT_MIN_PERIOD: Duration = Duration::from_millis(300);
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScheduleConfig {
     pub min_period: Duration,
     /// `Some(N)`: compute on scene ticks 0, N, 2N, … only (N ≥ 1).
     pub frame_interval: Option<u64>,
+    /// `Some`: event-triggered (see the module docs); excludes `frame_interval`.
+    pub event: Option<EventThresholds>,
 }
 
 impl Default for ScheduleConfig {
     fn default() -> Self {
-        Self { min_period: DEFAULT_MIN_PERIOD, frame_interval: None }
+        Self { min_period: DEFAULT_MIN_PERIOD, frame_interval: None, event: None }
+    }
+}
+
+/// When a scene counts as changed in the event-triggered mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EventThresholds {
+    /// The ego moved this far (m, map frame).
+    pub moved_m: f64,
+    /// The ego's speed changed by this much (m/s).
+    pub speed_mps: f64,
+    /// Agents within this distance of the ego (m) are counted; a change of the count triggers.
+    pub near_m: f32,
+    /// A feature this old is refreshed whatever the scene.
+    pub max_silence: Duration,
+}
+
+impl Default for EventThresholds {
+    fn default() -> Self {
+        Self { moved_m: 10.0, speed_mps: 2.0, near_m: 25.0, max_silence: Duration::from_millis(1500) }
+    }
+}
+
+/// What the event-triggered mode compares between scenes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneSignature {
+    position: [f64; 2],
+    speed: f64,
+    /// The light of the nearest lane (index into the one-hot; `None`: no lane).
+    light: Option<usize>,
+    /// The routing instruction's words without its numbers ("turn left in meters. ").
+    manoeuvre: String,
+    /// Agents within [`EventThresholds::near_m`].
+    near_agents: usize,
+}
+
+impl SceneSignature {
+    pub fn of(frame: &SceneFrame, thresholds: &EventThresholds) -> Self {
+        let light = (frame.lane_count > 0).then(|| {
+            let one_hot = &frame.map_lanes[0][0][lane::LIGHT_ONE_HOT];
+            one_hot.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i)
+        });
+        let near_agents = frame.neighbor_agents_past
+            [..(frame.neighbor_count as usize).min(frame.neighbor_agents_past.len())]
+            .iter()
+            .filter(|past| {
+                let now = &past[past.len() - 1];
+                now[neighbor::X].hypot(now[neighbor::Y]) <= thresholds.near_m
+            })
+            .count();
+        Self {
+            position: [frame.ego_pose_global[0], frame.ego_pose_global[1]],
+            speed: f64::from(frame.ego_speed),
+            light,
+            manoeuvre: frame
+                .instruction
+                .as_str("instruction")
+                .unwrap_or_default()
+                .chars()
+                .filter(|c| !c.is_ascii_digit() && *c != '.')
+                .collect(),
+            near_agents,
+        }
+    }
+
+    /// Why `self` differs from `last` beyond the thresholds, or `None` where it does not.
+    pub fn change_since(&self, last: &SceneSignature, t: &EventThresholds) -> Option<&'static str> {
+        let moved = (self.position[0] - last.position[0]).hypot(self.position[1] - last.position[1]);
+        if moved >= t.moved_m {
+            Some("moved")
+        } else if (self.speed - last.speed).abs() >= t.speed_mps {
+            Some("speed")
+        } else if self.light != last.light {
+            Some("light")
+        } else if self.manoeuvre != last.manoeuvre {
+            Some("manoeuvre")
+        } else if self.near_agents != last.near_agents {
+            Some("agents")
+        } else {
+            None
+        }
     }
 }
 
@@ -40,6 +129,10 @@ pub enum Trigger {
     NewScene,
     InstructionChange,
     FrameInterval,
+    /// Event-triggered: the scene changed beyond the thresholds.
+    SceneChange,
+    /// Event-triggered: the last feature reached `max_silence`.
+    KeepAlive,
 }
 
 impl Trigger {
@@ -48,6 +141,8 @@ impl Trigger {
             Trigger::NewScene => "new_scene",
             Trigger::InstructionChange => "instruction_change",
             Trigger::FrameInterval => "frame_interval",
+            Trigger::SceneChange => "scene_change",
+            Trigger::KeepAlive => "keep_alive",
         }
     }
 }
@@ -63,6 +158,8 @@ pub struct SkipCounters {
     pub off_interval: u64,
     /// Period mode: scenes replaced by a newer one before the period passed.
     pub superseded: u64,
+    /// Event-triggered mode: scenes too like the last computed one.
+    pub unchanged: u64,
     /// Scenes the engine refused or failed on (counted by the daemon).
     pub compute_error: u64,
 }
@@ -90,6 +187,11 @@ pub struct Scheduler {
     pending: Option<SceneStamp>,
     /// The scene of the last computation and when it started.
     last: Option<(SceneStamp, Instant)>,
+    /// Event-triggered: the signature of the last computed scene, and of the pending one.
+    last_signature: Option<SceneSignature>,
+    pending_signature: Option<SceneSignature>,
+    /// Event-triggered: the pending scene differs from the last computed one.
+    pending_changed: bool,
     /// Whether any valid scene has arrived.
     have_scene: bool,
     instruction_changed: bool,
@@ -102,6 +204,9 @@ impl Scheduler {
             cfg,
             pending: None,
             last: None,
+            last_signature: None,
+            pending_signature: None,
+            pending_changed: false,
             have_scene: false,
             instruction_changed: false,
             skips: SkipCounters::default(),
@@ -142,6 +247,21 @@ impl Scheduler {
         true
     }
 
+    /// Event-triggered mode: the signature of the scene just passed to [`Self::on_scene`]
+    /// (ignored in the other modes). A scene like the last computed one waits for the keep-alive.
+    pub fn on_scene_signature(&mut self, signature: SceneSignature) {
+        let Some(thresholds) = self.cfg.event else { return };
+        let changed = match &self.last_signature {
+            None => true,
+            Some(last) => signature.change_since(last, &thresholds).is_some(),
+        };
+        if !changed {
+            self.skips.unchanged += 1;
+        }
+        self.pending_changed |= changed;
+        self.pending_signature = Some(signature);
+    }
+
     /// The operator's instruction changed.
     pub fn on_instruction_change(&mut self) {
         self.instruction_changed = true;
@@ -160,9 +280,15 @@ impl Scheduler {
         if self.cfg.frame_interval.is_some() {
             return Some(Trigger::FrameInterval);
         }
-        match self.last {
-            Some((_, at)) if now.duration_since(at) < self.cfg.min_period => None,
-            _ => Some(Trigger::NewScene),
+        let since_last = self.last.map(|(_, at)| now.duration_since(at));
+        if since_last.is_some_and(|d| d < self.cfg.min_period) {
+            return None;
+        }
+        match self.cfg.event {
+            None => Some(Trigger::NewScene),
+            Some(_) if self.pending_changed => Some(Trigger::SceneChange),
+            Some(t) if since_last.is_none_or(|d| d >= t.max_silence) => Some(Trigger::KeepAlive),
+            Some(_) => None,
         }
     }
 
@@ -178,7 +304,12 @@ impl Scheduler {
         if self.cfg.frame_interval.is_some() {
             return Some(Duration::ZERO);
         }
-        Some(self.last.map_or(Duration::ZERO, |(_, at)| self.cfg.min_period.saturating_sub(now.duration_since(at))))
+        let since_last = self.last.map_or(Duration::MAX, |(_, at)| now.duration_since(at));
+        let wait = match self.cfg.event {
+            Some(t) if !self.pending_changed => t.max_silence.max(self.cfg.min_period),
+            _ => self.cfg.min_period,
+        };
+        Some(wait.saturating_sub(since_last))
     }
 
     /// A computation on `stamp` started at `started`.
@@ -186,6 +317,10 @@ impl Scheduler {
         self.last = Some((stamp, started));
         self.pending = None;
         self.instruction_changed = false;
+        if let Some(signature) = self.pending_signature.take() {
+            self.last_signature = Some(signature);
+        }
+        self.pending_changed = false;
     }
 
     pub fn skips(&self) -> SkipCounters {
@@ -220,7 +355,7 @@ mod tests {
 
     #[test]
     fn new_scenes_respect_the_minimum_period() {
-        let mut s = Scheduler::new(ScheduleConfig { min_period: 300 * MS, frame_interval: None });
+        let mut s = Scheduler::new(ScheduleConfig { min_period: 300 * MS, ..ScheduleConfig::default() });
         let t0 = Instant::now();
         s.on_scene(stamp(1, 0));
         assert_eq!(s.decide(t0), Some(Trigger::NewScene));
@@ -256,7 +391,11 @@ mod tests {
 
     #[test]
     fn frame_interval_computes_on_multiples_of_n() {
-        let mut s = Scheduler::new(ScheduleConfig { min_period: Duration::from_secs(100), frame_interval: Some(3) });
+        let mut s = Scheduler::new(ScheduleConfig {
+            min_period: Duration::from_secs(100),
+            frame_interval: Some(3),
+            ..ScheduleConfig::default()
+        });
         let t0 = Instant::now();
         let mut computed = Vec::new();
         for tick in 0..10u64 {
@@ -273,6 +412,70 @@ mod tests {
         s.on_scene(stamp(11, 10));
         s.on_instruction_change();
         assert_eq!(s.decide(t0), Some(Trigger::InstructionChange));
+    }
+
+    fn frame_at(x: f64, speed: f32, instruction: &str) -> Box<SceneFrame> {
+        let mut f = SceneFrame::boxed_zeroed();
+        f.ego_pose_global = [x, 0.0, 0.0];
+        f.ego_speed = speed;
+        f.instruction.set(instruction, "instruction").unwrap();
+        f
+    }
+
+    #[test]
+    fn event_mode_computes_on_change_and_keeps_the_feature_alive() {
+        let t = EventThresholds { max_silence: 1000 * MS, ..EventThresholds::default() };
+        let mut s =
+            Scheduler::new(ScheduleConfig { min_period: 100 * MS, event: Some(t), ..ScheduleConfig::default() });
+        let t0 = Instant::now();
+        let feed = |s: &mut Scheduler, seq: u64, frame: &SceneFrame| {
+            s.on_scene(stamp(seq, seq));
+            s.on_scene_signature(SceneSignature::of(frame, &t));
+        };
+        feed(&mut s, 1, &frame_at(0.0, 5.0, "turn left in 30.5 meters. "));
+        assert_eq!(s.decide(t0), Some(Trigger::SceneChange), "the first scene is a change");
+        s.computed(stamp(1, 1), t0);
+        // 2 m on, the distance in the instruction shrinks: the same scene for the LLM.
+        feed(&mut s, 2, &frame_at(2.0, 5.5, "turn left in 28.5 meters. "));
+        assert_eq!(s.decide(t0 + 200 * MS), None);
+        assert_eq!(s.skips().unchanged, 1);
+        assert_eq!(s.time_to_due(t0 + 200 * MS), Some(800 * MS), "the keep-alive is due");
+        assert_eq!(s.decide(t0 + 1000 * MS), Some(Trigger::KeepAlive));
+        s.computed(stamp(2, 2), t0 + 1000 * MS);
+        // Each kind of change triggers, within the minimum period's limit.
+        let changes = [
+            frame_at(13.0, 5.5, "turn left in 17.5 meters. "),
+            frame_at(2.0, 8.0, "turn left in 28.5 meters. "),
+            frame_at(2.0, 5.5, "go straight in 28.5 meters. "),
+        ];
+        let mut at = t0 + 1000 * MS;
+        for (i, frame) in changes.iter().enumerate() {
+            let seq = 3 + 2 * i as u64;
+            feed(&mut s, seq, frame);
+            assert_eq!(s.decide(at + 50 * MS), None, "change {i} waits for the minimum period");
+            at += 100 * MS;
+            assert_eq!(s.decide(at), Some(Trigger::SceneChange), "change {i}");
+            s.computed(stamp(seq, seq), at);
+            // Back to the reference scene: that is a change again, so compute it too.
+            feed(&mut s, seq + 1, &frame_at(2.0, 5.5, "turn left in 28.5 meters. "));
+            at += 100 * MS;
+            assert_eq!(s.decide(at), Some(Trigger::SceneChange), "back from change {i}");
+            s.computed(stamp(seq + 1, seq + 1), at);
+        }
+        // An agent coming within 25 m, and a light turning red on the nearest lane.
+        let mut close = frame_at(2.0, 5.5, "turn left in 28.5 meters. ");
+        close.neighbor_count = 1;
+        let last = close.neighbor_agents_past[0].len() - 1;
+        close.neighbor_agents_past[0][last][neighbor::X] = 12.0;
+        let reference = SceneSignature::of(&frame_at(2.0, 5.5, "turn left in 28.5 meters. "), &t);
+        assert_eq!(SceneSignature::of(&close, &t).change_since(&reference, &t), Some("agents"));
+        let mut red = frame_at(2.0, 5.5, "turn left in 28.5 meters. ");
+        red.lane_count = 1;
+        red.map_lanes[0][0][lane::LIGHT_RED] = 1.0;
+        let mut green = red.clone();
+        green.map_lanes[0][0][lane::LIGHT_RED] = 0.0;
+        green.map_lanes[0][0][lane::LIGHT_GREEN] = 1.0;
+        assert_eq!(SceneSignature::of(&red, &t).change_since(&SceneSignature::of(&green, &t), &t), Some("light"));
     }
 
     #[test]

@@ -63,6 +63,8 @@ pub struct DaemonStats {
     pub triggered_new_scene: u64,
     pub triggered_instruction_change: u64,
     pub triggered_frame_interval: u64,
+    pub triggered_scene_change: u64,
+    pub triggered_keep_alive: u64,
     /// Wall time of one computation (ms).
     pub compute_ms: Series,
     pub tokenize_ms: Series,
@@ -94,6 +96,8 @@ impl DaemonStats {
                 "new_scene": self.triggered_new_scene,
                 "instruction_change": self.triggered_instruction_change,
                 "frame_interval": self.triggered_frame_interval,
+                "scene_change": self.triggered_scene_change,
+                "keep_alive": self.triggered_keep_alive,
             },
             "scenes": {
                 "received": scenes.updates,
@@ -101,6 +105,7 @@ impl DaemonStats {
                 "skipped_stale": skips.stale,
                 "skipped_off_interval": skips.off_interval,
                 "superseded": skips.superseded,
+                "unchanged": skips.unchanged,
                 "compute_errors": skips.compute_error,
             },
             "instructions": {
