@@ -12,10 +12,12 @@
 //!   it would be on a vehicle.
 //! - **Event-triggered** (`--event-triggered`): a scene is computed only when it differs from
 //!   the last computed one beyond [`EventThresholds`] (the ego moved or changed speed, the
-//!   light ahead or the routing manoeuvre changed, agents came close or left), or when the last
-//!   feature is `max_silence` old (a keep-alive below the planner's feature age limit, so that
-//!   a quiet scene does not switch injection off); other scenes are counted as unchanged. The
-//!   minimum period still applies.
+//!   light of the nearest lane or the routing manoeuvre changed, the count of agents close by
+//!   changed), or when the last feature is `max_silence` old (a keep-alive below the planner's
+//!   feature age limit, so that a quiet scene does not switch injection off). Each arrival
+//!   judged like the last computed scene is counted as unchanged (a classification of
+//!   arrivals: such a scene is also counted as superseded when a newer one replaces it, or
+//!   computed by the keep-alive). The minimum period still applies.
 //!
 //! Skips: no scene yet → wait; an invalid scene (failed `validate()`) → counted by the caller
 //! ([`Scheduler::note_invalid`]), the previous valid scene stays in use; a scene published

@@ -348,7 +348,10 @@ impl Aligner {
     pub fn resume(model_path: &Path, dir: &Path, device: &Device) -> Result<Self> {
         let state_path = dir.join("state.json");
         let state: AlignState = serde_json::from_slice(&std::fs::read(&state_path).map_err(io(&state_path))?)?;
-        let mut aligner = Self::new(model_path, state.spec.clone(), device)?;
+        // The stored adapters replace the scene encoder's seed, so the seed's directory is not
+        // needed (it may have moved since).
+        let spec = AlignSpec { map_encoder_from: None, ..state.spec.clone() };
+        let mut aligner = Self::new(model_path, spec, device)?;
         aligner.lora.load_adapters(&dir.join("lora.safetensors"))?;
         let stored = candle_core::safetensors::load(dir.join("adapters.safetensors"), &aligner.device)?;
         let vars = aligner

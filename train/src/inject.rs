@@ -131,13 +131,14 @@ impl HiddenCache {
     }
 
     /// The key of a scene and prompt: FNV-1a over the frame's encoding and the prompt text.
-    pub fn key(frame: &SceneFrame, prompt: &str) -> u64 {
+    pub fn key(frame: &SceneFrame, prompt: &str) -> Result<u64> {
         let mut h = asyncdriver_model::multimodal::fingerprint::Fnv64::new();
-        let bytes = bincode::encode_to_vec(frame, bincode::config::standard()).unwrap_or_default();
+        let bytes = bincode::encode_to_vec(frame, bincode::config::standard())
+            .map_err(|e| InjectError::Scenario { name: "a scene frame".into(), reason: format!("encoding: {e}") })?;
         h.write(&bytes);
         h.write(&[0xFF]);
         h.write(prompt.as_bytes());
-        h.finish()
+        Ok(h.finish())
     }
 
     pub fn get(&self, key: u64) -> Option<&[f32]> {
@@ -197,7 +198,7 @@ pub fn scenario_inject_samples(
     let mut computed = 0;
     let mut out = Vec::with_capacity(views.len());
     for view in views {
-        let key = HiddenCache::key(&view.frame, &view.prompt_instruction);
+        let key = HiddenCache::key(&view.frame, &view.prompt_instruction)?;
         let hidden = match cache.get(key) {
             Some(h) => h.to_vec(),
             None => {
@@ -223,6 +224,12 @@ pub struct InjectState {
     pub planner_from: PathBuf,
     /// The stage-A adapters checkpoint the Feature Adapter started from.
     pub adapters_from: PathBuf,
+    /// What the run trains on: the LLM's fingerprint and the training samples (a resumed run
+    /// must see the same).
+    #[serde(default)]
+    pub llm_fingerprint: u64,
+    #[serde(default)]
+    pub train_samples: usize,
 }
 
 /// Losses of one update or one evaluation.
@@ -291,6 +298,12 @@ impl InjectTrainer {
     /// Feature Adapter starts from the adapters checkpoint `adapters` (for an LLM of width
     /// `llm_dim`).
     pub fn new(planner_dir: &Path, adapters: &Path, llm_dim: usize, spec: InjectSpec) -> Result<Self> {
+        if spec.batch == 0 || spec.stride == 0 {
+            return Err(InjectError::Checkpoint {
+                path: planner_dir.to_path_buf(),
+                reason: "batch and stride must be at least 1".into(),
+            });
+        }
         let device = Device::Cpu;
         let cfg = GameFormerConfig { injection: true, ..read_config(planner_dir)? };
         let planner_vars = VarMap::new();
@@ -311,6 +324,8 @@ impl InjectTrainer {
             model: cfg,
             planner_from: planner_dir.to_path_buf(),
             adapters_from: adapters.to_path_buf(),
+            llm_fingerprint: 0,
+            train_samples: 0,
         };
         Ok(Self { planner_vars, adapter_vars, model, adapter, opt, state, device })
     }
@@ -327,6 +342,12 @@ impl InjectTrainer {
             }
         }
         Ok(AdamW::new(&all, AdamWParams { weight_decay: spec.weight_decay, ..AdamWParams::default() })?)
+    }
+
+    /// The checkpoint to resume from under a run directory: `latest/`, or `latest.old/` when a
+    /// crash came between the two renames of [`Self::save`].
+    pub fn latest(run: &Path) -> Option<PathBuf> {
+        ["latest", "latest.old"].iter().map(|d| run.join(d)).find(|d| d.join("state.json").is_file())
     }
 
     /// Continues the run saved in `dir` (a `latest/` directory).
@@ -444,10 +465,19 @@ impl InjectTrainer {
         };
         write("gameformer.json", serde_json::to_vec_pretty(&self.state.model).unwrap_or_default())?;
         write("state.json", serde_json::to_vec_pretty(&self.state).unwrap_or_default())?;
+        // The old copy is moved aside before the new one takes its name, so that at every
+        // instant one of `dir`, `dir.old` is complete ([`InjectTrainer::latest`] finds it).
+        let old = dir.with_extension("old");
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
         if dir.exists() {
-            std::fs::remove_dir_all(dir).map_err(io(dir))?;
+            std::fs::rename(dir, &old).map_err(io(dir))?;
         }
         std::fs::rename(&tmp, dir).map_err(io(&tmp))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
         Ok(())
     }
 
@@ -502,7 +532,7 @@ mod tests {
     fn the_cache_survives_a_reopen_and_drops_a_torn_record() {
         let dir = tempfile::tempdir().unwrap();
         let frame = SceneFrame::boxed_zeroed();
-        let (k1, k2) = (HiddenCache::key(&frame, "go"), HiddenCache::key(&frame, "stop"));
+        let (k1, k2) = (HiddenCache::key(&frame, "go").unwrap(), HiddenCache::key(&frame, "stop").unwrap());
         assert_ne!(k1, k2);
         {
             let mut c = HiddenCache::open(dir.path(), 0xAB, 3).unwrap();

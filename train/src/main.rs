@@ -150,7 +150,7 @@ struct AlignArgs {
     /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
     #[arg(long)]
     resume: bool,
-    /// CPU threads (the models answer side by side, one thread each).
+    /// CPU threads.
     #[arg(long, default_value_t = 1)]
     threads: usize,
 }
@@ -500,9 +500,11 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     use std::io::Write;
     set_threads(a.threads.max(1))?;
     let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
-    let latest = a.out.join("latest");
+    let mut latest = a.out.join("latest");
     let mut spec = InjectSpec::default();
     if a.resume {
+        latest = InjectTrainer::latest(&a.out)
+            .with_context(|| format!("resuming: {} has no checkpoint", a.out.display()))?;
         let text = std::fs::read_to_string(latest.join("state.json"))
             .with_context(|| format!("resuming from {}", latest.display()))?;
         let state: inject::InjectState = serde_json::from_str(&text)?;
@@ -516,7 +518,19 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     if let Some(e) = a.epochs {
         spec.epochs = e;
     }
-    let stage_a = RunCheckpoint::of_run(&a.align)?;
+    // The stage-A checkpoint is copied into the run, so that a later stage-A step does not
+    // change what this run's cached features and export belong to.
+    let snapshot = a.out.join("stage-a");
+    if !a.resume {
+        let from = a.align.join("latest");
+        let to = snapshot.join("latest");
+        std::fs::create_dir_all(&to)?;
+        for name in ["lora.safetensors", "adapters.safetensors", "state.json"] {
+            std::fs::copy(from.join(name), to.join(name))
+                .with_context(|| format!("copying {} into the run", from.join(name).display()))?;
+        }
+    }
+    let stage_a = RunCheckpoint::of_run(&snapshot)?;
     if stage_a.text_only {
         bail!("{} is a text-only run; stage B needs the aligned model with map tokens", a.align.display());
     }
@@ -568,9 +582,23 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         bail!("no validation samples: every 10th scenario of a type is validation, so ask for --per-type 10 or more");
     }
     let mut trainer = if a.resume {
-        InjectTrainer::resume(&latest, d)?
+        let t = InjectTrainer::resume(&latest, d)?;
+        if t.state.llm_fingerprint != pipeline.fingerprint().hash || t.state.train_samples != train.len() {
+            bail!(
+                "{} was trained on {} samples of LLM {:016x}; this data has {} samples of {:016x}",
+                latest.display(),
+                t.state.train_samples,
+                t.state.llm_fingerprint,
+                train.len(),
+                pipeline.fingerprint().hash
+            );
+        }
+        t
     } else {
-        InjectTrainer::new(&a.planner, &stage_a.adapters, d, spec.clone())?
+        let mut t = InjectTrainer::new(&a.planner, &stage_a.adapters, d, spec.clone())?;
+        t.state.llm_fingerprint = pipeline.fingerprint().hash;
+        t.state.train_samples = train.len();
+        t
     };
     trainer.state.spec.epochs = spec.epochs;
     std::fs::create_dir_all(&a.out)?;
@@ -623,11 +651,21 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     pb.finish();
     let export = a.out.join("export");
     trainer.export(&export.join("planner"), &export.join("llm-adapters.safetensors"))?;
+    std::fs::copy(&stage_a.lora, export.join("llm-lora.safetensors"))?;
+    // The daemon's [feature] knobs the adapters were trained with.
+    #[derive(serde::Serialize)]
+    struct FeatureTable<'a> {
+        feature: &'a FeatureConfig,
+    }
+    let table = toml::to_string(&FeatureTable { feature: &stage_a.features })?;
+    std::fs::write(
+        export.join("llm-feature.toml"),
+        format!("# The LLM daemon's [feature] settings these adapters were trained with.\n{table}"),
+    )?;
     println!(
-        "inject: done; the planner is in {}, the adapters checkpoint {} (with LoRA {})",
-        export.join("planner").display(),
-        export.join("llm-adapters.safetensors").display(),
-        stage_a.lora.display()
+        "inject: done; in {}: the planner (planner/), the LLM's adapters and LoRA (llm-adapters.safetensors, llm-lora.safetensors) and their [feature] settings (llm-feature.toml); LLM fingerprint {:016x}",
+        export.display(),
+        pipeline.fingerprint().hash
     );
     Ok(())
 }
