@@ -7,9 +7,10 @@
 //! `latest/`); without it the bench writes adapters with seeded non-zero factors (the merged
 //! model's cost does not depend on the values).
 
+mod common;
+use asyncdriver_model::llm::GgufWeights;
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::model_path::default_model_path;
-use asyncdriver_model::llm::{GgufWeights, LlamaConfig, TensorName, WeightSource};
 use asyncdriver_model::multimodal::synthetic::synthetic_frame;
 use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline, WeightModeSetting};
 use candle_core::{Device, Tensor};
@@ -43,8 +44,7 @@ fn checkpoint(
         ));
     }
     let mut source = GgufWeights::open(model, &Device::Cpu)?;
-    let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
-    let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
+    let config = source.llama_config()?;
     let lora = LoraLlama::from_source(&mut source, config, LoraConfig::default(), &Device::Cpu)?;
     for (i, v) in lora.trainable().iter().enumerate() {
         if i % 2 == 1 {
@@ -86,15 +86,7 @@ fn run() -> Result<(), BoxError> {
         }
     }
     std::fs::remove_dir_all(&dir).ok();
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let (cpu, cores) = common::cpu_and_cores();
     let p = |xs: &[f64], q: f64| {
         let mut v = xs.to_vec();
         v.sort_by(f64::total_cmp);

@@ -20,6 +20,7 @@
 //! interpreter; `PYTHONPATH` reaches a llama-cpp-python built elsewhere). Each thread count runs
 //! in a child process: candle reads `RAYON_NUM_THREADS` and rayon sizes its pool once per process.
 
+mod common;
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -127,15 +128,7 @@ fn run() -> Result<(), BoxError> {
         }
     }
 
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let (cpu, cores) = common::cpu_and_cores();
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let cfg = FeatureConfig::default();
     println!("# Feature pipeline bench");

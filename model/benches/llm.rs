@@ -5,6 +5,7 @@
 //! Each thread count runs in a child process because candle and rayon read `RAYON_NUM_THREADS`
 //! once per process.
 
+mod common;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -34,15 +35,7 @@ fn main() {
         eprintln!("model {} not found: run scripts/fetch-model.sh", model.display());
         std::process::exit(1);
     }
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let (cpu, cores) = common::cpu_and_cores();
     println!("# LLM prefill bench");
     println!(
         "hardware: {cpu}, {cores} logical cores; build: {}",

@@ -5,12 +5,13 @@
 //! `cargo bench -p asyncdriver-model --bench lora` (needs the model: `scripts/fetch-model.sh`).
 //! Each thread count runs in a child process (candle and rayon read `RAYON_NUM_THREADS` once).
 
+mod common;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::model_path::default_model_path;
-use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlamaModel, TensorName, WeightMode, WeightSource};
+use asyncdriver_model::llm::{GgufWeights, LlamaModel, WeightMode};
 use candle_core::{Device, Tensor};
 
 /// Tokens per training sample (a Planning-QA prompt with its answer is about this long).
@@ -36,15 +37,7 @@ fn main() {
         eprintln!("model {} not found: run scripts/fetch-model.sh", model.display());
         std::process::exit(1);
     }
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let (cpu, cores) = common::cpu_and_cores();
     println!("# LoRA training-step bench");
     println!(
         "hardware: {cpu}, {cores} logical cores; build: {}",
@@ -95,8 +88,7 @@ fn child(threads: usize) -> anyhow::Result<()> {
     let device = Device::Cpu;
     let path = default_model_path();
     let mut source = GgufWeights::open(&path, &device)?;
-    let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
-    let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
+    let config = source.llama_config()?;
     let model = LlamaModel::from_gguf(&path, WeightMode::F32, &device)?;
     let lora = LoraLlama::from_source(&mut source, config, LoraConfig::default(), &device)?;
     let ids: Vec<u32> = (0..TOKENS as u32).map(|i| 100 + (i * 37) % 5000).collect();

@@ -3,17 +3,21 @@
 
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::model_path::model_for_tests;
-use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlamaModel, TensorName, WeightMode, WeightSource};
+use asyncdriver_model::llm::{GgufWeights, LlamaModel, WeightMode};
 use candle_core::Device;
+
+/// Fresh rank-8 adapters over the GGUF at `path` (CPU).
+fn fresh_lora(path: &std::path::Path) -> LoraLlama {
+    let mut source = GgufWeights::open(path, &Device::Cpu).unwrap();
+    let config = source.llama_config().unwrap();
+    LoraLlama::from_source(&mut source, config, LoraConfig::default(), &Device::Cpu).unwrap()
+}
 
 #[test]
 fn a_fresh_adapter_on_smollm2_gives_the_inference_hidden_states() {
     let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };
     let device = Device::Cpu;
-    let mut source = GgufWeights::open(&path, &device).unwrap();
-    let vocab = source.stored_shape(TensorName::TokenEmbedding).unwrap()[0];
-    let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab).unwrap();
-    let lora = LoraLlama::from_source(&mut source, config, LoraConfig::default(), &device).unwrap();
+    let lora = fresh_lora(&path);
     let model = LlamaModel::from_gguf(&path, WeightMode::F32, &device).unwrap();
     let ids = [1u32, 9690, 198, 2683, 359, 253, 15081, 2343, 30, 2, 198, 1];
     let embeds = model.embed_ids(&ids).unwrap();
@@ -46,10 +50,7 @@ fn trained_adapters_merged_into_the_daemons_pipeline_give_the_training_forwards_
     use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline, WeightModeSetting};
     let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };
     let device = Device::Cpu;
-    let mut source = GgufWeights::open(&path, &device).unwrap();
-    let vocab = source.stored_shape(TensorName::TokenEmbedding).unwrap()[0];
-    let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab).unwrap();
-    let lora = LoraLlama::from_source(&mut source, config, LoraConfig::default(), &device).unwrap();
+    let lora = fresh_lora(&path);
     // B off zero: a trained-looking adapter.
     for (i, v) in lora.trainable().iter().enumerate() {
         if i % 2 == 1 {

@@ -31,7 +31,7 @@ use crate::optim::{AdamW, AdamWParams};
 use crate::qa::{QaFamily, QaPair};
 use asyncdriver_model::gameformer::{AlignmentHeads, AlignmentLabels, SceneInputs};
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
-use asyncdriver_model::llm::{GgufWeights, LlamaConfig, LlmTokenizer, TensorName, WeightSource};
+use asyncdriver_model::llm::{GgufWeights, LlmTokenizer};
 use asyncdriver_model::multimodal::adapters::Readout;
 use asyncdriver_model::multimodal::scene_tokens::SceneTokenizer;
 use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, MapEncoderWidth, PromptBuilder};
@@ -199,8 +199,7 @@ impl Aligner {
     pub fn new(model_path: &Path, spec: AlignSpec, device: &Device) -> Result<Self> {
         let device = device.clone();
         let mut source = GgufWeights::open(model_path, &device)?;
-        let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
-        let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
+        let config = source.llama_config()?;
         let lora_cfg = LoraConfig { rank: spec.lora_rank, alpha: spec.lora_alpha, seed: spec.seed };
         let lora = LoraLlama::from_source(&mut source, config, lora_cfg, &device)?;
         let d = lora.config().hidden_size;
@@ -379,25 +378,9 @@ pub type ClassGroups<'a> = BTreeMap<QaFamily, Vec<Vec<&'a QaPair>>>;
 fn seed_map_encoder(adapters: &AdapterWeights, dir: &Path) -> Result<()> {
     let path = dir.join("model.safetensors");
     let stored = candle_core::safetensors::load(&path, &Device::Cpu)?;
-    let vars = adapters.vars().data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
-    let mut seeded = 0;
-    for (name, var) in vars.iter() {
-        let Some(rest) = name.strip_prefix("map_encoder.") else { continue };
-        let key = format!("encoder.{rest}");
-        let t = stored
-            .get(&key)
-            .ok_or_else(|| AlignError::Scene(format!("{} has no {key} for the scene encoder", path.display())))?;
-        if t.dims() != var.dims() {
-            return Err(AlignError::Scene(format!(
-                "{key} in {} has shape {:?}, the scene encoder {:?} (map_encoder_width / layers differ)",
-                path.display(),
-                t.dims(),
-                var.dims()
-            )));
-        }
-        var.set(&t.to_dtype(DType::F32)?.to_device(var.device())?)?;
-        seeded += 1;
-    }
+    let key_of = |name: &str| name.strip_prefix("map_encoder.").map(|rest| format!("encoder.{rest}"));
+    let (seeded, _) =
+        crate::init::set_vars_from(adapters.vars(), &stored, &path.display().to_string(), key_of, |_| false)?;
     let in_file = stored.keys().filter(|k| k.starts_with("encoder.")).count();
     if seeded == 0 || seeded != in_file {
         return Err(AlignError::Scene(format!(

@@ -88,3 +88,31 @@ impl SimpleBackend for SeededVarMap {
         self.vars.data().lock().is_ok_and(|d| d.contains_key(name))
     }
 }
+
+/// Sets each variable of `vars` whose name `key_of` maps to a tensor name from that tensor of
+/// `stored` (a loaded checkpoint; `source` names it in errors). A mapped tensor that `stored`
+/// lacks is an error unless `may_lack(variable name)`; a shape that differs is an error.
+/// Returns how many variables were set and how many were absent.
+pub fn set_vars_from(
+    vars: &VarMap,
+    stored: &std::collections::HashMap<String, Tensor>,
+    source: &str,
+    key_of: impl Fn(&str) -> Option<String>,
+    may_lack: impl Fn(&str) -> bool,
+) -> Result<(usize, usize)> {
+    let data = vars.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let (mut set, mut absent) = (0, 0);
+    for (name, var) in data.iter() {
+        let Some(key) = key_of(name) else { continue };
+        match stored.get(&key) {
+            Some(t) if t.dims() == var.dims() => {
+                var.set(&t.to_dtype(DType::F32)?.to_device(var.device())?)?;
+                set += 1;
+            }
+            Some(t) => candle_core::bail!("{source}: {key} has shape {:?}, the network {:?}", t.dims(), var.dims()),
+            None if may_lack(name) => absent += 1,
+            None => candle_core::bail!("{source}: {key} is missing"),
+        }
+    }
+    Ok((set, absent))
+}

@@ -22,7 +22,7 @@
 
 use crate::batch::Batch;
 use crate::dataset::{PlannedScenario, Sample, StaleView, scenario_samples_with_stale};
-use crate::init::SeededVarMap;
+use crate::init::{SeededVarMap, set_vars_from};
 use crate::optim::{AdamW, AdamWParams, clip_factor};
 use asyncdriver_model::gameformer::loss::plan_displacement_errors;
 use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, gameformer_loss, is_injection_variable};
@@ -269,26 +269,8 @@ fn read_config(dir: &Path) -> Result<GameFormerConfig> {
 /// a variable the file lacks is an error unless `may_lack(name)`. Returns how many were absent.
 fn set_from_file(vars: &VarMap, file: &Path, prefix: &str, may_lack: impl Fn(&str) -> bool) -> Result<usize> {
     let stored = candle_core::safetensors::load(file, &Device::Cpu)?;
-    let data = vars.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
-    let mut absent = 0;
-    for (name, var) in data.iter() {
-        match stored.get(&format!("{prefix}{name}")) {
-            Some(t) if t.dims() == var.dims() => var.set(&t.to_dtype(DType::F32)?.to_device(var.device())?)?,
-            Some(t) => {
-                return Err(InjectError::Checkpoint {
-                    path: file.to_path_buf(),
-                    reason: format!("{prefix}{name} has shape {:?}, the network {:?}", t.dims(), var.dims()),
-                });
-            }
-            None if may_lack(name) => absent += 1,
-            None => {
-                return Err(InjectError::Checkpoint {
-                    path: file.to_path_buf(),
-                    reason: format!("{prefix}{name} is missing"),
-                });
-            }
-        }
-    }
+    let source = file.display().to_string();
+    let (_, absent) = set_vars_from(vars, &stored, &source, |name| Some(format!("{prefix}{name}")), may_lack)?;
     Ok(absent)
 }
 

@@ -37,13 +37,7 @@ impl LlamaModel {
     pub fn from_gguf(path: &Path, mode: WeightMode, device: &Device) -> Result<Self> {
         let _span = tracing::debug_span!("llm.load_gguf", path = %path.display()).entered();
         let mut source = GgufWeights::open(path, device)?;
-        let embd_shape = source.stored_shape(TensorName::TokenEmbedding)?;
-        let vocab_size = *embd_shape.first().ok_or(LlmError::TensorShape {
-            name: TensorName::TokenEmbedding.gguf(),
-            found: embd_shape.clone(),
-            expected: vec![0, 0],
-        })?;
-        let config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab_size)?;
+        let config = source.llama_config()?;
         Self::from_source(&mut source, config, mode, device)
     }
 

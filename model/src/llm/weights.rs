@@ -162,6 +162,18 @@ impl GgufWeights {
         &self.content.metadata
     }
 
+    /// The model's hyper-parameters: the `llama.*` metadata, the vocabulary size from the
+    /// token embedding's stored shape.
+    pub fn llama_config(&self) -> Result<LlamaConfig> {
+        let embd_shape = self.stored_shape(TensorName::TokenEmbedding)?;
+        let vocab_size = *embd_shape.first().ok_or(LlmError::TensorShape {
+            name: TensorName::TokenEmbedding.gguf(),
+            found: embd_shape.clone(),
+            expected: vec![0, 0],
+        })?;
+        LlamaConfig::from_gguf_metadata(self.metadata(), vocab_size)
+    }
+
     fn qtensor(&mut self, name: TensorName) -> Result<QTensor> {
         let key = name.gguf();
         if !self.content.tensor_infos.contains_key(&key) {

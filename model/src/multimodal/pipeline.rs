@@ -20,9 +20,7 @@ use super::prompt::PromptBuilder;
 use super::scene_tokens::SceneTokenizer;
 use crate::gameformer::SceneInputs;
 use crate::llm::lora::merge_adapters;
-use crate::llm::{
-    GgufWeights, LlamaConfig, LlamaModel, LlmError, LlmTokenizer, PrefixCache, TensorName, WeightMode, WeightSource,
-};
+use crate::llm::{GgufWeights, LlamaModel, LlmError, LlmTokenizer, PrefixCache, WeightMode};
 
 /// Token counts of one prompt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -104,8 +102,7 @@ impl FeaturePipeline {
         let _span =
             tracing::info_span!("feature.load_aligned", path = %model_path.display(), lora = %lora.display()).entered();
         let mut source = GgufWeights::open(model_path, &Device::Cpu)?;
-        let vocab = source.stored_shape(TensorName::TokenEmbedding)?[0];
-        let llm_config = LlamaConfig::from_gguf_metadata(source.metadata(), vocab)?;
+        let llm_config = source.llama_config()?;
         let mut merged = merge_adapters(&mut source, &llm_config, lora)?;
         let llm = LlamaModel::from_source(&mut merged, llm_config, WeightMode::from(config.weight_mode), &Device::Cpu)?;
         let tokenizer = LlmTokenizer::from_gguf_file(model_path)?;
