@@ -102,6 +102,15 @@ pub struct AlignSpec {
     /// random values.
     #[serde(default)]
     pub map_encoder_from: Option<std::path::PathBuf>,
+    /// Turns each scene-grounded family takes in one round of the families (1: every family
+    /// once). The scene families are the ones the map tokens must answer; the conversions are
+    /// learned from the question alone and need fewer steps.
+    #[serde(default = "default_scene_repeat")]
+    pub scene_repeat: u64,
+}
+
+fn default_scene_repeat() -> u64 {
+    1
 }
 
 fn default_map_encoder_layers() -> usize {
@@ -144,6 +153,7 @@ impl Default for AlignSpec {
             map_encoder_layers: default_map_encoder_layers(),
             map_encoder_width: MapEncoderWidth::Paper,
             map_encoder_from: None,
+            scene_repeat: default_scene_repeat(),
         }
     }
 }
@@ -156,6 +166,17 @@ pub struct AlignState {
     pub step: u64,
     /// Exponential moving average of the loss (factor 0.98).
     pub loss_ema: Option<f64>,
+    /// Where a resumed run changed its sampling: from `step` on, `scene_repeat` (the spec holds
+    /// the current value; before the first entry the run sampled with 1).
+    #[serde(default)]
+    pub sampling_changes: Vec<SamplingChange>,
+}
+
+/// A change of the family schedule at a resume ([`AlignState::sampling_changes`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SamplingChange {
+    pub step: u64,
+    pub scene_repeat: u64,
 }
 
 /// One logged step.
@@ -238,9 +259,19 @@ impl Aligner {
             prompt,
             prefix_embeds,
             optimizer,
-            state: AlignState { spec, step: 0, loss_ema: None },
+            state: AlignState { spec, step: 0, loss_ema: None, sampling_changes: Vec::new() },
             device,
         })
+    }
+
+    /// Changes the scene families' turns from the next step on (a resumed run's new schedule),
+    /// recorded in [`AlignState::sampling_changes`].
+    pub fn set_scene_repeat(&mut self, scene_repeat: u64) {
+        let scene_repeat = scene_repeat.max(1);
+        if scene_repeat != self.state.spec.scene_repeat {
+            self.state.spec.scene_repeat = scene_repeat;
+            self.state.sampling_changes.push(SamplingChange { step: self.state.step, scene_repeat });
+        }
     }
 
     pub fn state(&self) -> &AlignState {
@@ -392,10 +423,17 @@ fn seed_map_encoder(adapters: &AdapterWeights, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The pair of step `step` (0-based): the families present in turn; within one, a class drawn
-/// with probability ∝ √(its pairs), then a pair of it (seeded by `seed` and `step`).
-pub fn pair_for_step<'a>(groups: &ClassGroups<'a>, seed: u64, step: u64) -> Option<&'a QaPair> {
-    let families: Vec<&QaFamily> = groups.keys().collect();
+/// The pair of step `step` (0-based): the families present in turn, each scene-grounded one
+/// taking `scene_repeat` turns per round; within one, a class drawn with probability ∝ √(its
+/// pairs), then a pair of it (seeded by `seed` and `step`).
+pub fn pair_for_step<'a>(groups: &ClassGroups<'a>, seed: u64, step: u64, scene_repeat: u64) -> Option<&'a QaPair> {
+    let families: Vec<&QaFamily> = groups
+        .keys()
+        .flat_map(|f| {
+            let turns = if f.is_scene_grounded() { scene_repeat.max(1) } else { 1 };
+            std::iter::repeat_n(f, turns as usize)
+        })
+        .collect();
     if families.is_empty() {
         return None;
     }
@@ -518,5 +556,48 @@ mod tests {
         assert!(err.contains("shape") || err.contains("has no"), "{err}");
         assert_eq!(MapEncoderWidth::matching(&GameFormerConfig::cpu_default()), Some(MapEncoderWidth::CpuDefault));
         assert_eq!(MapEncoderWidth::matching(&GameFormerConfig::tiny()), None);
+    }
+
+    fn qa(family: QaFamily, answer: &str, seed: u64) -> QaPair {
+        QaPair {
+            scenario_type: asyncdriver_sim::scenario::ScenarioType::ChangingLane,
+            seed,
+            commands: vec![],
+            edits: vec![],
+            log_step: 20,
+            part: crate::qa::QaPart::Train,
+            family,
+            question: String::new(),
+            answer: answer.into(),
+            numbers: vec![],
+        }
+    }
+
+    #[test]
+    fn scene_families_take_scene_repeat_turns_and_classes_are_drawn_by_root_count() {
+        // One conversion family with one class, one scene family with 1 "yes" and 99 "no".
+        let mut pairs = vec![qa(QaFamily::ControlInstruction, "keep", 0)];
+        pairs.push(qa(QaFamily::LaneLeft, "yes", 1));
+        pairs.extend((0..99).map(|i| qa(QaFamily::LaneLeft, "no", 10 + i)));
+        let groups = by_class(&pairs);
+        let count = |repeat: u64| {
+            let mut n: BTreeMap<(QaFamily, String), usize> = BTreeMap::new();
+            for step in 0..3000 {
+                let p = pair_for_step(&groups, 7, step, repeat).unwrap();
+                *n.entry((p.family, p.answer.clone())).or_default() += 1;
+            }
+            n
+        };
+        let once = count(1);
+        assert_eq!(once[&(QaFamily::ControlInstruction, "keep".to_string())], 1500);
+        let thrice = count(3);
+        assert_eq!(thrice[&(QaFamily::ControlInstruction, "keep".to_string())], 750);
+        let lane = |n: &BTreeMap<(QaFamily, String), usize>, a: &str| n[&(QaFamily::LaneLeft, a.to_string())] as f64;
+        assert_eq!(lane(&thrice, "yes") + lane(&thrice, "no"), 2250.0);
+        // √1 : √99 = 1 : 9.95, so "yes" is about 9 % of the family's turns.
+        let share = lane(&thrice, "yes") / 2250.0;
+        assert!((0.06..0.13).contains(&share), "{share}");
+        // The schedule is a function of (seed, step, repeat) only.
+        assert_eq!(count(3), thrice);
     }
 }

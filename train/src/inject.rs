@@ -78,12 +78,37 @@ pub struct InjectSpec {
     pub grad_clip: f64,
     /// Seed of the ages, the sample order and the new injection blocks.
     pub seed: u64,
+    /// Learning-rate factor of the parts new at this stage: the injection blocks (gates
+    /// included) and the Feature Adapter. The pretrained GameFormer moves at `lr`; a zero gate
+    /// at `lr` alone moves about `lr` per update and stays near zero for a short run.
+    #[serde(default = "unit_scale")]
+    pub new_parts_lr_scale: f64,
+}
+
+fn unit_scale() -> f64 {
+    1.0
 }
 
 impl Default for InjectSpec {
     fn default() -> Self {
-        Self { max_age: 10, stride: 10, batch: 16, epochs: 4, lr: 1e-4, weight_decay: 0.01, grad_clip: 5.0, seed: 3407 }
+        Self {
+            max_age: 10,
+            stride: 10,
+            batch: 16,
+            epochs: 4,
+            lr: 1e-4,
+            weight_decay: 0.01,
+            grad_clip: 5.0,
+            seed: 3407,
+            new_parts_lr_scale: 10.0,
+        }
     }
+}
+
+/// Whether a variable of the stage-B optimiser (`planner.…` / `feature_adapter.…`) is new at
+/// this stage.
+pub fn is_new_at_stage_b(name: &str) -> bool {
+    name.starts_with("feature_adapter.") || name.strip_prefix("planner.").is_some_and(is_injection_variable)
 }
 
 /// The age of the feature of the sample at `step` of scenario `seed`: uniform in `0..=max_age`.
@@ -180,6 +205,8 @@ pub struct InjectSample {
     pub hidden: Vec<f32>,
     /// Log steps between the feature's scene and the sample's.
     pub age: usize,
+    /// Whether the sample's scenario carries operator commands.
+    pub instructed: bool,
 }
 
 /// The samples of one planned scenario with their hidden states, from the cache or computed by
@@ -208,7 +235,7 @@ pub fn scenario_inject_samples(
                 h
             }
         };
-        out.push(InjectSample { sample: view.sample, hidden, age: view.age });
+        out.push(InjectSample { sample: view.sample, hidden, age: view.age, instructed: !plan.commands.is_empty() });
     }
     Ok((out, computed))
 }
@@ -323,7 +350,11 @@ impl InjectTrainer {
                 }
             }
         }
-        Ok(AdamW::new(&all, AdamWParams { weight_decay: spec.weight_decay, ..AdamWParams::default() })?)
+        let mut opt = AdamW::new(&all, AdamWParams { weight_decay: spec.weight_decay, ..AdamWParams::default() })?;
+        let scale = spec.new_parts_lr_scale;
+        let scaled = opt.set_lr_scales(|name| if is_new_at_stage_b(name) { scale } else { 1.0 });
+        tracing::info!(scaled, factor = scale, "stage-B parameter groups");
+        Ok(opt)
     }
 
     /// The checkpoint to resume from under a run directory: `latest/`, or `latest.old/` when a

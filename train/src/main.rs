@@ -75,6 +75,9 @@ struct InjectArgs {
     batch: Option<usize>,
     #[arg(long)]
     lr: Option<f64>,
+    /// Learning-rate factor of the injection blocks and the Feature Adapter (default 10).
+    #[arg(long)]
+    new_parts_lr_scale: Option<f64>,
     /// Continue from `OUT/latest` (its stored settings win, except `--epochs`).
     #[arg(long)]
     resume: bool,
@@ -144,10 +147,15 @@ struct AlignArgs {
     /// (its width and layer count then set the scene encoder's).
     #[arg(long)]
     map_encoder_from: Option<PathBuf>,
+    /// Turns of each scene-grounded family per round of the families (default 1); a resumed
+    /// run may change it, and `state.json` records the step.
+    #[arg(long)]
+    scene_repeat: Option<u64>,
     /// `cpu`, or `cuda` / `cuda:N` in a build with `--features cuda`.
     #[arg(long, default_value = "cpu", value_parser = parse_device)]
     device: DeviceChoice,
-    /// Continue from `OUT/latest` (its stored settings win, except `--steps`).
+    /// Continue from `OUT/latest` (its stored settings win, except `--steps` and
+    /// `--scene-repeat`).
     #[arg(long)]
     resume: bool,
     /// CPU threads.
@@ -422,7 +430,7 @@ fn run_align(a: AlignArgs) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
-        set!(steps, lr, checkpoint_every, seed, map_tokens);
+        set!(steps, lr, checkpoint_every, seed, map_tokens, scene_repeat);
         spec.text_only = a.text_only;
         if let Some(dir) = &a.map_encoder_from {
             let path = dir.join("gameformer.json");
@@ -437,6 +445,9 @@ fn run_align(a: AlignArgs) -> Result<()> {
         }
         Aligner::new(&model, spec, &device)?
     };
+    if let Some(r) = a.scene_repeat {
+        aligner.set_scene_repeat(r);
+    }
     let steps = a.steps.unwrap_or(aligner.state().spec.steps);
     let spec = aligner.state().spec.clone();
     let groups = align::by_class(&train);
@@ -470,7 +481,7 @@ fn run_align(a: AlignArgs) -> Result<()> {
     };
     while aligner.state().step < steps {
         let step = aligner.state().step;
-        let Some(pair) = align::pair_for_step(&groups, spec.seed, step) else { bail!("no pairs") };
+        let Some(pair) = align::pair_for_step(&groups, spec.seed, step, spec.scene_repeat) else { bail!("no pairs") };
         let entry = aligner.step(pair)?;
         serde_json::to_writer(&mut log, &entry)?;
         log.write_all(b"\n")?;
@@ -513,7 +524,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
-        set!(max_age, stride, epochs, batch, lr);
+        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale);
     }
     if let Some(e) = a.epochs {
         spec.epochs = e;
@@ -605,10 +616,12 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     let log_path = a.out.join("train_log.jsonl");
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path)?;
     let before = (trainer.evaluate(&val, true)?, trainer.evaluate(&val, false)?);
+    let (val_plain, val_instructed): (Vec<_>, Vec<_>) = val.iter().cloned().partition(|s| !s.instructed);
     println!(
         "start: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} without; largest |tanh(gate)| {:.4}",
         before.0.loss, before.0.plan_ade, before.1.loss, before.0.max_gate
     );
+    println!("{}", inject_parts(&trainer, &val_plain, &val_instructed)?.line());
     let steps_per_epoch = train.len().div_ceil(spec.batch);
     let total = (steps_per_epoch * spec.epochs) as u64;
     let pb = ProgressBar::new(total);
@@ -632,6 +645,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         trainer.state.epoch += 1;
         let with = trainer.evaluate(&val, true)?;
         let without = trainer.evaluate(&val, false)?;
+        let parts = inject_parts(&trainer, &val_plain, &val_instructed)?;
         trainer.save(&latest)?;
         pb.println(format!(
             "epoch {}: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} ({:.3} m) without; largest |tanh(gate)| {:.4}",
@@ -642,9 +656,10 @@ fn run_inject(a: InjectArgs) -> Result<()> {
             without.plan_ade,
             with.max_gate
         ));
+        pb.println(parts.line());
         serde_json::to_writer(
             &mut log,
-            &serde_json::json!({"epoch": epoch + 1, "val_injected": with, "val_blind": without}),
+            &serde_json::json!({"epoch": epoch + 1, "val_injected": with, "val_blind": without, "parts": parts}),
         )?;
         log.write_all(b"\n")?;
     }
@@ -668,6 +683,45 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         pipeline.fingerprint().hash
     );
     Ok(())
+}
+
+/// Validation plan ADE of the plain and the instructed samples, injected and blind.
+#[derive(serde::Serialize)]
+struct InjectParts {
+    plain: [f64; 2],
+    instructed: [f64; 2],
+    plain_samples: usize,
+    instructed_samples: usize,
+}
+
+impl InjectParts {
+    fn line(&self) -> String {
+        format!(
+            "  plan ADE injected / blind: plain {:.3} / {:.3} m ({} samples), instructed {:.3} / {:.3} m ({} samples)",
+            self.plain[0],
+            self.plain[1],
+            self.plain_samples,
+            self.instructed[0],
+            self.instructed[1],
+            self.instructed_samples
+        )
+    }
+}
+
+fn inject_parts(
+    trainer: &asyncdriver_train::inject::InjectTrainer,
+    plain: &[asyncdriver_train::inject::InjectSample],
+    instructed: &[asyncdriver_train::inject::InjectSample],
+) -> Result<InjectParts> {
+    let ade = |s: &[asyncdriver_train::inject::InjectSample]| -> Result<[f64; 2]> {
+        Ok([trainer.evaluate(s, true)?.plan_ade, trainer.evaluate(s, false)?.plan_ade])
+    };
+    Ok(InjectParts {
+        plain: ade(plain)?,
+        instructed: ade(instructed)?,
+        plain_samples: plain.len(),
+        instructed_samples: instructed.len(),
+    })
 }
 
 fn run_qa_eval(a: QaEvalArgs) -> Result<()> {

@@ -30,6 +30,8 @@ struct Slot {
     var: Var,
     m: Tensor,
     v: Tensor,
+    /// This variable's learning rate is `lr · lr_scale` (1 unless [`AdamW::set_lr_scales`]).
+    lr_scale: f64,
 }
 
 /// Decoupled-weight-decay Adam (Loshchilov & Hutter), as PyTorch computes it:
@@ -60,10 +62,24 @@ impl AdamW {
             .into_iter()
             .map(|(name, var)| {
                 let zeros = var.as_tensor().zeros_like()?;
-                Ok(Slot { name: name.clone(), var: var.clone(), m: zeros.clone(), v: zeros })
+                Ok(Slot { name: name.clone(), var: var.clone(), m: zeros.clone(), v: zeros, lr_scale: 1.0 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { slots, params, step: 0 })
+    }
+
+    /// Gives each variable the learning-rate factor `scale(name)` (parameter groups: new parts
+    /// of a fine-tuned network learn faster than the pretrained ones). Returns how many
+    /// variables got a factor other than 1.
+    pub fn set_lr_scales(&mut self, scale: impl Fn(&str) -> f64) -> usize {
+        let mut scaled = 0;
+        for slot in &mut self.slots {
+            slot.lr_scale = scale(&slot.name);
+            if slot.lr_scale != 1.0 {
+                scaled += 1;
+            }
+        }
+        scaled
     }
 
     pub fn params(&self) -> &AdamWParams {
@@ -81,8 +97,8 @@ impl AdamW {
         Ok(sum.sqrt())
     }
 
-    /// One update at learning rate `lr`, with gradients scaled by `grad_scale` first (the
-    /// clipping factor). Variables without a gradient keep their value and moments (PyTorch
+    /// One update at learning rate `lr` (times each variable's factor), with gradients scaled by
+    /// `grad_scale` first (the clipping factor). Variables without a gradient keep their value and moments (PyTorch
     /// skips parameters whose `grad` is `None`).
     pub fn step(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;
@@ -96,6 +112,7 @@ impl AdamW {
             slot.m = ((&slot.m * beta1)? + (&g * (1.0 - beta1))?)?;
             slot.v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let update = ((&slot.m / bias1)? / ((&slot.v / bias2)?.sqrt()? + eps)?)?;
+            let lr = lr * slot.lr_scale;
             let decayed = (slot.var.as_tensor() * (1.0 - lr * weight_decay))?;
             slot.var.set(&(decayed - (update * lr)?)?)?;
         }
@@ -201,5 +218,21 @@ mod tests {
         for v in w.to_vec1::<f32>().unwrap() {
             assert!((v as f64 - expected).abs() < 1e-6, "{v} vs {expected}");
         }
+    }
+
+    #[test]
+    fn a_scaled_variable_moves_by_its_factor_and_the_others_do_not_change() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let fast = vm.get((1,), "new.gate", candle_nn::Init::Const(1.0), DType::F32, &dev).unwrap();
+        let slow = vm.get((1,), "old.w", candle_nn::Init::Const(1.0), DType::F32, &dev).unwrap();
+        let mut opt = AdamW::new(&vm, AdamWParams { weight_decay: 0.0, ..Default::default() }).unwrap();
+        assert_eq!(opt.set_lr_scales(|name| if name.starts_with("new.") { 10.0 } else { 1.0 }), 1);
+        let loss = ((fast.sqr().unwrap() + slow.sqr().unwrap()).unwrap().sum_all().unwrap() * 0.5).unwrap();
+        opt.step(&loss.backward().unwrap(), 0.01, 1.0).unwrap();
+        // First Adam step: each moves by lr·factor (sign of the gradient).
+        let moved = |v: &Var| 1.0 - f64::from(v.to_vec1::<f32>().unwrap()[0]);
+        assert!((moved(&fast) - 0.1).abs() < 1e-6, "{}", moved(&fast));
+        assert!((moved(&slow) - 0.01).abs() < 1e-6, "{}", moved(&slow));
     }
 }

@@ -52,8 +52,8 @@ fn samples() -> Vec<InjectSample> {
             p[0] /= 3.0;
             p[1] /= 3.0;
         }
-        out.push(InjectSample { sample: s, hidden: vec![1.0; LLM_DIM], age: 0 });
-        out.push(InjectSample { sample: slow, hidden: vec![-1.0; LLM_DIM], age: 0 });
+        out.push(InjectSample { sample: s, hidden: vec![1.0; LLM_DIM], age: 0, instructed: false });
+        out.push(InjectSample { sample: slow, hidden: vec![-1.0; LLM_DIM], age: 0, instructed: true });
     }
     out
 }
