@@ -66,14 +66,26 @@ for conf in "$repo"/deploy/config/*; do
         render "$conf" >"$dest"
     fi
 done
-# The planner's committed real-time checkpoint (planner.toml points at this copy).
-weights_src="$repo/planner-rt/weights/cpu-small"
+# The planner's committed real-time checkpoint (planner.toml points at this copy; its
+# llm-fingerprint pins the LLM side below).
+planner_weights="cpu-small-injected"
+weights_src="$repo/planner-rt/weights/$planner_weights"
 if [[ -f "$weights_src/model.safetensors" ]]; then
-    install -d "$root$statedir/planner/cpu-small"
-    install -m 0644 "$weights_src"/* "$root$statedir/planner/cpu-small/"
+    install -d "$root$statedir/planner/$planner_weights"
+    install -m 0644 "$weights_src"/* "$root$statedir/planner/$planner_weights/"
 else
     echo "install: $weights_src/model.safetensors not found; the planner will not start without --weights" >&2
 fi
+# The committed LLM side (stage A's LoRA and map side with stage B's Feature Adapter;
+# llm.toml points at these copies).
+aligned_src="$repo/llm-server/weights/aligned"
+for part in adapters lora; do
+    if [[ -f "$aligned_src/$part.safetensors" ]]; then
+        install -m 0644 "$aligned_src/$part.safetensors" "$root$statedir/models/llm-$part.safetensors"
+    else
+        echo "install: $aligned_src/$part.safetensors not found; the LLM daemon will not start without --adapters" >&2
+    fi
+done
 install -m 0644 "$repo/deploy/sysusers.d/asyncdriver.conf" "$root/usr/lib/sysusers.d/asyncdriver.conf"
 install -m 0644 "$repo/README.md" "$root$docdir/README.md"
 

@@ -16,6 +16,15 @@ trap 'rm -rf "$stage"' EXIT
 bash "$repo/deploy/install.sh" --root "$stage" --prefix /usr/local --bin-from "$bin_dir" --no-model >/dev/null
 
 status=0
+# The trained checkpoints the shipped configuration points at are staged with the units.
+for f in var/lib/asyncdriver/models/llm-adapters.safetensors var/lib/asyncdriver/models/llm-lora.safetensors \
+    var/lib/asyncdriver/planner/cpu-small-injected/model.safetensors \
+    var/lib/asyncdriver/planner/cpu-small-injected/llm-fingerprint; do
+    if [[ ! -s "$stage/$f" ]]; then
+        echo "verify: install.sh did not stage /$f" >&2
+        status=1
+    fi
+done
 units=("$stage"/etc/systemd/system/*)
 for unit in "${units[@]}"; do
     # verify resolves ExecStart= and EnvironmentFile-independent settings against the real

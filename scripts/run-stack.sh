@@ -5,12 +5,12 @@
 #
 # Usage: scripts/run-stack.sh [asyncdriver-stack options]   (e.g. --per-type 2, --split random20)
 #
-# The LLM adapters (map encoder, map/feature adapters, heads) have no trained checkpoint yet,
-# so the LLM daemon runs with --fresh-adapters (it logs that, and the stats say so). The
-# committed planner weights are the GameFormer-only baseline; its injection gates are not
-# trained, so the feature does not change the plan yet.
+# Both daemons run their committed defaults: the LLM with the aligned adapters and LoRA factors
+# of llm-server/weights/aligned, the planner with the injection-trained weights of
+# planner-rt/weights/cpu-small-injected, which inject only features of that LLM side (its
+# llm-fingerprint pin).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/fetch-model.sh >/dev/null
 cargo build --release --bins
-exec target/release/asyncdriver-stack --llm-arg=--fresh-adapters "$@"
+exec target/release/asyncdriver-stack "$@"

@@ -3,7 +3,7 @@
 
 use crate::daemon::{DEFAULT_POLL, LoopConfig};
 use crate::schedule::{DEFAULT_MIN_PERIOD, EventThresholds, ScheduleConfig};
-use asyncdriver_model::multimodal::FeatureConfig;
+use asyncdriver_model::multimodal::{FeatureConfig, MapEncoderWidth};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -26,7 +26,9 @@ pub struct FileConfig {
     pub service_prefix: Option<String>,
     /// The LLM GGUF (default: env `ASYNCDRIVER_MODEL`, else the cache path).
     pub model: Option<PathBuf>,
-    /// Safetensors checkpoint of the map encoder, adapters and heads.
+    /// Safetensors checkpoint of the map encoder, adapters and heads. Unset (and no
+    /// `fresh_adapters`): the committed aligned checkpoint ([`aligned_checkpoint`]) with its
+    /// LoRA factors.
     pub adapters: Option<PathBuf>,
     /// LoRA factors of the LLM (stage A), merged into its weights at load; needs `adapters`.
     pub lora: Option<PathBuf>,
@@ -68,9 +70,33 @@ impl Default for FileConfig {
             poll_ms: DEFAULT_POLL.as_millis() as u64,
             log_format: LogFormat::Text,
             stats_out: None,
-            feature: FeatureConfig::default(),
+            feature: aligned_feature_config(),
         }
     }
+}
+
+/// The committed aligned checkpoint of the LLM side (stage A's LoRA factors and map side, with
+/// stage B's Feature Adapter), resolved at build time; `weights/aligned/README.md` gives the
+/// commands that made it.
+pub const DEFAULT_ALIGNED_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/aligned");
+/// Overrides [`DEFAULT_ALIGNED_DIR`]: a directory with `adapters.safetensors` and
+/// `lora.safetensors`.
+pub const ALIGNED_ENV: &str = "ASYNCDRIVER_LLM_WEIGHTS";
+
+/// The adapters and LoRA files of the default checkpoint: env [`ALIGNED_ENV`], else
+/// [`DEFAULT_ALIGNED_DIR`].
+pub fn aligned_checkpoint() -> (PathBuf, PathBuf) {
+    let dir = std::env::var_os(ALIGNED_ENV)
+        .filter(|v| !v.is_empty())
+        .map_or_else(|| PathBuf::from(DEFAULT_ALIGNED_DIR), PathBuf::from);
+    (dir.join("adapters.safetensors"), dir.join("lora.safetensors"))
+}
+
+/// The pipeline knobs of the daemon: the feature pipeline's defaults with the scene encoder's
+/// shape of the committed checkpoint (the `cpu-default` planner's encoder, 2 fusion layers,
+/// which seeded it).
+pub fn aligned_feature_config() -> FeatureConfig {
+    FeatureConfig { map_encoder_layers: 2, map_encoder_width: MapEncoderWidth::CpuDefault, ..FeatureConfig::default() }
 }
 
 /// A configuration error (one clear line).
@@ -95,6 +121,19 @@ impl FileConfig {
         toml::from_str(text).map_err(|e| e.to_string().trim().replace('\n', " "))
     }
 
+    /// Fills in the committed aligned checkpoint where neither `adapters` nor `fresh_adapters`
+    /// is set (its LoRA factors belong to it, so a `lora` of its own is kept only with an
+    /// explicit `adapters`). Returns whether it did.
+    pub fn resolve_default_checkpoint(&mut self) -> bool {
+        if self.fresh_adapters || self.adapters.is_some() {
+            return false;
+        }
+        let (adapters, lora) = aligned_checkpoint();
+        self.adapters = Some(adapters);
+        self.lora = Some(lora);
+        true
+    }
+
     /// Range checks of every knob, including the pipeline's.
     pub fn validate(&self) -> Result<(), ConfigError> {
         if !(1..=1000).contains(&self.poll_ms) {
@@ -117,7 +156,9 @@ impl FileConfig {
         }
         if !self.fresh_adapters && self.adapters.is_none() {
             return Err(ConfigError::Invalid(
-                "no adapters checkpoint: pass --adapters PATH, or --fresh-adapters to run untrained adapters".into(),
+                "no adapters checkpoint: pass --adapters PATH, or --fresh-adapters to run untrained adapters \
+                 (the committed one is filled in by resolve_default_checkpoint)"
+                    .into(),
             ));
         }
         self.feature.validate().map_err(|e| ConfigError::Invalid(e.to_string()))
@@ -157,25 +198,53 @@ mod tests {
     }
 
     #[test]
-    fn adapters_must_be_chosen_explicitly() {
+    fn the_committed_checkpoint_is_the_default_and_fresh_adapters_are_explicit() {
         let mut c = FileConfig::default();
         assert!(matches!(c.validate(), Err(ConfigError::Invalid(m)) if m.contains("--fresh-adapters")));
-        c.fresh_adapters = true;
+        assert!(c.resolve_default_checkpoint());
+        let (adapters, lora) = aligned_checkpoint();
+        assert_eq!((c.adapters.as_deref(), c.lora.as_deref()), (Some(adapters.as_path()), Some(lora.as_path())));
         c.validate().unwrap();
-        c.adapters = Some("a.safetensors".into());
-        assert!(c.validate().is_err());
+        // An explicit checkpoint, or fresh adapters, are left alone.
+        let mut own = FileConfig { adapters: Some("a.safetensors".into()), ..FileConfig::default() };
+        assert!(!own.resolve_default_checkpoint());
+        assert_eq!(own.lora, None);
+        let mut fresh = FileConfig { fresh_adapters: true, ..FileConfig::default() };
+        assert!(!fresh.resolve_default_checkpoint());
+        fresh.validate().unwrap();
+        fresh.adapters = Some("a.safetensors".into());
+        assert!(fresh.validate().is_err());
         let c = FileConfig { fresh_adapters: true, poll_ms: 0, ..FileConfig::default() };
         assert!(c.validate().is_err());
         // LoRA factors belong to an adapters checkpoint of the same run.
         let lora_alone =
             FileConfig { fresh_adapters: true, lora: Some("l.safetensors".into()), ..FileConfig::default() };
         assert!(matches!(lora_alone.validate(), Err(ConfigError::Invalid(m)) if m.contains("adapters")));
-        let aligned = FileConfig {
-            adapters: Some("a.safetensors".into()),
-            lora: Some("l.safetensors".into()),
-            ..FileConfig::default()
-        };
-        aligned.validate().unwrap();
+    }
+
+    #[test]
+    fn the_committed_checkpoint_fits_the_default_scene_encoder() {
+        let (adapters, lora) = aligned_checkpoint();
+        assert!(lora.is_file(), "{} is committed", lora.display());
+        let cfg = aligned_feature_config();
+        // SmolLM2-135M's width; a wrong encoder width or layer count fails on the shapes.
+        asyncdriver_model::multimodal::AdapterWeights::load(
+            &adapters,
+            &cfg.map_encoder(),
+            576,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap_or_else(|e| panic!("{}: {e}", adapters.display()));
+        let paper = FeatureConfig::default();
+        assert!(
+            asyncdriver_model::multimodal::AdapterWeights::load(
+                &adapters,
+                &paper.map_encoder(),
+                576,
+                &candle_core::Device::Cpu
+            )
+            .is_err()
+        );
     }
 
     #[test]
@@ -196,11 +265,12 @@ mod tests {
         let c = FileConfig::parse(&text).unwrap();
         let defaults = FileConfig {
             adapters: c.adapters.clone(),
+            lora: c.lora.clone(),
             model: c.model.clone(),
             stats_out: c.stats_out.clone(),
             ..FileConfig::default()
         };
         assert_eq!(c, defaults, "deploy/config/llm.toml must state the defaults");
-        assert!(c.adapters.is_some(), "the deployed daemon loads a trained checkpoint");
+        assert!(c.adapters.is_some() && c.lora.is_some(), "the deployed daemon loads the aligned checkpoint");
     }
 }

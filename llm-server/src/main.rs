@@ -40,7 +40,8 @@ struct Cli {
     /// The LLM GGUF (default: env ASYNCDRIVER_MODEL, else the model cache).
     #[arg(long)]
     model: Option<PathBuf>,
-    /// Safetensors checkpoint of the map encoder, adapters and heads.
+    /// Safetensors checkpoint of the map encoder, adapters and heads (default: env
+    /// ASYNCDRIVER_LLM_WEIGHTS, else the committed aligned checkpoint, with its LoRA).
     #[arg(long, conflicts_with = "fresh_adapters")]
     adapters: Option<PathBuf>,
     /// LoRA factors of the LLM (stage A; safetensors), merged into the weights at load.
@@ -127,6 +128,7 @@ impl Cli {
         if let Some(v) = self.poll_ms {
             c.poll_ms = v;
         }
+        c.resolve_default_checkpoint();
         c.validate()?;
         Ok(c)
     }

@@ -397,12 +397,26 @@ fn missing_truncated_and_foreign_model_files_fail_before_ready() {
 }
 
 #[test]
-fn running_without_an_adapter_choice_is_a_usage_error() {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm")).args(["--service-prefix", "unused"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("--fresh-adapters") && stderr.lines().count() == 1, "{stderr}");
+fn without_an_adapter_choice_the_committed_checkpoint_is_loaded_and_a_missing_one_is_named() {
+    let Some(model) = model() else { return };
+    let dir = scratch_dir("default-checkpoint");
+    let empty = dir.join("no-checkpoint");
+    std::fs::create_dir_all(&empty).unwrap();
+    let stderr = dir.join("missing.stderr");
+    let status = Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm"))
+        .args(["--service-prefix", &unique_prefix("nockpt"), "--log-format", "text", "--model"])
+        .arg(&model)
+        .env("ASYNCDRIVER_LLM_WEIGHTS", &empty)
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&stderr).unwrap())
+        .status()
+        .unwrap();
+    let log = std::fs::read_to_string(&stderr).unwrap();
+    assert_eq!(status.code(), Some(1), "{log}");
+    let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("asyncdriver-llm:")).collect();
+    assert_eq!(errors.len(), 1, "one error line:\n{log}");
+    assert!(errors[0].contains("no-checkpoint") && errors[0].contains("adapters.safetensors"), "{}", errors[0]);
+    assert!(!log.contains("panicked"), "{log}");
     let out = Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm"))
         .args(["--fresh-adapters", "--map-tokens", "999"])
         .output()

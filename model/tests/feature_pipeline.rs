@@ -162,6 +162,16 @@ fn saved_adapters_reload_to_the_same_feature() {
     assert_ne!(p.fingerprint().hash, reloaded.fingerprint().hash, "checkpoint bytes are part of the fingerprint");
     assert!(reloaded.fingerprint().name.ends_with("+adapters"), "{}", reloaded.fingerprint().name);
     assert!(p.fingerprint().name.ends_with("+fresh-11"));
+    // The weight mode is not part of the identity: a planner pinning these weights accepts them
+    // on a host where `auto` resolves to another mode.
+    let quantized = FeaturePipeline::with_fresh_adapters(
+        FeatureConfig { weight_mode: WeightModeSetting::Quantized, ..p.config().clone() },
+        &path,
+        11,
+    )
+    .unwrap();
+    assert_ne!(quantized.llm().weight_mode(), p.llm().weight_mode());
+    assert_eq!(quantized.fingerprint().hash, p.fingerprint().hash);
     // A missing LLM file is a typed error.
     let missing = dir.path().join("missing.gguf");
     assert!(matches!(

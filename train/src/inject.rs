@@ -70,6 +70,10 @@ pub struct InjectSpec {
     pub max_age: usize,
     /// One sample every `stride` log steps.
     pub stride: usize,
+    /// One sample every this many log steps in an instructed scenario (default `stride`): a
+    /// command changes the plan at its onset, which a sparse stride samples a few times only.
+    #[serde(default)]
+    pub instructed_stride: Option<usize>,
     pub batch: usize,
     pub epochs: usize,
     /// AdamW learning rate (constant; the run is a short fine-tuning).
@@ -83,6 +87,11 @@ pub struct InjectSpec {
     /// at `lr` alone moves about `lr` per update and stays near zero for a short run.
     #[serde(default = "unit_scale")]
     pub new_parts_lr_scale: f64,
+    /// The same-budget control: the same samples and updates with no feature, so only
+    /// GameFormer's own weights learn (the injection blocks get no gradient and keep zero
+    /// gates). Table 1's GameFormer-only row beside the injected run.
+    #[serde(default)]
+    pub blind: bool,
 }
 
 fn unit_scale() -> f64 {
@@ -94,6 +103,7 @@ impl Default for InjectSpec {
         Self {
             max_age: 10,
             stride: 10,
+            instructed_stride: None,
             batch: 16,
             epochs: 4,
             lr: 1e-4,
@@ -101,6 +111,7 @@ impl Default for InjectSpec {
             grad_clip: 5.0,
             seed: 3407,
             new_parts_lr_scale: 10.0,
+            blind: false,
         }
     }
 }
@@ -218,8 +229,9 @@ pub fn scenario_inject_samples(
     cache: &mut HiddenCache,
 ) -> Result<(Vec<InjectSample>, usize)> {
     let sc = plan.scenario().map_err(|reason| InjectError::Scenario { name: format!("{plan:?}"), reason })?;
+    let stride = if plan.commands.is_empty() { spec.stride } else { spec.instructed_stride.unwrap_or(spec.stride) };
     let views: Vec<StaleView> =
-        scenario_samples_with_stale(&sc, plan.seed, spec.stride, &ObservationConfig::training(), |step| {
+        scenario_samples_with_stale(&sc, plan.seed, stride, &ObservationConfig::training(), |step| {
             feature_age(plan.seed, step, spec.max_age)
         });
     let mut computed = 0;
@@ -307,7 +319,7 @@ impl InjectTrainer {
     /// Feature Adapter starts from the adapters checkpoint `adapters` (for an LLM of width
     /// `llm_dim`).
     pub fn new(planner_dir: &Path, adapters: &Path, llm_dim: usize, spec: InjectSpec) -> Result<Self> {
-        if spec.batch == 0 || spec.stride == 0 {
+        if spec.batch == 0 || spec.stride == 0 || spec.instructed_stride == Some(0) {
             return Err(InjectError::Checkpoint {
                 path: planner_dir.to_path_buf(),
                 reason: "batch and stride must be at least 1".into(),
@@ -409,8 +421,8 @@ impl InjectTrainer {
     pub fn step(&mut self, samples: &[&InjectSample]) -> Result<InjectStats> {
         let _span = tracing::debug_span!("inject_step", step = self.state.step).entered();
         let batch = self.batch(samples)?;
-        let feature = self.features(samples)?;
-        let out = self.model.forward_t(&batch.inputs, Some(&feature), true)?;
+        let feature = if self.state.spec.blind { None } else { Some(self.features(samples)?) };
+        let out = self.model.forward_t(&batch.inputs, feature.as_ref(), true)?;
         let loss = gameformer_loss(&out, &batch.targets)?;
         let total = f64::from(loss.total.to_dtype(DType::F32)?.to_scalar::<f32>()?);
         if !total.is_finite() {

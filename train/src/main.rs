@@ -7,7 +7,7 @@ use asyncdriver_train::fit::{FitConfig, Trainer, latest_checkpoint};
 use candle_core::Device;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -39,6 +39,28 @@ enum Command {
     /// disk), 0 … max-age frames old, on plain and instructed scenes; exports the planner and
     /// the adapters checkpoint with the trained Feature Adapter.
     Inject(InjectArgs),
+    /// Write a planner checkpoint's `llm-fingerprint` pin: the fingerprint of the LLM side
+    /// (model, adapters, LoRA, `[feature]` settings) as the LLM daemon computes it.
+    Pin(PinArgs),
+}
+
+#[derive(clap::Args)]
+struct PinArgs {
+    /// The planner checkpoint directory that gets the `llm-fingerprint` file.
+    #[arg(long)]
+    planner: PathBuf,
+    /// The LLM's adapters checkpoint (with the trained Feature Adapter).
+    #[arg(long)]
+    adapters: PathBuf,
+    /// Its LoRA factors.
+    #[arg(long)]
+    lora: PathBuf,
+    /// A TOML file with the daemon's `[feature]` table (e.g. an export's `llm-feature.toml`).
+    #[arg(long)]
+    feature_config: PathBuf,
+    /// The LLM (GGUF); default: the fetched default model.
+    #[arg(long)]
+    model: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -78,6 +100,12 @@ struct InjectArgs {
     /// Learning-rate factor of the injection blocks and the Feature Adapter (default 10).
     #[arg(long)]
     new_parts_lr_scale: Option<f64>,
+    /// One sample every K log steps in the instructed scenarios (default: --stride).
+    #[arg(long)]
+    instructed_stride: Option<usize>,
+    /// The same-budget GameFormer-only control: train on the same samples without the feature.
+    #[arg(long)]
+    blind: bool,
     /// Continue from `OUT/latest` (its stored settings win, except `--epochs`).
     #[arg(long)]
     resume: bool,
@@ -348,6 +376,7 @@ fn main() -> Result<()> {
         Command::Align(a) => run_align(a),
         Command::QaEval(a) => run_qa_eval(a),
         Command::Inject(a) => run_inject(a),
+        Command::Pin(a) => run_pin(a),
         Command::Fit(a) => run_fit(a),
         Command::Bench(a) => run_bench(a),
     }
@@ -525,6 +554,8 @@ fn run_inject(a: InjectArgs) -> Result<()> {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
         set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale);
+        spec.blind = a.blind;
+        spec.instructed_stride = a.instructed_stride.or(spec.instructed_stride);
     }
     if let Some(e) = a.epochs {
         spec.epochs = e;
@@ -667,6 +698,19 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     let export = a.out.join("export");
     trainer.export(&export.join("planner"), &export.join("llm-adapters.safetensors"))?;
     std::fs::copy(&stage_a.lora, export.join("llm-lora.safetensors"))?;
+    // The planner daemon pins the fingerprint of the exported LLM side (its adapters hold the
+    // trained Feature Adapter, so it is not the training pipeline's). The blind control learned
+    // nothing from the feature, so it pins none.
+    if !trainer.state.spec.blind {
+        let features = FeatureConfig { threads: a.threads.max(1), ..stage_a.features.clone() };
+        write_pin(
+            &export.join("planner"),
+            features,
+            &model,
+            &export.join("llm-adapters.safetensors"),
+            &export.join("llm-lora.safetensors"),
+        )?;
+    }
     // The daemon's [feature] knobs the adapters were trained with.
     #[derive(serde::Serialize)]
     struct FeatureTable<'a> {
@@ -678,7 +722,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         format!("# The LLM daemon's [feature] settings these adapters were trained with.\n{table}"),
     )?;
     println!(
-        "inject: done; in {}: the planner (planner/), the LLM's adapters and LoRA (llm-adapters.safetensors, llm-lora.safetensors) and their [feature] settings (llm-feature.toml); LLM fingerprint {:016x}",
+        "inject: done; in {}: the planner (planner/), the LLM's adapters and LoRA (llm-adapters.safetensors, llm-lora.safetensors) and their [feature] settings (llm-feature.toml); trained on hidden states of LLM {:016x}",
         export.display(),
         pipeline.fingerprint().hash
     );
@@ -722,6 +766,43 @@ fn inject_parts(
         plain_samples: plain.len(),
         instructed_samples: instructed.len(),
     })
+}
+
+/// Loads the LLM side as the daemon does (which also checks that it loads) and writes its
+/// fingerprint into `planner_dir/llm-fingerprint`.
+fn write_pin(
+    planner_dir: &Path,
+    features: asyncdriver_model::multimodal::FeatureConfig,
+    model: &Path,
+    adapters: &Path,
+    lora: &Path,
+) -> Result<u64> {
+    let pipeline = asyncdriver_model::multimodal::FeaturePipeline::load_aligned(features, model, adapters, lora)
+        .with_context(|| format!("loading the LLM side {} + {}", adapters.display(), lora.display()))?;
+    let fp = pipeline.fingerprint();
+    let path = planner_dir.join("llm-fingerprint");
+    std::fs::write(
+        &path,
+        format!("# The LLM feature this planner was fine-tuned with: {}\n{:016x}\n", fp.name, fp.hash),
+    )
+    .with_context(|| format!("writing {}", path.display()))?;
+    println!("pin: {} = {:016x} ({})", path.display(), fp.hash, fp.name);
+    Ok(fp.hash)
+}
+
+fn run_pin(a: PinArgs) -> Result<()> {
+    set_threads(1)?;
+    #[derive(serde::Deserialize)]
+    struct FeatureTable {
+        feature: asyncdriver_model::multimodal::FeatureConfig,
+    }
+    let text = std::fs::read_to_string(&a.feature_config)
+        .with_context(|| format!("reading {}", a.feature_config.display()))?;
+    let table: FeatureTable =
+        toml::from_str(&text).with_context(|| format!("parsing {}", a.feature_config.display()))?;
+    let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
+    write_pin(&a.planner, table.feature, &model, &a.adapters, &a.lora)?;
+    Ok(())
 }
 
 fn run_qa_eval(a: QaEvalArgs) -> Result<()> {

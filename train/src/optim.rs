@@ -231,7 +231,7 @@ mod tests {
         let loss = ((fast.sqr().unwrap() + slow.sqr().unwrap()).unwrap().sum_all().unwrap() * 0.5).unwrap();
         opt.step(&loss.backward().unwrap(), 0.01, 1.0).unwrap();
         // First Adam step: each moves by lr·factor (sign of the gradient).
-        let moved = |v: &Var| 1.0 - f64::from(v.to_vec1::<f32>().unwrap()[0]);
+        let moved = |v: &Tensor| 1.0 - f64::from(v.to_vec1::<f32>().unwrap()[0]);
         assert!((moved(&fast) - 0.1).abs() < 1e-6, "{}", moved(&fast));
         assert!((moved(&slow) - 0.01).abs() < 1e-6, "{}", moved(&slow));
     }

@@ -59,7 +59,7 @@ fn samples() -> Vec<InjectSample> {
 }
 
 fn spec() -> InjectSpec {
-    InjectSpec { batch: 4, epochs: 1, lr: 1e-2, weight_decay: 0.0, ..InjectSpec::default() }
+    InjectSpec { batch: 4, epochs: 1, lr: 1e-2, weight_decay: 0.0, new_parts_lr_scale: 1.0, ..InjectSpec::default() }
 }
 
 #[test]
@@ -85,6 +85,26 @@ fn zero_gates_start_blind_and_the_feature_separates_what_the_scene_cannot() {
         with.planning,
         without.planning
     );
+}
+
+#[test]
+fn the_blind_control_trains_gameformer_on_the_same_samples_and_leaves_the_gates_shut() {
+    let dir = tempfile::tempdir().unwrap();
+    checkpoints(dir.path());
+    let data = samples();
+    let blind = InjectSpec { blind: true, ..spec() };
+    let mut trainer =
+        InjectTrainer::new(&dir.path().join("planner"), &dir.path().join("adapters.safetensors"), LLM_DIM, blind)
+            .unwrap();
+    let start = trainer.evaluate(&data, false).unwrap();
+    let batch: Vec<&InjectSample> = data.iter().collect();
+    for _ in 0..10 {
+        trainer.step(&batch).unwrap();
+    }
+    let (with, without) = (trainer.evaluate(&data, true).unwrap(), trainer.evaluate(&data, false).unwrap());
+    assert_eq!(with.max_gate, 0.0, "no feature, no gradient into the gates");
+    assert!((with.loss - without.loss).abs() < 1e-6, "{} vs {}", with.loss, without.loss);
+    assert!(without.loss < start.loss, "GameFormer itself learns: {} -> {}", start.loss, without.loss);
 }
 
 #[test]

@@ -170,10 +170,11 @@ impl FeaturePipeline {
             }
             None => String::new(),
         };
-        // Knobs that change the output for the same weights.
+        // Knobs that change what the feature means for the same weights. The weight mode is
+        // left out: `auto` resolves per host (bf16 on AMX, else f32), and the same trained
+        // weights must keep one identity so that a planner can pin it on every host; the modes
+        // agree to their rounding (`llm_synthetic.rs`: weight modes stay close to f32).
         hash.write(&(config.map_tokens as u64).to_le_bytes());
-        // The mode the model was loaded with (`auto` is resolved per host).
-        hash.write(format!("{:?}", llm.weight_mode()).as_bytes());
         let fingerprint = ModelFingerprint {
             hash: hash.finish(),
             name: format!("{}{lora_name}+{}", stem(model_path), adapters.short_name()),

@@ -10,6 +10,7 @@
 //! speed, time and iteration in a built-in 5×7 font, and a 10 m scale bar.
 
 mod canvas;
+pub mod chart;
 pub mod font;
 
 pub use canvas::{Canvas, Pen, Rgba, View, bounds};

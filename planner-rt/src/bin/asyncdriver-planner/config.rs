@@ -77,9 +77,14 @@ pub struct DaemonConfig {
     /// slow towards rest with the comfortable stop (`asyncdriver_planner::stop_guard`). Off by
     /// default so that learned compliance can be measured; on in `deploy/config/planner.toml`.
     pub stop_guard: bool,
-    /// Only inject features whose `model_fingerprint` equals this; unset accepts every
-    /// fingerprint (the feature width is always checked against the network).
+    /// Only inject features whose `model_fingerprint` equals this. Unset: the fingerprint in
+    /// the weights directory's `llm-fingerprint` file (written by the injection fine-tuning's
+    /// export: the LLM side the planner was trained with), else every fingerprint (the feature
+    /// width is always checked against the network).
     pub expected_fingerprint: Option<u64>,
+    /// Ignore the weights directory's `llm-fingerprint` pin (experiments with other LLM
+    /// adapters); an explicit `expected_fingerprint` still applies.
+    pub accept_any_fingerprint: bool,
     /// A tick longer than this counts as a deadline miss (ms); both modes.
     pub tick_budget_ms: u64,
     /// Real-time mode: the timer period (ms).
@@ -118,6 +123,7 @@ impl Default for DaemonConfig {
             max_feature_age_ms: 2000,
             stop_guard: false,
             expected_fingerprint: None,
+            accept_any_fingerprint: false,
             tick_budget_ms: 100,
             period_ms: 100,
             phase_lock_ms: 3,
@@ -132,14 +138,33 @@ impl Default for DaemonConfig {
     }
 }
 
-/// The committed real-time checkpoint (the `cpu-small` preset), resolved at build time. The
-/// wider `weights/cpu-default` scores the same in closed loop (hard20 91.25 vs 91.18) at about
-/// twice the tick.
-pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-small");
+/// The committed real-time checkpoint, resolved at build time: the `cpu-small` GameFormer-only
+/// planner fine-tuned with Adaptive Injection Blocks on the committed LLM side's features (stage
+/// B); its `llm-fingerprint` pins that LLM side. The GameFormer-only weights it started from are
+/// `weights/cpu-small`.
+pub const DEFAULT_WEIGHTS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-small-injected");
 /// Overrides [`DEFAULT_WEIGHTS_DIR`].
 pub const WEIGHTS_ENV: &str = "ASYNCDRIVER_PLANNER_WEIGHTS";
 /// Weights file name inside a checkpoint directory.
 pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// The LLM fingerprint a checkpoint directory's planner was trained with (hex, one line;
+/// `#` comment lines allowed).
+pub const FINGERPRINT_FILE: &str = "llm-fingerprint";
+
+/// Reads a [`FINGERPRINT_FILE`]: the first line that is neither blank nor a `#` comment, 16 hex
+/// digits (an optional `0x`).
+pub fn read_fingerprint_file(path: &Path) -> Result<u64> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let Some(line) = text.lines().map(str::trim).find(|l| !l.is_empty() && !l.starts_with('#')) else {
+        bail!("{} holds no fingerprint", path.display());
+    };
+    let hex = line.strip_prefix("0x").unwrap_or(line);
+    if hex.is_empty() || hex.len() > 16 {
+        bail!("{}: {line:?} is not a 64-bit hex fingerprint", path.display());
+    }
+    u64::from_str_radix(hex, 16)
+        .with_context(|| format!("{}: {line:?} is not a 64-bit hex fingerprint", path.display()))
+}
 
 impl DaemonConfig {
     pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
@@ -189,6 +214,23 @@ impl DaemonConfig {
         Duration::from_millis(self.tick_budget_ms)
     }
 
+    /// The fingerprint to pin and where it came from: `expected_fingerprint`, else (unless
+    /// `accept_any_fingerprint` or `fresh_weights`) the weights directory's
+    /// [`FINGERPRINT_FILE`]; `None` accepts every fingerprint. A malformed file is an error.
+    pub fn fingerprint_pin(&self) -> Result<Option<(u64, String)>> {
+        if let Some(fp) = self.expected_fingerprint {
+            return Ok(Some((fp, "expected_fingerprint".into())));
+        }
+        if self.accept_any_fingerprint || self.fresh_weights {
+            return Ok(None);
+        }
+        let file = self.weights_file().with_file_name(FINGERPRINT_FILE);
+        if !file.is_file() {
+            return Ok(None);
+        }
+        Ok(Some((read_fingerprint_file(&file)?, file.display().to_string())))
+    }
+
     /// The weights file to load (not for `fresh_weights`): the configured path (a directory
     /// means its `model.safetensors`), else the env override, else the committed default.
     pub fn weights_file(&self) -> PathBuf {
@@ -231,7 +273,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/config/planner.toml");
         let mut shipped = DaemonConfig::from_file(&path).unwrap();
         // The installed copy of the committed weights (install.sh fills in @STATEDIR@).
-        assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-small")));
+        assert_eq!(shipped.weights.take(), Some(PathBuf::from("@STATEDIR@/planner/cpu-small-injected")));
         // Deployed, the stop guard is on (off by default so learned compliance can be measured).
         assert!(std::mem::take(&mut shipped.stop_guard));
         assert_eq!(shipped, DaemonConfig::default());
@@ -250,6 +292,26 @@ mod tests {
         for (substeps, ok) in [(1, true), (2, true), (4, true), (0, false), (3, false)] {
             coarse.postprocess.qp_substeps = substeps;
             assert_eq!(coarse.check().is_ok(), ok, "qp_substeps {substeps}");
+        }
+    }
+
+    #[test]
+    fn the_weights_directory_pins_its_llm_fingerprint_unless_told_otherwise() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(WEIGHTS_FILE), b"").unwrap();
+        let base = DaemonConfig { weights: Some(dir.path().to_path_buf()), ..DaemonConfig::default() };
+        assert_eq!(base.fingerprint_pin().unwrap(), None, "no file: any fingerprint");
+        let file = dir.path().join(FINGERPRINT_FILE);
+        std::fs::write(&file, "# trained with SmolLM2+lora\n1bdee5e170ab6314\n").unwrap();
+        assert_eq!(base.fingerprint_pin().unwrap().map(|p| p.0), Some(0x1bde_e5e1_70ab_6314));
+        let explicit = DaemonConfig { expected_fingerprint: Some(7), ..base.clone() };
+        assert_eq!(explicit.fingerprint_pin().unwrap().map(|p| p.0), Some(7));
+        let any = DaemonConfig { accept_any_fingerprint: true, ..base.clone() };
+        assert_eq!(any.fingerprint_pin().unwrap(), None);
+        for bad in ["", "# only a comment\n", "xyz\n", "0x\n", "1234567890abcdef0\n"] {
+            std::fs::write(&file, bad).unwrap();
+            let err = base.fingerprint_pin().unwrap_err().to_string();
+            assert!(err.contains("llm-fingerprint"), "{bad:?}: {err}");
         }
     }
 }

@@ -60,9 +60,13 @@ struct Args {
     /// Read operator commands and enforce a `stop` with the comfortable stop (deployment guard).
     #[arg(long)]
     stop_guard: bool,
-    /// Inject only features with this model fingerprint (default: any).
+    /// Inject only features with this model fingerprint (default: the weights directory's
+    /// `llm-fingerprint`, else any).
     #[arg(long)]
     expected_fingerprint: Option<u64>,
+    /// Ignore the weights directory's `llm-fingerprint` pin.
+    #[arg(long)]
+    accept_any_fingerprint: bool,
     /// Execute the projected plan (path + speed QP) or the raw network plan.
     #[arg(long, value_enum)]
     postprocess: Option<PostProcessMode>,
@@ -123,6 +127,9 @@ impl Args {
         }
         if let Some(v) = self.expected_fingerprint {
             c.expected_fingerprint = Some(v);
+        }
+        if self.accept_any_fingerprint {
+            c.accept_any_fingerprint = true;
         }
         if let Some(v) = self.postprocess {
             c.postprocess.mode = v;
@@ -192,7 +199,7 @@ fn load_network(cfg: &DaemonConfig) -> Result<(PlanningNetwork, String)> {
 }
 
 fn run(args: Args) -> Result<()> {
-    let cfg = args.merged()?;
+    let mut cfg = args.merged()?;
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // SAFETY: no other thread exists yet (nothing has been spawned before this point of
         // `main`), so nobody reads the environment concurrently.
@@ -216,6 +223,16 @@ fn run(args: Args) -> Result<()> {
     }
 
     let (network, weights_name) = load_network(&cfg)?;
+    match cfg.fingerprint_pin().context("the LLM fingerprint pin")? {
+        Some((fp, source)) => {
+            tracing::info!(fingerprint = %format!("{fp:016x}"), source, "only features of this LLM are injected");
+            cfg.expected_fingerprint = Some(fp);
+        }
+        None if network.has_injection() => {
+            tracing::warn!("no LLM fingerprint pinned: features of any LLM adapters are injected")
+        }
+        None => {}
+    }
     let mut ports = daemon::Ports::open(node, &prefix, cfg.stop_guard).context("opening the planner's services")?;
     let mut d = daemon::Daemon::new(cfg.clone(), network);
     if !d.policy().network_has_injection {
