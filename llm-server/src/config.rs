@@ -121,11 +121,11 @@ impl FileConfig {
         toml::from_str(text).map_err(|e| e.to_string().trim().replace('\n', " "))
     }
 
-    /// Fills in the committed aligned checkpoint where neither `adapters` nor `fresh_adapters`
-    /// is set (its LoRA factors belong to it, so a `lora` of its own is kept only with an
-    /// explicit `adapters`). Returns whether it did.
+    /// Fills in the committed aligned checkpoint where none of `adapters`, `lora` and
+    /// `fresh_adapters` is set (a `lora` alone is left for [`Self::validate`] to refuse: LoRA
+    /// factors belong to the adapters of their run). Returns whether it did.
     pub fn resolve_default_checkpoint(&mut self) -> bool {
-        if self.fresh_adapters || self.adapters.is_some() {
+        if self.fresh_adapters || self.adapters.is_some() || self.lora.is_some() {
             return false;
         }
         let (adapters, lora) = aligned_checkpoint();
@@ -209,6 +209,9 @@ mod tests {
         let mut own = FileConfig { adapters: Some("a.safetensors".into()), ..FileConfig::default() };
         assert!(!own.resolve_default_checkpoint());
         assert_eq!(own.lora, None);
+        let mut lora_only = FileConfig { lora: Some("l.safetensors".into()), ..FileConfig::default() };
+        assert!(!lora_only.resolve_default_checkpoint(), "an explicit LoRA is never swapped for the committed one");
+        assert!(lora_only.validate().is_err());
         let mut fresh = FileConfig { fresh_adapters: true, ..FileConfig::default() };
         assert!(!fresh.resolve_default_checkpoint());
         fresh.validate().unwrap();

@@ -415,7 +415,8 @@ fn without_an_adapter_choice_the_committed_checkpoint_is_loaded_and_a_missing_on
     assert_eq!(status.code(), Some(1), "{log}");
     let errors: Vec<&str> = log.lines().filter(|l| l.starts_with("asyncdriver-llm:")).collect();
     assert_eq!(errors.len(), 1, "one error line:\n{log}");
-    assert!(errors[0].contains("no-checkpoint") && errors[0].contains("adapters.safetensors"), "{}", errors[0]);
+    // The error names the missing file of the checkpoint (the LoRA factors are read first).
+    assert!(errors[0].contains("no-checkpoint/") && errors[0].contains(".safetensors"), "{}", errors[0]);
     assert!(!log.contains("panicked"), "{log}");
     let out = Command::new(env!("CARGO_BIN_EXE_asyncdriver-llm"))
         .args(["--fresh-adapters", "--map-tokens", "999"])

@@ -265,6 +265,38 @@ fn fresh_features_are_injected_stale_ones_are_not_and_injection_resumes() {
     assert_eq!(n(&stats, "withheld"), 0);
 }
 
+/// The committed injection-trained checkpoint (the daemon's default weights).
+const INJECTED_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/cpu-small-injected");
+
+#[test]
+fn the_default_checkpoint_injects_only_features_of_its_pinned_llm() {
+    let _cores = share_cores();
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(Path::new(INJECTED_WEIGHTS).join("llm-fingerprint")).unwrap();
+    let pinned = text.lines().find(|l| !l.starts_with('#') && !l.trim().is_empty()).unwrap();
+    let pinned = u64::from_str_radix(pinned.trim(), 16).unwrap();
+    let prefix = unique_prefix("pin");
+    let mut world = World::new(&prefix);
+    let planner = spawn_planner(dir.path(), "pin", &prefix, &["--weights", INJECTED_WEIGHTS]);
+    world.wait_for_planner(&planner);
+    let publisher = world.feature_publisher();
+    // A feature of other adapters (and one of unknown origin) is not injected...
+    for (seq, foreign) in [(30, pinned ^ 1), (31, 0)] {
+        transport::publish(&publisher, &feature(seq, foreign)).unwrap();
+        for _ in 0..3 {
+            assert_eq!(injected(&world.step()), None, "feature {seq} of {foreign:016x} was injected");
+        }
+    }
+    // ...the pinned LLM's is.
+    transport::publish(&publisher, &feature(32, pinned)).unwrap();
+    let seen = world.step_until(ANSWER_TIMEOUT, |p| injected(p).is_some());
+    assert_eq!(injected(seen.last().unwrap()), Some(32));
+    drop(publisher);
+    let (status, stats) = planner.stop();
+    assert!(status.success(), "exit {status}");
+    assert!(n(&stats, "not_injected.fingerprint") >= 6, "{stats:#}");
+}
+
 #[test]
 fn wrong_fingerprint_and_wrong_width_are_not_injected() {
     let _cores = share_cores();
