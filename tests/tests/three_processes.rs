@@ -38,14 +38,19 @@ fn warm_up_scene(seq: u64) -> Box<SceneFrame> {
     f
 }
 
+/// The committed GameFormer-only checkpoint.
+const GAMEFORMER_ONLY_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../planner-rt/weights/cpu-small");
+
 #[test]
 fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
     let Some(model) = model() else { return };
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("lockstep");
     let mut llm = spawn_llm(dir.path(), "llm", &prefix, &model);
-    // The committed GameFormer-only weights with zero-gated injection blocks; raw plans keep a
-    // debug-build tick short. The age limit is out of the way: this test is about delivery.
+    // The committed GameFormer-only weights with zero-gated injection blocks (the default,
+    // injection-trained weights pin the committed LLM side, whose fingerprint fresh adapters do
+    // not carry); raw plans keep a debug-build tick short. The age limit is out of the way: this
+    // test is about delivery.
     let mut planner = spawn_planner(
         dir.path(),
         "planner",
@@ -53,6 +58,8 @@ fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
         &[
             "--mode",
             "lock-step",
+            "--weights",
+            GAMEFORMER_ONLY_WEIGHTS,
             "--injection",
             "--postprocess",
             "raw",
