@@ -3,6 +3,8 @@
 //! - `instruct KIND [--in M] [--ttl S]` publishes one [`InstructionCommand`] on the ordered
 //!   queue, prints its sequence number and stays until every receiver has acknowledged it
 //!   (`--wait`): a sample lives in its publisher's shared memory, so leaving earlier could lose it.
+//!   Then it reads the daemons' health for up to `--check` seconds and warns when nothing it
+//!   sees running will turn the command into plans ([`receivers`]).
 //! - `echo TOPIC [--count N] [--full]` prints messages as JSON lines.
 //! - `monitor [--duration S]` prints per-topic rate, publish→receive latency and age every second.
 //! - `record --out F.mcap [--duration S] [--full]` writes every topic into an MCAP file.
@@ -15,6 +17,7 @@
 
 mod inspect;
 mod monitor;
+mod receivers;
 mod record;
 mod view;
 
@@ -28,7 +31,7 @@ use iceoryx2::prelude::{Config, NodeBuilder, SemanticString, ipc};
 use std::io::{Read, Seek, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 /// Exit status when a command was published but not every receiver acknowledged it.
 const EXIT_NOT_ACKNOWLEDGED: u8 = 3;
@@ -55,6 +58,10 @@ enum Command {
         /// How long to wait for every receiver to acknowledge (s).
         #[arg(long, global = true, default_value_t = 2.0, value_parser = non_negative_seconds)]
         wait: f64,
+        /// How long to read the daemons' health afterwards, to warn when nothing running turns
+        /// the command into plans (s; 0 skips the check).
+        #[arg(long, global = true, default_value_t = 1.5, value_parser = non_negative_seconds)]
+        check: f64,
     },
     /// Print the messages of one topic as JSON lines.
     Echo {
@@ -235,10 +242,7 @@ fn command_text(s: &str) -> Result<String, String> {
     Ok(s.to_string())
 }
 
-/// Microseconds since the UNIX epoch (0 if the clock is before it).
-pub fn unix_time_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
+pub use asyncdriver_protocol::unix_time_us;
 
 /// The counter file of `prefix` (see the module docs).
 fn seq_file(prefix: &str) -> PathBuf {
@@ -275,7 +279,7 @@ fn next_seq(prefix: &str) -> Result<u64> {
     Ok(seq)
 }
 
-fn instruct(prefix: &str, what: &Kind, ttl_s: f32, wait_s: f64) -> Result<ExitCode> {
+fn instruct(prefix: &str, what: &Kind, ttl_s: f32, wait_s: f64, check_s: f64) -> Result<ExitCode> {
     let kind = what.parts().0;
     // Check everything before taking a sequence number or touching the transport.
     what.command(1, unix_time_us(), ttl_s).context("invalid command")?;
@@ -289,6 +293,16 @@ fn instruct(prefix: &str, what: &Kind, ttl_s: f32, wait_s: f64) -> Result<ExitCo
     println!("{seq}");
     tracing::info!(seq, kind = kind.name(), delivered, "command published");
     let outcome = queue.wait_for_acks(&node, seq, Duration::from_secs_f64(wait_s), Duration::from_millis(2))?;
+    if check_s > 0.0 && !matches!(outcome, AckOutcome::Shutdown) {
+        match receivers::newest_health(&node, prefix, Duration::from_secs_f64(check_s)) {
+            Ok(health) => {
+                for w in receivers::warnings(&health) {
+                    eprintln!("asyncdriver-ctl: warning: {w}");
+                }
+            }
+            Err(e) => eprintln!("asyncdriver-ctl: warning: could not read the daemons' health: {e:#}"),
+        }
+    }
     match outcome {
         AckOutcome::Acknowledged(_) => Ok(ExitCode::SUCCESS),
         AckOutcome::TimedOut { acked, receivers } => {
@@ -309,7 +323,7 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let result = match &cli.command {
-        Command::Instruct { kind, ttl, wait } => instruct(&cli.prefix, kind, *ttl, *wait),
+        Command::Instruct { kind, ttl, wait, check } => instruct(&cli.prefix, kind, *ttl, *wait, *check),
         Command::Echo { topic, count, duration, full } => {
             view::echo(&cli.prefix, *topic, *count, duration.map(Duration::from_secs_f64), *full)
         }

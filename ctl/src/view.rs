@@ -133,7 +133,7 @@ impl JsonView for Health {
             "uptime_us": self.uptime_us, "ticks": self.ticks, "deadline_misses": self.deadline_misses,
             "fallbacks": self.fallbacks, "errors": self.errors, "invalid_messages": self.invalid_messages,
             "feature_age_us": self.feature_age_us, "last_tick_us": self.last_tick_us, "flags": self.flags,
-            "last_error": text(&self.last_error),
+            "injection_gate": self.injection_gate, "last_error": text(&self.last_error),
         })
     }
 }

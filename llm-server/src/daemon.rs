@@ -21,7 +21,7 @@ use asyncdriver_protocol::transport::{
 use asyncdriver_protocol::{InstructionCommand, InstructionFeature, SceneFrame, feature_flags};
 use iceoryx2::node::Node;
 use iceoryx2::service::Service;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// Longest sleep of one loop pass: the systemd watchdog is pinged at least this often while
 /// idle (WatchdogSec is 15 s; the contract asks for ≤ 1 s).
@@ -30,10 +30,7 @@ pub const DEFAULT_POLL: Duration = Duration::from_millis(10);
 /// Log the first invalid scene and then every this many, not each one.
 const INVALID_LOG_EVERY: u64 = 100;
 
-/// Microseconds since the UNIX epoch (0 before it).
-pub fn unix_time_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
+pub use asyncdriver_protocol::unix_time_us;
 
 /// Knobs of the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -2,7 +2,7 @@
 //! extended by operator commands.
 //!
 //! **Routing.** Every new scene replaces the routing text with the rule generator's run-time
-//! instruction on its reference path ([`asyncdriver_protocol::routing::frame_instruction`]:
+//! instruction on its reference path ([`asyncdriver_routing::frame_instruction`]:
 //! resampled to 0.1 m, cut at 30 m, left = positive heading).
 //!
 //! **Operator commands** arrive in order on the lossless queue and are applied in arrival order
@@ -38,8 +38,8 @@
 //! routing segments that no longer fit are dropped whole and counted.
 
 use asyncdriver_protocol::dims::FEATURE_INSTRUCTION_TEXT_BYTES;
-use asyncdriver_protocol::routing::{self, Instruction};
 use asyncdriver_protocol::{InstructionCommand, InstructionKind, SceneFrame};
+use asyncdriver_routing::{self as routing, Instruction};
 
 use crate::feasibility::{self, Feasibility, Movement};
 

@@ -4,24 +4,23 @@
 //! - [`path`]: the scene's reference path in arc-length coordinates.
 //! - [`postprocess`]: path projection and the speed-profile QP ([`PostProcessor`]).
 //! - [`validator`]: [`TrajectoryValidator`], kinematic and continuity checks with fallbacks.
-//! - [`pipeline`]: [`FramePlanner`], the three in a row for one frame, and [`PlannerConfig`].
-//! - [`sim_adapter`]: [`GameFormerPlanner`], the pipeline as a simulator `Planner`.
+//! - [`pipeline`]: [`FramePlanner`], the three in a row for one frame (the daemon's tick and
+//!   the in-process evaluation's), and [`PlannerConfig`].
 //!
-//! The core (everything but [`sim_adapter`]) sees only protocol messages, so that the daemon
-//! runs it unchanged on frames read from the transport.
+//! The crate sees only protocol messages and links neither the simulator nor its file formats,
+//! so that the daemon runs it unchanged on frames read from the transport; the simulator's
+//! adapter lives in `asyncdriver-eval`.
 
 pub mod error;
 pub mod network;
 pub mod path;
 pub mod pipeline;
 pub mod postprocess;
-pub mod sim_adapter;
 pub mod stop_guard;
 pub mod validator;
 
 pub use error::NetworkError;
 pub use network::{NetworkPlan, PlanningNetwork, PredictedNeighbor};
-pub use pipeline::{FramePlanner, PlannerConfig, PlannerCounters};
+pub use pipeline::{FramePlanner, PlannerConfig, PlannerCounters, PlannerTick};
 pub use postprocess::{PostProcessConfig, PostProcessMode, PostProcessor};
-pub use sim_adapter::GameFormerPlanner;
 pub use validator::{FailureAction, TrajectoryValidator, ValidatorConfig, Verdict};

@@ -20,6 +20,9 @@ use crate::error::NetworkError;
 /// Configuration file names looked up next to a weights file, in this order.
 pub const CONFIG_FILE_NAMES: [&str; 3] = ["gameformer.json", "config.json", "config.toml"];
 
+/// The gate (before `tanh`) of every Adaptive Injection Block of [`PlanningNetwork::fresh`].
+pub const FRESH_GATE: f64 = 0.5;
+
 /// One predicted neighbour: the best mode of the final decoder level.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PredictedNeighbor {
@@ -55,7 +58,8 @@ pub struct NetworkPlan {
     pub plan: [[f32; 2]; PLAN_POSES],
     /// Valid neighbours among the decoded ones, nearest first.
     pub neighbors: Vec<PredictedNeighbor>,
-    /// Whether an instruction feature was injected.
+    /// Whether an instruction feature was injected and the injected term is non-zero (the
+    /// network has blocks and a gate that is not zero).
     pub used_feature: bool,
     pub timing: NetworkTiming,
 }
@@ -120,6 +124,18 @@ pub struct PlanningNetwork {
     source: WeightSource,
     /// How many Adaptive Injection variables were initialised at load time rather than read.
     initialised_injection: usize,
+    /// max |tanh(gate)| over the Adaptive Injection Blocks (0 without any): whether an
+    /// injected feature changes anything.
+    max_gate: f32,
+}
+
+/// max |tanh(gate)| over `model`'s Adaptive Injection Blocks (0 without any).
+fn largest_gate(model: &GameFormer) -> candle_core::Result<f32> {
+    let mut largest = 0f32;
+    for block in model.injections() {
+        largest = largest.max(block.gate().tanh()?.abs()?.max_all()?.to_scalar::<f32>()?);
+    }
+    Ok(largest)
 }
 
 fn to_us(d: std::time::Duration) -> u32 {
@@ -188,7 +204,15 @@ impl PlanningNetwork {
                 "checkpoint without injection: Adaptive Injection Blocks added with zero gates (plans equal GameFormer's)"
             );
         }
-        Ok(Self { model, device, source: WeightSource::File(weights.to_path_buf()), initialised_injection })
+        let max_gate =
+            largest_gate(&model).map_err(|source| NetworkError::Mismatch { path: weights.to_path_buf(), source })?;
+        if !max_gate.is_finite() {
+            return Err(NetworkError::Mismatch {
+                path: weights.to_path_buf(),
+                source: candle_core::Error::Msg("an injection gate is not finite".into()),
+            });
+        }
+        Ok(Self { model, device, source: WeightSource::File(weights.to_path_buf()), initialised_injection, max_gate })
     }
 
     /// Randomly initialised weights: for pipeline checks only, the plans mean nothing.
@@ -200,11 +224,19 @@ impl PlanningNetwork {
         // The initialised values as plain tensors, as a checkpoint would give them: trainable
         // variables would send the forward through the tensor-op paths that keep gradients,
         // not the inference kernels, and misstate the cost of a loaded network.
-        let plain = untracked_tensors(&vm).map_err(NetworkError::Build)?;
+        let mut plain = untracked_tensors(&vm).map_err(NetworkError::Build)?;
+        // Training starts the gates at zero; a network for pipeline checks opens them, so that
+        // an injected feature takes the same path, and costs the same, as in a trained one.
+        for (name, t) in plain.iter_mut() {
+            if is_injection_variable(name) && name.ends_with(".gate") {
+                *t = t.ones_like().and_then(|ones| ones * FRESH_GATE).map_err(NetworkError::Build)?;
+            }
+        }
         let model =
             GameFormer::load(VarBuilder::from_tensors(plain, DType::F32, &device), cfg).map_err(NetworkError::Build)?;
+        let max_gate = largest_gate(&model).map_err(NetworkError::Build)?;
         tracing::warn!("GameFormer with freshly initialised weights: its plans are meaningless");
-        Ok(Self { model, device, source: WeightSource::Fresh, initialised_injection: 0 })
+        Ok(Self { model, device, source: WeightSource::Fresh, initialised_injection: 0, max_gate })
     }
 
     pub fn config(&self) -> &GameFormerConfig {
@@ -219,6 +251,13 @@ impl PlanningNetwork {
     /// injected at all.
     pub fn has_injection(&self) -> bool {
         self.model.config().injection
+    }
+
+    /// max |tanh(gate)| over the Adaptive Injection Blocks: 0 without blocks or with every gate
+    /// zero (a GameFormer-only checkpoint with added blocks), when an injected feature changes
+    /// nothing.
+    pub fn max_gate(&self) -> f32 {
+        self.max_gate
     }
 
     /// Injection variables initialised at load time (zero gates) rather than read from the
@@ -260,7 +299,7 @@ impl PlanningNetwork {
         Ok(NetworkPlan {
             plan,
             neighbors,
-            used_feature: feature.is_some() && cfg.injection,
+            used_feature: feature.is_some() && cfg.injection && self.max_gate > 0.0,
             timing: NetworkTiming {
                 inputs_us: to_us(inputs_done - started),
                 forward_us: to_us(done - inputs_done),
@@ -397,7 +436,11 @@ mod tests {
         let pa = a.plan(&f, Some(&feature)).unwrap();
         let pb = b.plan(&f, Some(&feature)).unwrap();
         assert_eq!(pa.plan, pb.plan);
-        assert!(pa.used_feature);
+        // Saved straight after initialisation: every gate is zero, so the injected term is
+        // zero and the feature does not count as used.
+        assert_eq!(a.max_gate(), 0.0);
+        assert!(!pa.used_feature);
+        assert_eq!(pa.plan, a.plan(&f, None).unwrap().plan);
         assert_eq!(pa.neighbors.len(), 1);
         assert_eq!(pa.neighbors[0].positions.len(), PLAN_POSES);
         assert_eq!(pa.neighbors[0].width, 2.0);
@@ -467,7 +510,8 @@ mod tests {
         let ignored = plain.plan(&f, Some(&feature)).unwrap();
         assert!(!ignored.used_feature, "a network without injection cannot use a feature");
         let with_feature = injected.plan(&f, Some(&feature)).unwrap();
-        assert!(with_feature.used_feature);
+        assert!(!with_feature.used_feature, "zero gates inject a zero term: not a use of the feature");
+        assert_eq!(injected.max_gate(), 0.0);
         assert_eq!(plan_bits(&with_feature), plan_bits(&reference));
         assert_eq!(plan_bits(&ignored), plan_bits(&reference));
         assert_eq!(with_feature.neighbors, reference.neighbors);
@@ -515,6 +559,18 @@ mod tests {
         let e = load(&partial, "partial.safetensors").unwrap_err();
         assert!(matches!(e, NetworkError::Mismatch { .. }), "{e}");
         assert!(e.to_string().contains("partial.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn an_open_gate_makes_the_feature_count_and_change_the_plan() {
+        let net = PlanningNetwork::fresh(&GameFormerConfig::tiny()).unwrap();
+        assert!((f64::from(net.max_gate()) - FRESH_GATE.tanh()).abs() < 1e-6);
+        let f = frame_with_neighbor();
+        let feature: Vec<f32> = (0..net.config().feature_dim).map(|i| 0.25 + i as f32 * 0.5).collect();
+        let blind = net.plan(&f, None).unwrap();
+        let injected = net.plan(&f, Some(&feature)).unwrap();
+        assert!(injected.used_feature && !blind.used_feature);
+        assert_ne!(plan_bits(&injected), plan_bits(&blind));
     }
 
     #[test]

@@ -1,12 +1,12 @@
 //! [`FramePlanner`]: network → post-processing → validation for one [`SceneFrame`].
 
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use asyncdriver_protocol::{PlanTiming, PlannedTrajectory, SceneFrame, plan_flags};
 use serde::{Deserialize, Serialize};
 
-use crate::network::PlanningNetwork;
+use crate::network::{NetworkTiming, PlanningNetwork};
 use crate::postprocess::{Outcome, PostProcessConfig, PostProcessCounters, PostProcessor};
 use crate::validator::{TrajectoryValidator, ValidatorConfig, ValidatorCounters, Verdict};
 
@@ -116,44 +116,111 @@ impl FramePlanner {
         self.validator.reset();
     }
 
+    /// The comfortable stop from the frame's state (what a fallback sends).
+    pub fn stop(
+        &self,
+        frame: &SceneFrame,
+    ) -> [asyncdriver_protocol::PlannedPose; asyncdriver_protocol::dims::PLAN_POSES] {
+        self.validator.stop(frame)
+    }
+
     /// Plans `frame`. `seq` and `timestamp_us` are the publisher's to fill; `scene_wait_us`
     /// too.
     pub fn plan(&mut self, frame: &SceneFrame, feature: Option<FeatureInput>) -> PlannedTrajectory {
+        self.tick(frame, feature).plan
+    }
+
+    /// One tick: network → post-processing → validation, the message and what went into it.
+    /// The daemon's tick and the in-process evaluation both plan through here, so that what is
+    /// scored is what is deployed.
+    pub fn tick(&mut self, frame: &SceneFrame, feature: Option<FeatureInput>) -> PlannerTick {
         let _span = tracing::debug_span!("plan_tick", tick = frame.tick).entered();
         let started = Instant::now();
         self.ticks += 1;
         let mut out = PlannedTrajectory::zeroed();
         out.scene_seq = frame.seq;
         out.scene_tick = frame.tick;
-        let mut fallback = false;
-        match self.network.plan(frame, feature.map(|f| f.values)) {
+        let mut tick = PlannerTick {
+            plan: PlannedTrajectory::zeroed(),
+            network_timing: None,
+            postprocess_time: Duration::ZERO,
+            validate_time: Duration::ZERO,
+            network_error: None,
+            postprocess_fallback: false,
+            verdict: None,
+        };
+        let planned = {
+            let _s = tracing::debug_span!("network").entered();
+            self.network.plan(frame, feature.map(|f| f.values))
+        };
+        match planned {
             Ok(net) => {
                 out.timing.preprocess_us = net.timing.inputs_us;
                 out.timing.inference_us = net.timing.forward_us;
+                tick.network_timing = Some(net.timing);
                 if let (Some(f), true) = (feature, net.used_feature) {
                     out.flags |= plan_flags::USED_FEATURE;
                     out.feature_seq = f.seq;
                     out.feature_age_us = f.age_us;
                 }
                 let post_started = Instant::now();
-                let processed = self.postprocess.process(frame, &net);
-                fallback |= processed.outcome == Outcome::Fallback;
+                let processed = {
+                    let _s = tracing::debug_span!("postprocess").entered();
+                    self.postprocess.process(frame, &net)
+                };
+                tick.postprocess_time = post_started.elapsed();
+                tick.postprocess_fallback = processed.outcome == Outcome::Fallback;
                 out.poses = processed.poses;
-                fallback |= self.validator.validate(frame, &mut out.poses) != Verdict::Passed;
-                out.timing.postprocess_us = us(post_started.elapsed());
+                let validate_started = Instant::now();
+                let verdict = {
+                    let _s = tracing::debug_span!("validate").entered();
+                    self.validator.validate(frame, &mut out.poses)
+                };
+                tick.validate_time = validate_started.elapsed();
+                tick.verdict = Some(verdict);
+                out.timing.postprocess_us = us(tick.postprocess_time + tick.validate_time);
             }
             Err(e) => {
                 tracing::warn!(error = %e, tick = frame.tick, "network failed; stopping");
                 self.network_errors += 1;
+                let validate_started = Instant::now();
                 out.poses = self.validator.stop(frame);
-                fallback = true;
+                tick.validate_time = validate_started.elapsed();
+                tick.network_error = Some(e.to_string());
             }
         }
-        if fallback {
+        if tick.fell_back() {
             out.flags |= plan_flags::FALLBACK;
         }
         out.timing = PlanTiming { total_us: us(started.elapsed()), ..out.timing };
-        out
+        tick.plan = out;
+        tick
+    }
+}
+
+/// One tick of [`FramePlanner::tick`]: the message and how it came about.
+#[derive(Debug, Clone)]
+pub struct PlannerTick {
+    /// The trajectory message (`seq` and `timestamp_us` are the publisher's to fill).
+    pub plan: PlannedTrajectory,
+    /// The network's stage times (`None`: it failed).
+    pub network_timing: Option<NetworkTiming>,
+    /// Path projection and the speed QP.
+    pub postprocess_time: Duration,
+    /// The validator (or, after a network error, the stop it made).
+    pub validate_time: Duration,
+    /// The network's error; the validator's comfortable stop was sent.
+    pub network_error: Option<String>,
+    /// Post-processing could not optimise and sent its comfortable stop.
+    pub postprocess_fallback: bool,
+    /// The validator's verdict on the post-processed plan (`None` after a network error).
+    pub verdict: Option<Verdict>,
+}
+
+impl PlannerTick {
+    /// Whether the sent trajectory is not the network's own, post-processed.
+    pub fn fell_back(&self) -> bool {
+        self.network_error.is_some() || self.postprocess_fallback || self.verdict.is_some_and(|v| v != Verdict::Passed)
     }
 }
 

@@ -341,12 +341,12 @@ fn wrong_fingerprint_and_wrong_width_are_not_injected() {
 }
 
 #[test]
-fn gameformer_only_weights_never_count_as_injected_unless_injection_is_enabled() {
+fn gameformer_only_weights_never_count_as_injected_not_even_with_zero_gated_blocks() {
     let _cores = share_cores();
     use asyncdriver_model::gameformer::GameFormerConfig;
     let dir = tempfile::tempdir().unwrap();
-    // A GameFormer-only checkpoint that takes wire-wide features: only the missing blocks
-    // stand between a feature and the network.
+    // A GameFormer-only checkpoint that takes wire-wide features: without blocks, or with the
+    // zero-gated ones `--injection` adds, a feature cannot change its plans.
     let ckpt = dir.path().join("plain");
     std::fs::create_dir(&ckpt).unwrap();
     let cfg = GameFormerConfig {
@@ -355,7 +355,7 @@ fn gameformer_only_weights_never_count_as_injected_unless_injection_is_enabled()
         ..GameFormerConfig::tiny()
     };
     save_checkpoint(&ckpt, &cfg);
-    for (name, extra, injects) in [("plain", &[][..], false), ("injection", &["--injection"][..], true)] {
+    for (name, extra, blocks) in [("plain", &[][..], false), ("injection", &["--injection"][..], true)] {
         let prefix = unique_prefix(name);
         let mut world = World::new(&prefix);
         let mut args = vec!["--weights", ckpt.to_str().unwrap()];
@@ -364,26 +364,25 @@ fn gameformer_only_weights_never_count_as_injected_unless_injection_is_enabled()
         world.wait_for_planner(&planner);
         let publisher = world.feature_publisher();
         transport::publish(&publisher, &feature(30, 0)).unwrap();
-        if injects {
-            let seen = world.step_until(ANSWER_TIMEOUT, |p| injected(p).is_some());
-            assert_eq!(injected(seen.last().unwrap()), Some(30));
-        } else {
-            for _ in 0..5 {
-                let p = world.step();
-                assert_eq!(injected(&p), None);
-                assert_eq!((p.feature_seq, p.feature_age_us), (0, 0));
-            }
+        // With or without the added (zero-gated) blocks, the feature changes nothing, and no
+        // trajectory says it was used.
+        for _ in 0..5 {
+            let p = world.step();
+            assert_eq!(injected(&p), None);
+            assert_eq!((p.feature_seq, p.feature_age_us), (0, 0));
         }
         drop(publisher);
         let (status, stats) = planner.stop();
         assert!(status.success(), "exit {status}");
-        assert_eq!(stats["network"]["injection"], injects, "{stats:#}");
-        if injects {
-            assert!(n(&stats, "injected") >= 1, "{stats:#}");
+        assert_eq!(stats["network"]["injection"], blocks, "{stats:#}");
+        assert_eq!(stats["network"]["max_gate"], 0.0, "{stats:#}");
+        assert_eq!(stats["configuration"], "gameformer-only", "{stats:#}");
+        assert_eq!(n(&stats, "injected"), 0, "{stats:#}");
+        if blocks {
             assert!(n(&stats, "network.injection_initialised") > 0, "{stats:#}");
             assert_eq!(n(&stats, "not_injected.network_has_no_injection"), 0, "{stats:#}");
+            assert!(n(&stats, "not_injected.injection_gates_zero") >= 5, "{stats:#}");
         } else {
-            assert_eq!(n(&stats, "injected"), 0, "{stats:#}");
             assert!(n(&stats, "not_injected.network_has_no_injection") >= 5, "{stats:#}");
         }
     }
@@ -401,6 +400,13 @@ fn save_checkpoint(dir: &Path, cfg: &asyncdriver_model::gameformer::GameFormerCo
     use candle_nn::{VarBuilder, VarMap};
     let vm = VarMap::new();
     GameFormer::load(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), cfg).unwrap();
+    // Open gates, as a checkpoint trained with injection has them (fresh ones are zero, and a
+    // zero gate injects nothing).
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        if name.ends_with("injection.gate") {
+            var.set(&(var.as_tensor().ones_like().unwrap() * 0.5).unwrap()).unwrap();
+        }
+    }
     vm.save(dir.join("model.safetensors")).unwrap();
     std::fs::write(dir.join("config.json"), serde_json::to_string(cfg).unwrap()).unwrap();
 }

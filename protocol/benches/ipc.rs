@@ -135,12 +135,8 @@ fn q(sorted: &[u64], p: f64) -> f64 {
 }
 
 fn cpu() -> (String, usize) {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = info
-        .lines()
-        .find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')).map(|(_, m)| m.trim().to_string()))
-        .unwrap_or_else(|| "unknown".into());
-    (model, std::thread::available_parallelism().map_or(0, |n| n.get()))
+    let host = asyncdriver_hostinfo::Host::detect();
+    (host.describe(), host.logical_cores)
 }
 
 fn main() {

@@ -57,7 +57,7 @@ pub mod health_flags {
 /// Counters since the process started, and its last error.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
-#[type_name("AsyncDriverHealthV1")]
+#[type_name("AsyncDriverHealthV2")]
 pub struct Health {
     pub seq: u64,
     /// Wall-clock publish time (µs since the UNIX epoch).
@@ -86,7 +86,10 @@ pub struct Health {
     pub flags: u32,
     /// The last error message (may be empty).
     pub last_error: FixedText<HEALTH_TEXT_BYTES>,
-    _reserved: u32,
+    /// The planner's largest injection gate, max |tanh(g)| over its Adaptive Injection Blocks
+    /// (0: no block, or every gate zero, so an injected feature changes nothing); 0 for other
+    /// components.
+    pub injection_gate: f32,
 }
 
 pub const HEALTH_BYTES: usize = 224;
@@ -109,7 +112,7 @@ impl Health {
             state: 0,
             flags: 0,
             last_error: FixedText::zeroed(),
-            _reserved: 0,
+            injection_gate: 0.0,
         }
     }
 
@@ -151,6 +154,15 @@ impl Health {
         if self.flags & health_flags::HAS_FEATURE == 0 && self.feature_age_us != 0 {
             return Err(ProtocolError::PaddingNotZero { field: "feature_age_us".into() });
         }
+        // NaN fails the range check too.
+        if !(0.0..=1.0).contains(&self.injection_gate) {
+            return Err(ProtocolError::OutOfRange {
+                field: "injection_gate".into(),
+                value: f64::from(self.injection_gate),
+                min: 0.0,
+                max: 1.0,
+            });
+        }
         self.last_error.validate("last_error")
     }
 }
@@ -174,6 +186,14 @@ mod tests {
         let mut bad = h;
         bad.fallbacks = 11;
         assert!(matches!(bad.validate(), Err(ProtocolError::OutOfRange { .. })));
+        for gate in [f32::NAN, -0.1, 1.5] {
+            let mut bad = h;
+            bad.injection_gate = gate;
+            assert!(matches!(bad.validate(), Err(ProtocolError::OutOfRange { .. })), "gate {gate}");
+        }
+        let mut gated = h;
+        gated.injection_gate = 0.04;
+        gated.validate().unwrap();
         let mut bad = h;
         bad.last_error.bytes[0] = 0xff;
         assert!(matches!(bad.validate(), Err(ProtocolError::InvalidUtf8 { .. })));

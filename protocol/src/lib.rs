@@ -16,9 +16,11 @@
 //!
 //! Dimensions live in [`dims`], service names in [`services`], plausibility bounds in
 //! [`limits`]; [`transport`] has newest-value pub/sub, the lossless command queue, stale-node
-//! cleanup and the SIGTERM-aware wait, [`record`] the bincode recording format, and [`routing`]
-//! the rule-based routing-instruction generator shared by the simulator and the LLM daemon.
+//! cleanup and the SIGTERM-aware wait, and [`record`] the bincode recording format. The
+//! routing-instruction generator, which reads scenes but is no part of the contract, is the
+//! crate `asyncdriver-routing`.
 
+pub mod clock;
 pub mod dims;
 pub mod error;
 pub mod feature;
@@ -26,13 +28,13 @@ pub mod health;
 pub mod instruction;
 pub mod limits;
 pub mod record;
-pub mod routing;
 pub mod scene;
 pub mod services;
 pub mod text;
 pub mod trajectory;
 pub mod transport;
 
+pub use clock::unix_time_us;
 pub use error::ProtocolError;
 pub use feature::{AlignmentTelemetry, INSTRUCTION_FEATURE_BYTES, InstructionFeature, feature_flags};
 pub use health::{Component, HEALTH_BYTES, Health, HealthState, health_flags};

@@ -55,15 +55,9 @@ fn summary(samples_s: &[f64]) -> [f64; 3] {
     [quantile(&us, 0.5), quantile(&us, 0.99), us.iter().copied().fold(0.0, f64::max)]
 }
 
+/// The machine's CPU, cores and kernel-selecting flags, for the table's header.
 fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into())
+    asyncdriver_hostinfo::Host::detect().describe()
 }
 
 /// Round trips through a planner process started with `planner_args`.

@@ -8,15 +8,9 @@ use asyncdriver_sim::report::quantile;
 use asyncdriver_sim::scenarios::{self, instructed, splits};
 use std::time::Instant;
 
+/// The machine's CPU, cores and kernel-selecting flags, for the table's header.
 fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into())
+    asyncdriver_hostinfo::Host::detect().describe()
 }
 
 fn main() {

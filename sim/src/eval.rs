@@ -203,7 +203,7 @@ pub fn evaluate_set_with(
         return Err(EvalError::Shard { index, count });
     }
     let refs: Vec<ScenarioRef> =
-        scenario_refs(set)?.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, r)| r).collect();
+        scenario_refs(set)?.into_iter().enumerate().filter(|(k, _)| in_shard(*k, opts.shard)).map(|(_, r)| r).collect();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.jobs.max(1))
         .build()
@@ -245,6 +245,18 @@ pub fn evaluate_set_with(
     let mut flat: Vec<ScenarioResult> = results?.into_iter().flatten().collect();
     flat.sort_by(|a, b| (a.planner.as_str(), a.scenario.as_str()).cmp(&(b.planner.as_str(), b.scenario.as_str())));
     Ok(flat)
+}
+
+/// Whether the `k`-th scenario of a set (0-based, in the set's order) belongs to shard
+/// `(index, count)`: scenario `k` is shard `k mod count`'s, so the shards of one count cover a
+/// set once. A cluster job runs one shard per task (`deploy/cluster/`).
+pub fn in_shard(k: usize, (index, count): (usize, usize)) -> bool {
+    count > 0 && k % count == index
+}
+
+/// How many scenarios a set holds (a split's entries, or a directory's scenario files).
+pub fn set_len(set: &ScenarioSet) -> Result<usize, EvalError> {
+    scenario_refs(set).map(|r| r.len())
 }
 
 /// Parses a `--shard i/n` argument (0-based shard `i` of `n`).

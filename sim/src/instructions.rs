@@ -1,10 +1,10 @@
 //! The paper's rule-based routing instructions (AsyncDriver fact sheet §4.2).
 //!
-//! The generator lives in [`asyncdriver_protocol::routing`] so that the LLM daemon composes the
+//! The generator is the crate [`asyncdriver_routing`], so that the LLM daemon composes the
 //! same text from a received scene's reference path; this module re-exports it and makes the
 //! simulator's [`Pose`] a path pose.
 
-pub use asyncdriver_protocol::routing::*;
+pub use asyncdriver_routing::*;
 
 use crate::geometry::Pose;
 

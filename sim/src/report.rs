@@ -265,6 +265,23 @@ impl EvaluationReport {
         EvaluationReport { schema_version: REPORT_SCHEMA_VERSION, split, planners, scenarios }
     }
 
+    /// The same results with every planner named `from` renamed `to` (the aggregates follow),
+    /// e.g. a stack run named after the configuration that actually ran. Errors like
+    /// [`Self::new`] when the new name collides with another planner's results.
+    pub fn renamed(self, from: &str, to: &str) -> Result<EvaluationReport, ReportError> {
+        let results = self
+            .scenarios
+            .into_iter()
+            .map(|mut r| {
+                if r.planner == from {
+                    r.planner = to.to_string();
+                }
+                r
+            })
+            .collect();
+        Self::new(self.split, results)
+    }
+
     /// Joins shard reports of one split into one: results are deduplicated by (planner,
     /// scenario), and the aggregates are recomputed. Errors when the splits differ, when the
     /// same key has different content, or when there is nothing to merge.
@@ -619,6 +636,18 @@ mod tests {
             result("pdm", "s0", ScenarioType::StartingLeftTurn, metrics(1.0, 1.0, 1.0), 2.0),
             result("pdm", "s2", ScenarioType::ChangingLane, metrics(0.25, 1.0, 1.0), 3.0),
         ]
+    }
+
+    #[test]
+    fn renaming_a_planner_moves_its_results_and_aggregates() {
+        let report =
+            EvaluationReport::new("test", synthetic()).unwrap().renamed("idm", "stack-gameformer-only").unwrap();
+        let names: Vec<&str> = report.planners.iter().map(|p| p.planner.as_str()).collect();
+        assert_eq!(names, ["pdm", "stack-gameformer-only"]);
+        assert_eq!(report.planner("stack-gameformer-only").unwrap().num_scenarios, 3);
+        assert!(report.planner("idm").is_none());
+        // Onto a planner that has a different result for the same scenario: refused.
+        assert!(EvaluationReport::new("test", synthetic()).unwrap().renamed("idm", "pdm").is_err());
     }
 
     #[test]

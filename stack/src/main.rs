@@ -134,7 +134,7 @@ fn main() -> Result<()> {
             "--deadline-ms".into(),
             args.deadline_ms.to_string(),
             "--planner-name".into(),
-            if args.no_llm { "stack-gameformer".into() } else { "stack-asyncdriver".into() },
+            STACK_PLANNER.into(),
             "--out".into(),
             path_arg(&report_path),
         ];
@@ -174,7 +174,12 @@ fn main() -> Result<()> {
         bail!("the bridge failed with {bridge_status} (log: {})", bridge.log.display());
     }
 
-    let report = EvaluationReport::read(&report_path)?;
+    // The row is named after what ran (the planner's statistics say whether a feature was ever
+    // injected through an open gate), not after whether an LLM process was started.
+    let configuration = planner_configuration(&planner_stats);
+    let report =
+        EvaluationReport::read(&report_path)?.renamed(STACK_PLANNER, &format!("{STACK_PLANNER}-{configuration}"))?;
+    report.write_json(&report_path)?;
     println!("\n== closed loop ({label}, {} scenarios, {:.1} s wall)\n", scenarios.len(), wall.as_secs_f64());
     println!("{}", report.table_metrics());
     println!("{}", report.table_per_type());
@@ -195,6 +200,19 @@ fn main() -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The bridge's name for the planner of a stack run, before it is named after what ran.
+const STACK_PLANNER: &str = "stack";
+
+/// `configuration` of the planner's statistics (`asyncdriver` or `gameformer-only`);
+/// `unknown` when the file is missing or says nothing.
+fn planner_configuration(stats: &Path) -> String {
+    std::fs::read_to_string(stats)
+        .ok()
+        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+        .and_then(|v| v["configuration"].as_str().map(str::to_string))
+        .unwrap_or_else(|| "unknown".into())
 }
 
 fn path_arg(p: &Path) -> String {

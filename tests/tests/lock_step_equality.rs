@@ -6,12 +6,13 @@
 //!
 //! The daemon runs the GameFormer-only weights with zero-gated injection blocks
 //! (`--injection`) and this test plays the LLM with one constant, non-zero feature that it
-//! injects on every tick; the in-process planner has no blocks and no feature. Equal results
-//! show the closed-loop equality of the two paths and that zero gates leave the plans alone.
+//! publishes all along; the in-process planner has no blocks and no feature. Equal results
+//! show the closed-loop equality of the two paths, and the daemon's statistics show that zero
+//! gates are not counted as injecting.
 
 mod support;
 
-use asyncdriver_planner::sim_adapter::GameFormerPlanner;
+use asyncdriver_eval::GameFormerPlanner;
 use asyncdriver_planner::{FramePlanner, PlannerConfig, PlanningNetwork};
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{self, MessagePublisher, NewestValue, Update};
@@ -150,11 +151,19 @@ fn lock_step_processes_score_and_drive_as_the_in_process_evaluation() {
     assert!(status.success(), "planner exit {status}; log:\n{}", planner.log_text());
     let stats = planner.stats_json();
     // The first tick may come before the planner's subscriber has the feature; after that,
-    // every tick injects it (nothing is stale or refused).
+    // every tick has it and passes every check but the gates: they are zero, so the injected
+    // term is zero and no tick counts as injected.
     assert_eq!(n(&stats, "ticks"), frames, "{stats:#}");
-    assert_eq!(n(&stats, "not_injected.total"), n(&stats, "not_injected.no_feature"), "{stats:#}");
-    assert!(n(&stats, "injected") * 2 >= frames, "{stats:#}");
+    assert_eq!(n(&stats, "injected"), 0, "{stats:#}");
+    assert_eq!(
+        n(&stats, "not_injected.total"),
+        n(&stats, "not_injected.no_feature") + n(&stats, "not_injected.injection_gates_zero"),
+        "{stats:#}"
+    );
+    assert!(n(&stats, "not_injected.injection_gates_zero") * 2 >= frames, "{stats:#}");
     assert!(n(&stats, "network.injection_initialised") > 0, "{stats:#}");
+    assert_eq!(stats["network"]["max_gate"], 0.0, "{stats:#}");
+    assert_eq!(stats["configuration"], "gameformer-only", "{stats:#}");
     drop(features);
     let report = EvaluationReport::read(&dir.path().join("bridge-report.json")).unwrap();
     assert_eq!(report.scenarios.len(), SCENARIOS.len());

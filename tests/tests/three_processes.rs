@@ -38,8 +38,8 @@ fn warm_up_scene(seq: u64) -> Box<SceneFrame> {
     f
 }
 
-/// The committed GameFormer-only checkpoint.
-const GAMEFORMER_ONLY_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../planner-rt/weights/cpu-small");
+/// The committed injection-trained checkpoint (open gates).
+const INJECTED_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../planner-rt/weights/cpu-small-injected");
 
 #[test]
 fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
@@ -47,10 +47,9 @@ fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
     let dir = tempfile::tempdir().unwrap();
     let prefix = unique_prefix("lockstep");
     let mut llm = spawn_llm(dir.path(), "llm", &prefix, &model);
-    // The committed GameFormer-only weights with zero-gated injection blocks (the default,
-    // injection-trained weights pin the committed LLM side, whose fingerprint fresh adapters do
-    // not carry); raw plans keep a debug-build tick short. The age limit is out of the way: this
-    // test is about delivery.
+    // The committed injection-trained weights, their pin of the committed LLM side off (this
+    // test's LLM runs other adapters); raw plans keep a debug-build tick short. The age limit is
+    // out of the way: this test is about delivery.
     let mut planner = spawn_planner(
         dir.path(),
         "planner",
@@ -59,8 +58,8 @@ fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
             "--mode",
             "lock-step",
             "--weights",
-            GAMEFORMER_ONLY_WEIGHTS,
-            "--injection",
+            INJECTED_WEIGHTS,
+            "--accept-any-fingerprint",
             "--postprocess",
             "raw",
             "--max-feature-age-ms",
@@ -124,7 +123,8 @@ fn lock_step_run_completes_and_every_tick_injects_the_llm_feature() {
     assert!(status.success(), "planner exit {status}; log:\n{}", planner.log_text());
     let stats = planner.stats_json();
     assert_eq!(stats["network"]["injection"], true, "{stats:#}");
-    assert!(n(&stats, "network.injection_initialised") > 0, "{stats:#}");
+    assert!(stats["network"]["max_gate"].as_f64().is_some_and(|g| g > 0.0), "{stats:#}");
+    assert_eq!(stats["configuration"], "asyncdriver", "{stats:#}");
     assert_eq!(n(&stats, "deadline_misses"), 0, "{stats:#}");
     assert!(n(&stats, "ticks") >= frames + warm_up_ticks, "{stats:#}");
     assert!(n(&stats, "injected") >= frames, "{stats:#}");

@@ -29,12 +29,13 @@
 use crate::labels::{RawAlignmentLabels, alignment_labels};
 use crate::optim::{AdamW, AdamWParams};
 use crate::qa::{QaFamily, QaPair};
-use asyncdriver_model::gameformer::{AlignmentHeads, AlignmentLabels, SceneInputs};
+use asyncdriver_model::gameformer::SceneInputs;
 use asyncdriver_model::llm::lora::{LoraConfig, LoraLlama};
 use asyncdriver_model::llm::{GgufWeights, LlmTokenizer};
 use asyncdriver_model::multimodal::adapters::Readout;
 use asyncdriver_model::multimodal::scene_tokens::SceneTokenizer;
 use asyncdriver_model::multimodal::{AdapterWeights, FeatureConfig, MapEncoderWidth, PromptBuilder};
+use asyncdriver_model::multimodal::{AlignmentHeads, AlignmentLabels};
 use asyncdriver_sim::scenario::Scenario;
 use asyncdriver_sim::state::VehicleParameters;
 use candle_core::{DType, Device, Tensor};

@@ -29,8 +29,9 @@ use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, gameformer_los
 use asyncdriver_model::multimodal::FeaturePipeline;
 use asyncdriver_model::multimodal::adapters::FeatureAdapter;
 use asyncdriver_protocol::SceneFrame;
+use asyncdriver_sim::command::{CommandKind, ScenarioCommand};
 use asyncdriver_sim::observation::ObservationConfig;
-use asyncdriver_sim::scenarios::mix64;
+use asyncdriver_sim::scenarios::{DT, mix64};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
@@ -92,10 +93,27 @@ pub struct InjectSpec {
     /// gates). Table 1's GameFormer-only row beside the injected run.
     #[serde(default)]
     pub blind: bool,
+    /// How many times an epoch visits a sample within [`Self::onset_window_s`] after a
+    /// command's onset (1: once, like every other sample). After the onset the scene itself
+    /// soon shows the manoeuvre (the ego's history decelerates or swerves), so the samples where
+    /// only the feature can tell the planner what to do are the first seconds after it.
+    #[serde(default = "one")]
+    pub onset_repeat: usize,
+    /// The window after a command's onset that [`Self::onset_repeat`] weights (s).
+    #[serde(default = "default_onset_window")]
+    pub onset_window_s: f64,
 }
 
 fn unit_scale() -> f64 {
     1.0
+}
+
+fn one() -> usize {
+    1
+}
+
+fn default_onset_window() -> f64 {
+    3.0
 }
 
 impl Default for InjectSpec {
@@ -112,6 +130,8 @@ impl Default for InjectSpec {
             seed: 3407,
             new_parts_lr_scale: 10.0,
             blind: false,
+            onset_repeat: 1,
+            onset_window_s: default_onset_window(),
         }
     }
 }
@@ -218,6 +238,38 @@ pub struct InjectSample {
     pub age: usize,
     /// Whether the sample's scenario carries operator commands.
     pub instructed: bool,
+    /// The latest command issued by the time of the feature's scene (what its prompt carries,
+    /// unless a TTL ran out or the daemon refused it).
+    pub command: Option<CommandKind>,
+    /// Seconds from the latest command's onset to the sample's time (`None`: none issued yet).
+    pub since_onset: Option<f64>,
+}
+
+/// The latest of `commands` issued by log time `t` and how long before `t`.
+fn latest_command(commands: &[ScenarioCommand], t: f64) -> Option<(CommandKind, f64)> {
+    commands
+        .iter()
+        .filter(|c| c.t_cmd <= t + 1e-9)
+        .max_by(|a, b| a.t_cmd.total_cmp(&b.t_cmd))
+        .map(|c| (c.kind, t - c.t_cmd))
+}
+
+impl InjectSample {
+    /// Whether an epoch visits this sample [`InjectSpec::onset_repeat`] times.
+    pub fn near_onset(&self, window_s: f64) -> bool {
+        self.since_onset.is_some_and(|s| s <= window_s)
+    }
+}
+
+/// The sample indices of one epoch before shuffling: each sample once, those near a command's
+/// onset `spec.onset_repeat` times.
+pub fn epoch_pool(samples: &[InjectSample], spec: &InjectSpec) -> Vec<usize> {
+    let mut pool = Vec::with_capacity(samples.len());
+    for (i, s) in samples.iter().enumerate() {
+        let times = if s.near_onset(spec.onset_window_s) { spec.onset_repeat.max(1) } else { 1 };
+        pool.extend(std::iter::repeat_n(i, times));
+    }
+    pool
 }
 
 /// The samples of one planned scenario with their hidden states, from the cache or computed by
@@ -247,9 +299,100 @@ pub fn scenario_inject_samples(
                 h
             }
         };
-        out.push(InjectSample { sample: view.sample, hidden, age: view.age, instructed: !plan.commands.is_empty() });
+        let step = view.sample.log_step as usize;
+        let time = |k: usize| sc.ego.get(k).map_or(k as f64 * DT, |e| e.time_s);
+        let (t_sample, t_feature) = (time(step), time(step - view.age));
+        let command = latest_command(&plan.commands, t_feature).map(|(kind, _)| kind);
+        let since_onset = latest_command(&plan.commands, t_sample).map(|(_, since)| since);
+        out.push(InjectSample {
+            sample: view.sample,
+            hidden,
+            age: view.age,
+            instructed: !plan.commands.is_empty(),
+            command,
+            since_onset,
+        });
     }
     Ok((out, computed))
+}
+
+/// How well the frozen LLM's hidden states tell the active command apart: a nearest-centroid
+/// classifier on standardised hidden states, fitted on the training samples and asked on the
+/// validation ones. Classes are the command the feature's prompt carries, or `none`. A planner
+/// can only follow a command through the feature if this is well above the majority rate.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct CommandProbe {
+    /// Validation accuracy over every sample.
+    pub accuracy: f64,
+    /// The accuracy of always answering the training set's most common class.
+    pub majority: f64,
+    /// Per class: (validation samples, correct).
+    pub per_class: Vec<(String, usize, usize)>,
+}
+
+fn command_class(s: &InjectSample) -> &'static str {
+    s.command.map_or("none", CommandKind::name)
+}
+
+/// Fits and asks the probe (see [`CommandProbe`]); `None` when either set is empty.
+pub fn command_probe(train: &[InjectSample], val: &[InjectSample]) -> Option<CommandProbe> {
+    let d = train.first()?.hidden.len();
+    if val.is_empty() || d == 0 {
+        return None;
+    }
+    let n = train.len() as f64;
+    let mut mean = vec![0f64; d];
+    for s in train {
+        for (m, &v) in mean.iter_mut().zip(&s.hidden) {
+            *m += f64::from(v) / n;
+        }
+    }
+    let mut std = vec![0f64; d];
+    for s in train {
+        for ((sd, &v), m) in std.iter_mut().zip(&s.hidden).zip(&mean) {
+            *sd += (f64::from(v) - m).powi(2) / n;
+        }
+    }
+    for sd in &mut std {
+        *sd = sd.sqrt().max(1e-6);
+    }
+    let standard = |s: &InjectSample| -> Vec<f64> {
+        s.hidden.iter().zip(&mean).zip(&std).map(|((&v, m), sd)| (f64::from(v) - m) / sd).collect()
+    };
+    let mut sums: std::collections::BTreeMap<&'static str, (Vec<f64>, usize)> = Default::default();
+    for s in train {
+        let entry = sums.entry(command_class(s)).or_insert_with(|| (vec![0.0; d], 0));
+        for (a, v) in entry.0.iter_mut().zip(standard(s)) {
+            *a += v;
+        }
+        entry.1 += 1;
+    }
+    let centroids: Vec<(&'static str, Vec<f64>)> =
+        sums.iter().map(|(c, (sum, k))| (*c, sum.iter().map(|v| v / *k as f64).collect())).collect();
+    let majority_class = sums.iter().max_by_key(|(_, (_, k))| *k).map(|(c, _)| *c)?;
+    let mut per_class: std::collections::BTreeMap<&'static str, (usize, usize)> = Default::default();
+    let (mut correct, mut majority) = (0usize, 0usize);
+    for s in val {
+        let x = standard(s);
+        let guess = centroids
+            .iter()
+            .map(|(c, mu)| (*c, x.iter().zip(mu).map(|(a, b)| (a - b).powi(2)).sum::<f64>()))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(c, _)| c)?;
+        let truth = command_class(s);
+        let entry = per_class.entry(truth).or_default();
+        entry.0 += 1;
+        if guess == truth {
+            entry.1 += 1;
+            correct += 1;
+        }
+        majority += usize::from(truth == majority_class);
+    }
+    Some(CommandProbe {
+        accuracy: correct as f64 / val.len() as f64,
+        majority: majority as f64 / val.len() as f64,
+        per_class: per_class.into_iter().map(|(c, (n, k))| (c.to_string(), n, k)).collect(),
+    })
 }
 
 /// Where a run is (`state.json`).
@@ -551,6 +694,55 @@ mod tests {
         }
         assert!((0..100).all(|s| feature_age(7, s, 0) == 0));
         assert_eq!(feature_age(7, 3, 10), feature_age(7, 3, 10));
+    }
+
+    fn probe_sample(command: Option<CommandKind>, hidden: Vec<f32>) -> InjectSample {
+        static SAMPLE: std::sync::OnceLock<Sample> = std::sync::OnceLock::new();
+        let sample = SAMPLE.get_or_init(|| {
+            let ty = asyncdriver_sim::scenario::ScenarioType::ALL[0];
+            let sc = asyncdriver_sim::scenarios::generate(ty, 1).unwrap();
+            crate::dataset::scenario_samples(&sc, 1, 50, &ObservationConfig::training(), None).remove(0)
+        });
+        InjectSample {
+            sample: sample.clone(),
+            hidden,
+            age: 0,
+            instructed: command.is_some(),
+            command,
+            since_onset: None,
+        }
+    }
+
+    #[test]
+    fn the_probe_separates_separable_classes_and_not_identical_ones() {
+        let stop = Some(CommandKind::Stop);
+        let mk = |c: Option<CommandKind>, x: f32, jitter: f32| probe_sample(c, vec![x + jitter, 1.0 - x, jitter]);
+        let train: Vec<_> =
+            (0..20).map(|i| mk(if i % 2 == 0 { stop } else { None }, (i % 2) as f32, i as f32 * 1e-3)).collect();
+        let val: Vec<_> = (0..10).map(|i| mk(if i % 2 == 0 { stop } else { None }, (i % 2) as f32, 5e-4)).collect();
+        let p = command_probe(&train, &val).unwrap();
+        assert_eq!(p.accuracy, 1.0);
+        assert_eq!(p.majority, 0.5);
+        // The same hidden state for both classes: the probe cannot beat a coin.
+        let same: Vec<_> =
+            (0..20).map(|i| probe_sample(if i % 2 == 0 { stop } else { None }, vec![1.0, 2.0])).collect();
+        let p = command_probe(&same, &same).unwrap();
+        assert_eq!(p.accuracy, 0.5);
+        assert!(command_probe(&[], &val).is_none());
+    }
+
+    #[test]
+    fn onset_samples_are_repeated_in_the_pool() {
+        let mut near = probe_sample(Some(CommandKind::Stop), vec![0.0]);
+        near.since_onset = Some(1.0);
+        let mut late = near.clone();
+        late.since_onset = Some(9.0);
+        let plain = probe_sample(None, vec![0.0]);
+        let spec = InjectSpec { onset_repeat: 4, ..InjectSpec::default() };
+        assert_eq!(epoch_pool(&[near, late, plain], &spec), vec![0, 0, 0, 0, 1, 2]);
+        let c = |t| ScenarioCommand::new(CommandKind::Stop, t);
+        assert_eq!(latest_command(&[c(2.0), c(5.0)], 4.0), Some((CommandKind::Stop, 2.0)));
+        assert_eq!(latest_command(&[c(2.0)], 1.0), None);
     }
 
     #[test]

@@ -106,6 +106,13 @@ struct InjectArgs {
     /// The same-budget GameFormer-only control: train on the same samples without the feature.
     #[arg(long)]
     blind: bool,
+    /// Visit each sample of the first --onset-window seconds after a command's onset this many
+    /// times per epoch (default 1).
+    #[arg(long)]
+    onset_repeat: Option<usize>,
+    /// The window after a command's onset that --onset-repeat weights (s, default 3).
+    #[arg(long)]
+    onset_window: Option<f64>,
     /// Continue from `OUT/latest` (its stored settings win, except `--epochs`).
     #[arg(long)]
     resume: bool,
@@ -553,7 +560,10 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
-        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale);
+        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale, onset_repeat);
+        if let Some(w) = a.onset_window {
+            spec.onset_window_s = w;
+        }
         spec.blind = a.blind;
         spec.instructed_stride = a.instructed_stride.or(spec.instructed_stride);
     }
@@ -623,6 +633,25 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     if val.is_empty() {
         bail!("no validation samples: every 10th scenario of a type is validation, so ask for --per-type 10 or more");
     }
+    if let Some(probe) = inject::command_probe(&train, &val) {
+        let classes: Vec<String> = probe.per_class.iter().map(|(c, n, k)| format!("{c} {k}/{n}")).collect();
+        println!(
+            "inject: the hidden states name the active command with {:.1} % accuracy on validation (nearest centroid; majority {:.1} %): {}",
+            100.0 * probe.accuracy,
+            100.0 * probe.majority,
+            classes.join(", ")
+        );
+        std::fs::create_dir_all(&a.out)?;
+        std::fs::write(a.out.join("command-probe.json"), serde_json::to_vec_pretty(&probe)?)?;
+    }
+    let pool = inject::epoch_pool(&train, &spec);
+    println!(
+        "inject: an epoch visits {} samples ({} within {:.1} s of a command's onset, {}× each)",
+        pool.len(),
+        train.iter().filter(|s| s.near_onset(spec.onset_window_s)).count(),
+        spec.onset_window_s,
+        spec.onset_repeat.max(1)
+    );
     let mut trainer = if a.resume {
         let t = InjectTrainer::resume(&latest, d)?;
         if t.state.llm_fingerprint != pipeline.fingerprint().hash || t.state.train_samples != train.len() {
@@ -653,14 +682,15 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         before.0.loss, before.0.plan_ade, before.1.loss, before.0.max_gate
     );
     println!("{}", inject_parts(&trainer, &val_plain, &val_instructed)?.line());
-    let steps_per_epoch = train.len().div_ceil(spec.batch);
+    let steps_per_epoch = pool.len().div_ceil(spec.batch);
     let total = (steps_per_epoch * spec.epochs) as u64;
     let pb = ProgressBar::new(total);
     pb.set_position(trainer.state.step);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} steps {elapsed} eta {eta} {msg}")?);
     while trainer.state.epoch < spec.epochs {
         let epoch = trainer.state.epoch;
-        let order = asyncdriver_train::fit::epoch_order(train.len(), spec.seed, epoch);
+        let order: Vec<usize> =
+            asyncdriver_train::fit::epoch_order(pool.len(), spec.seed, epoch).into_iter().map(|i| pool[i]).collect();
         let done_in_epoch = (trainer.state.step as usize).saturating_sub(epoch * steps_per_epoch);
         for chunk in order.chunks(spec.batch).skip(done_in_epoch) {
             let batch: Vec<&inject::InjectSample> = chunk.iter().map(|&i| &train[i]).collect();
@@ -729,25 +759,32 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     Ok(())
 }
 
-/// Validation plan ADE of the plain and the instructed samples, injected and blind.
+/// Validation plan ADE of the plain and the instructed samples, and of the instructed ones in
+/// the first seconds after a command's onset (where only the feature can tell), injected and
+/// blind.
 #[derive(serde::Serialize)]
 struct InjectParts {
     plain: [f64; 2],
     instructed: [f64; 2],
+    onset: [f64; 2],
     plain_samples: usize,
     instructed_samples: usize,
+    onset_samples: usize,
 }
 
 impl InjectParts {
     fn line(&self) -> String {
         format!(
-            "  plan ADE injected / blind: plain {:.3} / {:.3} m ({} samples), instructed {:.3} / {:.3} m ({} samples)",
+            "  plan ADE injected / blind: plain {:.3} / {:.3} m ({} samples), instructed {:.3} / {:.3} m ({} samples), after an onset {:.3} / {:.3} m ({} samples)",
             self.plain[0],
             self.plain[1],
             self.plain_samples,
             self.instructed[0],
             self.instructed[1],
-            self.instructed_samples
+            self.instructed_samples,
+            self.onset[0],
+            self.onset[1],
+            self.onset_samples
         )
     }
 }
@@ -760,11 +797,15 @@ fn inject_parts(
     let ade = |s: &[asyncdriver_train::inject::InjectSample]| -> Result<[f64; 2]> {
         Ok([trainer.evaluate(s, true)?.plan_ade, trainer.evaluate(s, false)?.plan_ade])
     };
+    let window = trainer.state.spec.onset_window_s;
+    let onset: Vec<_> = instructed.iter().filter(|s| s.near_onset(window)).cloned().collect();
     Ok(InjectParts {
         plain: ade(plain)?,
         instructed: ade(instructed)?,
+        onset: ade(&onset)?,
         plain_samples: plain.len(),
         instructed_samples: instructed.len(),
+        onset_samples: onset.len(),
     })
 }
 

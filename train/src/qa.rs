@@ -24,7 +24,7 @@
 //!
 //! **Rules** (documented constants below): waypoints are the expert's rear-axle positions in
 //! the current ego frame every 0.5 s for 8 s, to 0.1 m. The routing command is the first turn of
-//! the training label of the next 8 s ([`asyncdriver_protocol::routing::instruction_label_from_future`]),
+//! the training label of the next 8 s ([`asyncdriver_routing::instruction_label_from_future`]),
 //! else `go straight`. The velocity command follows the Alignment Assistance label
 //! (fact sheet §1.4): `stop` when the expert is below [`STOP_SPEED`] 0.5 s ahead, else the sign
 //! of v·a at +0.5 s beyond ±0.1 (`accelerate` / `decelerate` / `keep speed`). Numeric answers
@@ -36,7 +36,7 @@
 
 use crate::dataset::{self, DatasetError, PlannedScenario, sample_steps};
 use asyncdriver_protocol::SceneFrame;
-use asyncdriver_protocol::routing::{Cmd, instruction_label_from_future};
+use asyncdriver_routing::{Cmd, instruction_label_from_future};
 use asyncdriver_sim::bridge::convert::instruction_command;
 use asyncdriver_sim::command::{CommandKind, Expectation, ScenarioCommand};
 use asyncdriver_sim::geometry::Pose;

@@ -4,6 +4,7 @@
 
 use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig};
 use asyncdriver_model::multimodal::adapters::FeatureAdapter;
+use asyncdriver_sim::command::CommandKind;
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::scenario::ScenarioType;
 use asyncdriver_sim::scenarios;
@@ -52,8 +53,24 @@ fn samples() -> Vec<InjectSample> {
             p[0] /= 3.0;
             p[1] /= 3.0;
         }
-        out.push(InjectSample { sample: s, hidden: vec![1.0; LLM_DIM], age: 0, instructed: false });
-        out.push(InjectSample { sample: slow, hidden: vec![-1.0; LLM_DIM], age: 0, instructed: true });
+        let (command, since_onset) = (None, None);
+        out.push(InjectSample {
+            sample: s,
+            hidden: vec![1.0; LLM_DIM],
+            age: 0,
+            instructed: false,
+            command,
+            since_onset,
+        });
+        let (command, since_onset) = (Some(CommandKind::Stop), Some(0.5));
+        out.push(InjectSample {
+            sample: slow,
+            hidden: vec![-1.0; LLM_DIM],
+            age: 0,
+            instructed: true,
+            command,
+            since_onset,
+        });
     }
     out
 }

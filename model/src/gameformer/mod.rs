@@ -11,7 +11,6 @@
 //! - [`decoder`]: level-0 and interaction levels with GMM heads.
 //! - [`planner`]: route cross-attention and plan MLP.
 //! - [`injection`]: the Adaptive Injection Block, usable by any decoder layer.
-//! - [`heads`]: Alignment Assistance and waypoint heads for the LLM side.
 //! - [`loss`]: level-k GMM and planning losses.
 //!
 //! Shapes: B batch, N = 1 + predicted neighbours decoded agents (ego first), M modes, T = 80
@@ -22,7 +21,6 @@
 pub mod config;
 pub mod decoder;
 pub mod encoder;
-pub mod heads;
 pub mod injection;
 pub mod inputs;
 pub mod layers;
@@ -32,7 +30,6 @@ pub mod model;
 pub mod planner;
 
 pub use config::{ConfigError, GameFormerConfig};
-pub use heads::{AlignmentHeads, AlignmentLabels, AlignmentOutputs};
 pub use injection::{AdaptiveInjection, is_injection_variable};
 pub use inputs::SceneInputs;
 pub use loss::{LossBreakdown, Targets, gameformer_loss};

@@ -9,8 +9,8 @@ use candle_core::{IndexOp, Module, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use super::error::{FeatureError, Result};
+use super::heads::{AlignmentHeads, AlignmentOutputs};
 use crate::gameformer::layers::linear;
-use crate::gameformer::{AlignmentHeads, AlignmentOutputs};
 
 /// Dropout of the heads during training (reference 0.1); inference never drops.
 pub const HEAD_DROPOUT: f32 = 0.1;

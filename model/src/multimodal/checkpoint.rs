@@ -5,7 +5,7 @@
 //! | `map_encoder.` | GameFormer scene encoder ([`crate::gameformer::encoder::Encoder`]) |
 //! | `map_adapter.` | [`super::scene_tokens::MapAdapter`] |
 //! | `feature_adapter.` | [`super::adapters::FeatureAdapter`] |
-//! | `heads.` | [`crate::gameformer::AlignmentHeads`] |
+//! | `heads.` | [`crate::multimodal::AlignmentHeads`] |
 //!
 //! Loading is strict: every expected tensor must be present with its exact shape and nothing
 //! else may be in the file, so a checkpoint made for another LLM width or encoder depth is a

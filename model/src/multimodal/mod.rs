@@ -5,6 +5,7 @@
 //!   read-out token.
 //! - [`scene_tokens`]: the LLM's own GameFormer scene encoder, the map-token selection knob and
 //!   the Map Adapter.
+//! - [`heads`]: the Alignment Assistance and waypoint heads on the read-out hidden state.
 //! - [`adapters`]: the Feature Adapter and the Alignment heads → protocol telemetry.
 //! - [`checkpoint`]: their weights in one safetensors file (strict loading, saving).
 //! - [`pipeline`]: [`FeaturePipeline::compute`] with prefix reuse, stage timings and spans.
@@ -16,6 +17,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod fingerprint;
+pub mod heads;
 mod init;
 pub mod pipeline;
 pub mod prompt;
@@ -26,6 +28,7 @@ pub use checkpoint::{AdapterOrigin, AdapterWeights};
 pub use config::{FeatureConfig, MAX_MAP_TOKENS, MapEncoderWidth, WeightModeSetting};
 pub use error::{FeatureError, Result};
 pub use fingerprint::ModelFingerprint;
+pub use heads::{AlignmentHeads, AlignmentLabels, AlignmentOutputs};
 pub use pipeline::{FeatureOutput, FeaturePipeline, StageTimings, TokenCounts};
 pub use prompt::PromptBuilder;
 

@@ -45,7 +45,7 @@ use iceoryx2::node::{Node, NodeBuilder, NodeWaitFailure};
 use iceoryx2::prelude::{PortFactory, ServiceName, ipc_threadsafe};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use std::collections::VecDeque;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// The service variant of the simulator side (see the module docs).
 pub type SimService = ipc_threadsafe::Service;
@@ -203,10 +203,7 @@ pub enum Exchange {
     Terminated,
 }
 
-/// Microseconds since the UNIX epoch (0 if the clock is before it).
-pub fn unix_time_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
+pub use asyncdriver_protocol::unix_time_us;
 
 /// A [`Planner`] served by another process; see the module docs.
 pub struct RemotePlanner {

@@ -13,7 +13,7 @@
 use nalgebra::{DMatrix, DVector};
 
 /// Why a filter could not be applied.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SavgolError {
     #[error("polynomial order {poly_order} must be less than the window length {window}")]
     PolyOrderTooHigh { poly_order: usize, window: usize },
@@ -114,6 +114,53 @@ pub fn savgol_filter(x: &[f64], p: SavgolParams) -> Result<Vec<f64>, SavgolError
     Ok(y)
 }
 
+/// [`savgol_filter`] for signals of one length, precomputed: the filter is linear in the
+/// signal, so it is an `n × n` matrix whose column `j` is the filter of the `j`-th unit signal.
+/// PDM's scorer applies it to every proposal of every tick; building it once makes that a
+/// matrix-vector product.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SavgolFilter {
+    len: usize,
+    /// Row-major `len × len`.
+    matrix: Vec<f64>,
+}
+
+impl SavgolFilter {
+    /// The filter of [`savgol_filter`] with these parameters on signals of length `len`.
+    pub fn new(len: usize, p: SavgolParams) -> Result<Self, SavgolError> {
+        if p.window > len {
+            return Err(SavgolError::WindowTooLong { window: p.window, len });
+        }
+        let mut matrix = vec![0.0; len * len];
+        let mut unit = vec![0.0; len];
+        for j in 0..len {
+            unit[j] = 1.0;
+            for (row, v) in savgol_filter(&unit, p)?.into_iter().enumerate() {
+                matrix[row * len + j] = v;
+            }
+            unit[j] = 0.0;
+        }
+        Ok(Self { len, matrix })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Filters `x` (length `len`) into `out`.
+    pub fn apply(&self, x: &[f64], out: &mut [f64]) {
+        debug_assert!(x.len() == self.len && out.len() == self.len);
+        for (row, o) in out.iter_mut().enumerate() {
+            let r = &self.matrix[row * self.len..(row + 1) * self.len];
+            *o = r.iter().zip(x).map(|(a, b)| a * b).sum();
+        }
+    }
+}
+
 /// nuPlan's `approximate_derivatives`: the window is clipped to the signal length, the spacing is
 /// the mean time step, and times must increase strictly.
 ///
@@ -139,6 +186,37 @@ pub fn approximate_derivatives(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_precomputed_filter_equals_the_direct_one() {
+        let x: Vec<f64> = (0..41).map(|i| (i as f64 * 0.37).sin() + 0.01 * (i * i) as f64).collect();
+        for (window, poly, deriv) in [(5, 2, 0), (8, 2, 1), (15, 2, 0), (41, 2, 1), (5, 3, 2)] {
+            let p = SavgolParams { window, poly_order: poly, deriv, delta: 0.1 };
+            let direct = savgol_filter(&x, p).unwrap();
+            let mut y = vec![0.0; x.len()];
+            SavgolFilter::new(x.len(), p).unwrap().apply(&x, &mut y);
+            for (a, b) in y.iter().zip(&direct) {
+                assert!((a - b).abs() < 1e-9 * (1.0 + b.abs()), "w {window} d {deriv}: {a} vs {b}");
+            }
+        }
+        assert!(matches!(SavgolFilter::new(4, SavgolParams::smoothing(5, 2)), Err(SavgolError::WindowTooLong { .. })));
+        assert!(matches!(
+            SavgolFilter::new(9, SavgolParams::smoothing(3, 3)),
+            Err(SavgolError::PolyOrderTooHigh { .. })
+        ));
+    }
+
+    #[test]
+    fn the_precomputed_filter_matches_scipy_on_a_step() {
+        // scipy.signal.savgol_filter([0]*5 + [1]*5, 5, 2) rounded to 6 decimals.
+        let x = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+        let expected = [0.0, 0.0, 0.0, -0.085714, 0.257143, 0.742857, 1.085714, 1.0, 1.0, 1.0];
+        let mut y = [0.0; 10];
+        SavgolFilter::new(10, SavgolParams::smoothing(5, 2)).unwrap().apply(&x, &mut y);
+        for (a, b) in y.iter().zip(expected) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-9

@@ -36,21 +36,21 @@
 use crate::config::{DaemonConfig, Mode};
 use crate::policy::{Candidate, FeaturePolicy, Rejection};
 use crate::stats::{DaemonStats, Fallback, Stage};
-use asyncdriver_planner::postprocess::Outcome;
+use asyncdriver_planner::pipeline::FeatureInput;
 use asyncdriver_planner::stop_guard::StopGuard;
 use asyncdriver_planner::validator::ValidationFailure;
-use asyncdriver_planner::{PlanningNetwork, PostProcessor, TrajectoryValidator, Verdict};
+use asyncdriver_planner::{FramePlanner, PlanningNetwork, Verdict};
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{
     self, MessagePublisher, NewestValue, QueueReceiver, TransportError, Update, Wait, wait_or_shutdown,
 };
 use asyncdriver_protocol::{
-    Component, Health, HealthState, InstructionCommand, InstructionFeature, PlannedTrajectory, SceneFrame,
+    Component, Health, HealthState, InstructionCommand, InstructionFeature, PlanTiming, PlannedTrajectory, SceneFrame,
     health_flags, plan_flags,
 };
 use iceoryx2::node::Node;
 use iceoryx2::prelude::ipc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 type Svc = ipc::Service;
 
@@ -59,9 +59,7 @@ const MAX_IDLE_SLEEP: Duration = Duration::from_millis(50);
 /// Watchdog pings while idle at least this often (the unit's WatchdogSec is 2 s).
 const IDLE_WATCHDOG: Duration = Duration::from_millis(250);
 
-fn unix_time_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
+use asyncdriver_protocol::unix_time_us;
 
 fn us_u32(d: Duration) -> u32 {
     d.as_micros().min(u32::MAX as u128) as u32
@@ -101,9 +99,9 @@ impl Ports {
 /// The planner's state across ticks.
 pub struct Daemon {
     cfg: DaemonConfig,
-    network: PlanningNetwork,
-    postprocess: PostProcessor,
-    validator: TrajectoryValidator,
+    /// The tick's network, post-processing and validation: the same code path as the in-process
+    /// evaluation's.
+    planner: FramePlanner,
     policy: FeaturePolicy,
     pub stats: DaemonStats,
     started: Instant,
@@ -130,6 +128,7 @@ impl Daemon {
             expected_fingerprint: cfg.expected_fingerprint,
             network_feature_dim: network.config().feature_dim,
             network_has_injection: network.has_injection(),
+            network_max_gate: network.max_gate(),
         };
         let now = Instant::now();
         let stop_guard = cfg.stop_guard.then(StopGuard::new);
@@ -139,9 +138,7 @@ impl Daemon {
         };
         Self {
             cfg,
-            network,
-            postprocess: PostProcessor::new(planner.postprocess),
-            validator: TrajectoryValidator::new(planner.validator),
+            planner: FramePlanner::new(network, &planner),
             policy,
             stats,
             started: now,
@@ -158,7 +155,7 @@ impl Daemon {
     }
 
     pub fn network(&self) -> &PlanningNetwork {
-        &self.network
+        self.planner.network()
     }
 
     pub fn policy(&self) -> &FeaturePolicy {
@@ -364,15 +361,12 @@ impl Daemon {
             // Time went backwards: a new scenario (or a restarted simulator). The last valid
             // plan belongs to another world; do not republish or compare against it.
             tracing::info!(tick = frame.tick, "scene clock restarted; forgetting the last valid plan");
-            self.validator.reset();
+            self.planner.reset();
         }
         self.last_frame_clock = Some(clock);
 
-        let mut out = PlannedTrajectory::zeroed();
-        out.scene_seq = frame.seq;
-        out.scene_tick = frame.tick;
         let received_us = unix_time_us();
-        out.timing.scene_wait_us = received_us.saturating_sub(frame.timestamp_us).min(u32::MAX as u64) as u32;
+        let scene_wait_us = received_us.saturating_sub(frame.timestamp_us).min(u32::MAX as u64) as u32;
 
         self.read_commands(ports);
 
@@ -382,58 +376,43 @@ impl Daemon {
         self.stats.stage(Stage::FeatureRead, feature_us);
 
         let mut fallback = [false; 5];
-        let t_validate;
-        let planned = {
-            let _s = tracing::debug_span!("network").entered();
-            self.network.plan(&frame, feature.as_ref().map(|(v, _, _)| &v[..]))
-        };
-        match planned {
-            Ok(net) => {
-                self.stats.stage(Stage::Inputs, Duration::from_micros(net.timing.inputs_us as u64));
-                self.stats.stage(Stage::Encode, Duration::from_micros(net.timing.encode_us as u64));
-                self.stats.stage(Stage::Decode, Duration::from_micros(net.timing.decode_us as u64));
-                out.timing.preprocess_us = us_u32(feature_us).saturating_add(net.timing.inputs_us);
-                out.timing.inference_us = net.timing.forward_us;
-                if let (Some((_, seq, age)), true) = (&feature, net.used_feature) {
-                    out.flags |= plan_flags::USED_FEATURE;
-                    out.feature_seq = *seq;
-                    out.feature_age_us = age.as_micros() as u64;
-                }
-                let t_post = Instant::now();
-                let processed = {
-                    let _s = tracing::debug_span!("postprocess").entered();
-                    self.postprocess.process(&frame, &net)
-                };
-                let post = t_post.elapsed();
-                self.stats.stage(Stage::PostProcess, post);
-                fallback[Fallback::PostProcess as usize] = processed.outcome == Outcome::Fallback;
-                out.poses = processed.poses;
-                t_validate = Instant::now();
-                let _s = tracing::debug_span!("validate").entered();
-                match self.validator.validate(&frame, &mut out.poses) {
-                    Verdict::Passed => {}
-                    Verdict::Republished(f) => {
-                        fallback[Fallback::Republished as usize] = true;
-                        self.stats.validator_failures[f.kind()].1 += 1;
-                    }
-                    Verdict::Stopped(f) => {
-                        fallback[Fallback::Stopped as usize] = true;
-                        self.stats.validator_failures[f.kind()].1 += 1;
-                    }
-                }
-                out.timing.postprocess_us = us_u32(post);
+        let ticked = self.planner.tick(
+            &frame,
+            feature.as_ref().map(|(values, seq, age)| FeatureInput {
+                values,
+                seq: *seq,
+                age_us: age.as_micros().min(u64::MAX as u128) as u64,
+            }),
+        );
+        let t_checks = Instant::now();
+        let mut out = PlannedTrajectory { timing: PlanTiming { scene_wait_us, ..ticked.plan.timing }, ..ticked.plan };
+        out.timing.preprocess_us = out.timing.preprocess_us.saturating_add(us_u32(feature_us));
+        if let Some(t) = ticked.network_timing {
+            self.stats.stage(Stage::Inputs, Duration::from_micros(t.inputs_us as u64));
+            self.stats.stage(Stage::Encode, Duration::from_micros(t.encode_us as u64));
+            self.stats.stage(Stage::Decode, Duration::from_micros(t.decode_us as u64));
+            self.stats.stage(Stage::PostProcess, ticked.postprocess_time);
+        }
+        if let Some(e) = &ticked.network_error {
+            tracing::warn!(error = %e, "network failed; sending a comfortable stop");
+            self.stats.error(format!("network: {e}"));
+            fallback[Fallback::NetworkError as usize] = true;
+        }
+        fallback[Fallback::PostProcess as usize] = ticked.postprocess_fallback;
+        match ticked.verdict {
+            Some(Verdict::Republished(f)) => {
+                fallback[Fallback::Republished as usize] = true;
+                self.stats.validator_failures[f.kind()].1 += 1;
             }
-            Err(e) => {
-                tracing::warn!(error = %e, "network failed; sending a comfortable stop");
-                self.stats.error(format!("network: {e}"));
-                fallback[Fallback::NetworkError as usize] = true;
-                t_validate = Instant::now();
-                out.poses = self.validator.stop(&frame);
+            Some(Verdict::Stopped(f)) => {
+                fallback[Fallback::Stopped as usize] = true;
+                self.stats.validator_failures[f.kind()].1 += 1;
             }
+            Some(Verdict::Passed) | None => {}
         }
         if out.validate().is_err() {
             fallback[Fallback::ProtocolCheck as usize] = true;
-            out.poses = self.validator.stop(&frame);
+            out.poses = self.planner.stop(&frame);
             out.flags &= !plan_flags::USED_FEATURE;
             (out.feature_seq, out.feature_age_us) = (0, 0);
         }
@@ -442,7 +421,7 @@ impl Daemon {
             && guard.active(unix_time_us())
             && StopGuard::plan_ignores_stop(&out.poses, frame.ego_speed)
         {
-            out.poses = self.validator.stop(&frame);
+            out.poses = self.planner.stop(&frame);
             out.flags &= !plan_flags::USED_FEATURE;
             (out.feature_seq, out.feature_age_us) = (0, 0);
             guard.record_override();
@@ -454,9 +433,9 @@ impl Daemon {
             out.flags |= plan_flags::FALLBACK;
         }
         let valid = out.validate();
-        let validate_time = t_validate.elapsed();
-        self.stats.stage(Stage::Validate, validate_time);
-        out.timing.postprocess_us = out.timing.postprocess_us.saturating_add(us_u32(validate_time));
+        let checks = t_checks.elapsed();
+        self.stats.stage(Stage::Validate, ticked.validate_time + checks);
+        out.timing.postprocess_us = out.timing.postprocess_us.saturating_add(us_u32(checks));
         for (i, f) in fallback.iter().enumerate() {
             self.stats.fallbacks[i] += u64::from(*f);
         }
@@ -540,6 +519,7 @@ impl Daemon {
             h.flags |= health_flags::STOP_GUARD_ACTIVE;
         }
         h.last_tick_us = self.last_tick_us;
+        h.injection_gate = self.planner.network().max_gate();
         h.set_last_error(&s.last_error);
         match transport::publish(publisher, &h) {
             Ok(()) => {

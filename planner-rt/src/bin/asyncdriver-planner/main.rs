@@ -239,6 +239,10 @@ fn run(args: Args) -> Result<()> {
         tracing::info!(
             "the network has no Adaptive Injection Block: features are counted, never injected (--injection adds zero-gated blocks)"
         );
+    } else if d.policy().network_max_gate <= 0.0 {
+        tracing::info!(
+            "every injection gate of the network is zero: an injected feature would change nothing, so none is counted as injected (GameFormer alone)"
+        );
     } else if d.policy().network_feature_dim != FEATURE_DIM {
         tracing::warn!(
             network = d.policy().network_feature_dim,
@@ -276,7 +280,11 @@ fn run(args: Args) -> Result<()> {
         json["network"] = serde_json::json!({
             "injection": d.network().has_injection(),
             "injection_initialised": d.network().initialised_injection(),
+            "max_gate": d.network().max_gate(),
         });
+        // What ran, in the paper's terms: the LLM-enhanced planner only when a feature was
+        // injected through an open gate at least once.
+        json["configuration"] = serde_json::json!(if s.injected > 0 { "asyncdriver" } else { "gameformer-only" });
         let guard = d.stop_guard.as_ref().map(|g| g.counters()).unwrap_or_default();
         json["stop_guard"] = serde_json::json!({
             "enabled": d.stop_guard.is_some(),

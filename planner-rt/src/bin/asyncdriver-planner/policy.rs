@@ -5,7 +5,10 @@
 //! replaces the copy) and injects it only when all of these hold:
 //! 1. a feature has been received at all;
 //! 2. the loaded network has Adaptive Injection Blocks (a GameFormer-only checkpoint loaded
-//!    without `injection = true` has none: the feature is kept but cannot be used);
+//!    without `injection = true` has none: the feature is kept but cannot be used), and at
+//!    least one of their gates is non-zero (with every gate at zero, as a GameFormer-only
+//!    checkpoint loaded with `injection = true` has them, the injected term is exactly zero:
+//!    such a tick does not count as injected);
 //! 3. its `model_fingerprint` equals the configured `expected_fingerprint` (when one is set;
 //!    by default every fingerprint is accepted, including 0 = unknown);
 //! 4. the feature width the network was built for is the wire width
@@ -30,6 +33,8 @@ pub enum Rejection {
     NoFeature,
     /// The network has no Adaptive Injection Block to take a feature.
     NoInjection,
+    /// Every injection gate of the network is zero: the injected term would be zero.
+    ZeroGates,
     /// From a model other than the expected one.
     Fingerprint,
     /// The network takes features of another width.
@@ -39,9 +44,10 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    pub const ALL: [Rejection; 5] = [
+    pub const ALL: [Rejection; 6] = [
         Rejection::NoFeature,
         Rejection::NoInjection,
+        Rejection::ZeroGates,
         Rejection::Fingerprint,
         Rejection::FeatureSize,
         Rejection::Stale,
@@ -50,13 +56,14 @@ impl Rejection {
     /// Whether the reason is the configuration rather than the feature (no LLM yet, or a
     /// network that takes no feature): such ticks are not degraded ones.
     pub fn is_by_design(self) -> bool {
-        matches!(self, Rejection::NoFeature | Rejection::NoInjection)
+        matches!(self, Rejection::NoFeature | Rejection::NoInjection | Rejection::ZeroGates)
     }
 
     pub fn name(self) -> &'static str {
         match self {
             Rejection::NoFeature => "no_feature",
             Rejection::NoInjection => "network_has_no_injection",
+            Rejection::ZeroGates => "injection_gates_zero",
             Rejection::Fingerprint => "fingerprint",
             Rejection::FeatureSize => "feature_size",
             Rejection::Stale => "stale",
@@ -69,7 +76,7 @@ impl Rejection {
 }
 
 /// The policy's settings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeaturePolicy {
     pub max_age: Duration,
     pub expected_fingerprint: Option<u64>,
@@ -77,6 +84,8 @@ pub struct FeaturePolicy {
     pub network_feature_dim: usize,
     /// Whether the loaded network has Adaptive Injection Blocks.
     pub network_has_injection: bool,
+    /// Its largest |tanh(gate)| (0 without blocks).
+    pub network_max_gate: f32,
 }
 
 /// A feature the tick may use, with its age.
@@ -103,6 +112,9 @@ impl FeaturePolicy {
         let Some(c) = candidate else { return Err(Rejection::NoFeature) };
         if !self.network_has_injection {
             return Err(Rejection::NoInjection);
+        }
+        if self.network_max_gate <= 0.0 {
+            return Err(Rejection::ZeroGates);
         }
         if self.expected_fingerprint.is_some_and(|fp| fp != c.feature.model_fingerprint) {
             return Err(Rejection::Fingerprint);
@@ -137,6 +149,7 @@ mod tests {
             expected_fingerprint: None,
             network_feature_dim: FEATURE_DIM,
             network_has_injection: true,
+            network_max_gate: 0.03,
         }
     }
 
@@ -153,8 +166,11 @@ mod tests {
         assert!(pinned_ok.decide(Some(&c)).is_ok());
         let narrow = FeaturePolicy { network_feature_dim: 12, ..p };
         assert_eq!(narrow.decide(Some(&c)), Err(Rejection::FeatureSize));
-        let plain = FeaturePolicy { network_has_injection: false, ..p };
+        let plain = FeaturePolicy { network_has_injection: false, network_max_gate: 0.0, ..p };
         assert_eq!(plain.decide(Some(&c)), Err(Rejection::NoInjection));
+        let closed = FeaturePolicy { network_max_gate: 0.0, ..p };
+        assert_eq!(closed.decide(Some(&c)), Err(Rejection::ZeroGates));
+        assert!(Rejection::ZeroGates.is_by_design());
         assert_eq!(plain.decide(None), Err(Rejection::NoFeature));
     }
 

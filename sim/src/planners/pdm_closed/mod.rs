@@ -30,7 +30,6 @@ pub mod emergency_brake;
 pub mod observation;
 pub mod path;
 pub mod proposal;
-pub mod savgol;
 pub mod scoring;
 pub mod shapes;
 pub mod simulation;

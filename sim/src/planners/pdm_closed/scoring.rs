@@ -16,10 +16,10 @@
 use super::config::ScorerConfig;
 use super::observation::{DrivableAreaMap, MapRings, ObjectId, Observation};
 use super::path::PdmPath;
-use super::savgol::{SavgolError, SavgolFilter};
 use super::shapes::{FRONT_LEFT, FRONT_RIGHT, Rect, aabb_overlap};
 use crate::geometry::{Pose, unwrap_angles};
 use crate::map::Map;
+use crate::metrics::savgol::{SavgolError, SavgolFilter, SavgolParams};
 use crate::state::{EgoState, VehicleParameters};
 
 /// Everything the scorer reads besides the candidates.
@@ -111,11 +111,20 @@ impl ComfortFilters {
         let c = &cfg.comfort;
         Ok(Self {
             len,
-            accel_full: SavgolFilter::new(len, len, 2, 0, dt)?,
-            accel_for_jerk: SavgolFilter::new(len, c.accel_window_for_jerk.min(len), 2, 0, dt)?,
-            jerk: SavgolFilter::new(len, len, 2, 1, dt)?,
-            yaw_rate: SavgolFilter::new(len, c.yaw_window.min(len), 2, 1, dt)?,
-            yaw_accel: SavgolFilter::new(len, c.yaw_window.min(len), 3, 2, dt)?,
+            accel_full: SavgolFilter::new(len, SavgolParams { window: len, poly_order: 2, deriv: 0, delta: dt })?,
+            accel_for_jerk: SavgolFilter::new(
+                len,
+                SavgolParams { window: c.accel_window_for_jerk.min(len), poly_order: 2, deriv: 0, delta: dt },
+            )?,
+            jerk: SavgolFilter::new(len, SavgolParams { window: len, poly_order: 2, deriv: 1, delta: dt })?,
+            yaw_rate: SavgolFilter::new(
+                len,
+                SavgolParams { window: c.yaw_window.min(len), poly_order: 2, deriv: 1, delta: dt },
+            )?,
+            yaw_accel: SavgolFilter::new(
+                len,
+                SavgolParams { window: c.yaw_window.min(len), poly_order: 3, deriv: 2, delta: dt },
+            )?,
         })
     }
 }
@@ -187,7 +196,10 @@ impl PdmScorer {
             return Ok(&self.scores);
         }
         if n_steps <= MAX_COMFORT_POLY {
-            return Err(ScoringError::Filter(SavgolError::OrderTooHigh { poly: MAX_COMFORT_POLY, window: n_steps }));
+            return Err(ScoringError::Filter(SavgolError::PolyOrderTooHigh {
+                poly_order: MAX_COMFORT_POLY,
+                window: n_steps,
+            }));
         }
         if self.filters.as_ref().is_none_or(|(dt, f)| f.len != n_steps || *dt != ctx.interval_s) {
             self.filters = Some((ctx.interval_s, ComfortFilters::new(n_steps, ctx.interval_s, &self.cfg)?));

@@ -1,7 +1,7 @@
 //! Alignment Assistance heads and the waypoint head (paper §4.1, fact sheet §3.4).
 //!
-//! They read the LLM's last-token hidden state `(B, d_llm)` and are trained with the LLM; they
-//! live here as plain MLP heads so that both sides share one implementation. Each head is
+//! They read the LLM's last-token hidden state `(B, d_llm)`, the read-out of this module's
+//! pipeline, and are trained with the LLM; the daemon reports their outputs as telemetry. Each head is
 //! `Linear(d_llm, hidden) → ELU → Dropout → Linear(hidden, k)`, returning logits; the activation
 //! belongs to the loss.
 //!
@@ -12,8 +12,8 @@
 use candle_core::{D, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::layers::{Activation, Mlp2};
-use super::loss::smooth_l1;
+use crate::gameformer::layers::{Activation, Mlp2};
+use crate::gameformer::loss::smooth_l1;
 
 /// Hidden width of every head (reference 256).
 pub const HEAD_HIDDEN: usize = 256;
@@ -149,7 +149,7 @@ impl AlignmentHeads {
             soft_cross_entropy(&out.traffic_light, &labels.traffic_light)?,
         ];
         let alignment = Tensor::stack(&terms, 0)?.sum_all()?;
-        let waypoints = super::loss::planning_loss(&out.waypoints, &labels.ego_future)?;
+        let waypoints = crate::gameformer::loss::planning_loss(&out.waypoints, &labels.ego_future)?;
         Ok(AlignmentLosses { alignment, waypoints, terms })
     }
 }

@@ -2,7 +2,8 @@
 //!
 //! Pure text generation on a path of poses, shared by the simulator (its observation builder and
 //! training labels) and the LLM daemon (which composes the instruction from a received
-//! [`crate::SceneFrame`]'s reference path with [`frame_instruction`]). Poses are any type
+//! [`SceneFrame`]'s reference path with [`frame_instruction`]). It is not part of the wire
+//! contract (`asyncdriver-protocol`), only a reader of its scene message. Poses are any type
 //! implementing [`PathPose`]; [`Pose2`] is the plain one.
 //!
 //! A path in the ego frame (x forward, y left) is cut into segments by the heading of each pose
@@ -22,7 +23,7 @@
 //! - [`runtime_instruction`]: at run time, from the reference path truncated to
 //!   [`RUNTIME_PATH_LENGTH_M`]; a path shorter than [`MIN_PATH_LENGTH_M`] reads `"stop. "`.
 
-use crate::SceneFrame;
+use asyncdriver_protocol::SceneFrame;
 use std::fmt::Write;
 
 /// A pose of a path: position (m) and heading (rad, counter-clockwise), in the ego frame.
@@ -486,7 +487,8 @@ mod tests {
         let mut f = SceneFrame::boxed_zeroed();
         assert_eq!(frame_instruction(&f).to_text(), "stop. ");
         for k in 0..60 {
-            f.reference_path[k] = crate::RoutePoint { x: k as f32, ..crate::RoutePoint::ZERO };
+            f.reference_path[k] =
+                asyncdriver_protocol::RoutePoint { x: k as f32, ..asyncdriver_protocol::RoutePoint::ZERO };
         }
         f.reference_path_len = 60;
         let fine: Vec<Pose2> = (0..=600).map(|i| Pose2::new(0.1 * i as f64, 0.0, 0.0)).collect();
@@ -494,11 +496,11 @@ mod tests {
         // A left bend 10 m ahead reads "turn left" after going straight.
         for k in 10..60 {
             let phi = (k - 10) as f32 / 10.0;
-            f.reference_path[k] = crate::RoutePoint {
+            f.reference_path[k] = asyncdriver_protocol::RoutePoint {
                 x: 10.0 + 10.0 * phi.sin(),
                 y: 10.0 * (1.0 - phi.cos()),
                 heading: phi,
-                ..crate::RoutePoint::ZERO
+                ..asyncdriver_protocol::RoutePoint::ZERO
             };
         }
         let text = frame_instruction(&f).to_text();

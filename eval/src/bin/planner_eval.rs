@@ -5,11 +5,12 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail};
+use asyncdriver_eval::GameFormerPlanner;
 use asyncdriver_model::gameformer::GameFormerConfig;
 use asyncdriver_planner::network::{named_config, read_config};
 use asyncdriver_planner::pipeline::PlannerCounters;
 use asyncdriver_planner::validator::ValidationFailure;
-use asyncdriver_planner::{FramePlanner, GameFormerPlanner, PlannerConfig, PlanningNetwork, PostProcessMode};
+use asyncdriver_planner::{FramePlanner, PlannerConfig, PlanningNetwork, PostProcessMode};
 use asyncdriver_sim::eval::{self, CustomPlanner, EvalOptions, PlannerKind, ScenarioSet};
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::render::{self, RenderOptions};

@@ -12,7 +12,7 @@ use asyncdriver_sim::trajectory::Trajectory;
 
 use std::sync::{Arc, Mutex};
 
-use crate::pipeline::{FeatureInput, FramePlanner, PlannerCounters};
+use asyncdriver_planner::pipeline::{FeatureInput, FramePlanner, PlannerCounters};
 
 /// Where planners add their counters when dropped (an evaluation's totals).
 pub type CounterSink = Arc<Mutex<PlannerCounters>>;
@@ -85,9 +85,9 @@ impl Planner for GameFormerPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::network::PlanningNetwork;
-    use crate::pipeline::PlannerConfig;
     use asyncdriver_model::gameformer::GameFormerConfig;
+    use asyncdriver_planner::network::PlanningNetwork;
+    use asyncdriver_planner::pipeline::PlannerConfig;
     use asyncdriver_sim::eval::evaluate_planner;
     use asyncdriver_sim::scenario::ScenarioType;
     use asyncdriver_sim::simulation::SimulationConfig;

@@ -1,7 +1,7 @@
 //! Per-tick latency of the planner pipeline on closed-loop frames, beside PDM-Closed on the
 //! same ticks, all in one run. Prints one table (p50/p99 in ms).
 //!
-//! `cargo bench -p asyncdriver-planner --bench tick [-- --scenarios N --stride K
+//! `cargo bench -p asyncdriver-eval --bench tick [-- --scenarios N --stride K
 //! --weights planner-rt/weights/cpu-small/model.safetensors --configs trained,cpu_default]`
 //!
 //! PDM-Closed drives the ego (so the frames are those of a sensible closed loop); at every
@@ -123,15 +123,9 @@ fn arg(args: &[String], name: &str, default: usize) -> usize {
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
+/// The machine's CPU, cores and kernel-selecting flags, for the table's header.
 fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
+    asyncdriver_hostinfo::Host::detect().describe()
 }
 
 fn main() -> anyhow::Result<()> {
