@@ -66,6 +66,17 @@ struct Planner {
     log: PathBuf,
 }
 
+impl Drop for Planner {
+    /// A test that fails before its `stop` leaves no daemon behind (after `stop` the child has
+    /// exited and this is a no-op).
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 fn spawn_planner(dir: &Path, name: &str, prefix: &str, extra: &[&str]) -> Planner {
     let stats = dir.join(format!("{name}-stats.json"));
     let log = dir.join(format!("{name}.log"));
