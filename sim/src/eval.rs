@@ -1,6 +1,7 @@
 //! Batch evaluation: planners × scenarios in closed loop, in parallel, with sharding.
 
 use crate::history::SimulationHistory;
+use crate::import::real_splits::{self, RealEntry};
 use crate::metrics;
 use crate::observation::ObservationConfig;
 use crate::planner::Planner;
@@ -85,6 +86,20 @@ pub enum ScenarioSet {
     Split(Split),
     /// Every `.json`/`.bin` scenario file in a directory (sorted by name).
     Dir(PathBuf),
+    /// A named split of real recorded scenarios, imported on the fly
+    /// ([`crate::import::real_splits`]).
+    Real { name: String, entries: Vec<RealEntry> },
+}
+
+impl ScenarioSet {
+    /// Number of scenarios, where known without reading files (`None` for a directory).
+    pub fn known_len(&self) -> Option<usize> {
+        match self {
+            ScenarioSet::Split(s) => Some(s.scenarios.len()),
+            ScenarioSet::Real { entries, .. } => Some(entries.len()),
+            ScenarioSet::Dir(_) => None,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -93,6 +108,8 @@ pub enum EvalError {
     Read(#[from] ScenarioReadError),
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("importing a recorded scenario: {0}")]
+    Import(#[from] crate::import::ImportError),
     #[error("generating {ty} seed {seed}: {reason}")]
     Generate { ty: String, seed: u64, reason: String },
     #[error("shard {index}/{count} is invalid (need 0 <= index < count)")]
@@ -109,6 +126,7 @@ enum ScenarioRef {
     Generated { ty: crate::scenario::ScenarioType, seed: u64 },
     Instructed(crate::scenarios::splits::SplitEntry),
     File(PathBuf),
+    Imported(RealEntry),
 }
 
 impl ScenarioRef {
@@ -123,6 +141,7 @@ impl ScenarioRef {
                 .map(|i| i.instructed)
                 .map_err(|reason| EvalError::Generate { ty: e.scenario_type.name().to_string(), seed: e.seed, reason }),
             ScenarioRef::File(p) => Ok(Scenario::read(p)?),
+            ScenarioRef::Imported(e) => Ok(e.load()?),
         }
     }
 }
@@ -146,6 +165,7 @@ fn scenario_refs(set: &ScenarioSet) -> Result<Vec<ScenarioRef>, EvalError> {
             files.sort();
             Ok(files.into_iter().map(ScenarioRef::File).collect())
         }
+        ScenarioSet::Real { entries, .. } => Ok(entries.iter().cloned().map(ScenarioRef::Imported).collect()),
     }
 }
 
@@ -270,11 +290,17 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     Ok((i, n))
 }
 
-/// Resolves `--split`: a split name known to the repository, or a directory of scenario files.
+/// Resolves `--split`: a split name known to the repository, a real split (`real-ngsim`,
+/// `real-womd`, `real-nuscenes`, `real-av2`, `real-all`, under `$ASYNCDRIVER_DATA`), or a
+/// directory of scenario files.
 pub fn resolve_set(spec: &str) -> Result<ScenarioSet, String> {
     let p = Path::new(spec);
     if p.is_dir() {
         return Ok(ScenarioSet::Dir(p.to_path_buf()));
+    }
+    if real_splits::REAL_SPLITS.contains(&spec) {
+        let entries = real_splits::resolve(spec).map_err(|e| e.to_string())?;
+        return Ok(ScenarioSet::Real { name: spec.to_string(), entries });
     }
     scenarios::splits::load_split(spec).map(ScenarioSet::Split).map_err(|e| e.to_string())
 }

@@ -61,8 +61,17 @@ enum ImportSource {
     Waymo,
     /// Argoverse 2 forecasting parquet, sensor-log directory, or a directory of either.
     Av2,
-    /// CommonRoad XML file or a directory of them.
+    /// CommonRoad XML file (or `.xml.gz`) or a directory of them.
     Commonroad,
+    /// Waymo Open Motion scene in the GPUDrive / Nocturne JSON layout (or `.json.gz`), or a
+    /// directory of them.
+    Gpudrive,
+    /// ScenarioNet / MetaDrive scenario pickle (or `.pkl.gz`), or a directory of them; read
+    /// without executing anything.
+    Scenarionet,
+    /// The source the file name suggests (`.tfrecord`, `.json`, `.pkl`, `.xml`, optionally
+    /// `.gz`; a directory is read as Argoverse 2).
+    Auto,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -137,6 +146,10 @@ fn run_import(args: ImportArgs) -> Result<()> {
         ImportSource::Waymo => import::Source::Waymo,
         ImportSource::Av2 => import::Source::Argoverse2,
         ImportSource::Commonroad => import::Source::CommonRoad,
+        ImportSource::Gpudrive => import::Source::GpuDrive,
+        ImportSource::Scenarionet => import::Source::ScenarioNet,
+        ImportSource::Auto => import::Source::guess(&args.path)
+            .with_context(|| format!("cannot tell the source of {} from its name", args.path.display()))?,
     };
     let ext = args.format.extension();
     let scenarios = import::import(source, &args.path)?;

@@ -112,11 +112,31 @@ impl fmt::Display for ScenarioType {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScenarioSource {
-    Generated { seed: u64 },
-    Waymo { file: String },
-    Argoverse2 { file: String },
-    CommonRoad { file: String },
-    Other { description: String },
+    Generated {
+        seed: u64,
+    },
+    Waymo {
+        file: String,
+    },
+    Argoverse2 {
+        file: String,
+    },
+    CommonRoad {
+        file: String,
+    },
+    Other {
+        description: String,
+    },
+    // Appended after `Other` so that bincode's variant indices of older files stay valid.
+    /// A Waymo Open Motion scene in the GPUDrive / Nocturne JSON layout.
+    GpuDrive {
+        file: String,
+    },
+    /// A ScenarioNet / MetaDrive scenario description; `dataset` as its metadata names it.
+    ScenarioNet {
+        file: String,
+        dataset: String,
+    },
 }
 
 /// One agent's recorded track.

@@ -253,6 +253,20 @@ fn split_scenarios(spec: &str, per_type: usize, instructed_dir: &Path) -> Result
             }
             Ok(out)
         }
+        ScenarioSet::Real { name, entries } => {
+            // Recorded scenarios are imported once and handed to the bridge as files.
+            let take = if per_type > 0 { per_type * 14 } else { entries.len() };
+            let dir = instructed_dir.join(&name);
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let mut out = Vec::new();
+            for e in entries.iter().take(take) {
+                let sc = e.load().with_context(|| format!("importing {}", e.path.display()))?;
+                let path = dir.join(format!("{}.bin", sc.name));
+                sc.write(&path)?;
+                out.push(path_arg(&path));
+            }
+            Ok(out)
+        }
         ScenarioSet::Dir(dir) => {
             let mut files: Vec<String> = std::fs::read_dir(&dir)
                 .with_context(|| format!("reading {}", dir.display()))?

@@ -11,7 +11,7 @@ use asyncdriver_planner::network::{named_config, read_config};
 use asyncdriver_planner::pipeline::PlannerCounters;
 use asyncdriver_planner::validator::ValidationFailure;
 use asyncdriver_planner::{FramePlanner, PlannerConfig, PlanningNetwork, PostProcessMode};
-use asyncdriver_sim::eval::{self, CustomPlanner, EvalOptions, PlannerKind, ScenarioSet};
+use asyncdriver_sim::eval::{self, CustomPlanner, EvalOptions, PlannerKind};
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::render::{self, RenderOptions};
 use asyncdriver_sim::report::EvaluationReport;
@@ -207,10 +207,7 @@ fn main() -> Result<()> {
     }
     let set = eval::resolve_set(&args.split).map_err(anyhow::Error::msg)?;
     let label = Path::new(&args.split).file_stem().and_then(|s| s.to_str()).unwrap_or(&args.split).to_string();
-    let count = match &set {
-        ScenarioSet::Split(s) => s.scenarios.len(),
-        ScenarioSet::Dir(_) => 0,
-    };
+    let count = set.known_len().unwrap_or(0);
     let opts = EvalOptions {
         planners: args.baselines.clone(),
         jobs: args.jobs,

@@ -66,10 +66,7 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
         simulation: SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() },
         progress: !args.quiet,
     };
-    let count = match &set {
-        ScenarioSet::Split(s) => s.scenarios.len(),
-        ScenarioSet::Dir(_) => 0,
-    };
+    let count = set.known_len().unwrap_or(0);
     eprintln!(
         "evaluating {} on {label} ({} scenarios in the split, shard {}/{}, {} jobs, {} agents)",
         args.planner.iter().map(|p| p.name()).collect::<Vec<_>>().join(", "),

@@ -33,29 +33,17 @@ use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, Traf
 use crate::state::{AgentKind, AgentState, SignalState};
 use roxmltree::{Document, Node};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Traffic-sign ids that mean "maximum speed" (USA, Germany and CommonRoad's generic id).
 const MAX_SPEED_SIGNS: [&str; 3] = ["R2-1", "274", "MAX_SPEED"];
 /// Depth of a stop-line polygon along the lane (m).
 const STOP_LINE_DEPTH: f64 = 1.0;
 
-/// Imports a CommonRoad XML file, or every `.xml` file of a directory.
+/// Imports a CommonRoad XML file (plain or gzip), or every `.xml` / `.xml.gz` file of a directory.
 pub fn import_commonroad(path: impl AsRef<Path>) -> Result<Vec<Scenario>, ImportError> {
-    let path = path.as_ref();
-    if path.is_dir() {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| ImportError::io(path, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|e| e == "xml"))
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            return Err(ImportError::Missing { path: path.to_path_buf(), what: "CommonRoad .xml file".into() });
-        }
-        return files.iter().map(|f| import_file(f)).collect();
-    }
-    Ok(vec![import_file(path)?])
+    let files = super::files_with_extension(path.as_ref(), ".xml", "CommonRoad .xml or .xml.gz file")?;
+    files.iter().map(|f| import_file(f)).collect()
 }
 
 fn child<'a, 'i>(n: Node<'a, 'i>, name: &str) -> Option<Node<'a, 'i>> {

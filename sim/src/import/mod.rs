@@ -1,4 +1,5 @@
-//! Real recorded scenarios in: Waymo Open Motion, Argoverse 2 and CommonRoad → [`Scenario`].
+//! Real recorded scenarios in: Waymo Open Motion (TFRecord, GPUDrive / Nocturne JSON), ScenarioNet
+//! / MetaDrive pickles (nuScenes, Waymo), Argoverse 2 and CommonRoad → [`Scenario`].
 //!
 //! Every importer produces scenarios that run closed loop like generated ones: a lane graph that
 //! passes [`Map::validate`], the expert ego at the rear axle, agent tracks, light states per
@@ -6,6 +7,9 @@
 //! and listed in [`Scenario::notes`], together with the metrics the source cannot support.
 //!
 //! Shared conventions (each importer's module doc adds its own):
+//! - **Compression.** Every file is read through [`read_file`], which inflates gzip streams
+//!   (recognised by their magic bytes, whatever the file is called); a corrupt stream is an
+//!   [`ImportError::Gzip`] naming the file.
 //! - **Timing.** Logs are sampled at 0.1 s. Iteration 0 is log step `t0_index`, chosen per
 //!   source (Waymo: its `current_time_index`, 10; others: 2 s of history, 20, or less for short
 //!   logs, see [`choose_timing`]). `num_iterations = steps − t0_index − 1`, so the last
@@ -30,11 +34,18 @@
 
 pub mod av2;
 pub mod commonroad;
+pub mod gpudrive;
+pub mod lane_inference;
+pub mod pickle;
+pub mod real_splits;
+pub mod scenarionet;
 pub mod tfrecord;
 pub mod waymo;
 
 pub use av2::import_av2;
 pub use commonroad::import_commonroad;
+pub use gpudrive::import_gpudrive;
+pub use scenarionet::import_scenarionet;
 pub use waymo::import_waymo;
 
 use crate::geometry::{Polyline, Pose, unwrap_angles, wrap_angle};
@@ -54,6 +65,8 @@ pub const DEFAULT_LANE_WIDTH: f64 = 3.7;
 pub const DEFAULT_SPEED_LIMIT: f64 = 35.0 * MPH_TO_MPS;
 /// Metres per second in one mile per hour.
 pub const MPH_TO_MPS: f64 = 0.447_04;
+/// Largest inflated size of a gzip-compressed file (bytes); guards against decompression bombs.
+pub const MAX_INFLATED_BYTES: u64 = 1 << 30;
 /// Largest log length an importer accepts (steps); guards allocations against corrupt indices.
 pub const MAX_LOG_STEPS: usize = 100_000;
 /// Shortest log that still gives one iteration with a step ahead.
@@ -76,6 +89,10 @@ const MAX_STEERING: f64 = std::f64::consts::FRAC_PI_3;
 pub enum ImportError {
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: corrupt gzip stream: {source}")]
+    Gzip { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a readable pickle: {source}")]
+    Pickle { path: PathBuf, source: pickle::PickleError },
     #[error("{path}: malformed TFRecord: {source}")]
     TfRecord { path: PathBuf, source: tfrecord::TfRecordError },
     #[error("{path}: record {record} is not a Waymo Scenario protobuf: {source}")]
@@ -112,6 +129,33 @@ pub enum Source {
     Waymo,
     Argoverse2,
     CommonRoad,
+    /// Waymo Open Motion scenes in the GPUDrive / Nocturne JSON layout.
+    GpuDrive,
+    /// ScenarioNet / MetaDrive scenario-description pickles.
+    ScenarioNet,
+}
+
+impl Source {
+    /// The source a file's name suggests (`.tfrecord`, `.json`, `.pkl`, `.xml`, each optionally
+    /// `.gz`), or an AV2 scenario directory.
+    pub fn guess(path: &Path) -> Option<Source> {
+        if path.is_dir() {
+            return Some(Source::Argoverse2);
+        }
+        let name = path.file_name()?.to_str()?.to_ascii_lowercase();
+        let name = name.strip_suffix(".gz").unwrap_or(&name);
+        if name.ends_with(".xml") {
+            Some(Source::CommonRoad)
+        } else if name.ends_with(".pkl") {
+            Some(Source::ScenarioNet)
+        } else if name.ends_with(".json") {
+            Some(Source::GpuDrive)
+        } else if name.contains(".tfrecord") {
+            Some(Source::Waymo)
+        } else {
+            None
+        }
+    }
 }
 
 /// Imports every scenario a path holds, from the given source.
@@ -120,6 +164,8 @@ pub fn import(source: Source, path: &Path) -> Result<Vec<Scenario>, ImportError>
         Source::Waymo => import_waymo(path),
         Source::Argoverse2 => import_av2(path),
         Source::CommonRoad => import_commonroad(path),
+        Source::GpuDrive => import_gpudrive(path),
+        Source::ScenarioNet => import_scenarionet(path),
     }
 }
 
@@ -168,9 +214,47 @@ pub(crate) fn file_safe(name: &str) -> String {
     name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
 
-/// Reads a whole file, naming it in the error.
+/// Reads a whole file, naming it in the error; a gzip stream (magic `1f 8b`) is inflated, at
+/// most [`MAX_INFLATED_BYTES`].
 pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, ImportError> {
-    std::fs::read(path).map_err(|e| ImportError::io(path, e))
+    use std::io::Read;
+    let bytes = std::fs::read(path).map_err(|e| ImportError::io(path, e))?;
+    if !bytes.starts_with(&[0x1f, 0x8b]) {
+        return Ok(bytes);
+    }
+    let _span = tracing::debug_span!("gunzip", path = %path.display(), compressed = bytes.len()).entered();
+    let mut out = Vec::with_capacity(bytes.len() * 4);
+    let mut decoder = flate2::read::MultiGzDecoder::new(&bytes[..]).take(MAX_INFLATED_BYTES + 1);
+    decoder.read_to_end(&mut out).map_err(|source| ImportError::Gzip { path: path.to_path_buf(), source })?;
+    if out.len() as u64 > MAX_INFLATED_BYTES {
+        return Err(ImportError::invalid(path, format!("inflates to more than {MAX_INFLATED_BYTES} bytes")));
+    }
+    Ok(out)
+}
+
+/// Whether a file name ends in `ext` or `ext.gz` (`ext` with its dot, lower case).
+pub(crate) fn has_extension(path: &Path, ext: &str) -> bool {
+    let Some(name) = path.file_name().and_then(|n| n.to_str()) else { return false };
+    let name = name.to_ascii_lowercase();
+    name.ends_with(ext) || name.strip_suffix(".gz").is_some_and(|n| n.ends_with(ext))
+}
+
+/// Files of a directory whose names end in `ext` (or `ext.gz`), sorted; a file path is returned
+/// as it is.
+pub(crate) fn files_with_extension(path: &Path, ext: &str, what: &str) -> Result<Vec<PathBuf>, ImportError> {
+    if !path.is_dir() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(|e| ImportError::io(path, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && has_extension(p, ext))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(ImportError::Missing { path: path.to_path_buf(), what: what.into() });
+    }
+    Ok(files)
 }
 
 /// `(t0_index, num_iterations)` for a log of `steps` steps: `t0_index` is `preferred_t0`, or
@@ -802,7 +886,14 @@ pub(crate) fn finish_scenario(path: &Path, mut sc: Scenario) -> Result<Scenario,
     let mut notes = Vec::new();
     sc.route_roadblocks = derive_route(&sc.map, &sc.ego, sc.t0_index, &mut notes);
     if sc.route_roadblocks.is_empty() {
-        return Err(ImportError::invalid(path, "the expert's logged path lies on no lane: no route can be derived"));
+        let travelled: f64 = sc.ego.windows(2).map(|w| w[0].rear_axle.distance_to(&w[1].rear_axle)).sum();
+        return Err(ImportError::invalid(
+            path,
+            format!(
+                "the expert's logged path ({travelled:.1} m travelled) lies on no lane of matching direction: no \
+                 route can be derived"
+            ),
+        ));
     }
     sc.notes.extend(notes);
     sc.validate().map_err(|reason| ImportError::Inconsistent { path: path.to_path_buf(), reason })?;

@@ -28,7 +28,7 @@ use super::{
     choose_timing, ego_states, file_safe, fill_nearest, finish_scenario, read_file, rear_axle_from_center, tfrecord,
     timing_notes,
 };
-use crate::geometry::{Polyline, Pose};
+use crate::geometry::{Polyline, Pose, distance};
 use crate::map::{Crosswalk, LaneId, StopLine};
 use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, TrafficLightTrack};
 use crate::state::{AgentKind, AgentState, SignalState};
@@ -242,7 +242,7 @@ fn points(ps: &[MapPoint]) -> Vec<[f64; 2]> {
     ps.iter().map(point).collect()
 }
 
-fn signal_state(state: i32) -> SignalState {
+pub(crate) fn signal_state(state: i32) -> SignalState {
     match state {
         // ARROW_STOP, STOP, FLASHING_STOP
         1 | 4 | 7 => SignalState::Red,
@@ -286,7 +286,8 @@ fn dedup_with_index(pts: &[[f64; 2]]) -> (Vec<[f64; 2]>, Vec<usize>) {
     (out, idx)
 }
 
-/// Boundary points of one side of a lane, one per centerline point. Returns the points and
+/// Boundary points of one side of a lane, one per centerline point: the nearest qualifying
+/// point of the road lines/edges that the lane's boundary segments name for it. Returns the points and
 /// how many of them fell back to the default offset.
 fn lane_side(
     center: &[[f64; 2]],
@@ -317,14 +318,17 @@ fn lane_side(
                     let proj = line.project(p);
                     line.point_at(proj.s)
                 })
-                .find(|q| {
+                .filter(|q| {
                     let dx = q[0] - p[0];
                     let dy = q[1] - p[1];
                     // Signed lateral offset: positive to the left of the direction of travel.
                     let lateral = c * dy - s * dx;
                     let dist = dx.hypot(dy);
                     dist <= MAX_BOUNDARY_DISTANCE && lateral * side > 0.0
-                });
+                })
+                // Several lines may qualify (inferred candidates list every line nearby): the
+                // nearest one bounds the lane.
+                .min_by(|a, b| distance(*a, p).total_cmp(&distance(*b, p)));
             match projected {
                 Some(q) => q,
                 None => {
@@ -349,7 +353,7 @@ fn longest_neighbor(list: &[LaneNeighbor], index_of: &HashMap<i64, usize>) -> Op
         .map(|(idx, _)| idx)
 }
 
-fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, ImportError> {
+pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result<Scenario, ImportError> {
     let _span = tracing::info_span!("waymo_convert", record).entered();
     let invalid = |reason: String| ImportError::invalid(path, format!("record {record}: {reason}"));
     let mut notes: Vec<String> = Vec::new();
