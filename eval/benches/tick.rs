@@ -1,8 +1,11 @@
 //! Per-tick latency of the planner pipeline on closed-loop frames, beside PDM-Closed on the
 //! same ticks, all in one run. Prints one table (p50/p99 in ms).
 //!
-//! `cargo bench -p asyncdriver-eval --bench tick [-- --scenarios N --stride K
+//! `cargo bench -p asyncdriver-eval --bench tick [-- --scenarios N --real M --stride K
 //! --weights planner-rt/weights/cpu-small/model.safetensors --configs trained,cpu_default]`
+//!
+//! Rows come twice: on `N` generated scenarios and on `M` recorded ones from the real splits
+//! (one per source in turn; `--real 0` skips them, and they are skipped without data).
 //!
 //! PDM-Closed drives the ego (so the frames are those of a sensible closed loop); at every
 //! `stride`-th tick the probe also builds the `SceneFrame` and runs, for each variant
@@ -25,7 +28,7 @@ use asyncdriver_protocol::dims::FEATURE_DIM;
 use asyncdriver_sim::observation::{ObservationBuilder, ObservationConfig};
 use asyncdriver_sim::planner::{Planner, PlannerError, PlannerInitialization, PlannerInput};
 use asyncdriver_sim::planners::pdm_closed::PdmClosedPlanner;
-use asyncdriver_sim::scenario::ScenarioType;
+use asyncdriver_sim::scenario::{Scenario, ScenarioType};
 use asyncdriver_sim::simulation::{self, SimulationConfig};
 use asyncdriver_sim::trajectory::Trajectory;
 use rand::{Rng, SeedableRng};
@@ -128,6 +131,56 @@ fn cpu_model() -> String {
     asyncdriver_hostinfo::Host::detect().describe()
 }
 
+/// `n` recorded scenarios from the real splits, taken in turn from each source so that dense
+/// WOMD / nuScenes maps sit beside NGSIM highways.
+fn real_scenarios(n: usize) -> Vec<Arc<Scenario>> {
+    let Ok(all) = asyncdriver_sim::import::real_splits::resolve("real-all") else { return vec![] };
+    let mut by_source: Vec<Vec<&asyncdriver_sim::import::real_splits::RealEntry>> = Vec::new();
+    for e in &all {
+        match by_source.iter_mut().find(|g| g[0].source == e.source) {
+            Some(g) => g.push(e),
+            None => by_source.push(vec![e]),
+        }
+    }
+    let mut out = Vec::new();
+    let mut round = 0;
+    while out.len() < n && by_source.iter().any(|g| g.len() > round) {
+        for g in &by_source {
+            if out.len() >= n {
+                break;
+            }
+            if let Some(sc) = g.get(round).and_then(|e| e.load().ok()) {
+                out.push(Arc::new(sc));
+            }
+        }
+        round += 1;
+    }
+    out
+}
+
+fn print_table(probe: &Probe) {
+    println!(
+        "{:<22} | {:^15} | {:^15} | {:^15} | {:^15} | {:^15}",
+        "ms (p50 p99)", "scene→inputs", "encode", "decode+head", "post-process", "total"
+    );
+    println!("{}", "-".repeat(112));
+    let blank = format!("{:>15}", "");
+    for v in &probe.variants {
+        println!(
+            "{:<22} | {} | {} | {} | {} | {}",
+            v.name,
+            cell(&v.inputs_ms),
+            cell(&v.encode_ms),
+            cell(&v.decode_ms),
+            cell(&v.post_ms),
+            cell(&v.total_ms)
+        );
+    }
+    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "SceneFrame build", cell(&probe.scene_ms));
+    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "PDM-Closed (baseline)", cell(&probe.pdm_ms));
+    println!("network errors {}", probe.errors);
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let scenarios = arg(&args, "--scenarios", 2);
@@ -153,31 +206,33 @@ fn main() -> anyhow::Result<()> {
         let keep: Vec<&str> = only.split(',').collect();
         networks.retain(|(name, _)| keep.contains(&name.as_str()));
     }
-    let mut variants = Vec::new();
-    for (cfg_name, network) in networks {
-        for with_feature in [false, true] {
-            variants.push(Variant {
-                name: format!("{cfg_name}{}", if with_feature { " + feature" } else { "" }),
-                network: network.clone(),
-                feature: with_feature.then(|| feature.clone()),
-                post: PostProcessor::default(),
-                validator: TrajectoryValidator::default(),
-                inputs_ms: Vec::new(),
-                encode_ms: Vec::new(),
-                decode_ms: Vec::new(),
-                post_ms: Vec::new(),
-                total_ms: Vec::new(),
-            });
+    let new_probe = || {
+        let mut variants = Vec::new();
+        for (cfg_name, network) in &networks {
+            for with_feature in [false, true] {
+                variants.push(Variant {
+                    name: format!("{cfg_name}{}", if with_feature { " + feature" } else { "" }),
+                    network: network.clone(),
+                    feature: with_feature.then(|| feature.clone()),
+                    post: PostProcessor::default(),
+                    validator: TrajectoryValidator::default(),
+                    inputs_ms: Vec::new(),
+                    encode_ms: Vec::new(),
+                    decode_ms: Vec::new(),
+                    post_ms: Vec::new(),
+                    total_ms: Vec::new(),
+                });
+            }
         }
-    }
-    let mut probe = Probe {
-        pdm: PdmClosedPlanner::default(),
-        variants,
-        stride,
-        frame: SceneFrame::boxed_zeroed(),
-        scene_ms: Vec::new(),
-        pdm_ms: Vec::new(),
-        errors: 0,
+        Probe {
+            pdm: PdmClosedPlanner::default(),
+            variants,
+            stride,
+            frame: SceneFrame::boxed_zeroed(),
+            scene_ms: Vec::new(),
+            pdm_ms: Vec::new(),
+            errors: 0,
+        }
     };
     let types = [
         ScenarioType::FollowingLaneWithLead,
@@ -185,19 +240,28 @@ fn main() -> anyhow::Result<()> {
         ScenarioType::NearMultipleVehicles,
         ScenarioType::StoppingWithLead,
     ];
-    let started = Instant::now();
-    for (i, ty) in types.iter().cycle().take(scenarios).enumerate() {
-        let scenario = Arc::new(asyncdriver_sim::scenarios::generate(*ty, 100 + i as u64)?);
-        simulation::run_scenario(&scenario, &mut probe, &SimulationConfig::default())?;
+    let mut groups: Vec<(String, Vec<Arc<Scenario>>)> = vec![(
+        format!("generated ({scenarios} scenarios)"),
+        types
+            .iter()
+            .cycle()
+            .take(scenarios)
+            .enumerate()
+            .map(|(i, ty)| asyncdriver_sim::scenarios::generate(*ty, 100 + i as u64).map(Arc::new))
+            .collect::<Result<_, _>>()?,
+    )];
+    let real = arg(&args, "--real", 4);
+    if real > 0 {
+        let picked = real_scenarios(real);
+        if picked.is_empty() {
+            println!("no recorded scenarios found (set ASYNCDRIVER_DATA): real-scene rows skipped");
+        } else {
+            let names: Vec<String> = picked.iter().map(|s| format!("{} ({} agents)", s.name, s.agents.len())).collect();
+            groups.push((format!("real ({})", names.join(", ")), picked));
+        }
     }
-    let wall = started.elapsed().as_secs_f64();
 
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "unset (all cores)".into());
-    println!(
-        "planner tick latency: {} ticks measured ({scenarios} scenarios, every {stride}th tick, PDM-Closed driving), \
-         wall {wall:.1} s",
-        probe.scene_ms.len()
-    );
     println!(
         "hardware: {}, {} cores visible; RAYON_NUM_THREADS {threads}; weights: {}; f32 CPU; release={}",
         cpu_model(),
@@ -205,32 +269,25 @@ fn main() -> anyhow::Result<()> {
         weights.as_deref().map_or("fresh".to_string(), |w| format!("`trained` = {w}, others fresh")),
         !cfg!(debug_assertions)
     );
-    println!(
-        "{:<22} | {:^15} | {:^15} | {:^15} | {:^15} | {:^15}",
-        "ms (p50 p99)", "scene→inputs", "encode", "decode+head", "post-process", "total"
-    );
-    println!("{}", "-".repeat(112));
-    let blank = format!("{:>15}", "");
-    for v in &probe.variants {
+    for (label, group) in groups {
+        let mut probe = new_probe();
+        let started = Instant::now();
+        for scenario in &group {
+            simulation::run_scenario(scenario, &mut probe, &SimulationConfig::default())?;
+        }
+        let wall = started.elapsed().as_secs_f64();
         println!(
-            "{:<22} | {} | {} | {} | {} | {}",
-            v.name,
-            cell(&v.inputs_ms),
-            cell(&v.encode_ms),
-            cell(&v.decode_ms),
-            cell(&v.post_ms),
-            cell(&v.total_ms)
+            "\nplanner tick latency on {label}: {} ticks measured (every {stride}th tick, PDM-Closed driving), wall {wall:.1} s",
+            probe.scene_ms.len()
         );
+        print_table(&probe);
     }
-    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "SceneFrame build", cell(&probe.scene_ms));
-    println!("{:<22} | {blank} | {blank} | {blank} | {blank} | {}", "PDM-Closed (baseline)", cell(&probe.pdm_ms));
     println!(
         "knobs: post-process defaults (QP on a {:.1} s grid, ≤ {} variables, up to {} solves per tick), validator \
-         defaults; network errors {}",
+         defaults",
         0.1 * PostProcessor::default().config.qp_substeps as f64,
         asyncdriver_planner::postprocess::QP_MAX_VARIABLES / PostProcessor::default().config.qp_substeps.max(1) + 1,
         PostProcessor::default().config.iterations,
-        probe.errors
     );
     Ok(())
 }

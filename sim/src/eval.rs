@@ -239,10 +239,22 @@ pub fn evaluate_set_with(
         ProgressBar::hidden()
     };
     let started = Instant::now();
+    let skipped = std::sync::atomic::AtomicUsize::new(0);
     let results: Result<Vec<Vec<ScenarioResult>>, EvalError> = pool.install(|| {
         refs.par_iter()
             .map(|r| {
-                let scenario = Arc::new(r.load()?);
+                let scenario = match r.load() {
+                    Ok(s) => Arc::new(s),
+                    // A recording that cannot be used (e.g. an ego parked off the lanes) is
+                    // skipped and counted, not fatal to the whole split.
+                    Err(EvalError::Import(e)) => {
+                        tracing::warn!(error = %e, "recorded scenario skipped");
+                        skipped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        bar.inc((opts.planners.len() + custom.len()) as u64);
+                        return Ok(vec![]);
+                    }
+                    Err(e) => return Err(e),
+                };
                 let mut out = Vec::with_capacity(opts.planners.len() + custom.len());
                 for &kind in &opts.planners {
                     let (res, _) = evaluate_one(&scenario, kind, &opts.simulation)?;
@@ -261,7 +273,11 @@ pub fn evaluate_set_with(
             .collect()
     });
     bar.finish_and_clear();
-    tracing::info!(elapsed_s = started.elapsed().as_secs_f64(), "evaluation finished");
+    let skipped = skipped.into_inner();
+    if skipped > 0 {
+        eprintln!("{skipped} recorded scenario(s) could not be imported and were skipped (see the warnings)");
+    }
+    tracing::info!(elapsed_s = started.elapsed().as_secs_f64(), skipped, "evaluation finished");
     let mut flat: Vec<ScenarioResult> = results?.into_iter().flatten().collect();
     flat.sort_by(|a, b| (a.planner.as_str(), a.scenario.as_str()).cmp(&(b.planner.as_str(), b.scenario.as_str())));
     Ok(flat)

@@ -231,6 +231,11 @@ pub enum ScenarioWriteError {
 
 impl Scenario {
     /// Number of log steps.
+    /// Whether the scenario is a recording (imported), not generated or hand-built.
+    pub fn is_recorded(&self) -> bool {
+        !matches!(self.source, ScenarioSource::Generated { .. } | ScenarioSource::Other { .. })
+    }
+
     pub fn log_len(&self) -> usize {
         self.ego.len()
     }

@@ -111,10 +111,64 @@ pub struct IdmAgentsConfig {
     /// speeds they were logged at. A path that ends at a red light still ends there.
     #[serde(default = "open_map_edges_default")]
     pub open_map_edges: bool,
+    /// On recorded scenarios, an agent's IDM target speed is at least this quantile of its own
+    /// logged speeds (`None`: the speed limit alone, as in nuPlan). nuPlan's logs are its own
+    /// city drives, where traffic keeps near the mapped limits; imported recordings often have
+    /// no limits (a 35 mph default) or traffic above them (NGSIM's US-101), and agents held to
+    /// the limit fell behind their logs, so the replayed expert ran into them from behind.
+    /// Generated scenarios keep nuPlan's rule.
+    #[serde(default = "logged_speed_quantile_default")]
+    pub logged_speed_quantile: Option<f64>,
+    /// On recorded scenarios, an agent's IDM time headway is at most the one it keeps to its
+    /// leader at iteration 0 in the log (not below this many seconds; `None`: nuPlan's 1.5 s
+    /// for all). Recorded drivers in dense traffic keep about 1 s; agents that opened their
+    /// gaps to 1.5 s sent braking waves back into the replayed expert, which ran into them.
+    #[serde(default = "logged_headway_min_default")]
+    pub logged_headway_min: Option<f64>,
 }
+
+fn logged_headway_min_default() -> Option<f64> {
+    Some(0.5)
+}
+
+/// The time headway a vehicle keeps at one logged step: the gap to the nearest vehicle ahead of
+/// it in its lane (centre within 1.5 m laterally), less the jam distance, over its speed.
+/// `None` when it has no leader within 60 m or moves under 2 m/s.
+fn logged_headway(me: &TrackedObject, others: &[TrackedObject], jam: f64) -> Option<f64> {
+    let v = me.state.velocity[0].hypot(me.state.velocity[1]);
+    if v < 2.0 {
+        return None;
+    }
+    let gap = others
+        .iter()
+        .filter(|o| o.id != me.id || o.kind != me.kind)
+        .filter_map(|o| {
+            let local = me.state.center.point_to_local(o.state.center.point());
+            (local[0] > 0.0 && local[1].abs() < 1.5).then(|| local[0] - 0.5 * (me.length + o.length))
+        })
+        .filter(|g| *g < 60.0)
+        .min_by(f64::total_cmp)?;
+    Some(((gap - jam) / v).max(0.0))
+}
+
 
 fn open_map_edges_default() -> bool {
     true
+}
+
+fn logged_speed_quantile_default() -> Option<f64> {
+    Some(0.9)
+}
+
+/// The `q` quantile of a track's logged speeds, `None` without states.
+fn logged_speed(track: &crate::scenario::AgentTrack, q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = track.states.iter().flatten().map(|s| s.velocity[0].hypot(s.velocity[1])).filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let k = ((v.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    Some(v[k])
 }
 
 impl Default for IdmAgentsConfig {
@@ -126,6 +180,8 @@ impl Default for IdmAgentsConfig {
             max_route_len: 5,
             follow_logged_lanes: true,
             open_map_edges: true,
+            logged_speed_quantile: logged_speed_quantile_default(),
+            logged_headway_min: logged_headway_min_default(),
         }
     }
 }
@@ -225,6 +281,8 @@ pub struct IdmAgent {
     planned: VecDeque<LaneId>,
     /// Its entry in the occupancy map: the snapped box at spawn, then the projected footprint.
     occupancy: Shape,
+    /// Lowest target speed (m/s): the logged-speed floor of recorded scenarios, else 0.
+    speed_floor: f64,
 }
 
 impl IdmAgent {
@@ -360,6 +418,18 @@ impl IdmAgents {
         let mut taken: Vec<Shape> = open_loop.iter().map(|o| Shape::from_box(&o.footprint())).collect();
         taken.push(Shape::from_box(&ego.footprint(vehicle)));
         let mut agents = Vec::new();
+        // Every vehicle at iteration 0 as logged, the expert ego included (id u32::MAX).
+        let mut logged_vehicles: Vec<TrackedObject> =
+            scenario.agents.iter().filter(|a| a.kind == AgentKind::Vehicle).filter_map(|a| a.object_at(t0)).collect();
+        let ego_center = ego.center(vehicle);
+        let (es, ec) = ego.rear_axle.heading.sin_cos();
+        logged_vehicles.push(TrackedObject {
+            id: u32::MAX,
+            kind: AgentKind::Vehicle,
+            state: AgentState { center: ego_center, velocity: [ego.velocity[0] * ec, ego.velocity[0] * es] },
+            length: vehicle.length,
+            width: vehicle.width,
+        });
         for track in scenario.agents.iter().filter(|a| a.kind == AgentKind::Vehicle) {
             let Some(obj) = track.object_at(t0) else { continue };
             let Some((lane, s)) = starting_lane(map, &obj.state.center) else { continue };
@@ -376,8 +446,17 @@ impl IdmAgents {
             } else {
                 VecDeque::new()
             };
-            let idm =
-                IdmParams { target_velocity: map.lane(lane).speed_limit.unwrap_or(cfg.idm.target_velocity), ..cfg.idm };
+            let speed_floor = match cfg.logged_speed_quantile {
+                Some(q) if scenario.is_recorded() => logged_speed(track, q).unwrap_or(0.0),
+                _ => 0.0,
+            };
+            let limit = map.lane(lane).speed_limit.unwrap_or(cfg.idm.target_velocity);
+            let headway_time = match cfg.logged_headway_min {
+                Some(min) if scenario.is_recorded() => logged_headway(&obj, &logged_vehicles, cfg.idm.min_gap_to_lead_agent)
+                    .map_or(cfg.idm.headway_time, |h| h.clamp(min, cfg.idm.headway_time)),
+                _ => cfg.idm.headway_time,
+            };
+            let idm = IdmParams { target_velocity: limit.max(speed_floor), headway_time, ..cfg.idm };
             agents.push(IdmAgent {
                 id: track.id,
                 length: obj.length,
@@ -389,6 +468,7 @@ impl IdmAgents {
                 route: VecDeque::from([lane]),
                 planned,
                 occupancy: shape,
+                speed_floor,
             });
         }
         tracing::debug!(agents = agents.len(), "spawned IDM agents");
@@ -471,7 +551,7 @@ impl IdmAgents {
             if let Some(limit) = agent.route.back().and_then(|&l| map.lane(l).speed_limit)
                 && limit > 0.0
             {
-                agent.policy.params.target_velocity = limit;
+                agent.policy.params.target_velocity = limit.max(agent.speed_floor);
             }
             let (ds, v) = agent.policy.step(agent.velocity, &leader, dt);
             agent.progress += ds;
@@ -491,6 +571,39 @@ impl IdmAgents {
 pub(crate) mod tests {
     use super::*;
     use crate::map::{Lane, Roadblock, RoadblockKind, StopLine};
+
+    fn vehicle(id: u32, x: f64, y: f64, v: f64) -> TrackedObject {
+        TrackedObject {
+            id,
+            kind: AgentKind::Vehicle,
+            state: AgentState { center: Pose::new(x, y, 0.0), velocity: [v, 0.0] },
+            length: 4.0,
+            width: 2.0,
+        }
+    }
+
+    #[test]
+    fn logged_headway_reads_the_gap_to_the_leader_in_lane() {
+        let me = vehicle(1, 0.0, 0.0, 10.0);
+        // Leader 15 m ahead (centre to centre), 4 m boxes: gap 11 m, less 1 m jam, at 10 m/s.
+        let others = [vehicle(2, 15.0, 0.3, 10.0), vehicle(3, 8.0, 3.7, 10.0), vehicle(4, -10.0, 0.0, 10.0)];
+        let h = logged_headway(&me, &others, 1.0).unwrap();
+        assert!((h - 1.0).abs() < 1e-9, "{h}");
+        // No leader in its lane, or standing still: no headway.
+        assert!(logged_headway(&me, &others[1..], 1.0).is_none());
+        assert!(logged_headway(&vehicle(1, 0.0, 0.0, 0.5), &others, 1.0).is_none());
+    }
+
+    #[test]
+    fn logged_speed_quantile_of_a_track() {
+        let states: Vec<Option<AgentState>> = (0..11)
+            .map(|i| Some(AgentState { center: Pose::new(0.0, 0.0, 0.0), velocity: [i as f64, 0.0] }))
+            .chain([None])
+            .collect();
+        let track = crate::scenario::AgentTrack { id: 1, kind: AgentKind::Vehicle, length: 4.0, width: 2.0, states };
+        assert_eq!(logged_speed(&track, 0.9), Some(9.0));
+        assert_eq!(logged_speed(&track, 1.0), Some(10.0));
+    }
 
     #[test]
     fn idm_free_road_and_following() {
@@ -564,6 +677,7 @@ pub(crate) mod tests {
             route: VecDeque::from([0]),
             planned: VecDeque::new(),
             occupancy: Shape::from_box(&OrientedBox::new(pose, 4.5, 2.0)),
+            speed_floor: 0.0,
         }
     }
 
