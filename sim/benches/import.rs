@@ -16,9 +16,7 @@ fn env_usize(name: &str, default: usize) -> usize {
 /// Bytes of a file or directory tree (compressed size on disk).
 fn size_on_disk(path: &std::path::Path) -> u64 {
     if path.is_dir() {
-        std::fs::read_dir(path)
-            .map(|rd| rd.filter_map(|e| e.ok()).map(|e| size_on_disk(&e.path())).sum())
-            .unwrap_or(0)
+        std::fs::read_dir(path).map(|rd| rd.filter_map(|e| e.ok()).map(|e| size_on_disk(&e.path())).sum()).unwrap_or(0)
     } else {
         std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
     }

@@ -127,6 +127,13 @@ pub struct IdmAgentsConfig {
     pub logged_headway_min: Option<f64>,
 }
 
+impl IdmAgentsConfig {
+    /// The same settings with nuPlan's target speed and headway on recorded scenarios too.
+    pub fn nuplan_on_recordings(self) -> Self {
+        Self { logged_speed_quantile: None, logged_headway_min: None, ..self }
+    }
+}
+
 fn logged_headway_min_default() -> Option<f64> {
     Some(0.5)
 }
@@ -151,7 +158,6 @@ fn logged_headway(me: &TrackedObject, others: &[TrackedObject], jam: f64) -> Opt
     Some(((gap - jam) / v).max(0.0))
 }
 
-
 fn open_map_edges_default() -> bool {
     true
 }
@@ -162,7 +168,8 @@ fn logged_speed_quantile_default() -> Option<f64> {
 
 /// The `q` quantile of a track's logged speeds, `None` without states.
 fn logged_speed(track: &crate::scenario::AgentTrack, q: f64) -> Option<f64> {
-    let mut v: Vec<f64> = track.states.iter().flatten().map(|s| s.velocity[0].hypot(s.velocity[1])).filter(|v| v.is_finite()).collect();
+    let mut v: Vec<f64> =
+        track.states.iter().flatten().map(|s| s.velocity[0].hypot(s.velocity[1])).filter(|v| v.is_finite()).collect();
     if v.is_empty() {
         return None;
     }
@@ -452,8 +459,10 @@ impl IdmAgents {
             };
             let limit = map.lane(lane).speed_limit.unwrap_or(cfg.idm.target_velocity);
             let headway_time = match cfg.logged_headway_min {
-                Some(min) if scenario.is_recorded() => logged_headway(&obj, &logged_vehicles, cfg.idm.min_gap_to_lead_agent)
-                    .map_or(cfg.idm.headway_time, |h| h.clamp(min, cfg.idm.headway_time)),
+                Some(min) if scenario.is_recorded() => {
+                    logged_headway(&obj, &logged_vehicles, cfg.idm.min_gap_to_lead_agent)
+                        .map_or(cfg.idm.headway_time, |h| h.clamp(min, cfg.idm.headway_time))
+                }
                 _ => cfg.idm.headway_time,
             };
             let idm = IdmParams { target_velocity: limit.max(speed_floor), headway_time, ..cfg.idm };

@@ -44,6 +44,10 @@ pub struct EvalArgs {
     pub shard: (usize, usize),
     #[arg(long, value_enum, default_value = "reactive")]
     pub mode: Mode,
+    /// Reactive agents exactly as nuPlan's on recorded scenarios too: IDM target speed = the
+    /// speed limit, 1.5 s headway (by default agents there keep their logged speed and gap).
+    #[arg(long)]
+    pub nuplan_agents: bool,
     /// Directory for report.json and report.csv (default: out/eval-<split>[-shard-i-of-n]).
     #[arg(long)]
     pub out_dir: Option<PathBuf>,
@@ -63,7 +67,11 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
         planners: args.planner.clone(),
         jobs: args.jobs,
         shard: args.shard,
-        simulation: SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() },
+        simulation: SimulationConfig {
+            mode: args.mode.into(),
+            agents: agents_config(args.nuplan_agents),
+            ..SimulationConfig::default()
+        },
         progress: !args.quiet,
     };
     let count = set.known_len().unwrap_or(0);
@@ -113,6 +121,15 @@ pub struct RenderArgs {
     pub stride: usize,
     #[arg(long, value_enum, default_value = "reactive")]
     pub mode: Mode,
+    /// Reactive agents exactly as nuPlan's on recorded scenarios too: IDM target speed = the
+    /// speed limit, 1.5 s headway (by default agents there keep their logged speed and gap).
+    #[arg(long)]
+    pub nuplan_agents: bool,
+}
+
+fn agents_config(nuplan: bool) -> asyncdriver_sim::agents::idm::IdmAgentsConfig {
+    let default = asyncdriver_sim::agents::idm::IdmAgentsConfig::default();
+    if nuplan { default.nuplan_on_recordings() } else { default }
 }
 
 /// Reads a scenario file, or generates `TYPE:SEED` or the entry `SPLIT#INDEX` of a split
@@ -143,7 +160,11 @@ pub fn load_scenario(spec: &str) -> Result<Scenario> {
 
 pub fn run_render(args: RenderArgs) -> Result<()> {
     let scenario = Arc::new(load_scenario(&args.scenario)?);
-    let cfg = SimulationConfig { mode: args.mode.into(), ..SimulationConfig::default() };
+    let cfg = SimulationConfig {
+        mode: args.mode.into(),
+        agents: agents_config(args.nuplan_agents),
+        ..SimulationConfig::default()
+    };
     let (result, history) = eval::evaluate_one(&scenario, args.planner, &cfg)?;
     let compliance_label = result.compliance.as_ref().map(|c| match (c.complied, c.time_to_comply_s) {
         (true, Some(t)) => format!("VERDICT: COMPLIED IN {t:.1} S"),

@@ -363,6 +363,13 @@ mod tests {
         let rejected = corrupt_and_import(&path, &target, 0x5EED_0031, |p| import_gpudrive(p));
         // gzip's CRC-32 and length trailer catch every truncation and bit flip.
         assert_eq!(rejected, 20);
+        // The JSON parser and the converter on their own: the same corruptions of the inflated
+        // text. Every truncation is an error; a flipped bit may still be valid JSON.
+        let plain = dir.join("plain.json");
+        std::fs::write(&plain, super::super::read_file(&path).unwrap()).unwrap();
+        let target = dir.join("corrupt.json");
+        let rejected = corrupt_and_import(&plain, &target, 0x5EED_0032, |p| import_gpudrive(p));
+        assert!(rejected >= 8, "only {rejected} corrupted JSON copies were rejected");
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -15,13 +15,17 @@
 //!   whose centerline crosses another lane's centerline that it is not linked to (sharing no
 //!   end point, not a neighbour). Lanes inside junctions cross each other; lanes between
 //!   junctions do not.
-//! - **Boundaries**: every road line or road edge that comes within `boundary_search` of a
-//!   lane is offered as a candidate boundary for the whole lane; the Waymo conversion then
-//!   projects each centerline point onto the nearest candidate on the correct side, within
-//!   4 m, and offsets the centerline by half a default lane where none qualifies.
+//! - **Boundaries**: for each centerline point, the nearest road-line or road-edge segment on
+//!   each side within 4 m (found through a grid of `boundary_search`-metre cells) names the
+//!   boundary line there; runs of points with the same line become Waymo boundary segments, and
+//!   the Waymo conversion offsets the centerline by half a default lane where none qualifies.
 
 use super::waymo::{BoundarySegment, LaneNeighbor, MapFeature};
 use crate::geometry::{Polyline, distance, wrap_angle};
+
+/// Farthest a road line or edge may be from a lane point to bound it (m; as the Waymo
+/// conversion's limit).
+const BOUNDARY_DISTANCE: f64 = 4.0;
 
 /// Distances in metres, angles in radians.
 #[derive(Debug, Clone, Copy)]
@@ -60,7 +64,7 @@ impl InferenceReport {
         format!(
             "lane graph inferred from geometry ({} lanes): {} successor links (end within {} m of a start, headings \
              within {:.0} deg), {} neighbour links (offset {}-{} m, headings within {:.0} deg), {} intersection lanes \
-             (crossing an unlinked lane); {} lanes have road lines or edges within {} m as boundary candidates",
+             (crossing an unlinked lane); {} lanes have a road line or edge within 4 m beside them",
             self.lanes,
             self.successor_links,
             t.join_distance,
@@ -71,7 +75,6 @@ impl InferenceReport {
             t.neighbour_heading.to_degrees(),
             self.intersection_lanes,
             self.lanes_with_boundary_candidates,
-            t.boundary_search
         )
     }
 }
@@ -117,6 +120,97 @@ fn polylines_cross(a: &Polyline, b: &Polyline) -> bool {
         let sb = bbox(s);
         pb.windows(2).any(|t| near(sb, bbox(t), 0.0) && segments_cross(s[0], s[1], t[0], t[1]))
     })
+}
+
+/// A road-line segment: the line's feature id and the segment's end points.
+type LineSegment = (i64, [f64; 2], [f64; 2]);
+
+/// Road-line and road-edge segments bucketed in square cells, for nearest-boundary queries.
+struct SegmentGrid {
+    cell: f64,
+    buckets: std::collections::HashMap<(i64, i64), Vec<LineSegment>>,
+}
+
+impl SegmentGrid {
+    fn new(features: &[MapFeature], cell: f64) -> Self {
+        let mut buckets: std::collections::HashMap<(i64, i64), Vec<LineSegment>> = Default::default();
+        let key = |p: [f64; 2]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
+        for f in features {
+            let (Some(id), Some(pts)) = (f.id, line_points(f)) else { continue };
+            if !finite(&pts) {
+                continue;
+            }
+            for w in pts.windows(2) {
+                // A segment goes into every cell its bounding box touches.
+                let (k0, k1) = (
+                    key([w[0][0].min(w[1][0]), w[0][1].min(w[1][1])]),
+                    key([w[0][0].max(w[1][0]), w[0][1].max(w[1][1])]),
+                );
+                // Long segments span many cells; cap the loop (such segments are rare and straight).
+                if (k1.0 - k0.0).abs() > 64 || (k1.1 - k0.1).abs() > 64 {
+                    continue;
+                }
+                for i in k0.0..=k1.0 {
+                    for j in k0.1..=k1.1 {
+                        buckets.entry((i, j)).or_default().push((id, w[0], w[1]));
+                    }
+                }
+            }
+        }
+        Self { cell, buckets }
+    }
+
+    /// The nearest segment's line on side `side` (+1 left, −1 right of the direction of travel)
+    /// within the Waymo conversion's 4 m, for point `p` heading `h`.
+    fn nearest(&self, p: [f64; 2], h: f64, side: f64) -> Option<i64> {
+        let (ci, cj) = ((p[0] / self.cell).floor() as i64, (p[1] / self.cell).floor() as i64);
+        let (s, c) = h.sin_cos();
+        let mut best: Option<(i64, f64)> = None;
+        for i in ci - 1..=ci + 1 {
+            for j in cj - 1..=cj + 1 {
+                for &(id, a, b) in self.buckets.get(&(i, j)).into_iter().flatten() {
+                    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                    let len2 = dx * dx + dy * dy;
+                    let t = if len2 > 0.0 {
+                        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    };
+                    let q = [a[0] + t * dx, a[1] + t * dy];
+                    let (qx, qy) = (q[0] - p[0], q[1] - p[1]);
+                    let lateral = c * qy - s * qx;
+                    let d = qx.hypot(qy);
+                    if lateral * side > 0.0 && d <= BOUNDARY_DISTANCE && best.is_none_or(|(_, bd)| d < bd) {
+                        best = Some((id, d));
+                    }
+                }
+            }
+        }
+        best.map(|b| b.0)
+    }
+
+    /// Boundary segments of one side of a lane (indices into its source polyline): runs of
+    /// points whose nearest line on that side is the same.
+    fn boundary_segments(&self, points: &[[f64; 2]], side: f64) -> Vec<BoundarySegment> {
+        let n = points.len();
+        let mut out: Vec<BoundarySegment> = vec![];
+        for k in 0..n {
+            let (a, b) = (points[k.saturating_sub(1)], points[(k + 1).min(n - 1)]);
+            let h = (b[1] - a[1]).atan2(b[0] - a[0]);
+            let Some(id) = self.nearest(points[k], h, side) else { continue };
+            match out.last_mut() {
+                Some(seg) if seg.boundary_feature_id == Some(id) && seg.lane_end_index == Some(k as i32 - 1) => {
+                    seg.lane_end_index = Some(k as i32);
+                }
+                _ => out.push(BoundarySegment {
+                    lane_start_index: Some(k as i32),
+                    lane_end_index: Some(k as i32),
+                    boundary_feature_id: Some(id),
+                }),
+            }
+        }
+        out
+    }
 }
 
 struct LaneGeom {
@@ -245,14 +339,8 @@ pub fn infer_lane_graph(features: &mut [MapFeature]) -> InferenceReport {
     }
     report.intersection_lanes = crossing.iter().filter(|&&c| c).count();
 
-    // Boundary candidates.
-    let lines: Vec<(i64, [f64; 4])> = features
-        .iter()
-        .filter_map(|f| {
-            let pts = line_points(f)?;
-            (pts.len() >= 2 && finite(&pts)).then(|| (f.id, bbox(&pts))).and_then(|(id, b)| Some((id?, b)))
-        })
-        .collect();
+    // Boundaries: per lane point, the nearest road line/edge segment on each side.
+    let grid = SegmentGrid::new(features, tol.boundary_search);
 
     for (a, la) in lanes.iter().enumerate() {
         let ids = |v: &[usize]| v.iter().map(|&j| lanes[j].id).collect::<Vec<i64>>();
@@ -265,16 +353,9 @@ pub fn infer_lane_graph(features: &mut [MapFeature]) -> InferenceReport {
             .into_iter()
             .collect()
         };
-        let candidates: Vec<BoundarySegment> = lines
-            .iter()
-            .filter(|(_, b)| near(la.bbox, *b, tol.boundary_search))
-            .map(|(id, _)| BoundarySegment {
-                lane_start_index: Some(0),
-                lane_end_index: Some(i32::MAX),
-                boundary_feature_id: Some(*id),
-            })
-            .collect();
-        if !candidates.is_empty() {
+        let raw = points_of(&features[la.feature]);
+        let (left_b, right_b) = (grid.boundary_segments(&raw, 1.0), grid.boundary_segments(&raw, -1.0));
+        if !left_b.is_empty() || !right_b.is_empty() {
             report.lanes_with_boundary_candidates += 1;
         }
         let (exit_ids, entry_ids, l, r) = (ids(&exits[a]), ids(&entries[a]), neighbor(left[a]), neighbor(right[a]));
@@ -284,8 +365,8 @@ pub fn infer_lane_graph(features: &mut [MapFeature]) -> InferenceReport {
             lane.left_neighbors = l;
             lane.right_neighbors = r;
             lane.interpolating = Some(crossing[a]);
-            lane.left_boundaries = candidates.clone();
-            lane.right_boundaries = candidates;
+            lane.left_boundaries = left_b;
+            lane.right_boundaries = right_b;
         }
     }
     report

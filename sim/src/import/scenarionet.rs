@@ -456,6 +456,13 @@ mod tests {
         let target = dir.join("corrupt.pkl.gz");
         let rejected = corrupt_and_import(&path, &target, 0x5EED_0041, |p| import_scenarionet(p));
         assert_eq!(rejected, 20);
+        // The pickle reader and the converter on their own: the same corruptions of the
+        // inflated pickle. Every truncation is an error (no STOP); a flipped bit may land in data.
+        let plain = dir.join("plain.pkl");
+        std::fs::write(&plain, super::super::read_file(&path).unwrap()).unwrap();
+        let target = dir.join("corrupt.pkl");
+        let rejected = corrupt_and_import(&plain, &target, 0x5EED_0042, |p| import_scenarionet(p));
+        assert!(rejected >= 8, "only {rejected} corrupted pickle copies were rejected");
         let _ = std::fs::remove_dir_all(dir);
     }
 }
