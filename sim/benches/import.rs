@@ -6,7 +6,6 @@
 
 use asyncdriver_sim::import::real_splits::{self, RealEntry};
 use asyncdriver_sim::import::{self, Source, data_root};
-use std::io::Read;
 use std::time::Instant;
 
 fn env_usize(name: &str, default: usize) -> usize {
@@ -22,7 +21,8 @@ fn size_on_disk(path: &std::path::Path) -> u64 {
     }
 }
 
-/// Reads every file of an entry and inflates gzip: the floor under any importer.
+/// Reads (and inflates) every file of an entry with the importers' reader: the floor under any
+/// importer.
 fn read_only(e: &RealEntry) -> usize {
     let mut total = 0;
     let mut stack = vec![e.path.clone()];
@@ -31,15 +31,8 @@ fn read_only(e: &RealEntry) -> usize {
             if let Ok(rd) = std::fs::read_dir(&p) {
                 stack.extend(rd.filter_map(|x| x.ok()).map(|x| x.path()));
             }
-            continue;
-        }
-        let Ok(bytes) = std::fs::read(&p) else { continue };
-        if bytes.starts_with(&[0x1f, 0x8b]) {
-            let mut out = Vec::new();
-            let _ = flate2::read::MultiGzDecoder::new(&bytes[..]).read_to_end(&mut out);
-            total += out.len();
         } else {
-            total += bytes.len();
+            total += import::read_file(&p).map_or(0, |b| b.len());
         }
     }
     total

@@ -148,7 +148,7 @@ fn logged_headway(me: &TrackedObject, others: &[TrackedObject], jam: f64) -> Opt
     }
     let gap = others
         .iter()
-        .filter(|o| o.id != me.id || o.kind != me.kind)
+        .filter(|o| o.id != me.id)
         .filter_map(|o| {
             let local = me.state.center.point_to_local(o.state.center.point());
             (local[0] > 0.0 && local[1].abs() < 1.5).then(|| local[0] - 0.5 * (me.length + o.length))

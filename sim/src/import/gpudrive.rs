@@ -315,7 +315,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::{corrupt_and_import, sample, temp_dir};
+    use super::super::test_support::{corrupt_compressed_and_plain, sample};
     use super::super::{ego_on_lane_fraction, summary_line};
     use super::*;
 
@@ -358,18 +358,11 @@ mod tests {
     #[test]
     fn corrupted_copies_never_panic() {
         let Some(path) = sample("womd-gpudrive/womd_2af8a17d6cee3f8.json.gz") else { return };
-        let dir = temp_dir("gpudrive");
-        let target = dir.join("corrupt.json.gz");
-        let rejected = corrupt_and_import(&path, &target, 0x5EED_0031, |p| import_gpudrive(p));
+        let (compressed, plain) =
+            corrupt_compressed_and_plain(&path, "gpudrive", "json", 0x5EED_0031, |p| import_gpudrive(p));
         // gzip's CRC-32 and length trailer catch every truncation and bit flip.
-        assert_eq!(rejected, 20);
-        // The JSON parser and the converter on their own: the same corruptions of the inflated
-        // text. Every truncation is an error; a flipped bit may still be valid JSON.
-        let plain = dir.join("plain.json");
-        std::fs::write(&plain, super::super::read_file(&path).unwrap()).unwrap();
-        let target = dir.join("corrupt.json");
-        let rejected = corrupt_and_import(&plain, &target, 0x5EED_0032, |p| import_gpudrive(p));
-        assert!(rejected >= 8, "only {rejected} corrupted JSON copies were rejected");
-        let _ = std::fs::remove_dir_all(dir);
+        assert_eq!(compressed, 20);
+        // On the inflated text every truncation is an error; a flipped bit may still be valid JSON.
+        assert!(plain >= 8, "only {plain} corrupted JSON copies were rejected");
     }
 }

@@ -54,7 +54,7 @@ pub struct InferenceReport {
     pub successor_links: usize,
     pub neighbour_links: usize,
     pub intersection_lanes: usize,
-    pub lanes_with_boundary_candidates: usize,
+    pub lanes_with_boundaries: usize,
 }
 
 impl InferenceReport {
@@ -74,7 +74,7 @@ impl InferenceReport {
             t.neighbour_lateral.1,
             t.neighbour_heading.to_degrees(),
             self.intersection_lanes,
-            self.lanes_with_boundary_candidates,
+            self.lanes_with_boundaries,
         )
     }
 }
@@ -356,7 +356,7 @@ pub fn infer_lane_graph(features: &mut [MapFeature]) -> InferenceReport {
         let raw = points_of(&features[la.feature]);
         let (left_b, right_b) = (grid.boundary_segments(&raw, 1.0), grid.boundary_segments(&raw, -1.0));
         if !left_b.is_empty() || !right_b.is_empty() {
-            report.lanes_with_boundary_candidates += 1;
+            report.lanes_with_boundaries += 1;
         }
         let (exit_ids, entry_ids, l, r) = (ids(&exits[a]), ids(&entries[a]), neighbor(left[a]), neighbor(right[a]));
         if let Some(lane) = features[la.feature].lane.as_mut() {

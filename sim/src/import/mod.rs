@@ -216,7 +216,7 @@ pub(crate) fn file_safe(name: &str) -> String {
 
 /// Reads a whole file, naming it in the error; a gzip stream (magic `1f 8b`) is inflated, at
 /// most [`MAX_INFLATED_BYTES`].
-pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>, ImportError> {
+pub fn read_file(path: &Path) -> Result<Vec<u8>, ImportError> {
     use std::io::Read;
     let bytes = std::fs::read(path).map_err(|e| ImportError::io(path, e))?;
     if !bytes.starts_with(&[0x1f, 0x8b]) {
@@ -983,6 +983,25 @@ pub(crate) mod test_support {
             }
         }
         rejected
+    }
+
+    /// [`corrupt_and_import`] on a gzip-compressed sample and then on its inflated content
+    /// (written as `plain.<ext>`), so that the format's own parser sees the corruptions that the
+    /// gzip layer would otherwise catch first. Returns `(gzip rejections, plain rejections)`.
+    pub fn corrupt_compressed_and_plain(
+        original: &Path,
+        tag: &str,
+        ext: &str,
+        seed: u64,
+        import: impl Fn(&Path) -> Result<Vec<Scenario>, ImportError>,
+    ) -> (usize, usize) {
+        let dir = temp_dir(tag);
+        let compressed = corrupt_and_import(original, &dir.join(format!("corrupt.{ext}.gz")), seed, &import);
+        let plain = dir.join(format!("plain.{ext}"));
+        std::fs::write(&plain, read_file(original).expect("sample inflates")).expect("temp file is writable");
+        let inflated = corrupt_and_import(&plain, &dir.join(format!("corrupt.{ext}")), seed ^ 1, &import);
+        let _ = std::fs::remove_dir_all(dir);
+        (compressed, inflated)
     }
 }
 

@@ -29,8 +29,11 @@ pub struct RealEntry {
 }
 
 impl RealEntry {
-    /// Imports the entry's scenario.
+    /// Imports the entry's scenario (a TFRecord decodes only its record).
     pub fn load(&self) -> Result<Scenario, ImportError> {
+        if self.source == Source::Waymo {
+            return super::waymo::import_waymo_record(&self.path, self.record);
+        }
         let mut all = import(self.source, &self.path)?;
         let n = all.len();
         if self.record >= n {

@@ -405,7 +405,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::test_support::{corrupt_and_import, sample, temp_dir};
+    use super::super::test_support::{corrupt_compressed_and_plain, sample, temp_dir};
     use super::super::{ego_on_lane_fraction, summary_line};
     use super::*;
 
@@ -452,17 +452,10 @@ mod tests {
     #[test]
     fn corrupted_copies_never_panic() {
         let Some(path) = sample("scenarionet/womd_250011f460de6135.pkl.gz") else { return };
-        let dir = temp_dir("scenarionet");
-        let target = dir.join("corrupt.pkl.gz");
-        let rejected = corrupt_and_import(&path, &target, 0x5EED_0041, |p| import_scenarionet(p));
-        assert_eq!(rejected, 20);
-        // The pickle reader and the converter on their own: the same corruptions of the
-        // inflated pickle. Every truncation is an error (no STOP); a flipped bit may land in data.
-        let plain = dir.join("plain.pkl");
-        std::fs::write(&plain, super::super::read_file(&path).unwrap()).unwrap();
-        let target = dir.join("corrupt.pkl");
-        let rejected = corrupt_and_import(&plain, &target, 0x5EED_0042, |p| import_scenarionet(p));
-        assert!(rejected >= 8, "only {rejected} corrupted pickle copies were rejected");
-        let _ = std::fs::remove_dir_all(dir);
+        let (compressed, plain) =
+            corrupt_compressed_and_plain(&path, "scenarionet", "pkl", 0x5EED_0041, |p| import_scenarionet(p));
+        assert_eq!(compressed, 20);
+        // On the inflated pickle every truncation is an error (no STOP); a flipped bit may land in data.
+        assert!(plain >= 8, "only {plain} corrupted pickle copies were rejected");
     }
 }

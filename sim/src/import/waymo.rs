@@ -220,18 +220,30 @@ pub fn import_waymo(path: impl AsRef<Path>) -> Result<Vec<Scenario>, ImportError
     if records.is_empty() {
         return Err(ImportError::Missing { path: path.to_path_buf(), what: "TFRecord record".into() });
     }
-    records
-        .iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let msg = WaymoScenario::decode(*r).map_err(|source| ImportError::Protobuf {
-                path: path.to_path_buf(),
-                record: i,
-                source,
-            })?;
-            convert(path, i, &msg)
-        })
-        .collect()
+    records.iter().enumerate().map(|(i, r)| decode_record(path, i, r)).collect()
+}
+
+/// Decodes and converts one `Scenario` record.
+fn decode_record(path: &Path, index: usize, record: &[u8]) -> Result<Scenario, ImportError> {
+    let msg = WaymoScenario::decode(record).map_err(|source| ImportError::Protobuf {
+        path: path.to_path_buf(),
+        record: index,
+        source,
+    })?;
+    convert(path, index, &msg)
+}
+
+/// Imports record `index` of a Waymo Open Motion TFRecord file, decoding only that record.
+pub fn import_waymo_record(path: impl AsRef<Path>, index: usize) -> Result<Scenario, ImportError> {
+    let path = path.as_ref();
+    let _span = tracing::info_span!("import_waymo_record", path = %path.display(), index).entered();
+    let bytes = read_file(path)?;
+    let records =
+        tfrecord::read_records(&bytes).map_err(|source| ImportError::TfRecord { path: path.to_path_buf(), source })?;
+    let record = records
+        .get(index)
+        .ok_or_else(|| ImportError::invalid(path, format!("holds {} records, not {}", records.len(), index + 1)))?;
+    decode_record(path, index, record)
 }
 
 fn point(p: &MapPoint) -> [f64; 2] {
