@@ -134,7 +134,7 @@ fn cpu_model() -> String {
 /// `n` recorded scenarios from the real splits, taken in turn from each source so that dense
 /// WOMD / nuScenes maps sit beside NGSIM highways.
 fn real_scenarios(n: usize) -> Vec<Arc<Scenario>> {
-    let Ok(all) = asyncdriver_sim::import::real_splits::resolve("real-all") else { return vec![] };
+    let Ok(all) = asyncdriver_sim::import::real_splits::resolve("real-all-full") else { return vec![] };
     let mut by_source: Vec<Vec<&asyncdriver_sim::import::real_splits::RealEntry>> = Vec::new();
     for e in &all {
         match by_source.iter_mut().find(|g| g[0].source == e.source) {

@@ -42,7 +42,7 @@ fn main() {
     let per_format = env_usize("IMPORT_BENCH_FILES", 12);
     let repeats = env_usize("IMPORT_BENCH_REPEATS", 2).max(1);
     let root = data_root();
-    let Ok(all) = real_splits::resolve_in("real-all", &root) else {
+    let Ok(all) = real_splits::resolve_in("real-all-full", &root) else {
         eprintln!("no recorded data under {} (set ASYNCDRIVER_DATA)", root.display());
         return;
     };

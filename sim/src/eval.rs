@@ -189,7 +189,7 @@ pub fn evaluate_planner(
         planner: planner.name().to_string(),
         reason: e.to_string(),
     })?;
-    let evaluation = metrics::evaluate(&history, scenario, &cfg.vehicle);
+    let evaluation = metrics::evaluate(&history, scenario, &history.vehicle);
     let mut result = ScenarioResult::from_history(scenario, &history, evaluation.scores);
     result.compliance = metrics::compliance::judge(&history, scenario, &evaluation);
     Ok((result, history))
@@ -306,9 +306,9 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     Ok((i, n))
 }
 
-/// Resolves `--split`: a split name known to the repository, a real split (`real-ngsim`,
-/// `real-womd`, `real-nuscenes`, `real-av2`, `real-all`, under `$ASYNCDRIVER_DATA`), or a
-/// directory of scenario files.
+/// Resolves `--split`: a split name known to the repository, a real split (`real-ngsim`, …,
+/// `real-all-full`, `real-train`: [`real_splits::REAL_SPLITS`], under `$ASYNCDRIVER_DATA`), or
+/// a directory of scenario files.
 pub fn resolve_set(spec: &str) -> Result<ScenarioSet, String> {
     let p = Path::new(spec);
     if p.is_dir() {

@@ -1,7 +1,7 @@
 //! What a closed-loop run records: one sample per planner call.
 
 use crate::map::LaneId;
-use crate::state::{EgoState, SignalState, TrackedObject};
+use crate::state::{EgoState, SignalState, TrackedObject, VehicleParameters};
 use crate::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +32,9 @@ pub struct SimulationHistory {
     pub faults: PlannerFaults,
     /// Wall time of each planner call (s).
     pub planning_time_s: Vec<f64>,
+    /// The ego's vehicle in this run ([`crate::scenario::Scenario::vehicle_or`]).
+    #[serde(default)]
+    pub vehicle: VehicleParameters,
 }
 
 impl SimulationHistory {

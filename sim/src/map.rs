@@ -366,6 +366,12 @@ impl Map {
         self.polygons.drivable.iter().map(|a| Euclidean.distance(&q, a)).fold(f64::INFINITY, f64::min)
     }
 
+    /// Distance from `p` to the nearest intersection polygon (∞ if there is none; 0 inside).
+    pub fn distance_to_intersection(&self, p: [f64; 2]) -> f64 {
+        let q = Point::new(p[0], p[1]);
+        self.polygons.intersections.iter().map(|a| Euclidean.distance(&q, a)).fold(f64::INFINITY, f64::min)
+    }
+
     pub fn in_pickup_dropoff(&self, p: [f64; 2]) -> bool {
         let c = Coord { x: p[0], y: p[1] };
         self.polygons.pickup_dropoff.iter().any(|a| a.contains(&c))

@@ -15,14 +15,15 @@
 
 use crate::command::ScenarioCommand;
 use crate::map::{LaneId, Map, MapError, RoadblockId};
-use crate::state::{AgentKind, AgentState, EgoState, SignalState, TrackedObject};
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, TrackedObject, VehicleParameters};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-/// Version written. Version 2 added [`Scenario::commands`]; version-1 JSON files (no commands)
-/// are still read, version-1 `.bin` files are not (bincode has no defaults: regenerate them).
-pub const FORMAT_VERSION: u32 = 2;
+/// Version written. Version 2 added [`Scenario::commands`], version 3 [`Scenario::ego_vehicle`];
+/// older JSON files are still read, older `.bin` files are not (bincode has no defaults:
+/// regenerate them).
+pub const FORMAT_VERSION: u32 = 3;
 /// Oldest JSON version read.
 pub const OLDEST_JSON_VERSION: u32 = 1;
 
@@ -196,6 +197,11 @@ pub struct Scenario {
     /// uninstructed scenario). The expert log is the instructed expert's drive.
     #[serde(default)]
     pub commands: Vec<ScenarioCommand>,
+    /// The expert's own vehicle where the recording gives its box (version 3); `None`: the
+    /// simulation's vehicle (nuPlan's Pacifica). A recorded expert replayed in a box larger
+    /// than its own overlaps neighbours and kerbs it never touched.
+    #[serde(default)]
+    pub ego_vehicle: Option<VehicleParameters>,
 }
 
 /// A scenario file that could not be read.
@@ -230,12 +236,17 @@ pub enum ScenarioWriteError {
 }
 
 impl Scenario {
-    /// Number of log steps.
     /// Whether the scenario is a recording (imported), not generated or hand-built.
     pub fn is_recorded(&self) -> bool {
         !matches!(self.source, ScenarioSource::Generated { .. } | ScenarioSource::Other { .. })
     }
 
+    /// The ego's vehicle in this scenario: its recorded one, else `default`.
+    pub fn vehicle_or(&self, default: &VehicleParameters) -> VehicleParameters {
+        self.ego_vehicle.unwrap_or(*default)
+    }
+
+    /// Number of log steps.
     pub fn log_len(&self) -> usize {
         self.ego.len()
     }

@@ -160,7 +160,7 @@ pub fn run_scenario(
     check_scenario(scenario)?;
     cfg.controller.tracker.validate()?;
     let controller = TwoStageController::new(cfg.controller.tracker, cfg.controller.motion);
-    let vehicle = cfg.vehicle;
+    let vehicle = scenario.vehicle_or(&cfg.vehicle);
     let dt = scenario.dt;
     let t0 = scenario.log_step(0);
 
@@ -193,6 +193,7 @@ pub fn run_scenario(
         samples: Vec::with_capacity(last_call),
         faults: PlannerFaults::default(),
         planning_time_s: Vec::with_capacity(last_call),
+        vehicle,
     };
     let mut last_valid: Option<Trajectory> = None;
 
@@ -335,6 +336,7 @@ mod tests {
             route_roadblocks: vec![0],
             notes: vec![],
             commands: vec![],
+            ego_vehicle: None,
         };
         sc.validate().expect("test scenario is valid");
         sc

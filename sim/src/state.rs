@@ -45,6 +45,44 @@ impl VehicleParameters {
     pub fn footprint(&self, rear_axle: &Pose) -> OrientedBox {
         OrientedBox::new(self.center_from_rear_axle(rear_axle), self.length, self.width)
     }
+
+    /// A vehicle with a recorded box: the Pacifica's proportions (overhangs, wheel base, centre
+    /// of gravity) scaled to `length`, and `width`. `None` unless the box is a plausible car or
+    /// truck (length 2.5–20 m, width 1.2–3.5 m).
+    pub fn with_box(length: f64, width: f64) -> Option<Self> {
+        if !(2.5..=20.0).contains(&length) || !(1.2..=3.5).contains(&width) {
+            return None;
+        }
+        let p = Self::PACIFICA;
+        let k = length / p.length;
+        Some(Self {
+            width,
+            front_length: p.front_length * k,
+            rear_length: p.rear_length * k,
+            length,
+            wheel_base: p.wheel_base * k,
+            cog_position_from_rear_axle: p.cog_position_from_rear_axle * k,
+            height: p.height,
+        })
+    }
+}
+
+#[cfg(test)]
+mod vehicle_tests {
+    use super::*;
+
+    #[test]
+    fn a_recorded_box_scales_the_pacifica() {
+        let v = VehicleParameters::with_box(4.6, 1.8).unwrap();
+        assert_eq!((v.length, v.width), (4.6, 1.8));
+        assert!((v.front_length + v.rear_length - v.length).abs() < 1e-9);
+        let k = 4.6 / VehicleParameters::PACIFICA.length;
+        assert!((v.rear_axle_to_center() - k * VehicleParameters::PACIFICA.rear_axle_to_center()).abs() < 1e-9);
+        assert!((v.wheel_base - k * VehicleParameters::PACIFICA.wheel_base).abs() < 1e-9);
+        for (l, w) in [(1.8, 1.7), (4.5, 0.5), (30.0, 2.5), (f64::NAN, 2.0)] {
+            assert_eq!(VehicleParameters::with_box(l, w), None, "{l} × {w}");
+        }
+    }
 }
 
 impl Default for VehicleParameters {

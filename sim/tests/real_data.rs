@@ -4,7 +4,7 @@
 //! The data root is `$ASYNCDRIVER_DATA` (default `../shared/data`); without it the test says
 //! so and passes, as the importers' own tests do.
 
-use asyncdriver_sim::import::real_splits::{self, REAL_SPLITS, RealEntry};
+use asyncdriver_sim::import::real_splits::{self, REAL_EVAL_SPLITS, RealEntry};
 use asyncdriver_sim::import::{self, Source, data_root};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -21,7 +21,7 @@ const EXPECTED_FAILURES: &[(&str, &str)] = &[
 
 /// Every file the shared data holds, by folder, with the source that reads it.
 fn every_file(root: &Path) -> Vec<RealEntry> {
-    let all = real_splits::resolve_in("real-all", root).expect("the data root holds recorded scenarios");
+    let all = real_splits::resolve_in("real-all-full", root).expect("the data root holds recorded scenarios");
     // Everything in the data folders is listed by some split: compare against a plain walk.
     let mut walked = 0;
     for (folder, keep) in [
@@ -106,14 +106,29 @@ fn real_splits_resolve_to_disjoint_parts() {
         return;
     }
     let mut seen = std::collections::HashSet::new();
-    let mut total = 0;
-    for name in &REAL_SPLITS[..4] {
+    let mut held_out = 0;
+    for name in &REAL_EVAL_SPLITS[..4] {
         let entries = real_splits::resolve_in(name, &root).unwrap();
-        println!("{name}: {} scenarios", entries.len());
+        let full = real_splits::resolve_in(&format!("{name}-full"), &root).unwrap();
+        println!("{name}: {} held out of {}", entries.len(), full.len());
         for e in &entries {
             assert!(seen.insert((e.path.clone(), e.record)), "{} is in two splits", e.path.display());
         }
-        total += entries.len();
+        held_out += entries.len();
     }
-    assert_eq!(real_splits::resolve_in("real-all", &root).unwrap().len(), total);
+    assert_eq!(real_splits::resolve_in("real-all", &root).unwrap().len(), held_out);
+    // Training and validation scenes: none held out, and no recording on two sides.
+    let mut role_of_recording = std::collections::HashMap::new();
+    for (name, role) in [("real-train", "train"), ("real-val", "val"), ("real-all", "eval")] {
+        let entries = real_splits::resolve_in(name, &root).unwrap();
+        println!("{name}: {} scenes", entries.len());
+        for e in &entries {
+            if role != "eval" {
+                assert!(seen.insert((e.path.clone(), e.record)), "{} is in two splits", e.path.display());
+            }
+            let previous = role_of_recording.insert(e.recording(), role);
+            assert!(previous.is_none_or(|p| p == role), "recording {} is in {role} and {previous:?}", e.recording());
+        }
+    }
+    assert_eq!(seen.len(), real_splits::resolve_in("real-all-full", &root).unwrap().len());
 }

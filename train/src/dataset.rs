@@ -26,6 +26,14 @@
 //! text the LLM daemon composes at that step (routing from the frame, then the commands issued so
 //! far, through the daemon's own `InstructionState`), so an uninstructed sample has the routing
 //! text alone.
+//!
+//! Recorded samples: with [`DatasetSpec::real_repeat`] set, the scenes of the `real-train` and
+//! `real-val` splits ([`asyncdriver_sim::import::real_splits`], under `$ASYNCDRIVER_DATA`) add
+//! their samples, one every [`DatasetSpec::real_stride`] log steps with at least
+//! [`MIN_RECORDED_FUTURE_STEPS`] of logged future (the rest of the horizon masked): to training
+//! each sample
+//! `real_repeat` times (recorded scenes are few and short beside the generated ones), to
+//! validation once. Those splits hold no recording of any held-out evaluation split.
 
 use crate::augment::{AugmentError, AugmentSpec, shift_pose};
 use crate::labels::{RawAlignmentLabels, alignment_labels};
@@ -35,6 +43,7 @@ use asyncdriver_protocol::dims::{MAX_NEIGHBORS, PLAN_POSES};
 use asyncdriver_sim::bridge::convert::instruction_command;
 use asyncdriver_sim::command::ScenarioCommand;
 use asyncdriver_sim::geometry::Pose;
+use asyncdriver_sim::import::real_splits;
 use asyncdriver_sim::instructions::instruction_label_from_future;
 use asyncdriver_sim::observation::{ObservationBuilder, ObservationConfig};
 use asyncdriver_sim::planner::PlannerInput;
@@ -368,9 +377,28 @@ pub fn refusal_times(sc: &Scenario, obs: &ObservationConfig) -> Vec<Option<f64>>
 /// Log steps of a scenario that become samples: from iteration 0 every `stride` steps while
 /// the expert's 8 s future (and the 5 s lane-change horizon) lies in the log.
 pub fn sample_steps(sc: &Scenario, stride: usize) -> Vec<usize> {
+    sample_steps_with_future(sc, stride, FUTURE_STEPS)
+}
+
+/// Future steps a recorded sample needs at least (3 s): recorded scenes are often shorter than
+/// 8 s past their first iteration, so their samples may have a future that ends early, which
+/// the loss masks ([`Sample::ego_future_valid`]).
+pub const MIN_RECORDED_FUTURE_STEPS: usize = 30;
+
+/// [`sample_steps`] with at least `min_future` logged future steps instead of the full horizon.
+pub fn sample_steps_with_future(sc: &Scenario, stride: usize, min_future: usize) -> Vec<usize> {
     let stride = stride.max(1);
-    let Some(last) = sc.log_len().checked_sub(FUTURE_STEPS + 1) else { return Vec::new() };
+    let len = sc.log_len().min(sc.ego.len());
+    let Some(last) = len.checked_sub(min_future.clamp(1, FUTURE_STEPS) + 1) else { return Vec::new() };
     (sc.t0_index..=last).step_by(stride).collect()
+}
+
+/// The samples of a recorded scene: every `stride` log steps with at least
+/// [`MIN_RECORDED_FUTURE_STEPS`] of logged future, no perturbed copies.
+pub fn recorded_samples(sc: &Scenario, seed: u64, stride: usize, obs: &ObservationConfig) -> Vec<Sample> {
+    let _span = tracing::debug_span!("recorded_samples", scenario = %sc.name).entered();
+    let cutter = SampleCutter::new(sc, seed, obs);
+    sample_steps_with_future(sc, stride, MIN_RECORDED_FUTURE_STEPS).into_iter().map(|s| cutter.cut(s, None)).collect()
 }
 
 /// Cuts the samples of one scenario (see [`sample_steps`]); with `augment`, each step may also
@@ -492,9 +520,11 @@ impl<'a> SampleCutter<'a> {
         // The frame the sample is expressed in: the (possibly perturbed) current rear axle.
         let anchor = ego_history[ego_history.len() - 1].rear_axle;
 
-        let expert_future = &sc.ego[step + 1..=step + FUTURE_STEPS];
+        // A recorded log may end before the horizon: the steps beyond it are zero and invalid.
+        let available = (sc.ego.len() - 1 - step).min(FUTURE_STEPS);
+        let expert_future = &sc.ego[step + 1..=step + available];
         let expert_local: Vec<Pose> = expert_future.iter().map(|e| expert_anchor.to_local(&e.rear_axle)).collect();
-        let ego_future = match perturbed {
+        let mut ego_future: Vec<[f32; 3]> = match perturbed {
             None => expert_local.iter().map(|p| [p.x as f32, p.y as f32, p.heading as f32]).collect(),
             Some((spec, offset)) => expert_future
                 .iter()
@@ -505,6 +535,9 @@ impl<'a> SampleCutter<'a> {
                 })
                 .collect(),
         };
+        ego_future.resize(FUTURE_STEPS, [0.0; 3]);
+        let mut ego_future_valid = vec![true; available];
+        ego_future_valid.resize(FUTURE_STEPS, false);
 
         let rows = (frame.neighbor_count as usize).min(PREDICTED_NEIGHBORS).min(MAX_NEIGHBORS);
         let neighbor_track_ids = ids[..rows].to_vec();
@@ -528,7 +561,7 @@ impl<'a> SampleCutter<'a> {
             log_step: step as u32,
             frame,
             ego_future,
-            ego_future_valid: vec![true; FUTURE_STEPS],
+            ego_future_valid,
             neighbor_track_ids,
             neighbors_future,
             neighbors_future_valid,
@@ -558,7 +591,20 @@ pub struct DatasetSpec {
     pub instructed_per_family: usize,
     #[serde(default = "default_instructed_base_seed")]
     pub instructed_base_seed: u64,
+    /// Times each training sample of a recorded scene is stored (0: no recorded scenes).
+    #[serde(default)]
+    pub real_repeat: usize,
+    /// One recorded sample every K log steps.
+    #[serde(default = "default_real_stride")]
+    pub real_stride: usize,
 }
+
+fn default_real_stride() -> usize {
+    DEFAULT_REAL_STRIDE
+}
+
+/// Default [`DatasetSpec::real_stride`]: recorded scenes are short, so they are cut densely.
+pub const DEFAULT_REAL_STRIDE: usize = 2;
 
 fn default_instructed_base_seed() -> u64 {
     DEFAULT_INSTRUCTED_BASE_SEED
@@ -598,6 +644,20 @@ pub struct ScenarioRecord {
     pub error: Option<String>,
 }
 
+/// What one recorded scene gave.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RealRecord {
+    /// The scenario name (or the file, when it did not import).
+    pub scenario: String,
+    /// [`RealEntry::recording`].
+    pub recording: String,
+    pub part: Part,
+    /// Distinct samples cut from it (stored `real_repeat` times in training).
+    pub samples: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
 /// `manifest.json` of a dataset directory.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Manifest {
@@ -612,6 +672,9 @@ pub struct Manifest {
     pub train: PartManifest,
     pub val: PartManifest,
     pub scenarios: Vec<ScenarioRecord>,
+    /// The recorded scenes, when [`DatasetSpec::real_repeat`] is set.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub real_scenarios: Vec<RealRecord>,
 }
 
 impl Manifest {
@@ -645,6 +708,70 @@ pub fn load_part(dir: &Path, manifest: &Manifest, part: Part) -> Result<Vec<Vec<
         out.extend(read_shard(&dir.join(&shard.file))?);
     }
     Ok(out)
+}
+
+/// The recorded scenes of `real-train` and `real-val`, cut and pushed (see the module docs).
+fn add_real_scenes(
+    spec: &DatasetSpec,
+    obs: &ObservationConfig,
+    train: &mut ShardWriter,
+    val: &mut ShardWriter,
+    progress: &(dyn Fn(&RealRecord) + Sync),
+) -> Result<Vec<RealRecord>, DatasetError> {
+    let mut planned = Vec::new();
+    for (name, part) in [("real-train", Part::Train), ("real-val", Part::Val)] {
+        let entries =
+            real_splits::resolve(name).map_err(|e| DatasetError::Split { name: name.into(), reason: e.to_string() })?;
+        planned.extend(entries.into_iter().map(|e| (e, part)));
+    }
+    let mut records = Vec::with_capacity(planned.len());
+    let chunk = 4 * rayon::current_num_threads().max(1);
+    for group in planned.chunks(chunk) {
+        let results: Vec<(RealRecord, Result<Vec<Vec<u8>>, DatasetError>)> = group
+            .par_iter()
+            .map(|(entry, part)| {
+                let recording = entry.recording();
+                let file = entry.path.display().to_string();
+                let (record, blobs) = match entry.load() {
+                    Ok(sc) => {
+                        let seed = recorded_seed(&sc.name);
+                        let samples = recorded_samples(&sc, seed, spec.real_stride, obs);
+                        let blobs: Result<Vec<_>, _> = samples.iter().map(encode_sample).collect();
+                        let n = blobs.as_ref().map_or(0, Vec::len);
+                        (RealRecord { scenario: sc.name, recording, part: *part, samples: n, error: None }, blobs)
+                    }
+                    Err(e) => (
+                        RealRecord { scenario: file, recording, part: *part, samples: 0, error: Some(e.to_string()) },
+                        Ok(Vec::new()),
+                    ),
+                };
+                progress(&record);
+                (record, blobs)
+            })
+            .collect();
+        for (record, blobs) in results {
+            let blobs = blobs?;
+            if record.error.is_none() && !blobs.is_empty() {
+                match record.part {
+                    Part::Train => {
+                        let mut repeated = Vec::with_capacity(blobs.len() * spec.real_repeat);
+                        for _ in 0..spec.real_repeat {
+                            repeated.extend(blobs.iter().cloned());
+                        }
+                        train.push(repeated, 0)?
+                    }
+                    Part::Val => val.push(blobs, 0)?,
+                }
+            }
+            records.push(record);
+        }
+    }
+    Ok(records)
+}
+
+/// A recorded scene's sample seed: a hash of its name (it has no generator seed).
+fn recorded_seed(name: &str) -> u64 {
+    name.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)) & 0xFFFF_FFFF
 }
 
 /// Accumulates blobs of one part into shards.
@@ -704,12 +831,13 @@ type EncodedSamples = Result<(Vec<Vec<u8>>, usize), DatasetError>;
 
 /// Generates the planned scenarios (rayon, in chunks so memory stays bounded and the output
 /// order is deterministic), cuts their samples and writes shards and the manifest to `dir`.
-/// `progress` is called once per finished scenario.
+/// `progress` is called once per finished scenario, `real_progress` once per recorded scene.
 pub fn build_dataset(
     dir: &Path,
     spec: &DatasetSpec,
     excluded: &HashSet<(ScenarioType, u64)>,
     progress: &(dyn Fn(&ScenarioRecord) + Sync),
+    real_progress: &(dyn Fn(&RealRecord) + Sync),
 ) -> Result<Manifest, DatasetError> {
     if let Some(a) = &spec.augment {
         a.validate()?;
@@ -763,6 +891,11 @@ pub fn build_dataset(
             records.push(record);
         }
     }
+    let real_scenarios = if spec.real_repeat > 0 {
+        add_real_scenes(spec, &obs, &mut train, &mut val, real_progress)?
+    } else {
+        Vec::new()
+    };
     let manifest = Manifest {
         format_version: DATASET_FORMAT_VERSION,
         spec: spec.clone(),
@@ -773,6 +906,7 @@ pub fn build_dataset(
         train: train.finish()?,
         val: val.finish()?,
         scenarios: records,
+        real_scenarios,
     };
     let path = Manifest::path(dir);
     let text = serde_json::to_string_pretty(&manifest)

@@ -361,7 +361,7 @@ impl Trainer {
             let batch = Batch::from_samples(&samples, &self.device)?;
             let out = self.model.forward_t(&batch.inputs, None, false)?;
             let loss = gameformer_loss(&out, &batch.targets)?;
-            let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets.ego_future)?;
+            let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets)?;
             let w = samples.len() as f64;
             m.loss += w * scalar(&loss.total)?;
             m.level_k += w * scalar(&loss.level_k)?;

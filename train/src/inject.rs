@@ -575,7 +575,7 @@ impl InjectTrainer {
         let grad_norm = self.opt.grad_norm(&grads)?;
         self.opt.step(&grads, self.state.spec.lr, clip_factor(grad_norm, self.state.spec.grad_clip))?;
         self.state.step += 1;
-        let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets.ego_future)?;
+        let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets)?;
         Ok(InjectStats {
             loss: total,
             level_k: f64::from(loss.level_k.to_dtype(DType::F32)?.to_scalar::<f32>()?),
@@ -598,7 +598,7 @@ impl InjectTrainer {
             let feature = if inject { Some(self.features(&refs)?) } else { None };
             let out = self.model.forward_t(&batch.inputs, feature.as_ref(), false)?;
             let loss = gameformer_loss(&out, &batch.targets)?;
-            let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets.ego_future)?;
+            let (ade, fde) = plan_displacement_errors(&out.plan, &batch.targets)?;
             let w = chunk.len() as f64;
             m.loss += w * f64::from(loss.total.to_dtype(DType::F32)?.to_scalar::<f32>()?);
             m.level_k += w * f64::from(loss.level_k.to_dtype(DType::F32)?.to_scalar::<f32>()?);

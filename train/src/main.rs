@@ -244,6 +244,13 @@ struct DatasetArgs {
     instructed_base_seed: u64,
     #[arg(long, default_value_t = 512)]
     samples_per_shard: usize,
+    /// Add the recorded scenes of `real-train` / `real-val` (under `$ASYNCDRIVER_DATA`), each
+    /// training sample stored this many times; 0: generated scenes only.
+    #[arg(long, default_value_t = 0)]
+    real_repeat: usize,
+    /// One recorded sample every K log steps.
+    #[arg(long, default_value_t = dataset::DEFAULT_REAL_STRIDE)]
+    real_stride: usize,
     /// Worker threads for scenario generation.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -400,6 +407,8 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         samples_per_shard: a.samples_per_shard,
         instructed_per_family: a.instructed_per_family,
         instructed_base_seed: a.instructed_base_seed,
+        real_repeat: a.real_repeat,
+        real_stride: a.real_stride.max(1),
         augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
             probability: a.augment_probability,
             longitudinal_sigma_m: a.augment_longitudinal,
@@ -414,13 +423,38 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
     let pb = ProgressBar::new(total as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
     let started = Instant::now();
-    let manifest = dataset::build_dataset(&a.out, &spec, &excluded, &|r| {
-        pb.inc(1);
-        if let Some(e) = &r.error {
-            pb.println(format!("{} seed {}: {e}", r.scenario_type, r.seed));
-        }
-    })?;
+    let manifest = dataset::build_dataset(
+        &a.out,
+        &spec,
+        &excluded,
+        &|r| {
+            pb.inc(1);
+            if let Some(e) = &r.error {
+                pb.println(format!("{} seed {}: {e}", r.scenario_type, r.seed));
+            }
+        },
+        &|r| {
+            pb.inc_length(1);
+            pb.inc(1);
+            if let Some(e) = &r.error {
+                pb.println(format!("recorded {}: {e}", r.scenario));
+            }
+        },
+    )?;
     pb.finish();
+    if !manifest.real_scenarios.is_empty() {
+        let count = |part: Part| {
+            let of_part = manifest.real_scenarios.iter().filter(|r| r.part == part && r.error.is_none());
+            (of_part.clone().count(), of_part.map(|r| r.samples).sum::<usize>())
+        };
+        let ((train_scenes, train_samples), (val_scenes, val_samples)) = (count(Part::Train), count(Part::Val));
+        let failed = manifest.real_scenarios.iter().filter(|r| r.error.is_some()).count();
+        println!(
+            "recorded: train {train_samples} distinct samples ×{} from {train_scenes} scenes, val {val_samples} samples \
+             from {val_scenes} scenes, {failed} did not import",
+            a.real_repeat
+        );
+    }
     let failed = manifest.scenarios.iter().filter(|r| r.error.is_some()).count();
     println!(
         "wrote {}: train {} samples ({} perturbed) / {} scenarios, val {} samples / {} scenarios, {failed} failed, \

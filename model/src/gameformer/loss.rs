@@ -19,6 +19,9 @@ pub struct Targets {
     /// `(B, ≥P, T, ≥2)`: the neighbours' futures in the order of the input slots; all-zero where
     /// the agent is missing at that step. Only the first P = `predicted_neighbors` are used.
     pub neighbors_future: Tensor,
+    /// `(B, T)` 1.0 / 0.0: whether the log has the expert at that step (a recorded scene may
+    /// end before the horizon). `None`: every step is valid, as in generated logs.
+    pub ego_future_valid: Option<Tensor>,
 }
 
 /// The terms of the loss, each a scalar tensor.
@@ -48,6 +51,29 @@ pub fn planning_loss(plan: &Tensor, ego_future: &Tensor) -> Result<Tensor> {
     let gt = ego_future.narrow(D::Minus1, 0, 2)?;
     let t = plan.dim(1)?;
     smooth_l1(plan, &gt)? + smooth_l1(&plan.i((.., t - 1))?, &gt.i((.., t - 1))?)?
+}
+
+/// Smooth L1 per element (β = 1), no reduction.
+fn smooth_l1_elements(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let d = (pred - target)?.abs()?;
+    let m = d.minimum(SMOOTH_L1_BETA)?;
+    (m.sqr()? * 0.5)? + (d - m)?
+}
+
+/// [`planning_loss`] over the valid steps only: `valid` `(B, T)` 1.0 / 0.0. The first term is
+/// the mean over valid steps; the final-point term counts the samples whose final step is
+/// valid (0 when none is). With every step valid this is [`planning_loss`].
+pub fn masked_planning_loss(plan: &Tensor, ego_future: &Tensor, valid: &Tensor) -> Result<Tensor> {
+    let gt = ego_future.narrow(D::Minus1, 0, 2)?;
+    let t = plan.dim(1)?;
+    let per_step = smooth_l1_elements(plan, &gt)?.sum(D::Minus1)?;
+    let steps = valid.sum_all()?.maximum(1.0)?;
+    let along = ((per_step * valid)?.sum_all()? / (steps * 2.0)?)?;
+    let final_valid = valid.i((.., t - 1))?;
+    let finals = final_valid.sum_all()?.maximum(1.0)?;
+    let last = smooth_l1_elements(&plan.i((.., t - 1))?, &gt.i((.., t - 1))?)?.sum(D::Minus1)?;
+    let at_end = ((last * final_valid)?.sum_all()? / (finals * 2.0)?)?;
+    along + at_end
 }
 
 /// One level's imitation loss.
@@ -116,7 +142,12 @@ pub fn gameformer_loss(output: &GameFormerOutput, targets: &Targets) -> Result<L
     let step_valid = nb_gt.i((.., .., .., 0))?.ne(0.0)?.to_dtype(dtype)?;
     let ego_valid = Tensor::ones((b, 1), dtype, ground_truth.device())?;
     let agent_valid = Tensor::cat(&[&ego_valid, &step_valid.i((.., .., 0))?], 1)?;
-    let ego_steps = Tensor::ones((b, 1, t), dtype, ground_truth.device())?;
+    // The ego's steps beyond its log are masked like a missing neighbour's (zero GT, zeroed
+    // prediction).
+    let ego_steps = match &targets.ego_future_valid {
+        Some(valid) => valid.to_dtype(dtype)?.reshape((b, 1, t))?,
+        None => Tensor::ones((b, 1, t), dtype, ground_truth.device())?,
+    };
     let prediction_mask = Tensor::cat(&[&ego_steps, &step_valid], 1)?.reshape((b, n, 1, t, 1))?;
 
     let mut per_level = Vec::with_capacity(output.levels.len());
@@ -126,18 +157,30 @@ pub fn gameformer_loss(output: &GameFormerOutput, targets: &Targets) -> Result<L
         per_level.push(loss);
     }
     let level_k = Tensor::stack(&per_level, 0)?.sum_all()?;
-    let planning = planning_loss(&output.plan, &targets.ego_future)?;
+    let planning = match &targets.ego_future_valid {
+        Some(valid) => masked_planning_loss(&output.plan, &targets.ego_future, &valid.to_dtype(dtype)?)?,
+        None => planning_loss(&output.plan, &targets.ego_future)?,
+    };
     Ok(LossBreakdown { total: (&level_k + &planning)?, level_k, planning, per_level })
 }
 
-/// Plan errors for logs: average and final displacement (m), over the batch.
-pub fn plan_displacement_errors(plan: &Tensor, ego_future: &Tensor) -> Result<(f32, f32)> {
-    let gt = ego_future.narrow(D::Minus1, 0, 2)?;
+/// Plan errors for logs: average displacement (m) over the valid steps of the batch, and final
+/// displacement over the samples whose final step is valid (0 when none is).
+pub fn plan_displacement_errors(plan: &Tensor, targets: &Targets) -> Result<(f32, f32)> {
+    let gt = targets.ego_future.narrow(D::Minus1, 0, 2)?;
     let dist = (plan - gt)?.sqr()?.sum(D::Minus1)?.sqrt()?;
     let t = dist.dim(1)?;
-    let ade = dist.mean_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-    let fde = dist.i((.., t - 1))?.mean_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-    Ok((ade, fde))
+    let scalar = |x: Tensor| x.to_dtype(DType::F32)?.to_scalar::<f32>();
+    match &targets.ego_future_valid {
+        None => Ok((scalar(dist.mean_all()?)?, scalar(dist.i((.., t - 1))?.mean_all()?)?)),
+        Some(valid) => {
+            let valid = valid.to_dtype(dist.dtype())?;
+            let ade = ((&dist * &valid)?.sum_all()? / valid.sum_all()?.maximum(1.0)?)?;
+            let final_valid = valid.i((.., t - 1))?;
+            let fde = ((dist.i((.., t - 1))? * &final_valid)?.sum_all()? / final_valid.sum_all()?.maximum(1.0)?)?;
+            Ok((scalar(ade)?, scalar(fde)?))
+        }
+    }
 }
 
 #[cfg(test)]
@@ -185,7 +228,33 @@ mod tests {
         let gt = Tensor::new(&[[[0.0f32, 0.0, 0.0], [0.0, 2.0, 0.0]]], &dev).unwrap();
         // mean over 4 values of [0, 0, 0, 1.5] + mean over 2 values of [0, 1.5]
         assert!((scalar(&planning_loss(&plan, &gt).unwrap()) - (1.5 / 4.0 + 1.5 / 2.0)).abs() < 1e-6);
-        let (ade, fde) = plan_displacement_errors(&plan, &gt).unwrap();
+        let targets =
+            Targets { ego_future: gt.clone(), neighbors_future: gt.zeros_like().unwrap(), ego_future_valid: None };
+        let (ade, fde) = plan_displacement_errors(&plan, &targets).unwrap();
         assert_eq!((ade, fde), (1.0, 2.0));
+    }
+
+    #[test]
+    fn masked_planning_loss_ignores_steps_beyond_the_log() {
+        let dev = Device::Cpu;
+        // B 2, T 2: sample 0 has both steps, sample 1 only the first, whose far-off second
+        // target must not count.
+        let plan = Tensor::new(&[[[0.0f32, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]], &dev).unwrap();
+        let gt =
+            Tensor::new(&[[[0.0f32, 0.0, 0.0], [0.0, 2.0, 0.0]], [[0.5, 0.0, 0.0], [90.0, 90.0, 0.0]]], &dev).unwrap();
+        let all = Tensor::ones((2, 2), DType::F32, &dev).unwrap();
+        let full = scalar(&masked_planning_loss(&plan, &gt, &all).unwrap());
+        assert!((full - scalar(&planning_loss(&plan, &gt).unwrap())).abs() < 1e-5, "{full}");
+        let valid = Tensor::new(&[[1.0f32, 1.0], [1.0, 0.0]], &dev).unwrap();
+        // Along: (0 + 0 + 0 + 1.5 + 0.125 + 0) over 3 valid steps · 2; end: 1.5 over 1 sample · 2.
+        let masked = scalar(&masked_planning_loss(&plan, &gt, &valid).unwrap());
+        assert!((masked - (1.625 / 6.0 + 1.5 / 2.0)).abs() < 1e-6, "{masked}");
+        let targets = Targets {
+            ego_future: gt.clone(),
+            neighbors_future: Tensor::zeros((2, 1, 2, 3), DType::F32, &dev).unwrap(),
+            ego_future_valid: Some(valid),
+        };
+        let (ade, fde) = plan_displacement_errors(&plan, &targets).unwrap();
+        assert!((ade - (0.0 + 2.0 + 0.5) / 3.0).abs() < 1e-6 && (fde - 2.0).abs() < 1e-6, "{ade} {fde}");
     }
 }

@@ -90,6 +90,7 @@ fn batch(seeds: &[u64], dev: &Device) -> (SceneInputs, Targets) {
     let targets = Targets {
         ego_future: Tensor::from_vec(ego, (b, PLAN_POSES, 3), dev).unwrap(),
         neighbors_future: Tensor::from_vec(nb, (b, MAX_NEIGHBORS, PLAN_POSES, 3), dev).unwrap(),
+        ego_future_valid: None,
     };
     (inputs, targets)
 }
@@ -276,7 +277,7 @@ fn thirty_adamw_steps_overfit_two_scenes() {
     let last = loss_now();
     assert!(last < 0.5 * initial, "loss {initial} → {last}");
     let out = model.forward_t(&inputs, None, false).unwrap();
-    let (ade, _) = loss::plan_displacement_errors(&out.plan, &targets.ego_future).unwrap();
+    let (ade, _) = loss::plan_displacement_errors(&out.plan, &targets).unwrap();
     assert!(ade.is_finite());
 }
 

@@ -132,16 +132,37 @@ fn agents_config(nuplan: bool) -> asyncdriver_sim::agents::idm::IdmAgentsConfig 
     if nuplan { default.nuplan_on_recordings() } else { default }
 }
 
-/// Reads a scenario file, or generates `TYPE:SEED` or the entry `SPLIT#INDEX` of a split
-/// (0-based; an instructed entry of `instruct` gives its instructed scenario).
+/// Reads a scenario file or a recording (the first scenario of any format `import` reads), or
+/// generates `TYPE:SEED` or the entry `SPLIT#INDEX` of a split (0-based; an instructed entry of
+/// `instruct` gives its instructed scenario; a real split's entry is imported).
 pub fn load_scenario(spec: &str) -> Result<Scenario> {
+    use asyncdriver_sim::import::{self, real_splits};
     let path = Path::new(spec);
     if path.exists() {
-        return Scenario::read(path).map_err(Into::into);
+        return match Scenario::read(path) {
+            Ok(sc) => Ok(sc),
+            Err(read_error) => {
+                let Some(source) = import::Source::guess(path) else { return Err(read_error.into()) };
+                let mut all = import::import(source, path).with_context(|| {
+                    format!("{} is neither a scenario file ({read_error}) nor a recording", path.display())
+                })?;
+                if all.is_empty() {
+                    bail!("{} holds no scenario", path.display());
+                }
+                Ok(all.swap_remove(0))
+            }
+        };
     }
     if let Some((split, index)) = spec.rsplit_once('#') {
-        let split = splits::load_split(split)?;
         let index: usize = index.parse().with_context(|| format!("entry {index:?} is not a number"))?;
+        if real_splits::REAL_SPLITS.contains(&split) {
+            let entries = real_splits::resolve(split)?;
+            let e = entries
+                .get(index)
+                .with_context(|| format!("split {split} has {} entries, not {}", entries.len(), index + 1))?;
+            return Ok(e.load()?);
+        }
+        let split = splits::load_split(split)?;
         let e = split.scenarios.get(index).with_context(|| {
             format!("split {} has {} entries, not {}", split.name, split.scenarios.len(), index + 1)
         })?;
@@ -171,7 +192,12 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         (true, None) => "VERDICT: COMPLIED (REFUSED SAFELY)".to_string(),
         (false, _) => format!("VERDICT: NOT OBEYED - {}", c.reason),
     });
-    let opts = RenderOptions { gif_stride: args.stride, compliance_label, ..RenderOptions::default() };
+    let opts = RenderOptions {
+        gif_stride: args.stride,
+        compliance_label,
+        vehicle: history.vehicle,
+        ..RenderOptions::default()
+    };
     match args.out.extension().and_then(|e| e.to_str()) {
         Some("gif") => {
             let frames = render::render_gif(&scenario, &history, &args.out, &opts)?;
@@ -191,7 +217,7 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         println!("compliance: {}", serde_json::to_string(c)?);
     }
     println!("metrics: {}", serde_json::to_string(&result.metrics)?);
-    let evaluation = asyncdriver_sim::metrics::evaluate(&history, &scenario, &cfg.vehicle);
+    let evaluation = asyncdriver_sim::metrics::evaluate(&history, &scenario, &history.vehicle);
     println!("details: {}", serde_json::to_string(&evaluation.details)?);
     Ok(())
 }

@@ -88,7 +88,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
             eprintln!("terminated by signal during {}; its result is discarded", sc.name);
             break;
         }
-        let evaluation = metrics::evaluate(&history, sc, &sim.vehicle);
+        let evaluation = metrics::evaluate(&history, sc, &history.vehicle);
         let mut result = ScenarioResult::from_history(sc, &history, evaluation.scores);
         result.compliance = metrics::compliance::judge(&history, sc, &evaluation);
         results.push(result);

@@ -528,6 +528,8 @@ fn assemble(
         route_roadblocks: vec![],
         notes: all_notes,
         commands: vec![],
+        // AV2 records no box for the AV.
+        ego_vehicle: None,
     };
     finish_scenario(path, sc)
 }

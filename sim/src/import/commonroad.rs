@@ -30,7 +30,7 @@ use super::{
 use crate::geometry::Pose;
 use crate::map::{Crosswalk, LaneId, StopLine};
 use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, TrafficLightTrack};
-use crate::state::{AgentKind, AgentState, SignalState};
+use crate::state::{AgentKind, AgentState, SignalState, VehicleParameters};
 use roxmltree::{Document, Node};
 use std::collections::HashMap;
 use std::path::Path;
@@ -481,7 +481,19 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
     }
     let centers: Vec<Pose> = ego_track.iter().map(|s| s.0).collect();
     let cvel: Vec<[f64; 2]> = ego_track.iter().map(|(p, v)| [v * p.heading.cos(), v * p.heading.sin()]).collect();
-    let (rear, rvel) = rear_axle_from_center(&centers, Some(&cvel), LOG_DT);
+    let ego_vehicle = VehicleParameters::with_box(ego_obs.length, ego_obs.width);
+    match &ego_vehicle {
+        Some(v) => notes.push(format!(
+            "the ego's box is the chosen vehicle's, {:.2} × {:.2} m (the Pacifica's proportions scaled to it)",
+            v.length, v.width
+        )),
+        None => notes.push(format!(
+            "the chosen vehicle's box ({:.2} × {:.2} m) is implausible for a car; the ego is the Pacifica",
+            ego_obs.length, ego_obs.width
+        )),
+    }
+    let (rear, rvel) =
+        rear_axle_from_center(&centers, Some(&cvel), LOG_DT, &ego_vehicle.unwrap_or(VehicleParameters::PACIFICA));
     let ego = ego_states(&rear, rvel.as_deref(), LOG_DT);
     notes.insert(
         0,
@@ -554,6 +566,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         route_roadblocks: vec![],
         notes: all_notes,
         commands: vec![],
+        ego_vehicle,
     };
     finish_scenario(path, sc)
 }
@@ -586,6 +599,10 @@ mod tests {
             let frac = ego_on_lane_fraction(sc);
             println!("commonroad {rel} ego-on-lane fraction {frac:.3}");
             assert!(frac >= 0.8, "{rel}: ego on lane fraction {frac}");
+            // The ego is the chosen NGSIM car in its own box, not a Pacifica.
+            let v = sc.ego_vehicle.expect("the chosen vehicle's box");
+            assert!((2.5..=20.0).contains(&v.length) && v.length > v.width, "{rel}: {v:?}");
+            assert!((sc.ego[0].center(&v).distance_to(&sc.ego[0].rear_axle) - v.rear_axle_to_center()).abs() < 1e-9);
         }
     }
 

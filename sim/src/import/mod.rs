@@ -19,8 +19,11 @@
 //! - **History.** When fewer than 21 states precede and include `t0_index` (Waymo has 11), the
 //!   log is *not* padded here; a consumer that needs a full 2 s buffer repeats the earliest
 //!   state, and the scenario notes say so.
-//! - **Ego.** Rear-axle pose; where a source gives the box centre, the rear axle is 1.461 m
-//!   behind it along the heading (the Pacifica's offset, [`VehicleParameters::PACIFICA`]).
+//! - **Ego.** Rear-axle pose; where a source gives the box centre, the rear axle lies behind it
+//!   along the heading by the ego vehicle's offset. Where the source records the ego's box
+//!   (CommonRoad's chosen vehicle, the WOMD SDC), [`Scenario::ego_vehicle`] is the Pacifica
+//!   scaled to that box ([`VehicleParameters::with_box`]) and the notes say so; otherwise (AV2)
+//!   the ego is the Pacifica (1.461 m offset).
 //!   Velocity is rotated into the body frame; yaw rate, accelerations and steering come from
 //!   central finite differences (one-sided at the ends); yaw rates and the velocities that are
 //!   differentiated into accelerations are averaged over 0.5 s first, since recorded poses are
@@ -331,8 +334,9 @@ pub(crate) fn rear_axle_from_center(
     centers: &[Pose],
     center_velocity: Option<&[[f64; 2]]>,
     dt: f64,
+    vehicle: &VehicleParameters,
 ) -> (Vec<Pose>, Option<Vec<[f64; 2]>>) {
-    let d = VehicleParameters::PACIFICA.rear_axle_to_center();
+    let d = vehicle.rear_axle_to_center();
     let rear: Vec<Pose> = centers.iter().map(|c| c.forward(-d)).collect();
     let velocity = center_velocity.map(|vc| {
         let omega = yaw_rates(&centers.iter().map(|c| c.heading).collect::<Vec<_>>(), dt);
@@ -810,9 +814,14 @@ fn roadblock_bridge(map: &Map, from: RoadblockId, to: RoadblockId, depth: usize)
 /// The map must be indexed. Revisits are cut (a loop back to an earlier roadblock keeps the
 /// first visit), gaps are bridged through the roadblock graph where a short path exists, and
 /// the route is extended past the end so planners see road ahead of the expert's last pose.
-pub(crate) fn derive_route(map: &Map, ego: &[EgoState], from_step: usize, notes: &mut Vec<String>) -> Vec<RoadblockId> {
+pub(crate) fn derive_route(
+    map: &Map,
+    ego: &[EgoState],
+    vehicle: &VehicleParameters,
+    from_step: usize,
+    notes: &mut Vec<String>,
+) -> Vec<RoadblockId> {
     let _span = tracing::info_span!("derive_route", steps = ego.len()).entered();
-    let vehicle = VehicleParameters::PACIFICA;
     let mut visited: Vec<(RoadblockId, LaneId)> = Vec::new();
     let mut off_lane = 0usize;
     for e in ego.iter().skip(from_step) {
@@ -884,7 +893,8 @@ pub(crate) fn derive_route(map: &Map, ego: &[EgoState], from_step: usize, notes:
 pub(crate) fn finish_scenario(path: &Path, mut sc: Scenario) -> Result<Scenario, ImportError> {
     sc.map.validate().map_err(|e| ImportError::Inconsistent { path: path.to_path_buf(), reason: e.to_string() })?;
     let mut notes = Vec::new();
-    sc.route_roadblocks = derive_route(&sc.map, &sc.ego, sc.t0_index, &mut notes);
+    let vehicle = sc.vehicle_or(&VehicleParameters::PACIFICA);
+    sc.route_roadblocks = derive_route(&sc.map, &sc.ego, &vehicle, sc.t0_index, &mut notes);
     if sc.route_roadblocks.is_empty() {
         let travelled: f64 = sc.ego.windows(2).map(|w| w[0].rear_axle.distance_to(&w[1].rear_axle)).sum();
         return Err(ImportError::invalid(
@@ -1026,7 +1036,8 @@ mod tests {
         assert!(ego.iter().all(|e| e.acceleration[0].abs() < 1e-9 && e.steering_angle == 0.0));
         // Rear axle from a centre: 1.461 m behind along the heading, same velocity when not turning.
         let centers = [Pose::new(5.0, 0.0, 0.0), Pose::new(6.0, 0.0, 0.0)];
-        let (r, v) = rear_axle_from_center(&centers, Some(&[[10.0, 0.0], [10.0, 0.0]]), 0.1);
+        let (r, v) =
+            rear_axle_from_center(&centers, Some(&[[10.0, 0.0], [10.0, 0.0]]), 0.1, &VehicleParameters::PACIFICA);
         assert!((r[0].x - (5.0 - 1.461)).abs() < 1e-9);
         assert_eq!(v.unwrap()[1], [10.0, 0.0]);
     }
@@ -1078,7 +1089,7 @@ mod tests {
         let rear: Vec<Pose> = [5.0, 20.0, 45.0, 70.0, 90.0].iter().map(|&x| Pose::new(x, 0.0, 0.0)).collect();
         let ego = ego_states(&rear, None, 0.1);
         let mut notes = vec![];
-        let route = derive_route(&map, &ego, 0, &mut notes);
+        let route = derive_route(&map, &ego, &VehicleParameters::PACIFICA, 0, &mut notes);
         assert_eq!(route, vec![map.lanes[1].roadblock, map.lanes[2].roadblock, map.lanes[3].roadblock]);
     }
 

@@ -1,13 +1,25 @@
 //! Named splits of real recorded scenarios, resolved under the data root ([`super::data_root`]:
 //! `$ASYNCDRIVER_DATA`, default `../shared/data`).
 //!
-//! | split | files (relative to the data root) |
+//! | source | files (relative to the data root) |
 //! |---|---|
-//! | `real-ngsim` | `commonroad/*.xml`, `commonroad-ngsim/*.xml.gz` (CommonRoad scenes of NGSIM traffic) |
-//! | `real-womd` | `womd/*.tfrecord*` (one entry per record), `womd-gpudrive/*.json.gz`, `scenarionet/womd_*.pkl*` |
-//! | `real-nuscenes` | `scenarionet/nuscenes_*.pkl*` |
-//! | `real-av2` | the scenario and log directories under `av2/` |
-//! | `real-all` | all of the above |
+//! | `ngsim` | `commonroad/*.xml`, `commonroad-ngsim/*.xml.gz` (CommonRoad scenes of NGSIM traffic) |
+//! | `womd` | `womd/*.tfrecord*` (one entry per record), `womd-gpudrive/*.json.gz`, `scenarionet/womd_*.pkl*` |
+//! | `nuscenes` | `scenarionet/nuscenes_*.pkl*` |
+//! | `av2` | the scenario and log directories under `av2/` |
+//! | `all` | all of the above |
+//!
+//! Every entry belongs to a recording ([`RealEntry::recording`]); a stable hash of the
+//! recording's name gives it a [`RealRole`]: 3 in 10 recordings train the planner, 1 in 10
+//! validates it, the rest are held out for evaluation. So scenes cut from one recording (the
+//! overlapping windows of one NGSIM map, the WOMD scenes of one TFRecord shard) never sit on
+//! both sides.
+//!
+//! | split | entries |
+//! |---|---|
+//! | `real-ngsim`, `real-womd`, `real-nuscenes`, `real-av2`, `real-all` | the held-out (evaluation) recordings of that source |
+//! | `real-ngsim-full`, …, `real-all-full` | every recording of that source |
+//! | `real-train`, `real-val` | the training and validation recordings of all sources |
 //!
 //! A folder that is missing contributes nothing; a split that resolves to no file at all is
 //! an error naming the root, so a mistyped `ASYNCDRIVER_DATA` does not pass as an empty result.
@@ -16,8 +28,52 @@ use super::{ImportError, Source, data_root, has_extension, import, tfrecord};
 use crate::scenario::Scenario;
 use std::path::{Path, PathBuf};
 
-/// The split names this module resolves.
-pub const REAL_SPLITS: [&str; 5] = ["real-ngsim", "real-womd", "real-nuscenes", "real-av2", "real-all"];
+/// The split names this module resolves: the held-out evaluation splits per source (the
+/// first five), every recording per source (`-full`), and the training parts.
+pub const REAL_SPLITS: [&str; 12] = [
+    "real-ngsim",
+    "real-womd",
+    "real-nuscenes",
+    "real-av2",
+    "real-all",
+    "real-ngsim-full",
+    "real-womd-full",
+    "real-nuscenes-full",
+    "real-av2-full",
+    "real-all-full",
+    "real-train",
+    "real-val",
+];
+
+/// The held-out evaluation splits, one per source, then their union.
+pub const REAL_EVAL_SPLITS: [&str; 5] = ["real-ngsim", "real-womd", "real-nuscenes", "real-av2", "real-all"];
+
+/// What a recording is used for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RealRole {
+    /// Imitation samples for training the planner.
+    Train,
+    /// Imitation samples for validating it (best-checkpoint choice).
+    Val,
+    /// Held out: closed-loop evaluation only.
+    Eval,
+}
+
+impl RealRole {
+    /// The role of a recording: a stable hash (FNV-1a, then [`crate::scenarios::mix64`]) of its
+    /// name, in tenths: 0–2 train, 3 validation, 4–9 evaluation.
+    pub fn of_recording(recording: &str) -> Self {
+        let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+        for b in recording.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3);
+        }
+        match crate::scenarios::mix64(h) % 10 {
+            0..=2 => RealRole::Train,
+            3 => RealRole::Val,
+            _ => RealRole::Eval,
+        }
+    }
+}
 
 /// One scenario of a real split: a file (or AV2 directory) of a source, and the record within
 /// it (TFRecord files hold several).
@@ -40,6 +96,41 @@ impl RealEntry {
             return Err(ImportError::invalid(&self.path, format!("holds {n} scenarios, not {}", self.record + 1)));
         }
         Ok(all.swap_remove(self.record))
+    }
+
+    /// The recording this scene was cut from, as far as the file names tell:
+    /// - CommonRoad: the map (`USA_US101-21` of `USA_US101-21_1_T-1`), whose numbered
+    ///   configurations are windows of one NGSIM recording;
+    /// - a WOMD scene named after its TFRecord shard (`…tfrecord-00083-of-01000_451`): the
+    ///   shard, so the scenes of one shard stay together;
+    /// - anything else (a hash-named WOMD or nuScenes scene, an AV2 log): the scene itself,
+    ///   prefixed by its folder.
+    pub fn recording(&self) -> String {
+        let name = self.path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        let stem = name.split('.').next().unwrap_or(name);
+        let folder = self.path.parent().and_then(|p| p.file_name()).and_then(|n| n.to_str()).unwrap_or_default();
+        match self.source {
+            Source::CommonRoad => {
+                // `COUNTRY_MAP-ID_CONFIG_T-N`: drop the configuration and prediction parts.
+                let parts: Vec<&str> = stem.split('_').collect();
+                let map = if parts.len() >= 4 { parts[..parts.len() - 2].join("_") } else { stem.to_string() };
+                format!("ngsim/{map}")
+            }
+            Source::Waymo => format!("womd-tfrecord/{stem}#{}", self.record),
+            _ => match stem.find("tfrecord-") {
+                Some(at) => {
+                    let shard = &stem[at..];
+                    let shard = shard.rsplit_once('_').map_or(shard, |(s, _)| s);
+                    format!("womd/{shard}")
+                }
+                None => format!("{folder}/{stem}"),
+            },
+        }
+    }
+
+    /// The role of this scene's recording.
+    pub fn role(&self) -> RealRole {
+        RealRole::of_recording(&self.recording())
     }
 }
 
@@ -113,22 +204,41 @@ fn av2(root: &Path) -> Result<Vec<RealEntry>, ImportError> {
     Ok(entries(Source::Argoverse2, files(&root.join("av2"), |p| p.is_dir())?))
 }
 
-/// The entries of a real split under `root`.
-pub fn resolve_in(name: &str, root: &Path) -> Result<Vec<RealEntry>, RealSplitError> {
-    let list = match name {
-        "real-ngsim" => ngsim(root)?,
-        "real-womd" => womd(root)?,
-        "real-nuscenes" => nuscenes(root)?,
-        "real-av2" => av2(root)?,
-        "real-all" => {
+/// Every entry of one source (`ngsim`, `womd`, `nuscenes`, `av2`, `all`), or `None` for an
+/// unknown source.
+fn source_entries(source: &str, root: &Path) -> Result<Option<Vec<RealEntry>>, ImportError> {
+    Ok(Some(match source {
+        "ngsim" => ngsim(root)?,
+        "womd" => womd(root)?,
+        "nuscenes" => nuscenes(root)?,
+        "av2" => av2(root)?,
+        "all" => {
             let mut all = ngsim(root)?;
             all.extend(womd(root)?);
             all.extend(nuscenes(root)?);
             all.extend(av2(root)?);
             all
         }
-        other => return Err(RealSplitError::Unknown(other.into())),
+        _ => return Ok(None),
+    }))
+}
+
+/// The entries of a real split under `root`.
+pub fn resolve_in(name: &str, root: &Path) -> Result<Vec<RealEntry>, RealSplitError> {
+    let unknown = || RealSplitError::Unknown(name.into());
+    let rest = name.strip_prefix("real-").ok_or_else(unknown)?;
+    let (source, role) = match rest {
+        "train" => ("all", Some(RealRole::Train)),
+        "val" => ("all", Some(RealRole::Val)),
+        _ => match rest.strip_suffix("-full") {
+            Some(source) => (source, None),
+            None => (rest, Some(RealRole::Eval)),
+        },
     };
+    let mut list = source_entries(source, root)?.ok_or_else(unknown)?;
+    if let Some(role) = role {
+        list.retain(|e| e.role() == role);
+    }
     if list.is_empty() {
         return Err(RealSplitError::Empty { name: name.into(), root: root.to_path_buf() });
     }
@@ -161,7 +271,43 @@ mod tests {
             eprintln!("skipping: no real data under {}", root.display());
             return;
         };
-        let parts: usize = REAL_SPLITS[..4].iter().map(|s| resolve_in(s, &root).map(|v| v.len()).unwrap_or(0)).sum();
+        let parts: usize =
+            REAL_EVAL_SPLITS[..4].iter().map(|s| resolve_in(s, &root).map(|v| v.len()).unwrap_or(0)).sum();
         assert_eq!(all.len(), parts);
+        let full = resolve_in("real-all-full", &root).unwrap();
+        let train = resolve_in("real-train", &root).map(|v| v.len()).unwrap_or(0);
+        let val = resolve_in("real-val", &root).map(|v| v.len()).unwrap_or(0);
+        assert_eq!(full.len(), all.len() + train + val);
+    }
+
+    fn entry(source: Source, path: &str, record: usize) -> RealEntry {
+        RealEntry { source, path: PathBuf::from(path), record }
+    }
+
+    #[test]
+    fn recordings_group_the_windows_of_one_recording() {
+        let cr = |f: &str| entry(Source::CommonRoad, &format!("/d/commonroad-ngsim/{f}"), 0).recording();
+        assert_eq!(cr("USA_US101-21_1_T-1.xml.gz"), "ngsim/USA_US101-21");
+        assert_eq!(cr("USA_US101-21_2_T-1.xml.gz"), cr("USA_US101-21_1_T-1.xml.gz"));
+        assert_ne!(cr("USA_US101-2_1_T-1.xml.gz"), cr("USA_US101-21_1_T-1.xml.gz"));
+        assert_eq!(cr("USA_Lanker-2_23_T-1.xml"), "ngsim/USA_Lanker-2");
+        let gd = |f: &str| entry(Source::GpuDrive, &format!("/d/womd-gpudrive/{f}"), 0).recording();
+        assert_eq!(gd("womd_tfrecord-00083-of-01000_389.json.gz"), "womd/tfrecord-00083-of-01000");
+        assert_eq!(gd("womd_tfrecord-00083-of-01000_451.json.gz"), gd("womd_tfrecord-00083-of-01000_389.json.gz"));
+        assert_eq!(gd("womd_1c365f15b70ebdbf.json.gz"), "womd-gpudrive/womd_1c365f15b70ebdbf");
+        let tf = entry(Source::Waymo, "/d/womd/motion_data_one_scenario.tfrecord", 3).recording();
+        assert_eq!(tf, "womd-tfrecord/motion_data_one_scenario#3");
+        // The same recording always gets the same role, and all three roles occur.
+        let roles: std::collections::HashSet<RealRole> =
+            (0..200).map(|i| RealRole::of_recording(&format!("ngsim/USA_US101-{i}"))).collect();
+        assert_eq!(roles.len(), 3);
+        assert_eq!(RealRole::of_recording("ngsim/USA_US101-21"), RealRole::of_recording("ngsim/USA_US101-21"));
+    }
+
+    #[test]
+    fn split_names_parse() {
+        for bad in ["real-mars-full", "real-", "ngsim", "real-train-full"] {
+            assert!(matches!(resolve_in(bad, Path::new("/")), Err(RealSplitError::Unknown(_))), "{bad}");
+        }
     }
 }

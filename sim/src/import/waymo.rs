@@ -31,11 +31,13 @@ use super::{
 use crate::geometry::{Polyline, Pose, distance};
 use crate::map::{Crosswalk, LaneId, StopLine};
 use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, TrafficLightTrack};
-use crate::state::{AgentKind, AgentState, SignalState};
+use crate::state::{AgentKind, AgentState, SignalState, VehicleParameters};
 use prost::Message;
 use std::collections::HashMap;
 use std::path::Path;
 
+/// A recorded SDC box within this much (m, length and width) of the Pacifica's is the Pacifica.
+const PACIFICA_BOX_TOLERANCE_M: f64 = 0.25;
 /// Farthest a road line/edge may be from the centerline to serve as the lane's boundary (m).
 const MAX_BOUNDARY_DISTANCE: f64 = 4.0;
 /// Depth of a stop-line polygon along the lane (m).
@@ -409,6 +411,7 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
     };
     let mut agents = Vec::new();
     let mut sdc_states: Vec<Option<AgentState>> = Vec::new();
+    let mut sdc_box: Option<(f64, f64)> = None;
     for (ti, track) in msg.tracks.iter().enumerate() {
         let mut states: Vec<Option<AgentState>> = Vec::with_capacity(n);
         for step in 0..n {
@@ -419,6 +422,11 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
         }
         if ti == sdc {
             sdc_states = states;
+            let valid: Vec<&ObjectState> = track.states.iter().filter(|s| s.valid.unwrap_or(false)).collect();
+            let size = |f: fn(&ObjectState) -> Option<f32>| {
+                median(valid.iter().filter_map(|s| f(s)).map(f64::from).filter(|v| v.is_finite() && *v > 0.0).collect())
+            };
+            sdc_box = size(|s| s.length).zip(size(|s| s.width));
             continue;
         }
         if states.iter().all(Option::is_none) {
@@ -450,7 +458,41 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
     }
     let centers: Vec<Pose> = sdc_filled.iter().map(|s| s.center).collect();
     let vel: Vec<[f64; 2]> = sdc_filled.iter().map(|s| s.velocity).collect();
-    let (rear, rear_vel) = rear_axle_from_center(&centers, Some(&vel), LOG_DT);
+    // WOMD's SDC is a Chrysler Pacifica, labelled with a box about 0.1 m larger than nuPlan's
+    // parameters of the same car (5.29 × 2.33 m against 5.18 × 2.30 m): such a box keeps the
+    // Pacifica. Other recorded egos (nuScenes' Renault Zoe through ScenarioNet) get their box.
+    // A car is longer than it is wide; ScenarioNet's nuScenes scenes store the ego's box as
+    // width × length.
+    let sdc_box = sdc_box.map(|(l, w)| {
+        if l < w {
+            notes.push(format!("the SDC's recorded box {l:.2} × {w:.2} m is read as {w:.2} × {l:.2} m (length first)"));
+            (w, l)
+        } else {
+            (l, w)
+        }
+    });
+    let pacifica = VehicleParameters::PACIFICA;
+    let is_pacifica = |(l, w): (f64, f64)| {
+        (l - pacifica.length).abs() <= PACIFICA_BOX_TOLERANCE_M
+            && (w - pacifica.width).abs() <= PACIFICA_BOX_TOLERANCE_M
+    };
+    let ego_vehicle = sdc_box.filter(|b| !is_pacifica(*b)).and_then(|(l, w)| VehicleParameters::with_box(l, w));
+    match (&ego_vehicle, sdc_box) {
+        (Some(v), _) => notes.push(format!(
+            "the ego's box is the SDC's recorded one, {:.2} × {:.2} m (the Pacifica's proportions scaled to it)",
+            v.length, v.width
+        )),
+        (None, Some((l, w))) if is_pacifica((l, w)) => notes.push(format!(
+            "the SDC's recorded box ({l:.2} × {w:.2} m) is the Pacifica's within {PACIFICA_BOX_TOLERANCE_M} m: the ego \
+             is nuPlan's Pacifica"
+        )),
+        (None, Some((l, w))) => {
+            notes.push(format!("the SDC's recorded box ({l:.2} × {w:.2} m) is implausible; the ego is the Pacifica"))
+        }
+        (None, None) => notes.push("the SDC has no recorded box; the ego is the Pacifica".into()),
+    }
+    let (rear, rear_vel) =
+        rear_axle_from_center(&centers, Some(&vel), LOG_DT, &ego_vehicle.unwrap_or(VehicleParameters::PACIFICA));
     let ego = ego_states(&rear, rear_vel.as_deref(), LOG_DT);
 
     // --- Map ------------------------------------------------------------------------------
@@ -610,6 +652,7 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
         route_roadblocks: vec![],
         notes: all_notes,
         commands: vec![],
+        ego_vehicle,
     };
     finish_scenario(path, sc)
 }
@@ -646,10 +689,13 @@ mod tests {
         let frac = ego_on_lane_fraction(sc);
         println!("waymo ego-on-lane fraction {frac:.3}");
         assert!(frac >= 0.8, "ego on lane fraction {frac}");
-        // The SDC waits (stationary) in this sample; its rear axle sits 1.461 m behind the
-        // recorded box centre along the heading.
+        // The SDC waits (stationary) in this sample; the ego is its recorded box, whose rear
+        // axle sits behind the box centre along the heading.
         assert!(sc.ego.iter().all(|e| e.speed() < 0.05));
-        let centre = sc.ego[0].center(&crate::state::VehicleParameters::PACIFICA);
+        // WOMD's SDC is a Pacifica: its recorded box keeps nuPlan's parameters.
+        assert!(sc.notes.iter().any(|n| n.contains("is the Pacifica's within")), "{:?}", sc.notes);
+        assert_eq!(sc.ego_vehicle, None);
+        let centre = sc.ego[0].center(&sc.vehicle_or(&crate::state::VehicleParameters::PACIFICA));
         assert!((centre.x - (-7785.9167)).abs() < 1e-3 && (centre.y - (-6683.4060)).abs() < 1e-3);
     }
 

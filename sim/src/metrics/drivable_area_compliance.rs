@@ -6,10 +6,12 @@
 //! objects of the ego centre or of the drivable area. Being far once makes the score 0.
 //!
 //! nuPlan's DRIVABLE_AREA layer covers the whole road surface (roadblocks, intersections, car
-//! parks). Our map stores lanes and connectors plus separate drivable-area polygons for the rest,
-//! so the layer here is their union: containment is [`Map::is_drivable`], and the distance to it
-//! is the smaller of the distance to the nearest lane polygon and to the nearest drivable-area
-//! polygon.
+//! parks). Our map stores lanes and connectors, intersection polygons, and separate
+//! drivable-area polygons for the rest, so the layer here is their union
+//! ([`on_drivable_layer`]), and the distance to it is the smallest distance to a lane polygon,
+//! an intersection or a drivable-area polygon. Intersections matter where the lanes do not tile
+//! the junction: recorded maps whose connectors are centerlines with offset boundaries leave
+//! gaps between them that the junction's surface covers.
 
 use super::route::{LaneContext, RouteObjects, corners_nuplan_order};
 use super::statistics::Statistic;
@@ -21,10 +23,15 @@ pub const NAME: &str = "drivable_area_compliance";
 /// Tolerated distance (m) of a corner outside the drivable surface.
 pub const MAX_VIOLATION_THRESHOLD: f64 = 0.3;
 
+/// Whether `p` lies on the drivable layer as defined above.
+pub fn on_drivable_layer(map: &Map, p: [f64; 2]) -> bool {
+    map.is_drivable(p) || map.intersection_containing(p).is_some()
+}
+
 /// Distance (m) from `p` to the drivable layer as defined above (∞ on an empty map).
 pub fn distance_to_drivable_layer(map: &Map, p: [f64; 2]) -> f64 {
     let lanes = map.lanes.iter().map(|l| l.distance_to(p)).fold(f64::INFINITY, f64::min);
-    lanes.min(map.distance_to_drivable_area(p))
+    lanes.min(map.distance_to_drivable_area(p)).min(map.distance_to_intersection(p))
 }
 
 fn corner_is_far(map: &Map, center_objects: &RouteObjects, corner: [f64; 2], threshold: f64) -> bool {
@@ -71,7 +78,7 @@ pub fn drivable_area_compliance(
         let corner_objs = lanes.corners_route.get(step).unwrap_or(&empty);
         let center = lanes.ego_driven_route.get(step).map_or(&[][..], |v| v.as_slice()).to_vec();
         let outside: Vec<usize> =
-            (0..4).filter(|&k| corner_objs[k].is_empty() && !map.is_drivable(corners[k])).collect();
+            (0..4).filter(|&k| corner_objs[k].is_empty() && !on_drivable_layer(map, corners[k])).collect();
         if first_far_step.is_none() && outside.iter().any(|&k| corner_is_far(map, &center, corners[k], threshold)) {
             first_far_step = Some(step);
         }
@@ -117,5 +124,20 @@ mod tests {
         // Within 0.3 m of the lane: tolerated.
         let r = run(&straight_road(false), &small_excursion[..3]);
         assert_eq!(r.score(), 1.0);
+    }
+
+    #[test]
+    fn an_intersection_surface_is_drivable() {
+        // The junction's surface beside the lane, as nuPlan's DRIVABLE_AREA layer has it.
+        let mut map = straight_road(false);
+        map.intersections = vec![crate::map::Intersection {
+            id: 0,
+            outline: vec![[40.0, 0.0], [120.0, 0.0], [120.0, 20.0], [40.0, 20.0]],
+            signalized: false,
+        }];
+        map.validate().expect("test map is valid");
+        assert!(!map.is_drivable([60.0, 5.0]) && on_drivable_layer(&map, [60.0, 5.0]));
+        assert_eq!(run(&map, &drift()).first_far_step, None);
+        assert!((distance_to_drivable_layer(&map, [60.0, 21.0]) - 1.0).abs() < 1e-9);
     }
 }

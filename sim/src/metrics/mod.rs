@@ -302,6 +302,7 @@ mod tests {
             route_roadblocks: vec![0],
             notes: vec![],
             commands: vec![],
+            ego_vehicle: None,
         }
     }
 

@@ -745,6 +745,7 @@ mod tests {
             route_roadblocks: vec![0, 1, 2],
             notes: vec![],
             commands: vec![],
+            ego_vehicle: None,
         };
         sc.validate().unwrap();
         sc

@@ -167,6 +167,7 @@ pub fn assemble(ty: ScenarioType, seed: u64, draft: Draft) -> Result<Scenario, S
         route_roadblocks,
         notes,
         commands: vec![],
+        ego_vehicle: None,
     })
 }
 

@@ -524,6 +524,7 @@ mod tests {
             route_roadblocks: vec![0, 1, 2, 3],
             notes: vec![],
             commands: vec![],
+            ego_vehicle: None,
         };
         scenario.validate().expect("valid scenario");
         let mut planner = PdmClosedPlanner::default();
