@@ -727,7 +727,7 @@ fn add_real_scenes(
     let mut records = Vec::with_capacity(planned.len());
     let chunk = 4 * rayon::current_num_threads().max(1);
     for group in planned.chunks(chunk) {
-        let results: Vec<(RealRecord, Result<Vec<Vec<u8>>, DatasetError>)> = group
+        let results: Vec<RealSceneResult> = group
             .par_iter()
             .map(|(entry, part)| {
                 let recording = entry.recording();
@@ -824,6 +824,10 @@ impl ShardWriter {
         Ok(self.manifest)
     }
 }
+
+/// One recorded scene's record and its encoded samples (or the error that stopped their
+/// encoding).
+type RealSceneResult = (RealRecord, Result<Vec<Vec<u8>>, DatasetError>);
 
 /// One scenario's samples, each bincode-encoded, and how many of them are perturbed copies; or
 /// the error that stopped their encoding.

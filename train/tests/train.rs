@@ -298,3 +298,30 @@ fn perturbed_copies_move_the_ego_and_return_to_the_expert() {
         assert_eq!(copy.frame.neighbor_count, orig.frame.neighbor_count);
     }
 }
+
+#[test]
+fn a_log_that_ends_before_the_horizon_gives_masked_samples() {
+    use asyncdriver_train::batch::Batch;
+    let ty = ScenarioType::FollowingLaneWithLead;
+    let seed = training_seed(DEFAULT_BASE_SEED, ty, 0);
+    let mut sc = scenarios::generate(ty, seed).unwrap();
+    // Keep 4 s past iteration 0, as a short recording would.
+    sc.ego.truncate(sc.t0_index + 40 + 1);
+    let obs = ObservationConfig::training();
+    assert!(dataset::sample_steps(&sc, 5).is_empty(), "no step has the full 8 s future");
+    let recorded = dataset::recorded_samples(&sc, seed, 5, &obs);
+    // Steps t0, t0 + 5 and t0 + 10 keep at least 3 s of logged future.
+    assert_eq!(recorded.len(), 3);
+    for s in &recorded {
+        let available = (sc.ego.len() - 1 - s.log_step as usize).min(FUTURE_STEPS);
+        assert!(available >= dataset::MIN_RECORDED_FUTURE_STEPS);
+        assert!(s.ego_future_valid[..available].iter().all(|&v| v));
+        assert!(s.ego_future_valid[available..].iter().all(|&v| !v));
+        assert!(s.ego_future[available..].iter().all(|p| *p == [0.0; 3]));
+    }
+    let batch = Batch::from_samples(&recorded, &Device::Cpu).unwrap();
+    let valid = batch.targets.ego_future_valid.expect("a masked batch").to_vec2::<f32>().unwrap();
+    assert_eq!(valid[0].iter().sum::<f32>() as usize, 40);
+    // A batch of full futures carries no mask.
+    assert!(Batch::from_samples(&samples()[..2], &Device::Cpu).unwrap().targets.ego_future_valid.is_none());
+}

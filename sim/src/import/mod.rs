@@ -825,7 +825,7 @@ pub(crate) fn derive_route(
     let mut visited: Vec<(RoadblockId, LaneId)> = Vec::new();
     let mut off_lane = 0usize;
     for e in ego.iter().skip(from_step) {
-        let c = e.center(&vehicle);
+        let c = e.center(vehicle);
         match lane_of_pose(map, c.point(), c.heading) {
             Some(l) => {
                 let rb = map.lanes[l].roadblock;
