@@ -48,8 +48,8 @@ struct Args {
     /// Run both the post-processed and the raw planner.
     #[arg(long, conflicts_with = "raw")]
     ablation: bool,
-    /// Baselines run beside it (comma-separated; empty for none).
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "log-replay,idm,pdm-closed")]
+    /// Baselines run beside it (comma-separated; `--baselines` with no value for none).
+    #[arg(long, value_enum, value_delimiter = ',', num_args = 0.., default_value = "log-replay,idm,pdm-closed")]
     baselines: Vec<PlannerKind>,
     /// Worker threads (scenarios run in parallel).
     #[arg(long, default_value_t = 2)]
