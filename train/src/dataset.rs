@@ -771,7 +771,7 @@ fn add_real_scenes(
 
 /// A recorded scene's sample seed: a hash of its name (it has no generator seed).
 fn recorded_seed(name: &str) -> u64 {
-    name.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)) & 0xFFFF_FFFF
+    scenarios::fnv1a(name) & 0xFFFF_FFFF
 }
 
 /// Accumulates blobs of one part into shards.

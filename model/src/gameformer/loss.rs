@@ -40,9 +40,7 @@ pub struct LossBreakdown {
 /// Smooth L1 (β = 1), mean over all elements: `0.5·m² + (|d| − m)` with `m = min(|d|, 1)`,
 /// which is `0.5·d²` below 1 and `|d| − 0.5` above, in ops that all have gradients.
 pub fn smooth_l1(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
-    let d = (pred - target)?.abs()?;
-    let m = d.minimum(SMOOTH_L1_BETA)?;
-    ((m.sqr()? * 0.5)? + (d - m)?)?.mean_all()
+    smooth_l1_elements(pred, target)?.mean_all()
 }
 
 /// The reference's planning loss: smoothL1(plan, GT) + smoothL1(plan[T−1], GT[T−1]).

@@ -63,11 +63,7 @@ impl RealRole {
     /// The role of a recording: a stable hash (FNV-1a, then [`crate::scenarios::mix64`]) of its
     /// name, in tenths: 0–2 train, 3 validation, 4–9 evaluation.
     pub fn of_recording(recording: &str) -> Self {
-        let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-        for b in recording.bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3);
-        }
-        match crate::scenarios::mix64(h) % 10 {
+        match crate::scenarios::mix64(crate::scenarios::fnv1a(recording)) % 10 {
             0..=2 => RealRole::Train,
             3 => RealRole::Val,
             _ => RealRole::Eval,

@@ -47,6 +47,11 @@ pub enum GenerateError {
     Exhausted { ty: ScenarioType, seed: u64, attempts: u32, last: String },
 }
 
+/// FNV-1a of a string: a stable hash (unlike `std`'s) for names that pick roles and seeds.
+pub fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+}
+
 /// SplitMix64 finaliser: decorrelates nearby seeds.
 pub fn mix64(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
