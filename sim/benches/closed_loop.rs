@@ -1,8 +1,12 @@
 //! Closed-loop cost table: simulation step without the planner, planning time of PDM-Closed
-//! beside IDM and log replay, and (with `--full SPLIT`) the wall time of a whole evaluation.
+//! beside IDM and log replay, for nuPlan's IDM agents, the traffic-like agents
+//! ([`AgentBehaviour::Traffic`]: drawn drivers, MOBIL lane changes) and the occluded
+//! observation, and (with `--full SPLIT`) the wall time of a whole evaluation under the agents
+//! the split names.
 //!
 //! `cargo bench -p asyncdriver-sim --bench closed_loop -- [--per-type N] [--full hard20] [--jobs 2]`
 
+use asyncdriver_sim::agents::{AgentBehaviour, IdmAgentsConfig};
 use asyncdriver_sim::eval::{self, EvalOptions, PlannerKind, ScenarioSet};
 use asyncdriver_sim::report::quantile;
 use asyncdriver_sim::scenario::ScenarioType;
@@ -63,10 +67,17 @@ fn main() {
         .collect();
 
     let mut rows = Vec::new();
-    for (mode, label) in [(AgentMode::Reactive, "reactive"), (AgentMode::NonReactive, "non-reactive")] {
-        let cfg = SimulationConfig { mode, ..SimulationConfig::default() };
+    let traffic = IdmAgentsConfig { behaviour: AgentBehaviour::Traffic, ..IdmAgentsConfig::default() };
+    let configs = [
+        ("reactive", SimulationConfig::default()),
+        ("traffic", SimulationConfig { agents: traffic, ..SimulationConfig::default() }),
+        ("traffic+occl", SimulationConfig { agents: traffic, occlusion: true, ..SimulationConfig::default() }),
+        ("non-reactive", SimulationConfig { mode: AgentMode::NonReactive, ..SimulationConfig::default() }),
+    ];
+    for (label, cfg) in configs {
+        let mode = cfg.mode;
         for kind in PlannerKind::BASELINES {
-            if mode == AgentMode::NonReactive && kind != PlannerKind::LogReplay {
+            if (mode == AgentMode::NonReactive || label == "traffic+occl") && kind != PlannerKind::LogReplay {
                 continue;
             }
             let mut plan_ms = Vec::new();
@@ -93,19 +104,21 @@ fn main() {
     if let Some(name) = full {
         let split = scenarios::splits::load_split(&name).expect("split exists");
         let n = split.scenarios.len();
+        let agents = IdmAgentsConfig { behaviour: split.agents.unwrap_or_default(), ..IdmAgentsConfig::default() };
         for kind in [PlannerKind::Idm, PlannerKind::PdmClosed] {
             let opts = EvalOptions {
                 planners: vec![kind],
                 jobs,
                 shard: (0, 1),
-                simulation: SimulationConfig::default(),
+                simulation: SimulationConfig { agents, ..SimulationConfig::default() },
                 progress: false,
             };
             let start = Instant::now();
             let results = eval::evaluate_set(&ScenarioSet::Split(split.clone()), &opts).expect("evaluation runs");
             let mean = results.iter().map(|r| r.score).sum::<f64>() / results.len().max(1) as f64;
             println!(
-                "whole {name} ({n} scenarios) with {:<10} {jobs} jobs: {:>7.1} s wall, score {:.2}",
+                "whole {name} ({n} scenarios, {:?} agents) with {:<10} {jobs} jobs: {:>7.1} s wall, score {:.2}",
+                agents.behaviour,
                 kind.name(),
                 start.elapsed().as_secs_f64(),
                 100.0 * mean

@@ -92,6 +92,14 @@ pub enum ScenarioSet {
 }
 
 impl ScenarioSet {
+    /// The agent behaviour the set asks for (a split's `agents`), if any.
+    pub fn agent_behaviour(&self) -> Option<crate::agents::AgentBehaviour> {
+        match self {
+            ScenarioSet::Split(s) => s.agents,
+            _ => None,
+        }
+    }
+
     /// Number of scenarios, where known without reading files (`None` for a directory).
     pub fn known_len(&self) -> Option<usize> {
         match self {

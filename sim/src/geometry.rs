@@ -153,6 +153,41 @@ impl OrientedBox {
         0.5 * self.length.hypot(self.width)
     }
 
+    /// Whether the segment from `a` to `b` meets the box: in the box frame the box is
+    /// axis-aligned, so the segment is clipped against it (Liang–Barsky); touching counts, as in
+    /// shapely's `intersects`.
+    pub fn intersects_segment(&self, a: [f64; 2], b: [f64; 2]) -> bool {
+        let pa = self.center.point_to_local(a);
+        let pb = self.center.point_to_local(b);
+        let (hl, hw) = (self.length / 2.0, self.width / 2.0);
+        let d = [pb[0] - pa[0], pb[1] - pa[1]];
+        let (mut t0, mut t1) = (0.0f64, 1.0f64);
+        for (p, q) in [(-d[0], pa[0] + hl), (d[0], hl - pa[0]), (-d[1], pa[1] + hw), (d[1], hw - pa[1])] {
+            if p == 0.0 {
+                if q < 0.0 {
+                    return false;
+                }
+            } else {
+                let r = q / p;
+                if p < 0.0 {
+                    t0 = t0.max(r);
+                } else {
+                    t1 = t1.min(r);
+                }
+                if t0 > t1 {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// Whether the point lies in the box (the boundary included).
+    pub fn contains_point(&self, p: [f64; 2]) -> bool {
+        let q = self.center.point_to_local(p);
+        q[0].abs() <= self.length / 2.0 && q[1].abs() <= self.width / 2.0
+    }
+
     /// Exact rectangle–rectangle overlap test (separating axis theorem); touching counts.
     pub fn intersects(&self, other: &OrientedBox) -> bool {
         if self.center.distance_to(&other.center) > self.circumradius() + other.circumradius() {

@@ -31,6 +31,7 @@ pub mod manoeuvre;
 pub mod map;
 pub mod metrics;
 pub mod observation;
+pub mod occlusion;
 pub mod planner;
 pub mod planners;
 pub mod render;

@@ -403,17 +403,24 @@ impl EvaluationReport {
     }
 
     /// Table 2 of the paper: score ×100 per scenario type (columns 0–13, `-` where a planner ran
-    /// no scenario of the type), then a legend of the type names.
+    /// no scenario of the type; the nuPlan columns are left out when only long-tail families
+    /// ran), then the long-tail families that ran (14 and up), then a legend of the type names.
     pub fn table_per_type(&self) -> String {
+        let ran = |t: &ScenarioType| self.planners.iter().any(|p| p.score_per_type.contains_key(&t.id()));
+        let any_nuplan = ScenarioType::ALL.iter().any(ran);
+        let any_long_tail = ScenarioType::LONG_TAIL.iter().any(ran);
+        let types: Vec<ScenarioType> = ScenarioType::every()
+            .filter(|t| if t.is_long_tail() { ran(t) } else { any_nuplan || !any_long_tail })
+            .collect();
         let mut header = vec!["Planner".to_string()];
-        header.extend(ScenarioType::ALL.iter().map(|t| t.id().to_string()));
+        header.extend(types.iter().map(|t| t.id().to_string()));
         let rows = self
             .planners
             .iter()
             .map(|p| {
                 let mut row = vec![p.planner.clone()];
                 row.extend(
-                    ScenarioType::ALL
+                    types
                         .iter()
                         .map(|t| p.score_per_type.get(&t.id()).map_or_else(|| "-".to_string(), |&s| percent(s))),
                 );
@@ -422,7 +429,7 @@ impl EvaluationReport {
             .collect();
         let mut out = format_table(&header, rows);
         out.push_str("Scenario types:\n");
-        for t in ScenarioType::ALL {
+        for t in &types {
             let _ = writeln!(out, "  {:>2} {}", t.id(), t.name());
         }
         out

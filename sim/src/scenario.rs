@@ -27,7 +27,9 @@ pub const FORMAT_VERSION: u32 = 3;
 /// Oldest JSON version read.
 pub const OLDEST_JSON_VERSION: u32 = 1;
 
-/// The 14 nuPlan challenge scenario types, with the ids AsyncDriver's evaluation uses.
+/// The 14 nuPlan challenge scenario types, with the ids AsyncDriver's evaluation uses, and the
+/// long-tail families ([`ScenarioType::LONG_TAIL`], ids 14 and up) in the spirit of interPlan:
+/// situations that nuPlan's types rarely contain and that a lane-following planner cannot solve.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScenarioType {
@@ -45,6 +47,19 @@ pub enum ScenarioType {
     NearMultipleVehicles = 11,
     ChangingLane = 12,
     FollowingLaneWithLead = 13,
+    /// Cones close the ego's lane ahead: change lanes into a gap in the neighbouring lane.
+    LaneClosure = 14,
+    /// Barriers and signs along a construction site occupy the ego's lane for a long stretch.
+    ConstructionZone = 15,
+    /// Two damaged vehicles and cones block the ego's lane.
+    AccidentSite = 16,
+    /// A broken-down vehicle stands in the ego's lane of a two-lane road: pass it over the
+    /// centre line when oncoming traffic leaves room.
+    OvertakeBrokenDownVehicle = 17,
+    /// A pedestrian steps out from behind a parked vehicle, away from any crosswalk.
+    JaywalkerBehindParkedVehicle = 18,
+    /// A left turn on a shared green across dense oncoming traffic: wait for a gap.
+    UnprotectedLeftDenseTraffic = 19,
 }
 
 impl ScenarioType {
@@ -65,12 +80,32 @@ impl ScenarioType {
         ScenarioType::FollowingLaneWithLead,
     ];
 
+    /// The long-tail families, in id order.
+    pub const LONG_TAIL: [ScenarioType; 6] = [
+        ScenarioType::LaneClosure,
+        ScenarioType::ConstructionZone,
+        ScenarioType::AccidentSite,
+        ScenarioType::OvertakeBrokenDownVehicle,
+        ScenarioType::JaywalkerBehindParkedVehicle,
+        ScenarioType::UnprotectedLeftDenseTraffic,
+    ];
+
     pub fn id(self) -> usize {
         self as usize
     }
 
     pub fn from_id(id: usize) -> Option<Self> {
-        Self::ALL.get(id).copied()
+        Self::ALL.get(id).or_else(|| Self::LONG_TAIL.get(id.checked_sub(Self::ALL.len())?)).copied()
+    }
+
+    /// Every type: the 14 nuPlan types, then the long-tail families.
+    pub fn every() -> impl Iterator<Item = ScenarioType> {
+        Self::ALL.into_iter().chain(Self::LONG_TAIL)
+    }
+
+    /// Whether this is a long-tail family rather than one of nuPlan's 14 types.
+    pub fn is_long_tail(self) -> bool {
+        self.id() >= Self::ALL.len()
     }
 
     /// nuPlan's name for the type.
@@ -92,11 +127,17 @@ impl ScenarioType {
             ScenarioType::NearMultipleVehicles => "near_multiple_vehicles",
             ScenarioType::ChangingLane => "changing_lane",
             ScenarioType::FollowingLaneWithLead => "following_lane_with_lead",
+            ScenarioType::LaneClosure => "lane_closure",
+            ScenarioType::ConstructionZone => "construction_zone",
+            ScenarioType::AccidentSite => "accident_site",
+            ScenarioType::OvertakeBrokenDownVehicle => "overtake_broken_down_vehicle",
+            ScenarioType::JaywalkerBehindParkedVehicle => "jaywalker_behind_parked_vehicle",
+            ScenarioType::UnprotectedLeftDenseTraffic => "unprotected_left_dense_traffic",
         }
     }
 
     pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|t| t.name() == name)
+        Self::every().find(|t| t.name() == name)
     }
 }
 

@@ -55,6 +55,10 @@ pub struct SimulationConfig {
     /// nuPlan has no such check; 5 m flags trajectories in the wrong frame (e.g. ego-relative
     /// coordinates returned as global) without refusing a plan that starts slightly off.
     pub max_trajectory_start_offset_m: f64,
+    /// The planner sees only the objects in sight of the ego ([`crate::occlusion`]); nuPlan's
+    /// observation (every object) when `false`. The metrics always judge against every object.
+    #[serde(default)]
+    pub occlusion: bool,
 }
 
 impl Default for SimulationConfig {
@@ -67,6 +71,7 @@ impl Default for SimulationConfig {
             history_buffer_len: 22,
             min_trajectory_horizon_s: 1.0,
             max_trajectory_start_offset_m: 5.0,
+            occlusion: false,
         }
     }
 }
@@ -167,16 +172,27 @@ pub fn run_scenario(
     let mut ego = scenario.ego[t0];
     let mut agents = AgentSimulation::new(scenario, cfg.mode, &ego, &vehicle, cfg.agents);
 
-    // History buffer: logged past, then the current state with the agent model's objects.
+    // History buffer: logged past, then the current state with the agent model's objects. With
+    // occlusion the planner's copy holds only what the ego saw at each step.
     let mut ego_buffer = Buffer::new(cfg.history_buffer_len);
     let mut object_buffer: Buffer<Vec<TrackedObject>> = Buffer::new(cfg.history_buffer_len);
+    let mut seen_buffer: Buffer<Vec<TrackedObject>> = Buffer::new(cfg.history_buffer_len);
+    let sight = |ego: &EgoState, objects: &[TrackedObject]| {
+        crate::occlusion::visible_objects(ego.center(&vehicle).point(), objects)
+    };
     let first = t0.saturating_sub(cfg.history_buffer_len.saturating_sub(1));
     for step in first..t0 {
         ego_buffer.push(scenario.ego[step]);
         object_buffer.push(scenario.objects_at(step));
+        if cfg.occlusion {
+            seen_buffer.push(sight(&scenario.ego[step], &scenario.objects_at(step)));
+        }
     }
     ego_buffer.push(ego);
     object_buffer.push(agents.observe(scenario, 0));
+    if cfg.occlusion {
+        seen_buffer.push(sight(&ego, &agents.observe(scenario, 0)));
+    }
 
     planner
         .initialize(&PlannerInitialization {
@@ -209,7 +225,7 @@ pub fn run_scenario(
             let input = PlannerInput {
                 iteration,
                 ego_history: ego_buffer.as_slice(),
-                object_history: object_buffer.as_slice(),
+                object_history: if cfg.occlusion { seen_buffer.as_slice() } else { object_buffer.as_slice() },
                 traffic_lights: &lights,
                 map: &scenario.map,
                 route_roadblocks: &scenario.route_roadblocks,
@@ -247,7 +263,11 @@ pub fn run_scenario(
             });
             ego = next_ego;
             ego_buffer.push(ego);
-            object_buffer.push(agents.observe(scenario, iteration + 1));
+            let observed = agents.observe(scenario, iteration + 1);
+            if cfg.occlusion {
+                seen_buffer.push(sight(&ego, &observed));
+            }
+            object_buffer.push(observed);
         } else {
             history.samples.push(SimulationSample {
                 iteration,
@@ -562,5 +582,64 @@ mod tests {
         assert!((t.end_time() - 11.0).abs() < 1e-9);
         assert!((t.states[80].rear_axle.x - 6.0).abs() < 1e-9);
         assert_eq!(t.states[80].velocity[0], 0.0);
+    }
+}
+
+#[cfg(test)]
+mod occlusion_tests {
+    use super::*;
+    use crate::planners::log_replay::LogReplayPlanner;
+    use crate::scenario::ScenarioType;
+    use crate::state::AgentKind;
+
+    /// Replays the log and records which pedestrians it was shown at each call.
+    struct PedestrianWatcher {
+        inner: LogReplayPlanner,
+        seen: Vec<usize>,
+    }
+
+    impl Planner for PedestrianWatcher {
+        fn name(&self) -> &str {
+            "watcher"
+        }
+        fn compute_trajectory(&mut self, input: &PlannerInput) -> Result<Trajectory, PlannerError> {
+            let now =
+                input.object_history.last().map_or(0, |o| o.iter().filter(|o| o.kind == AgentKind::Pedestrian).count());
+            self.seen.push(now);
+            self.inner.compute_trajectory(input)
+        }
+    }
+
+    #[test]
+    fn occlusion_hides_the_jaywalker_behind_the_parked_vehicle_until_it_steps_out() {
+        let sc = crate::scenarios::generate(ScenarioType::JaywalkerBehindParkedVehicle, 1).unwrap();
+        let jaywalker = sc
+            .agents
+            .iter()
+            .find(|a| {
+                a.kind == AgentKind::Pedestrian
+                    && a.states.iter().flatten().any(|s| s.velocity[0].hypot(s.velocity[1]) > 1.2)
+            })
+            .map(|a| a.id);
+        assert!(jaywalker.is_some());
+        let run = |occlusion: bool| {
+            // Traffic agents keep the parked vehicles (nuPlan's would drop them, having no lane).
+            let agents = IdmAgentsConfig { behaviour: crate::agents::AgentBehaviour::Traffic, ..Default::default() };
+            let cfg = SimulationConfig { occlusion, agents, ..SimulationConfig::default() };
+            let mut w = PedestrianWatcher { inner: LogReplayPlanner::from_scenario(&sc), seen: vec![] };
+            let history = run_scenario(&sc, &mut w, &cfg).unwrap();
+            (w.seen, history)
+        };
+        let (full, full_history) = run(false);
+        let (occluded, occluded_history) = run(true);
+        // The world and its judge are the same; only the planner's view differs.
+        assert_eq!(
+            full_history.samples.iter().map(|s| s.objects.len()).collect::<Vec<_>>(),
+            occluded_history.samples.iter().map(|s| s.objects.len()).collect::<Vec<_>>()
+        );
+        assert!(full.iter().zip(&occluded).all(|(f, o)| o <= f));
+        assert!(full.iter().zip(&occluded).any(|(f, o)| o < f), "occlusion hid no pedestrian");
+        // Once it has stepped out into the road it is in sight.
+        assert_eq!(full.last(), occluded.last());
     }
 }

@@ -74,7 +74,8 @@ pub const DATASET_FORMAT_VERSION: u32 = 3;
 /// First bytes of every shard file.
 pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 /// Evaluation splits whose scenarios never enter training.
-pub const EVAL_SPLITS: [&str; 4] = ["random20", "hard20", "hard20_candidates", "instruct"];
+pub const EVAL_SPLITS: [&str; 6] =
+    ["random20", "hard20", "hard20_candidates", "instruct", "longtail", "longtail_candidates"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -247,9 +248,20 @@ pub fn plan_scenarios(
     val_every: usize,
     excluded: &HashSet<(ScenarioType, u64)>,
 ) -> (Vec<PlannedScenario>, usize) {
-    let mut plan = Vec::with_capacity(per_type * ScenarioType::ALL.len());
+    plan_scenarios_of(&ScenarioType::ALL, base, per_type, val_every, excluded)
+}
+
+/// [`plan_scenarios`] over the given types (the long-tail families, say).
+pub fn plan_scenarios_of(
+    types: &[ScenarioType],
+    base: u64,
+    per_type: usize,
+    val_every: usize,
+    excluded: &HashSet<(ScenarioType, u64)>,
+) -> (Vec<PlannedScenario>, usize) {
+    let mut plan = Vec::with_capacity(per_type * types.len());
     let mut skipped = 0;
-    for ty in ScenarioType::ALL {
+    for &ty in types {
         let mut seen = HashSet::new();
         let mut index = 0u64;
         while seen.len() < per_type {
@@ -594,6 +606,9 @@ pub struct DatasetSpec {
     /// Times each training sample of a recorded scene is stored (0: no recorded scenes).
     #[serde(default)]
     pub real_repeat: usize,
+    /// Scenarios per long-tail family ([`ScenarioType::LONG_TAIL`]; 0: none).
+    #[serde(default)]
+    pub long_tail_per_type: usize,
     /// One recorded sample every K log steps.
     #[serde(default = "default_real_stride")]
     pub real_stride: usize,
@@ -847,7 +862,18 @@ pub fn build_dataset(
         a.validate()?;
     }
     std::fs::create_dir_all(dir).map_err(|source| DatasetError::Io { path: dir.to_path_buf(), source })?;
-    let (mut plan, excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
+    let (mut plan, mut excluded_skipped) = plan_scenarios(spec.base_seed, spec.per_type, spec.val_every, excluded);
+    if spec.long_tail_per_type > 0 {
+        let (long_tail, skipped) = plan_scenarios_of(
+            &ScenarioType::LONG_TAIL,
+            spec.base_seed,
+            spec.long_tail_per_type,
+            spec.val_every,
+            excluded,
+        );
+        plan.extend(long_tail);
+        excluded_skipped += skipped;
+    }
     if spec.instructed_per_family > 0 {
         plan.extend(plan_instructed(spec.instructed_base_seed, spec.instructed_per_family, spec.val_every, excluded)?);
     }

@@ -251,6 +251,10 @@ struct DatasetArgs {
     /// One recorded sample every K log steps.
     #[arg(long, default_value_t = dataset::DEFAULT_REAL_STRIDE)]
     real_stride: usize,
+    /// Scenarios per long-tail family (lane closure, construction zone, accident site, broken-down
+    /// vehicle, jaywalker, unprotected left); 0: the 14 nuPlan types only.
+    #[arg(long, default_value_t = 0)]
+    long_tail_per_type: usize,
     /// Worker threads for scenario generation.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -409,6 +413,7 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         instructed_base_seed: a.instructed_base_seed,
         real_repeat: a.real_repeat,
         real_stride: a.real_stride.max(1),
+        long_tail_per_type: a.long_tail_per_type,
         augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
             probability: a.augment_probability,
             longitudinal_sigma_m: a.augment_longitudinal,
@@ -419,6 +424,7 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         }),
     };
     let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len()
+        + a.long_tail_per_type * asyncdriver_sim::scenario::ScenarioType::LONG_TAIL.len()
         + a.instructed_per_family * asyncdriver_sim::scenarios::instructed::Family::ALL.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);

@@ -60,6 +60,13 @@ struct Args {
     /// Agents replay their logs instead of reacting to the ego.
     #[arg(long)]
     non_reactive: bool,
+    /// How reactive agents behave (default: what the split names, else nuplan; traffic for a
+    /// rendered long-tail scenario).
+    #[arg(long, value_enum)]
+    agents: Option<asyncdriver_sim::agents::AgentBehaviour>,
+    /// GameFormer and the baselines see only the objects in sight of the ego.
+    #[arg(long)]
+    occlusion: bool,
     /// Directory for report.json and report.csv (default: out/planner-eval-<split>).
     #[arg(long)]
     out_dir: Option<PathBuf>,
@@ -190,8 +197,15 @@ fn main() -> Result<()> {
     if let (Some(spec), Some(out)) = (&args.render, &args.gif_out) {
         let scenario = Arc::new(generated_scenario(spec)?);
         let Some(first) = custom.first() else { bail!("no GameFormer variant to render") };
+        let long_tail = scenario.scenario_type.is_some_and(|t| t.is_long_tail());
+        let behaviour = args.agents.or(long_tail.then_some(asyncdriver_sim::agents::AgentBehaviour::Traffic));
         let sim = SimulationConfig {
             mode: if args.non_reactive { AgentMode::NonReactive } else { AgentMode::Reactive },
+            agents: asyncdriver_sim::agents::IdmAgentsConfig {
+                behaviour: behaviour.unwrap_or_default(),
+                ..Default::default()
+            },
+            occlusion: args.occlusion,
             ..SimulationConfig::default()
         };
         let (result, history) = eval::evaluate_planner(&scenario, (first.build)(&scenario), &sim)?;
@@ -214,6 +228,11 @@ fn main() -> Result<()> {
         shard: args.shard,
         simulation: SimulationConfig {
             mode: if args.non_reactive { AgentMode::NonReactive } else { AgentMode::Reactive },
+            agents: asyncdriver_sim::agents::IdmAgentsConfig {
+                behaviour: args.agents.or(set.agent_behaviour()).unwrap_or_default(),
+                ..Default::default()
+            },
+            occlusion: args.occlusion,
             ..SimulationConfig::default()
         },
         progress: !args.quiet,

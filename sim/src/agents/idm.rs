@@ -5,6 +5,7 @@
 //! seen at iteration 0, each follows a lane path, and each step picks a leader in its path
 //! corridor and advances along the path with one forward-Euler IDM step.
 
+use super::lane_change::{self, LaneChangeStyle, RoadUser};
 use super::occupancy::{CapStyle, Shape};
 use crate::geometry::{OrientedBox, Polyline, Pose, wrap_angle};
 use crate::map::{LaneId, LaneKind, Map};
@@ -89,6 +90,57 @@ impl IdmPolicy {
     }
 }
 
+/// How reactive vehicles are set up from the log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum AgentBehaviour {
+    /// nuPlan's IDM agents: every logged vehicle becomes an IDM agent with the shared
+    /// parameters (a parked car drives off towards its lane's speed limit).
+    #[default]
+    Nuplan,
+    /// Traffic-like agents: vehicles that stand still through the whole log (parked, broken
+    /// down, crashed) stay where they are, as replayed objects; on generated scenarios every
+    /// driver draws its own desired speed, headway, jam distance, acceleration and braking
+    /// ([`driver_draw`]), seeded by the scenario and the track so that runs repeat. Recorded
+    /// scenarios keep the logged speed and headway of each driver.
+    Traffic,
+}
+
+/// A vehicle track that never moves: below this speed (m/s) at every logged step.
+pub const STANDING_SPEED: f64 = 0.05;
+
+/// Whether a track stands still at every step it is observed.
+pub fn stands_through_log(track: &crate::scenario::AgentTrack) -> bool {
+    track.states.iter().flatten().all(|s| s.velocity[0].hypot(s.velocity[1]) < STANDING_SPEED)
+}
+
+/// One driver's IDM parameters for [`AgentBehaviour::Traffic`], drawn from `seed`: desired
+/// speed 0.85–1.10 × the base target (never below the logged speed, see `spawn`), time headway 0.9–2.0 s, jam distance 1.0–3.0 m, maximum
+/// acceleration 0.8–1.6 m/s², comfortable braking 1.5–3.0 m/s² (ranges of the IDM calibrations
+/// on NGSIM and highD trajectories reported by Treiber & Kesting and by Punzo et al.), and a
+/// lane-change style: MOBIL politeness 0–0.6, safe braking 2–4 m/s².
+/// Returns the parameters and the factor on the lane speed limit that the driver's target speed
+/// keeps as the limit changes.
+pub fn driver_draw(base: IdmParams, seed: u64) -> (IdmParams, f64, LaneChangeStyle) {
+    let mut state = seed;
+    let mut unit = || {
+        state = crate::scenarios::mix64(state);
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut within = |lo: f64, hi: f64| lo + (hi - lo) * unit();
+    let speed_factor = within(0.85, 1.10);
+    let params = IdmParams {
+        target_velocity: base.target_velocity * speed_factor,
+        headway_time: within(0.9, 2.0),
+        min_gap_to_lead_agent: within(1.0, 3.0),
+        accel_max: within(0.8, 1.6),
+        decel_max: within(1.5, 3.0),
+        acceleration_exponent: base.acceleration_exponent,
+    };
+    let style = LaneChangeStyle { politeness: within(0.0, 0.6), safe_decel: within(2.0, 4.0) };
+    (params, speed_factor, style)
+}
+
 /// Settings of the reactive agents; [`Default`] is nuPlan's plus our route choice.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IdmAgentsConfig {
@@ -117,6 +169,8 @@ pub struct IdmAgentsConfig {
     /// no limits (a 35 mph default) or traffic above them (NGSIM's US-101), and agents held to
     /// the limit fell behind their logs, so the replayed expert ran into them from behind.
     /// Generated scenarios keep nuPlan's rule.
+    #[serde(default)]
+    pub behaviour: AgentBehaviour,
     #[serde(default = "logged_speed_quantile_default")]
     pub logged_speed_quantile: Option<f64>,
     /// On recorded scenarios, an agent's IDM time headway is at most the one it keeps to its
@@ -189,6 +243,7 @@ impl Default for IdmAgentsConfig {
             open_map_edges: true,
             logged_speed_quantile: logged_speed_quantile_default(),
             logged_headway_min: logged_headway_min_default(),
+            behaviour: AgentBehaviour::Nuplan,
         }
     }
 }
@@ -290,6 +345,12 @@ pub struct IdmAgent {
     occupancy: Shape,
     /// Lowest target speed (m/s): the logged-speed floor of recorded scenarios, else 0.
     speed_floor: f64,
+    /// Target speed over the speed limit (1 but for drawn traffic drivers).
+    speed_factor: f64,
+    /// Discretionary lane changes (traffic drivers on generated scenarios), else `None`.
+    lane_change: Option<LaneChangeStyle>,
+    /// Time since the last lane change (s).
+    since_lane_change: f64,
 }
 
 impl IdmAgent {
@@ -345,6 +406,46 @@ impl IdmAgent {
         let end = (self.progress + self.length / 2.0 + self.velocity * self.policy.params.headway_time).clamp(0.0, len);
         Shape::corridor(&self.path.substring(start, end), self.width / 2.0, CapStyle::Flat)
             .union(Shape::from_box(&self.footprint()))
+    }
+
+    /// Changes lanes if MOBIL says so ([`lane_change::choose_lane`]): the path becomes the
+    /// manoeuvre onto the new lane, whose lane the route then starts from. Returns whether it
+    /// changed.
+    fn consider_lane_change(
+        &mut self,
+        map: &Map,
+        style: LaneChangeStyle,
+        leader: &IdmLeader,
+        users: &[RoadUser],
+        me: usize,
+        default: &IdmPolicy,
+    ) -> bool {
+        let pose = self.pose();
+        let Some(lane) = self.route.iter().rev().copied().find(|&l| map.lane(l).contains(pose.point())) else {
+            return false;
+        };
+        let s = map.lane(lane).centerline.project(pose.point()).s;
+        let user = RoadUser {
+            pose,
+            speed: self.velocity,
+            length: self.length,
+            width: self.width,
+            is_ego: false,
+            policy: Some(self.policy),
+        };
+        let current = self.policy.acceleration(self.velocity, leader);
+        let Some(target) =
+            lane_change::choose_lane(map, lane, s, &user, style, &self.policy, current, users, me, default)
+        else {
+            return false;
+        };
+        self.path = lane_change::manoeuvre_path(map, target, &pose, self.velocity);
+        self.progress = 0.0;
+        self.route.clear();
+        self.route.push_back(target);
+        self.planned.clear();
+        self.since_lane_change = 0.0;
+        true
     }
 
     fn push_route(&mut self, lane: LaneId, max_len: usize) {
@@ -405,6 +506,8 @@ enum Entry {
 pub struct IdmAgents {
     agents: Vec<IdmAgent>,
     cfg: IdmAgentsConfig,
+    /// Lane changes made so far.
+    lane_changes: usize,
 }
 
 impl IdmAgents {
@@ -437,7 +540,13 @@ impl IdmAgents {
             length: vehicle.length,
             width: vehicle.width,
         });
+        let traffic = cfg.behaviour == AgentBehaviour::Traffic;
+        let scenario_seed = crate::scenarios::fnv1a(&scenario.name);
         for track in scenario.agents.iter().filter(|a| a.kind == AgentKind::Vehicle) {
+            if traffic && stands_through_log(track) {
+                // Replayed as an object by the caller (`open_loop`).
+                continue;
+            }
             let Some(obj) = track.object_at(t0) else { continue };
             let Some((lane, s)) = starting_lane(map, &obj.state.center) else { continue };
             let path = map.lane(lane).centerline.clone();
@@ -453,8 +562,10 @@ impl IdmAgents {
             } else {
                 VecDeque::new()
             };
+            // Traffic drivers never aim below the speed they were logged at either: a driver
+            // drawn slower than its log would be run into by a replayed expert.
             let speed_floor = match cfg.logged_speed_quantile {
-                Some(q) if scenario.is_recorded() => logged_speed(track, q).unwrap_or(0.0),
+                Some(q) if scenario.is_recorded() || traffic => logged_speed(track, q).unwrap_or(0.0),
                 _ => 0.0,
             };
             let limit = map.lane(lane).speed_limit.unwrap_or(cfg.idm.target_velocity);
@@ -465,7 +576,14 @@ impl IdmAgents {
                 }
                 _ => cfg.idm.headway_time,
             };
-            let idm = IdmParams { target_velocity: limit.max(speed_floor), headway_time, ..cfg.idm };
+            let mut idm = IdmParams { target_velocity: limit.max(speed_floor), headway_time, ..cfg.idm };
+            let mut speed_factor = 1.0;
+            let mut lane_change = None;
+            if traffic && !scenario.is_recorded() {
+                let style;
+                (idm, speed_factor, style) = driver_draw(idm, scenario_seed ^ crate::scenarios::mix64(track.id as u64));
+                lane_change = Some(style);
+            }
             agents.push(IdmAgent {
                 id: track.id,
                 length: obj.length,
@@ -478,10 +596,18 @@ impl IdmAgents {
                 planned,
                 occupancy: shape,
                 speed_floor,
+                speed_factor,
+                lane_change,
+                since_lane_change: 0.0,
             });
         }
         tracing::debug!(agents = agents.len(), "spawned IDM agents");
-        Self { agents, cfg }
+        Self { agents, cfg, lane_changes: 0 }
+    }
+
+    /// Lane changes the agents have made so far ([`AgentBehaviour::Traffic`] only).
+    pub fn lane_changes(&self) -> usize {
+        self.lane_changes
     }
 
     pub fn agents(&self) -> &[IdmAgent] {
@@ -512,6 +638,39 @@ impl IdmAgents {
         let ego_shape = Shape::from_box(&ego.footprint(vehicle));
         let open_shapes: Vec<Shape> = open_loop.iter().map(|o| Shape::from_box(&o.footprint())).collect();
         let cfg = self.cfg;
+        // Road users at the step's start, for lane-change decisions: the ego, the agents (index
+        // i + 1), the replayed objects.
+        let users: Vec<RoadUser> = if self.agents.iter().any(|a| a.lane_change.is_some()) {
+            let ego_speed = ego.velocity[0].hypot(ego.velocity[1]);
+            let ego_user = RoadUser {
+                pose: ego_center,
+                speed: ego_speed,
+                length: vehicle.length,
+                width: vehicle.width,
+                is_ego: true,
+                policy: None,
+            };
+            std::iter::once(ego_user)
+                .chain(self.agents.iter().map(|a| RoadUser {
+                    pose: a.pose(),
+                    speed: a.velocity,
+                    length: a.length,
+                    width: a.width,
+                    is_ego: false,
+                    policy: Some(a.policy),
+                }))
+                .chain(open_loop.iter().map(|o| RoadUser {
+                    pose: o.state.center,
+                    speed: o.speed(),
+                    length: o.length,
+                    width: o.width,
+                    is_ego: false,
+                    policy: None,
+                }))
+                .collect()
+        } else {
+            vec![]
+        };
         for i in 0..self.agents.len() {
             self.agents[i].plan_route(map, lights, &cfg);
             let agent = &self.agents[i];
@@ -555,12 +714,19 @@ impl IdmAgents {
                 None => IdmLeader { progress: agent.progress_to_go(), velocity: 0.0, length_rear: agent.length / 2.0 },
             };
             let agent = &mut self.agents[i];
+            agent.since_lane_change += dt;
+            if let Some(style) = agent.lane_change
+                && agent.since_lane_change >= lane_change::COOLDOWN
+                && agent.consider_lane_change(map, style, &leader, &users, i + 1, &IdmPolicy::new(cfg.idm))
+            {
+                self.lane_changes += 1;
+            }
             // The speed limit of the path's last lane becomes the target (nuPlan reads the end
             // segment, not the lane under the agent).
             if let Some(limit) = agent.route.back().and_then(|&l| map.lane(l).speed_limit)
                 && limit > 0.0
             {
-                agent.policy.params.target_velocity = limit.max(agent.speed_floor);
+                agent.policy.params.target_velocity = (limit * agent.speed_factor).max(agent.speed_floor);
             }
             let (ds, v) = agent.policy.step(agent.velocity, &leader, dt);
             agent.progress += ds;
@@ -687,6 +853,9 @@ pub(crate) mod tests {
             planned: VecDeque::new(),
             occupancy: Shape::from_box(&OrientedBox::new(pose, 4.5, 2.0)),
             speed_floor: 0.0,
+            speed_factor: 1.0,
+            lane_change: None,
+            since_lane_change: 0.0,
         }
     }
 
@@ -697,7 +866,7 @@ pub(crate) mod tests {
         lights: &[(LaneId, SignalState)],
         steps: usize,
     ) -> IdmAgents {
-        let mut agents = IdmAgents { agents: vec![agent], cfg: IdmAgentsConfig::default() };
+        let mut agents = IdmAgents { agents: vec![agent], cfg: IdmAgentsConfig::default(), lane_changes: 0 };
         for _ in 0..steps {
             agents.step(map, &ego, &VehicleParameters::PACIFICA, lights, &[], 0.1);
         }
@@ -741,6 +910,7 @@ pub(crate) mod tests {
         let mut closed = IdmAgents {
             agents: vec![on_last(150.0)],
             cfg: IdmAgentsConfig { open_map_edges: false, ..IdmAgentsConfig::default() },
+            lane_changes: 0,
         };
         for _ in 0..25 {
             closed.step(&map, &ego, &VehicleParameters::PACIFICA, &lights, &[], 0.1);

@@ -48,6 +48,13 @@ pub struct EvalArgs {
     /// speed limit, 1.5 s headway (by default agents there keep their logged speed and gap).
     #[arg(long)]
     pub nuplan_agents: bool,
+    /// How reactive agents behave (default: what the split names, else nuplan).
+    #[arg(long, value_enum)]
+    pub agents: Option<asyncdriver_sim::agents::AgentBehaviour>,
+    /// Planners see only the objects in sight of the ego (line of sight past vehicles and
+    /// static objects); by default they see every object, as in nuPlan.
+    #[arg(long)]
+    pub occlusion: bool,
     /// Directory for report.json and report.csv (default: out/eval-<split>[-shard-i-of-n]).
     #[arg(long)]
     pub out_dir: Option<PathBuf>,
@@ -69,7 +76,8 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
         shard: args.shard,
         simulation: SimulationConfig {
             mode: args.mode.into(),
-            agents: agents_config(args.nuplan_agents),
+            agents: agents_config(args.nuplan_agents, args.agents.or(set.agent_behaviour())),
+            occlusion: args.occlusion,
             ..SimulationConfig::default()
         },
         progress: !args.quiet,
@@ -119,16 +127,31 @@ pub struct RenderArgs {
     /// Draw every k-th iteration into a GIF.
     #[arg(long, default_value_t = 2)]
     pub stride: usize,
+    /// Image width and height (px).
+    #[arg(long, default_value_t = RenderOptions::default().width_px)]
+    pub size: u32,
     #[arg(long, value_enum, default_value = "reactive")]
     pub mode: Mode,
     /// Reactive agents exactly as nuPlan's on recorded scenarios too: IDM target speed = the
     /// speed limit, 1.5 s headway (by default agents there keep their logged speed and gap).
     #[arg(long)]
     pub nuplan_agents: bool,
+    /// How reactive agents behave (default: traffic on a long-tail family, else nuplan).
+    #[arg(long, value_enum)]
+    pub agents: Option<asyncdriver_sim::agents::AgentBehaviour>,
+    /// The planner sees only the objects in sight of the ego.
+    #[arg(long)]
+    pub occlusion: bool,
 }
 
-fn agents_config(nuplan: bool) -> asyncdriver_sim::agents::idm::IdmAgentsConfig {
-    let default = asyncdriver_sim::agents::idm::IdmAgentsConfig::default();
+fn agents_config(
+    nuplan: bool,
+    behaviour: Option<asyncdriver_sim::agents::AgentBehaviour>,
+) -> asyncdriver_sim::agents::idm::IdmAgentsConfig {
+    let default = asyncdriver_sim::agents::idm::IdmAgentsConfig {
+        behaviour: behaviour.unwrap_or_default(),
+        ..Default::default()
+    };
     if nuplan { default.nuplan_on_recordings() } else { default }
 }
 
@@ -181,9 +204,12 @@ pub fn load_scenario(spec: &str) -> Result<Scenario> {
 
 pub fn run_render(args: RenderArgs) -> Result<()> {
     let scenario = Arc::new(load_scenario(&args.scenario)?);
+    let long_tail = scenario.scenario_type.is_some_and(|t| t.is_long_tail());
+    let behaviour = args.agents.or(long_tail.then_some(asyncdriver_sim::agents::AgentBehaviour::Traffic));
     let cfg = SimulationConfig {
         mode: args.mode.into(),
-        agents: agents_config(args.nuplan_agents),
+        agents: agents_config(args.nuplan_agents, behaviour),
+        occlusion: args.occlusion,
         ..SimulationConfig::default()
     };
     let (result, history) = eval::evaluate_one(&scenario, args.planner, &cfg)?;
@@ -194,6 +220,8 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
     });
     let opts = RenderOptions {
         gif_stride: args.stride,
+        width_px: args.size.max(64),
+        height_px: args.size.max(64),
         compliance_label,
         vehicle: history.vehicle,
         ..RenderOptions::default()
@@ -247,7 +275,7 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
         planners: vec![PlannerKind::PdmClosed],
         jobs: args.jobs,
         shard: (0, 1),
-        simulation: SimulationConfig::default(),
+        simulation: SimulationConfig { agents: agents_config(false, candidates.agents), ..SimulationConfig::default() },
         progress: true,
     };
     let results = eval::evaluate_set(&ScenarioSet::Split(candidates.clone()), &opts)?;
@@ -271,7 +299,16 @@ pub fn run_make_split(args: MakeSplitArgs) -> Result<()> {
     splits::write_split(&out, &split)?;
     let report = EvaluationReport::new(candidates.name.clone(), results)?;
     print!("{report}");
-    println!("wrote {} ({} scenarios)", out.display(), split.scenarios.len());
+    let report_dir = Path::new("out").join(format!("make-split-{}", args.name));
+    std::fs::create_dir_all(&report_dir).with_context(|| format!("creating {}", report_dir.display()))?;
+    report.write_json(&report_dir.join("report.json"))?;
+    report.write_csv(&report_dir.join("report.csv"))?;
+    println!(
+        "wrote {} ({} scenarios); the candidates' report in {}",
+        out.display(),
+        split.scenarios.len(),
+        report_dir.display()
+    );
     Ok(())
 }
 

@@ -7,7 +7,7 @@
 //! with thresholds 0 (VRUs), 0 (vehicles) and 1 (static objects).
 
 use super::statistics::{Statistic, StatisticType, mean};
-use crate::geometry::{OrientedBox, Pose};
+use crate::geometry::Pose;
 use crate::state::{AgentKind, EgoState, TrackedObject, VehicleParameters};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
@@ -99,34 +99,6 @@ pub fn ego_delta_v(ego: &EgoState, track: &TrackedObject) -> f64 {
     ratio * (ve * ve + vt * vt - 2.0 * ve * vt * cos).sqrt()
 }
 
-fn segment_intersects_box(a: [f64; 2], b: [f64; 2], bx: &OrientedBox) -> bool {
-    // In the box frame the box is axis-aligned: clip the segment against it (Liang–Barsky);
-    // touching counts, as in shapely's `intersects`.
-    let pa = bx.center.point_to_local(a);
-    let pb = bx.center.point_to_local(b);
-    let (hl, hw) = (bx.length / 2.0, bx.width / 2.0);
-    let d = [pb[0] - pa[0], pb[1] - pa[1]];
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [(-d[0], pa[0] + hl), (d[0], hl - pa[0]), (-d[1], pa[1] + hw), (d[1], hw - pa[1])] {
-        if p == 0.0 {
-            if q < 0.0 {
-                return false;
-            }
-        } else {
-            let r = q / p;
-            if p < 0.0 {
-                t0 = t0.max(r);
-            } else {
-                t1 = t1.min(r);
-            }
-            if t0 > t1 {
-                return false;
-            }
-        }
-    }
-    true
-}
-
 /// Classifies a collision (`_get_collision_type`).
 pub fn collision_type(ego: &EgoState, track: &TrackedObject, vehicle: &VehicleParameters) -> CollisionType {
     if ego.speed() <= STOPPED_SPEED_THRESHOLD {
@@ -139,7 +111,7 @@ pub fn collision_type(ego: &EgoState, track: &TrackedObject, vehicle: &VehiclePa
         return CollisionType::ActiveRear;
     }
     let [front_left, front_right, _, _] = ego.footprint(vehicle).corners();
-    if segment_intersects_box(front_left, front_right, &track.footprint()) {
+    if track.footprint().intersects_segment(front_left, front_right) {
         CollisionType::ActiveFront
     } else {
         CollisionType::ActiveLateral

@@ -68,8 +68,8 @@ fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// Read-only helpers over one scenario's log.
-struct View<'a> {
-    sc: &'a Scenario,
+pub(super) struct View<'a> {
+    pub(super) sc: &'a Scenario,
     vp: VehicleParameters,
 }
 
@@ -84,36 +84,36 @@ struct LeadInfo {
 }
 
 impl<'a> View<'a> {
-    fn new(sc: &'a Scenario) -> Self {
+    pub(super) fn new(sc: &'a Scenario) -> Self {
         Self { sc, vp: VehicleParameters::PACIFICA }
     }
 
-    fn map(&self) -> &Map {
+    pub(super) fn map(&self) -> &Map {
         &self.sc.map
     }
 
-    fn window(&self) -> std::ops::RangeInclusive<usize> {
+    pub(super) fn window(&self) -> std::ops::RangeInclusive<usize> {
         let t0 = self.sc.t0_index;
         t0..=(t0 + WINDOW_ITERATIONS).min(self.sc.log_len() - 1)
     }
 
-    fn speed(&self, k: usize) -> f64 {
+    pub(super) fn speed(&self, k: usize) -> f64 {
         self.sc.ego[k].speed()
     }
 
-    fn center(&self, k: usize) -> Pose {
+    pub(super) fn center(&self, k: usize) -> Pose {
         self.sc.ego[k].center(&self.vp)
     }
 
-    fn ego_box(&self, k: usize) -> OrientedBox {
+    pub(super) fn ego_box(&self, k: usize) -> OrientedBox {
         self.sc.ego[k].footprint(&self.vp)
     }
 
-    fn front_point(&self, k: usize) -> [f64; 2] {
+    pub(super) fn front_point(&self, k: usize) -> [f64; 2] {
         self.sc.ego[k].rear_axle.point_to_global([self.vp.front_length, 0.0])
     }
 
-    fn ego_lane(&self, k: usize) -> Option<LaneId> {
+    pub(super) fn ego_lane(&self, k: usize) -> Option<LaneId> {
         let c = self.center(k);
         self.map().best_lane_for_pose(c.point(), c.heading)
     }
@@ -160,13 +160,13 @@ impl<'a> View<'a> {
     }
 
     /// Whether the ego's lateral offset from its lane's centreline is small (not mid-change).
-    fn centred_in_lane(&self, k: usize, tol: f64) -> bool {
+    pub(super) fn centred_in_lane(&self, k: usize, tol: f64) -> bool {
         let Some(l) = self.ego_lane(k) else { return false };
         let c = self.center(k);
         self.map().lanes[l].centerline.project(c.point()).lateral.abs() < tol
     }
 
-    fn exists(&self, pred: impl Fn(usize) -> bool) -> Option<usize> {
+    pub(super) fn exists(&self, pred: impl Fn(usize) -> bool) -> Option<usize> {
         self.window().find(|&k| pred(k))
     }
 }
@@ -245,6 +245,12 @@ pub fn matches_type(scenario: &Scenario, ty: ScenarioType) -> Result<(), String>
         ScenarioType::NearMultipleVehicles => v.exists(|k| v.speed(k) > 6.0 && v.vehicles_within(k, 8.0, true) > 6),
         ScenarioType::ChangingLane => return changing_lane(&v),
         // A vehicle ahead in the same lane faster than 3.5 m/s within 7.5 m, ego keeping its lane.
+        ScenarioType::LaneClosure
+        | ScenarioType::ConstructionZone
+        | ScenarioType::AccidentSite
+        | ScenarioType::OvertakeBrokenDownVehicle
+        | ScenarioType::JaywalkerBehindParkedVehicle
+        | ScenarioType::UnprotectedLeftDenseTraffic => return super::longtail::matches_family(&v, ty),
         ScenarioType::FollowingLaneWithLead => {
             v.exists(|k| v.centred_in_lane(k, 0.7) && v.lead(k).is_some_and(|l| l.object.speed() > 3.5 && l.gap < 7.5))
         }

@@ -200,6 +200,50 @@ impl LateralPlan {
     }
 }
 
+/// A lateral offset as a function of arc length: a swerve around an obstacle. The offset rises
+/// from 0 to `offset` over `[s_start, s_start + ramp]`, holds for `hold` metres and returns to 0
+/// over the next `ramp` metres, with quintic ramps (zero slope and curvature at both ends). Tied
+/// to arc length rather than time so that a driver who waits behind the obstacle swerves along
+/// the same line once it drives on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nudge {
+    pub offset: f64,
+    pub s_start: f64,
+    pub ramp: f64,
+    pub hold: f64,
+}
+
+impl Nudge {
+    /// Offset (m, positive left) and its slope d offset / ds at arc length `s`.
+    pub fn at(&self, s: f64) -> (f64, f64) {
+        let ramp = self.ramp.max(1e-6);
+        let up = (s - self.s_start) / ramp;
+        let down = (s - self.s_start - ramp - self.hold) / ramp;
+        let quintic = |tau: f64| {
+            let tau = tau.clamp(0.0, 1.0);
+            (tau * tau * tau * (10.0 - 15.0 * tau + 6.0 * tau * tau), 30.0 * tau * tau * (1.0 - tau) * (1.0 - tau))
+        };
+        if down > 0.0 {
+            let (q, dq) = quintic(down);
+            (self.offset * (1.0 - q), -self.offset * dq / ramp)
+        } else {
+            let (q, dq) = quintic(up);
+            (self.offset * q, self.offset * dq / ramp)
+        }
+    }
+
+    /// Arc length after which the offset is back to 0.
+    pub fn s_end(&self) -> f64 {
+        self.s_start + 2.0 * self.ramp + self.hold
+    }
+
+    /// The shortest quintic ramp (m) that shifts by `offset` at `speed` within lateral
+    /// acceleration `lat_accel`: the quintic's peak curvature is `5.77 · offset / ramp²`.
+    pub fn ramp_for(offset: f64, speed: f64, lat_accel: f64) -> f64 {
+        (5.774 * offset.abs() * speed * speed / lat_accel.max(0.1)).sqrt()
+    }
+}
+
 /// Integrates one step of longitudinal motion; returns `(s, v, a_applied)` where the applied
 /// acceleration accounts for the speed floor at zero.
 pub fn integrate(s: f64, v: f64, a: f64, dt: f64) -> (f64, f64, f64) {
@@ -259,6 +303,27 @@ mod tests {
         let gap = obstacle - s;
         assert!(gap > 1.5 && gap < 4.0, "stopped at gap {gap}");
         assert!(min_a_below < -0.6, "final braking was only {min_a_below}");
+    }
+
+    #[test]
+    fn nudge_rises_holds_and_returns_smoothly() {
+        let n = Nudge { offset: 1.5, s_start: 10.0, ramp: 12.0, hold: 8.0 };
+        assert_eq!(n.at(0.0), (0.0, 0.0));
+        assert_eq!(n.at(22.0).0, 1.5);
+        assert!((n.at(16.0).0 - 0.75).abs() < 1e-9 && n.at(16.0).1 > 0.0);
+        assert!((n.at(36.0).0 - 0.75).abs() < 1e-9 && n.at(36.0).1 < 0.0);
+        assert_eq!(n.at(n.s_end() + 1.0), (0.0, 0.0));
+        // Peak curvature of the ramp chosen for 8 m/s and 1.5 m/s² gives that acceleration.
+        let ramp = Nudge::ramp_for(1.5, 8.0, 1.5);
+        let m = Nudge { ramp, ..n };
+        let h = 1e-3;
+        let peak = (0..1000)
+            .map(|i| {
+                let s = m.s_start + ramp * i as f64 / 1000.0;
+                ((m.at(s + h).1 - m.at(s - h).1) / (2.0 * h)).abs()
+            })
+            .fold(0.0, f64::max);
+        assert!((peak * 64.0 - 1.5).abs() < 0.02, "peak lateral acceleration {}", peak * 64.0);
     }
 
     #[test]

@@ -848,6 +848,7 @@ pub fn make_split(
              `asyncdriver-sim make-instruct-split`"
         ),
         base_seed: Some(base_seed),
+        agents: None,
         scenarios,
     })
 }

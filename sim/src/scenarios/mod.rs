@@ -17,6 +17,7 @@
 pub mod classify;
 pub mod driver;
 pub mod instructed;
+pub mod longtail;
 pub mod roads;
 pub mod splits;
 pub mod traffic;

@@ -15,6 +15,8 @@ use std::path::{Path, PathBuf};
 
 pub const RANDOM20_BASE_SEED: u64 = 0x0A5D_2020;
 pub const HARD20_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0100;
+pub const LONGTAIL_CANDIDATES_BASE_SEED: u64 = 0x0A5D_7A11;
+pub const LONGTAIL_BASE_SEED: u64 = 0x0A5D_7A20;
 /// Directory holding the stored split files.
 pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
 
@@ -43,6 +45,10 @@ pub struct Split {
     /// Base seed the entries were drawn from, when they were.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub base_seed: Option<u64>,
+    /// How the reactive agents behave on this split unless a run says otherwise; `None` is
+    /// nuPlan's ([`crate::agents::AgentBehaviour::Nuplan`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agents: Option<crate::agents::AgentBehaviour>,
     pub scenarios: Vec<SplitEntry>,
 }
 
@@ -71,10 +77,16 @@ pub(crate) fn derived_seed(base: u64, ty: ScenarioType, index: usize) -> u64 {
     mix64(base ^ mix64(((ty.id() as u64) << 20) | index as u64)) & 0xFFFF_FFFF
 }
 
-/// `per_type` seeds for every type, drawn from `base`.
+/// `per_type` seeds for every nuPlan type, drawn from `base`.
 pub fn seeded_split(name: &str, description: &str, base: u64, per_type: usize) -> Split {
-    let scenarios = ScenarioType::ALL
-        .into_iter()
+    seeded_split_of(&ScenarioType::ALL, name, description, base, per_type)
+}
+
+/// `per_type` seeds for each of `types`, drawn from `base`.
+pub fn seeded_split_of(types: &[ScenarioType], name: &str, description: &str, base: u64, per_type: usize) -> Split {
+    let scenarios = types
+        .iter()
+        .copied()
         .flat_map(|ty| {
             (0..per_type).map(move |i| SplitEntry {
                 scenario_type: ty,
@@ -84,7 +96,7 @@ pub fn seeded_split(name: &str, description: &str, base: u64, per_type: usize) -
             })
         })
         .collect();
-    Split { name: name.into(), description: description.into(), base_seed: Some(base), scenarios }
+    Split { name: name.into(), description: description.into(), base_seed: Some(base), agents: None, scenarios }
 }
 
 pub fn random20() -> Split {
@@ -100,9 +112,39 @@ pub fn hard20_candidates() -> Split {
     )
 }
 
+/// 20 random seeds per long-tail family, evaluated with traffic-like agents: the long-tail
+/// benchmark, its difficulty coming from the situations (as interPlan's scenarios are
+/// designed, not picked as a planner's worst).
+pub fn longtail() -> Split {
+    let mut split = seeded_split_of(
+        &ScenarioType::LONG_TAIL,
+        "longtail",
+        "20 random seeds per long-tail family, traffic-like agents",
+        LONGTAIL_BASE_SEED,
+        20,
+    );
+    split.agents = Some(crate::agents::AgentBehaviour::Traffic);
+    split
+}
+
+/// 100 seeds per long-tail family, to be evaluated with traffic-like agents; the
+/// `longtail_hard20` split keeps the 20 lowest-scoring under PDM-Closed, as `hard20` does.
+pub fn longtail_candidates() -> Split {
+    let mut split = seeded_split_of(
+        &ScenarioType::LONG_TAIL,
+        "longtail_candidates",
+        "100 random seeds per long-tail family; longtail_hard20 keeps the 20 lowest-scoring under PDM-Closed",
+        LONGTAIL_CANDIDATES_BASE_SEED,
+        100,
+    );
+    split.agents = Some(crate::agents::AgentBehaviour::Traffic);
+    split
+}
+
 /// Keeps, per type, the `per_type` candidates with the lowest score (`scores[i]` belongs to
 /// `candidates.scenarios[i]`); ties are broken by seed. Output keeps the type order of
-/// [`ScenarioType::ALL`], lowest score first within a type.
+/// [`ScenarioType::every`], lowest score first within a type; the agent behaviour of the
+/// candidates carries over.
 pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Result<Split, SplitError> {
     if scores.len() != candidates.scenarios.len() {
         return Err(SplitError::ScoreCount { scores: scores.len(), candidates: candidates.scenarios.len() });
@@ -113,7 +155,7 @@ pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Re
         }
     }
     let mut scenarios = vec![];
-    for ty in ScenarioType::ALL {
+    for ty in ScenarioType::every() {
         let mut of_type: Vec<(f64, SplitEntry)> = candidates
             .scenarios
             .iter()
@@ -128,6 +170,7 @@ pub fn select_hardest(candidates: &Split, scores: &[f64], per_type: usize) -> Re
         name: "hard20".into(),
         description: format!("the {per_type} lowest-scoring of {} per type under PDM-Closed", candidates.name),
         base_seed: candidates.base_seed,
+        agents: candidates.agents,
         scenarios,
     })
 }
@@ -158,7 +201,7 @@ fn read_split(path: &Path) -> Result<Split, SplitError> {
 }
 
 /// Loads a split from a file path, else `sim/splits/<name>.toml` / `.json`, else a built-in
-/// definition (`random20`, `hard20_candidates`).
+/// definition (`random20`, `hard20_candidates`, `longtail`, `longtail_candidates`).
 pub fn load_split(name_or_path: &str) -> Result<Split, SplitError> {
     let direct = Path::new(name_or_path);
     if direct.is_file() {
@@ -173,6 +216,8 @@ pub fn load_split(name_or_path: &str) -> Result<Split, SplitError> {
     match name_or_path {
         "random20" => Ok(random20()),
         "hard20_candidates" => Ok(hard20_candidates()),
+        "longtail_candidates" => Ok(longtail_candidates()),
+        "longtail" => Ok(longtail()),
         _ => Err(SplitError::NotFound(name_or_path.into())),
     }
 }
@@ -202,6 +247,7 @@ mod tests {
             name: "c".into(),
             description: String::new(),
             base_seed: None,
+            agents: None,
             scenarios: vec![
                 SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 5, commands: vec![], edits: vec![] },
                 SplitEntry { scenario_type: ScenarioType::ChangingLane, seed: 3, commands: vec![], edits: vec![] },
@@ -229,6 +275,35 @@ mod tests {
     }
 
     #[test]
+    fn a_split_naming_an_unknown_type_is_rejected_with_its_name() {
+        let dir = std::env::temp_dir().join(format!("asyncdriver-splits-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("bad.toml");
+        std::fs::write(&p, "name = \"bad\"\n[[scenarios]]\ntype = \"lane_closure_at_night\"\nseed = 1\n").unwrap();
+        let err = load_split(p.to_str().unwrap()).unwrap_err().to_string();
+        assert!(err.contains("lane_closure_at_night"), "{err}");
+        std::fs::write(&p, "name = \"ok\"\nagents = \"traffic\"\n[[scenarios]]\ntype = \"lane_closure\"\nseed = 1\n")
+            .unwrap();
+        let ok = load_split(p.to_str().unwrap()).unwrap();
+        assert_eq!(ok.agents, Some(crate::agents::AgentBehaviour::Traffic));
+        assert_eq!(ok.scenarios[0].scenario_type, ScenarioType::LaneClosure);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn longtail_candidates_cover_each_family_with_traffic_agents() {
+        let c = longtail_candidates();
+        assert_eq!(c.scenarios.len(), ScenarioType::LONG_TAIL.len() * 100);
+        assert!(c.scenarios.iter().all(|e| e.scenario_type.is_long_tail()));
+        assert_eq!(c.agents, Some(crate::agents::AgentBehaviour::Traffic));
+        let l = longtail();
+        assert_eq!(l.scenarios.len(), ScenarioType::LONG_TAIL.len() * 20);
+        assert_eq!(l.agents, Some(crate::agents::AgentBehaviour::Traffic));
+        // The benchmark's seeds are not among the candidates the hard selection is made from.
+        assert!(l.scenarios.iter().all(|e| !c.scenarios.contains(e)));
+    }
+
+    #[test]
     fn splits_round_trip_through_toml_and_json() {
         let dir = std::env::temp_dir().join(format!("asyncdriver-splits-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -245,7 +320,7 @@ mod tests {
 
     #[test]
     fn stored_split_files_match_their_definitions() {
-        for split in [random20(), hard20_candidates()] {
+        for split in [random20(), hard20_candidates(), longtail(), longtail_candidates()] {
             let path = Path::new(SPLITS_DIR).join(format!("{}.toml", split.name));
             if std::env::var_os("ASYNCDRIVER_BLESS").is_some() {
                 write_split(&path, &split).unwrap();

@@ -181,3 +181,49 @@ fn attempt_seeds_are_distinct_per_type_and_attempt() {
         }
     }
 }
+
+#[test]
+fn every_long_tail_family_generates_valid_scenarios_of_its_family() {
+    for ty in ScenarioType::LONG_TAIL {
+        for seed in [1, 2] {
+            let sc = generate(ty, seed).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(sc.scenario_type, Some(ty));
+            let mut copy = sc.clone();
+            copy.validate().unwrap();
+            classify::matches_type(&copy, ty).unwrap();
+            classify::check_background(&copy).unwrap();
+            assert_expert_comfortable_and_collision_free(&copy);
+            // A long-tail scenario is not one of the other families by accident.
+            for other in ScenarioType::LONG_TAIL.into_iter().filter(|&o| o != ty) {
+                let same_kind = matches!(
+                    (ty, other),
+                    (ScenarioType::LaneClosure | ScenarioType::ConstructionZone | ScenarioType::AccidentSite, _)
+                        if matches!(other, ScenarioType::LaneClosure | ScenarioType::ConstructionZone | ScenarioType::AccidentSite)
+                );
+                if !same_kind {
+                    assert!(classify::matches_type(&copy, other).is_err(), "{} also classifies as {other}", sc.name);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn long_tail_classifiers_reject_the_nuplan_types() {
+    for ty in [ScenarioType::ChangingLane, ScenarioType::FollowingLaneWithLead, ScenarioType::StartingLeftTurn] {
+        let sc = generate(ty, 1).unwrap();
+        for lt in ScenarioType::LONG_TAIL {
+            assert!(classify::matches_type(&sc, lt).is_err(), "{} classifies as {lt}", sc.name);
+        }
+    }
+}
+
+#[test]
+fn types_round_trip_through_ids_and_names() {
+    for ty in ScenarioType::every() {
+        assert_eq!(ScenarioType::from_id(ty.id()), Some(ty));
+        assert_eq!(ScenarioType::from_name(ty.name()), Some(ty));
+        assert_eq!(ty.is_long_tail(), ScenarioType::LONG_TAIL.contains(&ty));
+    }
+    assert_eq!(ScenarioType::from_id(ScenarioType::ALL.len() + ScenarioType::LONG_TAIL.len()), None);
+}

@@ -8,7 +8,9 @@
 //! found through the lane graph: another vehicle is ahead when a lane it occupies is on (or, for
 //! a vehicle changing lanes, parallel to) this vehicle's path.
 
-use super::driver::{ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, expert_accel, idm_accel, integrate};
+use super::driver::{
+    ExpertInputs, ExpertParams, IdmParams, LateralPlan, Leader, Nudge, expert_accel, idm_accel, integrate,
+};
 use super::roads::{smooth_heading, smooth_pose};
 use crate::command::{ActiveCommands, ScenarioCommand, stopping_distance};
 use crate::geometry::{OrientedBox, Polyline, Pose};
@@ -38,6 +40,11 @@ const PED_STEP: f64 = 0.5;
 /// yield: now and predicted (m).
 const PED_MARGIN_NOW: f64 = 2.0;
 const PED_MARGIN_PREDICTED: f64 = 1.2;
+/// Lateral clearance to a jaywalker beyond the half widths within which a driver brakes for
+/// them: now and predicted (m), and the gap kept to them when stopping (m).
+const JAYWALK_MARGIN_NOW: f64 = 0.8;
+const JAYWALK_MARGIN_PREDICTED: f64 = 0.4;
+const JAYWALK_STOP_BACK: f64 = 2.0;
 /// Distance before a crosswalk at which a yielding driver stops its front bumper (m).
 const CROSSWALK_STOP_BACK: f64 = 1.0;
 /// Fraction of an upcoming lane's speed limit the expert aims for when entering it.
@@ -174,6 +181,15 @@ pub enum Model {
     Expert(ExpertParams),
 }
 
+/// A stretch the driver takes at no more than `speed` (m/s): front-bumper arc lengths
+/// `from..to` on the vehicle's first path (slowing to pass an obstacle).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpeedZone {
+    pub from: f64,
+    pub to: f64,
+    pub speed: f64,
+}
+
 /// A scripted stop: the vehicle's front stops at path arc length `s` until time `until`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScriptedStop {
@@ -208,6 +224,13 @@ pub struct Vehicle {
     pub commands: Vec<ScenarioCommand>,
     /// A path change at a given time (the instructed expert's manoeuvre).
     pub switch: Option<PathSwitch>,
+    /// A swerve around an obstacle, on top of `lateral` (on the vehicle's first path).
+    pub nudge: Option<Nudge>,
+    /// Reaction time (s) after which the driver brakes for a pedestrian who walks into its
+    /// corridor away from any crosswalk; `None`: the driver yields at crosswalks only. The
+    /// driver sees only pedestrians who are walking and predicts them at constant velocity.
+    pub yields_to_jaywalkers: Option<f64>,
+    pub speed_zones: Vec<SpeedZone>,
 }
 
 impl Vehicle {
@@ -231,6 +254,9 @@ impl Vehicle {
             interacts: true,
             commands: vec![],
             switch: None,
+            nudge: None,
+            yields_to_jaywalkers: None,
+            speed_zones: vec![],
         }
     }
 
@@ -254,6 +280,8 @@ pub struct Pedestrian {
     pub speed: f64,
     pub start: f64,
     pub size: f64,
+    /// Walks on without waiting at the kerb for traffic (a jaywalker).
+    pub jaywalks: bool,
 }
 
 impl Pedestrian {
@@ -274,6 +302,9 @@ impl Pedestrian {
     /// Points where the path steps from the kerb onto a lane, as walking distances at which the
     /// pedestrian waits, with the corridor it will then cross.
     fn kerb_points(&self, map: &Map) -> Vec<(f64, OrientedBox)> {
+        if self.jaywalks {
+            return vec![];
+        }
         let step = 0.25;
         let n = (self.path.length() / step) as usize;
         let mut out = vec![];
@@ -407,7 +438,21 @@ pub struct VehicleStep {
     pub a: f64,
     pub offset: f64,
     pub offset_rate: f64,
+    /// d offset / ds of a [`Nudge`] (0 without one): the heading follows the swerve's geometry
+    /// even at walking pace.
+    pub offset_slope: f64,
     pub active: bool,
+}
+
+impl VehicleStep {
+    /// Heading of the vehicle relative to its path's tangent (rad).
+    pub fn relative_heading(&self) -> f64 {
+        if self.offset_slope == 0.0 {
+            self.offset_rate.atan2(self.v.max(0.5))
+        } else {
+            ((self.offset_rate - self.offset_slope * self.v) / self.v.max(0.5) + self.offset_slope).atan()
+        }
+    }
 }
 
 /// Everything in the logged world.
@@ -479,7 +524,17 @@ impl World {
             .iter()
             .map(|v| {
                 let (offset, offset_rate) = v.lateral.at(0.0);
-                VehicleStep { path: v.path, s: v.s0, v: v.v0, a: 0.0, offset, offset_rate, active: true }
+                let (n_off, slope) = v.nudge.map_or((0.0, 0.0), |n| n.at(v.s0));
+                VehicleStep {
+                    path: v.path,
+                    s: v.s0,
+                    v: v.v0,
+                    a: 0.0,
+                    offset: offset + n_off,
+                    offset_rate: offset_rate + slope * v.v0,
+                    offset_slope: slope,
+                    active: true,
+                }
             })
             .collect();
         let mut committed: Vec<Option<usize>> = vec![None; nv];
@@ -648,6 +703,9 @@ impl World {
                         }
                     }
                 }
+                if let Some(reaction) = veh.yields_to_jaywalkers {
+                    stops.extend(self.jaywalker_stop(path, &st, veh, &walked, t, reaction));
+                }
                 let limit = path.speed_limits[li.min(path.lanes.len() - 1)];
                 let v_des = veh.desired_speed(t).min(limit);
                 let a_cmd = match veh.model {
@@ -672,6 +730,11 @@ impl World {
                             }
                             dist += PREVIEW_STEP;
                         }
+                        if st.path == veh.path {
+                            for z in veh.speed_zones.iter().filter(|z| front < z.to) {
+                                caps.push(((z.from - front).max(0.0), z.speed));
+                            }
+                        }
                         for m in li + 1..path.lanes.len() {
                             let d = path.lane_start[m] - front;
                             if d > PREVIEW {
@@ -686,14 +749,21 @@ impl World {
                     }
                 };
                 let (s1, v1, a1) = integrate(st.s, st.v, a_cmd, dt);
-                let (offset, offset_rate) = laterals[i].at(t + dt);
+                let (mut offset, mut offset_rate) = laterals[i].at(t + dt);
+                let mut offset_slope = 0.0;
+                if let Some(n) = veh.nudge.filter(|_| st.path == veh.path) {
+                    let (n_off, slope) = n.at(s1);
+                    offset += n_off;
+                    offset_rate += slope * v1;
+                    offset_slope = slope;
+                }
                 // The logged acceleration of step k is the one applied from k to k+1.
                 out[i].push(VehicleStep { a: a1, ..st });
                 let active = s1 + veh.length / 2.0 < path.length();
                 if !active && i == 0 {
                     return Err(RolloutError::EgoOffPath(k));
                 }
-                next[i] = VehicleStep { path: st.path, s: s1, v: v1, a: a1, offset, offset_rate, active };
+                next[i] = VehicleStep { path: st.path, s: s1, v: v1, a: a1, offset, offset_rate, offset_slope, active };
             }
             for i in 0..nv {
                 if !cur[i].active {
@@ -703,6 +773,49 @@ impl World {
             cur = next;
         }
         Ok(Rollout { vehicles: out, pedestrians: ped_out })
+    }
+
+    /// Distance from the front bumper to the point where a driver who yields to jaywalkers stops
+    /// for the nearest walking pedestrian that is, or within [`PED_HORIZON`] will be at constant
+    /// velocity, inside its corridor; `None` when there is none. Pedestrians who started walking
+    /// less than `reaction` seconds ago are not seen yet.
+    fn jaywalker_stop(
+        &self,
+        path: &Path,
+        st: &VehicleStep,
+        veh: &Vehicle,
+        walked: &[f64],
+        t: f64,
+        reaction: f64,
+    ) -> Option<f64> {
+        let front = st.s + veh.length / 2.0;
+        let nh = (PED_HORIZON / PED_STEP) as usize;
+        let mut nearest: Option<f64> = None;
+        for (p, &w) in self.pedestrians.iter().zip(walked) {
+            if t < p.start + reaction || w >= p.path.length() {
+                continue;
+            }
+            let now = p.state_after(w, true);
+            if now.center.distance_to(&path.pose_at(st.s, st.offset)) > PREVIEW + veh.length {
+                continue;
+            }
+            for h in 0..=nh {
+                let tau = h as f64 * PED_STEP;
+                let q = [now.center.x + now.velocity[0] * tau, now.center.y + now.velocity[1] * tau];
+                let proj = path.line.project(q);
+                let ahead = proj.s - front;
+                let margin = if h == 0 { JAYWALK_MARGIN_NOW } else { JAYWALK_MARGIN_PREDICTED };
+                if ahead > -0.5 * veh.length
+                    && ahead < PREVIEW
+                    && (proj.lateral - st.offset).abs() < veh.width / 2.0 + p.size / 2.0 + margin
+                {
+                    let d = ahead - p.size / 2.0 - JAYWALK_STOP_BACK;
+                    nearest = Some(nearest.map_or(d, |n: f64| n.min(d)));
+                    break;
+                }
+            }
+        }
+        nearest
     }
 
     /// Box of vehicle `i` in a rollout state.
@@ -771,7 +884,7 @@ impl World {
             .iter()
             .map(|st| {
                 let mut p = self.paths[st.path].pose_at(st.s - back, st.offset);
-                p.heading += st.offset_rate.atan2(st.v.max(0.5));
+                p.heading += st.relative_heading();
                 p
             })
             .collect();
@@ -820,7 +933,7 @@ impl World {
                     st.active.then(|| {
                         let mut p = self.paths[st.path].pose_at(st.s, st.offset);
                         let base = p.heading;
-                        p.heading += st.offset_rate.atan2(st.v.max(0.5));
+                        p.heading += st.relative_heading();
                         let vel = [
                             st.v * base.cos() - st.offset_rate * base.sin(),
                             st.v * base.sin() + st.offset_rate * base.cos(),

@@ -28,9 +28,9 @@ pub const T0_TIME: f64 = T0_INDEX as f64 * DT;
 /// Log duration (s).
 #[cfg(test)]
 const LOG_TIME: f64 = LOG_LEN as f64 * DT;
-const MPH: f64 = 0.44704;
+pub(super) const MPH: f64 = 0.44704;
 /// Pedestrian box size (m).
-const PED_SIZE: f64 = 0.6;
+pub(super) const PED_SIZE: f64 = 0.6;
 
 /// Random draws and id bookkeeping for one candidate.
 pub struct Ctx {
@@ -44,35 +44,35 @@ impl Ctx {
         Self { rng, next_id: 1, notes: vec![] }
     }
 
-    fn u(&mut self, lo: f64, hi: f64) -> f64 {
+    pub(super) fn u(&mut self, lo: f64, hi: f64) -> f64 {
         if hi > lo { self.rng.random_range(lo..hi) } else { lo }
     }
 
-    fn chance(&mut self, p: f64) -> bool {
+    pub(super) fn chance(&mut self, p: f64) -> bool {
         self.rng.random_bool(p.clamp(0.0, 1.0))
     }
 
     /// Uniform integer in `lo..=hi`.
-    fn int(&mut self, lo: usize, hi: usize) -> usize {
+    pub(super) fn int(&mut self, lo: usize, hi: usize) -> usize {
         if hi > lo { self.rng.random_range(lo..=hi) } else { lo }
     }
 
-    fn id(&mut self) -> u32 {
+    pub(super) fn id(&mut self) -> u32 {
         let id = self.next_id;
         self.next_id += 1;
         id
     }
 
-    fn pick<T: Copy>(&mut self, xs: &[T]) -> T {
+    pub(super) fn pick<T: Copy>(&mut self, xs: &[T]) -> T {
         xs[self.int(0, xs.len() - 1)]
     }
 
     /// Passenger car or van dimensions (length, width).
-    fn car(&mut self) -> (f64, f64) {
+    pub(super) fn car(&mut self) -> (f64, f64) {
         if self.chance(0.15) { (self.u(5.2, 6.2), self.u(2.0, 2.15)) } else { (self.u(4.3, 5.1), self.u(1.8, 2.0)) }
     }
 
-    fn idm(&mut self, v_des: f64) -> IdmParams {
+    pub(super) fn idm(&mut self, v_des: f64) -> IdmParams {
         IdmParams {
             v_des,
             a_max: self.u(0.8, 1.5),
@@ -82,7 +82,7 @@ impl Ctx {
         }
     }
 
-    fn expert(&mut self, v_des: f64) -> ExpertParams {
+    pub(super) fn expert(&mut self, v_des: f64) -> ExpertParams {
         ExpertParams {
             idm: IdmParams {
                 v_des,
@@ -99,11 +99,11 @@ impl Ctx {
         }
     }
 
-    fn speed_limit(&mut self, mph: &[f64]) -> f64 {
+    pub(super) fn speed_limit(&mut self, mph: &[f64]) -> f64 {
         self.pick(mph) * MPH
     }
 
-    fn note(&mut self, s: String) {
+    pub(super) fn note(&mut self, s: String) {
         self.notes.push(s);
     }
 }
@@ -134,6 +134,12 @@ pub fn build(ty: ScenarioType, ctx: &mut Ctx) -> Result<Draft, String> {
         ScenarioType::NearMultipleVehicles => near_multiple_vehicles(ctx),
         ScenarioType::ChangingLane => changing_lane(ctx),
         ScenarioType::FollowingLaneWithLead => following_lane_with_lead(ctx),
+        ScenarioType::LaneClosure => super::longtail::lane_blockage(ctx, super::longtail::Blockage::Cones),
+        ScenarioType::ConstructionZone => super::longtail::lane_blockage(ctx, super::longtail::Blockage::Construction),
+        ScenarioType::AccidentSite => super::longtail::lane_blockage(ctx, super::longtail::Blockage::Accident),
+        ScenarioType::OvertakeBrokenDownVehicle => super::longtail::overtake_broken_down_vehicle(ctx),
+        ScenarioType::JaywalkerBehindParkedVehicle => super::longtail::jaywalker_behind_parked_vehicle(ctx),
+        ScenarioType::UnprotectedLeftDenseTraffic => super::longtail::unprotected_left_dense_traffic(ctx),
     }
 }
 
@@ -172,16 +178,16 @@ pub fn assemble(ty: ScenarioType, seed: u64, draft: Draft) -> Result<Scenario, S
 }
 
 /// Options for a street layout.
-struct StreetOpts {
-    forward: (usize, usize),
-    backward: (usize, usize),
-    limits_mph: &'static [f64],
+pub(super) struct StreetOpts {
+    pub(super) forward: (usize, usize),
+    pub(super) backward: (usize, usize),
+    pub(super) limits_mph: &'static [f64],
     /// Minimum curve radius of gentle bends (m); `None` for a straight street.
-    bend_radius: Option<f64>,
-    length: f64,
+    pub(super) bend_radius: Option<f64>,
+    pub(super) length: f64,
 }
 
-fn street_spec(ctx: &mut Ctx, o: &StreetOpts) -> CorridorSpec {
+pub(super) fn street_spec(ctx: &mut Ctx, o: &StreetOpts) -> CorridorSpec {
     let forward_lanes = ctx.int(o.forward.0, o.forward.1);
     let backward_lanes = ctx.int(o.backward.0, o.backward.1);
     let speed_limit = ctx.speed_limit(o.limits_mph);
@@ -214,7 +220,7 @@ fn street_spec(ctx: &mut Ctx, o: &StreetOpts) -> CorridorSpec {
 /// Places a platoon on `path` with centres from `s_hi` down to `s_lo`, at speed `v` with
 /// desired speed `v_des`; headways are drawn per vehicle and scaled by `spacing`.
 #[allow(clippy::too_many_arguments)]
-fn platoon(
+pub(super) fn platoon(
     ctx: &mut Ctx,
     world: &mut World,
     path: usize,
@@ -263,7 +269,7 @@ fn platoon_tuned(
 
 /// Places a standing queue on `path` whose head's front bumper is at `head_front`, extending
 /// back to `s_lo`; the head holds until `release` and every car keeps its initial gap.
-fn standing_queue(
+pub(super) fn standing_queue(
     ctx: &mut Ctx,
     world: &mut World,
     path: usize,
@@ -301,7 +307,14 @@ fn standing_queue(
 
 /// Adds pedestrians on the sidewalks, cyclists on the right shoulder and static objects on
 /// the left kerb of a street, each with some probability.
-fn street_extras(ctx: &mut Ctx, world: &mut World, c: &Corridor, map: &Map, right_sidewalk: f64, cyclists: bool) {
+pub(super) fn street_extras(
+    ctx: &mut Ctx,
+    world: &mut World,
+    c: &Corridor,
+    map: &Map,
+    right_sidewalk: f64,
+    cyclists: bool,
+) {
     let len = c.axis.length();
     let n_peds = ctx.int(0, 4);
     for _ in 0..n_peds {
@@ -316,7 +329,7 @@ fn street_extras(ctx: &mut Ctx, world: &mut World, c: &Corridor, map: &Map, righ
         let speed = ctx.u(1.0, 1.6);
         let start = ctx.u(0.0, 5.0);
         let id = ctx.id();
-        world.pedestrians.push(Pedestrian { id, path: sub, speed, start, size: PED_SIZE });
+        world.pedestrians.push(Pedestrian { id, path: sub, speed, start, size: PED_SIZE, jaywalks: false });
     }
     if cyclists && ctx.chance(0.35) {
         let j = c.forward.len() - 1;
@@ -354,13 +367,13 @@ fn street_extras(ctx: &mut Ctx, world: &mut World, c: &Corridor, map: &Map, righ
 }
 
 /// Background traffic on the backward lanes and on forward lanes other than `ego_lane`.
-const SAME_DIRECTION_BEHIND: f64 = 120.0;
-const SAME_DIRECTION_AHEAD: f64 = 250.0;
+pub(super) const SAME_DIRECTION_BEHIND: f64 = 120.0;
+pub(super) const SAME_DIRECTION_AHEAD: f64 = 250.0;
 
 /// Same-direction traffic is placed within [`SAME_DIRECTION_BEHIND`] behind to
 /// [`SAME_DIRECTION_AHEAD`] ahead of the expert's start `ego_s` (it moves along with the
 /// expert); oncoming traffic along the whole street (it sweeps past).
-fn background_lanes(
+pub(super) fn background_lanes(
     ctx: &mut Ctx,
     world: &mut World,
     map: &Map,
@@ -392,7 +405,7 @@ fn background_lanes(
     }
 }
 
-fn ego_vehicle(world: &mut World, path: usize, s0: f64, v0: f64, p: ExpertParams) {
+pub(super) fn ego_vehicle(world: &mut World, path: usize, s0: f64, v0: f64, p: ExpertParams) {
     let vp = crate::state::VehicleParameters::PACIFICA;
     let ego = Vehicle::new(0, AgentKind::Vehicle, vp.length, vp.width, path, s0, v0, Model::Expert(p));
     world.vehicles.insert(0, ego);
@@ -400,7 +413,7 @@ fn ego_vehicle(world: &mut World, path: usize, s0: f64, v0: f64, p: ExpertParams
 
 /// Removes vehicles (other than the ego at index 0) overlapping the ego's initial box region
 /// along the same path.
-fn clear_around(world: &mut World, path: usize, s_lo: f64, s_hi: f64) {
+pub(super) fn clear_around(world: &mut World, path: usize, s_lo: f64, s_hi: f64) {
     let keep: Vec<bool> = world
         .vehicles
         .iter()
@@ -411,7 +424,7 @@ fn clear_around(world: &mut World, path: usize, s_lo: f64, s_hi: f64) {
     world.vehicles.retain(|_| *it.next().unwrap_or(&true));
 }
 
-fn finish(ctx: &mut Ctx, b: MapBuilder, world: World) -> Result<Draft, String> {
+pub(super) fn finish(ctx: &mut Ctx, b: MapBuilder, world: World) -> Result<Draft, String> {
     let map = b.finish().map_err(|e| e.to_string())?;
     Ok(Draft { map, world, notes: std::mem::take(&mut ctx.notes) })
 }
@@ -855,6 +868,32 @@ fn high_lateral_acceleration(ctx: &mut Ctx) -> Result<Draft, String> {
     finish(ctx, b, world)
 }
 
+/// A source lane drawn among `n` forward lanes and the neighbour the expert changes into.
+pub(super) fn lane_change_lanes(ctx: &mut Ctx, n: usize) -> (usize, usize) {
+    let src = ctx.int(0, n - 1);
+    let dst = if src == 0 {
+        1
+    } else if src == n - 1 {
+        n - 2
+    } else if ctx.chance(0.5) {
+        src - 1
+    } else {
+        src + 1
+    };
+    (src, dst)
+}
+
+/// Gives the expert (vehicle 0, on forward lane `dst`) the lane change `plan` from the lane it
+/// starts in, and that lane as its side lanes.
+pub(super) fn set_expert_lane_change(world: &mut World, c: &Corridor, map: &Map, dst: usize, plan: LateralPlan) {
+    let side: Vec<Option<LaneId>> = c.forward[dst]
+        .iter()
+        .map(|&l| if plan.from > 0.0 { map.lanes[l].left_neighbor } else { map.lanes[l].right_neighbor })
+        .collect();
+    world.vehicles[0].lateral = plan;
+    world.vehicles[0].side_lanes = side;
+}
+
 fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     let opts = StreetOpts {
         forward: (2, 4),
@@ -869,16 +908,7 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     let map_view = b.indexed_view();
     let mut world = World::new();
     let n = c.forward.len();
-    let src = ctx.int(0, n - 1);
-    let dst = if src == 0 {
-        1
-    } else if src == n - 1 {
-        n - 2
-    } else if ctx.chance(0.5) {
-        src - 1
-    } else {
-        src + 1
-    };
+    let (src, dst) = lane_change_lanes(ctx, n);
     let path = world.path(&map_view, &c.forward[dst]);
     let from = (dst as f64 - src as f64) * LANE_WIDTH;
     let v_des = spec.speed_limit * ctx.u(0.65, 0.95);
@@ -929,12 +959,7 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     let mut p = ctx.expert(v_des);
     p.idm.headway = ctx.u(1.0, 1.4);
     ego_vehicle(&mut world, path, s0, v0, p);
-    let side: Vec<Option<LaneId>> = c.forward[dst]
-        .iter()
-        .map(|&l| if from > 0.0 { map_view.lanes[l].left_neighbor } else { map_view.lanes[l].right_neighbor })
-        .collect();
-    world.vehicles[0].lateral = LateralPlan { from, start, duration };
-    world.vehicles[0].side_lanes = side;
+    set_expert_lane_change(&mut world, &c, &map_view, dst, LateralPlan { from, start, duration });
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     finish(ctx, b, world)
 }
@@ -1008,6 +1033,7 @@ fn traversing_pickup_dropoff(ctx: &mut Ctx) -> Result<Draft, String> {
                 speed,
                 start,
                 size: PED_SIZE,
+                jaywalks: false,
             });
         }
         s_park += len + ctx.u(1.5, 5.0);
@@ -1050,13 +1076,20 @@ fn waiting_for_pedestrian(ctx: &mut Ctx) -> Result<Draft, String> {
         q(s_cross - sign * ctx.u(5.0, 15.0), left_walk),
     ]);
     let id = ctx.id();
-    world.pedestrians.push(Pedestrian { id, path: ped_path, speed, start: t_start, size: PED_SIZE });
+    world.pedestrians.push(Pedestrian { id, path: ped_path, speed, start: t_start, size: PED_SIZE, jaywalks: false });
     if ctx.chance(0.3) {
         // A second pedestrian crossing the other way a little later.
         let id = ctx.id();
         let p2 = Polyline::new(vec![q(s_cross + 0.8, left_walk), q(s_cross + 0.8, right_walk)]);
         let start = ctx.u(TAG_TIME, TAG_TIME + 4.0);
-        world.pedestrians.push(Pedestrian { id, path: p2, speed: ctx.u(1.1, 1.5), start, size: PED_SIZE });
+        world.pedestrians.push(Pedestrian {
+            id,
+            path: p2,
+            speed: ctx.u(1.1, 1.5),
+            start,
+            size: PED_SIZE,
+            jaywalks: false,
+        });
     }
     let ego_len = crate::state::VehicleParameters::PACIFICA.length;
     // Free-flow arrival of the expert's front at the zebra near the pedestrian's arrival.
@@ -1251,7 +1284,14 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
             let start = ctx.u(0.0, 6.0);
             let s_from = ctx.u(0.0, side.length() * 0.5);
             let walk = side.substring(s_from, side.length());
-            world.pedestrians.push(Pedestrian { id, path: walk, speed: ctx.u(1.0, 1.6), start, size: PED_SIZE });
+            world.pedestrians.push(Pedestrian {
+                id,
+                path: walk,
+                speed: ctx.u(1.0, 1.6),
+                start,
+                size: PED_SIZE,
+                jaywalks: false,
+            });
         }
         let ped_end = green_start;
         let ped_begin = ped_end - 14.0;
@@ -1263,7 +1303,7 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
             let speed = (line.length() / 10.0).max(1.2);
             let id = ctx.id();
             let start = ped_begin + ctx.u(0.0, 1.5);
-            world.pedestrians.push(Pedestrian { id, path: line, speed, start, size: PED_SIZE });
+            world.pedestrians.push(Pedestrian { id, path: line, speed, start, size: PED_SIZE, jaywalks: false });
         }
     }
     ego_vehicle(&mut world, ego_path, s0, v0, p);
