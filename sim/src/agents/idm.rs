@@ -411,8 +411,10 @@ impl IdmAgent {
     /// Changes lanes if MOBIL says so ([`lane_change::choose_lane`]): the path becomes the
     /// manoeuvre onto the new lane, whose lane the route then starts from. Returns whether it
     /// changed.
+    #[allow(clippy::too_many_arguments)]
     fn consider_lane_change(
         &mut self,
+        corridors: &mut lane_change::CorridorCache,
         map: &Map,
         style: LaneChangeStyle,
         leader: &IdmLeader,
@@ -435,7 +437,7 @@ impl IdmAgent {
         };
         let current = self.policy.acceleration(self.velocity, leader);
         let Some(target) =
-            lane_change::choose_lane(map, lane, s, &user, style, &self.policy, current, users, me, default)
+            lane_change::choose_lane(corridors, map, lane, s, &user, style, &self.policy, current, users, me, default)
         else {
             return false;
         };
@@ -508,6 +510,8 @@ pub struct IdmAgents {
     cfg: IdmAgentsConfig,
     /// Lane changes made so far.
     lane_changes: usize,
+    /// Lane corridors for lane-change decisions, built once per lane.
+    corridors: lane_change::CorridorCache,
 }
 
 impl IdmAgents {
@@ -602,7 +606,7 @@ impl IdmAgents {
             });
         }
         tracing::debug!(agents = agents.len(), "spawned IDM agents");
-        Self { agents, cfg, lane_changes: 0 }
+        Self { agents, cfg, lane_changes: 0, corridors: Default::default() }
     }
 
     /// Lane changes the agents have made so far ([`AgentBehaviour::Traffic`] only).
@@ -717,7 +721,15 @@ impl IdmAgents {
             agent.since_lane_change += dt;
             if let Some(style) = agent.lane_change
                 && agent.since_lane_change >= lane_change::COOLDOWN
-                && agent.consider_lane_change(map, style, &leader, &users, i + 1, &IdmPolicy::new(cfg.idm))
+                && agent.consider_lane_change(
+                    &mut self.corridors,
+                    map,
+                    style,
+                    &leader,
+                    &users,
+                    i + 1,
+                    &IdmPolicy::new(cfg.idm),
+                )
             {
                 self.lane_changes += 1;
             }
@@ -866,7 +878,12 @@ pub(crate) mod tests {
         lights: &[(LaneId, SignalState)],
         steps: usize,
     ) -> IdmAgents {
-        let mut agents = IdmAgents { agents: vec![agent], cfg: IdmAgentsConfig::default(), lane_changes: 0 };
+        let mut agents = IdmAgents {
+            agents: vec![agent],
+            cfg: IdmAgentsConfig::default(),
+            lane_changes: 0,
+            corridors: Default::default(),
+        };
         for _ in 0..steps {
             agents.step(map, &ego, &VehicleParameters::PACIFICA, lights, &[], 0.1);
         }
@@ -911,6 +928,7 @@ pub(crate) mod tests {
             agents: vec![on_last(150.0)],
             cfg: IdmAgentsConfig { open_map_edges: false, ..IdmAgentsConfig::default() },
             lane_changes: 0,
+            corridors: Default::default(),
         };
         for _ in 0..25 {
             closed.step(&map, &ego, &VehicleParameters::PACIFICA, &lights, &[], 0.1);

@@ -68,6 +68,18 @@ pub struct LaneChangeStyle {
 /// `(gap, speed, index)` behind, bumper to bumper.
 type Neighbours = (Option<(f64, f64)>, Option<(f64, f64, usize)>);
 
+/// Lane corridors ([`lane_corridor`]) already built for one map.
+#[derive(Debug, Clone, Default)]
+pub struct CorridorCache {
+    corridors: std::collections::HashMap<LaneId, (Polyline, f64)>,
+}
+
+impl CorridorCache {
+    fn get(&mut self, map: &Map, lane: LaneId) -> &(Polyline, f64) {
+        self.corridors.entry(lane).or_insert_with(|| lane_corridor(map, lane))
+    }
+}
+
 /// The centreline of `lane` extended by its predecessors and successors (the first of each)
 /// to cover [`EGO_RANGE`] either way, and the arc length at which `lane` starts on it.
 fn lane_corridor(map: &Map, lane: LaneId) -> (Polyline, f64) {
@@ -108,8 +120,16 @@ fn lane_corridor(map: &Map, lane: LaneId) -> (Polyline, f64) {
 /// Leader and follower in `lane` (and the lanes before and after it) around arc length `s` of
 /// `lane` for a vehicle of length `length`; road users count when their box overlaps the lane.
 /// `skip` is the vehicle itself.
-fn neighbours_in(map: &Map, lane: LaneId, s: f64, length: f64, users: &[RoadUser], skip: usize) -> Neighbours {
-    let (line, start) = lane_corridor(map, lane);
+fn neighbours_in(
+    cache: &mut CorridorCache,
+    map: &Map,
+    lane: LaneId,
+    s: f64,
+    length: f64,
+    users: &[RoadUser],
+    skip: usize,
+) -> Neighbours {
+    let (line, start) = cache.get(map, lane);
     let s = s + start;
     let here = line.pose_at(s.clamp(0.0, line.length()));
     let mut ahead: Option<(f64, f64)> = None;
@@ -153,6 +173,7 @@ fn accel(policy: &IdmPolicy, v: f64, leader: Option<(f64, f64)>) -> f64 {
 /// judges the braking of a new follower that is not an agent.
 #[allow(clippy::too_many_arguments)]
 pub fn choose_lane(
+    cache: &mut CorridorCache,
     map: &Map,
     lane: LaneId,
     s: f64,
@@ -168,7 +189,7 @@ pub fn choose_lane(
     if l.kind != LaneKind::Lane || me.speed < MIN_SPEED || l.centerline.length() - s < END_MARGIN {
         return None;
     }
-    let (_, old_follower) = neighbours_in(map, lane, s, me.length, users, skip);
+    let (_, old_follower) = neighbours_in(cache, map, lane, s, me.length, users, skip);
     let mut best: Option<(f64, LaneId)> = None;
     for target in [l.left_neighbor, l.right_neighbor].into_iter().flatten() {
         let t = map.lane(target);
@@ -179,7 +200,7 @@ pub fn choose_lane(
         if t.centerline.length() - ts < END_MARGIN + MIN_MANOEUVRE_LENGTH {
             continue;
         }
-        let (new_leader, new_follower) = neighbours_in(map, target, ts, me.length, users, skip);
+        let (new_leader, new_follower) = neighbours_in(cache, map, target, ts, me.length, users, skip);
         // No room beside it now.
         if new_leader.is_some_and(|(gap, _)| gap < 0.5) || new_follower.is_some_and(|(gap, _, _)| gap < 0.5) {
             continue;

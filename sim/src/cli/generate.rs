@@ -2,13 +2,14 @@
 
 use anyhow::{Context, Result, bail};
 use asyncdriver_sim::scenario::ScenarioType;
-use asyncdriver_sim::scenarios::{generate, splits};
+use asyncdriver_sim::scenarios::longtail_config::LongTailConfig;
+use asyncdriver_sim::scenarios::{generate_with, splits};
 use rayon::prelude::*;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct GenerateArgs {
-    /// Scenario type: id 0–13 or nuPlan name.
+    /// Scenario type: id 0–19 or name (the 14 nuPlan types, then the long-tail families).
     #[arg(long = "type", conflicts_with = "split", requires_all = ["seed", "out"])]
     scenario_type: Option<String>,
     #[arg(long)]
@@ -22,6 +23,9 @@ pub struct GenerateArgs {
     /// Output directory for a split.
     #[arg(long)]
     out_dir: Option<PathBuf>,
+    /// Settings of the long-tail generators (TOML; see `sim/src/scenarios/longtail_config.rs`).
+    #[arg(long)]
+    long_tail_config: Option<PathBuf>,
     /// File extension for split outputs.
     #[arg(long, default_value = "bin", value_parser = ["bin", "json"])]
     format: String,
@@ -35,10 +39,14 @@ pub fn parse_type(s: &str) -> Result<ScenarioType> {
 }
 
 pub fn run(args: GenerateArgs) -> Result<()> {
+    let cfg = match &args.long_tail_config {
+        Some(path) => LongTailConfig::read(path)?,
+        None => LongTailConfig::default(),
+    };
     if let Some(t) = &args.scenario_type {
         let ty = parse_type(t)?;
         let (Some(seed), Some(out)) = (args.seed, args.out.as_ref()) else { bail!("--type needs --seed and --out") };
-        let sc = generate(ty, seed)?;
+        let sc = generate_with(ty, seed, &cfg)?;
         sc.write(out)?;
         eprintln!("wrote {} ({})", out.display(), sc.name);
         return Ok(());
@@ -53,7 +61,7 @@ pub fn run(args: GenerateArgs) -> Result<()> {
         .scenarios
         .par_iter()
         .map(|e| {
-            let sc = generate(e.scenario_type, e.seed)?;
+            let sc = generate_with(e.scenario_type, e.seed, &cfg)?;
             let path = dir.join(format!("{}.{}", sc.name, args.format));
             sc.write(&path)?;
             bar.inc(1);

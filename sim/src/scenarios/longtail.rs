@@ -94,7 +94,8 @@ pub fn lane_blockage(ctx: &mut Ctx, kind: Blockage) -> Result<Draft, String> {
     let duration = ctx.u(4.0, 6.0);
     let ego_len = VehicleParameters::PACIFICA.length;
     // The closure begins a little beyond where the lane change is 80 % done.
-    let s_block = s0 + v0 * (start + 0.8 * duration) + ego_len / 2.0 + ctx.u(3.0, 12.0);
+    let margin = ctx.within(ctx.long_tail.lane_blockage.closure_margin_m);
+    let s_block = s0 + v0 * (start + 0.8 * duration) + ego_len / 2.0 + margin;
     // Towards the lane the expert moves into: lateral sign of `dst` seen from `src`.
     let toward = if dst > src { -1.0 } else { 1.0 };
     let lat_c = Corridor::forward_offset(src);
@@ -275,14 +276,14 @@ pub fn overtake_broken_down_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     let vp = VehicleParameters::PACIFICA;
     let (bl, bw) = if ctx.chance(0.3) { (ctx.u(6.0, 8.5), ctx.u(2.2, 2.45)) } else { ctx.car() };
     // How far the broken-down vehicle's left side reaches into the lane from the kerb (m).
-    let intrusion = ctx.u(0.8, 1.5);
+    let intrusion = ctx.within(ctx.long_tail.broken_down_vehicle.intrusion_m);
     let clearance = ctx.u(0.4, 0.65);
     let bd_left = c.forward_edge() + intrusion;
     let offset = bd_left + clearance + vp.width / 2.0 - Corridor::forward_offset(0);
     let d0 = ctx.u(10.0, 35.0);
     let bd_rear = s0 + vp.length / 2.0 + v0 * T0_TIME + d0;
     push_object_vehicle(ctx, &mut world, &c, bd_rear + bl / 2.0, bd_left - bw / 2.0, bl, bw);
-    let v_pass = ctx.u(3.5, 6.0).min(v0);
+    let v_pass = ctx.within(ctx.long_tail.broken_down_vehicle.pass_speed_mps).min(v0);
     let ramp = Nudge::ramp_for(offset, v_pass, 1.4).max(7.0);
     let s_c0 = bd_rear - 0.5 - ramp - vp.length / 2.0;
     let hold = (bd_rear + bl + 0.5 + vp.length / 2.0) - (s_c0 + ramp);
@@ -313,7 +314,7 @@ pub fn overtake_broken_down_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     let held = world.rollout(&map_view, LOG_LEN, DT).map_err(|e| e.to_string())?;
     let t_stop =
         arrival_time(&held.vehicles[0], vp.length, stop_front, 3.0).ok_or("expert never reaches the obstacle")?;
-    let waits = ctx.chance(0.7);
+    let waits = ctx.chance(ctx.long_tail.broken_down_vehicle.wait_probability);
     // Time to sweep the zone: from rest (accelerating at about 1 m/s²) or at the passing speed.
     let zone_len = zone.1 - zone.0 + vp.length;
     let sweep = if waits {
@@ -374,9 +375,9 @@ pub fn jaywalker_behind_parked_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     let v0 = ctx.u(6.0, 10.0).min(limit * 0.95);
     let s0 = ctx.u(80.0, 110.0);
     let t_step = ctx.u(T0_TIME + 0.8, TAG_TIME + 1.0);
-    let reaction = ctx.u(0.5, 0.9);
-    let decel = ctx.u(2.2, 3.3);
-    let walk_speed = ctx.u(1.3, 2.2);
+    let reaction = ctx.within(ctx.long_tail.jaywalker.reaction_s);
+    let decel = ctx.within(ctx.long_tail.jaywalker.required_decel_mps2);
+    let walk_speed = ctx.within(ctx.long_tail.jaywalker.walk_speed_mps);
     // Distance from the expert's front to the crossing line when it starts braking.
     let d_brake = 2.3 + v0 * v0 / (2.0 * decel);
     // The pedestrian reaches the expert's corridor about 1.5 m into the road; braking must start
@@ -396,16 +397,19 @@ pub fn jaywalker_behind_parked_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     let bay_lat = edge - LAYBY_DEPTH / 2.0;
     push_object_vehicle(ctx, &mut world, &c, occ_front - occ_len / 2.0, bay_lat, occ_len, occ_w);
     // More parked cars behind the one that hides the pedestrian, and maybe one ahead.
+    let max_parked = ctx.long_tail.jaywalker.parked_vehicles_max;
+    let mut parked = 1;
     let mut rear = occ_front - occ_len - ctx.u(0.8, 2.0);
-    while rear - 4.0 > bay.0 + 1.0 {
+    while rear - 4.0 > bay.0 + 1.0 && parked < max_parked {
         let (l, w) = ctx.car();
         if rear - l < bay.0 + 1.0 || ctx.chance(0.25) {
             break;
         }
         push_object_vehicle(ctx, &mut world, &c, rear - l / 2.0, bay_lat, l, w);
+        parked += 1;
         rear -= l + ctx.u(0.8, 2.5);
     }
-    if ctx.chance(0.5) {
+    if parked < max_parked && ctx.chance(0.5) {
         let (l, w) = ctx.car();
         let front = s_cross + 1.0 + l;
         if front < bay.1 - 0.5 {
@@ -600,8 +604,8 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
         return Err("the turn crosses no oncoming path".into());
     }
     world.vehicles[0].stops.push(ScriptedStop { s: stop_front, until: FOREVER });
-    let critical_gap = ctx.u(4.5, 6.5);
-    let wait = ctx.u(3.0, 8.0);
+    let critical_gap = ctx.within(ctx.long_tail.unprotected_left.critical_gap_s);
+    let wait = ctx.within(ctx.long_tail.unprotected_left.wait_s);
     // Where the wait ends, oncoming vehicles that would leave no critical gap are dropped; the
     // vehicles behind them then close up, so occupancy is measured again until a gap holds.
     let mut t_go = None;

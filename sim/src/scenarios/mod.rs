@@ -18,6 +18,7 @@ pub mod classify;
 pub mod driver;
 pub mod instructed;
 pub mod longtail;
+pub mod longtail_config;
 pub mod roads;
 pub mod splits;
 pub mod traffic;
@@ -44,6 +45,8 @@ pub const MAX_ATTEMPTS: u32 = 48;
 /// A scenario could not be generated.
 #[derive(Debug, thiserror::Error)]
 pub enum GenerateError {
+    #[error("long-tail configuration: {0}")]
+    Config(#[from] longtail_config::ConfigError),
     #[error("no {ty} scenario for seed {seed} passed its checks in {attempts} attempts; last failure: {last}")]
     Exhausted { ty: ScenarioType, seed: u64, attempts: u32, last: String },
 }
@@ -73,8 +76,19 @@ pub fn scenario_name(ty: ScenarioType, seed: u64) -> String {
 }
 
 pub fn generate_attempt(ty: ScenarioType, seed: u64, attempt: u32) -> Result<Scenario, String> {
+    generate_attempt_with(ty, seed, attempt, &longtail_config::LongTailConfig::default())
+}
+
+/// [`generate_attempt`] with the long-tail generators' settings `cfg` (validated by the caller).
+pub fn generate_attempt_with(
+    ty: ScenarioType,
+    seed: u64,
+    attempt: u32,
+    cfg: &longtail_config::LongTailConfig,
+) -> Result<Scenario, String> {
     let _span = tracing::debug_span!("generate_attempt", %ty, seed, attempt).entered();
     let mut ctx = types::Ctx::new(ChaCha8Rng::seed_from_u64(attempt_seed(ty, seed, attempt)));
+    ctx.long_tail = cfg.clone();
     let draft = types::build(ty, &mut ctx)?;
     let mut sc = types::assemble(ty, seed, draft)?;
     sc.notes.push(format!("generator attempt {attempt}"));
@@ -88,10 +102,21 @@ pub fn generate_attempt(ty: ScenarioType, seed: u64, attempt: u32) -> Result<Sce
 /// Generates a scenario of type `ty` from `seed`: the first of up to [`MAX_ATTEMPTS`]
 /// candidates (each from its own derived sub-seed) that passes every check. Deterministic.
 pub fn generate(ty: ScenarioType, seed: u64) -> Result<Scenario, GenerateError> {
+    generate_with(ty, seed, &longtail_config::LongTailConfig::default())
+}
+
+/// [`generate`] with the long-tail generators' settings `cfg`; an invalid `cfg` is an error
+/// naming the parameter.
+pub fn generate_with(
+    ty: ScenarioType,
+    seed: u64,
+    cfg: &longtail_config::LongTailConfig,
+) -> Result<Scenario, GenerateError> {
+    cfg.validate()?;
     let _span = tracing::info_span!("generate", %ty, seed).entered();
     let mut last = String::new();
     for attempt in 0..MAX_ATTEMPTS {
-        match generate_attempt(ty, seed, attempt) {
+        match generate_attempt_with(ty, seed, attempt, cfg) {
             Ok(sc) => return Ok(sc),
             Err(e) => {
                 tracing::debug!(attempt, reason = %e, "candidate rejected");

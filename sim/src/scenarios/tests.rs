@@ -227,3 +227,22 @@ fn types_round_trip_through_ids_and_names() {
     }
     assert_eq!(ScenarioType::from_id(ScenarioType::ALL.len() + ScenarioType::LONG_TAIL.len()), None);
 }
+
+#[test]
+fn long_tail_settings_shape_the_scene_and_impossible_ones_are_refused() {
+    use longtail_config::LongTailConfig;
+    let ty = ScenarioType::JaywalkerBehindParkedVehicle;
+    let default = LongTailConfig::default();
+    assert_eq!(bytes(&generate_with(ty, 4, &default).unwrap()), bytes(&generate(ty, 4).unwrap()));
+    let mut one = LongTailConfig::default();
+    one.jaywalker.parked_vehicles_max = 1;
+    let sc = generate_with(ty, 4, &one).unwrap();
+    let parked =
+        sc.agents.iter().filter(|a| a.kind == AgentKind::Vehicle && crate::agents::idm::stands_through_log(a)).count();
+    assert_eq!(parked, 1);
+    classify::matches_type(&sc, ty).unwrap();
+    let mut none = LongTailConfig::default();
+    none.jaywalker.parked_vehicles_max = 0;
+    let err = generate_with(ty, 4, &none).unwrap_err().to_string();
+    assert!(err.contains("jaywalker.parked_vehicles_max"), "{err}");
+}

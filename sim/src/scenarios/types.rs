@@ -37,11 +37,18 @@ pub struct Ctx {
     pub rng: ChaCha8Rng,
     next_id: u32,
     pub notes: Vec<String>,
+    /// Settings of the long-tail generators.
+    pub long_tail: super::longtail_config::LongTailConfig,
 }
 
 impl Ctx {
     pub fn new(rng: ChaCha8Rng) -> Self {
-        Self { rng, next_id: 1, notes: vec![] }
+        Self { rng, next_id: 1, notes: vec![], long_tail: Default::default() }
+    }
+
+    /// Uniform draw from a configured range.
+    pub(super) fn within(&mut self, r: [f64; 2]) -> f64 {
+        self.u(r[0], r[1])
     }
 
     pub(super) fn u(&mut self, lo: f64, hi: f64) -> f64 {
