@@ -197,14 +197,10 @@ fn main() -> Result<()> {
     if let (Some(spec), Some(out)) = (&args.render, &args.gif_out) {
         let scenario = Arc::new(generated_scenario(spec)?);
         let Some(first) = custom.first() else { bail!("no GameFormer variant to render") };
-        let long_tail = scenario.scenario_type.is_some_and(|t| t.is_long_tail());
-        let behaviour = args.agents.or(long_tail.then_some(asyncdriver_sim::agents::AgentBehaviour::Traffic));
+        let behaviour = args.agents.unwrap_or_else(|| asyncdriver_sim::agents::AgentBehaviour::default_for(&scenario));
         let sim = SimulationConfig {
             mode: if args.non_reactive { AgentMode::NonReactive } else { AgentMode::Reactive },
-            agents: asyncdriver_sim::agents::IdmAgentsConfig {
-                behaviour: behaviour.unwrap_or_default(),
-                ..Default::default()
-            },
+            agents: asyncdriver_sim::agents::IdmAgentsConfig { behaviour, ..Default::default() },
             occlusion: args.occlusion,
             ..SimulationConfig::default()
         };

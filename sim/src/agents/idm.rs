@@ -106,6 +106,14 @@ pub enum AgentBehaviour {
     Traffic,
 }
 
+impl AgentBehaviour {
+    /// The behaviour a lone scenario is run with unless a run says otherwise: traffic agents
+    /// on a long-tail family (their splits ask for them), nuPlan's elsewhere.
+    pub fn default_for(scenario: &Scenario) -> Self {
+        if scenario.scenario_type.is_some_and(|t| t.is_long_tail()) { Self::Traffic } else { Self::Nuplan }
+    }
+}
+
 /// A vehicle track that never moves: below this speed (m/s) at every logged step.
 pub const STANDING_SPEED: f64 = 0.05;
 

@@ -84,7 +84,7 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
     };
     let count = set.known_len().unwrap_or(0);
     eprintln!(
-        "evaluating {} on {label} ({} scenarios in the split, shard {}/{}, {} jobs, {} agents)",
+        "evaluating {} on {label} ({} scenarios in the split, shard {}/{}, {} jobs, {} agents{}{})",
         args.planner.iter().map(|p| p.name()).collect::<Vec<_>>().join(", "),
         count,
         args.shard.0,
@@ -93,7 +93,12 @@ pub fn run_eval(args: EvalArgs) -> Result<()> {
         match args.mode {
             Mode::Reactive => "reactive",
             Mode::NonReactive => "non-reactive",
-        }
+        },
+        match (args.mode, opts.simulation.agents.behaviour) {
+            (Mode::Reactive, asyncdriver_sim::agents::AgentBehaviour::Traffic) => " (traffic)",
+            _ => "",
+        },
+        if args.occlusion { ", occluded observation" } else { "" }
     );
     let started = std::time::Instant::now();
     let results = eval::evaluate_set(&set, &opts)?;
@@ -204,8 +209,8 @@ pub fn load_scenario(spec: &str) -> Result<Scenario> {
 
 pub fn run_render(args: RenderArgs) -> Result<()> {
     let scenario = Arc::new(load_scenario(&args.scenario)?);
-    let long_tail = scenario.scenario_type.is_some_and(|t| t.is_long_tail());
-    let behaviour = args.agents.or(long_tail.then_some(asyncdriver_sim::agents::AgentBehaviour::Traffic));
+    let behaviour =
+        Some(args.agents.unwrap_or_else(|| asyncdriver_sim::agents::AgentBehaviour::default_for(&scenario)));
     let cfg = SimulationConfig {
         mode: args.mode.into(),
         agents: agents_config(args.nuplan_agents, behaviour),

@@ -38,6 +38,13 @@ pub struct ServeArgs {
     /// Write the per-scenario bridge statistics here (JSON).
     #[arg(long)]
     stats_out: Option<PathBuf>,
+    /// How reactive agents behave (default: traffic on long-tail families, else nuplan).
+    #[arg(long, value_enum)]
+    agents: Option<asyncdriver_sim::agents::AgentBehaviour>,
+    /// The planner, and through its scenes the LLM daemon, see only the objects in sight of
+    /// the ego.
+    #[arg(long)]
+    occlusion: bool,
 }
 
 /// `FILE` if it exists, else `TYPE:SEED`.
@@ -78,10 +85,15 @@ pub fn run(args: ServeArgs) -> Result<()> {
     eprintln!("waiting for a planner on {}/{{scene,trajectory}} ...", args.service_prefix);
     planner.wait_for_planner(Duration::from_secs_f64(args.connect_timeout_s.max(0.0)))?;
 
-    let sim = SimulationConfig::default();
     let mut results = Vec::new();
     let mut per_scenario: Vec<(String, BridgeStats)> = Vec::new();
     for sc in &scenarios {
+        let behaviour = args.agents.unwrap_or_else(|| asyncdriver_sim::agents::AgentBehaviour::default_for(sc));
+        let sim = SimulationConfig {
+            agents: asyncdriver_sim::agents::IdmAgentsConfig { behaviour, ..Default::default() },
+            occlusion: args.occlusion,
+            ..SimulationConfig::default()
+        };
         let history = run_scenario(sc, &mut planner, &sim)?;
         let stats = planner.take_stats();
         if planner.terminated() {
