@@ -43,9 +43,13 @@ fn tiny_fit(epochs: usize, batch: usize) -> FitConfig {
 #[test]
 fn dataset_excludes_eval_seeds() {
     let excluded = dataset::eval_exclusions().unwrap();
-    // random20 (280), hard20_candidates (1400) and instruct (450) are disjoint; hard20 is a
-    // subset of the candidates.
-    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 450);
+    // random20 (280), hard20_candidates (1400), instruct (450), longtail (120) and
+    // longtail_candidates (600) are disjoint; hard20 and longtail_hard20 are subsets of their
+    // candidates.
+    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 450 + 6 * 20 + 6 * 100);
+    let (long_tail, _) = dataset::plan_scenarios_of(&ScenarioType::LONG_TAIL, DEFAULT_BASE_SEED, 10, 10, &excluded);
+    assert_eq!(long_tail.len(), 6 * 10);
+    assert!(long_tail.iter().all(|p| p.scenario_type.is_long_tail() && !excluded.contains(&(p.scenario_type, p.seed))));
     let (plan, skipped) = plan_scenarios(DEFAULT_BASE_SEED, 50, 10, &excluded);
     assert_eq!(plan.len(), 14 * 50);
     assert_eq!(skipped, 0);
