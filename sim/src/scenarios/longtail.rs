@@ -12,10 +12,7 @@
 
 use super::classify::{MOVING_SPEED, View, box_distance};
 use super::driver::{LateralPlan, Nudge};
-use super::roads::{
-    ArmSpec, Corridor, IntersectionSpec, LANE_WIDTH, LAYBY_DEPTH, MapBuilder, Movement, build_corridor,
-    build_intersection, cross_arms, smooth_pose,
-};
+use super::roads::{Corridor, LANE_WIDTH, LAYBY_DEPTH, MapBuilder, Movement, build_corridor, smooth_pose};
 use super::traffic::{Model, Pedestrian, Phase, ScriptedStop, SignalProgram, SpeedZone, StaticObject, Vehicle, World};
 use super::types::{
     Ctx, Draft, PED_SIZE, SAME_DIRECTION_AHEAD, SAME_DIRECTION_BEHIND, StreetOpts, T0_TIME, TAG_TIME, background_lanes,
@@ -463,16 +460,8 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
         let lim = ctx.speed_limit(&[25.0, 30.0, 35.0]);
         arm_rng.push((lin, lout, lim));
     }
-    let arms = cross_arms(rotation, None, |k| ArmSpec {
-        angle: 0.0,
-        lanes_in: arm_rng[k].0,
-        lanes_out: arm_rng[k].1,
-        length_in: 160.0,
-        length_out: 280.0,
-        speed_limit: arm_rng[k].2,
-    });
     let mut b = MapBuilder::new();
-    let built = build_intersection(&mut b, &IntersectionSpec { center: [0.0, 0.0], arms });
+    let built = super::types::cross_intersection(&mut b, rotation, None, &arm_rng);
     let map_view = b.indexed_view();
     let ego_arm = ctx.int(0, 3);
     let opp_arm = (ego_arm + 2) % 4;

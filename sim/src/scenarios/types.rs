@@ -1141,6 +1141,25 @@ fn split_phase_program(
     (SignalProgram { groups, phases, offset: ego_green_start }, ped_phase)
 }
 
+/// A 4-way (or, with `missing`, T) intersection at the origin turned by `rotation`, arm `k`
+/// with `arms[k]` = (lanes in, lanes out, speed limit), 160 m arriving and 280 m leaving lanes.
+pub(super) fn cross_intersection(
+    b: &mut MapBuilder,
+    rotation: f64,
+    missing: Option<usize>,
+    arms: &[(usize, usize, f64)],
+) -> BuiltIntersection {
+    let specs = cross_arms(rotation, missing, |k| ArmSpec {
+        angle: 0.0,
+        lanes_in: arms[k].0,
+        lanes_out: arms[k].1,
+        length_in: 160.0,
+        length_out: 280.0,
+        speed_limit: arms[k].2,
+    });
+    build_intersection(b, &IntersectionSpec { center: [0.0, 0.0], arms: specs })
+}
+
 fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, String> {
     let t_junction = ctx.chance(0.35);
     let missing = if t_junction { Some(ctx.int(0, 3)) } else { None };
@@ -1152,16 +1171,8 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
         let lim = ctx.speed_limit(&[25.0, 30.0, 35.0]);
         arm_rng.push((lin, lout, lim));
     }
-    let arms = cross_arms(rotation, missing, |k| ArmSpec {
-        angle: 0.0,
-        lanes_in: arm_rng[k].0,
-        lanes_out: arm_rng[k].1,
-        length_in: 160.0,
-        length_out: 280.0,
-        speed_limit: arm_rng[k].2,
-    });
     let mut b = MapBuilder::new();
-    let built = build_intersection(&mut b, &IntersectionSpec { center: [0.0, 0.0], arms });
+    let built = cross_intersection(&mut b, rotation, missing, &arm_rng);
     let map_view = b.indexed_view();
     let candidates: Vec<usize> =
         (0..built.arms.len()).filter(|&a| built.connectors_from(a).any(|c| c.movement == movement)).collect();
