@@ -359,6 +359,9 @@ pub struct IdmAgent {
     lane_change: Option<LaneChangeStyle>,
     /// Time since the last lane change (s).
     since_lane_change: f64,
+    /// The step, modulo [`lane_change::DECISION_EVERY`], at which this driver weighs a lane
+    /// change: drivers are staggered so that the cost spreads over the steps.
+    decision_phase: u64,
 }
 
 impl IdmAgent {
@@ -520,6 +523,8 @@ pub struct IdmAgents {
     lane_changes: usize,
     /// Lane corridors for lane-change decisions, built once per lane.
     corridors: lane_change::CorridorCache,
+    /// Steps taken, for the staggered lane-change decisions.
+    steps: u64,
 }
 
 impl IdmAgents {
@@ -611,10 +616,11 @@ impl IdmAgents {
                 speed_factor,
                 lane_change,
                 since_lane_change: 0.0,
+                decision_phase: track.id as u64 % lane_change::DECISION_EVERY,
             });
         }
         tracing::debug!(agents = agents.len(), "spawned IDM agents");
-        Self { agents, cfg, lane_changes: 0, corridors: Default::default() }
+        Self { agents, cfg, lane_changes: 0, corridors: Default::default(), steps: 0 }
     }
 
     /// Lane changes the agents have made so far ([`AgentBehaviour::Traffic`] only).
@@ -652,7 +658,10 @@ impl IdmAgents {
         let cfg = self.cfg;
         // Road users at the step's start, for lane-change decisions: the ego, the agents (index
         // i + 1), the replayed objects.
-        let users: Vec<RoadUser> = if self.agents.iter().any(|a| a.lane_change.is_some()) {
+        let step = self.steps;
+        self.steps += 1;
+        let decides = |a: &IdmAgent| a.lane_change.is_some() && step % lane_change::DECISION_EVERY == a.decision_phase;
+        let users: Vec<RoadUser> = if self.agents.iter().any(decides) {
             let ego_speed = ego.velocity[0].hypot(ego.velocity[1]);
             let ego_user = RoadUser {
                 pose: ego_center,
@@ -725,9 +734,11 @@ impl IdmAgents {
                 }
                 None => IdmLeader { progress: agent.progress_to_go(), velocity: 0.0, length_rear: agent.length / 2.0 },
             };
+            let decide = decides(&self.agents[i]);
             let agent = &mut self.agents[i];
             agent.since_lane_change += dt;
             if let Some(style) = agent.lane_change
+                && decide
                 && agent.since_lane_change >= lane_change::COOLDOWN
                 && agent.consider_lane_change(
                     &mut self.corridors,
@@ -876,6 +887,7 @@ pub(crate) mod tests {
             speed_factor: 1.0,
             lane_change: None,
             since_lane_change: 0.0,
+            decision_phase: 0,
         }
     }
 
@@ -891,6 +903,7 @@ pub(crate) mod tests {
             cfg: IdmAgentsConfig::default(),
             lane_changes: 0,
             corridors: Default::default(),
+            steps: 0,
         };
         for _ in 0..steps {
             agents.step(map, &ego, &VehicleParameters::PACIFICA, lights, &[], 0.1);
@@ -937,6 +950,7 @@ pub(crate) mod tests {
             cfg: IdmAgentsConfig { open_map_edges: false, ..IdmAgentsConfig::default() },
             lane_changes: 0,
             corridors: Default::default(),
+            steps: 0,
         };
         for _ in 0..25 {
             closed.step(&map, &ego, &VehicleParameters::PACIFICA, &lights, &[], 0.1);

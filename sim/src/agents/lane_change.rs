@@ -17,6 +17,9 @@ use crate::map::{LaneId, LaneKind, Map};
 pub const GAIN_THRESHOLD: f64 = 0.2;
 /// Time between two lane changes of one driver (s).
 pub const COOLDOWN: f64 = 6.0;
+/// A driver weighs a lane change every this many simulation steps (every 0.5 s at nuPlan's
+/// 10 Hz), not at every step: a human driver's decision rate, and a fifth of the cost.
+pub const DECISION_EVERY: u64 = 5;
 /// Duration of the manoeuvre at the current speed (s), and its shortest length (m).
 pub const MANOEUVRE_TIME: f64 = 3.0;
 pub const MIN_MANOEUVRE_LENGTH: f64 = 12.0;
