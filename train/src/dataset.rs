@@ -74,8 +74,8 @@ pub const DATASET_FORMAT_VERSION: u32 = 3;
 /// First bytes of every shard file.
 pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 /// Evaluation splits whose scenarios never enter training.
-pub const EVAL_SPLITS: [&str; 6] =
-    ["random20", "hard20", "hard20_candidates", "instruct", "longtail", "longtail_candidates"];
+pub const EVAL_SPLITS: [&str; 7] =
+    ["random20", "hard20", "hard20_candidates", "hard20_v2_candidates", "instruct", "longtail", "longtail_candidates"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {

@@ -444,6 +444,7 @@ impl IdmAgent {
             length: self.length,
             width: self.width,
             is_ego: false,
+            vulnerable: false,
             policy: Some(self.policy),
         };
         let current = self.policy.acceleration(self.velocity, leader);
@@ -452,6 +453,7 @@ impl IdmAgent {
         else {
             return false;
         };
+        tracing::debug!(agent = self.id, from = lane, to = target, speed = self.velocity, "lane change");
         self.path = lane_change::manoeuvre_path(map, target, &pose, self.velocity);
         self.progress = 0.0;
         self.route.clear();
@@ -669,6 +671,7 @@ impl IdmAgents {
                 length: vehicle.length,
                 width: vehicle.width,
                 is_ego: true,
+                vulnerable: false,
                 policy: None,
             };
             std::iter::once(ego_user)
@@ -678,6 +681,7 @@ impl IdmAgents {
                     length: a.length,
                     width: a.width,
                     is_ego: false,
+                    vulnerable: false,
                     policy: Some(a.policy),
                 }))
                 .chain(open_loop.iter().map(|o| RoadUser {
@@ -686,6 +690,7 @@ impl IdmAgents {
                     length: o.length,
                     width: o.width,
                     is_ego: false,
+                    vulnerable: o.kind.is_vru(),
                     policy: None,
                 }))
                 .collect()

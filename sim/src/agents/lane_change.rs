@@ -44,6 +44,10 @@ pub const EGO_FAIR_DECEL: f64 = 1.0;
 /// within this time (s).
 pub const EGO_MIN_CLOSING_TIME: f64 = 10.0;
 const EGO_RANGE: f64 = 150.0;
+/// No lane change while a pedestrian or cyclist is in, or heading into, the driver's lane or
+/// the target lane up to this far ahead (m): drivers slow down for people on the road rather
+/// than swerve around them into the next lane, where they may stop half across it.
+pub const VULNERABLE_RANGE: f64 = 50.0;
 
 /// Something on the road, as the lane-change decision sees it.
 #[derive(Debug, Clone, Copy)]
@@ -54,6 +58,8 @@ pub struct RoadUser {
     pub width: f64,
     /// Whether this is the ego.
     pub is_ego: bool,
+    /// A pedestrian or cyclist.
+    pub vulnerable: bool,
     /// The IDM of the road user when it is an agent (to judge its braking as a new follower);
     /// `None` for the ego and objects, judged with the default driver.
     pub policy: Option<IdmPolicy>,
@@ -164,6 +170,19 @@ fn neighbours_in(
     (ahead, behind)
 }
 
+/// Whether a pedestrian or cyclist is in `lane` (or heading into it within
+/// [`HEADING_PREVIEW`]) between arc length `s` and [`VULNERABLE_RANGE`] ahead of it.
+fn vulnerable_ahead(cache: &mut CorridorCache, map: &Map, lane: LaneId, s: f64, users: &[RoadUser]) -> bool {
+    let (line, start) = cache.get(map, lane);
+    let s = s + start;
+    users.iter().filter(|u| u.vulnerable).any(|u| {
+        let reach = LANE_HALF_WIDTH + u.width / 2.0;
+        let now = line.project(u.pose.point());
+        let then = line.project(u.pose.forward(u.speed * HEADING_PREVIEW).point());
+        [now, then].iter().any(|p| p.lateral.abs() < reach && p.s > s - 5.0 && p.s < s + VULNERABLE_RANGE)
+    })
+}
+
 fn accel(policy: &IdmPolicy, v: f64, leader: Option<(f64, f64)>) -> f64 {
     let leader = leader.map_or(IdmLeader { progress: f64::INFINITY, velocity: v, length_rear: 0.0 }, |(gap, speed)| {
         IdmLeader { progress: gap.max(0.0), velocity: speed, length_rear: 0.0 }
@@ -192,6 +211,9 @@ pub fn choose_lane(
     if l.kind != LaneKind::Lane || me.speed < MIN_SPEED || l.centerline.length() - s < END_MARGIN {
         return None;
     }
+    if vulnerable_ahead(cache, map, lane, s, users) {
+        return None;
+    }
     let (_, old_follower) = neighbours_in(cache, map, lane, s, me.length, users, skip);
     let mut best: Option<(f64, LaneId)> = None;
     for target in [l.left_neighbor, l.right_neighbor].into_iter().flatten() {
@@ -201,6 +223,9 @@ pub fn choose_lane(
         }
         let ts = t.centerline.project(me.pose.point()).s;
         if t.centerline.length() - ts < END_MARGIN + MIN_MANOEUVRE_LENGTH {
+            continue;
+        }
+        if vulnerable_ahead(cache, map, target, ts, users) {
             continue;
         }
         let (new_leader, new_follower) = neighbours_in(cache, map, target, ts, me.length, users, skip);

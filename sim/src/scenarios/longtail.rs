@@ -900,3 +900,107 @@ fn waits_for_gap_in_left_turn(v: &View) -> Result<(), String> {
     }
     Ok(())
 }
+
+/// The harder variant of a street type ([`Ctx::hard`]): cars parked in the kerb-side bay
+/// `bay` (axis arc lengths) of corridor `c`, and a pedestrian standing just in front of one of
+/// them, hidden from behind, who steps out across the road as the expert comes by at a log time
+/// in `t_range` (s). As in [`ScenarioType::JaywalkerBehindParkedVehicle`], whose settings it
+/// draws from, the expert sees the pedestrian only once walking and brakes after its reaction
+/// time at the drawn deceleration; the other drivers brake for the pedestrian too.
+///
+/// Called on a finished world (the expert is vehicle 0): a rollout of it finds when the expert,
+/// with no vehicle ahead of it up to the crossing, is far enough from a point of the bay.
+pub(super) fn hidden_pedestrian_steps_out(
+    ctx: &mut Ctx,
+    world: &mut World,
+    map: &crate::map::Map,
+    c: &Corridor,
+    bay: (f64, f64),
+    t_range: (f64, f64),
+) -> Result<(), String> {
+    let vp = VehicleParameters::PACIFICA;
+    let reaction = ctx.within(ctx.long_tail.jaywalker.reaction_s);
+    let decel = ctx.within(ctx.long_tail.jaywalker.required_decel_mps2);
+    let walk_speed = ctx.within(ctx.long_tail.jaywalker.walk_speed_mps);
+    let (occ_len, occ_w) = if ctx.chance(0.5) { (ctx.u(5.0, 6.2), ctx.u(2.0, 2.2)) } else { ctx.car() };
+    let t_want = ctx.u(t_range.0, t_range.1);
+    let held = world.rollout(map, LOG_LEN, DT).map_err(|e| e.to_string())?;
+    let mut found = None;
+    for (k, st) in held.vehicles[0].iter().enumerate() {
+        let t = k as f64 * DT;
+        if t < t_want || t > t_range.1 + 2.0 || st.v < 3.0 {
+            continue;
+        }
+        let front = st.s + vp.length / 2.0;
+        let s_path = front + st.v * reaction + 2.3 + st.v * st.v / (2.0 * decel);
+        let q = world.paths[st.path].pose_at(s_path, 0.0);
+        let s_axis = c.axis.project(q.point()).s;
+        if s_axis - occ_len - 1.0 < bay.0 || s_axis + 3.0 > bay.1 {
+            continue;
+        }
+        let lead_between = held.vehicles.iter().zip(&world.vehicles).skip(1).any(|(roll, v)| {
+            let o = &roll[k];
+            o.active && o.path == st.path && o.s - v.length / 2.0 < s_path + 8.0 && o.s + v.length / 2.0 > front
+        });
+        if !lead_between {
+            found = Some((t, s_axis, st.v));
+            break;
+        }
+    }
+    let (t_step, s_cross, v) =
+        found.ok_or("the expert passes the bay at no time when a pedestrian could step out ahead of it")?;
+    let edge = c.forward_edge();
+    let bay_lat = edge - LAYBY_DEPTH / 2.0;
+    let occ_front = s_cross - ctx.u(0.5, 0.8);
+    let occluder = axis_pose(c, occ_front - occ_len / 2.0, bay_lat, 0.0);
+    let clear = |world: &World, pose: Pose, l: f64, w: f64| {
+        let b = crate::geometry::OrientedBox::new(pose, l + 1.0, w + 0.4);
+        world.objects.iter().all(|o| !b.intersects(&crate::geometry::OrientedBox::new(o.pose, o.length, o.width)))
+    };
+    if !clear(world, occluder, occ_len, occ_w) {
+        return Err("the hiding car would stand on another parked object".into());
+    }
+    push_object(ctx, world, AgentKind::Vehicle, occluder, occ_len, occ_w);
+    // More cars parked behind the one that hides the pedestrian.
+    let mut rear = occ_front - occ_len - ctx.u(0.8, 2.0);
+    for _ in 0..ctx.int(0, 2) {
+        let (l, w) = ctx.car();
+        let pose = axis_pose(c, rear - l / 2.0, bay_lat, 0.0);
+        if rear - l < bay.0 + 1.0 || !clear(world, pose, l, w) {
+            break;
+        }
+        push_object(ctx, world, AgentKind::Vehicle, pose, l, w);
+        rear -= l + ctx.u(0.8, 2.5);
+    }
+    let q = |s: f64, lat: f64| smooth_pose(&c.axis, s).point_to_global([0.0, lat]);
+    let drift = ctx.u(-2.0, 2.0);
+    let far = c.backward_edge() + super::roads::SIDEWALK_OFFSET;
+    let stand = bay_lat + ctx.u(-0.3, 0.3);
+    let id = ctx.id();
+    world.pedestrians.push(Pedestrian {
+        id,
+        path: Polyline::new(vec![q(s_cross, stand), q(s_cross, edge), q(s_cross + drift, far)]),
+        speed: walk_speed,
+        start: t_step,
+        size: PED_SIZE,
+        jaywalks: true,
+    });
+    for (i, veh) in world.vehicles.iter_mut().enumerate() {
+        veh.yields_to_jaywalkers = Some(if i == 0 { reaction } else { 0.5 });
+        if i == 0
+            && let Model::Expert(ep) = &mut veh.model
+        {
+            ep.stop_decel = 1.0;
+        }
+    }
+    ctx.note(format!(
+        "harder variant: a pedestrian steps out at {s_cross:.0} m from in front of a parked vehicle at {t_step:.1} s, \
+         {walk_speed:.1} m/s; expert at {v:.1} m/s reacts after {reaction:.1} s, needs {decel:.1} m/s²"
+    ));
+    Ok(())
+}
+
+/// The kerb-side bay of a street type's harder variant: from 120 m to 40 m before the end.
+pub(super) fn hard_variant_bay(length: f64) -> (f64, f64) {
+    (120.0, length - 40.0)
+}

@@ -51,6 +51,11 @@ pub enum GenerateError {
     Exhausted { ty: ScenarioType, seed: u64, attempts: u32, last: String },
 }
 
+/// A generated scenario's seed with this bit set draws the harder variant of its nuPlan type,
+/// where the type has one ([`types::Ctx::hard`]); the seed's other bits work as usual, so a
+/// split entry names its variant by its seed alone and the scenario name tells it apart.
+pub const HARD_VARIANT_SEED_BIT: u64 = 1 << 63;
+
 /// FNV-1a of a string: a stable hash (unlike `std`'s) for names that pick roles and seeds.
 pub fn fnv1a(s: &str) -> u64 {
     s.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
@@ -89,6 +94,8 @@ pub fn generate_attempt_with(
     let _span = tracing::debug_span!("generate_attempt", %ty, seed, attempt).entered();
     let mut ctx = types::Ctx::new(ChaCha8Rng::seed_from_u64(attempt_seed(ty, seed, attempt)));
     ctx.long_tail = cfg.clone();
+    ctx.hard = seed & HARD_VARIANT_SEED_BIT != 0 && !ty.is_long_tail();
+    let hard_variant = ctx.hard && types::has_hard_variant(ty);
     let draft = types::build(ty, &mut ctx)?;
     let mut sc = types::assemble(ty, seed, draft)?;
     sc.notes.push(format!("generator attempt {attempt}"));
@@ -96,6 +103,11 @@ pub fn generate_attempt_with(
     classify::check_expert(&sc).map_err(|e| format!("expert: {e}"))?;
     classify::check_background(&sc).map_err(|e| format!("background: {e}"))?;
     classify::matches_type(&sc, ty)?;
+    if hard_variant {
+        // The event of the harder variant is the jaywalker family's situation.
+        longtail::matches_family(&classify::View::new(&sc), ScenarioType::JaywalkerBehindParkedVehicle)
+            .map_err(|e| format!("harder variant: {e}"))?;
+    }
     Ok(sc)
 }
 

@@ -17,6 +17,7 @@ pub const RANDOM20_BASE_SEED: u64 = 0x0A5D_2020;
 pub const HARD20_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0100;
 pub const LONGTAIL_CANDIDATES_BASE_SEED: u64 = 0x0A5D_7A11;
 pub const LONGTAIL_BASE_SEED: u64 = 0x0A5D_7A20;
+pub const HARD20_V2_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0200;
 /// Directory holding the stored split files.
 pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
 
@@ -112,6 +113,23 @@ pub fn hard20_candidates() -> Split {
     )
 }
 
+/// 100 seeds per nuPlan type, each with [`crate::scenarios::HARD_VARIANT_SEED_BIT`] set, so the
+/// harder variant of the type is drawn where one exists; evaluated with traffic-like agents.
+/// `hard20_v2` keeps the 20 lowest-scoring under PDM-Closed, by the rule of `hard20`.
+pub fn hard20_v2_candidates() -> Split {
+    let mut split = seeded_split(
+        "hard20_v2_candidates",
+        "100 seeds per scenario type, harder variants, traffic-like agents; hard20_v2 keeps the 20 lowest-scoring under PDM-Closed",
+        HARD20_V2_CANDIDATES_BASE_SEED,
+        100,
+    );
+    for e in &mut split.scenarios {
+        e.seed |= crate::scenarios::HARD_VARIANT_SEED_BIT;
+    }
+    split.agents = Some(crate::agents::AgentBehaviour::Traffic);
+    split
+}
+
 /// 20 random seeds per long-tail family, evaluated with traffic-like agents: the long-tail
 /// benchmark, its difficulty coming from the situations (as interPlan's scenarios are
 /// designed, not picked as a planner's worst).
@@ -201,7 +219,8 @@ fn read_split(path: &Path) -> Result<Split, SplitError> {
 }
 
 /// Loads a split from a file path, else `sim/splits/<name>.toml` / `.json`, else a built-in
-/// definition (`random20`, `hard20_candidates`, `longtail`, `longtail_candidates`).
+/// definition (`random20`, `hard20_candidates`, `hard20_v2_candidates`, `longtail`,
+/// `longtail_candidates`).
 pub fn load_split(name_or_path: &str) -> Result<Split, SplitError> {
     let direct = Path::new(name_or_path);
     if direct.is_file() {
@@ -216,6 +235,7 @@ pub fn load_split(name_or_path: &str) -> Result<Split, SplitError> {
     match name_or_path {
         "random20" => Ok(random20()),
         "hard20_candidates" => Ok(hard20_candidates()),
+        "hard20_v2_candidates" => Ok(hard20_v2_candidates()),
         "longtail_candidates" => Ok(longtail_candidates()),
         "longtail" => Ok(longtail()),
         _ => Err(SplitError::NotFound(name_or_path.into())),

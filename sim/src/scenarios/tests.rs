@@ -246,3 +246,30 @@ fn long_tail_settings_shape_the_scene_and_impossible_ones_are_refused() {
     let err = generate_with(ty, 4, &none).unwrap_err().to_string();
     assert!(err.contains("jaywalker.parked_vehicles_max"), "{err}");
 }
+
+#[test]
+fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
+    let hard_types =
+        [ScenarioType::HighMagnitudeSpeed, ScenarioType::TraversingPickupDropoff, ScenarioType::ChangingLane];
+    for ty in hard_types {
+        for seed in SEEDS {
+            let hard = generate(ty, seed | HARD_VARIANT_SEED_BIT).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(hard.scenario_type, Some(ty));
+            assert_expert_comfortable_and_collision_free(&hard);
+            assert!(hard.notes.iter().any(|n| n.starts_with("harder variant")), "{}: {:?}", hard.name, hard.notes);
+            // The jaywalker family's own classifier recognises the event.
+            let view = classify::View::new(&hard);
+            longtail::matches_family(&view, ScenarioType::JaywalkerBehindParkedVehicle)
+                .unwrap_or_else(|e| panic!("{}: {e}", hard.name));
+            let plain = generate(ty, seed).unwrap();
+            assert!(!plain.notes.iter().any(|n| n.starts_with("harder variant")));
+            assert!(
+                longtail::matches_family(&classify::View::new(&plain), ScenarioType::JaywalkerBehindParkedVehicle)
+                    .is_err()
+            );
+        }
+    }
+    // Types without a harder variant draw the standard one under the bit as well.
+    let sc = generate(ScenarioType::StoppingWithLead, 1 | HARD_VARIANT_SEED_BIT).unwrap();
+    assert!(!sc.notes.iter().any(|n| n.starts_with("harder variant")));
+}

@@ -32,6 +32,19 @@ pub(super) const MPH: f64 = 0.44704;
 /// Pedestrian box size (m).
 pub(super) const PED_SIZE: f64 = 0.6;
 
+/// Log times (s) at which the hidden pedestrian of a harder variant may step out: after the
+/// tag window, so that the type's defining situation is the one the classifier saw.
+const HARD_EVENT_TIMES: (f64, f64) = (T0_TIME + 5.5, T0_TIME + 11.0);
+
+/// The right sidewalk's lateral offset: beyond the kerb-side bay of a harder variant.
+fn right_sidewalk(ctx: &Ctx, c: &Corridor) -> f64 {
+    if ctx.hard && c.pudo.is_some() {
+        c.forward_edge() - super::roads::LAYBY_DEPTH - 1.5
+    } else {
+        c.forward_edge() - SIDEWALK_OFFSET
+    }
+}
+
 /// Random draws and id bookkeeping for one candidate.
 pub struct Ctx {
     pub rng: ChaCha8Rng,
@@ -39,11 +52,14 @@ pub struct Ctx {
     pub notes: Vec<String>,
     /// Settings of the long-tail generators.
     pub long_tail: super::longtail_config::LongTailConfig,
+    /// Draw the harder variant of the type where it has one (seeds with
+    /// [`super::HARD_VARIANT_SEED_BIT`]).
+    pub hard: bool,
 }
 
 impl Ctx {
     pub fn new(rng: ChaCha8Rng) -> Self {
-        Self { rng, next_id: 1, notes: vec![], long_tail: Default::default() }
+        Self { rng, next_id: 1, notes: vec![], long_tail: Default::default(), hard: false }
     }
 
     /// Uniform draw from a configured range.
@@ -120,6 +136,12 @@ pub struct Draft {
     pub map: Map,
     pub world: World,
     pub notes: Vec<String>,
+}
+
+/// Whether type `ty` has a harder variant ([`Ctx::hard`]): a pedestrian hidden in front of a
+/// car parked at the kerb steps out ahead of the expert after the tag window.
+pub fn has_hard_variant(ty: ScenarioType) -> bool {
+    matches!(ty, ScenarioType::HighMagnitudeSpeed | ScenarioType::TraversingPickupDropoff | ScenarioType::ChangingLane)
 }
 
 /// Builds a candidate scenario of type `ty` from the random stream.
@@ -444,12 +466,20 @@ fn high_magnitude_speed(ctx: &mut Ctx) -> Result<Draft, String> {
         bend_radius: Some(300.0),
         length: 800.0,
     };
-    let spec = street_spec(ctx, &opts);
+    let mut spec = street_spec(ctx, &opts);
+    let bay = super::longtail::hard_variant_bay(opts.length);
+    if ctx.hard {
+        spec.pudo = Some(bay);
+    }
     let mut b = MapBuilder::new();
     let c = build_corridor(&mut b, &spec);
     let map_view = b.indexed_view();
     let mut world = World::new();
-    let j = ctx.int(0, c.forward.len() - 1);
+    let mut j = ctx.int(0, c.forward.len() - 1);
+    if ctx.hard {
+        // Beside the bay, where the hidden pedestrian steps out.
+        j = c.forward.len() - 1;
+    }
     let v_des = spec.speed_limit * ctx.u(0.75, 0.95);
     let v0 = v_des * ctx.u(0.92, 1.0);
     let s0 = ctx.u(80.0, 120.0);
@@ -468,7 +498,10 @@ fn high_magnitude_speed(ctx: &mut Ctx) -> Result<Draft, String> {
     }
     let p = ctx.expert(v_des);
     ego_vehicle(&mut world, path, s0, v0, p);
-    street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
+    street_extras(ctx, &mut world, &c, &map_view, right_sidewalk(ctx, &c), true);
+    if ctx.hard {
+        super::longtail::hidden_pedestrian_steps_out(ctx, &mut world, &map_view, &c, bay, HARD_EVENT_TIMES)?;
+    }
     finish(ctx, b, world)
 }
 
@@ -909,7 +942,11 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
         bend_radius: Some(250.0),
         length: 700.0,
     };
-    let spec = street_spec(ctx, &opts);
+    let mut spec = street_spec(ctx, &opts);
+    let bay = super::longtail::hard_variant_bay(opts.length);
+    if ctx.hard {
+        spec.pudo = Some(bay);
+    }
     let mut b = MapBuilder::new();
     let c = build_corridor(&mut b, &spec);
     let map_view = b.indexed_view();
@@ -967,7 +1004,10 @@ fn changing_lane(ctx: &mut Ctx) -> Result<Draft, String> {
     p.idm.headway = ctx.u(1.0, 1.4);
     ego_vehicle(&mut world, path, s0, v0, p);
     set_expert_lane_change(&mut world, &c, &map_view, dst, LateralPlan { from, start, duration });
-    street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
+    street_extras(ctx, &mut world, &c, &map_view, right_sidewalk(ctx, &c), true);
+    if ctx.hard {
+        super::longtail::hidden_pedestrian_steps_out(ctx, &mut world, &map_view, &c, bay, HARD_EVENT_TIMES)?;
+    }
     finish(ctx, b, world)
 }
 
@@ -1048,6 +1088,18 @@ fn traversing_pickup_dropoff(ctx: &mut Ctx) -> Result<Draft, String> {
     let p = ctx.expert(v_des);
     ego_vehicle(&mut world, path, s0, v0, p);
     street_extras(ctx, &mut world, &c, &map_view, edge - LAYBY_DEPTH - 1.5, false);
+    if ctx.hard {
+        // A passenger crossing from in front of a car stopped in the zone.
+        let zone = (pudo_start, pudo_start + pudo_len);
+        super::longtail::hidden_pedestrian_steps_out(
+            ctx,
+            &mut world,
+            &map_view,
+            &c,
+            zone,
+            (T0_TIME + 0.5, T0_TIME + 9.0),
+        )?;
+    }
     finish(ctx, b, world)
 }
 
