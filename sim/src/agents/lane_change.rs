@@ -284,3 +284,39 @@ pub fn manoeuvre_path(map: &Map, target: LaneId, pose: &Pose, speed: f64) -> Pol
     points.extend(rest.points().iter().skip(1).copied());
     Polyline::new(points)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::ScenarioType;
+
+    fn user(pose: Pose, vulnerable: bool) -> RoadUser {
+        RoadUser { pose, speed: 0.0, length: 0.6, width: 0.6, is_ego: false, vulnerable, policy: None }
+    }
+
+    #[test]
+    fn people_on_the_road_ahead_hold_lane_changes_back() {
+        let sc = crate::scenarios::generate(ScenarioType::ChangingLane, 1).unwrap();
+        let map = &sc.map;
+        let ego = sc.ego[sc.t0_index].rear_axle;
+        let lane = map.best_lane_for_pose(ego.point(), ego.heading).unwrap();
+        let s = map.lane(lane).centerline.project(ego.point()).s;
+        let mut cache = CorridorCache::default();
+        let at = |ahead: f64, lateral: f64| {
+            let (line, start) = lane_corridor(map, lane);
+            let base = line.pose_at(start + s + ahead);
+            let q = base.point_to_global([0.0, lateral]);
+            Pose::new(q[0], q[1], base.heading + std::f64::consts::FRAC_PI_2)
+        };
+        let mut ahead = |users: &[RoadUser]| vulnerable_ahead(&mut cache, map, lane, s, users);
+        assert!(ahead(&[user(at(20.0, 0.0), true)]));
+        assert!(!ahead(&[user(at(20.0, 0.0), false)]), "a vehicle is not held to this rule");
+        assert!(!ahead(&[user(at(VULNERABLE_RANGE + 10.0, 0.0), true)]));
+        assert!(!ahead(&[user(at(-20.0, 0.0), true)]), "behind");
+        assert!(!ahead(&[user(at(20.0, 6.0), true)]), "on the sidewalk, standing");
+        // Walking towards the lane from the sidewalk: its next 2 s take it in.
+        let mut walking = user(at(20.0, -4.0), true);
+        walking.speed = 1.5;
+        assert!(ahead(&[walking]));
+    }
+}
