@@ -1004,3 +1004,115 @@ pub(super) fn hidden_pedestrian_steps_out(
 pub(super) fn hard_variant_bay(length: f64) -> (f64, f64) {
     (120.0, length - 40.0)
 }
+
+/// The expert of [`lane_closed_ahead`] starts its lane change at this speed or faster (m/s).
+const LANE_CHANGE_MIN_SPEED: f64 = 3.5;
+
+/// The harder variant of a multi-lane street type ([`Ctx::hard`]): the expert's lane `j` of
+/// corridor `c` is closed by a cone taper ahead, so after the tag window (at a log time in
+/// `t_range`, s) the expert changes into a neighbouring lane through a gap in its traffic, as in
+/// [`ScenarioType::LaneClosure`]; the vehicles of the closed lane queue before the cones.
+///
+/// Called on a finished world (the expert is vehicle 0, on lane `j`'s path): a rollout of it
+/// places the closure where the expert, moving at [`LANE_CHANGE_MIN_SPEED`] or more, has done
+/// most of its change.
+pub(super) fn lane_closed_ahead(
+    ctx: &mut Ctx,
+    world: &mut World,
+    map: &crate::map::Map,
+    c: &Corridor,
+    j: usize,
+    t_range: (f64, f64),
+) -> Result<(), String> {
+    let n = c.forward.len();
+    if n < 2 {
+        return Err("a lane closure needs a second lane".into());
+    }
+    let dst = if j == 0 {
+        1
+    } else if j == n - 1 || ctx.chance(0.5) {
+        j - 1
+    } else {
+        j + 1
+    };
+    let vp = VehicleParameters::PACIFICA;
+    let duration = ctx.u(4.0, 6.0);
+    let t_want = ctx.u(t_range.0, t_range.1);
+    let held = world.rollout(map, LOG_LEN, DT).map_err(|e| e.to_string())?;
+    let ego = &held.vehicles[0];
+    let k_c = (0..ego.len())
+        .find(|&k| k as f64 * DT >= t_want && ego[k].v >= LANE_CHANGE_MIN_SPEED && (k as f64 * DT) <= t_range.1 + 2.0)
+        .ok_or_else(|| {
+            let top = ego.iter().map(|st| st.v).fold(0.0, f64::max);
+            format!("the expert is not moving when it would change lanes (top speed {top:.1} m/s)")
+        })?;
+    let t_c = k_c as f64 * DT;
+    let k_done = ((t_c + 0.8 * duration) / DT).round() as usize;
+    let st_done = ego.get(k_done).ok_or("the lane change would end after the log")?;
+    let margin = ctx.within(ctx.long_tail.lane_blockage.closure_margin_m);
+    let axis_s = |world: &World, st: &super::traffic::VehicleStep| {
+        c.axis.project(world.paths[st.path].pose_at(st.s, st.offset).point()).s
+    };
+    let s_block = axis_s(world, st_done) + vp.length / 2.0 + margin;
+    let taper = ctx.u(12.0, 20.0);
+    let along = ctx.u(40.0, 90.0);
+    if s_block + taper + along > c.axis.length() - 20.0 {
+        return Err("the closure would run past the street's end".into());
+    }
+    // Who is where: lane of each vehicle's path, axis position at each step.
+    let on_lane = |world: &World, i: usize, lane: usize| {
+        world.paths[world.vehicles[i].path].lanes.first() == c.forward[lane].first()
+    };
+    let v_c = ego[k_c].v;
+    let (room_ahead, room_behind) = (8.0 + 1.0 * v_c, 10.0 + 1.5 * v_c);
+    let window = (k_c.saturating_sub(10), (k_done + 20).min(ego.len() - 1));
+    let mut drop = vec![];
+    for i in 1..world.vehicles.len() {
+        let len = world.vehicles[i].length;
+        if on_lane(world, i, dst) {
+            let crowds = (window.0..=window.1).any(|k| {
+                let o = &held.vehicles[i][k];
+                let d = axis_s(world, o) - axis_s(world, &ego[k]);
+                o.active && d < room_ahead + (len + vp.length) / 2.0 && d > -(room_behind + (len + vp.length) / 2.0)
+            });
+            if crowds {
+                drop.push(world.vehicles[i].id);
+            }
+        } else if on_lane(world, i, j) {
+            let s0 = axis_s(world, &held.vehicles[i][0]);
+            if s0 + len / 2.0 > s_block - 10.0 && s0 - len / 2.0 < s_block + taper + along + 5.0 {
+                // Would start among the cones.
+                drop.push(world.vehicles[i].id);
+            }
+        }
+    }
+    world.vehicles.retain(|v| !drop.contains(&v.id));
+    for i in 1..world.vehicles.len() {
+        if on_lane(world, i, j) {
+            let path = &world.paths[world.vehicles[i].path];
+            let stop = path.line.project(axis_pose(c, s_block, Corridor::forward_offset(j), 0.0).point()).s;
+            world.vehicles[i].stops.push(ScriptedStop { s: stop - 2.0, until: FOREVER });
+        }
+    }
+    // The cones: a taper across lane j towards the lane the expert moves into, then a line.
+    let toward = if dst > j { -1.0 } else { 1.0 };
+    let lat_c = Corridor::forward_offset(j);
+    let lat_near = lat_c + toward * LANE_WIDTH / 2.0;
+    let lat_far = lat_c - toward * LANE_WIDTH / 2.0;
+    let n_taper = (taper / 3.0).ceil() as usize + 1;
+    cone_taper(ctx, world, c, (s_block, s_block + taper), (lat_far + toward * 0.4, lat_near - toward * 0.3), n_taper);
+    let mut s = s_block + taper;
+    while s < s_block + taper + along {
+        s += ctx.u(5.0, 8.0);
+        push_object(ctx, world, AgentKind::TrafficCone, axis_pose(c, s, lat_near - toward * 0.3, 0.0), 0.4, 0.4);
+    }
+    let path = world.path(map, &c.forward[dst]);
+    let side_lanes = c.forward[j].iter().map(|&l| Some(l)).collect();
+    world.vehicles[0].switch = Some(super::traffic::PathSwitch { at: t_c, path, duration, side_lanes });
+    ctx.note(format!(
+        "harder variant: lane {j} closed by cones from {s_block:.0} m; the expert changes to lane {dst} at {t_c:.1} s \
+         over {duration:.1} s at {v_c:.1} m/s ({} vehicles moved out of the way)",
+        drop.len()
+    ));
+    Ok(())
+}

@@ -95,7 +95,7 @@ pub fn generate_attempt_with(
     let mut ctx = types::Ctx::new(ChaCha8Rng::seed_from_u64(attempt_seed(ty, seed, attempt)));
     ctx.long_tail = cfg.clone();
     ctx.hard = seed & HARD_VARIANT_SEED_BIT != 0 && !ty.is_long_tail();
-    let hard_variant = ctx.hard && types::has_hard_variant(ty);
+    let hard_variant = types::hard_variant(ty).filter(|_| ctx.hard);
     let draft = types::build(ty, &mut ctx)?;
     let mut sc = types::assemble(ty, seed, draft)?;
     sc.notes.push(format!("generator attempt {attempt}"));
@@ -103,7 +103,7 @@ pub fn generate_attempt_with(
     classify::check_expert(&sc).map_err(|e| format!("expert: {e}"))?;
     classify::check_background(&sc).map_err(|e| format!("background: {e}"))?;
     classify::matches_type(&sc, ty)?;
-    if hard_variant {
+    if hard_variant == Some(types::HardVariant::HiddenPedestrian) {
         // The event of the harder variant is the jaywalker family's situation.
         longtail::matches_family(&classify::View::new(&sc), ScenarioType::JaywalkerBehindParkedVehicle)
             .map_err(|e| format!("harder variant: {e}"))?;

@@ -138,10 +138,26 @@ pub struct Draft {
     pub notes: Vec<String>,
 }
 
-/// Whether type `ty` has a harder variant ([`Ctx::hard`]): a pedestrian hidden in front of a
-/// car parked at the kerb steps out ahead of the expert after the tag window.
-pub fn has_hard_variant(ty: ScenarioType) -> bool {
-    matches!(ty, ScenarioType::HighMagnitudeSpeed | ScenarioType::TraversingPickupDropoff | ScenarioType::ChangingLane)
+/// The event a nuPlan type's harder variant ([`Ctx::hard`]) adds to its scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HardVariant {
+    /// A pedestrian hidden in front of a car parked at the kerb steps out ahead of the expert
+    /// ([`super::longtail::hidden_pedestrian_steps_out`]).
+    HiddenPedestrian,
+    /// Cones close the expert's lane ahead and it changes lanes through a gap
+    /// ([`super::longtail::lane_closed_ahead`]).
+    LaneClosedAhead,
+}
+
+/// The harder variant of type `ty`, if it has one.
+pub fn hard_variant(ty: ScenarioType) -> Option<HardVariant> {
+    match ty {
+        ScenarioType::HighMagnitudeSpeed | ScenarioType::TraversingPickupDropoff | ScenarioType::ChangingLane => {
+            Some(HardVariant::HiddenPedestrian)
+        }
+        ScenarioType::BehindLongVehicle | ScenarioType::FollowingLaneWithLead => Some(HardVariant::LaneClosedAhead),
+        _ => None,
+    }
 }
 
 /// Builds a candidate scenario of type `ty` from the random stream.
@@ -711,13 +727,16 @@ fn near_multiple_vehicles(ctx: &mut Ctx) -> Result<Draft, String> {
 }
 
 fn following_lane_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
-    let opts = StreetOpts {
+    let mut opts = StreetOpts {
         forward: (1, 3),
         backward: (0, 2),
         limits_mph: &[25.0, 30.0, 35.0],
         bend_radius: Some(250.0),
         length: 450.0,
     };
+    if ctx.hard {
+        opts.forward.0 = opts.forward.0.max(2);
+    }
     let spec = street_spec(ctx, &opts);
     let mut b = MapBuilder::new();
     let c = build_corridor(&mut b, &spec);
@@ -753,17 +772,23 @@ fn following_lane_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 1.0);
     ego_vehicle(&mut world, path, s0, v_lead, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
+    if ctx.hard {
+        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, HARD_EVENT_TIMES)?;
+    }
     finish(ctx, b, world)
 }
 
 fn behind_long_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
-    let opts = StreetOpts {
+    let mut opts = StreetOpts {
         forward: (1, 3),
         backward: (0, 2),
         limits_mph: &[25.0, 30.0, 35.0],
         bend_radius: Some(600.0),
         length: 450.0,
     };
+    if ctx.hard {
+        opts.forward.0 = opts.forward.0.max(2);
+    }
     let spec = street_spec(ctx, &opts);
     let mut b = MapBuilder::new();
     let c = build_corridor(&mut b, &spec);
@@ -772,8 +797,9 @@ fn behind_long_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     let j = ctx.int(0, c.forward.len() - 1);
     let path = world.path(&map_view, &c.forward[j]);
     let s0 = ctx.u(80.0, 120.0);
-    let standing = ctx.chance(0.3);
-    let v_lv = if standing { 0.0 } else { ctx.u(1.5, 5.5) };
+    // The harder variant's long vehicle keeps moving up to the lane closure.
+    let standing = ctx.chance(0.3) && !ctx.hard;
+    let v_lv = if standing { 0.0 } else { ctx.u(if ctx.hard { 3.5 } else { 1.5 }, 5.5) };
     let draw = ctx.u(3.0, 6.0);
     let mut p = ctx.expert((v_lv + draw).min(spec.speed_limit));
     p.idm.min_gap = ctx.u(2.5, 3.3);
@@ -796,6 +822,9 @@ fn behind_long_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     background_lanes(ctx, &mut world, &map_view, &c, Some(j), s0, 0.8);
     ego_vehicle(&mut world, path, s0, v_lv, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
+    if ctx.hard {
+        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, HARD_EVENT_TIMES)?;
+    }
     finish(ctx, b, world)
 }
 
