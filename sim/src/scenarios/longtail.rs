@@ -923,12 +923,11 @@ pub(super) fn hidden_pedestrian_steps_out(
     let decel = ctx.within(ctx.long_tail.jaywalker.required_decel_mps2);
     let walk_speed = ctx.within(ctx.long_tail.jaywalker.walk_speed_mps);
     let (occ_len, occ_w) = if ctx.chance(0.5) { (ctx.u(5.0, 6.2), ctx.u(2.0, 2.2)) } else { ctx.car() };
-    let t_want = ctx.u(t_range.0, t_range.1);
     let held = world.rollout(map, LOG_LEN, DT).map_err(|e| e.to_string())?;
-    let mut found = None;
+    let mut feasible = vec![];
     for (k, st) in held.vehicles[0].iter().enumerate() {
         let t = k as f64 * DT;
-        if t < t_want || t > t_range.1 + 2.0 || st.v < 3.0 {
+        if t < t_range.0 || t > t_range.1 || st.v < 3.0 {
             continue;
         }
         let front = st.s + vp.length / 2.0;
@@ -943,23 +942,24 @@ pub(super) fn hidden_pedestrian_steps_out(
             o.active && o.path == st.path && o.s - v.length / 2.0 < s_path + 8.0 && o.s + v.length / 2.0 > front
         });
         if !lead_between {
-            found = Some((t, s_axis, st.v));
-            break;
+            feasible.push((t, s_axis, st.v));
         }
     }
+    // One of the moments that work, drawn uniformly.
+    let found = (!feasible.is_empty()).then(|| feasible[ctx.int(0, feasible.len() - 1)]);
     let (t_step, s_cross, v) =
         found.ok_or("the expert passes the bay at no time when a pedestrian could step out ahead of it")?;
     let edge = c.forward_edge();
     let bay_lat = edge - LAYBY_DEPTH / 2.0;
     let occ_front = s_cross - ctx.u(0.5, 0.8);
     let occluder = axis_pose(c, occ_front - occ_len / 2.0, bay_lat, 0.0);
-    let clear = |world: &World, pose: Pose, l: f64, w: f64| {
-        let b = crate::geometry::OrientedBox::new(pose, l + 1.0, w + 0.4);
-        world.objects.iter().all(|o| !b.intersects(&crate::geometry::OrientedBox::new(o.pose, o.length, o.width)))
+    let overlaps = |o: &StaticObject, pose: Pose, l: f64, w: f64| {
+        crate::geometry::OrientedBox::new(pose, l + 1.0, w + 0.4)
+            .intersects(&crate::geometry::OrientedBox::new(o.pose, o.length, o.width))
     };
-    if !clear(world, occluder, occ_len, occ_w) {
-        return Err("the hiding car would stand on another parked object".into());
-    }
+    let clear = |world: &World, pose: Pose, l: f64, w: f64| world.objects.iter().all(|o| !overlaps(o, pose, l, w));
+    // The hiding car takes the place of a car already parked there.
+    world.objects.retain(|o| !overlaps(o, occluder, occ_len, occ_w));
     push_object(ctx, world, AgentKind::Vehicle, occluder, occ_len, occ_w);
     // More cars parked behind the one that hides the pedestrian.
     let mut rear = occ_front - occ_len - ctx.u(0.8, 2.0);

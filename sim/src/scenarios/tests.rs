@@ -269,6 +269,20 @@ fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
             );
         }
     }
+    // The lane closed ahead: cones in the expert's lane at t0 that it leaves before reaching.
+    for ty in [ScenarioType::BehindLongVehicle, ScenarioType::FollowingLaneWithLead] {
+        assert_eq!(types::hard_variant(ty), Some(types::HardVariant::LaneClosedAhead));
+        for seed in SEEDS {
+            let hard = generate(ty, seed | HARD_VARIANT_SEED_BIT).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(hard.scenario_type, Some(ty));
+            assert_expert_comfortable_and_collision_free(&hard);
+            assert!(hard.notes.iter().any(|n| n.starts_with("harder variant: lane")), "{:?}", hard.notes);
+            let cones = hard.agents.iter().filter(|a| a.kind == AgentKind::TrafficCone).count();
+            assert!(cones >= 6, "{}: {cones} cones", hard.name);
+            let plain = generate(ty, seed).unwrap();
+            assert!(plain.agents.iter().all(|a| a.kind != AgentKind::TrafficCone));
+        }
+    }
     // Types without a harder variant draw the standard one under the bit as well.
     let sc = generate(ScenarioType::StoppingWithLead, 1 | HARD_VARIANT_SEED_BIT).unwrap();
     assert!(!sc.notes.iter().any(|n| n.starts_with("harder variant")));
