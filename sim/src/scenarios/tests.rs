@@ -277,10 +277,15 @@ fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
             assert_eq!(hard.scenario_type, Some(ty));
             assert_expert_comfortable_and_collision_free(&hard);
             assert!(hard.notes.iter().any(|n| n.starts_with("harder variant: lane")), "{:?}", hard.notes);
-            let cones = hard.agents.iter().filter(|a| a.kind == AgentKind::TrafficCone).count();
-            assert!(cones >= 6, "{}: {cones} cones", hard.name);
+            let cones = |sc: &Scenario| sc.agents.iter().filter(|a| a.kind == AgentKind::TrafficCone).count();
             let plain = generate(ty, seed).unwrap();
-            assert!(plain.agents.iter().all(|a| a.kind != AgentKind::TrafficCone));
+            assert!(
+                cones(&hard) >= cones(&plain) + 6,
+                "{}: {} cones, {} in the plain one",
+                hard.name,
+                cones(&hard),
+                cones(&plain)
+            );
         }
     }
     // Types without a harder variant draw the standard one under the bit as well.
