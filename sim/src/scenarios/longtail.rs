@@ -1053,7 +1053,20 @@ pub(super) fn lane_closed_ahead(
     let axis_s = |world: &World, st: &super::traffic::VehicleStep| {
         c.axis.project(world.paths[st.path].pose_at(st.s, st.offset).point()).s
     };
-    let s_block = axis_s(world, st_done) + vp.length / 2.0 + margin;
+    // Vehicles ahead in the closed lane reach the cones only once the expert is out of it: they
+    // are still driving when it ends its change (a slowing leader beside a lane change is a
+    // near miss), then brake at about 1.5 m/s² and stop before the cones.
+    let ego_axis = axis_s(world, &ego[k_c]);
+    let k_end = ((t_c + duration + 1.0) / DT).round() as usize;
+    let mut s_block = axis_s(world, st_done) + vp.length / 2.0 + margin;
+    for (i, v) in world.vehicles.iter().enumerate().skip(1) {
+        let lanes = &world.paths[v.path].lanes;
+        let (Some(now), Some(end)) = (held.vehicles[i].get(k_c), held.vehicles[i].get(k_end)) else { continue };
+        if lanes.first() == c.forward[j].first() && now.active && axis_s(world, now) > ego_axis && end.active {
+            let front = axis_s(world, end) + v.length / 2.0;
+            s_block = s_block.max(front + end.v * end.v / 3.0 + 5.0);
+        }
+    }
     let taper = ctx.u(12.0, 20.0);
     let along = ctx.u(40.0, 90.0);
     if s_block + taper + along > c.axis.length() - 20.0 {

@@ -249,8 +249,7 @@ fn long_tail_settings_shape_the_scene_and_impossible_ones_are_refused() {
 
 #[test]
 fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
-    let hard_types =
-        [ScenarioType::HighMagnitudeSpeed, ScenarioType::TraversingPickupDropoff, ScenarioType::ChangingLane];
+    let hard_types = [ScenarioType::TraversingPickupDropoff, ScenarioType::ChangingLane];
     for ty in hard_types {
         for seed in SEEDS {
             let hard = generate(ty, seed | HARD_VARIANT_SEED_BIT).unwrap_or_else(|e| panic!("{e}"));
@@ -270,7 +269,7 @@ fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
         }
     }
     // The lane closed ahead: cones in the expert's lane at t0 that it leaves before reaching.
-    for ty in [ScenarioType::BehindLongVehicle, ScenarioType::FollowingLaneWithLead] {
+    for ty in [ScenarioType::HighMagnitudeSpeed, ScenarioType::BehindLongVehicle, ScenarioType::FollowingLaneWithLead] {
         assert_eq!(types::hard_variant(ty), Some(types::HardVariant::LaneClosedAhead));
         for seed in SEEDS {
             let hard = generate(ty, seed | HARD_VARIANT_SEED_BIT).unwrap_or_else(|e| panic!("{e}"));

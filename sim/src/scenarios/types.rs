@@ -36,6 +36,11 @@ pub(super) const PED_SIZE: f64 = 0.6;
 /// tag window, so that the type's defining situation is the one the classifier saw.
 const HARD_EVENT_TIMES: (f64, f64) = (T0_TIME + 5.5, T0_TIME + 11.0);
 
+/// Log times (s) at which the expert of a lane-closure variant begins its lane change: early
+/// in the run, so that a planner that keeps its lane meets the cones with most of the run to go.
+/// The types that carry it (a lead close ahead, fast driving) show their situation from t0 on.
+const CLOSURE_TIMES: (f64, f64) = (T0_TIME + 1.0, T0_TIME + 4.0);
+
 /// The right sidewalk's lateral offset: beyond the kerb-side bay of a harder variant.
 fn right_sidewalk(ctx: &Ctx, c: &Corridor) -> f64 {
     if ctx.hard && c.pudo.is_some() {
@@ -152,10 +157,10 @@ pub enum HardVariant {
 /// The harder variant of type `ty`, if it has one.
 pub fn hard_variant(ty: ScenarioType) -> Option<HardVariant> {
     match ty {
-        ScenarioType::HighMagnitudeSpeed | ScenarioType::TraversingPickupDropoff | ScenarioType::ChangingLane => {
-            Some(HardVariant::HiddenPedestrian)
+        ScenarioType::TraversingPickupDropoff | ScenarioType::ChangingLane => Some(HardVariant::HiddenPedestrian),
+        ScenarioType::HighMagnitudeSpeed | ScenarioType::BehindLongVehicle | ScenarioType::FollowingLaneWithLead => {
+            Some(HardVariant::LaneClosedAhead)
         }
-        ScenarioType::BehindLongVehicle | ScenarioType::FollowingLaneWithLead => Some(HardVariant::LaneClosedAhead),
         _ => None,
     }
 }
@@ -475,27 +480,22 @@ pub(super) fn finish(ctx: &mut Ctx, b: MapBuilder, world: World) -> Result<Draft
 }
 
 fn high_magnitude_speed(ctx: &mut Ctx) -> Result<Draft, String> {
-    let opts = StreetOpts {
+    let mut opts = StreetOpts {
         forward: (1, 3),
         backward: (0, 3),
         limits_mph: &[35.0, 40.0, 45.0],
         bend_radius: Some(300.0),
         length: 800.0,
     };
-    let mut spec = street_spec(ctx, &opts);
-    let bay = super::longtail::hard_variant_bay(opts.length);
     if ctx.hard {
-        spec.pudo = Some(bay);
+        opts.forward.0 = opts.forward.0.max(2);
     }
+    let spec = street_spec(ctx, &opts);
     let mut b = MapBuilder::new();
     let c = build_corridor(&mut b, &spec);
     let map_view = b.indexed_view();
     let mut world = World::new();
-    let mut j = ctx.int(0, c.forward.len() - 1);
-    if ctx.hard {
-        // Beside the bay, where the hidden pedestrian steps out.
-        j = c.forward.len() - 1;
-    }
+    let j = ctx.int(0, c.forward.len() - 1);
     let v_des = spec.speed_limit * ctx.u(0.75, 0.95);
     let v0 = v_des * ctx.u(0.92, 1.0);
     let s0 = ctx.u(80.0, 120.0);
@@ -514,9 +514,9 @@ fn high_magnitude_speed(ctx: &mut Ctx) -> Result<Draft, String> {
     }
     let p = ctx.expert(v_des);
     ego_vehicle(&mut world, path, s0, v0, p);
-    street_extras(ctx, &mut world, &c, &map_view, right_sidewalk(ctx, &c), true);
+    street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     if ctx.hard {
-        super::longtail::hidden_pedestrian_steps_out(ctx, &mut world, &map_view, &c, bay, HARD_EVENT_TIMES)?;
+        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, CLOSURE_TIMES)?;
     }
     finish(ctx, b, world)
 }
@@ -773,7 +773,7 @@ fn following_lane_with_lead(ctx: &mut Ctx) -> Result<Draft, String> {
     ego_vehicle(&mut world, path, s0, v_lead, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     if ctx.hard {
-        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, HARD_EVENT_TIMES)?;
+        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, CLOSURE_TIMES)?;
     }
     finish(ctx, b, world)
 }
@@ -823,7 +823,7 @@ fn behind_long_vehicle(ctx: &mut Ctx) -> Result<Draft, String> {
     ego_vehicle(&mut world, path, s0, v_lv, p);
     street_extras(ctx, &mut world, &c, &map_view, c.forward_edge() - SIDEWALK_OFFSET, true);
     if ctx.hard {
-        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, HARD_EVENT_TIMES)?;
+        super::longtail::lane_closed_ahead(ctx, &mut world, &map_view, &c, j, CLOSURE_TIMES)?;
     }
     finish(ctx, b, world)
 }
