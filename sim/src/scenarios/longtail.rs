@@ -1053,19 +1053,32 @@ pub(super) fn lane_closed_ahead(
     let axis_s = |world: &World, st: &super::traffic::VehicleStep| {
         c.axis.project(world.paths[st.path].pose_at(st.s, st.offset).point()).s
     };
-    // Vehicles ahead in the closed lane reach the cones only once the expert is out of it: they
-    // are still driving when it ends its change (a slowing leader beside a lane change is a
-    // near miss), then brake at about 1.5 m/s² and stop before the cones.
+    // The expert's leader in the closed lane reaches the cones only once the expert is out of
+    // it: it is still driving when the change ends (a slowing leader beside a lane change is a
+    // near miss), then brakes at about 1.5 m/s² and stops before the cones. The vehicles
+    // between it and the closure leave the scene (they would queue at the cones, in its way).
     let ego_axis = axis_s(world, &ego[k_c]);
     let k_end = ((t_c + duration + 1.0) / DT).round() as usize;
     let mut s_block = axis_s(world, st_done) + vp.length / 2.0 + margin;
-    for (i, v) in world.vehicles.iter().enumerate().skip(1) {
-        let lanes = &world.paths[v.path].lanes;
-        let (Some(now), Some(end)) = (held.vehicles[i].get(k_c), held.vehicles[i].get(k_end)) else { continue };
-        if lanes.first() == c.forward[j].first() && now.active && axis_s(world, now) > ego_axis && end.active {
-            let front = axis_s(world, end) + v.length / 2.0;
-            s_block = s_block.max(front + end.v * end.v / 3.0 + 5.0);
-        }
+    let mut drop: Vec<u32> = vec![];
+    let in_lane_j = |world: &World, i: usize| world.paths[world.vehicles[i].path].lanes.first() == c.forward[j].first();
+    let leader = (1..world.vehicles.len())
+        .filter(|&i| in_lane_j(world, i) && held.vehicles[i][k_c].active)
+        .map(|i| (i, axis_s(world, &held.vehicles[i][k_c])))
+        .filter(|&(_, s)| s > ego_axis)
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((i, s_lead)) = leader {
+        let end = held.vehicles[i].get(k_end).ok_or("the lane change would end after the log")?;
+        s_block = s_block.max(axis_s(world, end) + world.vehicles[i].length / 2.0 + end.v * end.v / 3.0 + 5.0);
+        drop.extend(
+            (1..world.vehicles.len())
+                .filter(|&k| k != i && in_lane_j(world, k))
+                .filter(|&k| {
+                    let s = axis_s(world, &held.vehicles[k][k_c]);
+                    s > s_lead && s < s_block + 100.0
+                })
+                .map(|k| world.vehicles[k].id),
+        );
     }
     let taper = ctx.u(12.0, 20.0);
     let along = ctx.u(40.0, 90.0);
@@ -1079,7 +1092,6 @@ pub(super) fn lane_closed_ahead(
     let v_c = ego[k_c].v;
     let (room_ahead, room_behind) = (8.0 + 1.0 * v_c, 10.0 + 1.5 * v_c);
     let window = (k_c.saturating_sub(10), (k_done + 20).min(ego.len() - 1));
-    let mut drop = vec![];
     for i in 1..world.vehicles.len() {
         let len = world.vehicles[i].length;
         if on_lane(world, i, dst) {

@@ -248,7 +248,7 @@ fn long_tail_settings_shape_the_scene_and_impossible_ones_are_refused() {
 }
 
 #[test]
-fn harder_variants_hide_a_pedestrian_who_steps_out_and_keep_their_type() {
+fn harder_variants_add_their_event_and_keep_their_type() {
     let hard_types = [ScenarioType::TraversingPickupDropoff, ScenarioType::ChangingLane];
     for ty in hard_types {
         for seed in SEEDS {
