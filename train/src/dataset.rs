@@ -50,7 +50,7 @@ use asyncdriver_sim::planner::PlannerInput;
 use asyncdriver_sim::scenario::{Scenario, ScenarioType};
 use asyncdriver_sim::scenarios::instructed::{self, Family};
 use asyncdriver_sim::scenarios::splits::load_split;
-use asyncdriver_sim::scenarios::{self, mix64};
+use asyncdriver_sim::scenarios::{self, HARD_VARIANT_SEED_BIT, mix64};
 use asyncdriver_sim::state::{EgoState, TrackedObject, VehicleParameters};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -281,6 +281,46 @@ pub fn plan_scenarios_of(
     }
     (plan, skipped)
 }
+
+/// The nuPlan types that have a harder variant.
+pub fn hard_variant_types() -> Vec<ScenarioType> {
+    ScenarioType::ALL.into_iter().filter(|&ty| asyncdriver_sim::scenarios::types::hard_variant(ty).is_some()).collect()
+}
+
+/// `per_type` harder-variant scenarios for each of [`hard_variant_types`], as [`plan_scenarios_of`]
+/// does but from a base of their own (so the plain scenes under the same index are not repeated)
+/// and with [`HARD_VARIANT_SEED_BIT`] set; excluded pairs (the `hard20_v2` seeds) are skipped.
+pub fn plan_hard_variants(
+    base: u64,
+    per_type: usize,
+    val_every: usize,
+    excluded: &HashSet<(ScenarioType, u64)>,
+) -> (Vec<PlannedScenario>, usize) {
+    let mut plan = Vec::with_capacity(per_type * ScenarioType::ALL.len());
+    let mut skipped = 0;
+    for ty in hard_variant_types() {
+        let mut seen = HashSet::new();
+        let mut index = 0u64;
+        while seen.len() < per_type {
+            let seed = training_seed(base ^ HARD_VARIANT_BASE_MIX, ty, index) | HARD_VARIANT_SEED_BIT;
+            index += 1;
+            if excluded.contains(&(ty, seed)) {
+                skipped += 1;
+                continue;
+            }
+            if !seen.insert(seed) {
+                continue;
+            }
+            let k = seen.len();
+            let part = if val_every > 0 && k % val_every == 0 { Part::Val } else { Part::Train };
+            plan.push(PlannedScenario { scenario_type: ty, seed, part, commands: Vec::new(), edits: Vec::new() });
+        }
+    }
+    (plan, skipped)
+}
+
+/// Mixed into the base seed of [`plan_hard_variants`].
+const HARD_VARIANT_BASE_MIX: u64 = 0x4A5D_7A21_0000_0000;
 
 /// `per_family` instructed scenarios per command family from `base`, skipping excluded pairs;
 /// every `val_every`-th one of a family goes to validation. Candidates are tried in index order
@@ -609,6 +649,10 @@ pub struct DatasetSpec {
     /// Scenarios per long-tail family ([`ScenarioType::LONG_TAIL`]; 0: none).
     #[serde(default)]
     pub long_tail_per_type: usize,
+    /// Harder variants per nuPlan type that has one ([`asyncdriver_sim::scenarios::types::hard_variant`]:
+    /// seeds with [`asyncdriver_sim::scenarios::HARD_VARIANT_SEED_BIT`]; 0: none).
+    #[serde(default)]
+    pub hard_variant_per_type: usize,
     /// One recorded sample every K log steps.
     #[serde(default = "default_real_stride")]
     pub real_stride: usize,
@@ -872,6 +916,11 @@ pub fn build_dataset(
             excluded,
         );
         plan.extend(long_tail);
+        excluded_skipped += skipped;
+    }
+    if spec.hard_variant_per_type > 0 {
+        let (hard, skipped) = plan_hard_variants(spec.base_seed, spec.hard_variant_per_type, spec.val_every, excluded);
+        plan.extend(hard);
         excluded_skipped += skipped;
     }
     if spec.instructed_per_family > 0 {

@@ -255,6 +255,10 @@ struct DatasetArgs {
     /// vehicle, jaywalker, unprotected left); 0: the 14 nuPlan types only.
     #[arg(long, default_value_t = 0)]
     long_tail_per_type: usize,
+    /// Harder variants per nuPlan type that has one (hidden pedestrian, lane closed ahead);
+    /// 0: none.
+    #[arg(long, default_value_t = 0)]
+    hard_variant_per_type: usize,
     /// Worker threads for scenario generation.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -414,6 +418,7 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         real_repeat: a.real_repeat,
         real_stride: a.real_stride.max(1),
         long_tail_per_type: a.long_tail_per_type,
+        hard_variant_per_type: a.hard_variant_per_type,
         augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
             probability: a.augment_probability,
             longitudinal_sigma_m: a.augment_longitudinal,
@@ -425,6 +430,7 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
     };
     let total = a.per_type * asyncdriver_sim::scenario::ScenarioType::ALL.len()
         + a.long_tail_per_type * asyncdriver_sim::scenario::ScenarioType::LONG_TAIL.len()
+        + a.hard_variant_per_type * dataset::hard_variant_types().len()
         + a.instructed_per_family * asyncdriver_sim::scenarios::instructed::Family::ALL.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);

@@ -43,13 +43,26 @@ fn tiny_fit(epochs: usize, batch: usize) -> FitConfig {
 #[test]
 fn dataset_excludes_eval_seeds() {
     let excluded = dataset::eval_exclusions().unwrap();
-    // random20 (280), hard20_candidates (1400), instruct (450), longtail (120) and
-    // longtail_candidates (600) are disjoint; hard20 and longtail_hard20 are subsets of their
-    // candidates.
-    assert_eq!(excluded.len(), 14 * 20 + 14 * 100 + 450 + 6 * 20 + 6 * 100);
+    // random20 (280), hard20_candidates (1400), hard20_v2_candidates (1400), instruct (450),
+    // longtail (120) and longtail_candidates (600) are disjoint; hard20, hard20_v2 and
+    // longtail_hard20 are subsets of their candidates.
+    assert_eq!(excluded.len(), 14 * 20 + 2 * 14 * 100 + 450 + 6 * 20 + 6 * 100);
     let (long_tail, _) = dataset::plan_scenarios_of(&ScenarioType::LONG_TAIL, DEFAULT_BASE_SEED, 10, 10, &excluded);
     assert_eq!(long_tail.len(), 6 * 10);
     assert!(long_tail.iter().all(|p| p.scenario_type.is_long_tail() && !excluded.contains(&(p.scenario_type, p.seed))));
+    // Harder variants: only the types that have one, every seed with the variant bit, none of
+    // them a hard20_v2 candidate, none repeating a plain training scene's seed.
+    let (hard, _) = dataset::plan_hard_variants(DEFAULT_BASE_SEED, 10, 10, &excluded);
+    assert_eq!(hard.len(), dataset::hard_variant_types().len() * 10);
+    assert_eq!(dataset::hard_variant_types().len(), 5);
+    assert!(hard.iter().all(|p| {
+        asyncdriver_sim::scenarios::types::hard_variant(p.scenario_type).is_some()
+            && p.seed & asyncdriver_sim::scenarios::HARD_VARIANT_SEED_BIT != 0
+            && !excluded.contains(&(p.scenario_type, p.seed))
+    }));
+    let plain_low: HashSet<u64> =
+        plan_scenarios(DEFAULT_BASE_SEED, 10, 10, &excluded).0.iter().map(|p| p.seed).collect();
+    assert!(hard.iter().all(|p| !plain_low.contains(&(p.seed & !asyncdriver_sim::scenarios::HARD_VARIANT_SEED_BIT))));
     let (plan, skipped) = plan_scenarios(DEFAULT_BASE_SEED, 50, 10, &excluded);
     assert_eq!(plan.len(), 14 * 50);
     assert_eq!(skipped, 0);
