@@ -259,13 +259,25 @@ pub fn plan_scenarios_of(
     val_every: usize,
     excluded: &HashSet<(ScenarioType, u64)>,
 ) -> (Vec<PlannedScenario>, usize) {
+    plan_seeds(types, per_type, val_every, excluded, |ty, index| training_seed(base, ty, index))
+}
+
+/// `per_type` distinct seeds per type, `seed(type, index)` for index 0, 1, …, skipping excluded
+/// pairs (counted) and repeats; every `val_every`-th kept scenario of a type goes to validation.
+fn plan_seeds(
+    types: &[ScenarioType],
+    per_type: usize,
+    val_every: usize,
+    excluded: &HashSet<(ScenarioType, u64)>,
+    seed: impl Fn(ScenarioType, u64) -> u64,
+) -> (Vec<PlannedScenario>, usize) {
     let mut plan = Vec::with_capacity(per_type * types.len());
     let mut skipped = 0;
     for &ty in types {
         let mut seen = HashSet::new();
         let mut index = 0u64;
         while seen.len() < per_type {
-            let seed = training_seed(base, ty, index);
+            let seed = seed(ty, index);
             index += 1;
             if excluded.contains(&(ty, seed)) {
                 skipped += 1;
@@ -296,27 +308,9 @@ pub fn plan_hard_variants(
     val_every: usize,
     excluded: &HashSet<(ScenarioType, u64)>,
 ) -> (Vec<PlannedScenario>, usize) {
-    let mut plan = Vec::with_capacity(per_type * ScenarioType::ALL.len());
-    let mut skipped = 0;
-    for ty in hard_variant_types() {
-        let mut seen = HashSet::new();
-        let mut index = 0u64;
-        while seen.len() < per_type {
-            let seed = training_seed(base ^ HARD_VARIANT_BASE_MIX, ty, index) | HARD_VARIANT_SEED_BIT;
-            index += 1;
-            if excluded.contains(&(ty, seed)) {
-                skipped += 1;
-                continue;
-            }
-            if !seen.insert(seed) {
-                continue;
-            }
-            let k = seen.len();
-            let part = if val_every > 0 && k % val_every == 0 { Part::Val } else { Part::Train };
-            plan.push(PlannedScenario { scenario_type: ty, seed, part, commands: Vec::new(), edits: Vec::new() });
-        }
-    }
-    (plan, skipped)
+    plan_seeds(&hard_variant_types(), per_type, val_every, excluded, |ty, index| {
+        training_seed(base ^ HARD_VARIANT_BASE_MIX, ty, index) | HARD_VARIANT_SEED_BIT
+    })
 }
 
 /// Mixed into the base seed of [`plan_hard_variants`].
