@@ -8,8 +8,8 @@ use std::time::Instant;
 use asyncdriver_model::gameformer::layers::untracked_tensors;
 use asyncdriver_model::gameformer::model::EGO_AGENT;
 use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, SceneInputs, is_injection_variable};
-use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::{NEIGHBOR_PAST_STEPS, PLAN_POSES, neighbor};
+use asyncdriver_protocol::{SceneFrame, scene_flags};
 use candle_core::safetensors::BufferedSafetensors;
 use candle_core::{D, DType, Device, IndexOp, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
@@ -354,6 +354,24 @@ fn read_outputs(
         });
     }
     debug_assert!(neighbors.len() <= cfg.predicted_neighbors);
+    // Static-object rows (frames flagged so) stay where they are: their occupancy is their
+    // current box over the whole horizon, whether the network predicted the row or not.
+    if frame.flags & scene_flags::STATIC_OBJECT_ROWS != 0 {
+        let rows = &frame.neighbor_agents_past;
+        neighbors.retain(|n| !neighbor::is_static_row(&rows[n.row][now]));
+        for (row, past) in rows.iter().enumerate().take(frame.neighbor_count as usize) {
+            let state = &past[now];
+            if neighbor::is_static_row(state) {
+                neighbors.push(PredictedNeighbor {
+                    row,
+                    length: state[neighbor::LENGTH],
+                    width: state[neighbor::WIDTH],
+                    heading: state[neighbor::HEADING],
+                    positions: vec![[state[neighbor::X], state[neighbor::Y]]; cfg.future_steps],
+                });
+            }
+        }
+    }
     Ok((plan, neighbors))
 }
 
@@ -445,6 +463,40 @@ mod tests {
         assert_eq!(pa.neighbors[0].positions.len(), PLAN_POSES);
         assert_eq!(pa.neighbors[0].width, 2.0);
         assert!(matches!(a.plan(&f, Some(&[0.0; 3])), Err(NetworkError::FeatureWidth { got: 3, expected: 12 })));
+    }
+
+    #[test]
+    fn static_object_rows_are_stationary_occupancy_predicted_or_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = GameFormerConfig { static_object_rows: 4, ..GameFormerConfig::tiny() };
+        let net = PlanningNetwork::load_with_config(&save_tiny(dir.path(), &cfg), &cfg).unwrap();
+        // Row 0 a vehicle, rows 1..=3 cones: tiny predicts 2 neighbours, so row 1 is predicted
+        // and rows 2 and 3 are not.
+        let mut f = frame_with_neighbor();
+        f.flags |= scene_flags::STATIC_OBJECT_ROWS;
+        f.neighbor_count = 4;
+        for r in 1..4 {
+            for row in f.neighbor_agents_past[r].iter_mut() {
+                row[neighbor::X] = 20.0 + r as f32;
+                row[neighbor::Y] = 0.5;
+                row[neighbor::LENGTH] = 0.5;
+                row[neighbor::WIDTH] = 0.5;
+            }
+        }
+        f.validate().unwrap();
+        let plan = net.plan(&f, None).unwrap();
+        let rows: Vec<usize> = plan.neighbors.iter().map(|n| n.row).collect();
+        assert_eq!(rows, [0, 1, 2, 3]);
+        for n in &plan.neighbors[1..] {
+            assert_eq!(n.positions.len(), PLAN_POSES);
+            assert!(n.positions.iter().all(|p| *p == [20.0 + n.row as f32, 0.5]), "row {}", n.row);
+        }
+        // The vehicle keeps its network prediction.
+        assert!(plan.neighbors[0].positions.iter().any(|p| *p != [12.0, 0.0]));
+        // Unflagged, the same rows are not static objects: only the predicted rows come back.
+        let mut unflagged = f.clone();
+        unflagged.flags &= !scene_flags::STATIC_OBJECT_ROWS;
+        assert_eq!(net.plan(&unflagged, None).unwrap().neighbors.len(), 2);
     }
 
     #[test]

@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use asyncdriver_protocol::{PlanTiming, PlannedTrajectory, SceneFrame, plan_flags};
+use asyncdriver_protocol::{PlanTiming, PlannedTrajectory, SceneFrame, plan_flags, scene_flags};
 use serde::{Deserialize, Serialize};
 
 use crate::network::{NetworkTiming, PlanningNetwork};
@@ -47,6 +47,10 @@ pub struct PlannerCounters {
     pub ticks: u64,
     /// Ticks where the network failed (the validator's stop was sent).
     pub network_errors: u64,
+    /// Ticks whose frame was built with a different observation than the weights expect
+    /// (static-object rows present for weights trained without them, or missing for weights
+    /// trained with them). Such frames are planned as they are.
+    pub observation_mismatches: u64,
     pub postprocess: PostProcessCounters,
     pub validator: ValidatorCounters,
 }
@@ -56,6 +60,7 @@ impl PlannerCounters {
     pub fn accumulate(&mut self, other: &PlannerCounters) {
         self.ticks += other.ticks;
         self.network_errors += other.network_errors;
+        self.observation_mismatches += other.observation_mismatches;
         let (p, q) = (&mut self.postprocess, &other.postprocess);
         p.raw += q.raw;
         p.no_path += q.no_path;
@@ -81,6 +86,7 @@ pub struct FramePlanner {
     validator: TrajectoryValidator,
     ticks: u64,
     network_errors: u64,
+    observation_mismatches: u64,
 }
 
 fn us(d: std::time::Duration) -> u32 {
@@ -95,6 +101,7 @@ impl FramePlanner {
             validator: TrajectoryValidator::new(config.validator.clone()),
             ticks: 0,
             network_errors: 0,
+            observation_mismatches: 0,
         }
     }
 
@@ -106,6 +113,7 @@ impl FramePlanner {
         PlannerCounters {
             ticks: self.ticks,
             network_errors: self.network_errors,
+            observation_mismatches: self.observation_mismatches,
             postprocess: self.postprocess.counters(),
             validator: self.validator.counters(),
         }
@@ -137,6 +145,20 @@ impl FramePlanner {
         let _span = tracing::debug_span!("plan_tick", tick = frame.tick).entered();
         let started = Instant::now();
         self.ticks += 1;
+        let statics_in_frame = frame.flags & scene_flags::STATIC_OBJECT_ROWS != 0;
+        let statics_expected = self.network.config().static_object_rows > 0;
+        if statics_in_frame != statics_expected {
+            if self.observation_mismatches == 0 {
+                tracing::warn!(
+                    statics_in_frame,
+                    statics_expected,
+                    tick = frame.tick,
+                    "the frame's observation is not the one these weights were trained on \
+                     (static-object rows); planning it as it is"
+                );
+            }
+            self.observation_mismatches += 1;
+        }
         let mut out = PlannedTrajectory::zeroed();
         out.scene_seq = frame.seq;
         out.scene_tick = frame.tick;

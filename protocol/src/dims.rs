@@ -101,6 +101,13 @@ pub mod neighbor {
     pub const IS_BICYCLE: usize = 10;
     /// The type one-hot block.
     pub const TYPE_ONE_HOT: core::ops::Range<usize> = IS_VEHICLE..IS_BICYCLE + 1;
+
+    /// Whether an observed row (`state` is its current frame) is a static object: an all-zero
+    /// type one-hot. Only frames flagged `scene_flags::STATIC_OBJECT_ROWS` hold such rows;
+    /// an all-zero row (not observed) is not one.
+    pub fn is_static_row(state: &[f32; super::NEIGHBOR_CHANNELS]) -> bool {
+        state[TYPE_ONE_HOT].iter().all(|v| *v == 0.0) && state.iter().any(|v| *v != 0.0)
+    }
 }
 
 /// Channel indices of `map_lanes` points. The traffic-light one-hot is nuPlan's

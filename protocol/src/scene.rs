@@ -14,7 +14,12 @@ pub mod scene_flags {
     pub const SPEED_LIMIT_DEFAULTED: u32 = 1 << 1;
     /// The routing instruction did not fit and was cut after its last whole segment.
     pub const INSTRUCTION_TRUNCATED: u32 = 1 << 2;
-    pub const ALL: u32 = HAS_REFERENCE_PATH | SPEED_LIMIT_DEFAULTED | INSTRUCTION_TRUNCATED;
+    /// The frame was built with static-object rows: after the agents, `neighbor_agents_past`
+    /// may hold the nearest static objects ahead (cones, barriers, signs), each with an
+    /// all-zero type one-hot and zero velocity (see `dims::neighbor::is_static_row`). Frames
+    /// without it hold agents only, as the reference does.
+    pub const STATIC_OBJECT_ROWS: u32 = 1 << 3;
+    pub const ALL: u32 = HAS_REFERENCE_PATH | SPEED_LIMIT_DEFAULTED | INSTRUCTION_TRUNCATED | STATIC_OBJECT_ROWS;
 }
 
 /// One point of the route reference path, in the ego frame of the scene.
@@ -196,6 +201,7 @@ impl SceneFrame {
             }
         }
 
+        let static_rows = self.flags & scene_flags::STATIC_OBJECT_ROWS != 0;
         for (i, agent) in self.neighbor_agents_past.iter().enumerate() {
             if i >= self.neighbor_count as usize {
                 check_zero(flat(agent), || format!("neighbor_agents_past[{i}]"))?;
@@ -212,7 +218,23 @@ impl SceneFrame {
                 check_abs(row[n::YAW_RATE] as f64, MAX_YAW_RATE_RPS, f(n::YAW_RATE))?;
                 check_range(row[n::LENGTH] as f64, 0.0, MAX_AGENT_SIZE_M, f(n::LENGTH))?;
                 check_range(row[n::WIDTH] as f64, 0.0, MAX_AGENT_SIZE_M, f(n::WIDTH))?;
-                check_one_hot(&row[n::TYPE_ONE_HOT], || format!("neighbor_agents_past[{i}][{t}][type]"))?;
+                let one_hot = &row[n::TYPE_ONE_HOT];
+                // A static-object row (all-zero one-hot) is allowed only in frames that say
+                // they hold them; it must then not move.
+                if static_rows && one_hot.iter().all(|v| *v == 0.0) {
+                    for c in [n::VX, n::VY, n::YAW_RATE] {
+                        if row[c] != 0.0 {
+                            return Err(crate::ProtocolError::OutOfRange {
+                                field: f(c)(),
+                                value: row[c] as f64,
+                                min: 0.0,
+                                max: 0.0,
+                            });
+                        }
+                    }
+                } else {
+                    check_one_hot(one_hot, || format!("neighbor_agents_past[{i}][{t}][type]"))?;
+                }
             }
         }
 
@@ -406,6 +428,23 @@ mod tests {
     fn zeroed_and_sample_frames_are_valid() {
         SceneFrame::zeroed().validate().unwrap();
         sample_frame().validate().unwrap();
+    }
+
+    #[test]
+    fn static_object_rows_need_the_flag_and_must_not_move() {
+        let mut f = sample_frame();
+        for row in f.neighbor_agents_past[0].iter_mut() {
+            row[neighbor::IS_VEHICLE] = 0.0;
+        }
+        assert!(neighbor::is_static_row(&f.neighbor_agents_past[0][EGO_PAST_STEPS - 1]));
+        assert!(matches!(f.validate(), Err(ProtocolError::InvalidOneHot { .. })));
+        f.flags |= scene_flags::STATIC_OBJECT_ROWS;
+        f.validate().unwrap();
+        f.neighbor_agents_past[0][4][neighbor::VX] = 0.5;
+        assert!(
+            matches!(f.validate(), Err(ProtocolError::OutOfRange { field, .. }) if field == "neighbor_agents_past[0][4][3]")
+        );
+        assert!(!neighbor::is_static_row(&[0.0; NEIGHBOR_CHANNELS]));
     }
 
     #[test]

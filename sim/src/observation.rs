@@ -57,6 +57,13 @@ pub struct ObservationConfig {
     /// Reference path: no path when no lane centerline is this close (m); the reference
     /// planner gives up beyond 7 m from the route.
     pub path_max_start_distance_m: f64,
+    /// At most this many neighbour rows hold static objects (cones, barriers, signs, parked
+    /// obstacles the log marks static): the nearest ones not behind
+    /// [`Self::behind_cutoff_m`], written after the agents, with an all-zero type one-hot and
+    /// zero velocity; the agents keep the other rows. 0 (the default) is the reference's
+    /// observation, which holds agents only and so never shows a planner a cone. Frames built
+    /// with it carry [`scene_flags::STATIC_OBJECT_ROWS`].
+    pub static_object_rows: usize,
 }
 
 impl ObservationConfig {
@@ -70,12 +77,18 @@ impl ObservationConfig {
             default_speed_limit_mps: 15.0,
             path_candidate_radius_m: 4.0,
             path_max_start_distance_m: 7.0,
+            static_object_rows: 0,
         }
     }
 
     /// The training-data configuration: no behind filter, 21-frame yaw rates.
     pub fn training() -> Self {
         Self { drop_agents_behind: false, yaw_rate_lead_frame: false, ..Self::simulation() }
+    }
+
+    /// This configuration with `rows` static-object rows ([`Self::static_object_rows`]).
+    pub fn with_static_object_rows(self, rows: usize) -> Self {
+        Self { static_object_rows: rows.min(MAX_NEIGHBORS), ..self }
     }
 }
 
@@ -195,6 +208,9 @@ impl<'a> ObservationBuilder<'a> {
         fill_ego_past(&window, &ego.rear_axle, frame);
         let mut track_ids = [0u32; MAX_NEIGHBORS];
         frame.neighbor_count = fill_neighbors(&window, &ego.rear_axle, &self.cfg, frame, &mut track_ids) as u32;
+        if self.cfg.static_object_rows > 0 {
+            frame.flags |= scene_flags::STATIC_OBJECT_ROWS;
+        }
         self.fill_map(input, &ego.rear_axle, frame);
         self.fill_reference_path(&ego, frame);
         track_ids
@@ -566,14 +582,16 @@ fn fill_neighbors(
 ) -> usize {
     let _span = tracing::trace_span!("observation_agents").entered();
     let frames = window.len();
-    let current: Vec<&TrackedObject> = window.objects[frames - 1].iter().filter(|o| o.kind.is_agent()).collect();
+    let with_statics = cfg.static_object_rows > 0;
+    let observed = |o: &TrackedObject| o.kind.is_agent() || (with_statics && o.kind.is_static_object());
+    let current: Vec<&TrackedObject> = window.objects[frames - 1].iter().filter(|o| observed(o)).collect();
     if current.is_empty() {
         return 0;
     }
     // Per past frame, where each track id sits.
     let index: Vec<HashMap<u32, &TrackedObject>> = window.objects[..frames - 1]
         .iter()
-        .map(|objs| objs.iter().filter(|o| o.kind.is_agent()).map(|o| (o.id, o)).collect())
+        .map(|objs| objs.iter().filter(|o| observed(o)).map(|o| (o.id, o)).collect())
         .collect();
 
     // Back-filled, ego-frame histories: [agent][frame].
@@ -597,18 +615,31 @@ fn fill_neighbors(
         .collect();
 
     let delta = (window.times[frames - 1] - window.times[0]) / (frames - 1) as f64;
-    let mut order: Vec<usize> = (0..current.len()).collect();
     let dist = |i: usize| {
         let p = histories[i][frames - 1].pose;
         p.x.hypot(p.y)
     };
-    order.sort_by(|&a, &b| dist(a).total_cmp(&dist(b)));
-    order.truncate(MAX_NEIGHBORS);
+    let by_distance = |mut rows: Vec<usize>| {
+        rows.sort_by(|&a, &b| dist(a).total_cmp(&dist(b)));
+        rows
+    };
+    // Static objects behind the ego are never useful to plan with, so they are skipped before
+    // the nearest are chosen (in training too), and their rows go to objects ahead.
+    let mut statics = by_distance(
+        (0..current.len())
+            .filter(|&i| current[i].kind.is_static_object() && histories[i][frames - 1].pose.x >= cfg.behind_cutoff_m)
+            .collect(),
+    );
+    statics.truncate(cfg.static_object_rows);
+    let mut order = by_distance((0..current.len()).filter(|&i| current[i].kind.is_agent()).collect());
+    order.truncate(MAX_NEIGHBORS - statics.len());
+    let agent_rows = order.len();
+    order.extend(statics);
 
     let mut written = 0;
-    for i in order {
+    for (rank, i) in order.into_iter().enumerate() {
         let h = &histories[i];
-        if cfg.drop_agents_behind && h[frames - 1].pose.x < cfg.behind_cutoff_m {
+        if rank < agent_rows && cfg.drop_agents_behind && h[frames - 1].pose.x < cfg.behind_cutoff_m {
             continue;
         }
         let headings: Vec<f64> = h.iter().map(|s| s.pose.heading).collect();
@@ -616,8 +647,10 @@ fn fill_neighbors(
         let one_hot = match current[i].kind {
             AgentKind::Vehicle => [1.0, 0.0, 0.0],
             AgentKind::Pedestrian => [0.0, 1.0, 0.0],
-            _ => [0.0, 0.0, 1.0],
+            AgentKind::Bicycle => [0.0, 0.0, 1.0],
+            _ => [0.0, 0.0, 0.0],
         };
+        let is_static = current[i].kind.is_static_object();
         for (t, row) in frame.neighbor_agents_past[written].iter_mut().enumerate() {
             let f = window.lead + t;
             let a = &h[f];
@@ -625,9 +658,12 @@ fn fill_neighbors(
             row[n::X] = a.pose.x as f32;
             row[n::Y] = a.pose.y as f32;
             row[n::HEADING] = a.pose.heading as f32;
-            row[n::VX] = a.velocity[0] as f32;
-            row[n::VY] = a.velocity[1] as f32;
-            row[n::YAW_RATE] = yaw_rate[f] as f32;
+            // A static object does not move, whatever jitter a recorded track has.
+            if !is_static {
+                row[n::VX] = a.velocity[0] as f32;
+                row[n::VY] = a.velocity[1] as f32;
+                row[n::YAW_RATE] = yaw_rate[f] as f32;
+            }
             row[n::LENGTH] = a.length as f32;
             row[n::WIDTH] = a.width as f32;
             row[n::TYPE_ONE_HOT].copy_from_slice(&one_hot);
@@ -1053,6 +1089,51 @@ mod tests {
         let sim = build_scene_frame(&inp, &ObservationConfig::simulation());
         assert_eq!(sim.neighbor_count, 19);
         assert!(sim.neighbor_agents_past.iter().all(|a| a[20][neighbor::X] >= -6.0));
+        sim.validate().unwrap();
+    }
+
+    #[test]
+    fn static_object_rows_follow_the_agents_nearest_first_and_skip_those_behind() {
+        let (map, route) = t_junction();
+        let ego = ego_history(22, -20.0, 0.0, 5.0);
+        let mut now = Vec::new();
+        // 19 vehicles ahead, 8 cones in the ego's lane from 10 m ahead, one cone 10 m behind.
+        for k in 0..19 {
+            now.push(agent(10 + k, AgentKind::Vehicle, Pose::new(-15.0 + 2.0 * k as f64, 8.0, 0.0), [0.0; 2]));
+        }
+        for k in 0..8 {
+            let mut cone =
+                agent(100 + k, AgentKind::TrafficCone, Pose::new(-10.0 + 3.0 * k as f64, 0.5, 0.0), [0.0; 2]);
+            (cone.length, cone.width) = (0.5, 0.5);
+            now.push(cone);
+        }
+        now.push(agent(200, AgentKind::Barrier, Pose::new(-30.0, 0.0, 0.0), [0.0; 2]));
+        let objects = vec![now; 22];
+        let inp = input(&map, &route, &ego, &objects, &[]);
+
+        // The reference observation: agents only, not flagged.
+        let plain = build_scene_frame(&inp, &ObservationConfig::training());
+        assert_eq!(plain.neighbor_count, 19);
+        assert_eq!(plain.flags & scene_flags::STATIC_OBJECT_ROWS, 0);
+        assert!(plain.neighbor_agents_past.iter().all(|a| !neighbor::is_static_row(&a[20])));
+
+        // Five static rows: the five nearest cones ahead, after the 15 nearest vehicles.
+        let f = build_scene_frame(&inp, &ObservationConfig::training().with_static_object_rows(5));
+        assert_eq!(f.neighbor_count, 20);
+        assert_ne!(f.flags & scene_flags::STATIC_OBJECT_ROWS, 0);
+        let now_rows: Vec<_> = f.neighbor_agents_past.iter().map(|a| a[20]).collect();
+        assert!(now_rows[..15].iter().all(|r| r[neighbor::IS_VEHICLE] == 1.0));
+        for (k, r) in now_rows[15..].iter().enumerate() {
+            assert!(neighbor::is_static_row(r), "row {}", 15 + k);
+            assert!((r[neighbor::X] - (10.0 + 3.0 * k as f32)).abs() < 1e-5 && (r[neighbor::Y] - 0.5).abs() < 1e-5);
+            assert_eq!(&r[neighbor::VX..=neighbor::YAW_RATE], &[0.0, 0.0, 0.0]);
+            assert_eq!(&r[neighbor::LENGTH..=neighbor::WIDTH], &[0.5, 0.5]);
+        }
+        // The barrier 10 m behind is never chosen, in training as in simulation.
+        assert!(now_rows.iter().all(|r| r[neighbor::X] > -6.0 || r[neighbor::IS_VEHICLE] == 1.0));
+        f.validate().unwrap();
+        let sim = build_scene_frame(&inp, &ObservationConfig::simulation().with_static_object_rows(5));
+        assert_eq!(sim.neighbor_count, 20);
         sim.validate().unwrap();
     }
 

@@ -64,6 +64,10 @@ struct Args {
     /// Extra argument for `asyncdriver-planner` (repeatable).
     #[arg(long = "planner-arg", allow_hyphen_values = true)]
     planner_args: Vec<String>,
+    /// Extra argument for the bridge, `asyncdriver-sim serve` (repeatable, e.g.
+    /// `--bridge-arg=--static-object-rows=6` for weights trained with static-object rows).
+    #[arg(long = "bridge-arg", allow_hyphen_values = true)]
+    bridge_args: Vec<String>,
     /// Where the binaries are (default: next to this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -144,6 +148,7 @@ fn main() -> Result<()> {
         for s in &scenarios {
             a.extend(["--scenario".into(), s.clone()]);
         }
+        a.extend(args.bridge_args.iter().cloned());
         Member::spawn("bridge", &binary(&bin_dir, "asyncdriver-sim")?, &a, &out_dir)?
     };
     println!(

@@ -650,6 +650,11 @@ pub struct DatasetSpec {
     /// One recorded sample every K log steps.
     #[serde(default = "default_real_stride")]
     pub real_stride: usize,
+    /// Neighbour rows given to static objects in the frames
+    /// ([`ObservationConfig::static_object_rows`]; 0: agents only, the reference). A planner
+    /// fitted on this data records it in its `gameformer.json`.
+    #[serde(default)]
+    pub static_object_rows: usize,
 }
 
 fn default_real_stride() -> usize {
@@ -920,7 +925,7 @@ pub fn build_dataset(
     if spec.instructed_per_family > 0 {
         plan.extend(plan_instructed(spec.instructed_base_seed, spec.instructed_per_family, spec.val_every, excluded)?);
     }
-    let obs = ObservationConfig::training();
+    let obs = ObservationConfig::training().with_static_object_rows(spec.static_object_rows);
     let mut train = ShardWriter::new(dir, "train", spec.samples_per_shard);
     let mut val = ShardWriter::new(dir, "val", spec.samples_per_shard);
     let mut records = Vec::with_capacity(plan.len());

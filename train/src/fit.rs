@@ -115,6 +115,8 @@ pub enum FitError {
     DataChanged { found: usize, expected: usize },
     #[error("{path}: the initial weights were made for another network ({found:?}), this run trains {expected:?}")]
     InitMismatch { path: PathBuf, found: Box<GameFormerConfig>, expected: Box<GameFormerConfig> },
+    #[error("checkpoint was trained with {found} static-object rows, the data has {expected}")]
+    ObservationChanged { found: usize, expected: usize },
     #[error("non-finite loss at step {0}")]
     NonFinite(u64),
     #[error(transparent)]
@@ -297,8 +299,13 @@ impl Trainer {
     pub fn init_from(cfg: FitConfig, train_samples: usize, dir: &Path, device: &Device) -> Result<Self, FitError> {
         let mut trainer = Self::new(cfg, train_samples, device)?;
         let found: GameFormerConfig = read_json(&dir.join("gameformer.json"))?;
-        // Dropout is a training knob, not part of the weights.
-        let comparable = GameFormerConfig { dropout: trainer.state.model.dropout, ..found.clone() };
+        // Dropout is a training knob, and the observation what the data holds (see
+        // [`Self::set_static_object_rows`]): neither is part of the weights' shapes.
+        let comparable = GameFormerConfig {
+            dropout: trainer.state.model.dropout,
+            static_object_rows: trainer.state.model.static_object_rows,
+            ..found.clone()
+        };
         if comparable != trainer.state.model {
             return Err(FitError::InitMismatch {
                 path: dir.to_path_buf(),
@@ -309,6 +316,17 @@ impl Trainer {
         trainer.vars.load(dir.join("model.safetensors"))?;
         trainer.state.init_from = Some(dir.to_path_buf());
         Ok(trainer)
+    }
+
+    /// Records the observation of the training data (its static-object rows) in the network
+    /// configuration the checkpoints carry, so that whoever plans with the weights builds the
+    /// frames they were trained on. A resumed run must keep it.
+    pub fn set_static_object_rows(&mut self, rows: usize) -> Result<(), FitError> {
+        if self.state.global_step > 0 && self.state.model.static_object_rows != rows {
+            return Err(FitError::ObservationChanged { found: self.state.model.static_object_rows, expected: rows });
+        }
+        self.state.model.static_object_rows = rows;
+        Ok(())
     }
 
     /// Continues the run saved in `dir` (a `latest/` directory). `epochs`, when given, extends

@@ -470,6 +470,17 @@ impl InjectTrainer {
         }
         let device = Device::Cpu;
         let cfg = GameFormerConfig { injection: true, ..read_config(planner_dir)? };
+        if cfg.static_object_rows > 0 {
+            // Stage B cuts agents-only frames (`scenario_inject_samples`); fine-tuning such a
+            // planner on them would train it on an observation it is not deployed with.
+            return Err(InjectError::Checkpoint {
+                path: planner_dir.to_path_buf(),
+                reason: format!(
+                    "the planner was trained with {} static-object rows; stage B builds agents-only frames",
+                    cfg.static_object_rows
+                ),
+            });
+        }
         let planner_vars = VarMap::new();
         let model = GameFormer::load(SeededVarMap::builder(&planner_vars, spec.seed, DType::F32, &device), &cfg)?;
         let weights = planner_dir.join("model.safetensors");

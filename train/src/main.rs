@@ -259,6 +259,10 @@ struct DatasetArgs {
     /// 0: none.
     #[arg(long, default_value_t = 0)]
     hard_variant_per_type: usize,
+    /// Neighbour rows given to static objects (cones, barriers, signs) in the frames, after
+    /// the agents; 0: agents only, as the reference. A planner fitted on the data keeps it.
+    #[arg(long, default_value_t = 0)]
+    static_object_rows: usize,
     /// Worker threads for scenario generation.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -419,6 +423,7 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         real_stride: a.real_stride.max(1),
         long_tail_per_type: a.long_tail_per_type,
         hard_variant_per_type: a.hard_variant_per_type,
+        static_object_rows: a.static_object_rows.min(asyncdriver_protocol::dims::MAX_NEIGHBORS),
         augment: (a.augment_probability > 0.0).then(|| AugmentSpec {
             probability: a.augment_probability,
             longitudinal_sigma_m: a.augment_longitudinal,
@@ -1119,6 +1124,7 @@ fn run_fit(a: FitArgs) -> Result<()> {
             None => Trainer::new(cfg, train.len(), &device)?,
         }
     };
+    trainer.set_static_object_rows(manifest.spec.static_object_rows)?;
     let s = &trainer.state;
     tracing::info!(
         preset = %s.config.preset,

@@ -261,6 +261,34 @@ fn init_from_starts_a_fresh_run_at_the_given_weights() {
     assert!(matches!(err, asyncdriver_train::fit::FitError::InitMismatch { .. }), "{err}");
 }
 
+/// The observation of the data (its static-object rows) travels with the weights: the
+/// checkpoint's `gameformer.json` records it, a run started from other weights takes the data's,
+/// and a resumed run cannot change it.
+#[test]
+fn static_object_rows_of_the_data_are_recorded_in_the_checkpoint() {
+    let dev = Device::Cpu;
+    let data: Vec<Vec<u8>> = samples()[..4].iter().map(|s| encode_sample(s).unwrap()).collect();
+    let dir = tempfile::tempdir().unwrap();
+    let mut plain = Trainer::new(tiny_fit(1, 2), data.len(), &dev).unwrap();
+    plain.set_static_object_rows(0).unwrap();
+    plain.run(dir.path(), &data, &data[..2], None, &mut |_, _, _| {}).unwrap();
+    let latest = latest_checkpoint(dir.path()).unwrap();
+
+    let mut with_statics = Trainer::init_from(tiny_fit(1, 2), data.len(), &latest, &dev).unwrap();
+    with_statics.set_static_object_rows(6).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    with_statics.run(out.path(), &data, &data[..2], None, &mut |_, _, _| {}).unwrap();
+    let saved = latest_checkpoint(out.path()).unwrap();
+    let cfg: GameFormerConfig =
+        serde_json::from_str(&std::fs::read_to_string(saved.join("gameformer.json")).unwrap()).unwrap();
+    assert_eq!(cfg.static_object_rows, 6);
+
+    let mut resumed = Trainer::resume(&saved, data.len(), Some(2), &dev).unwrap();
+    assert_eq!(resumed.state.model.static_object_rows, 6);
+    let err = resumed.set_static_object_rows(0).unwrap_err();
+    assert!(matches!(err, asyncdriver_train::fit::FitError::ObservationChanged { found: 6, expected: 0 }), "{err}");
+}
+
 /// A perturbed copy: the ego sits at the offset in the expert's frame, its history drifts into
 /// it, its target starts there and ends on the expert's; everything else is the same world seen
 /// from the moved ego.

@@ -131,10 +131,11 @@ fn print_counters(name: &str, c: &PlannerCounters) {
         .map(|(k, n)| format!("{k} {n}"))
         .collect();
     println!(
-        "{name}: {} ticks, network errors {}; post-process optimised {} raw {} no-path {} fallback {} slack-active {}; \
+        "{name}: {} ticks, network errors {}, observation mismatches {}; post-process optimised {} raw {} no-path {} fallback {} slack-active {}; \
          validator passed {}/{} (republished {}, stopped {}; {})",
         c.ticks,
         c.network_errors,
+        c.observation_mismatches,
         p.optimised,
         p.raw,
         p.no_path,
@@ -183,11 +184,13 @@ fn main() -> Result<()> {
         let sink = Arc::new(Mutex::new(PlannerCounters::default()));
         sinks.push((name, sink.clone()));
         let net = network.clone();
+        // The frames these weights were trained on: with their static-object rows, if any.
+        let observation = ObservationConfig::simulation().with_static_object_rows(network.config().static_object_rows);
         custom.push(CustomPlanner {
             name: name.to_string(),
             build: Arc::new(move |_scenario| {
                 Box::new(
-                    GameFormerPlanner::new(name, FramePlanner::new(net.clone(), &cfg), ObservationConfig::simulation())
+                    GameFormerPlanner::new(name, FramePlanner::new(net.clone(), &cfg), observation.clone())
                         .with_counter_sink(sink.clone()),
                 )
             }),
@@ -236,7 +239,7 @@ fn main() -> Result<()> {
     let mcfg = network.config();
     eprintln!(
         "evaluating {} + {} on {label} ({count} scenarios in the split, shard {}/{}, {} jobs); GameFormer d_model {} \
-         levels {} injection {}, weights {:?}",
+         levels {} injection {} static-object rows {}, weights {:?}",
         custom.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "),
         args.baselines.iter().map(|p| p.name()).collect::<Vec<_>>().join(", "),
         args.shard.0,
@@ -245,6 +248,7 @@ fn main() -> Result<()> {
         mcfg.d_model,
         mcfg.decoder_levels,
         mcfg.injection,
+        mcfg.static_object_rows,
         network.source(),
     );
     let started = std::time::Instant::now();

@@ -18,6 +18,8 @@ pub enum ConfigError {
     Group { what: &'static str, points: usize, group: usize },
     #[error("d_model {0} must be even for the sinusoidal positional encoding")]
     OddModel(usize),
+    #[error("static_object_rows {0} exceeds the {max} neighbour rows of the scene", max = dims::MAX_NEIGHBORS)]
+    TooManyStaticRows(usize),
 }
 
 /// Hyper-parameters of [`super::GameFormer`].
@@ -62,6 +64,13 @@ pub struct GameFormerConfig {
     /// Build the Adaptive Injection Blocks. Without them the network is the plain GameFormer
     /// and ignores any feature.
     pub injection: bool,
+    /// Neighbour rows the weights expect to hold static objects (the observation's
+    /// `static_object_rows`; `scene_flags::STATIC_OBJECT_ROWS`). Not a shape: the same network
+    /// reads either observation, but weights trained on one plan blind to what the other
+    /// shows, so whoever builds the frames for these weights builds them this way. 0 (the
+    /// reference's agents-only observation) where a file does not say.
+    #[serde(default)]
+    pub static_object_rows: usize,
 }
 
 impl GameFormerConfig {
@@ -85,6 +94,7 @@ impl GameFormerConfig {
             plan_hidden: 256,
             feature_dim: dims::FEATURE_DIM,
             injection: true,
+            static_object_rows: 0,
         }
     }
 
@@ -112,6 +122,7 @@ impl GameFormerConfig {
             plan_hidden: 128,
             feature_dim: dims::FEATURE_DIM,
             injection: true,
+            static_object_rows: 0,
         }
     }
 
@@ -151,6 +162,7 @@ impl GameFormerConfig {
             plan_hidden: 16,
             feature_dim: 12,
             injection: true,
+            static_object_rows: 0,
         }
     }
 
@@ -201,6 +213,9 @@ impl GameFormerConfig {
         }
         if self.predicted_neighbors > dims::MAX_NEIGHBORS {
             return Err(ConfigError::TooManyNeighbors(self.predicted_neighbors));
+        }
+        if self.static_object_rows > dims::MAX_NEIGHBORS {
+            return Err(ConfigError::TooManyStaticRows(self.static_object_rows));
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err(ConfigError::Dropout(self.dropout));

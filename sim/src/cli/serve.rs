@@ -3,6 +3,7 @@
 use anyhow::{Context, Result, bail};
 use asyncdriver_sim::bridge::{BridgeConfig, BridgeMode, BridgeStats, RemotePlanner};
 use asyncdriver_sim::metrics;
+use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::report::{EvaluationReport, ScenarioResult};
 use asyncdriver_sim::scenario::Scenario;
 use asyncdriver_sim::scenarios::generate;
@@ -45,6 +46,10 @@ pub struct ServeArgs {
     /// the ego.
     #[arg(long)]
     occlusion: bool,
+    /// Neighbour rows given to static objects (cones, barriers) in the frames; set it to the
+    /// planner weights' `static_object_rows` (0: agents only, the reference's observation).
+    #[arg(long, default_value_t = 0)]
+    static_object_rows: usize,
 }
 
 /// `FILE` if it exists, else `TYPE:SEED`.
@@ -79,6 +84,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
         deadline: Duration::from_millis(args.deadline_ms),
         service_prefix: args.service_prefix.clone(),
         planner_name: args.planner_name.clone(),
+        observation: ObservationConfig::simulation().with_static_object_rows(args.static_object_rows),
         ..BridgeConfig::default()
     };
     let mut planner = RemotePlanner::new(cfg)?;
