@@ -271,6 +271,21 @@ mod tests {
     }
 
     #[test]
+    fn frames_of_another_observation_are_counted_and_planned() {
+        let f = SceneFrame::boxed_zeroed();
+        let mut flagged = f.clone();
+        flagged.flags |= scene_flags::STATIC_OBJECT_ROWS;
+        for (rows, frame, mismatches) in [(0, &f, 0), (0, &flagged, 1), (6, &f, 1), (6, &flagged, 0)] {
+            let cfg = GameFormerConfig { static_object_rows: rows, ..GameFormerConfig::tiny() };
+            let mut p = FramePlanner::new(PlanningNetwork::fresh(&cfg).unwrap(), &PlannerConfig::default());
+            let plan = p.plan(frame, None);
+            plan.validate().unwrap();
+            assert_eq!(p.counters().network_errors, 0);
+            assert_eq!(p.counters().observation_mismatches, mismatches, "rows {rows}, flags {}", frame.flags);
+        }
+    }
+
+    #[test]
     fn planner_config_toml_takes_partial_tables() {
         let cfg =
             PlannerConfig::from_toml_str("[postprocess]\nmode = \"raw\"\n[validator]\naction = \"comfortable_stop\"\n")

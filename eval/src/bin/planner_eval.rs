@@ -80,6 +80,15 @@ struct Args {
     /// The GIF written by `--render`.
     #[arg(long)]
     gif_out: Option<PathBuf>,
+    /// `--render`: GIF frame stride (every k-th 10 Hz sample) and image size (px).
+    #[arg(long, default_value_t = RenderOptions::default().gif_stride)]
+    gif_stride: usize,
+    #[arg(long, default_value_t = RenderOptions::default().width_px)]
+    size: u32,
+    /// `--render`: also write the frame of each of these iterations as `<gif-out>-<ITER>.png`
+    /// (comma-separated), to look at one moment closely.
+    #[arg(long, value_delimiter = ',')]
+    png_at: Vec<usize>,
 }
 
 /// `TYPE:SEED` → the generated scenario.
@@ -208,7 +217,21 @@ fn main() -> Result<()> {
             ..SimulationConfig::default()
         };
         let (result, history) = eval::evaluate_planner(&scenario, (first.build)(&scenario), &sim)?;
-        let frames = render::render_gif(&scenario, &history, out, &RenderOptions::default())?;
+        let opts = RenderOptions {
+            gif_stride: args.gif_stride,
+            width_px: args.size,
+            height_px: args.size,
+            ..Default::default()
+        };
+        let frames = render::render_gif(&scenario, &history, out, &opts)?;
+        for &iteration in &args.png_at {
+            let Some(sample) = history.samples.get(iteration) else {
+                bail!("--png-at {iteration}: the run has {} samples", history.samples.len())
+            };
+            let png = out.with_extension(format!("{iteration}.png"));
+            render::render_png(&scenario, sample, &png, &opts)?;
+            println!("wrote {}", png.display());
+        }
         println!(
             "{} {} score {:.4}; wrote {} ({frames} frames)",
             first.name,
