@@ -8,7 +8,9 @@
 //!   where one is missing takes its next later state (back-fill from the present); poses and
 //!   velocities in the ego frame; yaw rate by a Savitzky–Golay derivative (window 3, order 2) of
 //!   the unwrapped heading; nearest 20 by current distance; in simulation those more than 6 m
-//!   behind the rear axle are then skipped.
+//!   behind the rear axle are then skipped. Optionally
+//!   ([`ObservationConfig::static_object_rows`]) the nearest static objects ahead follow the
+//!   agents in their own rows; the reference never shows the planner a cone.
 //! - `map_lanes` (40, 50, 7), `map_crosswalks` (5, 30, 3), `route_lanes` (10, 50, 3): map
 //!   elements within the map radius, nearest (by closest point) first, resampled by point index,
 //!   with per-point headings and, for lanes, the traffic-light one-hot.
