@@ -2,6 +2,8 @@
 //!
 //! - [`network`]: [`PlanningNetwork`], GameFormer (with Adaptive Injection) from safetensors.
 //! - [`path`]: the scene's reference path in arc-length coordinates.
+//! - [`path_choice`]: which lane the plan follows, the route or the map lanes the network's
+//!   plan goes along (a turn, a lane change, a way around a closed lane).
 //! - [`postprocess`]: path projection and the speed-profile QP ([`PostProcessor`]).
 //! - [`validator`]: [`TrajectoryValidator`], kinematic and continuity checks with fallbacks.
 //! - [`pipeline`]: [`FramePlanner`], the three in a row for one frame (the daemon's tick and
@@ -14,6 +16,7 @@
 pub mod error;
 pub mod network;
 pub mod path;
+pub mod path_choice;
 pub mod pipeline;
 pub mod postprocess;
 pub mod stop_guard;

@@ -69,6 +69,62 @@ impl ReferencePath {
         })
     }
 
+    /// A path through `points` (ego frame, m) with one speed limit (m/s) throughout: headings
+    /// from the chords, unwrapped, and curvature as heading change per arc length between the
+    /// neighbouring points. Points closer than 1 cm to the previous one are dropped. `None` with
+    /// fewer than two points left or any point not finite.
+    pub fn from_points(points: &[[f64; 2]], speed_limit: f64) -> Option<Self> {
+        let mut kept: Vec<[f64; 2]> = Vec::with_capacity(points.len());
+        for &p in points {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return None;
+            }
+            if kept.last().is_none_or(|q| (p[0] - q[0]).hypot(p[1] - q[1]) >= 0.01) {
+                kept.push(p);
+            }
+        }
+        let n = kept.len();
+        if n < 2 {
+            return None;
+        }
+        let mut s = Vec::with_capacity(n);
+        let mut acc = 0.0;
+        for k in 0..n {
+            if k > 0 {
+                acc += (kept[k][0] - kept[k - 1][0]).hypot(kept[k][1] - kept[k - 1][1]);
+            }
+            s.push(acc);
+        }
+        let chord = |a: usize, b: usize| (kept[b][1] - kept[a][1]).atan2(kept[b][0] - kept[a][0]);
+        let mut headings: Vec<f64> = Vec::with_capacity(n);
+        for k in 0..n {
+            let h = match k {
+                0 => chord(0, 1),
+                _ if k == n - 1 => chord(n - 2, n - 1),
+                _ => chord(k - 1, k + 1),
+            };
+            let h = match headings.last() {
+                Some(&last) => last + wrap_angle(h - last),
+                None => h,
+            };
+            headings.push(h);
+        }
+        let curvature: Vec<f64> = (0..n)
+            .map(|k| {
+                let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                let ds = s[b] - s[a];
+                if ds > 1e-6 { (headings[b] - headings[a]) / ds } else { 0.0 }
+            })
+            .collect();
+        let limit = if speed_limit.is_finite() && speed_limit > 0.0 { speed_limit } else { 0.0 };
+        Some(Self { points: kept, headings, curvature, limits: vec![limit; n], s })
+    }
+
+    /// The path's points (ego frame, m).
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.points
+    }
+
     pub fn length(&self) -> f64 {
         self.s[self.s.len() - 1]
     }

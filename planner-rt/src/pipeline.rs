@@ -67,6 +67,7 @@ impl PlannerCounters {
         p.optimised += q.optimised;
         p.fallbacks += q.fallbacks;
         p.slack_active += q.slack_active;
+        p.lane_paths += q.lane_paths;
         let (v, w) = (&mut self.validator, &other.validator);
         v.checked += w.checked;
         v.passed += w.passed;

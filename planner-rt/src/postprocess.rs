@@ -1,7 +1,10 @@
 //! From the network's raw plan to executable poses (issue 5 item 3).
 //!
 //! [`PostProcessMode::Projected`] with a reference path:
-//! 1. every raw plan point is projected onto the scene's reference path, giving the arc length
+//! 0. the path is the scene's route reference path, or a chain of the frame's map lanes that
+//!    the network's plan goes along much better (a turn, a lane change, a way around a closed
+//!    lane: [`crate::path_choice`]);
+//! 1. every raw plan point is projected onto that path, giving the arc length
 //!    the network wants at each step, `s_net[k]`;
 //! 2. a QP over the arc lengths `S[k]` (every 0.2 s up to 8.0 s by default, see
 //!    [`PostProcessConfig::qp_substeps`]), with speeds and accelerations tied to
@@ -16,7 +19,10 @@
 //!    where the limit is out of reach, so that the QP is always feasible); a soft upper bound
 //!    with its own non-negative slack: position ≤ the rear of what occupies the path at that
 //!    step (predicted neighbours' best modes, red lanes on the path, the end of the path),
-//!    minus the ego's front overhang and a gap;
+//!    minus the ego's front overhang and a gap; and where the network's plan ends at rest, a
+//!    firm bound at its stop (the stop intent, [`PostProcessConfig::stop_intent_speed`]), so
+//!    that a stop only the network knows of (an operator's command, read from the feature) is
+//!    executed and not pulled back up to the speed limit;
 //! 3. the poses are the path sampled at the optimised `S[k]`.
 //!
 //! The speed limit is looked up at the network's `s_net` first and at the optimised `S` in
@@ -40,12 +46,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::network::{NetworkPlan, PredictedNeighbor};
 use crate::path::{ReferencePath, wrap_angle};
+use crate::path_choice::{PathChoiceConfig, PathSource, choose_path};
 
 const T: usize = PLAN_POSES;
 
 /// Most variables of the speed QP (with `qp_substeps` 1): arc lengths, speeds and
-/// accelerations (3·T), one slack per step with an occupancy bound and the end slack.
-pub const QP_MAX_VARIABLES: usize = 4 * T + 1;
+/// accelerations (3·T), one slack per step with an occupancy bound, the end slack and the
+/// stop-intent slack.
+pub const QP_MAX_VARIABLES: usize = 4 * T + 2;
 
 /// Which plan the planner executes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -76,6 +84,20 @@ pub struct PostProcessConfig {
     pub end_weight: f64,
     /// Distance between the optimised and the network's final arc length that is free (m).
     pub end_tolerance_m: f64,
+    /// A network plan whose last second moves slower than this (m/s) is a plan to stop: the
+    /// optimised end is then held to at most the network's final arc length plus
+    /// `stop_intent_tolerance_m`, with an exact penalty of `stop_intent_weight` (the upper half of the
+    /// reference's end condition, on only where the network stops, and firm). This is how a stop the network plans for
+    /// a reason the occupancy cannot see (an operator's command in the feature) is executed;
+    /// 0 turns it off.
+    pub stop_intent_speed: f64,
+    /// Linear (1/m) and quadratic (1/m²) weight of the part of the final arc length beyond the
+    /// network's stop.
+    pub stop_intent_weight: f64,
+    /// How far past the network's stop the ego may end (m). Small: the stop is re-planned
+    /// every tick from where the ego is, so a tolerance of d lets a car held at rest creep up
+    /// to d per horizon.
+    pub stop_intent_tolerance_m: f64,
     /// Weight of `a[k]²` (s⁴/m²).
     pub acceleration_weight: f64,
     /// Weight of `jerk[k]²` (s⁶/m²).
@@ -121,6 +143,8 @@ pub struct PostProcessConfig {
     pub qp_substeps: usize,
     /// Deceleration of the fallback stop profile (m/s²).
     pub fallback_deceleration: f64,
+    /// Which path the QP follows: the route, or map lanes the network's plan goes along.
+    pub path_choice: PathChoiceConfig,
 }
 
 impl Default for PostProcessConfig {
@@ -131,6 +155,9 @@ impl Default for PostProcessConfig {
             speed_target_weight: 0.09,
             end_weight: 0.0,
             end_tolerance_m: 3.0,
+            stop_intent_speed: 0.5,
+            stop_intent_weight: 100.0,
+            stop_intent_tolerance_m: 0.5,
             acceleration_weight: 0.01,
             jerk_weight: 1.0,
             min_acceleration: -4.0,
@@ -149,6 +176,7 @@ impl Default for PostProcessConfig {
             max_solver_iterations: 200,
             qp_substeps: 2,
             fallback_deceleration: 3.0,
+            path_choice: PathChoiceConfig::default(),
         }
     }
 }
@@ -183,6 +211,12 @@ pub struct PostProcessCounters {
     /// Solves where an occupancy slack was active (> 1 cm) or the speed limit was out of
     /// braking reach (the bound was the braking envelope instead).
     pub slack_active: u64,
+    /// Plans that followed a chain of map lanes instead of the route's reference path
+    /// ([`crate::path_choice`]).
+    pub lane_paths: u64,
+    /// Plans the network ended at rest, so that its stop bounded the end
+    /// ([`PostProcessConfig::stop_intent_speed`]).
+    pub stop_intents: u64,
 }
 
 /// The post-processed plan, ego frame of the frame.
@@ -192,6 +226,15 @@ pub struct ProcessedPlan {
     pub outcome: Outcome,
     /// The arc lengths the network asked for (empty without a path).
     pub network_s: Vec<f64>,
+}
+
+/// What bounds one speed solve, per output step: the speed limits, the occupancy's upper bounds
+/// on the arc length, and the network's stop (the first step at rest and its arc length).
+#[derive(Clone, Copy)]
+struct SpeedBounds<'a> {
+    limits: &'a [f64],
+    upper: &'a [f64],
+    stop_at: Option<(usize, f64)>,
 }
 
 /// Turns [`NetworkPlan`]s into poses; see the module docs.
@@ -370,7 +413,23 @@ impl PostProcessor {
         let _span = tracing::debug_span!("postprocess", tick = frame.tick).entered();
         let v0 = if frame.ego_speed.is_finite() { (frame.ego_speed as f64).max(0.0) } else { 0.0 };
         let raw_finite = plan.plan.iter().flatten().all(|v| v.is_finite());
-        let path = ReferencePath::from_frame(frame);
+        let route = ReferencePath::from_frame(frame);
+        let path = match self.config.mode {
+            PostProcessMode::Projected if raw_finite => choose_path(frame, route, &plan.plan, &self.config.path_choice)
+                .map(|choice| {
+                    if choice.source == PathSource::Lanes {
+                        self.counters.lane_paths += 1;
+                        tracing::debug!(
+                            tick = frame.tick,
+                            route_misfit = choice.route_misfit,
+                            lane_misfit = choice.best_lane_misfit,
+                            "the plan follows map lanes off the route"
+                        );
+                    }
+                    choice.path
+                }),
+            _ => route,
+        };
         let (outcome, poses, network_s) = match (self.config.mode, path) {
             (_, None) if !raw_finite => (Outcome::Fallback, self.stop_straight(v0), Vec::new()),
             (PostProcessMode::Raw, _) if raw_finite => (Outcome::Raw, raw_poses(&plan.plan, v0), Vec::new()),
@@ -405,9 +464,11 @@ impl PostProcessor {
         // Limits only tighten from one solve to the next, so that a step that was somewhere
         // slow in an earlier solve stays bounded when the next solve moves it.
         let mut limits: Vec<f64> = network_s.iter().map(|&s| limit_at(s.max(s0))).collect();
+        let stop_at = self.stop_intent(&network_s);
         let mut solution = None;
         for _ in 0..cfg.iterations.max(1) {
-            let Some((s, slack)) = self.solve_speed(s0, v0, a0, &network_s, &limits, &upper) else {
+            let bounds = SpeedBounds { limits: &limits, upper: &upper, stop_at };
+            let Some((s, slack)) = self.solve_speed(s0, v0, a0, &network_s, bounds) else {
                 solution = None;
                 break;
             };
@@ -427,6 +488,9 @@ impl PostProcessor {
         let Some((s, slack_active)) = solution else {
             return (Outcome::Fallback, self.stop_along(path, s0, v0), network_s);
         };
+        if stop_at.is_some() {
+            self.counters.stop_intents += 1;
+        }
         if slack_active {
             self.counters.slack_active += 1;
         }
@@ -453,6 +517,25 @@ impl PostProcessor {
             prev_v = v;
         }
         (Outcome::Optimised, poses, network_s)
+    }
+
+    /// When the network's plan ends at rest (see [`PostProcessConfig::stop_intent_speed`]):
+    /// the first output step from which it stays within 0.2 m of its end, and that end's arc
+    /// length.
+    fn stop_intent(&self, network_s: &[f64]) -> Option<(usize, f64)> {
+        let cfg = &self.config;
+        let last_second = (1.0 / STEP_S).round() as usize;
+        if cfg.stop_intent_speed <= 0.0 || cfg.stop_intent_weight <= 0.0 || network_s.len() <= last_second {
+            return None;
+        }
+        let end = network_s[network_s.len() - 1];
+        let before = network_s[network_s.len() - 1 - last_second];
+        let speed = (end - before) / (last_second as f64 * STEP_S);
+        if !(end.is_finite() && speed.is_finite() && speed < cfg.stop_intent_speed) {
+            return None;
+        }
+        let rest = network_s.iter().position(|&s| (end - s).abs() < 0.2).unwrap_or(network_s.len() - 1);
+        Some((rest, end))
     }
 
     /// Per-step upper bound on the rear axle's arc length (+∞ where free).
@@ -559,9 +642,9 @@ impl PostProcessor {
         v0: f64,
         a0: f64,
         network_s: &[f64],
-        limits: &[f64],
-        upper: &[f64],
+        bounds: SpeedBounds<'_>,
     ) -> Option<(Vec<f64>, bool)> {
+        let SpeedBounds { limits, upper, stop_at } = bounds;
         let cfg = &self.config;
         let Some(n) = cfg.qp_steps() else {
             tracing::warn!(qp_substeps = cfg.qp_substeps, "qp_substeps does not divide the plan's steps");
@@ -585,7 +668,8 @@ impl PostProcessor {
         let bounded: Vec<usize> = (0..n).filter(|&k| upper[k].is_finite()).collect();
         let end_on = cfg.end_weight > 0.0 && network_s[n - 1].is_finite();
         let end_slack = 3 * n + bounded.len();
-        let mut qp = QpBuilder::new(end_slack + usize::from(end_on));
+        let stop_slack = end_slack + usize::from(end_on);
+        let mut qp = QpBuilder::new(stop_slack + usize::from(stop_at.is_some()));
         let position = |k: isize| if k < 0 { Lin::constant(s0) } else { Lin::var(k as usize) };
         let speed = |k: isize| if k < 0 { Lin::constant(v0) } else { Lin::var(speed_var + k as usize) };
         let accel = |k: isize| if k < 0 { Lin::constant(a0) } else { Lin::var(accel_var + k as usize) };
@@ -646,6 +730,20 @@ impl PostProcessor {
             qp.at_most(&Lin { terms: vec![(n - 1, -1.0), (end_slack, -1.0)], constant: 0.0 }, tol - end_target);
             qp.at_most(&Lin { terms: vec![(end_slack, -1.0)], constant: 0.0 }, 0.0);
             qp.penalty(end_slack, 0.0, cfg.end_weight);
+        }
+        // S[k] ≤ s_stop + tolerance + σ_s and V[k] ≤ σ_s from the step at
+        // which the network rests on, σ_s ≥ 0, cost w·(σ_s + σ_s²).
+        if let Some((rest, stop)) = stop_at {
+            let tol = cfg.stop_intent_tolerance_m.max(0.0);
+            for k in (0..n).filter(|&k| (k + 1) * m > rest) {
+                qp.at_most(&Lin { terms: vec![(k, 1.0), (stop_slack, -1.0)], constant: 0.0 }, stop + tol);
+                // At rest where the network rests, not creeping up to the bound.
+                qp.at_most(&Lin { terms: vec![(speed_var + k, 1.0), (stop_slack, -1.0)], constant: 0.0 }, 0.0);
+            }
+            qp.at_most(&Lin { terms: vec![(stop_slack, -1.0)], constant: 0.0 }, 0.0);
+            // An exact penalty (linear and quadratic), as on the occupancy slacks: the speed
+            // target's pull must not leave a crawl past the stop.
+            qp.penalty(stop_slack, cfg.stop_intent_weight, cfg.stop_intent_weight);
         }
         let x = qp.solve(cfg.max_solver_iterations)?;
         if x.iter().any(|v| !v.is_finite()) {
@@ -779,6 +877,75 @@ mod tests {
         let r = raw.process(&f, &plan_at(8.0, 0.4));
         assert_eq!(r.outcome, Outcome::Raw);
         assert_eq!(r.poses[T - 1].y, 0.4);
+    }
+
+    /// A plan that brakes from `v` to rest `stop` metres ahead and stays there.
+    fn plan_stopping(v: f32, stop: f32) -> NetworkPlan {
+        let mut plan = plan_at(v, 0.0);
+        let decel = v * v / (2.0 * stop);
+        for (k, p) in plan.plan.iter_mut().enumerate() {
+            let t = ((k + 1) as f32 * 0.1).min(v / decel);
+            *p = [v * t - 0.5 * decel * t * t, 0.0];
+        }
+        plan
+    }
+
+    #[test]
+    fn a_plan_that_ends_at_rest_is_a_stop_and_a_moving_one_is_not() {
+        let f = straight_frame(8.0, 15.0);
+        let mut pp = PostProcessor::default();
+        // Nothing on the path: only the network's intent stops the car, within the tolerance.
+        let out = pp.process(&f, &plan_stopping(8.0, 25.0));
+        assert_finite(&out);
+        // The plan rests from 6.25 s on; the car never passes its stop by more than the
+        // tolerance (it may creep up to it: the next ticks' plans stop it there).
+        assert!(out.poses.iter().all(|p| p.x < 25.0 + 0.5 + 0.05), "{:?}", out.poses[T - 1]);
+        assert!(out.poses[66..].iter().all(|p| p.speed < 0.5), "{:?} {:?}", out.poses[66], out.poses[T - 1]);
+        // Held at rest by a plan that stays where it is: no creep.
+        let mut still = straight_frame(0.0, 15.0);
+        still.ego_velocity = [0.0, 0.0];
+        let out = pp.process(&still, &plan_at(0.0, 0.0));
+        assert!(out.poses.iter().all(|p| p.x < 0.2 && p.speed < 0.1), "{:?}", out.poses[T - 1]);
+        assert_eq!(pp.counters().stop_intents, 2);
+        // A slow plan still moving is no stop: the limit pulls as before.
+        let out = pp.process(&f, &plan_at(2.0, 0.0));
+        assert!(out.poses[T - 1].speed > 10.0, "{:?}", out.poses[T - 1]);
+        assert_eq!(pp.counters().stop_intents, 2);
+        // Off: the stop plan is driven through.
+        let off = PostProcessConfig { stop_intent_speed: 0.0, ..Default::default() };
+        let out = PostProcessor::new(off).process(&f, &plan_stopping(8.0, 25.0));
+        assert!(out.poses[T - 1].x > 60.0, "{:?}", out.poses[T - 1]);
+    }
+
+    #[test]
+    fn with_path_choice_a_plan_into_the_next_lane_is_driven_there() {
+        let mut f = straight_frame(8.0, 15.0);
+        for (row, y) in [(0usize, 0.0f32), (1, 3.5)] {
+            for (k, p) in f.map_lanes[row].iter_mut().enumerate() {
+                p[lane::X] = -10.0 + 130.0 * k as f32 / 49.0;
+                p[lane::Y] = y;
+            }
+        }
+        f.lane_count = 2;
+        let mut plan = plan_at(8.0, 0.0);
+        for p in plan.plan.iter_mut() {
+            let u = (p[0] / 30.0).min(1.0);
+            p[1] = 3.5 * u * u * (3.0 - 2.0 * u);
+        }
+        // The default: the route, whatever the network plans sideways.
+        let mut pp = PostProcessor::default();
+        assert!(pp.process(&f, &plan).poses.iter().all(|p| p.y == 0.0));
+        assert_eq!(pp.counters().lane_paths, 0);
+        let on = PostProcessConfig {
+            path_choice: PathChoiceConfig { enabled: true, ..PathChoiceConfig::default() },
+            ..PostProcessConfig::default()
+        };
+        let mut pp = PostProcessor::new(on);
+        let out = pp.process(&f, &plan);
+        assert_eq!(out.outcome, Outcome::Optimised);
+        assert!((out.poses[T - 1].y - 3.5).abs() < 0.1, "{:?}", out.poses[T - 1]);
+        assert!(out.poses[0].y.abs() < 0.1, "{:?}", out.poses[0]);
+        assert_eq!(pp.counters().lane_paths, 1);
     }
 
     #[test]

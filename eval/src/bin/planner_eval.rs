@@ -140,7 +140,7 @@ fn print_counters(name: &str, c: &PlannerCounters) {
         .map(|(k, n)| format!("{k} {n}"))
         .collect();
     println!(
-        "{name}: {} ticks, network errors {}, observation mismatches {}; post-process optimised {} raw {} no-path {} fallback {} slack-active {}; \
+        "{name}: {} ticks, network errors {}, observation mismatches {}; post-process optimised {} raw {} no-path {} fallback {} slack-active {} lane-paths {} stop-intents {}; \
          validator passed {}/{} (republished {}, stopped {}; {})",
         c.ticks,
         c.network_errors,
@@ -150,6 +150,8 @@ fn print_counters(name: &str, c: &PlannerCounters) {
         p.no_path,
         p.fallbacks,
         p.slack_active,
+        p.lane_paths,
+        p.stop_intents,
         v.passed,
         v.checked,
         v.republished,

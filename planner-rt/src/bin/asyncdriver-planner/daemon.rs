@@ -158,6 +158,11 @@ impl Daemon {
         self.planner.network()
     }
 
+    /// The frame planner's counters (post-processing and validation).
+    pub fn planner_counters(&self) -> asyncdriver_planner::PlannerCounters {
+        self.planner.counters()
+    }
+
     pub fn policy(&self) -> &FeaturePolicy {
         &self.policy
     }

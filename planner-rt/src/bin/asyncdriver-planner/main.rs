@@ -282,6 +282,14 @@ fn run(args: Args) -> Result<()> {
             "injection_initialised": d.network().initialised_injection(),
             "max_gate": d.network().max_gate(),
         });
+        let pp = d.planner_counters().postprocess;
+        json["postprocess"] = serde_json::json!({
+            "optimised": pp.optimised,
+            "fallbacks": pp.fallbacks,
+            "slack_active": pp.slack_active,
+            "lane_paths": pp.lane_paths,
+            "stop_intents": pp.stop_intents,
+        });
         // What ran, in the paper's terms: the LLM-enhanced planner only when a feature was
         // injected through an open gate at least once.
         json["configuration"] = serde_json::json!(if s.injected > 0 { "asyncdriver" } else { "gameformer-only" });
