@@ -68,6 +68,7 @@ impl PlannerCounters {
         p.fallbacks += q.fallbacks;
         p.slack_active += q.slack_active;
         p.lane_paths += q.lane_paths;
+        p.stop_intents += q.stop_intents;
         let (v, w) = (&mut self.validator, &other.validator);
         v.checked += w.checked;
         v.passed += w.passed;

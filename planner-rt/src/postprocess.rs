@@ -84,13 +84,20 @@ pub struct PostProcessConfig {
     pub end_weight: f64,
     /// Distance between the optimised and the network's final arc length that is free (m).
     pub end_tolerance_m: f64,
-    /// A network plan whose last second moves slower than this (m/s) is a plan to stop: the
+    /// A network plan (made with an injected feature, see `stop_intent_without_feature`) whose
+    /// last second moves slower than this (m/s) is a plan to stop: the
     /// optimised end is then held to at most the network's final arc length plus
     /// `stop_intent_tolerance_m`, with an exact penalty of `stop_intent_weight` (the upper half of the
     /// reference's end condition, on only where the network stops, and firm). This is how a stop the network plans for
     /// a reason the occupancy cannot see (an operator's command in the feature) is executed;
     /// 0 turns it off.
     pub stop_intent_speed: f64,
+    /// Whether the stop intent applies to plans made without an injected feature too. Off by
+    /// default: without the feature nothing but the scene can ask for a stop, the occupancy
+    /// already stops for what the scene holds, and the GameFormer-only network plans to stay at
+    /// rest in slow traffic where the expert moves on (`cpu-small-injected` blind on `hard20`:
+    /// 91.16 with it, 92.04 without, `docs/results/2026-12-25-network-intent-post-processing.md`).
+    pub stop_intent_without_feature: bool,
     /// Linear (1/m) and quadratic (1/m²) weight of the part of the final arc length beyond the
     /// network's stop.
     pub stop_intent_weight: f64,
@@ -156,6 +163,7 @@ impl Default for PostProcessConfig {
             end_weight: 0.0,
             end_tolerance_m: 3.0,
             stop_intent_speed: 0.5,
+            stop_intent_without_feature: false,
             stop_intent_weight: 100.0,
             stop_intent_tolerance_m: 0.5,
             acceleration_weight: 0.01,
@@ -464,7 +472,8 @@ impl PostProcessor {
         // Limits only tighten from one solve to the next, so that a step that was somewhere
         // slow in an earlier solve stays bounded when the next solve moves it.
         let mut limits: Vec<f64> = network_s.iter().map(|&s| limit_at(s.max(s0))).collect();
-        let stop_at = self.stop_intent(&network_s);
+        let stop_at =
+            if plan.used_feature || cfg.stop_intent_without_feature { self.stop_intent(&network_s) } else { None };
         let mut solution = None;
         for _ in 0..cfg.iterations.max(1) {
             let bounds = SpeedBounds { limits: &limits, upper: &upper, stop_at };
@@ -881,7 +890,7 @@ mod tests {
 
     /// A plan that brakes from `v` to rest `stop` metres ahead and stays there.
     fn plan_stopping(v: f32, stop: f32) -> NetworkPlan {
-        let mut plan = plan_at(v, 0.0);
+        let mut plan = NetworkPlan { used_feature: true, ..plan_at(v, 0.0) };
         let decel = v * v / (2.0 * stop);
         for (k, p) in plan.plan.iter_mut().enumerate() {
             let t = ((k + 1) as f32 * 0.1).min(v / decel);
@@ -904,13 +913,19 @@ mod tests {
         // Held at rest by a plan that stays where it is: no creep.
         let mut still = straight_frame(0.0, 15.0);
         still.ego_velocity = [0.0, 0.0];
-        let out = pp.process(&still, &plan_at(0.0, 0.0));
+        let out = pp.process(&still, &NetworkPlan { used_feature: true, ..plan_at(0.0, 0.0) });
         assert!(out.poses.iter().all(|p| p.x < 0.2 && p.speed < 0.1), "{:?}", out.poses[T - 1]);
         assert_eq!(pp.counters().stop_intents, 2);
         // A slow plan still moving is no stop: the limit pulls as before.
-        let out = pp.process(&f, &plan_at(2.0, 0.0));
+        let out = pp.process(&f, &NetworkPlan { used_feature: true, ..plan_at(2.0, 0.0) });
         assert!(out.poses[T - 1].speed > 10.0, "{:?}", out.poses[T - 1]);
         assert_eq!(pp.counters().stop_intents, 2);
+        // Made without a feature, the same stop plan is driven through by default, and
+        // stopped for when the configuration says so.
+        let blind = NetworkPlan { used_feature: false, ..plan_stopping(8.0, 25.0) };
+        assert!(pp.process(&f, &blind).poses[T - 1].x > 60.0);
+        let always = PostProcessConfig { stop_intent_without_feature: true, ..Default::default() };
+        assert!(PostProcessor::new(always).process(&f, &blind).poses[T - 1].x < 25.6);
         // Off: the stop plan is driven through.
         let off = PostProcessConfig { stop_intent_speed: 0.0, ..Default::default() };
         let out = PostProcessor::new(off).process(&f, &plan_stopping(8.0, 25.0));

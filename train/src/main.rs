@@ -447,14 +447,14 @@ fn run_dataset(a: DatasetArgs) -> Result<()> {
         &|r| {
             pb.inc(1);
             if let Some(e) = &r.error {
-                pb.println(format!("{} seed {}: {e}", r.scenario_type, r.seed));
+                say(&pb, format!("{} seed {}: {e}", r.scenario_type, r.seed));
             }
         },
         &|r| {
             pb.inc_length(1);
             pb.inc(1);
             if let Some(e) = &r.error {
-                pb.println(format!("recorded {}: {e}", r.scenario));
+                say(&pb, format!("recorded {}: {e}", r.scenario));
             }
         },
     )?;
@@ -577,11 +577,14 @@ fn run_align(a: AlignArgs) -> Result<()> {
         if entry.step % spec.checkpoint_every == 0 || entry.step == steps {
             aligner.save(&latest)?;
             let val_loss = validate(&aligner)?;
-            pb.println(format!(
-                "step {}: loss ema {:.4}, validation loss {val_loss:.4} (checkpoint written)",
-                entry.step,
-                aligner.state().loss_ema.unwrap_or(f64::NAN)
-            ));
+            say(
+                &pb,
+                format!(
+                    "step {}: loss ema {:.4}, validation loss {val_loss:.4} (checkpoint written)",
+                    entry.step,
+                    aligner.state().loss_ema.unwrap_or(f64::NAN)
+                ),
+            );
             serde_json::to_writer(&mut log, &serde_json::json!({ "step": entry.step, "validation_loss": val_loss }))?;
             log.write_all(b"\n")?;
         }
@@ -759,16 +762,19 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         let without = trainer.evaluate(&val, false)?;
         let parts = inject_parts(&trainer, &val_plain, &val_instructed)?;
         trainer.save(&latest)?;
-        pb.println(format!(
-            "epoch {}: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} ({:.3} m) without; largest |tanh(gate)| {:.4}",
-            epoch + 1,
-            with.loss,
-            with.plan_ade,
-            without.loss,
-            without.plan_ade,
-            with.max_gate
-        ));
-        pb.println(parts.line());
+        say(
+            &pb,
+            format!(
+                "epoch {}: validation loss {:.4} (plan ADE {:.3} m) with the feature, {:.4} ({:.3} m) without; largest |tanh(gate)| {:.4}",
+                epoch + 1,
+                with.loss,
+                with.plan_ade,
+                without.loss,
+                without.plan_ade,
+                with.max_gate
+            ),
+        );
+        say(&pb, parts.line());
         serde_json::to_writer(
             &mut log,
             &serde_json::json!({"epoch": epoch + 1, "val_injected": with, "val_blind": without, "parts": parts}),
@@ -1043,7 +1049,7 @@ fn run_qa(a: QaArgs) -> Result<()> {
                 }
                 Err(e) => {
                     failed += 1;
-                    pb.println(format!("{} seed {}: {e}", p.scenario_type, p.seed));
+                    say(&pb, format!("{} seed {}: {e}", p.scenario_type, p.seed));
                 }
             }
         }
@@ -1203,5 +1209,15 @@ mod tests {
             let err = DeviceChoice::Cuda(0).open().unwrap_err();
             assert!(format!("{err:#}").contains("--features cuda"), "{err:#}");
         }
+    }
+}
+
+/// Prints a line above the progress bar, or plainly when the bar is hidden (output not a
+/// terminal): indicatif drops `println` on a hidden bar, and a training log must keep it.
+fn say(pb: &ProgressBar, line: impl AsRef<str>) {
+    if pb.is_hidden() {
+        println!("{}", line.as_ref());
+    } else {
+        pb.println(line);
     }
 }
