@@ -1193,6 +1193,16 @@ fn run_bench(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// Prints a line above the progress bar, or plainly when the bar is hidden (output not a
+/// terminal): indicatif drops `println` on a hidden bar, and a training log must keep it.
+fn say(pb: &ProgressBar, line: impl AsRef<str>) {
+    if pb.is_hidden() {
+        println!("{}", line.as_ref());
+    } else {
+        pb.println(line);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1209,15 +1219,5 @@ mod tests {
             let err = DeviceChoice::Cuda(0).open().unwrap_err();
             assert!(format!("{err:#}").contains("--features cuda"), "{err:#}");
         }
-    }
-}
-
-/// Prints a line above the progress bar, or plainly when the bar is hidden (output not a
-/// terminal): indicatif drops `println` on a hidden bar, and a training log must keep it.
-fn say(pb: &ProgressBar, line: impl AsRef<str>) {
-    if pb.is_hidden() {
-        println!("{}", line.as_ref());
-    } else {
-        pb.println(line);
     }
 }
