@@ -179,6 +179,8 @@ fn successors(lanes: &[LanePolyline], cfg: &PathChoiceConfig) -> Vec<Vec<usize>>
 /// the start lane's arc length at the ego's projection.
 fn chains(lanes: &[LanePolyline], cfg: &PathChoiceConfig) -> Vec<(f64, Vec<usize>)> {
     let next = successors(lanes, cfg);
+    let lengths: Vec<f64> =
+        lanes.iter().map(|l| ReferencePath::from_points(&l.points, 0.0).map_or(0.0, |q| q.length())).collect();
     let mut out: Vec<(f64, Vec<usize>)> = Vec::new();
     for (i, l) in lanes.iter().enumerate() {
         let Some(path) = ReferencePath::from_points(&l.points, 0.0) else { continue };
@@ -206,10 +208,9 @@ fn chains(lanes: &[LanePolyline], cfg: &PathChoiceConfig) -> Vec<(f64, Vec<usize
                 continue;
             }
             for j in more.into_iter().rev() {
-                let add = ReferencePath::from_points(&lanes[j].points, 0.0).map_or(0.0, |q| q.length());
                 let mut c = chain.clone();
                 c.push(j);
-                stack.push((c, length + add));
+                stack.push((c, length + lengths[j]));
             }
         }
     }
@@ -370,6 +371,20 @@ mod tests {
         f
     }
 
+    /// The point `d` metres along the junction frame's left turn: 30 m straight, the connector's
+    /// arc, then up the leaving lane.
+    fn left_turn_at(d: f64) -> [f64; 2] {
+        let arc = 15.0 * std::f64::consts::FRAC_PI_2;
+        if d <= 30.0 {
+            [d, 0.0]
+        } else if d <= 30.0 + arc {
+            let a = (d - 30.0) / 15.0;
+            [30.0 + 15.0 * a.sin(), 15.0 * (1.0 - a.cos())]
+        } else {
+            [45.0, 15.0 + d - 30.0 - arc]
+        }
+    }
+
     fn on() -> PathChoiceConfig {
         PathChoiceConfig { enabled: true, ..PathChoiceConfig::default() }
     }
@@ -414,18 +429,7 @@ mod tests {
         let f = junction_frame();
         let route = ReferencePath::from_frame(&f);
         // 30 m straight, then the arc at 8 m/s.
-        let plan = plan_along(|t| {
-            let d = 8.0 * t;
-            let arc = 15.0 * std::f64::consts::FRAC_PI_2;
-            if d <= 30.0 {
-                [d, 0.0]
-            } else if d <= 30.0 + arc {
-                let a = (d - 30.0) / 15.0;
-                [30.0 + 15.0 * a.sin(), 15.0 * (1.0 - a.cos())]
-            } else {
-                [45.0, 15.0 + d - 30.0 - arc]
-            }
-        });
+        let plan = plan_along(|t| left_turn_at(8.0 * t));
         let c = choose_path(&f, route, &plan, &on()).unwrap();
         assert_eq!(c.source, PathSource::Lanes);
         let end = c.path.pose_at(c.path.length());
@@ -436,19 +440,8 @@ mod tests {
     fn a_plan_that_cuts_wide_of_the_routes_turn_keeps_the_route() {
         let mut f = junction_frame();
         // The route takes the left turn: 30 m straight, the arc, then up the leaving lane.
-        let arc = 15.0 * std::f64::consts::FRAC_PI_2;
-        let along = |d: f64| -> [f64; 2] {
-            if d <= 30.0 {
-                [d, 0.0]
-            } else if d <= 30.0 + arc {
-                let a = (d - 30.0) / 15.0;
-                [30.0 + 15.0 * a.sin(), 15.0 * (1.0 - a.cos())]
-            } else {
-                [45.0, 15.0 + d - 30.0 - arc]
-            }
-        };
         for k in 0..90 {
-            let [x, y] = along(k as f64);
+            let [x, y] = left_turn_at(k as f64);
             f.reference_path[k] = RoutePoint { x: x as f32, y: y as f32, ..f.reference_path[k] };
         }
         // A lazy turn of twice the radius, starting late: between the route and straight on.
