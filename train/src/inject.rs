@@ -24,7 +24,7 @@ use crate::batch::Batch;
 use crate::dataset::{PlannedScenario, Sample, StaleView, scenario_samples_with_stale};
 use crate::init::{SeededVarMap, set_vars_from};
 use crate::optim::{AdamW, AdamWParams, clip_factor};
-use asyncdriver_model::gameformer::loss::plan_displacement_errors;
+use asyncdriver_model::gameformer::loss::{plan_displacement_errors, plan_speed_loss};
 use asyncdriver_model::gameformer::{GameFormer, GameFormerConfig, gameformer_loss, is_injection_variable};
 use asyncdriver_model::multimodal::FeaturePipeline;
 use asyncdriver_model::multimodal::adapters::FeatureAdapter;
@@ -32,7 +32,7 @@ use asyncdriver_protocol::SceneFrame;
 use asyncdriver_sim::command::{CommandKind, ScenarioCommand};
 use asyncdriver_sim::observation::ObservationConfig;
 use asyncdriver_sim::scenarios::{DT, mix64};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{D, DType, Device, IndexOp, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -102,6 +102,11 @@ pub struct InjectSpec {
     /// The window after a command's onset that [`Self::onset_repeat`] weights (s).
     #[serde(default = "default_onset_window")]
     pub onset_window_s: f64,
+    /// Weight of [`plan_speed_loss`] added to the imitation loss (0: the paper's losses only).
+    /// A plan that the post-processor should read as a stop must end at rest, not creep; the
+    /// position loss barely tells the two apart.
+    #[serde(default)]
+    pub speed_loss_weight: f64,
 }
 
 fn unit_scale() -> f64 {
@@ -132,6 +137,7 @@ impl Default for InjectSpec {
             blind: false,
             onset_repeat: 1,
             onset_window_s: default_onset_window(),
+            speed_loss_weight: 0.0,
         }
     }
 }
@@ -427,6 +433,39 @@ pub struct InjectStats {
     pub max_gate: f64,
 }
 
+/// Open-loop agreement on stopping over the samples after a `stop` (see
+/// [`InjectTrainer::stop_agreement`]).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StopAgreement {
+    /// Samples whose expert future ends at rest.
+    pub expert_at_rest: usize,
+    /// Of those, plans that end at rest too.
+    pub plan_at_rest_with_expert: usize,
+    /// Samples whose expert is still moving in its last second (decelerating towards the stop).
+    pub expert_moving: usize,
+    /// Of those, plans that end at rest anyway.
+    pub plan_at_rest_without_expert: usize,
+    /// Mean distance of the plan's last second (m).
+    pub plan_last_second_m: f64,
+    /// Mean distance of the expert's last second (m).
+    pub expert_last_second_m: f64,
+}
+
+impl StopAgreement {
+    /// One line for the training log.
+    pub fn line(&self) -> String {
+        format!(
+            "plans at rest where the expert rests {}/{}, where it still moves {}/{}; last second {:.2} m (expert {:.2} m)",
+            self.plan_at_rest_with_expert,
+            self.expert_at_rest,
+            self.plan_at_rest_without_expert,
+            self.expert_moving,
+            self.plan_last_second_m,
+            self.expert_last_second_m
+        )
+    }
+}
+
 /// The network, Feature Adapter and optimiser of a stage-B run.
 pub struct InjectTrainer {
     /// GameFormer's variables (names as in the planner's checkpoint).
@@ -578,11 +617,18 @@ impl InjectTrainer {
         let feature = if self.state.spec.blind { None } else { Some(self.features(samples)?) };
         let out = self.model.forward_t(&batch.inputs, feature.as_ref(), true)?;
         let loss = gameformer_loss(&out, &batch.targets)?;
-        let total = f64::from(loss.total.to_dtype(DType::F32)?.to_scalar::<f32>()?);
+        let objective = match self.state.spec.speed_loss_weight {
+            // Generated scenes only: every step of the expert's future is valid.
+            w if w > 0.0 && batch.targets.ego_future_valid.is_none() => {
+                (&loss.total + (plan_speed_loss(&out.plan, &batch.targets.ego_future, DT)? * w)?)?
+            }
+            _ => loss.total.clone(),
+        };
+        let total = f64::from(objective.to_dtype(DType::F32)?.to_scalar::<f32>()?);
         if !total.is_finite() {
             return Err(InjectError::NonFinite(self.state.step));
         }
-        let grads = loss.total.backward()?;
+        let grads = objective.backward()?;
         let grad_norm = self.opt.grad_norm(&grads)?;
         self.opt.step(&grads, self.state.spec.lr, clip_factor(grad_norm, self.state.spec.grad_clip))?;
         self.state.step += 1;
@@ -625,6 +671,56 @@ impl InjectTrainer {
         }
         m.max_gate = self.max_gate()?;
         Ok(m)
+    }
+
+    /// How often the plan ends at rest where the expert's future does, and where it does not,
+    /// over the samples whose latest command is `stop` (injected or blind). A plan "ends at rest"
+    /// when its last second covers less than `speed` m — what the planner's post-processor
+    /// reads as a plan to stop.
+    /// `within_s` keeps the samples at most that long after the onset (`None`: all of them).
+    pub fn stop_agreement(
+        &self,
+        samples: &[InjectSample],
+        inject: bool,
+        speed: f64,
+        within_s: Option<f64>,
+    ) -> Result<StopAgreement> {
+        let stops: Vec<&InjectSample> = samples
+            .iter()
+            .filter(|s| s.command == Some(CommandKind::Stop))
+            .filter(|s| s.since_onset.is_some_and(|t| within_s.is_none_or(|w| t <= w)))
+            .collect();
+        let mut a = StopAgreement::default();
+        for chunk in stops.chunks(32) {
+            let batch = self.batch(chunk)?;
+            let feature = if inject { Some(self.features(chunk)?) } else { None };
+            let out = self.model.forward_t(&batch.inputs, feature.as_ref(), false)?;
+            let last_second = |t: &Tensor| -> Result<Vec<f32>> {
+                let t = t.narrow(D::Minus1, 0, 2)?.to_dtype(DType::F32)?;
+                let n = t.dim(1)?;
+                let k = ((1.0 / DT).round() as usize).min(n - 1);
+                let d = (t.i((.., n - 1))? - t.i((.., n - 1 - k))?)?;
+                Ok(d.sqr()?.sum(D::Minus1)?.sqrt()?.to_vec1::<f32>()?)
+            };
+            let plan = last_second(&out.plan)?;
+            let expert = last_second(&batch.targets.ego_future)?;
+            for (p, e) in plan.iter().zip(&expert) {
+                let (p_rest, e_rest) = (f64::from(*p) < speed, f64::from(*e) < speed);
+                if e_rest {
+                    a.expert_at_rest += 1;
+                    a.plan_at_rest_with_expert += usize::from(p_rest);
+                } else {
+                    a.expert_moving += 1;
+                    a.plan_at_rest_without_expert += usize::from(p_rest);
+                }
+                a.plan_last_second_m += f64::from(*p);
+                a.expert_last_second_m += f64::from(*e);
+            }
+        }
+        let n = (a.expert_at_rest + a.expert_moving).max(1) as f64;
+        a.plan_last_second_m /= n;
+        a.expert_last_second_m /= n;
+        Ok(a)
     }
 
     /// Writes `dir/` (replacing it): the planner's checkpoint files, the Feature Adapter, the

@@ -113,6 +113,10 @@ struct InjectArgs {
     /// The window after a command's onset that --onset-repeat weights (s, default 3).
     #[arg(long)]
     onset_window: Option<f64>,
+    /// Weight of a smooth-L1 loss on the plan's per-step velocity, added to the imitation loss
+    /// (default 0: the paper's losses only).
+    #[arg(long)]
+    speed_loss_weight: Option<f64>,
     /// Continue from `OUT/latest` (its stored settings win, except `--epochs`).
     #[arg(long)]
     resume: bool,
@@ -614,7 +618,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
         }
-        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale, onset_repeat);
+        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale, onset_repeat, speed_loss_weight);
         if let Some(w) = a.onset_window {
             spec.onset_window_s = w;
         }
@@ -736,6 +740,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         before.0.loss, before.0.plan_ade, before.1.loss, before.0.max_gate
     );
     println!("{}", inject_parts(&trainer, &val_plain, &val_instructed)?.line());
+    print_stop_agreement(&trainer, &val_instructed, |l| println!("{l}"))?;
     let steps_per_epoch = pool.len().div_ceil(spec.batch);
     let total = (steps_per_epoch * spec.epochs) as u64;
     let pb = ProgressBar::new(total);
@@ -775,6 +780,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
             ),
         );
         say(&pb, parts.line());
+        print_stop_agreement(&trainer, &val_instructed, |l| say(&pb, l))?;
         serde_json::to_writer(
             &mut log,
             &serde_json::json!({"epoch": epoch + 1, "val_injected": with, "val_blind": without, "parts": parts}),
@@ -864,6 +870,27 @@ fn inject_parts(
         instructed_samples: instructed.len(),
         onset_samples: onset.len(),
     })
+}
+
+/// The open-loop stop agreement of the validation samples after a `stop`, injected and blind, at
+/// the planner's default stop-intent speed.
+fn print_stop_agreement(
+    trainer: &asyncdriver_train::inject::InjectTrainer,
+    instructed: &[asyncdriver_train::inject::InjectSample],
+    mut out: impl FnMut(String),
+) -> Result<()> {
+    // The planner's default `stop_intent_speed` (m/s).
+    let speed = 0.5;
+    // The first seconds are where only the feature can tell: later the ego's own history
+    // already decelerates.
+    let window = trainer.state.spec.onset_window_s;
+    for (within, when) in [(Some(window), format!("within {window:.0} s of a stop")), (None, "after a stop".into())] {
+        for (inject, name) in [(true, "injected"), (false, "blind")] {
+            let a = trainer.stop_agreement(instructed, inject, speed, within)?;
+            out(format!("  {when}, {name}: {}", a.line()));
+        }
+    }
+    Ok(())
 }
 
 /// Loads the LLM side as the daemon does (which also checks that it loads) and writes its

@@ -51,6 +51,21 @@ pub fn planning_loss(plan: &Tensor, ego_future: &Tensor) -> Result<Tensor> {
     smooth_l1(plan, &gt)? + smooth_l1(&plan.i((.., t - 1))?, &gt.i((.., t - 1))?)?
 }
 
+/// Smooth-L1 of the plan's per-step velocity against the expert's (m/s), mean over steps and
+/// axes: `(p[t] − p[t−1]) / dt` with `p[−1]` the origin (the ego now). Positions alone weigh a
+/// plan that creeps at 1 m/s where the expert rests by centimetres per step; this term weighs
+/// it by its speed. plan `(B, T, 2)`, ego future `(B, T, ≥2)`; every step valid.
+pub fn plan_speed_loss(plan: &Tensor, ego_future: &Tensor, dt: f64) -> Result<Tensor> {
+    let gt = ego_future.narrow(D::Minus1, 0, 2)?;
+    let velocity = |p: &Tensor| -> Result<Tensor> {
+        let (b, t, _) = p.dims3()?;
+        let start = Tensor::zeros((b, 1, 2), p.dtype(), p.device())?;
+        let before = Tensor::cat(&[&start, &p.narrow(1, 0, t - 1)?], 1)?;
+        (p - before)? / dt
+    };
+    smooth_l1(&velocity(plan)?, &velocity(&gt)?)
+}
+
 /// Smooth L1 per element (β = 1), no reduction.
 fn smooth_l1_elements(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     let d = (pred - target)?.abs()?;

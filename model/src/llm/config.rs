@@ -21,6 +21,19 @@ pub enum RopeVariant {
     RotateHalf,
 }
 
+/// Upper bounds of what a header may declare, well above every published llama-family model
+/// (Llama 3.1 405B: context 131 072, 126 blocks, width 16 384, feed-forward 53 248, 128 heads,
+/// vocabulary 128 256).
+pub const MAX_CONTEXT: usize = 1 << 20;
+/// See [`MAX_CONTEXT`].
+pub const MAX_LAYERS: usize = 1024;
+/// See [`MAX_CONTEXT`] (hidden and feed-forward width).
+pub const MAX_WIDTH: usize = 1 << 18;
+/// See [`MAX_CONTEXT`].
+pub const MAX_HEADS: usize = 1024;
+/// See [`MAX_CONTEXT`].
+pub const MAX_VOCAB: usize = 1 << 22;
+
 /// Shape and numerics of a llama-architecture model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LlamaConfig {
@@ -69,6 +82,28 @@ impl LlamaConfig {
         }
         if self.max_position == 0 {
             return Err(bad("context length must be positive".into()));
+        }
+        // Sizes come from the file; memory is allocated from them (the rope cache covers the
+        // whole context, the block list every layer) before any tensor is read. A corrupt header
+        // must fail here, not abort the process on an impossible allocation.
+        let limits = [
+            ("context length", self.max_position, MAX_CONTEXT),
+            ("block count", self.num_layers, MAX_LAYERS),
+            ("hidden size", self.hidden_size, MAX_WIDTH),
+            ("feed-forward size", self.intermediate_size, MAX_WIDTH),
+            ("head count", self.num_heads, MAX_HEADS),
+            ("vocabulary", self.vocab_size, MAX_VOCAB),
+        ];
+        for (what, value, max) in limits {
+            if value > max {
+                return Err(bad(format!("{what} {value} is beyond any llama-family model (at most {max})")));
+            }
+        }
+        if !self.rope_theta.is_finite() || self.rope_theta <= 0.0 {
+            return Err(bad(format!("rope base {} must be finite and positive", self.rope_theta)));
+        }
+        if !self.rms_norm_eps.is_finite() || self.rms_norm_eps < 0.0 {
+            return Err(bad(format!("RMSNorm ε {} must be finite and non-negative", self.rms_norm_eps)));
         }
         Ok(())
     }
@@ -275,5 +310,36 @@ mod tests {
         assert!(matches!(LlamaConfig::from_hf_json_str(&mistral), Err(LlmError::WrongArchitecture { .. })));
         let bad_heads = json.replace("\"num_key_value_heads\":2", "\"num_key_value_heads\":3");
         assert!(matches!(LlamaConfig::from_hf_json_str(&bad_heads), Err(LlmError::Config { .. })));
+    }
+
+    #[test]
+    fn sizes_no_model_has_are_refused_before_anything_is_allocated() {
+        let ok = LlamaConfig::from_gguf_metadata(&smollm_like_metadata(), 49_152).unwrap();
+        let cases: [(&str, Value); 4] = [
+            ("llama.context_length", Value::U32(u32::MAX)),
+            ("llama.block_count", Value::U32(1 << 24)),
+            ("llama.rope.freq_base", Value::F32(f32::NAN)),
+            ("llama.attention.layer_norm_rms_epsilon", Value::F32(f32::INFINITY)),
+        ];
+        for (key, value) in cases {
+            let mut m = smollm_like_metadata();
+            m.insert(key.into(), value);
+            let err = LlamaConfig::from_gguf_metadata(&m, 49_152).unwrap_err();
+            assert!(matches!(err, LlmError::Metadata { .. }), "{key}: {err}");
+        }
+        assert!(LlamaConfig::from_gguf_metadata(&smollm_like_metadata(), MAX_VOCAB + 1).is_err());
+        // The largest published llama-family shapes stay well inside the bounds.
+        let big = LlamaConfig {
+            max_position: 131_072,
+            num_layers: 126,
+            hidden_size: 16_384,
+            intermediate_size: 53_248,
+            num_heads: 128,
+            num_kv_heads: 8,
+            head_dim: 128,
+            vocab_size: 128_256,
+            ..ok
+        };
+        big.validate().unwrap();
     }
 }

@@ -212,7 +212,7 @@ impl WeightSource for GgufWeights {
         let already_dense = matches!(qt.dtype(), GgmlDType::F32 | GgmlDType::F16 | GgmlDType::BF16);
         Ok(match mode {
             // Dense storage has nothing to gain from the quantized kernel path.
-            WeightMode::Quantized if !already_dense => QMatMul::QTensor(Arc::new(qt)),
+            WeightMode::Quantized if !already_dense && !odd_block_rows(&qt) => QMatMul::QTensor(Arc::new(qt)),
             // Bf16: the projection packs the f32 matrix itself (`Linear::tiles`).
             WeightMode::Quantized | WeightMode::F32 | WeightMode::Bf16 => QMatMul::Tensor(qt.dequantize(&self.device)?),
             WeightMode::F16 => QMatMul::TensorF16(qt.dequantize_f16(&self.device)?),
@@ -222,6 +222,15 @@ impl WeightSource for GgufWeights {
     fn dense_f32(&mut self, name: TensorName) -> Result<Tensor> {
         Ok(self.qtensor(name)?.dequantize(&self.device)?)
     }
+}
+
+/// Whether candle's quantized dot product would refuse `qt`'s rows: its Q4_1, Q5_0 and Q5_1
+/// kernels take blocks in pairs, as ggml's do, and assert (in debug builds) that a row holds an
+/// even number of them. Such a matrix runs dequantized instead; the result is the same.
+fn odd_block_rows(qt: &QTensor) -> bool {
+    let pairs_only = matches!(qt.dtype(), GgmlDType::Q4_1 | GgmlDType::Q5_0 | GgmlDType::Q5_1);
+    let row = qt.shape().dims().last().copied().unwrap_or(0);
+    pairs_only && !(row / qt.dtype().block_size()).is_multiple_of(2)
 }
 
 /// Tensors of one or more HF safetensors files, all loaded into memory.

@@ -1,0 +1,4 @@
+//! The operator tool's library half: its command line, so that the parser can be exercised
+//! (tests, fuzzing) without a running system.
+
+pub mod cli;
