@@ -113,6 +113,16 @@ fn run(args: Args) -> Result<bool> {
         if report.panics > 0 || report.hangs > 0 || report.seeds_refused > 0 {
             clean = false;
         }
+        println!(
+            "{}: {} inputs in {:.0} s, {} accepted, {} rejected, {} panics, {} hangs",
+            target.name,
+            report.inputs,
+            report.elapsed.as_secs_f64(),
+            report.accepted,
+            report.rejected,
+            report.panics,
+            report.hangs
+        );
         if let Some(p) = &report.first_panic {
             println!("{}: {p}", target.name);
         }

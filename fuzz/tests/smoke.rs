@@ -23,7 +23,7 @@ fn no_target_panics_or_hangs_on_a_short_pass() {
         let seeds = match (target.seeds)(&source) {
             Ok(s) => s,
             // Only the importers' seeds come from outside the code.
-            Err(reason) if ["commonroad", "gpudrive", "scenarionet", "waymo"].contains(&target.name) => {
+            Err(reason) if ["commonroad", "gpudrive", "scenarionet", "waymo", "av2"].contains(&target.name) => {
                 eprintln!("skipping {}: {reason}", target.name);
                 continue;
             }

@@ -72,6 +72,41 @@ fn waymo_run(scratch: &Scratch, data: &[u8]) -> Verdict {
     }
 }
 
+/// Argoverse 2 forecasting scenes: a map archive and a track parquet side by side.
+pub const AV2: Target = Target {
+    name: "av2",
+    about: "an Argoverse 2 forecasting scene: its map JSON (first byte even) or its track parquet (odd) mutated, the other file intact",
+    seeds: av2_seeds,
+    run: av2_run,
+};
+
+/// The AV2 scene's two files, as the seeds read them: (map JSON, track parquet).
+static AV2_FILES: std::sync::OnceLock<(Vec<u8>, Vec<u8>)> = std::sync::OnceLock::new();
+const AV2_SCENE: &str = "0a1e6f0a-1817-4a98-b02e-db8c9327d151";
+
+fn av2_seeds(from: &SeedSource) -> Result<Vec<Vec<u8>>, String> {
+    let dir = from.data_root.join("av2").join(AV2_SCENE);
+    let read = |name: String| std::fs::read(dir.join(&name)).map_err(|e| format!("{}: {e}", dir.join(name).display()));
+    let map = read(format!("log_map_archive_{AV2_SCENE}.json"))?;
+    let tracks = read(format!("scenario_{AV2_SCENE}.parquet"))?;
+    let files = AV2_FILES.get_or_init(|| (map, tracks));
+    Ok(vec![[&[0u8][..], &files.0].concat(), [&[1u8][..], &files.1].concat()])
+}
+
+fn av2_run(scratch: &Scratch, data: &[u8]) -> Verdict {
+    let (Some((tag, body)), Some((map, tracks))) = (data.split_first(), AV2_FILES.get()) else {
+        return Verdict::Rejected("no input or no seeds".into());
+    };
+    let (map, tracks) = if tag % 2 == 0 { (body, &tracks[..]) } else { (&map[..], body) };
+    let written = scratch
+        .write(&format!("log_map_archive_{AV2_SCENE}.json"), map)
+        .and_then(|_| scratch.write(&format!("scenario_{AV2_SCENE}.parquet"), tracks));
+    match written {
+        Ok(_) => Verdict::of(import::import(Source::Argoverse2, scratch.dir())),
+        Err(e) => Verdict::Rejected(format!("scratch: {e}")),
+    }
+}
+
 fn smallest(dir: &Path, suffix: &str, n: usize) -> Vec<PathBuf> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return Vec::new();

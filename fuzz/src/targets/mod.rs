@@ -29,6 +29,7 @@ pub fn all() -> Vec<Target> {
         importers::GPUDRIVE,
         importers::SCENARIONET,
         importers::WAYMO,
+        importers::AV2,
     ]
 }
 
