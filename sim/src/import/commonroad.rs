@@ -28,9 +28,9 @@ use super::{
     ego_states, file_safe, finish_scenario, midline, midline_samples, read_file, rear_axle_from_center, timing_notes,
 };
 use crate::geometry::Pose;
-use crate::map::{Crosswalk, LaneId, StopLine};
+use crate::map::{Crosswalk, LaneId, Map, StopLine};
 use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, TrafficLightTrack};
-use crate::state::{AgentKind, AgentState, SignalState, VehicleParameters};
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, VehicleParameters};
 use roxmltree::{Document, Node};
 use std::collections::HashMap;
 use std::path::Path;
@@ -218,8 +218,61 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         return Err(ctx.err("commonRoad", format!("time step {dt} s is not the supported {LOG_DT} s")));
     }
     let mut notes: Vec<String> = Vec::new();
+    let (speed_signs, lights) = read_signs_and_lights(&ctx, root)?;
+    let LaneletMap { map, lane_of_raw, light_of_raw } = read_lanelets(&ctx, root, &speed_signs, &lights, &mut notes)?;
+    let Traffic { ego, ego_vehicle, agents, first, n } = read_traffic(&ctx, root, &mut notes)?;
+    let traffic_lights = light_tracks(&light_of_raw, &lane_of_raw, &lights, first, n);
+    if traffic_lights.is_empty() {
+        notes.push("no traffic lights: traffic-light metrics see no signals".into());
+    }
 
-    // --- Traffic signs and lights ---------------------------------------------------------
+    let (t0, iterations) = choose_timing(path, n, HISTORY_STEPS)?;
+    let mut all_notes = timing_notes(n, t0, iterations);
+    all_notes.extend(notes);
+    let name = root
+        .attribute("benchmarkID")
+        .map(str::to_owned)
+        .unwrap_or_else(|| path.file_stem().and_then(|s| s.to_str()).unwrap_or("scenario").to_owned());
+    let sc = Scenario {
+        format_version: FORMAT_VERSION,
+        name: file_safe(&format!("commonroad_{name}")),
+        source: ScenarioSource::CommonRoad { file: path.display().to_string() },
+        scenario_type: None,
+        dt: LOG_DT,
+        t0_index: t0,
+        num_iterations: iterations,
+        map,
+        ego,
+        agents,
+        traffic_lights,
+        route_roadblocks: vec![],
+        notes: all_notes,
+        commands: vec![],
+        ego_vehicle,
+    };
+    finish_scenario(path, sc)
+}
+
+/// The map as lanes, with which raw lanelet became which lane and the light each signalised
+/// connector (raw index) carries.
+struct LaneletMap {
+    map: Map,
+    lane_of_raw: Vec<Option<LaneId>>,
+    light_of_raw: HashMap<usize, i64>,
+}
+
+/// The expert ego (removed from the obstacles) and the agents, over the ego's `n` steps from
+/// log step `first`.
+struct Traffic {
+    ego: Vec<EgoState>,
+    ego_vehicle: Option<VehicleParameters>,
+    agents: Vec<AgentTrack>,
+    first: usize,
+    n: usize,
+}
+
+/// Speed-limit signs (id → m/s) and active traffic lights (id → cycle).
+fn read_signs_and_lights(ctx: &Ctx, root: Node) -> Result<(HashMap<i64, f64>, HashMap<i64, Light>), ImportError> {
     let mut speed_signs: HashMap<i64, f64> = HashMap::new();
     for s in children(root, "trafficSign") {
         let id = ctx.id(s, "id", "trafficSign")?;
@@ -259,7 +312,19 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         lights.insert(id, Light { cycle: elems, offset });
     }
 
-    // --- Lanelets -------------------------------------------------------------------------
+    Ok((speed_signs, lights))
+}
+
+/// Lanelets into lanes and connectors (intersection successors), with speed limits (own,
+/// signed, inherited along predecessors, defaulted), lights on the connectors they guard,
+/// crosswalks and stop lines; what was inferred goes into `notes`.
+fn read_lanelets(
+    ctx: &Ctx,
+    root: Node,
+    speed_signs: &HashMap<i64, f64>,
+    lights: &HashMap<i64, Light>,
+    notes: &mut Vec<String>,
+) -> Result<LaneletMap, ImportError> {
     let mut connector_ids: std::collections::HashSet<i64> = std::collections::HashSet::new();
     for inter in children(root, "intersection") {
         for inc in children(inter, "incoming") {
@@ -428,7 +493,13 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
     }
     notes.push("no drivable-area polygons in CommonRoad: drivable area = lanes and connectors".into());
 
-    // --- Obstacles and the ego --------------------------------------------------------------
+    Ok(LaneletMap { map, lane_of_raw, light_of_raw })
+}
+
+/// The obstacles; the longest vehicle track (nearest the planning problem's start on a tie)
+/// becomes the expert ego.
+fn read_traffic(ctx: &Ctx, root: Node, notes: &mut Vec<String>) -> Result<Traffic, ImportError> {
+    let path = ctx.path;
     let mut obstacles: Vec<Obstacle> = Vec::new();
     for n in root.children().filter(|c| c.is_element()) {
         match n.tag_name().name() {
@@ -529,7 +600,17 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         })
         .collect();
 
-    // --- Light tracks -------------------------------------------------------------------------
+    Ok(Traffic { ego, ego_vehicle, agents, first, n })
+}
+
+/// Each signalised lane's light state at every one of the `n` steps from log step `first`.
+fn light_tracks(
+    light_of_raw: &HashMap<usize, i64>,
+    lane_of_raw: &[Option<LaneId>],
+    lights: &HashMap<i64, Light>,
+    first: usize,
+    n: usize,
+) -> Vec<TrafficLightTrack> {
     let mut traffic_lights: Vec<TrafficLightTrack> = light_of_raw
         .iter()
         .filter_map(|(&r, l)| {
@@ -540,35 +621,8 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         })
         .collect();
     traffic_lights.sort_by_key(|t| t.lane);
-    if traffic_lights.is_empty() {
-        notes.push("no traffic lights: traffic-light metrics see no signals".into());
-    }
 
-    let (t0, iterations) = choose_timing(path, n, HISTORY_STEPS)?;
-    let mut all_notes = timing_notes(n, t0, iterations);
-    all_notes.extend(notes);
-    let name = root
-        .attribute("benchmarkID")
-        .map(str::to_owned)
-        .unwrap_or_else(|| path.file_stem().and_then(|s| s.to_str()).unwrap_or("scenario").to_owned());
-    let sc = Scenario {
-        format_version: FORMAT_VERSION,
-        name: file_safe(&format!("commonroad_{name}")),
-        source: ScenarioSource::CommonRoad { file: path.display().to_string() },
-        scenario_type: None,
-        dt: LOG_DT,
-        t0_index: t0,
-        num_iterations: iterations,
-        map,
-        ego,
-        agents,
-        traffic_lights,
-        route_roadblocks: vec![],
-        notes: all_notes,
-        commands: vec![],
-        ego_vehicle,
-    };
-    finish_scenario(path, sc)
+    traffic_lights
 }
 
 #[cfg(test)]
