@@ -29,9 +29,9 @@ use super::{
     timing_notes,
 };
 use crate::geometry::{Polyline, Pose, distance};
-use crate::map::{Crosswalk, LaneId, StopLine};
+use crate::map::{Crosswalk, LaneId, Map, StopLine};
 use crate::scenario::{AgentTrack, FORMAT_VERSION, Scenario, ScenarioSource, TrafficLightTrack};
-use crate::state::{AgentKind, AgentState, SignalState, VehicleParameters};
+use crate::state::{AgentKind, AgentState, EgoState, SignalState, VehicleParameters};
 use prost::Message;
 use std::collections::HashMap;
 use std::path::Path;
@@ -392,7 +392,43 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
     let current = msg.current_time_index.unwrap_or(10).max(0) as usize;
     let (t0, iterations) = choose_timing(path, n, current)?;
 
-    // --- Tracks ---------------------------------------------------------------------------
+    let (agents, sdc_states, sdc_box) = read_tracks(msg, sdc, n, &invalid)?;
+    let (ego, ego_vehicle) = sdc_ego(&sdc_states, sdc_box, &mut notes, &invalid)?;
+    let (map, lane_by_feature) = read_map(msg, &mut notes, &invalid)?;
+    let traffic_lights = light_tracks(msg, n, &lane_by_feature, &mut notes);
+
+    let mut all_notes = timing_notes(n, t0, iterations);
+    all_notes.extend(notes);
+    let id = msg.scenario_id.clone().unwrap_or_else(|| format!("record{record}"));
+    let sc = Scenario {
+        format_version: FORMAT_VERSION,
+        name: file_safe(&format!("waymo_{id}")),
+        source: ScenarioSource::Waymo { file: path.display().to_string() },
+        scenario_type: None,
+        dt: LOG_DT,
+        t0_index: t0,
+        num_iterations: iterations,
+        map,
+        ego,
+        agents,
+        traffic_lights,
+        route_roadblocks: vec![],
+        notes: all_notes,
+        commands: vec![],
+        ego_vehicle,
+    };
+    finish_scenario(path, sc)
+}
+
+/// The agents (every track but the SDC's with a valid state), the SDC's states and its median
+/// recorded box, over the SDC's `n` steps.
+#[allow(clippy::type_complexity)]
+fn read_tracks(
+    msg: &WaymoScenario,
+    sdc: usize,
+    n: usize,
+    invalid: &dyn Fn(String) -> ImportError,
+) -> Result<(Vec<AgentTrack>, Vec<Option<AgentState>>, Option<(f64, f64)>), ImportError> {
     let state_of = |s: &ObjectState, track: usize, step: usize| -> Result<Option<AgentState>, ImportError> {
         if !s.valid.unwrap_or(false) {
             return Ok(None);
@@ -451,8 +487,19 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
             states,
         });
     }
+    Ok((agents, sdc_states, sdc_box))
+}
+
+/// The expert ego from the SDC's states (gaps filled with the nearest valid state) and its box
+/// (the Pacifica unless the recorded box is another plausible car's).
+fn sdc_ego(
+    sdc_states: &[Option<AgentState>],
+    sdc_box: Option<(f64, f64)>,
+    notes: &mut Vec<String>,
+    invalid: &dyn Fn(String) -> ImportError,
+) -> Result<(Vec<EgoState>, Option<VehicleParameters>), ImportError> {
     let missing_ego = sdc_states.iter().filter(|s| s.is_none()).count();
-    let sdc_filled = fill_nearest(&sdc_states).ok_or_else(|| invalid("the SDC track has no valid state".into()))?;
+    let sdc_filled = fill_nearest(sdc_states).ok_or_else(|| invalid("the SDC track has no valid state".into()))?;
     if missing_ego > 0 {
         notes.push(format!("{missing_ego} invalid SDC states were filled with the nearest valid one"));
     }
@@ -495,7 +542,16 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
         rear_axle_from_center(&centers, Some(&vel), LOG_DT, &ego_vehicle.unwrap_or(VehicleParameters::PACIFICA));
     let ego = ego_states(&rear, rear_vel.as_deref(), LOG_DT);
 
-    // --- Map ------------------------------------------------------------------------------
+    Ok((ego, ego_vehicle))
+}
+
+/// The lane graph (lanes, connectors, boundaries from road lines and edges, speed limits),
+/// crosswalks and stop lines, and which lane each lane feature became.
+fn read_map(
+    msg: &WaymoScenario,
+    notes: &mut Vec<String>,
+    invalid: &dyn Fn(String) -> ImportError,
+) -> Result<(Map, HashMap<i64, LaneId>), ImportError> {
     let mut boundary_lines: HashMap<i64, Polyline> = HashMap::new();
     for f in &msg.map_features {
         if let (Some(id), Some(line)) = (f.id, f.road_line.as_ref().or(f.road_edge.as_ref())) {
@@ -585,7 +641,9 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
     if graph.offset_boundaries > 0 {
         notes.push(format!("{} lane boundaries missing: centerline offsets used", graph.offset_boundaries));
     }
-    let lane_of = |id: i64| index_of.get(&id).and_then(|&i| graph.lane_of_raw[i]);
+    let lane_by_feature: HashMap<i64, LaneId> =
+        index_of.iter().filter_map(|(&id, &i)| Some((id, graph.lane_of_raw[i]?))).collect();
+    let lane_of = |id: i64| lane_by_feature.get(&id).copied();
     let mut map = graph.map;
 
     for f in &msg.map_features {
@@ -618,7 +676,17 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
     }
     notes.push("no drivable-area polygons in the source: drivable area = lanes and connectors".into());
 
-    // --- Traffic lights --------------------------------------------------------------------
+    Ok((map, lane_by_feature))
+}
+
+/// The signal state of each signalised lane at every one of the `n` steps.
+fn light_tracks(
+    msg: &WaymoScenario,
+    n: usize,
+    lane_by_feature: &HashMap<i64, LaneId>,
+    notes: &mut Vec<String>,
+) -> Vec<TrafficLightTrack> {
+    let lane_of = |id: i64| lane_by_feature.get(&id).copied();
     let mut lights: HashMap<LaneId, Vec<SignalState>> = HashMap::new();
     for (step, d) in msg.dynamic_map_states.iter().enumerate().take(n) {
         for s in &d.lane_states {
@@ -634,27 +702,7 @@ pub(crate) fn convert(path: &Path, record: usize, msg: &WaymoScenario) -> Result
         notes.push("no traffic-signal states: traffic-light metrics see no signals".into());
     }
 
-    let mut all_notes = timing_notes(n, t0, iterations);
-    all_notes.extend(notes);
-    let id = msg.scenario_id.clone().unwrap_or_else(|| format!("record{record}"));
-    let sc = Scenario {
-        format_version: FORMAT_VERSION,
-        name: file_safe(&format!("waymo_{id}")),
-        source: ScenarioSource::Waymo { file: path.display().to_string() },
-        scenario_type: None,
-        dt: LOG_DT,
-        t0_index: t0,
-        num_iterations: iterations,
-        map,
-        ego,
-        agents,
-        traffic_lights,
-        route_roadblocks: vec![],
-        notes: all_notes,
-        commands: vec![],
-        ego_vehicle,
-    };
-    finish_scenario(path, sc)
+    traffic_lights
 }
 
 #[cfg(test)]
