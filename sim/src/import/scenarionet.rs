@@ -164,7 +164,31 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         None => vec![],
     };
 
-    // --- Tracks ----------------------------------------------------------------------------
+    let (tracks, sdc) = read_tracks(&ctx, root, &sdc_key)?;
+    let steps = tracks[sdc].states.len();
+    let features = read_map_features(&ctx, root, &mut notes)?;
+    let dynamic = read_lights(&ctx, root, steps)?;
+
+    let msg = WaymoScenario {
+        scenario_id: Some(id.clone()),
+        timestamps_seconds: timestamps,
+        current_time_index: Some(HISTORY_STEPS as i32),
+        tracks,
+        dynamic_map_states: dynamic,
+        map_features: features,
+        sdc_track_index: Some(sdc as i32),
+    };
+    let mut sc = waymo::convert(path, 0, &msg)?;
+    sc.name = super::file_safe(&format!("scenarionet_{dataset}_{id}"));
+    sc.source = ScenarioSource::ScenarioNet { file: path.display().to_string(), dataset };
+    notes.push("positions read as box centres (MetaDrive's convention)".into());
+    sc.notes.extend(notes);
+    Ok(sc)
+}
+
+/// The tracks in the Waymo layout, and the index of the ego's (`sdc_key`).
+fn read_tracks(ctx: &Ctx, root: &Value, sdc_key: &str) -> Result<(Vec<Track>, usize), ImportError> {
+    let p = ctx.p;
     let tracks_v = ctx.field(root, "tracks", "scenario")?;
     let entries = p.dict(tracks_v).ok_or_else(|| ctx.err("tracks", "not a dict"))?;
     let mut tracks: Vec<Track> = Vec::with_capacity(entries.len());
@@ -219,9 +243,14 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
     }
     let sdc =
         sdc_index.ok_or_else(|| ctx.err("scenario", format!("the ego track {sdc_key:?} is not among the tracks")))?;
-    let steps = tracks[sdc].states.len();
 
-    // --- Map -------------------------------------------------------------------------------
+    Ok((tracks, sdc))
+}
+
+/// The map features in the Waymo layout (lanes, road lines and edges, crosswalks, stop signs);
+/// lane links are inferred from the geometry when the source has none.
+fn read_map_features(ctx: &Ctx, root: &Value, notes: &mut Vec<String>) -> Result<Vec<MapFeature>, ImportError> {
+    let p = ctx.p;
     let features_v = ctx.field(root, "map_features", "scenario")?;
     let map_entries = p.dict(features_v).ok_or_else(|| ctx.err("map_features", "not a dict"))?;
     // Numeric keys are kept (lane links refer to them); others get ids above the largest.
@@ -247,76 +276,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         let mut feature = MapFeature { id: Some(fid), ..Default::default() };
         let geometry = || p.get(f, "polyline").or_else(|| p.get(f, "polygon"));
         if kind.starts_with("LANE") {
-            let line = ctx.field(f, "polyline", &what)?;
-            let speed_mph = p
-                .get(f, "speed_limit_mph")
-                .and_then(|v| p.number(v))
-                .or_else(|| p.get(f, "speed_limit_kmh").and_then(|v| p.number(v)).map(|k| k / KMH_PER_MPH));
-            let neighbours = |side: &str| -> Vec<LaneNeighbor> {
-                p.get(f, side)
-                    .and_then(|v| p.seq(v))
-                    .map(|items| {
-                        items
-                            .iter()
-                            .filter_map(|nb| {
-                                let fid =
-                                    p.get(nb, "feature_id").or_else(|| p.get(nb, "id")).and_then(|v| p.number(v))?;
-                                let idx = |k: &str| p.get(nb, k).and_then(|v| p.number(v)).map(|x| x as i32);
-                                Some(LaneNeighbor {
-                                    feature_id: Some(fid as i64),
-                                    self_start_index: idx("self_start_index").or(Some(0)),
-                                    self_end_index: idx("self_end_index").or(Some(i32::MAX)),
-                                })
-                            })
-                            .collect()
-                    })
-                    .unwrap_or_default()
-            };
-            let boundaries = |side: &str| -> Vec<BoundarySegment> {
-                p.get(f, side)
-                    .and_then(|v| p.seq(v))
-                    .map(|items| {
-                        items
-                            .iter()
-                            .filter_map(|b| {
-                                let id = p
-                                    .get(b, "boundary_feature_id")
-                                    .or_else(|| p.get(b, "id"))
-                                    .and_then(|v| p.number(v))?;
-                                let span = p.get(b, "index").and_then(|v| p.seq(v));
-                                let idx = |k: &str, slot: usize| {
-                                    p.get(b, k)
-                                        .or_else(|| span.and_then(|s| s.get(slot)))
-                                        .and_then(|v| p.number(v))
-                                        .map(|x| x as i32)
-                                };
-                                Some(BoundarySegment {
-                                    lane_start_index: idx("lane_start_index", 0),
-                                    lane_end_index: idx("lane_end_index", 1),
-                                    boundary_feature_id: Some(id as i64),
-                                })
-                            })
-                            .collect()
-                    })
-                    .unwrap_or_default()
-            };
-            let lane = LaneCenter {
-                speed_limit_mph: speed_mph,
-                lane_type: Some(match kind {
-                    "LANE_FREEWAY" => 1,
-                    "LANE_SURFACE_STREET" => 2,
-                    "LANE_BIKE_LANE" => 3,
-                    _ => 0,
-                }),
-                interpolating: p.get(f, "interpolating").map(|v| matches!(v, Value::Bool(true))),
-                polyline: ctx.points(line, &what)?,
-                entry_lanes: ctx.ids(p.get(f, "entry_lanes").or_else(|| p.get(f, "entry"))),
-                exit_lanes: ctx.ids(p.get(f, "exit_lanes").or_else(|| p.get(f, "exit"))),
-                left_boundaries: boundaries("left_boundaries"),
-                right_boundaries: boundaries("right_boundaries"),
-                left_neighbors: neighbours("left_neighbor"),
-                right_neighbors: neighbours("right_neighbor"),
-            };
+            let lane = read_lane(ctx, f, kind, &what)?;
             has_links |= !lane.entry_lanes.is_empty() || !lane.exit_lanes.is_empty();
             feature.lane = Some(lane);
         } else if kind.starts_with("ROAD_LINE") || kind.starts_with("ROAD_EDGE") {
@@ -348,7 +308,85 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         notes.push(format!("no lane links in the source: {}", report.note()));
     }
 
-    // --- Traffic lights ---------------------------------------------------------------------
+    Ok(features)
+}
+
+/// One `LANE*` feature: centreline, links, boundaries, neighbours and speed limit.
+fn read_lane(ctx: &Ctx, f: &Value, kind: &str, what: &str) -> Result<LaneCenter, ImportError> {
+    let p = ctx.p;
+    let line = ctx.field(f, "polyline", what)?;
+    let speed_mph = p
+        .get(f, "speed_limit_mph")
+        .and_then(|v| p.number(v))
+        .or_else(|| p.get(f, "speed_limit_kmh").and_then(|v| p.number(v)).map(|k| k / KMH_PER_MPH));
+    let neighbours = |side: &str| -> Vec<LaneNeighbor> {
+        p.get(f, side)
+            .and_then(|v| p.seq(v))
+            .map(|items| {
+                items
+                    .iter()
+                    .filter_map(|nb| {
+                        let fid = p.get(nb, "feature_id").or_else(|| p.get(nb, "id")).and_then(|v| p.number(v))?;
+                        let idx = |k: &str| p.get(nb, k).and_then(|v| p.number(v)).map(|x| x as i32);
+                        Some(LaneNeighbor {
+                            feature_id: Some(fid as i64),
+                            self_start_index: idx("self_start_index").or(Some(0)),
+                            self_end_index: idx("self_end_index").or(Some(i32::MAX)),
+                        })
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let boundaries = |side: &str| -> Vec<BoundarySegment> {
+        p.get(f, side)
+            .and_then(|v| p.seq(v))
+            .map(|items| {
+                items
+                    .iter()
+                    .filter_map(|b| {
+                        let id =
+                            p.get(b, "boundary_feature_id").or_else(|| p.get(b, "id")).and_then(|v| p.number(v))?;
+                        let span = p.get(b, "index").and_then(|v| p.seq(v));
+                        let idx = |k: &str, slot: usize| {
+                            p.get(b, k)
+                                .or_else(|| span.and_then(|s| s.get(slot)))
+                                .and_then(|v| p.number(v))
+                                .map(|x| x as i32)
+                        };
+                        Some(BoundarySegment {
+                            lane_start_index: idx("lane_start_index", 0),
+                            lane_end_index: idx("lane_end_index", 1),
+                            boundary_feature_id: Some(id as i64),
+                        })
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    Ok(LaneCenter {
+        speed_limit_mph: speed_mph,
+        lane_type: Some(match kind {
+            "LANE_FREEWAY" => 1,
+            "LANE_SURFACE_STREET" => 2,
+            "LANE_BIKE_LANE" => 3,
+            _ => 0,
+        }),
+        interpolating: p.get(f, "interpolating").map(|v| matches!(v, Value::Bool(true))),
+        polyline: ctx.points(line, what)?,
+        entry_lanes: ctx.ids(p.get(f, "entry_lanes").or_else(|| p.get(f, "entry"))),
+        exit_lanes: ctx.ids(p.get(f, "exit_lanes").or_else(|| p.get(f, "exit"))),
+        left_boundaries: boundaries("left_boundaries"),
+        right_boundaries: boundaries("right_boundaries"),
+        left_neighbors: neighbours("left_neighbor"),
+        right_neighbors: neighbours("right_neighbor"),
+    })
+}
+
+/// The traffic lights as per-step lane states over the ego's `steps` (empty when no light has a
+/// known state).
+fn read_lights(ctx: &Ctx, root: &Value, steps: usize) -> Result<Vec<DynamicMapState>, ImportError> {
+    let p = ctx.p;
     let mut dynamic: Vec<DynamicMapState> = vec![DynamicMapState::default(); steps];
     let mut lights = 0;
     if let Some(entries) = p.get(root, "dynamic_map_states").and_then(|d| p.dict(d)) {
@@ -386,21 +424,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         dynamic.clear();
     }
 
-    let msg = WaymoScenario {
-        scenario_id: Some(id.clone()),
-        timestamps_seconds: timestamps,
-        current_time_index: Some(HISTORY_STEPS as i32),
-        tracks,
-        dynamic_map_states: dynamic,
-        map_features: features,
-        sdc_track_index: Some(sdc as i32),
-    };
-    let mut sc = waymo::convert(path, 0, &msg)?;
-    sc.name = super::file_safe(&format!("scenarionet_{dataset}_{id}"));
-    sc.source = ScenarioSource::ScenarioNet { file: path.display().to_string(), dataset };
-    notes.push("positions read as box centres (MetaDrive's convention)".into());
-    sc.notes.extend(notes);
-    Ok(sc)
+    Ok(dynamic)
 }
 
 #[cfg(test)]
