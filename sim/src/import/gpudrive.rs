@@ -180,7 +180,36 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         }
     };
 
-    // --- Tracks ----------------------------------------------------------------------------
+    let tracks = read_tracks(&scene, sdc, &mut notes, &invalid)?;
+    let steps = tracks[sdc].states.len();
+    let features = read_roads(&scene, &mut notes);
+    let dynamic = read_lights(&scene, steps, &invalid)?;
+
+    let id = scene.scenario_id.clone().or_else(|| scene.name.clone()).unwrap_or_else(|| "scene".into());
+    let msg = WaymoScenario {
+        scenario_id: Some(id.clone()),
+        timestamps_seconds: vec![],
+        current_time_index: Some(CURRENT_TIME_INDEX),
+        tracks,
+        dynamic_map_states: dynamic,
+        map_features: features,
+        sdc_track_index: Some(sdc as i32),
+    };
+    let mut sc = waymo::convert(path, 0, &msg)?;
+    sc.name = super::file_safe(&format!("gpudrive_{}", id.trim_end_matches(".json")));
+    sc.source = ScenarioSource::GpuDrive { file: path.display().to_string() };
+    sc.notes.extend(notes);
+    Ok(sc)
+}
+
+/// The objects as tracks in the Waymo layout (headings in the unit that agrees with the
+/// velocities).
+fn read_tracks(
+    scene: &JsonScene,
+    sdc: usize,
+    notes: &mut Vec<String>,
+    invalid: &dyn Fn(String) -> ImportError,
+) -> Result<Vec<Track>, ImportError> {
     let degrees = headings_in_degrees(&scene.objects);
     notes.push(format!(
         "headings read as {} (the reading that agrees with the recorded velocities)",
@@ -223,7 +252,12 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         tracks.push(Track { id: Some(o.id.unwrap_or(i as i64) as i32), object_type: Some(object_type), states });
     }
 
-    // --- Map -------------------------------------------------------------------------------
+    Ok(tracks)
+}
+
+/// The roads as map features in the Waymo layout, lane links inferred from the geometry, stop
+/// signs on the lanes that end near them.
+fn read_roads(scene: &JsonScene, notes: &mut Vec<String>) -> Vec<MapFeature> {
     let with_ids = scene.roads.iter().all(|r| r.id.is_some());
     if !with_ids {
         notes.push("roads carry no ids: ids assigned by position in `roads`".into());
@@ -279,7 +313,15 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         }
     }
 
-    // --- Traffic lights ---------------------------------------------------------------------
+    features
+}
+
+/// The traffic-light states per step over the ego's `steps` (empty without any light).
+fn read_lights(
+    scene: &JsonScene,
+    steps: usize,
+    invalid: &dyn Fn(String) -> ImportError,
+) -> Result<Vec<DynamicMapState>, ImportError> {
     let mut dynamic: Vec<DynamicMapState> = vec![DynamicMapState::default(); steps];
     for (lane, light) in &scene.tl_states {
         let Ok(lane) = lane.parse::<i64>() else {
@@ -296,21 +338,7 @@ fn import_file(path: &Path) -> Result<Scenario, ImportError> {
         dynamic.clear();
     }
 
-    let id = scene.scenario_id.clone().or_else(|| scene.name.clone()).unwrap_or_else(|| "scene".into());
-    let msg = WaymoScenario {
-        scenario_id: Some(id.clone()),
-        timestamps_seconds: vec![],
-        current_time_index: Some(CURRENT_TIME_INDEX),
-        tracks,
-        dynamic_map_states: dynamic,
-        map_features: features,
-        sdc_track_index: Some(sdc as i32),
-    };
-    let mut sc = waymo::convert(path, 0, &msg)?;
-    sc.name = super::file_safe(&format!("gpudrive_{}", id.trim_end_matches(".json")));
-    sc.source = ScenarioSource::GpuDrive { file: path.display().to_string() };
-    sc.notes.extend(notes);
-    Ok(sc)
+    Ok(dynamic)
 }
 
 #[cfg(test)]
