@@ -574,6 +574,28 @@ fn bboxes_overlap(a: [f64; 4], b: [f64; 4], margin: f64) -> bool {
 /// offsets, and derives roadblocks and intersections as the module doc describes.
 pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
     let _span = tracing::info_span!("build_lane_graph", lanes = raw.len()).entered();
+    let RawLanes { mut lanes, lane_of_raw, dropped, offset_boundaries } = lanes_of(&raw);
+    let mut roadblocks = roadblocks_of(&mut lanes);
+    let intersections = intersections_of(&lanes, &mut roadblocks);
+    let mut map = Map::default();
+    map.lanes = lanes;
+    map.roadblocks = roadblocks;
+    map.intersections = intersections;
+    LaneGraph { map, lane_of_raw, dropped, offset_boundaries }
+}
+
+/// The lanes of [`build_lane_graph`] before roadblocks: which raw lane became which, the names
+/// of those dropped, and how many boundaries were offsets of the centreline.
+struct RawLanes {
+    lanes: Vec<Lane>,
+    lane_of_raw: Vec<Option<LaneId>>,
+    dropped: Vec<String>,
+    offset_boundaries: usize,
+}
+
+/// Lanes with at least two finite centreline points, their links made symmetric and
+/// deduplicated, missing boundaries offset from the centreline by half a default lane.
+fn lanes_of(raw: &[RawLane]) -> RawLanes {
     let mut lane_of_raw: Vec<Option<LaneId>> = vec![None; raw.len()];
     let mut kept: Vec<usize> = Vec::new();
     for (i, r) in raw.iter().enumerate() {
@@ -634,9 +656,15 @@ pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
         lanes.push(lane);
     }
 
-    // Roadblocks: same-kind neighbours, transitively.
+    RawLanes { lanes, lane_of_raw, dropped, offset_boundaries }
+}
+
+/// Roadblocks: same-kind neighbours, transitively, ordered left to right, linked as their
+/// lanes are; each lane learns its roadblock.
+fn roadblocks_of(lanes: &mut [Lane]) -> Vec<Roadblock> {
+    let n = lanes.len();
     let mut uf = UnionFind::new(n);
-    for l in &lanes {
+    for l in lanes.iter() {
         for nb in [l.left_neighbor, l.right_neighbor].into_iter().flatten() {
             if lanes[nb].kind == l.kind {
                 uf.union(l.id, nb);
@@ -685,7 +713,12 @@ pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
         rb.predecessors = pred;
     }
 
-    // Intersections: connector roadblocks whose footprints overlap.
+    roadblocks
+}
+
+/// Intersections: connector roadblocks whose footprints overlap, each outlined by the convex
+/// hull of its connectors' boundaries; each such roadblock learns its intersection.
+fn intersections_of(lanes: &[Lane], roadblocks: &mut [Roadblock]) -> Vec<Intersection> {
     let connector_rbs: Vec<RoadblockId> =
         roadblocks.iter().filter(|r| r.kind == RoadblockKind::Connector).map(|r| r.id).collect();
     let footprint = |rb: &Roadblock| -> Vec<[f64; 2]> {
@@ -720,18 +753,7 @@ pub(crate) fn build_lane_graph(raw: Vec<RawLane>) -> LaneGraph {
     for (inter, pts) in intersections.iter_mut().zip(hull_points) {
         inter.outline = convex_hull(&pts);
     }
-    LaneGraph {
-        map: {
-            let mut map = Map::default();
-            map.lanes = lanes;
-            map.roadblocks = roadblocks;
-            map.intersections = intersections;
-            map
-        },
-        lane_of_raw,
-        dropped,
-        offset_boundaries,
-    }
+    intersections
 }
 
 /// Fills missing speed limits: a connector takes the highest limit of the lanes it joins; what
