@@ -598,156 +598,10 @@ impl World {
                 }
                 let veh = &self.vehicles[i];
                 let path = &self.paths[st.path];
-                let side_lanes = self.side_lanes(i, &st);
-                let front = st.s + veh.length / 2.0;
-                let li = path.lane_index(st.s);
-                // Leader through the lane graph: occupants of the path's lanes ahead, and of the
-                // lanes beside them while a lane change still overlaps the side lane.
-                let mut leader: Option<Leader> = None;
-                if veh.interacts {
-                    let side_active = st.offset.abs() > OCCUPY_SIDE;
-                    let hi = (li + 6).min(path.lanes.len());
-                    // Occupants are sorted by arc length: the first one ahead in the nearest lane
-                    // that has one is the leader.
-                    let first_ahead = |lane: LaneId, start: f64, scale: f64| {
-                        let occ = &by_lane[lane];
-                        let idx = occ.partition_point(|e| start + e.0 * scale <= st.s);
-                        occ[idx..].iter().find(|e| e.1 != i).map(|e| (start + e.0 * scale, e.1))
-                    };
-                    for m in li..hi {
-                        if path.lane_start[m] - st.s > LEADER_RANGE {
-                            break;
-                        }
-                        let mut found = first_ahead(path.lanes[m], path.lane_start[m], 1.0);
-                        if side_active && let Some(side) = side_lanes.get(m).copied().flatten() {
-                            let scale = path.lane_len[m] / map.lanes[side].centerline.length().max(1e-6);
-                            if let Some(f) = first_ahead(side, path.lane_start[m], scale)
-                                && found.is_none_or(|g| f.0 < g.0)
-                            {
-                                found = Some(f);
-                            }
-                        }
-                        if let Some((s_on, j)) = found {
-                            let gap = s_on - st.s - 0.5 * (veh.length + self.vehicles[j].length);
-                            leader = Some(Leader { gap, speed: cur[j].v });
-                            break;
-                        }
-                    }
-                }
-                // Stop points ahead (distances from the front bumper).
-                let mut stops: Vec<f64> = vec![];
-                for sc in &veh.stops {
-                    if t < sc.until && front < sc.s + 0.5 {
-                        stops.push(sc.s - front);
-                    }
-                }
-                if !veh.commands.is_empty() {
-                    // Fixed where the command finds the vehicle (`t` is the log time).
-                    if ActiveCommands::at(&veh.commands, t + 1e-9).stop.is_some() {
-                        let at =
-                            *commanded_stop[i].get_or_insert(front + stopping_distance(st.v) + COMMAND_STOP_MARGIN);
-                        stops.push(at - front);
-                    } else {
-                        commanded_stop[i] = None;
-                    }
-                }
-                if veh.interacts {
-                    // Traffic lights: the first signalised connector ahead.
-                    for m in li..path.lanes.len() {
-                        let entry = path.lane_start[m];
-                        if entry - front > PREVIEW {
-                            break;
-                        }
-                        if !path.signalized[m] || front > entry + 0.2 {
-                            continue;
-                        }
-                        if committed[i] == Some(m) {
-                            break;
-                        }
-                        let d = entry - front;
-                        let needed = st.v * st.v / (2.0 * d.max(0.1));
-                        match self.signals.state(path.lanes[m], t) {
-                            SignalState::Red if needed < super::driver::EMERGENCY_DECEL => stops.push(d),
-                            SignalState::Yellow if needed <= YELLOW_STOP_DECEL => stops.push(d),
-                            SignalState::Red | SignalState::Yellow => committed[i] = Some(m),
-                            _ => {}
-                        }
-                        break;
-                    }
-                    // Pedestrians about to be in front of the vehicle at a crosswalk.
-                    for c in &path.crossings {
-                        if front > c.s_enter + 0.3 || c.s_enter - front > PREVIEW {
-                            continue;
-                        }
-                        let half_depth = 0.5 * (c.s_exit - c.s_enter) + 0.8;
-                        // In (or about to be in) front of the vehicle within the horizon.
-                        let in_band = ped_cache.iter().enumerate().any(|(h, peds)| {
-                            let margin = if h == 0 { PED_MARGIN_NOW } else { PED_MARGIN_PREDICTED };
-                            peds.iter().any(|p| {
-                                let q = c.frame.point_to_local([p.center.x, p.center.y]);
-                                q[0].abs() < half_depth && q[1].abs() < veh.width / 2.0 + margin
-                            })
-                        });
-                        // On the zebra (or at its kerb) facing towards this vehicle's lane: drivers
-                        // yield to pedestrians who are crossing, in whichever lane they are now.
-                        let approaching = ped_cache.first().is_some_and(|peds| {
-                            peds.iter().any(|p| {
-                                let q = c.frame.point_to_local([p.center.x, p.center.y]);
-                                let toward = -q[1].signum() * (p.center.heading - c.frame.heading).sin();
-                                q[0].abs() < half_depth && q[1].abs() < ZEBRA_REACH && toward > 0.3
-                            })
-                        });
-                        let conflict = in_band || approaching;
-                        if conflict {
-                            stops.push(c.s_enter - front - CROSSWALK_STOP_BACK);
-                        }
-                    }
-                }
-                if let Some(reaction) = veh.yields_to_jaywalkers {
-                    stops.extend(self.jaywalker_stop(path, &st, veh, &walked, t, reaction));
-                }
-                let limit = path.speed_limits[li.min(path.lanes.len() - 1)];
-                let v_des = veh.desired_speed(t).min(limit);
-                let a_cmd = match veh.model {
-                    Model::Idm(p) => {
-                        let kmax = path.curvature_ahead(st.s);
-                        let v_curve = if kmax > 1e-4 { (AGENT_LAT_ACCEL / kmax).sqrt() } else { f64::INFINITY };
-                        let p = IdmParams { v_des: v_des.min(v_curve), ..p };
-                        let mut a = idm_accel(&p, st.v, leader);
-                        for &d in &stops {
-                            a = a.min(idm_accel(&p, st.v, Some(Leader { gap: d.max(0.05), speed: 0.0 })));
-                        }
-                        a
-                    }
-                    Model::Expert(p) => {
-                        let mut caps = vec![];
-                        let mut dist = 0.0;
-                        while dist <= PREVIEW {
-                            let s_here = st.s + dist;
-                            let kmax = path.max_curvature(s_here - 1.5, s_here + 1.5);
-                            if kmax > 1e-4 {
-                                caps.push((dist, (p.lat_accel_max / kmax).sqrt()));
-                            }
-                            dist += PREVIEW_STEP;
-                        }
-                        if st.path == veh.path {
-                            for z in veh.speed_zones.iter().filter(|z| front < z.to) {
-                                caps.push(((z.from - front).max(0.0), z.speed));
-                            }
-                        }
-                        for m in li + 1..path.lanes.len() {
-                            let d = path.lane_start[m] - front;
-                            if d > PREVIEW {
-                                break;
-                            }
-                            // Aim slightly under a lower limit ahead so as to enter at or below it.
-                            caps.push((d.max(0.0), path.speed_limits[m] * LIMIT_MARGIN));
-                        }
-                        let p = ExpertParams { idm: IdmParams { v_des, ..p.idm }, ..p };
-                        let inp = ExpertInputs { v: st.v, a_prev: st.a, leader, stops, speed_caps: caps };
-                        expert_accel(&p, &inp, dt)
-                    }
-                };
+                let leader = self.leader_of(map, i, &st, &cur, &by_lane);
+                let stops =
+                    self.stop_distances(i, &st, t, &ped_cache, &walked, &mut committed[i], &mut commanded_stop[i]);
+                let a_cmd = self.commanded_accel(i, &st, leader, stops, t, dt);
                 let (s1, v1, a1) = integrate(st.s, st.v, a_cmd, dt);
                 let (mut offset, mut offset_rate) = laterals[i].at(t + dt);
                 let mut offset_slope = 0.0;
@@ -773,6 +627,205 @@ impl World {
             cur = next;
         }
         Ok(Rollout { vehicles: out, pedestrians: ped_out })
+    }
+
+    /// The nearest vehicle ahead of vehicle `i` through the lane graph: occupants of its path's
+    /// lanes ahead, and of the lanes beside them while a lane change still overlaps the side lane.
+    fn leader_of(
+        &self,
+        map: &Map,
+        i: usize,
+        st: &VehicleStep,
+        cur: &[VehicleStep],
+        by_lane: &[Vec<(f64, usize)>],
+    ) -> Option<Leader> {
+        let veh = &self.vehicles[i];
+        let path = &self.paths[st.path];
+        let side_lanes = self.side_lanes(i, st);
+        let li = path.lane_index(st.s);
+        let mut leader: Option<Leader> = None;
+        if veh.interacts {
+            let side_active = st.offset.abs() > OCCUPY_SIDE;
+            let hi = (li + 6).min(path.lanes.len());
+            // Occupants are sorted by arc length: the first one ahead in the nearest lane
+            // that has one is the leader.
+            let first_ahead = |lane: LaneId, start: f64, scale: f64| {
+                let occ = &by_lane[lane];
+                let idx = occ.partition_point(|e| start + e.0 * scale <= st.s);
+                occ[idx..].iter().find(|e| e.1 != i).map(|e| (start + e.0 * scale, e.1))
+            };
+            for m in li..hi {
+                if path.lane_start[m] - st.s > LEADER_RANGE {
+                    break;
+                }
+                let mut found = first_ahead(path.lanes[m], path.lane_start[m], 1.0);
+                if side_active && let Some(side) = side_lanes.get(m).copied().flatten() {
+                    let scale = path.lane_len[m] / map.lanes[side].centerline.length().max(1e-6);
+                    if let Some(f) = first_ahead(side, path.lane_start[m], scale)
+                        && found.is_none_or(|g| f.0 < g.0)
+                    {
+                        found = Some(f);
+                    }
+                }
+                if let Some((s_on, j)) = found {
+                    let gap = s_on - st.s - 0.5 * (veh.length + self.vehicles[j].length);
+                    leader = Some(Leader { gap, speed: cur[j].v });
+                    break;
+                }
+            }
+        }
+        leader
+    }
+
+    /// Distances from vehicle `i`'s front bumper to where it must stop: scripted stops, an
+    /// operator's stop (fixed where the command finds it, kept in `commanded_stop`), the first
+    /// signalised connector ahead on red or yellow (`committed`: the connector it is already
+    /// committed to on yellow), pedestrians at crosswalks, jaywalkers.
+    #[allow(clippy::too_many_arguments)]
+    fn stop_distances(
+        &self,
+        i: usize,
+        st: &VehicleStep,
+        t: f64,
+        ped_cache: &[Vec<AgentState>],
+        walked: &[f64],
+        committed: &mut Option<usize>,
+        commanded_stop: &mut Option<f64>,
+    ) -> Vec<f64> {
+        let veh = &self.vehicles[i];
+        let path = &self.paths[st.path];
+        let front = st.s + veh.length / 2.0;
+        let li = path.lane_index(st.s);
+        let mut stops: Vec<f64> = vec![];
+        for sc in &veh.stops {
+            if t < sc.until && front < sc.s + 0.5 {
+                stops.push(sc.s - front);
+            }
+        }
+        if !veh.commands.is_empty() {
+            // Fixed where the command finds the vehicle (`t` is the log time).
+            if ActiveCommands::at(&veh.commands, t + 1e-9).stop.is_some() {
+                let at = *commanded_stop.get_or_insert(front + stopping_distance(st.v) + COMMAND_STOP_MARGIN);
+                stops.push(at - front);
+            } else {
+                *commanded_stop = None;
+            }
+        }
+        if veh.interacts {
+            // Traffic lights: the first signalised connector ahead.
+            for m in li..path.lanes.len() {
+                let entry = path.lane_start[m];
+                if entry - front > PREVIEW {
+                    break;
+                }
+                if !path.signalized[m] || front > entry + 0.2 {
+                    continue;
+                }
+                if *committed == Some(m) {
+                    break;
+                }
+                let d = entry - front;
+                let needed = st.v * st.v / (2.0 * d.max(0.1));
+                match self.signals.state(path.lanes[m], t) {
+                    SignalState::Red if needed < super::driver::EMERGENCY_DECEL => stops.push(d),
+                    SignalState::Yellow if needed <= YELLOW_STOP_DECEL => stops.push(d),
+                    SignalState::Red | SignalState::Yellow => *committed = Some(m),
+                    _ => {}
+                }
+                break;
+            }
+            // Pedestrians about to be in front of the vehicle at a crosswalk.
+            for c in &path.crossings {
+                if front > c.s_enter + 0.3 || c.s_enter - front > PREVIEW {
+                    continue;
+                }
+                let half_depth = 0.5 * (c.s_exit - c.s_enter) + 0.8;
+                // In (or about to be in) front of the vehicle within the horizon.
+                let in_band = ped_cache.iter().enumerate().any(|(h, peds)| {
+                    let margin = if h == 0 { PED_MARGIN_NOW } else { PED_MARGIN_PREDICTED };
+                    peds.iter().any(|p| {
+                        let q = c.frame.point_to_local([p.center.x, p.center.y]);
+                        q[0].abs() < half_depth && q[1].abs() < veh.width / 2.0 + margin
+                    })
+                });
+                // On the zebra (or at its kerb) facing towards this vehicle's lane: drivers
+                // yield to pedestrians who are crossing, in whichever lane they are now.
+                let approaching = ped_cache.first().is_some_and(|peds| {
+                    peds.iter().any(|p| {
+                        let q = c.frame.point_to_local([p.center.x, p.center.y]);
+                        let toward = -q[1].signum() * (p.center.heading - c.frame.heading).sin();
+                        q[0].abs() < half_depth && q[1].abs() < ZEBRA_REACH && toward > 0.3
+                    })
+                });
+                let conflict = in_band || approaching;
+                if conflict {
+                    stops.push(c.s_enter - front - CROSSWALK_STOP_BACK);
+                }
+            }
+        }
+        if let Some(reaction) = veh.yields_to_jaywalkers {
+            stops.extend(self.jaywalker_stop(path, &st, veh, walked, t, reaction));
+        }
+        stops
+    }
+
+    /// Vehicle `i`'s acceleration: its IDM or expert driver towards its desired speed (capped by
+    /// the limit and curves), behind `leader` and short of every stop in `stops`.
+    fn commanded_accel(
+        &self,
+        i: usize,
+        st: &VehicleStep,
+        leader: Option<Leader>,
+        stops: Vec<f64>,
+        t: f64,
+        dt: f64,
+    ) -> f64 {
+        let veh = &self.vehicles[i];
+        let path = &self.paths[st.path];
+        let front = st.s + veh.length / 2.0;
+        let li = path.lane_index(st.s);
+        let limit = path.speed_limits[li.min(path.lanes.len() - 1)];
+        let v_des = veh.desired_speed(t).min(limit);
+        match veh.model {
+            Model::Idm(p) => {
+                let kmax = path.curvature_ahead(st.s);
+                let v_curve = if kmax > 1e-4 { (AGENT_LAT_ACCEL / kmax).sqrt() } else { f64::INFINITY };
+                let p = IdmParams { v_des: v_des.min(v_curve), ..p };
+                let mut a = idm_accel(&p, st.v, leader);
+                for &d in &stops {
+                    a = a.min(idm_accel(&p, st.v, Some(Leader { gap: d.max(0.05), speed: 0.0 })));
+                }
+                a
+            }
+            Model::Expert(p) => {
+                let mut caps = vec![];
+                let mut dist = 0.0;
+                while dist <= PREVIEW {
+                    let s_here = st.s + dist;
+                    let kmax = path.max_curvature(s_here - 1.5, s_here + 1.5);
+                    if kmax > 1e-4 {
+                        caps.push((dist, (p.lat_accel_max / kmax).sqrt()));
+                    }
+                    dist += PREVIEW_STEP;
+                }
+                if st.path == veh.path {
+                    for z in veh.speed_zones.iter().filter(|z| front < z.to) {
+                        caps.push(((z.from - front).max(0.0), z.speed));
+                    }
+                }
+                for m in li + 1..path.lanes.len() {
+                    let d = path.lane_start[m] - front;
+                    if d > PREVIEW {
+                        break;
+                    }
+                    // Aim slightly under a lower limit ahead so as to enter at or below it.
+                    caps.push((d.max(0.0), path.speed_limits[m] * LIMIT_MARGIN));
+                }
+                let p = ExpertParams { idm: IdmParams { v_des, ..p.idm }, ..p };
+                let inp = ExpertInputs { v: st.v, a_prev: st.a, leader, stops, speed_caps: caps };
+                expert_accel(&p, &inp, dt)
+            }
+        }
     }
 
     /// Distance from the front bumper to the point where a driver who yields to jaywalkers stops
