@@ -12,7 +12,9 @@
 
 use super::classify::{MOVING_SPEED, View, box_distance};
 use super::driver::{LateralPlan, Nudge};
-use super::roads::{Corridor, LANE_WIDTH, LAYBY_DEPTH, MapBuilder, Movement, build_corridor, smooth_pose};
+use super::roads::{
+    BuiltIntersection, Corridor, LANE_WIDTH, LAYBY_DEPTH, MapBuilder, Movement, build_corridor, smooth_pose,
+};
 use super::traffic::{Model, Pedestrian, Phase, ScriptedStop, SignalProgram, SpeedZone, StaticObject, Vehicle, World};
 use super::types::{
     Ctx, Draft, PED_SIZE, SAME_DIRECTION_AHEAD, SAME_DIRECTION_BEHIND, StreetOpts, T0_TIME, TAG_TIME, background_lanes,
@@ -20,7 +22,7 @@ use super::types::{
 };
 use super::{DT, LOG_LEN};
 use crate::geometry::{Polyline, Pose};
-use crate::map::LaneId;
+use crate::map::{LaneId, Map};
 use crate::scenario::ScenarioType;
 use crate::state::{AgentKind, SignalState, VehicleParameters};
 use std::f64::consts::PI;
@@ -500,7 +502,68 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
         Phase { duration: 2.0, group: None, state: SignalState::Red },
     ];
     world.signals = SignalProgram { groups: vec![main, cross], phases, offset: green_start };
-    // Dense oncoming traffic, straight and right, on every lane of the opposite arm.
+    let oncoming = dense_oncoming(ctx, &mut world, &built, &map_view, opp_arm);
+    queue_at_red(ctx, &mut world, &built, &map_view, [side_a, side_b]);
+    // Leaving traffic on the exits and a few vehicles behind the expert.
+    for arm in &built.arms {
+        for &lane in &arm.lanes_out {
+            let pp = world.path(&map_view, &[lane]);
+            let len = map_view.lanes[lane].centerline.length();
+            let lim = map_view.lanes[lane].speed_limit.unwrap_or(11.0);
+            let v = lim * ctx.u(0.7, 0.95);
+            platoon(ctx, &mut world, pp, 60.0, len - 20.0, v, v, (2.0, 4.0));
+        }
+    }
+    let back = ctx.u(8.0, 20.0);
+    platoon(ctx, &mut world, ego_path, 5.0, s0 - vp.length / 2.0 - back, v0, limit * 0.9, (1.5, 3.0));
+    let draw = ctx.u(0.7, 0.9);
+    let mut p = ctx.expert(limit * draw);
+    p.lat_accel_max = ctx.u(1.8, 2.3);
+    ego_vehicle(&mut world, ego_path, s0, v0, p);
+    // Where the expert's turn crosses each oncoming path (arc lengths on both).
+    let ego_line = world.paths[ego_path].line.clone();
+    let oncoming: Vec<usize> = oncoming.iter().map(|i| i + 1).collect();
+    let mut conflicts: Vec<(u32, f64)> = vec![];
+    for &i in &oncoming {
+        let line = &world.paths[world.vehicles[i].path].line;
+        if let Some((_, so)) = crossing_point(&ego_line, line) {
+            conflicts.push((world.vehicles[i].id, so));
+        }
+    }
+    if conflicts.is_empty() {
+        return Err("the turn crosses no oncoming path".into());
+    }
+    world.vehicles[0].stops.push(ScriptedStop { s: stop_front, until: FOREVER });
+    let critical_gap = ctx.within(ctx.long_tail.unprotected_left.critical_gap_s);
+    let wait = ctx.within(ctx.long_tail.unprotected_left.wait_s);
+    let (t_go, t_stop, busy) = wait_for_gap(&mut world, &map_view, &mut conflicts, stop_front, wait, critical_gap)?;
+    let green_end = green_start + green + 3.0;
+    if t_go + critical_gap > green_end {
+        return Err("the gap comes after the green".into());
+    }
+    let passed = busy.iter().filter(|&&(_, a, _)| a < t_go && a > t_stop - 2.0).count();
+    if passed < 2 {
+        return Err(format!("only {passed} oncoming vehicles pass while the expert waits"));
+    }
+    world.vehicles[0].stops.clear();
+    world.vehicles[0].stops.push(ScriptedStop { s: stop_front, until: t_go });
+    ctx.note(format!(
+        "unprotected left from arm {ego_arm}; expert at the stop line at {t_stop:.1} s, {passed} oncoming vehicles pass, \
+         goes at {t_go:.1} s (critical gap {critical_gap:.1} s); shared green {green_start:.1}–{:.1} s",
+        green_start + green
+    ));
+    finish(ctx, b, world)
+}
+
+/// Dense oncoming traffic, straight and right, on every lane of the arm `opp_arm`; returns the
+/// vehicles' indices in `world` (before the expert is inserted first).
+fn dense_oncoming(
+    ctx: &mut Ctx,
+    world: &mut World,
+    built: &BuiltIntersection,
+    map_view: &Map,
+    opp_arm: usize,
+) -> Vec<usize> {
     let mut oncoming = vec![];
     for &lane in &built.arms[opp_arm].lanes_in {
         let options: Vec<_> =
@@ -526,8 +589,13 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
             cursor = s - l / 2.0 - (ip.min_gap + v * ip.headway) * ctx.u(0.8, 1.5);
         }
     }
-    // Crossing traffic queued at its red light.
-    for arm in [side_a, side_b] {
+    oncoming
+}
+
+/// Crossing traffic queued at its red light on the arms `arms` (each lane with probability 0.7,
+/// one to three standing cars).
+fn queue_at_red(ctx: &mut Ctx, world: &mut World, built: &BuiltIntersection, map_view: &Map, arms: [usize; 2]) {
+    for arm in arms {
         for &lane in &built.arms[arm].lanes_in {
             let options: Vec<_> = built.connectors.iter().filter(|c| c.from_lane == lane).copied().collect();
             if options.is_empty() || ctx.chance(0.3) {
@@ -563,48 +631,30 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
             }
         }
     }
-    // Leaving traffic on the exits and a few vehicles behind the expert.
-    for arm in &built.arms {
-        for &lane in &arm.lanes_out {
-            let pp = world.path(&map_view, &[lane]);
-            let len = map_view.lanes[lane].centerline.length();
-            let lim = map_view.lanes[lane].speed_limit.unwrap_or(11.0);
-            let v = lim * ctx.u(0.7, 0.95);
-            platoon(ctx, &mut world, pp, 60.0, len - 20.0, v, v, (2.0, 4.0));
-        }
-    }
-    let back = ctx.u(8.0, 20.0);
-    platoon(ctx, &mut world, ego_path, 5.0, s0 - vp.length / 2.0 - back, v0, limit * 0.9, (1.5, 3.0));
-    let draw = ctx.u(0.7, 0.9);
-    let mut p = ctx.expert(limit * draw);
-    p.lat_accel_max = ctx.u(1.8, 2.3);
-    ego_vehicle(&mut world, ego_path, s0, v0, p);
-    // Where the expert's turn crosses each oncoming path (arc lengths on both).
-    let ego_line = world.paths[ego_path].line.clone();
-    let oncoming: Vec<usize> = oncoming.iter().map(|i| i + 1).collect();
-    let mut conflicts: Vec<(u32, f64)> = vec![];
-    for &i in &oncoming {
-        let line = &world.paths[world.vehicles[i].path].line;
-        if let Some((_, so)) = crossing_point(&ego_line, line) {
-            conflicts.push((world.vehicles[i].id, so));
-        }
-    }
-    if conflicts.is_empty() {
-        return Err("the turn crosses no oncoming path".into());
-    }
-    world.vehicles[0].stops.push(ScriptedStop { s: stop_front, until: FOREVER });
-    let critical_gap = ctx.within(ctx.long_tail.unprotected_left.critical_gap_s);
-    let wait = ctx.within(ctx.long_tail.unprotected_left.wait_s);
-    // Where the wait ends, oncoming vehicles that would leave no critical gap are dropped; the
-    // vehicles behind them then close up, so occupancy is measured again until a gap holds.
+}
+
+/// The time the expert goes at the stop line `stop_front` after `wait` s: oncoming vehicles
+/// (`conflicts`: id and arc length of its conflict point) that would leave no `critical_gap` then
+/// are dropped; the vehicles behind them close up, so occupancy is measured again until a gap
+/// holds. Returns (go, arrival at the stop line, each conflict's occupancy).
+#[allow(clippy::type_complexity)]
+fn wait_for_gap(
+    world: &mut World,
+    map_view: &Map,
+    conflicts: &mut Vec<(u32, f64)>,
+    stop_front: f64,
+    wait: f64,
+    critical_gap: f64,
+) -> Result<(f64, f64, Vec<(u32, f64, f64)>), String> {
+    let vp = VehicleParameters::PACIFICA;
     let mut t_go = None;
     let mut t_stop = 0.0;
     let mut busy: Vec<(u32, f64, f64)> = vec![];
     for _ in 0..4 {
-        let held = world.rollout(&map_view, LOG_LEN, DT).map_err(|e| e.to_string())?;
+        let held = world.rollout(map_view, LOG_LEN, DT).map_err(|e| e.to_string())?;
         t_stop =
             arrival_time(&held.vehicles[0], vp.length, stop_front, 3.0).ok_or("expert never reaches the stop line")?;
-        busy = conflict_occupancy(&world, &held, &conflicts);
+        busy = conflict_occupancy(world, &held, conflicts);
         let target = t_stop + wait;
         if busy.iter().all(|&(_, a, z)| z < target - 0.5 || a > target + critical_gap) {
             t_go = Some(target);
@@ -619,22 +669,7 @@ pub fn unprotected_left_dense_traffic(ctx: &mut Ctx) -> Result<Draft, String> {
         conflicts.retain(|c| !drop.contains(&c.0));
     }
     let t_go = t_go.ok_or("no gap in the oncoming traffic")?;
-    let green_end = green_start + green + 3.0;
-    if t_go + critical_gap > green_end {
-        return Err("the gap comes after the green".into());
-    }
-    let passed = busy.iter().filter(|&&(_, a, _)| a < t_go && a > t_stop - 2.0).count();
-    if passed < 2 {
-        return Err(format!("only {passed} oncoming vehicles pass while the expert waits"));
-    }
-    world.vehicles[0].stops.clear();
-    world.vehicles[0].stops.push(ScriptedStop { s: stop_front, until: t_go });
-    ctx.note(format!(
-        "unprotected left from arm {ego_arm}; expert at the stop line at {t_stop:.1} s, {passed} oncoming vehicles pass, \
-         goes at {t_go:.1} s (critical gap {critical_gap:.1} s); shared green {green_start:.1}–{:.1} s",
-        green_start + green
-    ));
-    finish(ctx, b, world)
+    Ok((t_go, t_stop, busy))
 }
 
 /// For each oncoming vehicle `(id, arc length of its conflict point)`, the first and last time
