@@ -1291,7 +1291,38 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
         green_start + green
     ));
     world.signals = program;
-    // Background: arriving traffic on every arm, leaving traffic on every exit.
+    let ego = EgoApproach {
+        arm: ego_arm,
+        lane: ec.from_lane,
+        s0,
+        v0,
+        length: ego_len,
+        min_gap: p.idm.min_gap,
+        headway: p.idm.headway,
+    };
+    junction_traffic(ctx, &mut world, &built, &map_view, &ego);
+    junction_pedestrians(ctx, &mut world, &built, green_start);
+    ego_vehicle(&mut world, ego_path, s0, v0, p);
+    finish(ctx, b, world)
+}
+
+/// The expert's approach, for the traffic placed around it.
+struct EgoApproach {
+    arm: usize,
+    lane: LaneId,
+    /// Arc length of its centre on `lane` at the start (m) and its speed (m/s).
+    s0: f64,
+    v0: f64,
+    length: f64,
+    /// Its driver's standstill gap (m) and time headway (s).
+    min_gap: f64,
+    headway: f64,
+}
+
+/// Background traffic of a signalised junction: on every arriving lane cars ahead of and behind
+/// the expert (its own lane) or a standing queue at a red light, then approaching traffic far
+/// enough back to stop; platoons leaving on every exit.
+fn junction_traffic(ctx: &mut Ctx, world: &mut World, built: &BuiltIntersection, map_view: &Map, ego: &EgoApproach) {
     for (ai, arm) in built.arms.iter().enumerate() {
         for &lane in &arm.lanes_in {
             let conns: Vec<_> = built.connectors.iter().filter(|c| c.from_lane == lane).copied().collect();
@@ -1302,11 +1333,11 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
             let lim = map_view.lanes[lane].speed_limit.unwrap_or(11.0);
             let red_now = world.signals.state(conns[0].lane, 0.0) != SignalState::Green;
             let mut rear = len;
-            let is_ego_lane = ai == ego_arm && lane == ec.from_lane;
+            let is_ego_lane = ai == ego.arm && lane == ego.lane;
             if is_ego_lane {
                 // Cars ahead of the expert and behind it on its lane.
                 let n_ahead = ctx.int(0, 2);
-                let mut front = s0 + ego_len / 2.0 + (p.idm.min_gap + v0 * p.idm.headway) * ctx.u(1.2, 2.5);
+                let mut front = ego.s0 + ego.length / 2.0 + (ego.min_gap + ego.v0 * ego.headway) * ctx.u(1.2, 2.5);
                 for _ in 0..n_ahead {
                     let (l, w) = ctx.car();
                     let s = front + l / 2.0;
@@ -1314,14 +1345,14 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
                         break;
                     }
                     let c = ctx.pick(&conns);
-                    let pp = world.path(&map_view, &[lane, c.lane, c.to_lane]);
+                    let pp = world.path(map_view, &[lane, c.lane, c.to_lane]);
                     let draw = ctx.u(0.8, 1.0);
                     let ip = ctx.idm(lim * draw);
                     let id = ctx.id();
-                    world.vehicles.push(Vehicle::new(id, AgentKind::Vehicle, l, w, pp, s, v0, Model::Idm(ip)));
-                    front = s + l / 2.0 + (ip.min_gap + v0 * ip.headway) * ctx.u(1.2, 2.0);
+                    world.vehicles.push(Vehicle::new(id, AgentKind::Vehicle, l, w, pp, s, ego.v0, Model::Idm(ip)));
+                    front = s + l / 2.0 + (ip.min_gap + ego.v0 * ip.headway) * ctx.u(1.2, 2.0);
                 }
-                rear = s0 - ego_len / 2.0 - ctx.u(8.0, 20.0);
+                rear = ego.s0 - ego.length / 2.0 - ctx.u(8.0, 20.0);
             } else if red_now && ctx.chance(0.8) {
                 // A standing queue at the stop line.
                 let n_q = ctx.int(1, 4);
@@ -1331,7 +1362,7 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
                     let (l, w) = ctx.car();
                     let s = front - l / 2.0;
                     let c = ctx.pick(&conns);
-                    let pp = world.path(&map_view, &[lane, c.lane, c.to_lane]);
+                    let pp = world.path(map_view, &[lane, c.lane, c.to_lane]);
                     let draw = ctx.u(0.8, 1.0);
                     let mut ip = ctx.idm(lim * draw);
                     let gap = ctx.u(2.0, 3.0);
@@ -1360,22 +1391,25 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
                     break;
                 }
                 let c = ctx.pick(&conns);
-                let pp = world.path(&map_view, &[lane, c.lane, c.to_lane]);
+                let pp = world.path(map_view, &[lane, c.lane, c.to_lane]);
                 let id = ctx.id();
                 world.vehicles.push(Vehicle::new(id, AgentKind::Vehicle, l, w, pp, s, v, Model::Idm(ip)));
                 cursor = s - l / 2.0 - (ip.min_gap + v * ip.headway) * ctx.u(1.5, 4.0);
             }
         }
         for &lane in &arm.lanes_out {
-            let pp = world.path(&map_view, &[lane]);
+            let pp = world.path(map_view, &[lane]);
             let len = map_view.lanes[lane].centerline.length();
             let lim = map_view.lanes[lane].speed_limit.unwrap_or(11.0);
             let v = lim * ctx.u(0.7, 0.95);
-            platoon(ctx, &mut world, pp, 40.0, len - 20.0, v, v, (1.5, 4.0));
+            platoon(ctx, world, pp, 40.0, len - 20.0, v, v, (1.5, 4.0));
         }
     }
-    // Pedestrians: sidewalk walkers and crossers in the pedestrian phase just before the
-    // expert's green.
+}
+
+/// Pedestrians: sidewalk walkers and crossers in the pedestrian phase just before the expert's
+/// green (which starts at `green_start`).
+fn junction_pedestrians(ctx: &mut Ctx, world: &mut World, built: &BuiltIntersection, green_start: f64) {
     for arm in &built.arms {
         if ctx.chance(0.4) {
             let side = &arm.sidewalks[ctx.int(0, 1)];
@@ -1405,8 +1439,6 @@ fn intersection_traversal(ctx: &mut Ctx, movement: Movement) -> Result<Draft, St
             world.pedestrians.push(Pedestrian { id, path: line, speed, start, size: PED_SIZE, jaywalks: false });
         }
     }
-    ego_vehicle(&mut world, ego_path, s0, v0, p);
-    finish(ctx, b, world)
 }
 
 #[cfg(test)]
