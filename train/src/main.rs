@@ -600,34 +600,12 @@ fn run_align(a: AlignArgs) -> Result<()> {
 
 fn run_inject(a: InjectArgs) -> Result<()> {
     use asyncdriver_model::multimodal::{FeatureConfig, FeaturePipeline};
-    use asyncdriver_train::inject::{self, HiddenCache, InjectSpec, InjectTrainer};
+    use asyncdriver_train::inject::{self, HiddenCache, InjectTrainer};
     use asyncdriver_train::qa_eval::RunCheckpoint;
     use std::io::Write;
     set_threads(a.threads.max(1))?;
     let model = a.model.clone().unwrap_or_else(asyncdriver_model::llm::model_path::default_model_path);
-    let mut latest = a.out.join("latest");
-    let mut spec = InjectSpec::default();
-    if a.resume {
-        latest = InjectTrainer::latest(&a.out)
-            .with_context(|| format!("resuming: {} has no checkpoint", a.out.display()))?;
-        let text = std::fs::read_to_string(latest.join("state.json"))
-            .with_context(|| format!("resuming from {}", latest.display()))?;
-        let state: inject::InjectState = serde_json::from_str(&text)?;
-        spec = state.spec;
-    } else {
-        macro_rules! set {
-            ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
-        }
-        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale, onset_repeat, speed_loss_weight);
-        if let Some(w) = a.onset_window {
-            spec.onset_window_s = w;
-        }
-        spec.blind = a.blind;
-        spec.instructed_stride = a.instructed_stride.or(spec.instructed_stride);
-    }
-    if let Some(e) = a.epochs {
-        spec.epochs = e;
-    }
+    let (spec, latest) = inject_spec(&a)?;
     // The stage-A checkpoint is copied into the run, so that a later stage-A step does not
     // change what this run's cached features and export belong to.
     let snapshot = a.out.join("stage-a");
@@ -648,49 +626,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     let pipeline = FeaturePipeline::load_aligned(config, &model, &stage_a.adapters, &stage_a.lora)?;
     let d = pipeline.llm().config().hidden_size;
     let mut cache = HiddenCache::open(&a.cache, pipeline.fingerprint().hash, d)?;
-    let excluded = dataset::eval_exclusions()?;
-    let (mut plans, _) = dataset::plan_scenarios(DEFAULT_BASE_SEED, a.per_type, 10, &excluded);
-    plans.extend(dataset::plan_instructed(
-        dataset::DEFAULT_INSTRUCTED_BASE_SEED,
-        a.instructed_per_family,
-        10,
-        &excluded,
-    )?);
-    println!(
-        "inject: {} scenarios ({} per type, {} instructed per family), features 0..={} steps old, LLM {} ({} cached hidden states)",
-        plans.len(),
-        a.per_type,
-        a.instructed_per_family,
-        spec.max_age,
-        pipeline.fingerprint().name,
-        cache.len()
-    );
-    let pb = ProgressBar::new(plans.len() as u64);
-    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
-    let (mut train, mut val) = (Vec::new(), Vec::new());
-    let mut computed = 0;
-    for plan in &plans {
-        let (samples, n) = inject::scenario_inject_samples(plan, &spec, &pipeline, &mut cache)?;
-        computed += n;
-        match plan.part {
-            Part::Train => train.extend(samples),
-            Part::Val => val.extend(samples),
-        }
-        pb.inc(1);
-        pb.set_message(format!("{computed} hidden states computed"));
-    }
-    pb.finish_and_clear();
-    println!(
-        "inject: {} training and {} validation samples; {computed} hidden states computed, the rest cached",
-        train.len(),
-        val.len()
-    );
-    if train.is_empty() {
-        bail!("no training samples");
-    }
-    if val.is_empty() {
-        bail!("no validation samples: every 10th scenario of a type is validation, so ask for --per-type 10 or more");
-    }
+    let (train, val) = inject_samples(&a, &spec, &pipeline, &mut cache)?;
     if let Some(probe) = inject::command_probe(&train, &val) {
         let classes: Vec<String> = probe.per_class.iter().map(|(c, n, k)| format!("{c} {k}/{n}")).collect();
         println!(
@@ -788,6 +724,104 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         log.write_all(b"\n")?;
     }
     pb.finish();
+    export_inject(&trainer, &a, &stage_a, &model, pipeline.fingerprint().hash)
+}
+
+/// The stage-B settings: the arguments over the defaults, or a resumed run's stored ones (only
+/// `--epochs` overrides them); and the checkpoint directory to write (or resume from).
+fn inject_spec(a: &InjectArgs) -> Result<(asyncdriver_train::inject::InjectSpec, PathBuf)> {
+    use asyncdriver_train::inject::{self, InjectSpec, InjectTrainer};
+    let mut latest = a.out.join("latest");
+    let mut spec = InjectSpec::default();
+    if a.resume {
+        latest = InjectTrainer::latest(&a.out)
+            .with_context(|| format!("resuming: {} has no checkpoint", a.out.display()))?;
+        let text = std::fs::read_to_string(latest.join("state.json"))
+            .with_context(|| format!("resuming from {}", latest.display()))?;
+        let state: inject::InjectState = serde_json::from_str(&text)?;
+        spec = state.spec;
+    } else {
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = a.$field { spec.$field = v; })* };
+        }
+        set!(max_age, stride, epochs, batch, lr, new_parts_lr_scale, onset_repeat, speed_loss_weight);
+        if let Some(w) = a.onset_window {
+            spec.onset_window_s = w;
+        }
+        spec.blind = a.blind;
+        spec.instructed_stride = a.instructed_stride.or(spec.instructed_stride);
+    }
+    if let Some(e) = a.epochs {
+        spec.epochs = e;
+    }
+    Ok((spec, latest))
+}
+
+/// The training and validation samples of stage B with their hidden states (cached, or
+/// computed by `pipeline` and cached), with a progress bar over the scenarios.
+fn inject_samples(
+    a: &InjectArgs,
+    spec: &asyncdriver_train::inject::InjectSpec,
+    pipeline: &asyncdriver_model::multimodal::FeaturePipeline,
+    cache: &mut asyncdriver_train::inject::HiddenCache,
+) -> Result<(Vec<asyncdriver_train::inject::InjectSample>, Vec<asyncdriver_train::inject::InjectSample>)> {
+    use asyncdriver_train::inject;
+    let excluded = dataset::eval_exclusions()?;
+    let (mut plans, _) = dataset::plan_scenarios(DEFAULT_BASE_SEED, a.per_type, 10, &excluded);
+    plans.extend(dataset::plan_instructed(
+        dataset::DEFAULT_INSTRUCTED_BASE_SEED,
+        a.instructed_per_family,
+        10,
+        &excluded,
+    )?);
+    println!(
+        "inject: {} scenarios ({} per type, {} instructed per family), features 0..={} steps old, LLM {} ({} cached hidden states)",
+        plans.len(),
+        a.per_type,
+        a.instructed_per_family,
+        spec.max_age,
+        pipeline.fingerprint().name,
+        cache.len()
+    );
+    let pb = ProgressBar::new(plans.len() as u64);
+    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} scenarios {elapsed} eta {eta} {msg}")?);
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    let mut computed = 0;
+    for plan in &plans {
+        let (samples, n) = inject::scenario_inject_samples(plan, spec, pipeline, cache)?;
+        computed += n;
+        match plan.part {
+            Part::Train => train.extend(samples),
+            Part::Val => val.extend(samples),
+        }
+        pb.inc(1);
+        pb.set_message(format!("{computed} hidden states computed"));
+    }
+    pb.finish_and_clear();
+    println!(
+        "inject: {} training and {} validation samples; {computed} hidden states computed, the rest cached",
+        train.len(),
+        val.len()
+    );
+    if train.is_empty() {
+        bail!("no training samples");
+    }
+    if val.is_empty() {
+        bail!("no validation samples: every 10th scenario of a type is validation, so ask for --per-type 10 or more");
+    }
+    Ok((train, val))
+}
+
+/// Writes `OUT/export/`: the planner (with its pin unless blind), the adapters with the trained
+/// Feature Adapter, the stage-A LoRA and the `[feature]` settings they were trained with.
+fn export_inject(
+    trainer: &asyncdriver_train::inject::InjectTrainer,
+    a: &InjectArgs,
+    stage_a: &asyncdriver_train::qa_eval::RunCheckpoint,
+    model: &Path,
+    trained_on: u64,
+) -> Result<()> {
+    use asyncdriver_model::multimodal::FeatureConfig;
     let export = a.out.join("export");
     trainer.export(&export.join("planner"), &export.join("llm-adapters.safetensors"))?;
     std::fs::copy(&stage_a.lora, export.join("llm-lora.safetensors"))?;
@@ -799,7 +833,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
         write_pin(
             &export.join("planner"),
             features,
-            &model,
+            model,
             &export.join("llm-adapters.safetensors"),
             &export.join("llm-lora.safetensors"),
         )?;
@@ -817,7 +851,7 @@ fn run_inject(a: InjectArgs) -> Result<()> {
     println!(
         "inject: done; in {}: the planner (planner/), the LLM's adapters and LoRA (llm-adapters.safetensors, llm-lora.safetensors) and their [feature] settings (llm-feature.toml); trained on hidden states of LLM {:016x}",
         export.display(),
-        pipeline.fingerprint().hash
+        trained_on
     );
     Ok(())
 }

@@ -271,8 +271,13 @@ struct Traffic {
     n: usize,
 }
 
-/// Speed-limit signs (id → m/s) and active traffic lights (id → cycle).
-fn read_signs_and_lights(ctx: &Ctx, root: Node) -> Result<(HashMap<i64, f64>, HashMap<i64, Light>), ImportError> {
+/// Speed-limit signs by id (m/s).
+type SpeedSigns = HashMap<i64, f64>;
+/// Active traffic lights by id.
+type Lights = HashMap<i64, Light>;
+
+/// Speed-limit signs and active traffic lights.
+fn read_signs_and_lights(ctx: &Ctx, root: Node) -> Result<(SpeedSigns, Lights), ImportError> {
     let mut speed_signs: HashMap<i64, f64> = HashMap::new();
     for s in children(root, "trafficSign") {
         let id = ctx.id(s, "id", "trafficSign")?;
@@ -503,11 +508,11 @@ fn read_traffic(ctx: &Ctx, root: Node, notes: &mut Vec<String>) -> Result<Traffi
     let mut obstacles: Vec<Obstacle> = Vec::new();
     for n in root.children().filter(|c| c.is_element()) {
         match n.tag_name().name() {
-            "dynamicObstacle" => obstacles.push(read_obstacle(&ctx, n, false)?),
-            "staticObstacle" => obstacles.push(read_obstacle(&ctx, n, true)?),
+            "dynamicObstacle" => obstacles.push(read_obstacle(ctx, n, false)?),
+            "staticObstacle" => obstacles.push(read_obstacle(ctx, n, true)?),
             "obstacle" => {
                 let role = child(n, "role").and_then(|r| r.text()).unwrap_or("").trim();
-                obstacles.push(read_obstacle(&ctx, n, role == "static")?);
+                obstacles.push(read_obstacle(ctx, n, role == "static")?);
             }
             _ => {}
         }

@@ -579,7 +579,7 @@ fn dense_oncoming(
             let (l, w) = ctx.car();
             let s = cursor - l / 2.0;
             let conn = ctx.pick(&options);
-            let pp = world.path(&map_view, &[lane, conn.lane, conn.to_lane]);
+            let pp = world.path(map_view, &[lane, conn.lane, conn.to_lane]);
             let draw = ctx.u(0.85, 1.0);
             let mut ip = ctx.idm(lim * draw);
             ip.headway = ctx.u(0.9, 1.4);
@@ -608,7 +608,7 @@ fn queue_at_red(ctx: &mut Ctx, world: &mut World, built: &BuiltIntersection, map
             for qk in 0..n_q {
                 let (l, w) = ctx.car();
                 let conn = ctx.pick(&options);
-                let pp = world.path(&map_view, &[lane, conn.lane, conn.to_lane]);
+                let pp = world.path(map_view, &[lane, conn.lane, conn.to_lane]);
                 let mut ip = ctx.idm(map_view.lanes[lane].speed_limit.unwrap_or(11.0) * 0.9);
                 let gap = ctx.u(2.0, 3.0);
                 if qk > 0 {

@@ -764,7 +764,7 @@ impl World {
             }
         }
         if let Some(reaction) = veh.yields_to_jaywalkers {
-            stops.extend(self.jaywalker_stop(path, &st, veh, walked, t, reaction));
+            stops.extend(self.jaywalker_stop(path, st, veh, walked, t, reaction));
         }
         stops
     }
