@@ -85,13 +85,14 @@ fn run(args: Args) -> Result<bool> {
     };
     println!("host: {}", asyncdriver_hostinfo::Host::detect().describe());
     println!(
-        "knobs: {} inputs per target, mutation seed {}, {} kernel thread(s), hang after {} ms, abort after {} s, data root {}, release build: {}",
+        "knobs: {} inputs per target, mutation seed {}, {} kernel thread(s), hang after {} ms, abort after {} s, data root {}, scratch {}, release build: {}",
         cfg.inputs,
         cfg.seed,
         args.threads.max(1),
         args.hang_ms,
         args.abort_s,
         source.data_root.display(),
+        asyncdriver_fuzz::run::scratch_root().display(),
         !cfg!(debug_assertions)
     );
     let mut rows = Vec::new();

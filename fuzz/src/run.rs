@@ -29,6 +29,18 @@ impl Verdict {
     }
 }
 
+/// Where scratch directories go: `$ASYNCDRIVER_FUZZ_SCRATCH`, else `/dev/shm` where it exists,
+/// else the system's temporary directory. Path-based targets rewrite a file for every input (up
+/// to a few MB at hundreds of inputs per second); on a disk the page cache's writeback throttles
+/// the whole machine, in memory it does not.
+pub fn scratch_root() -> PathBuf {
+    if let Some(dir) = std::env::var_os("ASYNCDRIVER_FUZZ_SCRATCH") {
+        return PathBuf::from(dir);
+    }
+    let shm = Path::new("/dev/shm");
+    if shm.is_dir() { shm.to_path_buf() } else { std::env::temp_dir() }
+}
+
 /// Files and directories a target may write its input to (readers that take a path).
 #[derive(Debug)]
 pub struct Scratch {
@@ -36,9 +48,9 @@ pub struct Scratch {
 }
 
 impl Scratch {
-    /// A fresh directory under the system's temporary directory, removed on drop.
+    /// A fresh directory, removed on drop, under [`scratch_root`].
     pub fn new(tag: &str) -> std::io::Result<Self> {
-        let dir = std::env::temp_dir().join(format!("asyncdriver-fuzz-{tag}-{}", std::process::id()));
+        let dir = scratch_root().join(format!("asyncdriver-fuzz-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir)?;
         Ok(Self { dir })
