@@ -22,6 +22,7 @@
 
 mod common;
 use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -356,12 +357,31 @@ fn child(threads: usize) -> Result<(), BoxError> {
         }
     }
     let ran: Vec<WeightMode> = models.iter().map(|(m, _)| *m).collect();
-    let p = prompt.prefix_ids().len();
 
+    llm_rows(&models, &ran, &prompt, &tok, &path, threads)?;
+    if threads == 1 {
+        pipeline_rows(&models, &ran, &tok, &path, &dev)?;
+    }
+    std::io::stdout().flush()?;
+    Ok(())
+}
+
+/// Rows (a) and (b): the LLM alone on the default prompt and a 256-token prompt cold, then the
+/// warm refresh after the cached prefix; llama.cpp beside each where its worker starts.
+fn llm_rows(
+    models: &[(WeightMode, LlamaModel)],
+    ran: &[WeightMode],
+    prompt: &PromptBuilder,
+    tok: &LlmTokenizer,
+    path: &Path,
+    threads: usize,
+) -> Result<(), BoxError> {
+    let cfg = FeatureConfig::default();
+    let p = prompt.prefix_ids().len();
     // (a)/(b) at the default map_tokens, and a 256-token cold prompt (the paper-sized budget).
-    let default_ids = prompt_ids(&prompt, &tok, cfg.map_tokens)?;
+    let default_ids = prompt_ids(prompt, tok, cfg.map_tokens)?;
     let base = default_ids.len() - cfg.map_tokens;
-    let long_ids = prompt_ids(&prompt, &tok, 256usize.saturating_sub(base))?;
+    let long_ids = prompt_ids(prompt, tok, 256usize.saturating_sub(base))?;
     let mut worker = match LlamaCpp::start(&path.display().to_string(), threads, 512) {
         Ok((w, info)) => {
             println!("LLAMA\t{info}");
@@ -376,7 +396,7 @@ fn child(threads: usize) -> Result<(), BoxError> {
         [("(a) cold prefill, default prompt", &default_ids), ("(a) cold prefill, 256 tokens", &long_ids)]
     {
         let mut ours: Vec<OurRun<'_>> = Vec::new();
-        for (_, model) in &models {
+        for (_, model) in models {
             let embeds = model.embed_ids(ids)?;
             ours.push(Box::new(move || {
                 let mut cache = model.new_cache();
@@ -387,7 +407,7 @@ fn child(threads: usize) -> Result<(), BoxError> {
             }));
         }
         let (a, b) = alternate(&mut worker, &mut ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
-        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &per_mode(&ran, a), b.as_ref());
+        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &per_mode(ran, a), b.as_ref());
     }
     if let Some(w) = worker.as_mut()
         && let Err(e) = w.ask(serde_json::json!({"op": "prefix", "ids": &default_ids[..p]}))
@@ -396,7 +416,7 @@ fn child(threads: usize) -> Result<(), BoxError> {
         worker = None;
     }
     let mut ours: Vec<OurRun<'_>> = Vec::new();
-    for (_, model) in &models {
+    for (_, model) in models {
         let prefix = PrefixCache::new(model, &default_ids[..p])?;
         let suffix_ids = &default_ids[p..];
         ours.push(Box::new(move || {
@@ -417,87 +437,93 @@ fn child(threads: usize) -> Result<(), BoxError> {
         &format!("(b) warm refresh (prefix {p} cached)"),
         threads,
         format!("{}/{}", default_ids.len() - p, default_ids.len()),
-        &per_mode(&ran, a),
+        &per_mode(ran, a),
         b.as_ref(),
     );
     drop(worker);
+    Ok(())
+}
 
-    // (c) the whole pipeline, 1 thread only: the map-token sweep on a full scene (236 valid
-    // tokens), then the default config on sparser scenes (the encoder's cost follows the valid
-    // tokens; the LLM's follows map_tokens only), one pipeline per weight mode.
-    if threads == 1 {
-        let dense = (20, 40, 5);
-        let runs = MAP_TOKEN_SWEEP
-            .iter()
-            .map(|&m| (m, dense))
-            .chain(SPARSER_SCENES.iter().map(|&scene| (FeatureConfig::default().map_tokens, scene)));
-        // All configurations are built first and then run round-robin, one compute each per
-        // round, so that a drift of the machine's speed spreads over every row alike.
-        struct Timed {
-            pipe: FeaturePipeline,
-            total: Vec<f64>,
-            enc: Vec<f64>,
-            llm: Vec<f64>,
+/// Rows (c), the whole pipeline (run with 1 thread only): the map-token sweep on a full scene
+/// (236 valid tokens), then the default config on sparser scenes (the encoder's cost follows
+/// the valid tokens; the LLM's follows map_tokens only), one pipeline per weight mode.
+fn pipeline_rows(
+    models: &[(WeightMode, LlamaModel)],
+    ran: &[WeightMode],
+    tok: &LlmTokenizer,
+    path: &Path,
+    dev: &Device,
+) -> Result<(), BoxError> {
+    let dense = (20, 40, 5);
+    let runs = MAP_TOKEN_SWEEP
+        .iter()
+        .map(|&m| (m, dense))
+        .chain(SPARSER_SCENES.iter().map(|&scene| (FeatureConfig::default().map_tokens, scene)));
+    // All configurations are built first and then run round-robin, one compute each per
+    // round, so that a drift of the machine's speed spreads over every row alike.
+    struct Timed {
+        pipe: FeaturePipeline,
+        total: Vec<f64>,
+        enc: Vec<f64>,
+        llm: Vec<f64>,
+    }
+    struct Case {
+        label: String,
+        frame: Box<asyncdriver_protocol::SceneFrame>,
+        modes: Vec<Timed>,
+        tokens: Option<asyncdriver_model::multimodal::TokenCounts>,
+    }
+    let mut cases = Vec::new();
+    for (map_tokens, (neighbors, lanes, crosswalks)) in runs {
+        let mut modes = Vec::new();
+        for (mode, model) in models {
+            let weight_mode = match mode {
+                WeightMode::Bf16 => WeightModeSetting::Bf16,
+                _ => WeightModeSetting::F32,
+            };
+            let cfg = FeatureConfig { map_tokens, weight_mode, ..FeatureConfig::default() };
+            let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
+                1,
+                &cfg.map_encoder(),
+                model.config().hidden_size,
+                dev,
+            )?;
+            let pipe = FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, path)?;
+            modes.push(Timed { pipe, total: Vec::new(), enc: Vec::new(), llm: Vec::new() });
         }
-        struct Case {
-            label: String,
-            frame: Box<asyncdriver_protocol::SceneFrame>,
-            modes: Vec<Timed>,
-            tokens: Option<asyncdriver_model::multimodal::TokenCounts>,
-        }
-        let mut cases = Vec::new();
-        for (map_tokens, (neighbors, lanes, crosswalks)) in runs {
-            let mut modes = Vec::new();
-            for (mode, model) in &models {
-                let weight_mode = match mode {
-                    WeightMode::Bf16 => WeightModeSetting::Bf16,
-                    _ => WeightModeSetting::F32,
-                };
-                let cfg = FeatureConfig { map_tokens, weight_mode, ..FeatureConfig::default() };
-                let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
-                    1,
-                    &cfg.map_encoder(),
-                    model.config().hidden_size,
-                    &dev,
-                )?;
-                let pipe = FeaturePipeline::from_parts(cfg, model.clone(), tok.clone(), adapters, &path)?;
-                modes.push(Timed { pipe, total: Vec::new(), enc: Vec::new(), llm: Vec::new() });
-            }
-            cases.push(Case {
-                label: format!("map_tokens {map_tokens}, {neighbors} agents, {lanes} lanes, {crosswalks} crosswalks"),
-                frame: synthetic_frame(7, neighbors, lanes, crosswalks),
-                modes,
-                tokens: None,
-            });
-        }
-        for i in 0..WARMUPS + RUNS {
-            for c in &mut cases {
-                for m in &mut c.modes {
-                    let out = m.pipe.compute(&c.frame, INSTRUCTION)?;
-                    if i >= WARMUPS {
-                        m.total.push(ms(out.timings.total));
-                        m.enc.push(ms(out.timings.scene_encode));
-                        m.llm.push(ms(out.timings.prefill));
-                    }
-                    c.tokens = Some(out.tokens);
+        cases.push(Case {
+            label: format!("map_tokens {map_tokens}, {neighbors} agents, {lanes} lanes, {crosswalks} crosswalks"),
+            frame: synthetic_frame(7, neighbors, lanes, crosswalks),
+            modes,
+            tokens: None,
+        });
+    }
+    for i in 0..WARMUPS + RUNS {
+        for c in &mut cases {
+            for m in &mut c.modes {
+                let out = m.pipe.compute(&c.frame, INSTRUCTION)?;
+                if i >= WARMUPS {
+                    m.total.push(ms(out.timings.total));
+                    m.enc.push(ms(out.timings.scene_encode));
+                    m.llm.push(ms(out.timings.prefill));
                 }
+                c.tokens = Some(out.tokens);
             }
-        }
-        for c in &cases {
-            let t = c.tokens.as_ref().ok_or("no run")?;
-            let parts: Vec<String> = ran
-                .iter()
-                .zip(&c.modes)
-                .map(|(mode, m)| {
-                    let name = MODES.iter().find(|x| x.0 == *mode).map_or("?", |x| x.1);
-                    format!("{name}: encoder {:.1}, LLM {:.1}", pct(&m.enc).0, pct(&m.llm).0)
-                })
-                .collect();
-            let label = format!("(c) compute, {} [p50 ms {}]", c.label, parts.join("; "));
-            let totals = c.modes.iter().map(|m| m.total.clone()).collect();
-            row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(&ran, totals), None);
         }
     }
-    std::io::stdout().flush()?;
+    for c in &cases {
+        let t = c.tokens.as_ref().ok_or("no run")?;
+        let parts: Vec<String> = ran
+            .iter()
+            .zip(&c.modes)
+            .map(|(mode, m)| {
+                let name = MODES.iter().find(|x| x.0 == *mode).map_or("?", |x| x.1);
+                format!("{name}: encoder {:.1}, LLM {:.1}", pct(&m.enc).0, pct(&m.llm).0)
+            })
+            .collect();
+        let label = format!("(c) compute, {} [p50 ms {}]", c.label, parts.join("; "));
+        let totals = c.modes.iter().map(|m| m.total.clone()).collect();
+        row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(ran, totals), None);
+    }
     Ok(())
 }

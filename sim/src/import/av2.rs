@@ -216,18 +216,20 @@ fn read_parquet(path: &Path) -> Result<Table<'_>, ImportError> {
     use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let file = std::fs::File::open(path).map_err(|e| ImportError::io(path, e))?;
     let pq = |source| ImportError::Parquet { path: path.to_path_buf(), source };
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?.build().map_err(pq)?;
-    let batches = reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|source| ImportError::Arrow { path: path.to_path_buf(), source })?;
+    let batches = super::decode_guarded(path, "parquet", || {
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?.build().map_err(pq)?;
+        reader.collect::<Result<Vec<_>, _>>().map_err(|source| ImportError::Arrow { path: path.to_path_buf(), source })
+    })?;
     Ok(Table { path, batches })
 }
 
 fn read_feather(path: &Path) -> Result<Table<'_>, ImportError> {
     let file = std::fs::File::open(path).map_err(|e| ImportError::io(path, e))?;
     let arrow = |source| ImportError::Arrow { path: path.to_path_buf(), source };
-    let reader = arrow_ipc::reader::FileReader::try_new_buffered(file, None).map_err(arrow)?;
-    let batches = reader.collect::<Result<Vec<_>, _>>().map_err(arrow)?;
+    let batches = super::decode_guarded(path, "Arrow IPC", || {
+        let reader = arrow_ipc::reader::FileReader::try_new_buffered(file, None).map_err(arrow)?;
+        reader.collect::<Result<Vec<_>, _>>().map_err(arrow)
+    })?;
     Ok(Table { path, batches })
 }
 
@@ -754,6 +756,8 @@ mod tests {
     use super::super::test_support::{corrupt_and_import, sample, temp_dir};
     use super::super::{ego_on_lane_fraction, summary_line};
     use super::*;
+    use arrow_array::Int64Array;
+    use std::sync::Arc;
 
     const FORECASTING: &str = "av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151";
     const LOGS: [&str; 2] = ["av2/adcf7d18-0510-35b0-a2fa-b4cea13a6d76", "av2/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"];
@@ -811,6 +815,34 @@ mod tests {
         assert!((p.x - 10.0).abs() < 1e-12 && (p.y - 6.0).abs() < 1e-12);
         assert!((p.heading - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         assert!(rotation([0.0; 4]).is_none());
+    }
+
+    /// A parquet file whose integer column's dictionary page is marked as an index page: the
+    /// data pages then refer to a dictionary that was never read. parquet 60.2's reader panics
+    /// there ("Decoder for dict should have been set"; found by `asyncdriver-fuzz --targets
+    /// av2`); the import must fail with an error instead.
+    #[test]
+    fn a_data_page_without_its_dictionary_is_an_error_not_a_panic() {
+        use parquet::arrow::ArrowWriter;
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+        let steps: Vec<i64> = (0..200).map(|i| i % 3).collect();
+        let batch = RecordBatch::try_from_iter([("timestep", Arc::new(Int64Array::from(steps)) as ArrayRef)]).unwrap();
+        let mut bytes = Vec::new();
+        let mut writer = ArrowWriter::try_new(&mut bytes, batch.schema(), None).unwrap();
+        writer.write(&batch).unwrap();
+        writer.close().unwrap();
+        let scratch = temp_dir("av2-dict");
+        let path = scratch.join("scenario_dict.parquet");
+        std::fs::write(&path, &bytes).unwrap();
+        let reader = SerializedFileReader::new(std::fs::File::open(&path).unwrap()).unwrap();
+        let at = reader.metadata().row_group(0).column(0).dictionary_page_offset().expect("a dictionary page") as usize;
+        // Compact thrift: field 1 (page type, i32) = zigzag(2) DICTIONARY_PAGE.
+        assert_eq!(&bytes[at..at + 2], &[0x15, 0x04], "page header layout");
+        bytes[at + 1] = 0x02; // INDEX_PAGE
+        std::fs::write(&path, &bytes).unwrap();
+        let err = read_parquet(&path).map(|t| t.rows()).unwrap_err();
+        println!("{err}");
+        assert!(matches!(err, ImportError::DecoderPanic { .. } | ImportError::Parquet { .. }), "{err}");
     }
 
     #[test]

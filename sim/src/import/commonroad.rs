@@ -320,17 +320,9 @@ fn read_signs_and_lights(ctx: &Ctx, root: Node) -> Result<(SpeedSigns, Lights), 
     Ok((speed_signs, lights))
 }
 
-/// Lanelets into lanes and connectors (intersection successors), with speed limits (own,
-/// signed, inherited along predecessors, defaulted), lights on the connectors they guard,
-/// crosswalks and stop lines; what was inferred goes into `notes`.
-fn read_lanelets(
-    ctx: &Ctx,
-    root: Node,
-    speed_signs: &HashMap<i64, f64>,
-    lights: &HashMap<i64, Light>,
-    notes: &mut Vec<String>,
-) -> Result<LaneletMap, ImportError> {
-    let mut connector_ids: std::collections::HashSet<i64> = std::collections::HashSet::new();
+/// The lanelets an intersection names as an incoming's successors: the connectors.
+fn connector_ids_of(ctx: &Ctx, root: Node) -> Result<std::collections::HashSet<i64>, ImportError> {
+    let mut connector_ids = std::collections::HashSet::new();
     for inter in children(root, "intersection") {
         for inc in children(inter, "incoming") {
             for tag in ["successorsLeft", "successorsRight", "successorsStraight"] {
@@ -340,24 +332,53 @@ fn read_lanelets(
             }
         }
     }
-    let lanelet_nodes: Vec<Node> = children(root, "lanelet").collect();
-    let mut lanelets: Vec<(i64, Node)> = Vec::new();
-    let mut crosswalks: Vec<Vec<[f64; 2]>> = Vec::new();
-    let mut excluded = 0;
-    for n in &lanelet_nodes {
-        let id = ctx.id(*n, "id", "lanelet")?;
-        let types: Vec<&str> = children(*n, "laneletType").filter_map(|t| t.text()).map(str::trim).collect();
+    Ok(connector_ids)
+}
+
+/// The lanelets sorted by use: driving lanelets (with their ids, in file order), crosswalk
+/// outlines, and the count of sidewalk and bicycle lanelets left out.
+struct SortedLanelets<'a, 'i> {
+    driving: Vec<(i64, Node<'a, 'i>)>,
+    crosswalks: Vec<Vec<[f64; 2]>>,
+    excluded: usize,
+}
+
+fn sort_lanelets<'a, 'i>(ctx: &Ctx, root: Node<'a, 'i>) -> Result<SortedLanelets<'a, 'i>, ImportError> {
+    let mut sorted = SortedLanelets { driving: Vec::new(), crosswalks: Vec::new(), excluded: 0 };
+    for n in children(root, "lanelet") {
+        let id = ctx.id(n, "id", "lanelet")?;
+        let types: Vec<&str> = children(n, "laneletType").filter_map(|t| t.text()).map(str::trim).collect();
         if types.contains(&"crosswalk") {
             let what = format!("lanelet {id}");
-            let mut outline = ctx.bound(*n, "leftBound", &what)?;
-            outline.extend(ctx.bound(*n, "rightBound", &what)?.into_iter().rev());
-            crosswalks.push(outline);
+            let mut outline = ctx.bound(n, "leftBound", &what)?;
+            outline.extend(ctx.bound(n, "rightBound", &what)?.into_iter().rev());
+            sorted.crosswalks.push(outline);
         } else if types.iter().any(|t| matches!(*t, "sidewalk" | "bicycleLane")) {
-            excluded += 1;
+            sorted.excluded += 1;
         } else {
-            lanelets.push((id, *n));
+            sorted.driving.push((id, n));
         }
     }
+    Ok(sorted)
+}
+
+/// What `raw_lanes` counted for the import notes.
+#[derive(Default)]
+struct RawLaneCounts {
+    /// Adjacencies with the opposite driving direction (not neighbours).
+    opposite: usize,
+    /// Lanelets with a limit of their own (attribute or sign).
+    signed: usize,
+}
+
+/// One raw lane per driving lanelet: bounds, mid-line, own or signed speed limit, graph links
+/// as indices into `lanelets`.
+fn raw_lanes(
+    ctx: &Ctx,
+    lanelets: &[(i64, Node)],
+    connector_ids: &std::collections::HashSet<i64>,
+    speed_signs: &SpeedSigns,
+) -> Result<(Vec<RawLane>, RawLaneCounts), ImportError> {
     let index_of: HashMap<i64, usize> = lanelets.iter().enumerate().map(|(i, (id, _))| (*id, i)).collect();
     let refs = |n: Node, tag: &str| -> Vec<usize> {
         children(n, tag)
@@ -367,9 +388,8 @@ fn read_lanelets(
             .collect()
     };
     let mut raw: Vec<RawLane> = Vec::with_capacity(lanelets.len());
-    let mut opposite = 0;
-    let mut signed = 0;
-    for (id, n) in &lanelets {
+    let mut counts = RawLaneCounts::default();
+    for (id, n) in lanelets {
         let what = format!("lanelet {id}");
         let left = ctx.bound(*n, "leftBound", &what)?;
         let right = ctx.bound(*n, "rightBound", &what)?;
@@ -398,7 +418,7 @@ fn read_lanelets(
                 .filter_map(|sid| speed_signs.get(&sid).copied())
                 .reduce(f64::min);
         }
-        signed += usize::from(speed_limit.is_some());
+        counts.signed += usize::from(speed_limit.is_some());
         raw.push(RawLane {
             name: id.to_string(),
             centerline,
@@ -407,13 +427,18 @@ fn read_lanelets(
             speed_limit,
             successors: refs(*n, "successor"),
             predecessors: refs(*n, "predecessor"),
-            left_neighbor: adjacent("adjacentLeft", &mut opposite),
-            right_neighbor: adjacent("adjacentRight", &mut opposite),
+            left_neighbor: adjacent("adjacentLeft", &mut counts.opposite),
+            right_neighbor: adjacent("adjacentRight", &mut counts.opposite),
             connector: connector_ids.contains(id),
             signalized: false,
         });
     }
-    // Lanelets without their own limit inherit their predecessor's, along the lane graph.
+    Ok((raw, counts))
+}
+
+/// Lanelets without their own limit inherit their predecessor's, along the lane graph
+/// (connectors keep none: they take the default later). Returns how many inherited.
+fn inherit_speed_limits(raw: &mut [RawLane]) -> usize {
     let mut inherited = 0;
     loop {
         let known: Vec<Option<f64>> = raw.iter().map(|r| r.speed_limit).collect();
@@ -429,11 +454,23 @@ fn read_lanelets(
             break;
         }
     }
-    // Lights: on the connectors a referencing lanelet leads into (or the lanelet itself if it
-    // is a connector).
-    let mut light_of_raw: HashMap<usize, i64> = HashMap::new();
-    let mut guarded_raw: Vec<usize> = Vec::new();
-    let mut unplaced_lights = 0;
+    inherited
+}
+
+/// Where the lanelets' lights and stop lines act, as raw-lane indices.
+struct RawControls {
+    /// The light guarding each signalised raw lane.
+    light_of_raw: HashMap<usize, i64>,
+    /// Raw lanes that get a stop line at their start (may repeat).
+    guarded_raw: Vec<usize>,
+    /// Light references that lead into no connector.
+    unplaced_lights: usize,
+}
+
+/// Lights and stop lines go on the connectors a referencing lanelet leads into (or on the
+/// lanelet itself if it is a connector); a connector with a light is marked signalised.
+fn place_controls(lanelets: &[(i64, Node)], raw: &mut [RawLane], lights: &Lights) -> RawControls {
+    let mut controls = RawControls { light_of_raw: HashMap::new(), guarded_raw: Vec::new(), unplaced_lights: 0 };
     for (i, (_, n)) in lanelets.iter().enumerate() {
         let light = children(*n, "trafficLightRef")
             .filter_map(|r| r.attribute("ref")?.trim().parse::<i64>().ok())
@@ -446,17 +483,35 @@ fn read_lanelets(
         };
         if let Some(l) = light {
             if targets.is_empty() {
-                unplaced_lights += 1;
+                controls.unplaced_lights += 1;
             }
             for &t in &targets {
-                light_of_raw.entry(t).or_insert(l);
+                controls.light_of_raw.entry(t).or_insert(l);
                 raw[t].signalized = true;
             }
         }
         if has_stop_line {
-            guarded_raw.extend(targets);
+            controls.guarded_raw.extend(targets);
         }
     }
+    controls
+}
+
+/// Lanelets into lanes and connectors (intersection successors), with speed limits (own,
+/// signed, inherited along predecessors, defaulted), lights on the connectors they guard,
+/// crosswalks and stop lines; what was inferred goes into `notes`.
+fn read_lanelets(
+    ctx: &Ctx,
+    root: Node,
+    speed_signs: &SpeedSigns,
+    lights: &Lights,
+    notes: &mut Vec<String>,
+) -> Result<LaneletMap, ImportError> {
+    let connector_ids = connector_ids_of(ctx, root)?;
+    let lanelets = sort_lanelets(ctx, root)?;
+    let (mut raw, counts) = raw_lanes(ctx, &lanelets.driving, &connector_ids, speed_signs)?;
+    let inherited = inherit_speed_limits(&mut raw);
+    let controls = place_controls(&lanelets.driving, &mut raw, lights);
     let defaulted = super::fill_speed_limits(&mut raw);
     if connector_ids.is_empty() {
         notes.push("no intersection elements: every lanelet is a lane (no connectors)".into());
@@ -469,16 +524,22 @@ fn read_lanelets(
         ));
     }
     if inherited > 0 {
-        notes.push(format!("{inherited} lanelets inherit their predecessor's speed limit ({signed} carry their own)"));
+        notes.push(format!(
+            "{inherited} lanelets inherit their predecessor's speed limit ({} carry their own)",
+            counts.signed
+        ));
     }
-    if opposite > 0 {
-        notes.push(format!("{opposite} opposite-direction adjacencies are not neighbours"));
+    if counts.opposite > 0 {
+        notes.push(format!("{} opposite-direction adjacencies are not neighbours", counts.opposite));
     }
-    if excluded > 0 {
-        notes.push(format!("{excluded} sidewalk/bicycle lanelets left out"));
+    if lanelets.excluded > 0 {
+        notes.push(format!("{} sidewalk/bicycle lanelets left out", lanelets.excluded));
     }
-    if unplaced_lights > 0 {
-        notes.push(format!("{unplaced_lights} traffic-light references lead into no connector and were dropped"));
+    if controls.unplaced_lights > 0 {
+        notes.push(format!(
+            "{} traffic-light references lead into no connector and were dropped",
+            controls.unplaced_lights
+        ));
     }
     let graph = build_lane_graph(raw);
     if !graph.dropped.is_empty() {
@@ -486,10 +547,10 @@ fn read_lanelets(
     }
     let lane_of_raw = graph.lane_of_raw;
     let mut map = graph.map;
-    for outline in crosswalks {
+    for outline in lanelets.crosswalks {
         map.crosswalks.push(Crosswalk { id: map.crosswalks.len(), outline });
     }
-    let mut guarded: Vec<LaneId> = guarded_raw.into_iter().filter_map(|r| lane_of_raw[r]).collect();
+    let mut guarded: Vec<LaneId> = controls.guarded_raw.into_iter().filter_map(|r| lane_of_raw[r]).collect();
     guarded.sort_unstable();
     guarded.dedup();
     for l in guarded {
@@ -498,7 +559,7 @@ fn read_lanelets(
     }
     notes.push("no drivable-area polygons in CommonRoad: drivable area = lanes and connectors".into());
 
-    Ok(LaneletMap { map, lane_of_raw, light_of_raw })
+    Ok(LaneletMap { map, lane_of_raw, light_of_raw: controls.light_of_raw })
 }
 
 /// The obstacles; the longest vehicle track (nearest the planning problem's start on a tie)

@@ -114,6 +114,28 @@ pub enum ImportError {
     Missing { path: PathBuf, what: String },
     #[error("{path}: the imported scenario is inconsistent: {reason}")]
     Inconsistent { path: PathBuf, reason: String },
+    #[error("{path}: the {decoder} decoder failed on malformed input: {message}")]
+    DecoderPanic { path: PathBuf, decoder: &'static str, message: String },
+}
+
+/// Runs a third-party decoder over untrusted bytes, turning a panic into
+/// [`ImportError::DecoderPanic`]. The parquet and Arrow IPC readers assert on some malformed
+/// pages instead of returning an error (parquet 60.2: a data page whose dictionary page was
+/// never read panics with "Decoder for dict should have been set"). The decoder's state dies
+/// with the closure, so nothing half-built is reused. Needs the default `panic = "unwind"`.
+pub(crate) fn decode_guarded<T>(
+    path: &Path,
+    decoder: &'static str,
+    decode: impl FnOnce() -> Result<T, ImportError>,
+) -> Result<T, ImportError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(decode)).unwrap_or_else(|payload| {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "panic without a message".to_owned());
+        Err(ImportError::DecoderPanic { path: path.to_path_buf(), decoder, message })
+    })
 }
 
 impl ImportError {

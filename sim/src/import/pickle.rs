@@ -324,6 +324,36 @@ pub fn read(data: &[u8]) -> Result<Pickle, PickleError> {
         }
         r.op_at = r.pos;
         r.op = r.u8()?;
+        if let Some(root) = m.step(&mut r)? {
+            return Ok(Pickle { objects: m.objects, root });
+        }
+    }
+}
+
+impl Machine {
+    /// Runs the opcode `r.op` (its arguments follow at `r.pos`); `Some(root)` at STOP.
+    fn step(&mut self, r: &mut Reader) -> Result<Option<Value>, PickleError> {
+        match r.op {
+            0x80 | 0x95 | b'.' | b'(' | b'0' | b'1' | b'2' => return self.control(r),
+            b'N' | 0x88 | 0x89 | b'J' | b'K' | b'M' | 0x8a | b'G' => {
+                let v = scalar(r)?;
+                self.stack.push(v);
+            }
+            0x8c | b'X' | 0x8d | b'U' | b'T' | b'C' | b'B' | 0x8e => {
+                let v = text_or_bytes(r)?;
+                self.stack.push(v);
+            }
+            b'}' | b']' | b')' | 0x8f | b't' | 0x85..=0x87 | 0x91 => self.new_container(r)?,
+            b'a' | b'e' | 0x90 | b's' | b'u' => self.fill_container(r)?,
+            b'q' | b'r' | 0x94 | b'h' | b'j' => self.memo_op(r)?,
+            b'c' | 0x93 | b'R' | 0x81 | b'b' => self.object_op(r)?,
+            op => return Err(PickleError::UnsupportedOpcode { opcode: op, name: opcode_name(op), offset: r.op_at }),
+        }
+        Ok(None)
+    }
+
+    /// PROTO, FRAME, STOP, MARK, POP, POP_MARK, DUP.
+    fn control(&mut self, r: &mut Reader) -> Result<Option<Value>, PickleError> {
         match r.op {
             // PROTO
             0x80 => {
@@ -337,155 +367,76 @@ pub fn read(data: &[u8]) -> Result<Pickle, PickleError> {
                 r.u64()?;
             }
             // STOP
-            b'.' => {
-                let root = m.pop(&r)?;
-                return Ok(Pickle { objects: m.objects, root });
-            }
+            b'.' => return self.pop(r).map(Some),
             // MARK
             b'(' => {
-                if m.marks.len() >= MAX_MARK_DEPTH {
+                if self.marks.len() >= MAX_MARK_DEPTH {
                     return Err(r.malformed("MARKs nested too deeply"));
                 }
-                m.marks.push(m.stack.len());
+                self.marks.push(self.stack.len());
             }
-            // POP, POP_MARK, DUP
             b'0' => {
-                m.pop(&r)?;
+                self.pop(r)?;
             }
             b'1' => {
-                m.pop_mark(&r)?;
+                self.pop_mark(r)?;
             }
-            b'2' => {
-                let v = m.top(&r)?.clone();
-                m.stack.push(v);
+            _ => {
+                let v = self.top(r)?.clone();
+                self.stack.push(v);
             }
-            // Scalars.
-            b'N' => m.stack.push(Value::None),
-            0x88 => m.stack.push(Value::Bool(true)),
-            0x89 => m.stack.push(Value::Bool(false)),
-            b'J' => {
-                let v = r.u32()? as i32;
-                m.stack.push(Value::Int(v as i64));
-            }
-            b'K' => {
-                let v = r.u8()?;
-                m.stack.push(Value::Int(v as i64));
-            }
-            b'M' => {
-                let v = r.u16()?;
-                m.stack.push(Value::Int(v as i64));
-            }
-            // LONG1: little-endian two's complement, at most 8 bytes here.
-            0x8a => {
-                let n = r.u8()? as usize;
-                let b = r.take(n)?;
-                if n > 8 {
-                    return Err(r.malformed(format!("LONG1 of {n} bytes does not fit 64 bits")));
-                }
-                let mut a = [0u8; 8];
-                a[..n].copy_from_slice(b);
-                if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
-                    a[n..].fill(0xff);
-                }
-                m.stack.push(Value::Int(i64::from_le_bytes(a)));
-            }
-            b'G' => {
-                let b = r.take(8)?;
-                let mut a = [0u8; 8];
-                a.copy_from_slice(b);
-                m.stack.push(Value::Float(f64::from_be_bytes(a)));
-            }
-            // Strings: SHORT_BINUNICODE, BINUNICODE, BINUNICODE8; SHORT_BINSTRING, BINSTRING.
-            0x8c | b'X' | 0x8d | b'U' | b'T' => {
-                let n = match r.op {
-                    0x8c | b'U' => r.u8()? as usize,
-                    b'X' | b'T' => r.u32()? as usize,
-                    _ => {
-                        let n = r.u64()?;
-                        r.len64(n)?
-                    }
-                };
-                let b = r.take(n)?;
-                let s = match r.op {
-                    // Protocol-2 byte strings are Latin-1 (what Python 3 decodes them as by default).
-                    b'U' | b'T' => b.iter().map(|&c| c as char).collect::<String>(),
-                    _ => std::str::from_utf8(b).map_err(|_| r.malformed("string is not UTF-8"))?.to_string(),
-                };
-                m.stack.push(Value::Str(Rc::from(s.as_str())));
-            }
-            // Bytes: SHORT_BINBYTES, BINBYTES, BINBYTES8.
-            b'C' | b'B' | 0x8e => {
-                let n = match r.op {
-                    b'C' => r.u8()? as usize,
-                    b'B' => r.u32()? as usize,
-                    _ => {
-                        let n = r.u64()?;
-                        r.len64(n)?
-                    }
-                };
-                let b = r.take(n)?;
-                m.stack.push(Value::Bytes(Rc::from(b)));
-            }
-            // Containers.
-            b'}' => {
-                let v = m.alloc(Object::Dict(vec![]))?;
-                m.stack.push(v);
-            }
-            b']' => {
-                let v = m.alloc(Object::List(vec![]))?;
-                m.stack.push(v);
-            }
-            b')' => {
-                let v = m.alloc(Object::Tuple(vec![]))?;
-                m.stack.push(v);
-            }
-            0x8f => {
-                let v = m.alloc(Object::Set(vec![]))?;
-                m.stack.push(v);
-            }
-            b't' => {
-                let items = m.pop_mark(&r)?;
-                let v = m.alloc(Object::Tuple(items))?;
-                m.stack.push(v);
-            }
-            0x85..=0x87 => {
-                let n = (r.op - 0x84) as usize;
-                let items = m.pop_n(n, &r)?;
-                let v = m.alloc(Object::Tuple(items))?;
-                m.stack.push(v);
-            }
+        }
+        Ok(None)
+    }
+
+    /// Empty containers, and tuples and frozensets built from the stack.
+    fn new_container(&mut self, r: &mut Reader) -> Result<(), PickleError> {
+        let object = match r.op {
+            b'}' => Object::Dict(vec![]),
+            b']' => Object::List(vec![]),
+            b')' => Object::Tuple(vec![]),
+            0x8f => Object::Set(vec![]),
+            b't' => Object::Tuple(self.pop_mark(r)?),
             // FROZENSET
-            0x91 => {
-                let items = m.pop_mark(&r)?;
-                let v = m.alloc(Object::Set(items))?;
-                m.stack.push(v);
+            0x91 => Object::Set(self.pop_mark(r)?),
+            // TUPLE1..TUPLE3
+            _ => {
+                let n = (r.op - 0x84) as usize;
+                Object::Tuple(self.pop_n(n, r)?)
             }
-            // APPEND, APPENDS, ADDITEMS
+        };
+        let v = self.alloc(object)?;
+        self.stack.push(v);
+        Ok(())
+    }
+
+    /// APPEND, APPENDS, ADDITEMS, SETITEM, SETITEMS: into the container under the items.
+    fn fill_container(&mut self, r: &mut Reader) -> Result<(), PickleError> {
+        match r.op {
             b'a' => {
-                let item = m.pop(&r)?;
-                let target = m.top(&r)?.clone();
-                match m.object_mut(&target, &r)? {
+                let item = self.pop(r)?;
+                let target = self.top(r)?.clone();
+                match self.object_mut(&target, r)? {
                     Object::List(l) => l.push(item),
                     _ => return Err(r.malformed("APPEND to a non-list")),
                 }
             }
             b'e' | 0x90 => {
-                let items = m.pop_mark(&r)?;
-                let target = m.top(&r)?.clone();
-                match (r.op, m.object_mut(&target, &r)?) {
+                let items = self.pop_mark(r)?;
+                let target = self.top(r)?.clone();
+                match (r.op, self.object_mut(&target, r)?) {
                     (b'e', Object::List(l)) => l.extend(items),
                     (0x90, Object::Set(s)) => s.extend(items),
                     _ => return Err(r.malformed("APPENDS/ADDITEMS to the wrong container")),
                 }
             }
-            // SETITEM, SETITEMS
-            b's' | b'u' => {
-                let items = if r.op == b's' { m.pop_n(2, &r)? } else { m.pop_mark(&r)? };
+            _ => {
+                let items = if r.op == b's' { self.pop_n(2, r)? } else { self.pop_mark(r)? };
                 if items.len() % 2 != 0 {
                     return Err(r.malformed("SETITEMS with an odd number of items"));
                 }
-                let target = m.top(&r)?.clone();
-                let Object::Dict(d) = m.object_mut(&target, &r)? else {
+                let target = self.top(r)?.clone();
+                let Object::Dict(d) = self.object_mut(&target, r)? else {
                     return Err(r.malformed("SETITEM(S) on a non-dict"));
                 };
                 let mut it = items.into_iter();
@@ -496,70 +447,138 @@ pub fn read(data: &[u8]) -> Result<Pickle, PickleError> {
                     }
                 }
             }
-            // Memo: BINPUT, LONG_BINPUT, MEMOIZE; BINGET, LONG_BINGET.
+        }
+        Ok(())
+    }
+
+    /// The memo: BINPUT, LONG_BINPUT, MEMOIZE; BINGET, LONG_BINGET.
+    fn memo_op(&mut self, r: &mut Reader) -> Result<(), PickleError> {
+        match r.op {
             b'q' | b'r' | 0x94 => {
                 let key = match r.op {
                     b'q' => r.u8()? as u32,
                     b'r' => r.u32()?,
-                    _ => m.memo.len() as u32,
+                    _ => self.memo.len() as u32,
                 };
-                let v = m.top(&r)?.clone();
-                m.memo.insert(key, v);
+                let v = self.top(r)?.clone();
+                self.memo.insert(key, v);
             }
-            b'h' | b'j' => {
+            _ => {
                 let key = if r.op == b'h' { r.u8()? as u32 } else { r.u32()? };
-                let v = m.memo.get(&key).cloned().ok_or_else(|| r.malformed(format!("memo key {key} is not set")))?;
-                m.stack.push(v);
+                let v =
+                    self.memo.get(&key).cloned().ok_or_else(|| r.malformed(format!("memo key {key} is not set")))?;
+                self.stack.push(v);
             }
-            // GLOBAL (text), STACK_GLOBAL
+        }
+        Ok(())
+    }
+
+    /// GLOBAL, STACK_GLOBAL, REDUCE, NEWOBJ, BUILD: only on the allowed globals, and only
+    /// recorded, never called.
+    fn object_op(&mut self, r: &mut Reader) -> Result<(), PickleError> {
+        let v = match r.op {
+            // GLOBAL (text)
             b'c' => {
                 let module = r.line()?.to_string();
                 let name = r.line()?.to_string();
-                let v = m.global(&module, &name, &r)?;
-                m.stack.push(v);
+                self.global(&module, &name, r)?
             }
+            // STACK_GLOBAL
             0x93 => {
-                let parts = m.pop_n(2, &r)?;
+                let parts = self.pop_n(2, r)?;
                 let (Value::Str(module), Value::Str(name)) = (&parts[0], &parts[1]) else {
                     return Err(r.malformed("STACK_GLOBAL needs two strings"));
                 };
-                let v = m.global(module, name, &r)?;
-                m.stack.push(v);
+                self.global(module, name, r)?
             }
             // REDUCE: records `func(args)` for the allowed reconstruction functions.
             b'R' => {
-                let parts = m.pop_n(2, &r)?;
-                let func = m.global_of(&parts[0]).ok_or_else(|| r.malformed("REDUCE of something not a global"))?;
+                let parts = self.pop_n(2, r)?;
+                let func = self.global_of(&parts[0]).ok_or_else(|| r.malformed("REDUCE of something not a global"))?;
                 match func {
                     AllowedGlobal::Reconstruct | AllowedGlobal::Dtype => {}
                     other => return Err(r.malformed(format!("REDUCE of {other:?} is not supported"))),
                 }
-                let v = m.alloc(Object::Reduced { func, args: parts[1].clone(), state: None })?;
-                m.stack.push(v);
+                self.alloc(Object::Reduced { func, args: parts[1].clone(), state: None })?
             }
             // NEWOBJ: `cls.__new__(cls, *args)`; only ScenarioDescription (an empty dict).
             0x81 => {
-                let parts = m.pop_n(2, &r)?;
-                match m.global_of(&parts[0]) {
-                    Some(AllowedGlobal::ScenarioDescription) => {
-                        let v = m.alloc(Object::Dict(vec![]))?;
-                        m.stack.push(v);
-                    }
+                let parts = self.pop_n(2, r)?;
+                match self.global_of(&parts[0]) {
+                    Some(AllowedGlobal::ScenarioDescription) => self.alloc(Object::Dict(vec![]))?,
                     _ => return Err(r.malformed("NEWOBJ of a class other than ScenarioDescription")),
                 }
             }
-            // BUILD: `__setstate__`, recorded on a reduced object.
-            b'b' => {
-                let state = m.pop(&r)?;
-                let target = m.top(&r)?.clone();
-                match m.object_mut(&target, &r)? {
-                    Object::Reduced { state: s @ None, .. } => *s = Some(state),
-                    _ => return Err(r.malformed("BUILD on an object that is not a numpy array or dtype")),
-                }
+            // BUILD: `__setstate__`, recorded on a reduced object; nothing new on the stack.
+            _ => {
+                let state = self.pop(r)?;
+                let target = self.top(r)?.clone();
+                return match self.object_mut(&target, r)? {
+                    Object::Reduced { state: s @ None, .. } => {
+                        *s = Some(state);
+                        Ok(())
+                    }
+                    _ => Err(r.malformed("BUILD on an object that is not a numpy array or dtype")),
+                };
             }
-            op => return Err(PickleError::UnsupportedOpcode { opcode: op, name: opcode_name(op), offset: r.op_at }),
-        }
+        };
+        self.stack.push(v);
+        Ok(())
     }
+}
+
+/// None, booleans, integers (BININT, BININT1, BININT2, LONG1) and BINFLOAT.
+fn scalar(r: &mut Reader) -> Result<Value, PickleError> {
+    Ok(match r.op {
+        b'N' => Value::None,
+        0x88 => Value::Bool(true),
+        0x89 => Value::Bool(false),
+        b'J' => Value::Int(r.u32()? as i32 as i64),
+        b'K' => Value::Int(r.u8()? as i64),
+        b'M' => Value::Int(r.u16()? as i64),
+        // LONG1: little-endian two's complement, at most 8 bytes here.
+        0x8a => {
+            let n = r.u8()? as usize;
+            let b = r.take(n)?;
+            if n > 8 {
+                return Err(r.malformed(format!("LONG1 of {n} bytes does not fit 64 bits")));
+            }
+            let mut a = [0u8; 8];
+            a[..n].copy_from_slice(b);
+            if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
+                a[n..].fill(0xff);
+            }
+            Value::Int(i64::from_le_bytes(a))
+        }
+        _ => {
+            let b = r.take(8)?;
+            let mut a = [0u8; 8];
+            a.copy_from_slice(b);
+            Value::Float(f64::from_be_bytes(a))
+        }
+    })
+}
+
+/// Strings (SHORT_BINUNICODE, BINUNICODE, BINUNICODE8; SHORT_BINSTRING, BINSTRING) and bytes
+/// (SHORT_BINBYTES, BINBYTES, BINBYTES8).
+fn text_or_bytes(r: &mut Reader) -> Result<Value, PickleError> {
+    let n = match r.op {
+        0x8c | b'U' | b'C' => r.u8()? as usize,
+        b'X' | b'T' | b'B' => r.u32()? as usize,
+        _ => {
+            let n = r.u64()?;
+            r.len64(n)?
+        }
+    };
+    let b = r.take(n)?;
+    Ok(match r.op {
+        b'C' | b'B' | 0x8e => Value::Bytes(Rc::from(b)),
+        // Protocol-2 byte strings are Latin-1 (what Python 3 decodes them as by default).
+        b'U' | b'T' => Value::Str(Rc::from(b.iter().map(|&c| c as char).collect::<String>().as_str())),
+        _ => Value::Str(Rc::from(
+            std::str::from_utf8(b).map_err(|_| r.malformed("string is not UTF-8"))?.to_string().as_str(),
+        )),
+    })
 }
 
 /// Why a value does not have the expected shape; the importer says where.
