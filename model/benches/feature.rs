@@ -444,7 +444,7 @@ fn llm_rows(
     Ok(())
 }
 
-/// Rows (c), the whole pipeline (run with 1 thread only): the map-token sweep on a full scene
+/// Rows (c), the whole pipeline (called with 1 thread only): the map-token sweep on a full scene
 /// (236 valid tokens), then the default config on sparser scenes (the encoder's cost follows
 /// the valid tokens; the LLM's follows map_tokens only), one pipeline per weight mode.
 fn pipeline_rows(
@@ -523,7 +523,7 @@ fn pipeline_rows(
             .collect();
         let label = format!("(c) compute, {} [p50 ms {}]", c.label, parts.join("; "));
         let totals = c.modes.iter().map(|m| m.total.clone()).collect();
-        row(&label, threads, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(ran, totals), None);
+        row(&label, 1, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(ran, totals), None);
     }
     Ok(())
 }
