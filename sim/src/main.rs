@@ -111,8 +111,12 @@ fn main() -> Result<()> {
         Command::Merge { out, inputs, csv } => merge(&out, &inputs, csv.as_deref()),
         Command::Conformance { dir } => {
             let summary = asyncdriver_sim::metrics::conformance::run_conformance(&dir, &mut std::io::stdout().lock())?;
-            if summary.mismatched > 0 {
-                bail!("{} fixture(s) mismatched", summary.mismatched);
+            if summary.mismatched > 0 || summary.uncovered > 0 {
+                bail!(
+                    "{} fixture(s) mismatched, {} fixture(s) of metrics without coverage",
+                    summary.mismatched,
+                    summary.uncovered
+                );
             }
             Ok(())
         }

@@ -16,6 +16,12 @@
 //! compared only when both give the same statistics, which shows the result does not depend on
 //! the map. Otherwise they are skipped with the steps where the answer matters.
 //!
+//! Every metric nuplan-devkit defines is listed in [`DEVKIT_METRICS`] under its devkit name; a
+//! fixture folder naming any other metric is a gap in coverage ([`FixtureOutcome::Uncovered`]),
+//! not a skip. Statistics are paired by type (`MAX`, `MIN`, … in order within a type), so a
+//! reordered list still compares value with value; an expected time series that the metric did
+//! not produce is a mismatch.
+//!
 //! Values are compared at the fixture's printed precision: within one unit of the last printed
 //! decimal, values printed with fewer than two decimals read as two-decimal values
 //! (nuplan-devkit's own fixture test uses `atol=1e-2`). Time series are compared as
@@ -26,10 +32,11 @@ use super::no_ego_at_fault_collisions::{CollisionResult, CollisionType, no_ego_a
 use super::planner_expert::{self, PlannerExpertErrors};
 use super::statistics::{Statistic, StatisticType, round_decimals};
 use super::time_to_collision_within_bound::{TtcParams, time_to_collision};
+use super::within_bound::Bounds;
 use super::within_bound::WithinBoundResult;
 use super::{
-    ego_acceleration, ego_jerk, ego_lat_acceleration, ego_lon_acceleration, ego_lon_jerk, ego_mean_speed,
-    ego_yaw_acceleration, ego_yaw_rate,
+    ego_acceleration, ego_is_comfortable, ego_jerk, ego_lat_acceleration, ego_lat_jerk, ego_lon_acceleration,
+    ego_lon_jerk, ego_mean_speed, ego_yaw_acceleration, ego_yaw_rate,
 };
 use crate::geometry::{Pose, wrap_angle};
 use crate::state::{AgentKind, AgentState, EgoState, TrackedObject, VehicleParameters};
@@ -55,6 +62,45 @@ const SIMPLE_PLANNER_HORIZON_S: f64 = 10.0;
 const SIMPLE_PLANNER_SAMPLING_S: f64 = 1.0;
 const SIMPLE_PLANNER_MAX_VELOCITY: f64 = 5.0;
 
+/// Every metric nuplan-devkit defines (`nuplan/planning/metrics/evaluation_metrics/common` and
+/// `scenario_dependent`), by the name of its module there; each has a module of the same name in
+/// [`super`]. The devkit's fixture folder for `no_ego_at_fault_collisions` is named
+/// `no_ego_at_fault_collision` ([`devkit_metric_of_folder`]).
+pub const DEVKIT_METRICS: [&str; 26] = [
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "ego_acceleration",
+    "ego_expert_l2_error",
+    "ego_expert_l2_error_with_yaw",
+    "ego_is_comfortable",
+    "ego_is_making_progress",
+    "ego_jerk",
+    "ego_lane_change",
+    "ego_lat_acceleration",
+    "ego_lat_jerk",
+    "ego_lon_acceleration",
+    "ego_lon_jerk",
+    "ego_mean_speed",
+    "ego_progress_along_expert_route",
+    "ego_stop_at_stop_line",
+    "ego_yaw_acceleration",
+    "ego_yaw_rate",
+    "no_ego_at_fault_collisions",
+    "planner_expert_average_heading_error_within_bound",
+    "planner_expert_average_l2_error_within_bound",
+    "planner_expert_final_heading_error_within_bound",
+    "planner_expert_final_l2_error_within_bound",
+    "planner_miss_rate_within_bound",
+    "speed_limit_compliance",
+    "time_to_collision_within_bound",
+];
+
+/// The devkit metric a fixture folder holds scenes of, if it is one.
+pub fn devkit_metric_of_folder(folder: &str) -> Option<&'static str> {
+    let name = if folder == "no_ego_at_fault_collision" { "no_ego_at_fault_collisions" } else { folder };
+    DEVKIT_METRICS.iter().copied().find(|&m| m == name)
+}
+
 /// Why the runner could not proceed (a fixture it cannot read is an error, not a mismatch).
 #[derive(Debug, thiserror::Error)]
 pub enum ConformanceError {
@@ -75,7 +121,11 @@ pub enum ConformanceError {
 pub enum FixtureOutcome {
     Matched,
     Mismatched,
+    /// The answer depends on nuPlan map queries that the fixture cannot answer (the reason).
     Skipped(String),
+    /// The folder names no metric nuplan-devkit defines, or one without an evaluation here: a
+    /// failure of coverage.
+    Uncovered(String),
 }
 
 /// Totals over a fixture directory.
@@ -84,6 +134,7 @@ pub struct ConformanceSummary {
     pub matched: usize,
     pub mismatched: usize,
     pub skipped: usize,
+    pub uncovered: usize,
     /// `(metric/case, outcome)` per fixture, in the order run.
     pub fixtures: Vec<(String, FixtureOutcome)>,
 }
@@ -102,8 +153,9 @@ pub struct Fixture {
     /// The mock scenario's sample interval (s).
     pub database_interval: f64,
     pub metric_parameters: Option<Value>,
-    /// `expected` (first entry when it is a list).
-    pub expected: Value,
+    /// `expected` (first entry when it is a list); `None` when the scene has none, which only a
+    /// fixture that is skipped may lack.
+    pub expected: Option<Value>,
 }
 
 fn fixture_err(path: &Path, reason: impl Into<String>) -> ConformanceError {
@@ -307,9 +359,9 @@ pub fn load_fixture(path: &Path) -> Result<Fixture, ConformanceError> {
         _ => mock_expert(initial_time_s, database_interval),
     };
     let expected = match scene.get("expected") {
-        Some(Value::Array(list)) => list.first().cloned().unwrap_or(Value::Null),
-        Some(v) => v.clone(),
-        None => return Err(fixture_err(path, "no expected statistics")),
+        Some(Value::Array(list)) => list.first().cloned(),
+        Some(v) => Some(v.clone()),
+        None => None,
     };
     Ok(Fixture {
         metric,
@@ -338,6 +390,7 @@ impl Computed {
 enum Evaluation {
     Computed(Computed),
     Skipped(String),
+    Uncovered(String),
 }
 
 /// The map queries each map-bound metric needs, for the skip message.
@@ -361,6 +414,10 @@ fn map_queries(metric: &str) -> Option<&'static str> {
         "speed_limit_compliance" => {
             "LANE/LANE_CONNECTOR containment of the ego centre per step, and speed_limit_mps of lanes and of \
              connectors' incoming and outgoing edges"
+        }
+        "ego_stop_at_stop_line" => {
+            "LANE containment of the front-edge midpoint and the box centre per step, the nearest STOP_LINE polygon \
+             and its overlap with the lane, and the lane's baseline path for leading agents"
         }
         _ => return None,
     })
@@ -428,6 +485,27 @@ fn evaluate_fixture(f: &Fixture, path: &Path, vehicle: &VehicleParameters) -> Re
         "ego_yaw_rate" => Computed::within(ego_yaw_rate::ego_yaw_rate(&f.ego, 5.0).map_err(savgol)?),
         "ego_yaw_acceleration" => {
             Computed::within(ego_yaw_acceleration::ego_yaw_acceleration(&f.ego, 3.0).map_err(savgol)?)
+        }
+        "ego_lat_jerk" => {
+            // nuPlan configures it without thresholds.
+            let r = ego_lat_jerk::ego_lat_jerk(&f.ego, vehicle, Bounds::new(None, None)).map_err(savgol)?;
+            Computed::within(r)
+        }
+        "ego_is_comfortable" => {
+            // nuplan-devkit's test builds the six component metrics (with the closed-loop bounds
+            // used here too) but never computes them, and `WithinBoundMetricBase` starts with
+            // `within_bound_status = False`: its expected value is `np.all` over six Falses,
+            // whatever the scene. Nothing of the scene can be compared, so the fixture is skipped
+            // with what the scene does give.
+            let r = ego_is_comfortable::ego_is_comfortable(&f.ego, vehicle).map_err(savgol)?;
+            let checks: Vec<String> =
+                r.checks.iter().map(|c| format!("{} {}", c.name, if c.within_bound { "in" } else { "out" })).collect();
+            return Ok(Evaluation::Skipped(format!(
+                "the devkit test never computes the six component metrics (within_bound_status starts False), so \
+                 its expected value does not depend on the scene; computed from the scene: {} ({})",
+                r.comfortable,
+                checks.join(", ")
+            )));
         }
         "ego_mean_speed" => Computed {
             statistics: ego_mean_speed::statistics(ego_mean_speed::ego_mean_speed(&f.ego)),
@@ -533,10 +611,11 @@ fn evaluate_fixture(f: &Fixture, path: &Path, vehicle: &VehicleParameters) -> Re
             Computed { statistics: a.statistics(), time_series: Some(a.ttc) }
         }
         other => {
-            return Ok(Evaluation::Skipped(match map_queries(other) {
-                Some(q) => format!("needs map {} ({q})", f.map_name),
-                None => format!("no implementation of metric `{other}`"),
-            }));
+            return Ok(match (devkit_metric_of_folder(other), map_queries(other)) {
+                (Some(_), Some(q)) => Evaluation::Skipped(format!("needs map {} ({q})", f.map_name)),
+                (Some(_), None) => Evaluation::Uncovered(format!("devkit metric `{other}` has no evaluation here")),
+                (None, _) => Evaluation::Uncovered(format!("`{other}` is not a metric nuplan-devkit defines")),
+            });
         }
     };
     Ok(Evaluation::Computed(computed))
@@ -572,6 +651,11 @@ fn fmt_value(kind: StatisticType, v: f64) -> String {
     }
 }
 
+/// The computed statistic paired with the `occurrence`-th expected statistic of type `kind`.
+fn computed_of_type(computed: &[Statistic], kind: StatisticType, occurrence: usize) -> Option<&Statistic> {
+    computed.iter().filter(|c| c.kind == kind).nth(occurrence)
+}
+
 /// Compares and prints one fixture; returns whether everything matched.
 fn compare(out: &mut dyn Write, computed: &Computed, expected: &Value, path: &Path) -> Result<bool, ConformanceError> {
     let stats = expected
@@ -583,16 +667,32 @@ fn compare(out: &mut dyn Write, computed: &Computed, expected: &Value, path: &Pa
         writeln!(out, "  statistics: computed {} vs expected {}  MISMATCH", computed.statistics.len(), stats.len())?;
         all = false;
     }
+    let mut seen: Vec<(StatisticType, usize)> = Vec::new();
     for (i, e) in stats.iter().enumerate() {
         let (Some(kind), Some(value)) = (e.get(0).and_then(Value::as_str), e.get(1).and_then(number)) else {
             return Err(fixture_err(path, format!("expected.statistics[{i}] is not [type, value]")));
         };
-        let Some(c) = computed.statistics.get(i) else {
-            writeln!(out, "  {kind:<8} computed -        vs expected {value}  MISMATCH")?;
+        let Some(expected_kind) = StatisticType::from_name(kind) else {
+            writeln!(out, "  {kind:<8} is not a statistic type nuPlan defines  MISMATCH")?;
+            all = false;
             continue;
         };
-        let expected_kind = StatisticType::from_name(kind);
-        let ok = expected_kind == Some(c.kind) && values_match(c.value, value);
+        let occurrence = match seen.iter_mut().find(|(k, _)| *k == expected_kind) {
+            Some((_, n)) => {
+                *n += 1;
+                *n - 1
+            }
+            None => {
+                seen.push((expected_kind, 1));
+                0
+            }
+        };
+        let Some(c) = computed_of_type(&computed.statistics, expected_kind, occurrence) else {
+            writeln!(out, "  {kind:<8} computed -        vs expected {value}  MISMATCH")?;
+            all = false;
+            continue;
+        };
+        let ok = values_match(c.value, value);
         all &= ok;
         let shown_expected =
             if c.kind == StatisticType::Boolean { fmt_value(c.kind, value) } else { format!("{value}") };
@@ -607,21 +707,30 @@ fn compare(out: &mut dyn Write, computed: &Computed, expected: &Value, path: &Pa
         )?;
     }
     let expected_series = expected.pointer("/time_series/values").and_then(Value::as_array);
-    if let (Some(series), Some(values)) = (expected_series, &computed.time_series) {
-        let exp: Vec<f64> = series.iter().filter_map(number).collect();
-        let rounded: Vec<f64> =
-            values.iter().map(|&v| if v.is_finite() { round_decimals(v, TIME_SERIES_DECIMALS) } else { v }).collect();
-        let ok = exp.len() == rounded.len()
-            && rounded.iter().zip(&exp).all(|(a, b)| a == b || (a.is_finite() && (a - b).abs() < 1e-9));
-        all &= ok;
-        let shown: Vec<String> = rounded.iter().map(|v| format!("{v}")).collect();
-        writeln!(
-            out,
-            "  time series ({} values, rounded to {TIME_SERIES_DECIMALS} decimals) computed [{}]  {}",
-            exp.len(),
-            shown.join(", "),
-            if ok { "MATCH" } else { "MISMATCH" }
-        )?;
+    match (expected_series, &computed.time_series) {
+        (Some(series), Some(values)) => {
+            let exp: Vec<f64> = series.iter().filter_map(number).collect();
+            let rounded: Vec<f64> = values
+                .iter()
+                .map(|&v| if v.is_finite() { round_decimals(v, TIME_SERIES_DECIMALS) } else { v })
+                .collect();
+            let ok = exp.len() == rounded.len()
+                && rounded.iter().zip(&exp).all(|(a, b)| a == b || (a.is_finite() && (a - b).abs() < 1e-9));
+            all &= ok;
+            let shown: Vec<String> = rounded.iter().map(|v| format!("{v}")).collect();
+            writeln!(
+                out,
+                "  time series ({} values, rounded to {TIME_SERIES_DECIMALS} decimals) computed [{}]  {}",
+                exp.len(),
+                shown.join(", "),
+                if ok { "MATCH" } else { "MISMATCH" }
+            )?;
+        }
+        (Some(series), None) => {
+            writeln!(out, "  time series ({} values expected) not computed  MISMATCH", series.len())?;
+            all = false;
+        }
+        (None, _) => {}
     }
     Ok(all)
 }
@@ -647,7 +756,7 @@ fn fixture_files(dir: &Path) -> Result<Vec<PathBuf>, ConformanceError> {
 }
 
 /// Runs every fixture under `dir`, printing per fixture and statistic, and ends with
-/// `conformance: N matched, M mismatched, K skipped`.
+/// `conformance: N matched, M mismatched, K skipped, U uncovered`.
 pub fn run_conformance(dir: &Path, out: &mut dyn Write) -> Result<ConformanceSummary, ConformanceError> {
     let _span = tracing::info_span!("conformance", dir = %dir.display()).entered();
     let files = fixture_files(dir)?;
@@ -664,9 +773,14 @@ pub fn run_conformance(dir: &Path, out: &mut dyn Write) -> Result<ConformanceSum
                 writeln!(out, "{label}: skipped: {reason}")?;
                 FixtureOutcome::Skipped(reason)
             }
+            Evaluation::Uncovered(reason) => {
+                writeln!(out, "{label}: UNCOVERED: {reason}")?;
+                FixtureOutcome::Uncovered(reason)
+            }
             Evaluation::Computed(c) => {
                 writeln!(out, "{label}:")?;
-                if compare(out, &c, &fixture.expected, &path)? {
+                let expected = fixture.expected.as_ref().ok_or_else(|| fixture_err(&path, "no expected statistics"))?;
+                if compare(out, &c, expected, &path)? {
                     writeln!(out, "  => MATCH")?;
                     FixtureOutcome::Matched
                 } else {
@@ -679,13 +793,147 @@ pub fn run_conformance(dir: &Path, out: &mut dyn Write) -> Result<ConformanceSum
             FixtureOutcome::Matched => summary.matched += 1,
             FixtureOutcome::Mismatched => summary.mismatched += 1,
             FixtureOutcome::Skipped(_) => summary.skipped += 1,
+            FixtureOutcome::Uncovered(_) => summary.uncovered += 1,
         }
         summary.fixtures.push((label, outcome));
     }
     writeln!(
         out,
-        "conformance: {} matched, {} mismatched, {} skipped",
-        summary.matched, summary.mismatched, summary.skipped
+        "conformance: {} matched, {} mismatched, {} skipped, {} uncovered",
+        summary.matched, summary.mismatched, summary.skipped, summary.uncovered
     )?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    /// A fresh directory under the system's temporary directory.
+    fn scratch(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("asyncdriver-conformance-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// A scene in nuplan-devkit's fixture layout: 13 states 1 s apart at 5 m/s along +x, no
+    /// objects, the TTC parameters its fixtures carry.
+    fn scene(expected: Value) -> Value {
+        let state = |i: u64| {
+            json!({"pose": [5.0 * i as f64, 0.0, 0.0], "velocity": [5.0, 0.0], "acceleration": [0.0, 0.0],
+                   "time_us": 1_000_000 * i})
+        };
+        json!({
+            "map": {"area": "us-nv-las-vegas-strip"},
+            "ego": state(0),
+            "ego_future_states": (1..13).map(state).collect::<Vec<_>>(),
+            "world": {"vehicles": []},
+            "world_future_states": (1..13).map(|_| json!({"vehicles": []})).collect::<Vec<_>>(),
+            "metric_parameters": {"time_step_size": 0.1, "time_horizon": 3.0, "least_min_ttc": 0.95},
+            "expected": expected,
+        })
+    }
+
+    fn write(dir: &Path, folder: &str, case: &str, scene: &Value) {
+        std::fs::create_dir_all(dir.join(folder)).unwrap();
+        std::fs::write(dir.join(folder).join(format!("{case}.json")), scene.to_string()).unwrap();
+    }
+
+    #[test]
+    fn every_devkit_metric_is_evaluated_or_named_map_bound() {
+        let dir = scratch("coverage");
+        for metric in DEVKIT_METRICS {
+            let folder = if metric == "no_ego_at_fault_collisions" { "no_ego_at_fault_collision" } else { metric };
+            write(&dir, folder, "straight", &scene(json!({"statistics": []})));
+        }
+        let summary = run_conformance(&dir, &mut Vec::new()).unwrap();
+        assert_eq!(summary.fixtures.len(), DEVKIT_METRICS.len());
+        let uncovered: Vec<&(String, FixtureOutcome)> =
+            summary.fixtures.iter().filter(|(_, o)| matches!(o, FixtureOutcome::Uncovered(_))).collect();
+        assert!(uncovered.is_empty(), "{uncovered:?}");
+        // Only the map-bound ones are skipped; the rest are computed (and mismatch the empty list).
+        let skipped: Vec<&str> = summary
+            .fixtures
+            .iter()
+            .filter(|(_, o)| matches!(o, FixtureOutcome::Skipped(_)))
+            .map(|(label, _)| label.split('/').next().unwrap_or_default())
+            .collect();
+        assert_eq!(
+            skipped,
+            [
+                "drivable_area_compliance",
+                "driving_direction_compliance",
+                "ego_is_comfortable",
+                "ego_is_making_progress",
+                "ego_lane_change",
+                "ego_progress_along_expert_route",
+                "ego_stop_at_stop_line",
+                "speed_limit_compliance"
+            ]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_folder_naming_no_devkit_metric_is_a_coverage_failure() {
+        let dir = scratch("unknown");
+        write(&dir, "ego_lateral_wobble", "case", &scene(json!({"statistics": [["MAX", 0.0]]})));
+        let mut report = Vec::new();
+        let summary = run_conformance(&dir, &mut report).unwrap();
+        assert_eq!((summary.uncovered, summary.skipped, summary.matched), (1, 0, 0));
+        let text = String::from_utf8_lossy(&report);
+        assert!(text.contains("UNCOVERED: `ego_lateral_wobble` is not a metric nuplan-devkit defines"), "{text}");
+        assert!(text.contains("0 skipped, 1 uncovered"), "{text}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn statistics_pair_by_type_and_a_missing_series_is_a_mismatch() {
+        let dir = scratch("pairing");
+        // At constant speed every mean-speed statistic is 5 m/s.
+        let in_order = json!({"statistics": [["VALUE", 5.0]]});
+        write(&dir, "ego_mean_speed", "constant", &scene(in_order));
+        // Lateral jerk of straight driving: MAX, MIN, MEAN, P90 all 0, listed out of order.
+        let shuffled = json!({"statistics": [["P90", 0.0], ["MEAN", 0.0], ["MIN", 0.0], ["MAX", 0.0]]});
+        write(&dir, "ego_lat_jerk", "shuffled", &scene(shuffled));
+        // The same with a wrong value, and one expecting a series the metric does not produce.
+        write(
+            &dir,
+            "ego_lat_jerk",
+            "wrong",
+            &scene(json!({"statistics": [["P90", 0.5], ["MEAN", 0.0], ["MIN", 0.0], ["MAX", 0.0]]})),
+        );
+        write(
+            &dir,
+            "ego_mean_speed",
+            "series",
+            &scene(json!({"statistics": [["VALUE", 5.0]], "time_series": {"values": [5.0, 5.0]}})),
+        );
+        let mut report = Vec::new();
+        let summary = run_conformance(&dir, &mut report).unwrap();
+        let text = String::from_utf8_lossy(&report);
+        let outcome = |label: &str| summary.fixtures.iter().find(|(l, _)| l == label).map(|(_, o)| o.clone());
+        assert_eq!(outcome("ego_mean_speed/constant"), Some(FixtureOutcome::Matched), "{text}");
+        assert_eq!(outcome("ego_lat_jerk/shuffled"), Some(FixtureOutcome::Matched), "{text}");
+        assert_eq!(outcome("ego_lat_jerk/wrong"), Some(FixtureOutcome::Mismatched), "{text}");
+        assert_eq!(outcome("ego_mean_speed/series"), Some(FixtureOutcome::Mismatched), "{text}");
+        assert!(text.contains("not computed  MISMATCH"), "{text}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_skipped_metric_needs_no_expected_statistics_but_a_computed_one_does() {
+        let dir = scratch("expected");
+        let mut no_expected = scene(Value::Null);
+        no_expected.as_object_mut().unwrap().remove("expected");
+        write(&dir, "ego_stop_at_stop_line", "case", &no_expected);
+        let summary = run_conformance(&dir, &mut Vec::new()).unwrap();
+        assert_eq!(summary.skipped, 1);
+        write(&dir, "ego_lat_jerk", "case", &no_expected);
+        let err = run_conformance(&dir, &mut Vec::new()).unwrap_err();
+        assert!(err.to_string().contains("no expected statistics"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
