@@ -2,10 +2,14 @@
 //!
 //! (a) cold prefill of the whole prompt from an empty KV cache, (b) warm refresh: the cached
 //! prefix reused and only the varying suffix (map tokens + instruction + task + read-out)
-//! computed, each at 1 and 2 threads, ours (f32 weights, and bf16 on AMX tiles where the CPU has
-//! them) and llama.cpp (its Q4_1 kernels, via
-//! `scripts/bench/llama_cpp_prefill.py`, its own prefix reuse) on the same GGUF with the same
-//! token ids and thread count. Both produce the last position's output only (llama.cpp's last
+//! computed, each at 1 and 2 threads, ours (f32 weights, bf16 on AMX tiles or with AVX512-BF16
+//! where the CPU has either, and the GGUF's own Q4_1 blocks through candle's quantized matmul) and llama.cpp (via
+//! `scripts/bench/llama_cpp_prefill.py`, its own prefix reuse) on the same model with the same
+//! token ids and thread count: on the Q4_1 GGUF and on its F32, F16, BF16 and Q8_0 conversions
+//! (`scripts/bench/convert_gguf.py` writes them beside the model; a missing one is reported and
+//! its column left empty), each format through llama.cpp's own kernels for it. The ratios put
+//! each of our modes against llama.cpp's fastest format on the row, and our quantized mode
+//! against llama.cpp's Q4_1. Both produce the last position's output only (llama.cpp's last
 //! layer keeps just the output rows, ours is `forward_last_hidden`). The llama.cpp worker stays
 //! running and ours and theirs alternate run by run, so all see the same machine state (this VM's
 //! speed drifts by tens of percent within minutes). (c) the full `FeaturePipeline::compute` (validate, tokenize,
@@ -49,25 +53,58 @@ const FILLER: &str = "a cyclist ahead on the right, lane 2 merges in 35.5 m, lig
 type BoxError = Box<dyn std::error::Error>;
 
 /// One measured row: label, threads, computed tokens / prompt tokens, ours per weight mode (absent
-/// where the host lacks the mode), llama.cpp (ms).
+/// where the host lacks the mode), llama.cpp per GGUF format (absent where it did not run) (ms).
 struct Row {
     case: String,
     threads: usize,
     tokens: String,
     ours: Vec<Option<Vec<f64>>>,
-    theirs: Option<Vec<f64>>,
+    theirs: Vec<Option<Vec<f64>>>,
 }
 
-/// Our weight modes in the table's column order; Bf16 runs only where AMX tiles exist.
-const MODES: [(WeightMode, &str); 2] = [(WeightMode::F32, "f32"), (WeightMode::Bf16, "bf16 AMX")];
+/// Our weight modes in the table's column order, with the name `ASYNCDRIVER_BENCH_MODES` uses;
+/// Bf16 runs only where AMX tiles or AVX512-BF16 exist.
+const MODES: [(WeightMode, &str, &str); 3] = [
+    (WeightMode::F32, "f32", "f32"),
+    (WeightMode::Bf16, "bf16", "bf16"),
+    (WeightMode::Quantized, "Q4_1 quantized", "quantized"),
+];
 
-/// Modes the host can run; `ASYNCDRIVER_BENCH_MODES=f32` (or `bf16`, comma-separated) keeps some.
+/// llama.cpp's GGUF formats in the table's column order: the model as fetched, then the
+/// conversions of `scripts/bench/convert_gguf.py`. `ASYNCDRIVER_BENCH_LLAMA_FORMATS` (comma-
+/// separated) keeps some.
+const LLAMA_FORMATS: [&str; 5] = ["Q4_1", "F32", "F16", "BF16", "Q8_0"];
+
+/// Modes the host can run; `ASYNCDRIVER_BENCH_MODES=f32` (or `bf16`, `quantized`, comma-separated)
+/// keeps some.
 fn mode_runs_here(mode: WeightMode) -> bool {
-    let wanted = std::env::var("ASYNCDRIVER_BENCH_MODES").map_or(true, |list| {
-        let name = if mode == WeightMode::Bf16 { "bf16" } else { "f32" };
-        list.split(',').any(|m| m.trim() == name)
-    });
-    wanted && (mode != WeightMode::Bf16 || asyncdriver_model::llm::amx::available())
+    let name = MODES.iter().find(|m| m.0 == mode).map_or("?", |m| m.2);
+    let wanted =
+        std::env::var("ASYNCDRIVER_BENCH_MODES").map_or(true, |list| list.split(',').any(|m| m.trim() == name));
+    wanted && (mode != WeightMode::Bf16 || asyncdriver_model::llm::amx::bf16_available())
+}
+
+/// The GGUF llama.cpp runs for `format`: the model itself for its own format, else the
+/// conversion beside it (`<stem>.<FORMAT>.gguf`, as `convert_gguf.py` names it).
+fn llama_model_for(model: &Path, format: &str) -> Option<std::path::PathBuf> {
+    let wanted = std::env::var("ASYNCDRIVER_BENCH_LLAMA_FORMATS")
+        .map_or(true, |list| list.split(',').any(|f| f.trim().eq_ignore_ascii_case(format)));
+    if !wanted {
+        return None;
+    }
+    let name = model.file_name()?.to_str()?;
+    if name.to_ascii_uppercase().ends_with(&format!(".{format}.GGUF")) {
+        return Some(model.to_path_buf());
+    }
+    let stem = name.strip_suffix(".gguf")?;
+    let stem = LLAMA_FORMATS.iter().find_map(|f| stem.strip_suffix(&format!(".{f}"))).unwrap_or(stem);
+    let path = model.with_file_name(format!("{stem}.{format}.gguf"));
+    if path.is_file() {
+        Some(path)
+    } else {
+        eprintln!("llama.cpp {format}: {} not found (python3 scripts/bench/convert_gguf.py writes it)", path.display());
+        None
+    }
 }
 
 fn main() {
@@ -104,7 +141,7 @@ fn run() -> Result<(), BoxError> {
         lines.extend(String::from_utf8(out.stdout)?.lines().map(str::to_string));
     }
     // Child lines: ROW \t case \t threads \t tokens \t ours ms,ms,... per mode, ";"-separated, "-" for
-    // a mode not run \t llama.cpp ms,... or "-";
+    // a mode not run \t llama.cpp ms,... per format, the same way;
     // LLAMA \t system info.
     let mut rows = Vec::new();
     let mut llama_info = None;
@@ -118,11 +155,15 @@ fn run() -> Result<(), BoxError> {
                 let parse = |x: &str| -> Result<Vec<f64>, BoxError> {
                     Ok(x.split(',').map(str::parse).collect::<Result<_, _>>()?)
                 };
-                let theirs = if f[5] == "-" { None } else { Some(parse(f[5])?) };
-                let ours = f[4]
-                    .split(';')
-                    .map(|m| if m == "-" { Ok(None) } else { parse(m).map(Some) })
-                    .collect::<Result<Vec<_>, _>>()?;
+                let per_column = |field: &str| {
+                    field.split(';').map(|m| if m == "-" { Ok(None) } else { parse(m).map(Some) }).collect::<Result<
+                        Vec<_>,
+                        BoxError,
+                    >>(
+                    )
+                };
+                let ours = per_column(f[4])?;
+                let theirs = per_column(f[5])?;
                 rows.push(Row { case: f[1].into(), threads: f[2].parse()?, tokens: f[3].into(), ours, theirs });
             }
             _ => {}
@@ -140,17 +181,19 @@ fn run() -> Result<(), BoxError> {
     );
     println!("model: {}", model.display());
     println!(
-        "ours: f32 = gemm kernels {}; bf16 = AMX tiles {}",
+        "ours: f32 = gemm kernels {}; bf16 = {}; Q4_1 quantized = candle's QMatMul on the GGUF's blocks",
         gemm_kernel(),
-        if asyncdriver_model::llm::amx::available() { "(tdpbf16ps)" } else { "unavailable on this host (not run)" }
+        asyncdriver_model::llm::amx::Bf16Kernel::detect()
+            .map_or("no bf16 kernel on this host (not run)", asyncdriver_model::llm::amx::Bf16Kernel::describe)
     );
+    println!("cpu flags: {}", cpu_flags());
     match &llama_info {
         Some(info) => println!("llama.cpp build: {info}"),
         None => println!("llama.cpp: unavailable (see the messages above)"),
     }
     println!(
-        "knobs: ours = Q4_1 dequantized to f32 (f32: f32 products; bf16: rounded to bf16, f32 sums), \
-         llama.cpp = Q4_1 kernels, f16 KV; default config map_tokens = {}, threads = {}, weight_mode = {:?} (here: {:?}); \
+        "knobs: ours = Q4_1 dequantized to f32 (f32: f32 products; bf16: rounded to bf16, f32 sums) or kept \
+         (quantized); llama.cpp = its kernels for each GGUF format, f16 KV; default config map_tokens = {}, threads = {}, weight_mode = {:?} (here: {:?}); \
          {WARMUPS} warm-up + {RUNS} runs, our modes and llama.cpp alternating run by run in (a)/(b), (c) round-robin; \
          p50 (p90); tokens = computed/prompt",
         cfg.map_tokens,
@@ -160,37 +203,68 @@ fn run() -> Result<(), BoxError> {
     );
     let names: Vec<&str> = MODES.iter().map(|m| m.1).collect();
     println!(
-        "| case | threads | tokens | {} | llama.cpp p50 (p90) ms | {} |",
+        "| case | threads | tokens | {} | {} | llama.cpp fastest | {} | quantized / llama.cpp Q4_1 |",
         names.iter().map(|n| format!("ours {n} p50 (p90) ms")).collect::<Vec<_>>().join(" | "),
-        names.iter().map(|n| format!("{n} / llama.cpp")).collect::<Vec<_>>().join(" | ")
+        LLAMA_FORMATS.iter().map(|f| format!("llama.cpp {f} p50 (p90) ms")).collect::<Vec<_>>().join(" | "),
+        names.iter().map(|n| format!("{n} / fastest")).collect::<Vec<_>>().join(" | ")
     );
-    println!("|---|---|---|{}---|{}", "---|".repeat(names.len()), "---|".repeat(names.len()));
+    println!(
+        "|---|---|---|{}{}---|{}---|",
+        "---|".repeat(names.len()),
+        "---|".repeat(LLAMA_FORMATS.len()),
+        "---|".repeat(names.len())
+    );
+    let cell = |o: &Option<Vec<f64>>| o.as_ref().map_or("—".into(), |o| format!("{:.1} ({:.1})", pct(o).0, pct(o).1));
+    let p50 = |o: &Option<Vec<f64>>| o.as_ref().map(|o| pct(o).0);
+    let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => format!("{:.2}", a / b),
+        _ => "—".into(),
+    };
     for r in rows {
-        let p50s: Vec<Option<f64>> = r.ours.iter().map(|o| o.as_ref().map(|o| pct(o).0)).collect();
-        let ours: Vec<String> = r
-            .ours
+        let fastest = r
+            .theirs
             .iter()
-            .map(|o| o.as_ref().map_or("—".into(), |o| format!("{:.1} ({:.1})", pct(o).0, pct(o).1)))
-            .collect();
-        let t50 = r.theirs.as_ref().map(|t| pct(t).0);
-        let theirs = r.theirs.as_ref().map_or("—".into(), |t| format!("{:.1} ({:.1})", pct(t).0, pct(t).1));
-        let ratios: Vec<String> = p50s
-            .iter()
-            .map(|o| match (o, t50) {
-                (Some(o), Some(t)) => format!("{:.2}", o / t),
-                _ => "—".into(),
-            })
-            .collect();
+            .zip(LLAMA_FORMATS)
+            .filter_map(|(t, f)| p50(t).map(|ms| (ms, f)))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let quantized = MODES.iter().position(|m| m.0 == WeightMode::Quantized).and_then(|i| p50(&r.ours[i]));
         println!(
-            "| {} | {} | {} | {} | {theirs} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
             r.case,
             r.threads,
             r.tokens,
-            ours.join(" | "),
-            ratios.join(" | ")
+            r.ours.iter().map(cell).collect::<Vec<_>>().join(" | "),
+            r.theirs.iter().map(cell).collect::<Vec<_>>().join(" | "),
+            fastest.map_or("—".into(), |(ms, f)| format!("{f} {ms:.1}")),
+            r.ours.iter().map(|o| ratio(p50(o), fastest.map(|f| f.0))).collect::<Vec<_>>().join(" | "),
+            ratio(quantized, r.theirs.first().and_then(p50)),
         );
     }
     Ok(())
+}
+
+/// The CPU's SIMD flags that decide which kernels run (ours and llama.cpp's), from /proc/cpuinfo.
+fn cpu_flags() -> String {
+    const RELEVANT: [&str; 10] = [
+        "avx2",
+        "fma",
+        "f16c",
+        "avx512f",
+        "avx512bw",
+        "avx512vl",
+        "avx512_vnni",
+        "avx512_bf16",
+        "amx_bf16",
+        "amx_tile",
+    ];
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flags: Vec<&str> =
+        info.lines().find(|l| l.starts_with("flags")).map(|l| l.split_whitespace().collect()).unwrap_or_default();
+    RELEVANT
+        .iter()
+        .map(|f| format!("{f} {}", if flags.contains(f) { "yes" } else { "no" }))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// (p50, p90) of milliseconds.
@@ -277,20 +351,24 @@ impl Drop for LlamaCpp {
     }
 }
 
-/// Times (ms) of each of our runs, and of llama.cpp's when it ran.
-type Timings = (Vec<Vec<f64>>, Option<Vec<f64>>);
+/// Times (ms) of each of our runs, and of each llama.cpp worker's when it ran.
+type Timings = (Vec<Vec<f64>>, Vec<Option<Vec<f64>>>);
+
+/// One llama.cpp worker per GGUF format, `None` where its model is missing or it failed.
+type Workers = Vec<Option<LlamaCpp>>;
 
 /// A timed run of ours: milliseconds.
 type OurRun<'a> = Box<dyn FnMut() -> Result<f64, BoxError> + 'a>;
 
-/// Times each of `ours` and, when the worker is there, `theirs`, alternating run by run; a
-/// failing llama.cpp run drops the baseline for this row (reported) but keeps our figures.
+/// Times each of `ours` and each worker that is there on `theirs`, alternating run by run; a
+/// failing llama.cpp run drops that format's baseline for this row (reported) but keeps the rest.
 fn alternate(
-    worker: &mut Option<LlamaCpp>,
+    workers: &mut Workers,
     ours: &mut [OurRun<'_>],
     theirs: impl Fn() -> serde_json::Value,
 ) -> Result<Timings, BoxError> {
-    let (mut a, mut b) = (vec![Vec::new(); ours.len()], Some(Vec::new()));
+    let mut a = vec![Vec::new(); ours.len()];
+    let mut b: Vec<Option<Vec<f64>>> = workers.iter().map(|w| w.as_ref().map(|_| Vec::new())).collect();
     for i in 0..WARMUPS + RUNS {
         for (times, run) in a.iter_mut().zip(ours.iter_mut()) {
             let t = run()?;
@@ -298,37 +376,34 @@ fn alternate(
                 times.push(t);
             }
         }
-        let Some(w) = worker.as_mut() else {
-            b = None;
-            continue;
-        };
-        match w.time(theirs()) {
-            Ok(t) => {
-                if i >= WARMUPS
-                    && let Some(b) = b.as_mut()
-                {
-                    b.push(t);
+        for (worker, times) in workers.iter_mut().zip(b.iter_mut()) {
+            let (Some(w), Some(list)) = (worker.as_mut(), times.as_mut()) else { continue };
+            match w.time(theirs()) {
+                Ok(t) if i >= WARMUPS => list.push(t),
+                Ok(_) => {}
+                Err(e) => {
+                    eprintln!("llama.cpp run failed: {e}");
+                    *times = None;
                 }
-            }
-            Err(e) => {
-                eprintln!("llama.cpp run failed: {e}");
-                b = None;
             }
         }
     }
     Ok((a, b))
 }
 
-/// `ours`: per entry of [`MODES`], the times of that mode or `None` where it did not run.
-fn row(label: &str, threads: usize, tokens: String, ours: &[Option<Vec<f64>>], theirs: Option<&Vec<f64>>) {
-    let theirs = theirs.map_or_else(|| "-".to_string(), |t| join(t));
-    let ours: Vec<String> = ours.iter().map(|o| o.as_ref().map_or_else(|| "-".to_string(), |o| join(o))).collect();
-    println!("ROW\t{label}\t{threads}\t{tokens}\t{}\t{theirs}", ours.join(";"));
+fn column(xs: &[Option<Vec<f64>>]) -> String {
+    xs.iter().map(|o| o.as_ref().map_or_else(|| "-".to_string(), |o| join(o))).collect::<Vec<_>>().join(";")
+}
+
+/// `ours`: per entry of [`MODES`], the times of that mode or `None` where it did not run;
+/// `theirs`: per entry of [`LLAMA_FORMATS`], the same.
+fn row(label: &str, threads: usize, tokens: String, ours: &[Option<Vec<f64>>], theirs: &[Option<Vec<f64>>]) {
+    println!("ROW\t{label}\t{threads}\t{tokens}\t{}\t{}", column(ours), column(theirs));
 }
 
 /// Spreads the times of the modes that ran back over [`MODES`] (`None` for the others).
 fn per_mode(ran: &[WeightMode], mut times: Vec<Vec<f64>>) -> Vec<Option<Vec<f64>>> {
-    MODES.iter().map(|(m, _)| ran.iter().position(|r| r == m).map(|i| std::mem::take(&mut times[i]))).collect()
+    MODES.iter().map(|(m, ..)| ran.iter().position(|r| r == m).map(|i| std::mem::take(&mut times[i]))).collect()
 }
 
 /// The benchmark prompt as ids: prefix, `map` filler tokens, the suffix for [`INSTRUCTION`].
@@ -351,7 +426,7 @@ fn child(threads: usize) -> Result<(), BoxError> {
     let tok = LlmTokenizer::from_gguf_file(&path)?;
     let prompt = PromptBuilder::new(tok.clone(), cfg.max_instruction_bytes)?;
     let mut models = Vec::new();
-    for (mode, _) in MODES {
+    for (mode, ..) in MODES {
         if mode_runs_here(mode) {
             models.push((mode, LlamaModel::from_gguf(&path, mode, &dev)?));
         }
@@ -382,16 +457,22 @@ fn llm_rows(
     let default_ids = prompt_ids(prompt, tok, cfg.map_tokens)?;
     let base = default_ids.len() - cfg.map_tokens;
     let long_ids = prompt_ids(prompt, tok, 256usize.saturating_sub(base))?;
-    let mut worker = match LlamaCpp::start(&path.display().to_string(), threads, 512) {
-        Ok((w, info)) => {
-            println!("LLAMA\t{info}");
-            Some(w)
-        }
-        Err(e) => {
-            eprintln!("llama.cpp baseline unavailable: {e}");
-            None
-        }
-    };
+    let mut workers: Workers = LLAMA_FORMATS
+        .iter()
+        .map(|format| {
+            let model = llama_model_for(path, format)?;
+            match LlamaCpp::start(&model.display().to_string(), threads, 512) {
+                Ok((w, info)) => {
+                    println!("LLAMA\t{info}");
+                    Some(w)
+                }
+                Err(e) => {
+                    eprintln!("llama.cpp {format} baseline unavailable: {e}");
+                    None
+                }
+            }
+        })
+        .collect();
     for (label, ids) in
         [("(a) cold prefill, default prompt", &default_ids), ("(a) cold prefill, 256 tokens", &long_ids)]
     {
@@ -406,14 +487,16 @@ fn llm_rows(
                 Ok(ms(t.elapsed()))
             }));
         }
-        let (a, b) = alternate(&mut worker, &mut ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
-        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &per_mode(ran, a), b.as_ref());
+        let (a, b) = alternate(&mut workers, &mut ours, || serde_json::json!({"op": "cold", "ids": ids}))?;
+        row(label, threads, format!("{}/{}", ids.len(), ids.len()), &per_mode(ran, a), &b);
     }
-    if let Some(w) = worker.as_mut()
-        && let Err(e) = w.ask(serde_json::json!({"op": "prefix", "ids": &default_ids[..p]}))
-    {
-        eprintln!("llama.cpp prefix failed: {e}");
-        worker = None;
+    for worker in &mut workers {
+        if let Some(w) = worker.as_mut()
+            && let Err(e) = w.ask(serde_json::json!({"op": "prefix", "ids": &default_ids[..p]}))
+        {
+            eprintln!("llama.cpp prefix failed: {e}");
+            *worker = None;
+        }
     }
     let mut ours: Vec<OurRun<'_>> = Vec::new();
     for (_, model) in models {
@@ -428,7 +511,7 @@ fn llm_rows(
         }));
     }
     let (a, b) = alternate(
-        &mut worker,
+        &mut workers,
         &mut ours,
         || serde_json::json!({"op": "warm", "prefix_len": p, "ids": &default_ids[p..]}),
     )?;
@@ -438,9 +521,9 @@ fn llm_rows(
         threads,
         format!("{}/{}", default_ids.len() - p, default_ids.len()),
         &per_mode(ran, a),
-        b.as_ref(),
+        &b,
     );
-    drop(worker);
+    drop(workers);
     Ok(())
 }
 
@@ -479,7 +562,9 @@ fn pipeline_rows(
         for (mode, model) in models {
             let weight_mode = match mode {
                 WeightMode::Bf16 => WeightModeSetting::Bf16,
-                _ => WeightModeSetting::F32,
+                WeightMode::Quantized => WeightModeSetting::Quantized,
+                WeightMode::F16 => WeightModeSetting::F16,
+                WeightMode::F32 => WeightModeSetting::F32,
             };
             let cfg = FeatureConfig { map_tokens, weight_mode, ..FeatureConfig::default() };
             let adapters = asyncdriver_model::multimodal::AdapterWeights::fresh(
@@ -523,7 +608,8 @@ fn pipeline_rows(
             .collect();
         let label = format!("(c) compute, {} [p50 ms {}]", c.label, parts.join("; "));
         let totals = c.modes.iter().map(|m| m.total.clone()).collect();
-        row(&label, 1, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(ran, totals), None);
+        let no_baseline = vec![None; LLAMA_FORMATS.len()];
+        row(&label, 1, format!("{}/{}", t.per_refresh(), t.total()), &per_mode(ran, totals), &no_baseline);
     }
     Ok(())
 }

@@ -65,8 +65,8 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
 /// cosine 0.9984 (50 times as far from 1). For comparison, bf16 against llama.cpp: cosine ≥ 0.997.
 #[test]
 fn prefix_reuse_matches_the_uncached_computation_to_the_bf16_step() {
-    if !asyncdriver_model::llm::amx::available() {
-        eprintln!("AMX bf16 not available here: weight mode bf16 is not exercised");
+    if !asyncdriver_model::llm::amx::bf16_available() {
+        eprintln!("no bf16 kernel (AMX or AVX512-BF16) here: weight mode bf16 is not exercised");
         return;
     }
     let Some(path) = model_for_tests().unwrap_or_else(|e| panic!("{e}")) else { return };

@@ -207,15 +207,15 @@ fn forward_matches_llama_cpp_quantized_weights() {
     check_forward(WeightMode::Quantized);
 }
 
-/// bf16 tiles (AMX): weights and activations rounded to bf16 at every projection, f32 sums. On a
-/// host without AMX-BF16 loading must fail with `Unsupported` (and nothing else is checked).
+/// bf16 (AMX tiles or AVX512-BF16): weights and activations rounded to bf16 at every projection, f32 sums. On a
+/// host with neither, loading must fail with `Unsupported` (and nothing else is checked).
 #[test]
 fn forward_matches_llama_cpp_bf16_tile_weights() {
-    if !asyncdriver_model::llm::amx::available() {
+    if !asyncdriver_model::llm::amx::bf16_available() {
         let Some(path) = model_or_skip() else { return };
         let err = LlamaModel::from_gguf(&path, WeightMode::Bf16, &Device::Cpu).unwrap_err();
         assert!(matches!(err, asyncdriver_model::llm::LlmError::Unsupported(_)), "{err}");
-        eprintln!("AMX bf16 not available here: {err}");
+        eprintln!("no bf16 kernel (AMX or AVX512-BF16) here: {err}");
         return;
     }
     check_forward(WeightMode::Bf16);

@@ -279,20 +279,20 @@ fn kv_cache_incremental_equals_full_and_prefix_cache_equals_uncached() {
     assert!(matches!(model.forward_hidden(&long, 0, &mut model.new_cache()), Err(LlmError::ContextOverflow { .. })));
 }
 
-/// Every weight mode this host runs: Bf16 needs AMX tiles (elsewhere loading it is an error).
+/// Every weight mode this host runs: Bf16 needs AMX tiles or AVX512-BF16 (elsewhere loading it is an error).
 fn weight_modes_here() -> Vec<WeightMode> {
     let mut modes = vec![WeightMode::F32, WeightMode::Quantized, WeightMode::F16];
-    if asyncdriver_model::llm::amx::available() {
+    if asyncdriver_model::llm::amx::bf16_available() {
         modes.push(WeightMode::Bf16);
     } else {
-        eprintln!("AMX bf16 not available here: weight mode Bf16 is not exercised");
+        eprintln!("no bf16 kernel (AMX or AVX512-BF16) here: weight mode Bf16 is not exercised");
     }
     modes
 }
 
 #[test]
 fn bf16_mode_without_amx_is_a_clear_error() {
-    if asyncdriver_model::llm::amx::available() {
+    if asyncdriver_model::llm::amx::bf16_available() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

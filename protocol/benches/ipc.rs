@@ -1,7 +1,11 @@
 //! One-way publish→receive latency of an `InstructionFeature`: iceoryx2 (newest-value service,
 //! busy-polling subscriber) against a Unix-domain stream socket carrying the same message as a
-//! bincode record (the baseline), both measured in this run, publisher and subscriber on two
+//! bincode record (the baseline), all measured in this run, publisher and subscriber on two
 //! threads with their own nodes/ends.
+//!
+//! The socket runs with two waiting strategies: a non-blocking reader that polls in a spin loop,
+//! as the iceoryx2 subscriber does (the like-for-like row, which the target is judged on), and
+//! the plain blocking read, where every message costs a scheduler wake-up.
 //!
 //! Run: `cargo bench -p asyncdriver-protocol --bench ipc` (knobs: `IPC_BENCH_MESSAGES`,
 //! `IPC_BENCH_GAP_US`). Latency = receive `Instant` − send `Instant` on a shared clock origin.
@@ -85,8 +89,43 @@ fn iceoryx2_run(n: u64, gap: Duration) -> (Vec<u64>, u64) {
     (lat, dropped)
 }
 
-fn uds_run(n: u64, gap: Duration) -> (Vec<u64>, u64) {
+/// How the socket reader waits for the next message.
+#[derive(Clone, Copy)]
+enum SocketWait {
+    /// `read` blocks until bytes arrive.
+    Blocking,
+    /// Non-blocking `read` retried in a spin loop while it would block.
+    BusyPoll,
+}
+
+/// `read_exact` on a non-blocking socket: spins while the read would block. An error or the end
+/// of the stream before `buf` is full is an error.
+fn read_exact_polling(rx: &mut UnixStream, mut buf: &mut [u8]) -> std::io::Result<()> {
+    while !buf.is_empty() {
+        match rx.read(buf) {
+            Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            Ok(k) => buf = &mut buf[k..],
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+fn uds_blocking(n: u64, gap: Duration) -> (Vec<u64>, u64) {
+    uds_run(n, gap, SocketWait::Blocking)
+}
+
+fn uds_busy_poll(n: u64, gap: Duration) -> (Vec<u64>, u64) {
+    uds_run(n, gap, SocketWait::BusyPoll)
+}
+
+fn uds_run(n: u64, gap: Duration, wait: SocketWait) -> (Vec<u64>, u64) {
     let (mut tx, mut rx) = UnixStream::pair().expect("socket pair");
+    if let SocketWait::BusyPoll = wait {
+        rx.set_nonblocking(true).expect("non-blocking socket");
+    }
     let origin = Instant::now();
     let receiver = std::thread::spawn(move || {
         let record_len = encode_record(&InstructionFeature::zeroed()).expect("encode").len();
@@ -94,13 +133,17 @@ fn uds_run(n: u64, gap: Duration) -> (Vec<u64>, u64) {
         let mut lat = Vec::with_capacity(n as usize);
         let mut len = [0u8; 4];
         let mut checksum = 0.0f32;
+        let mut read = |rx: &mut UnixStream, buf: &mut [u8]| match wait {
+            SocketWait::Blocking => rx.read_exact(buf),
+            SocketWait::BusyPoll => read_exact_polling(rx, buf),
+        };
         for _ in 0..n {
-            if rx.read_exact(&mut len).is_err() {
+            if read(&mut rx, &mut len).is_err() {
                 break;
             }
             let l = u32::from_le_bytes(len) as usize;
             buf.resize(l, 0);
-            rx.read_exact(&mut buf).expect("read");
+            read(&mut rx, &mut buf).expect("read");
             let f: InstructionFeature = decode_record(&buf).expect("decode");
             let now = origin.elapsed().as_nanos() as u64;
             checksum += f.feature[255];
@@ -152,14 +195,17 @@ fn main() {
         "knobs: {n} messages of {INSTRUCTION_FEATURE_BYTES} B each, one every {} µs (spin-timed), publisher and \
          subscriber on two threads; iceoryx2 newest-value service (history 1, buffer 1, safe overflow) with a \
          busy-polling subscriber; baseline: Unix stream socket pair, u32 length prefix + bincode record \
-         (fixed-int), blocking read",
+         (fixed-int), read non-blocking in a spin loop (like for like) and with blocking reads",
         gap.as_micros()
     );
     let _ = transport::cleanup_stale_nodes::<ipc::Service>();
     let mut rows = Vec::new();
-    for (label, run) in
-        [("iceoryx2 (busy poll)", iceoryx2_run as fn(u64, Duration) -> (Vec<u64>, u64)), ("UDS + bincode", uds_run)]
-    {
+    let runs: [(&str, fn(u64, Duration) -> (Vec<u64>, u64)); 3] = [
+        ("iceoryx2 (busy poll)", iceoryx2_run),
+        ("UDS + bincode (busy poll)", uds_busy_poll),
+        ("UDS + bincode (blocking read)", uds_blocking),
+    ];
+    for (label, run) in runs {
         let (mut lat, dropped) = run(n, gap);
         lat.sort_unstable();
         rows.push((
@@ -175,13 +221,16 @@ fn main() {
     for (label, p50, p99, max, got, dropped) in &rows {
         println!("| {label} | {p50:.2} | {p99:.2} | {max:.1} | {got} | {dropped} |");
     }
-    let (iox, uds) = (&rows[0], &rows[1]);
+    let (iox, uds, blocking) = (&rows[0], &rows[1], &rows[2]);
     println!(
-        "\ntargets: iceoryx2 p99 ≤ 10 µs: {} ({:.2} µs); ≥ 2× faster than the socket at p50: {} ({:.1}×), at p99: {:.1}×",
+        "\ntargets: iceoryx2 p99 ≤ 10 µs: {} ({:.2} µs); ≥ 2× faster than the socket with the same waiting \
+         (busy poll) at p50: {} ({:.1}×), at p99: {:.1}×; against the blocking socket: {:.1}× at p50, {:.1}× at p99",
         if iox.2 <= 10.0 { "met" } else { "NOT met" },
         iox.2,
         if uds.1 / iox.1 >= 2.0 { "met" } else { "NOT met" },
         uds.1 / iox.1,
-        uds.2 / iox.2
+        uds.2 / iox.2,
+        blocking.1 / iox.1,
+        blocking.2 / iox.2
     );
 }

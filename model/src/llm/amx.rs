@@ -31,11 +31,48 @@ use super::error::{LlmError, Result};
 /// Rows of a tile (positions of A, column pairs of B, rows of C).
 const TILE_ROWS: usize = 16;
 /// bf16 values in a tile row (64 bytes).
-const TILE_K: usize = 32;
+pub(super) const TILE_K: usize = 32;
 /// f32 values in a C tile row, also the output columns of one B tile.
 const TILE_N: usize = 16;
 /// u16 elements of one B tile.
-const TILE_ELEMS: usize = TILE_ROWS * TILE_K;
+pub(super) const TILE_ELEMS: usize = TILE_ROWS * TILE_K;
+
+/// Which kernel multiplies the packed bf16 weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// `tdpbf16ps` on AMX tiles (this module).
+    AmxTiles,
+    /// `vdpbf16ps` on 512-bit registers ([`super::dpbf16`]).
+    Avx512Bf16,
+}
+
+impl Bf16Kernel {
+    /// The fastest kernel this host runs: AMX tiles, else AVX512-BF16, else none.
+    pub fn detect() -> Option<Self> {
+        if available() {
+            Some(Self::AmxTiles)
+        } else if super::dpbf16::available() {
+            Some(Self::Avx512Bf16)
+        } else {
+            None
+        }
+    }
+
+    fn runs_here(self) -> bool {
+        match self {
+            Self::AmxTiles => available(),
+            Self::Avx512Bf16 => super::dpbf16::available(),
+        }
+    }
+
+    /// Name and instruction, for reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::AmxTiles => "AMX tiles (tdpbf16ps)",
+            Self::Avx512Bf16 => "AVX512-BF16 (vdpbf16ps)",
+        }
+    }
+}
 
 /// Whether this CPU and kernel run AMX bf16: CPUID says AMX-TILE and AMX-BF16, and Linux grants
 /// the process the tile data state (`arch_prctl(ARCH_REQ_XCOMP_PERM)`, needed before the first
@@ -63,6 +100,11 @@ fn detect() -> bool {
 #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
 fn detect() -> bool {
     false
+}
+
+/// Whether weight mode bf16 runs here: AMX tiles or AVX512-BF16 ([`Bf16Kernel::detect`]).
+pub fn bf16_available() -> bool {
+    Bf16Kernel::detect().is_some()
 }
 
 /// f32 → bf16, rounding to nearest even; NaN stays a (quiet) NaN.
@@ -149,16 +191,30 @@ impl PackedBf16 {
         Some(Self { tiles, n: parts.iter().map(|p| p.n).sum(), k: first.k })
     }
 
-    /// x (m, k) row-major f32 → x·Wᵀ (m, n) f32, output blocks split between rayon's threads.
+    /// x (m, k) row-major f32 → x·Wᵀ (m, n) f32 with the host's fastest bf16 kernel
+    /// ([`Bf16Kernel::detect`]), output blocks split between rayon's threads.
     ///
     /// # Errors
-    /// `x` not (m, k), or a host without AMX tiles ([`available`] is false).
+    /// `x` not (m, k), or a host with neither AMX tiles nor AVX512-BF16.
     pub fn matmul(&self, x: &[f32], m: usize) -> Result<Vec<f32>> {
+        let kernel = Bf16Kernel::detect()
+            .ok_or_else(|| LlmError::Unsupported("neither AMX bf16 tiles nor AVX512-BF16 on this CPU".into()))?;
+        self.matmul_with(kernel, x, m)
+    }
+
+    /// [`Self::matmul`] with a chosen kernel.
+    ///
+    /// # Errors
+    /// `x` not (m, k), or a kernel this host does not run.
+    pub fn matmul_with(&self, which: Bf16Kernel, x: &[f32], m: usize) -> Result<Vec<f32>> {
         if x.len() != m * self.k {
             return Err(LlmError::InputShape { found: vec![x.len(), m, self.k], expected: "x (m, k) for x·Wᵀ" });
         }
-        if !available() {
-            return Err(LlmError::Unsupported("AMX bf16 tiles are not available on this CPU or kernel".into()));
+        if !which.runs_here() {
+            return Err(LlmError::Unsupported(format!("{} not available on this CPU or kernel", which.describe())));
+        }
+        if which == Bf16Kernel::Avx512Bf16 {
+            return Ok(self.matmul_dpbf16(x, m));
         }
         let (n_blocks, k_blocks) = (self.n_blocks(), self.k_blocks());
         let (m_pad, k_pad, n_pad) = (m.div_ceil(TILE_ROWS) * TILE_ROWS, k_blocks * TILE_K, n_blocks * TILE_N);
@@ -195,6 +251,47 @@ impl PackedBf16 {
             out.extend_from_slice(&row[..self.n]);
         }
         Ok(out)
+    }
+}
+
+impl PackedBf16 {
+    /// The AVX512-BF16 product: rows are not padded (the micro-kernel takes any row count), so
+    /// A is m × k_pad and C m × n_pad.
+    fn matmul_dpbf16(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let (n_blocks, k_blocks) = (self.n_blocks(), self.k_blocks());
+        let (k_pad, n_pad) = (k_blocks * TILE_K, n_blocks * TILE_N);
+        let mut a = vec![0u16; m * k_pad];
+        for (dst, src) in a.chunks_exact_mut(k_pad).zip(x.chunks_exact(self.k)) {
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = bf16_bits(s);
+            }
+        }
+        let mut c = vec![0f32; m * n_pad];
+        let threads = rayon::current_num_threads().max(1);
+        // Whole micro-kernel widths of N blocks per thread where possible.
+        let nr = super::dpbf16::NR;
+        let per_thread = n_blocks.div_ceil(nr).div_ceil(threads).max(1) * nr;
+        let ranges: Vec<(usize, usize)> =
+            (0..n_blocks).step_by(per_thread).map(|b0| (b0, (b0 + per_thread).min(n_blocks))).collect();
+        let dst = CPtr(c.as_mut_ptr());
+        let run = |&(b0, b1): &(usize, usize)| {
+            // SAFETY: `matmul_with` checked the kernel runs here; `a` is m × k_pad, the tiles cover
+            // n_blocks × k_blocks, `c` is m × n_pad, and this range writes only its own blocks.
+            unsafe { super::dpbf16::kernel(&a, k_pad, m, &self.tiles, k_blocks, dst.get(), n_pad, b0, b1) }
+        };
+        if ranges.len() > 1 {
+            ranges.par_iter().for_each(run);
+        } else {
+            ranges.iter().for_each(run);
+        }
+        if n_pad == self.n {
+            return c;
+        }
+        let mut out = Vec::with_capacity(m * self.n);
+        for row in c.chunks_exact(n_pad) {
+            out.extend_from_slice(&row[..self.n]);
+        }
+        out
     }
 }
 
@@ -404,12 +501,24 @@ mod tests {
         assert!(PackedBf16::pack(&[1.0; 5], 2, 3).is_err());
     }
 
-    #[test]
-    fn tiles_equal_the_bf16_reference_for_ragged_shapes() {
-        if !available() {
-            eprintln!("AMX bf16 not available here: the tile kernel is not exercised");
-            return;
+    /// The bf16 kernels this host runs (both are checked where both exist).
+    fn kernels_here() -> Vec<Bf16Kernel> {
+        let here: Vec<Bf16Kernel> =
+            [Bf16Kernel::AmxTiles, Bf16Kernel::Avx512Bf16].into_iter().filter(|k| k.runs_here()).collect();
+        if here.is_empty() {
+            eprintln!("neither AMX bf16 nor AVX512-BF16 here: the bf16 kernels are not exercised");
         }
+        here
+    }
+
+    #[test]
+    fn kernels_equal_the_bf16_reference_for_ragged_shapes() {
+        for kernel in kernels_here() {
+            ragged_shapes(kernel);
+        }
+    }
+
+    fn ragged_shapes(kernel: Bf16Kernel) {
         // Ragged m, n and k (padding on every axis), a single row (the read-out position), and
         // the model's own widths; 1 and 3 threads (uneven split of the N blocks).
         for &(m, n, k) in &[(5, 50, 70), (1, 576, 576), (64, 960, 576), (37, 576, 1536), (17, 16, 32)] {
@@ -419,28 +528,43 @@ mod tests {
             let expected = reference(&x, &w, m, n, k);
             for threads in [1, 3] {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-                let got = pool.install(|| packed.matmul(&x, m)).unwrap();
+                let got = pool.install(|| packed.matmul_with(kernel, &x, m)).unwrap();
                 assert_eq!(got.len(), m * n);
                 let worst = got.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-                assert!(worst < 1e-3 * (k as f32).sqrt(), "{m}×{n}×{k}, {threads} threads: max error {worst}");
+                assert!(
+                    worst < 1e-3 * (k as f32).sqrt(),
+                    "{kernel:?} {m}×{n}×{k}, {threads} threads: max error {worst}"
+                );
             }
         }
     }
 
     #[test]
     fn stacked_weights_give_the_parts_side_by_side() {
-        if !available() {
-            eprintln!("AMX bf16 not available here: the tile kernel is not exercised");
-            return;
+        for kernel in kernels_here() {
+            stacked(kernel);
         }
+    }
+
+    #[test]
+    fn a_kernel_the_host_lacks_is_an_error() {
+        let packed = PackedBf16::pack(&values(32 * 32, 5), 32, 32).unwrap();
+        for kernel in [Bf16Kernel::AmxTiles, Bf16Kernel::Avx512Bf16] {
+            let r = packed.matmul_with(kernel, &values(32, 6), 1);
+            assert_eq!(r.is_ok(), kernel.runs_here(), "{kernel:?}");
+        }
+        assert!(packed.matmul_with(Bf16Kernel::Avx512Bf16, &values(31, 6), 1).is_err());
+    }
+
+    fn stacked(kernel: Bf16Kernel) {
         let (m, k) = (9, 64);
         let (wq, wk) = (values(48 * k, 11), values(20 * k, 12));
         let q = PackedBf16::pack(&wq, 48, k).unwrap();
         let kk = PackedBf16::pack(&wk, 20, k).unwrap();
         let both = PackedBf16::stack(&[&q, &kk]).unwrap();
         let x = values(m * k, 13);
-        let y = both.matmul(&x, m).unwrap();
-        let (yq, yk) = (q.matmul(&x, m).unwrap(), kk.matmul(&x, m).unwrap());
+        let y = both.matmul_with(kernel, &x, m).unwrap();
+        let (yq, yk) = (q.matmul_with(kernel, &x, m).unwrap(), kk.matmul_with(kernel, &x, m).unwrap());
         for i in 0..m {
             assert_eq!(&y[i * 68..i * 68 + 48], &yq[i * 48..(i + 1) * 48]);
             assert_eq!(&y[i * 68 + 48..(i + 1) * 68], &yk[i * 20..(i + 1) * 20]);

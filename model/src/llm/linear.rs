@@ -10,8 +10,9 @@
 //!   Here each thread runs its own single-threaded `gemm` over a disjoint block of output
 //!   features, the split llama.cpp uses.
 //!
-//! On CPUs with AMX-BF16, weight mode `Bf16` replaces this path by bf16 tile products
-//! ([`super::amx`], `Linear::Tiles`), which join [q | k | v] and [gate | up] the same way.
+//! Weight mode `Bf16` replaces this path by bf16 products over packed tiles (`Linear::Tiles`:
+//! AMX tiles in [`super::amx`], or AVX512-BF16 in [`super::dpbf16`]), which join [q | k | v] and
+//! [gate | up] the same way.
 //!
 //! Measured in `model/benches/feature.rs` (see the README for the figures).
 
@@ -31,7 +32,7 @@ const BLOCK_ALIGN: usize = 32;
 pub enum Linear {
     /// Wᵀ, (in, out) contiguous f32.
     Transposed(Tensor),
-    /// W rounded to bf16 and packed for AMX tiles ([`WeightMode::Bf16`](super::WeightMode::Bf16)).
+    /// W rounded to bf16 and packed in tiles ([`WeightMode::Bf16`](super::WeightMode::Bf16)).
     Tiles(Arc<PackedBf16>),
     /// Quantized or f16 weights keep candle's own kernels.
     Kernel(QMatMul),
@@ -49,7 +50,7 @@ impl Linear {
         })
     }
 
-    /// Takes a loaded f32 matrix (out, in) and packs it for AMX tiles (bf16).
+    /// Takes a loaded f32 matrix (out, in) and packs it in bf16 tiles.
     pub fn tiles(matrix: QMatMul) -> Result<Self> {
         match matrix {
             QMatMul::Tensor(w) if w.dtype() == DType::F32 && w.rank() == 2 => {

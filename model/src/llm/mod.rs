@@ -11,6 +11,7 @@ mod attention;
 mod block;
 mod cache;
 mod config;
+pub mod dpbf16;
 pub mod elementwise;
 mod error;
 mod linear;

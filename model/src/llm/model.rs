@@ -63,9 +63,11 @@ impl LlamaModel {
     ) -> Result<Self> {
         config.rope = source.rope();
         config.validate()?;
-        if mode == WeightMode::Bf16 && !super::amx::available() {
+        if mode == WeightMode::Bf16 && super::amx::Bf16Kernel::detect().is_none() {
             return Err(LlmError::Unsupported(
-                "weight mode bf16 needs AMX-BF16 tiles (a Sapphire Rapids or later CPU, Linux ≥ 5.16)".into(),
+                "weight mode bf16 needs AMX-BF16 tiles (Sapphire Rapids or later, Linux ≥ 5.16) or AVX512-BF16 \
+                 (Zen 4 or later, Cooper Lake)"
+                    .into(),
             ));
         }
         let check = |source: &dyn WeightSource, name: TensorName| -> Result<()> {

@@ -28,10 +28,11 @@ pub enum WeightMode {
     Quantized,
     /// Hold matrices as f16 (`QMatMul::TensorF16`); activations are cast for each matmul.
     F16,
-    /// Round the projection matrices to bf16 and pack them for Intel AMX tiles; activations are
-    /// rounded to bf16 per product, sums stay f32 ([`super::amx`]). Half the memory of f32 and
-    /// several times its speed on one core; needs a CPU with AMX-BF16 (Sapphire Rapids or
-    /// later) and a kernel that grants it, else loading fails with [`super::LlmError::Unsupported`].
+    /// Round the projection matrices to bf16 and pack them in tiles; activations are rounded to
+    /// bf16 per product, sums stay f32. Half the memory of f32; the products run on Intel AMX
+    /// tiles ([`super::amx`], Sapphire Rapids or later with a kernel that grants them) or with
+    /// AVX512-BF16 ([`super::dpbf16`], AMD Zen 4 and later, Cooper Lake); on a CPU with neither,
+    /// loading fails with [`super::LlmError::Unsupported`].
     Bf16,
 }
 

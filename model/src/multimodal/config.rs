@@ -19,7 +19,7 @@ pub enum WeightModeSetting {
     Auto,
     /// Dequantized to f32 at load (the fastest path without AMX).
     F32,
-    /// bf16 on AMX tiles; loading fails on a host without them.
+    /// bf16 on AMX tiles or with AVX512-BF16; loading fails on a host with neither.
     Bf16,
     /// f16 matrices.
     F16,
