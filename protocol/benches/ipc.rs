@@ -133,7 +133,7 @@ fn uds_run(n: u64, gap: Duration, wait: SocketWait) -> (Vec<u64>, u64) {
         let mut lat = Vec::with_capacity(n as usize);
         let mut len = [0u8; 4];
         let mut checksum = 0.0f32;
-        let mut read = |rx: &mut UnixStream, buf: &mut [u8]| match wait {
+        let read = |rx: &mut UnixStream, buf: &mut [u8]| match wait {
             SocketWait::Blocking => rx.read_exact(buf),
             SocketWait::BusyPoll => read_exact_polling(rx, buf),
         };
@@ -169,6 +169,9 @@ fn uds_run(n: u64, gap: Duration, wait: SocketWait) -> (Vec<u64>, u64) {
     (lat, dropped)
 }
 
+/// One transport's measurement: latencies (ns) of the received messages, and the dropped count.
+type Run = fn(u64, Duration) -> (Vec<u64>, u64);
+
 fn q(sorted: &[u64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -200,7 +203,7 @@ fn main() {
     );
     let _ = transport::cleanup_stale_nodes::<ipc::Service>();
     let mut rows = Vec::new();
-    let runs: [(&str, fn(u64, Duration) -> (Vec<u64>, u64)); 3] = [
+    let runs: [(&str, Run); 3] = [
         ("iceoryx2 (busy poll)", iceoryx2_run),
         ("UDS + bincode (busy poll)", uds_busy_poll),
         ("UDS + bincode (blocking read)", uds_blocking),

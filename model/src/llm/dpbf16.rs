@@ -9,11 +9,12 @@
 //! The packed tile (nb, kb) of [`super::amx::PackedBf16`] holds, in its row p, the pairs
 //! W[16·nb + c][32·kb + 2p + e] for the 16 output columns c: exactly one 512-bit register of
 //! `vdpbf16ps`'s second operand. The first operand is the activation pair x[32·kb + 2p + e]
-//! broadcast to every lane. A micro-kernel keeps MR × NR accumulators (MR rows of x, NR blocks of
-//! 16 output columns) in registers over the whole K.
+//! broadcast to every lane. A micro-kernel keeps MR × NR accumulators (MR = 6 rows of x, NR = 4
+//! blocks of 16 output columns) in registers over the whole K.
 
-/// Rows of x per micro-kernel (accumulators are MR × NR registers of 16 f32).
-const MR: usize = 4;
+/// Rows of x per micro-kernel (accumulators are MR × NR registers of 16 f32: 24 of the 32
+/// zmm registers, with NR for the weights and one for the broadcast activations).
+const MR: usize = 6;
 /// Output blocks of 16 columns per micro-kernel.
 pub(super) const NR: usize = 4;
 
@@ -68,23 +69,13 @@ pub(super) unsafe fn kernel(
                 let b_tiles = b.as_ptr().add(nb * k_blocks * tile_elems);
                 let c_block = c.add(row * n_pad + nb * 16);
                 let args = (a_rows, k_pad, b_tiles, k_blocks, c_block, n_pad);
-                match (mr, nr) {
-                    (4, 4) => micro::<4, 4>(args),
-                    (4, 3) => micro::<4, 3>(args),
-                    (4, 2) => micro::<4, 2>(args),
-                    (4, 1) => micro::<4, 1>(args),
-                    (3, 4) => micro::<3, 4>(args),
-                    (3, 3) => micro::<3, 3>(args),
-                    (3, 2) => micro::<3, 2>(args),
-                    (3, 1) => micro::<3, 1>(args),
-                    (2, 4) => micro::<2, 4>(args),
-                    (2, 3) => micro::<2, 3>(args),
-                    (2, 2) => micro::<2, 2>(args),
-                    (2, 1) => micro::<2, 1>(args),
-                    (1, 4) => micro::<1, 4>(args),
-                    (1, 3) => micro::<1, 3>(args),
-                    (1, 2) => micro::<1, 2>(args),
-                    _ => micro::<1, 1>(args),
+                match mr {
+                    6 => by_width::<6>(nr, args),
+                    5 => by_width::<5>(nr, args),
+                    4 => by_width::<4>(nr, args),
+                    3 => by_width::<3>(nr, args),
+                    2 => by_width::<2>(nr, args),
+                    _ => by_width::<1>(nr, args),
                 }
             }
             row += mr;
@@ -96,6 +87,25 @@ pub(super) unsafe fn kernel(
 /// (x rows, k_pad, first tile of the first block, k_blocks, first output, n_pad).
 #[cfg(target_arch = "x86_64")]
 type MicroArgs = (*const u16, usize, *const u16, usize, *mut f32, usize);
+
+/// [`micro`] for `R` rows and `nr` ≤ [`NR`] blocks.
+///
+/// # Safety
+/// As [`kernel`], for these rows and blocks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[inline]
+unsafe fn by_width<const R: usize>(nr: usize, args: MicroArgs) {
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        match nr {
+            4 => micro::<R, 4>(args),
+            3 => micro::<R, 3>(args),
+            2 => micro::<R, 2>(args),
+            _ => micro::<R, 1>(args),
+        }
+    }
+}
 
 /// `R` rows × `N` blocks of 16 columns over the whole K.
 ///

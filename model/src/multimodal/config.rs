@@ -13,8 +13,8 @@ pub const MAX_MAP_TOKENS: usize = 236;
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum WeightModeSetting {
-    /// bf16 tiles where the CPU has AMX-BF16 (several times faster on one core, see
-    /// [`crate::llm::amx`]), f32 everywhere else.
+    /// bf16 where the CPU has AMX-BF16 tiles ([`crate::llm::amx`]) or AVX512-BF16
+    /// ([`crate::llm::dpbf16`]), both faster than f32 on one core; f32 everywhere else.
     #[default]
     Auto,
     /// Dequantized to f32 at load (the fastest path without AMX).
@@ -31,7 +31,7 @@ impl From<WeightModeSetting> for WeightMode {
     /// `Auto` is decided here, on the host that loads the model.
     fn from(s: WeightModeSetting) -> Self {
         match s {
-            WeightModeSetting::Auto if crate::llm::amx::available() => WeightMode::Bf16,
+            WeightModeSetting::Auto if crate::llm::amx::bf16_available() => WeightMode::Bf16,
             WeightModeSetting::Auto | WeightModeSetting::F32 => WeightMode::F32,
             WeightModeSetting::Bf16 => WeightMode::Bf16,
             WeightModeSetting::F16 => WeightMode::F16,
@@ -88,7 +88,8 @@ pub struct FeatureConfig {
     /// process), so the daemon must export this value before it starts any computation; the
     /// pipeline warns when the environment disagrees. Default 1: the planner keeps the other core.
     pub threads: usize,
-    /// How the LLM's weights are held. Default `auto`: bf16 tiles on AMX hosts, f32 elsewhere.
+    /// How the LLM's weights are held. Default `auto`: bf16 on AMX or AVX512-BF16 hosts, f32
+    /// elsewhere.
     pub weight_mode: WeightModeSetting,
     /// Longest instruction text accepted (UTF-8 bytes); longer text is an error, not truncated.
     pub max_instruction_bytes: usize,
@@ -157,7 +158,7 @@ mod tests {
         assert_eq!(cfg.threads, 1);
         let cfg: FeatureConfig = toml::from_str("weight_mode = \"bf16\"").unwrap();
         assert_eq!(WeightMode::from(cfg.weight_mode), WeightMode::Bf16);
-        let expected_auto = if crate::llm::amx::available() { WeightMode::Bf16 } else { WeightMode::F32 };
+        let expected_auto = if crate::llm::amx::bf16_available() { WeightMode::Bf16 } else { WeightMode::F32 };
         assert_eq!(WeightMode::from(FeatureConfig::default().weight_mode), expected_auto);
         assert!(toml::from_str::<FeatureConfig>("map_token = 3").is_err(), "typo must be refused");
         let cfg = FeatureConfig { map_tokens: 237, ..FeatureConfig::default() };
