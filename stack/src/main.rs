@@ -71,7 +71,7 @@ struct Args {
     /// Where the binaries are (default: next to this one).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
-    /// Report, statistics and logs go here (default: out/stack-<split>).
+    /// Report, statistics and logs go here (default: `out/stack-<split>`).
     #[arg(long)]
     out_dir: Option<PathBuf>,
 }

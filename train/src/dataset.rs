@@ -707,7 +707,7 @@ pub struct ScenarioRecord {
 pub struct RealRecord {
     /// The scenario name (or the file, when it did not import).
     pub scenario: String,
-    /// [`RealEntry::recording`].
+    /// [`RealEntry::recording`](asyncdriver_sim::import::real_splits::RealEntry::recording).
     pub recording: String,
     pub part: Part,
     /// Distinct samples cut from it (stored `real_repeat` times in training).

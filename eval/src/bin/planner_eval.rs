@@ -39,7 +39,7 @@ struct Args {
     /// A shipped GameFormerConfig: paper, cpu_default, cpu_small or tiny.
     #[arg(long)]
     model_size: Option<String>,
-    /// Planner configuration (TOML: [postprocess], [validator]).
+    /// Planner configuration (TOML: `[postprocess]`, `[validator]`).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Execute the raw network plan (ablation of the post-processing).
@@ -67,7 +67,7 @@ struct Args {
     /// GameFormer and the baselines see only the objects in sight of the ego.
     #[arg(long)]
     occlusion: bool,
-    /// Directory for report.json and report.csv (default: out/planner-eval-<split>).
+    /// Directory for report.json and report.csv (default: `out/planner-eval-<split>`).
     #[arg(long)]
     out_dir: Option<PathBuf>,
     /// Hide the progress bar.

@@ -40,7 +40,7 @@ const LANE_HALF_WIDTH: f64 = 1.75;
 pub const EGO_MIN_GAP: f64 = 10.0;
 pub const EGO_MIN_TIME_GAP: f64 = 1.2;
 pub const EGO_FAIR_DECEL: f64 = 1.0;
-/// Nor when the ego, up to [`EGO_RANGE`] metres behind in the new lane, would close the gap
+/// Nor when the ego, up to `EGO_RANGE` metres behind in the new lane, would close the gap
 /// within this time (s).
 pub const EGO_MIN_CLOSING_TIME: f64 = 10.0;
 const EGO_RANGE: f64 = 150.0;
@@ -77,7 +77,7 @@ pub struct LaneChangeStyle {
 /// `(gap, speed, index)` behind, bumper to bumper.
 type Neighbours = (Option<(f64, f64)>, Option<(f64, f64, usize)>);
 
-/// Lane corridors ([`lane_corridor`]) already built for one map.
+/// Lane corridors (`lane_corridor`) already built for one map.
 #[derive(Debug, Clone, Default)]
 pub struct CorridorCache {
     corridors: std::collections::HashMap<LaneId, (Polyline, f64)>,

@@ -145,7 +145,7 @@ impl Path {
         self.curvature.get(i0..=i1.max(i0)).map_or(0.0, |w| w.iter().copied().fold(0.0, f64::max))
     }
 
-    /// Maximum |curvature| over the next [`AGENT_CURVE_PREVIEW`] metres from `s`.
+    /// Maximum |curvature| over the next `AGENT_CURVE_PREVIEW` metres from `s`.
     pub fn curvature_ahead(&self, s: f64) -> f64 {
         let i = (s.max(0.0) / PREVIEW_STEP) as usize;
         self.curvature_ahead.get(i.min(self.curvature_ahead.len().saturating_sub(1))).copied().unwrap_or(0.0)

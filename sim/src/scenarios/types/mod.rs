@@ -147,10 +147,10 @@ pub struct Draft {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum HardVariant {
     /// A pedestrian hidden in front of a car parked at the kerb steps out ahead of the expert
-    /// ([`super::longtail::hidden_pedestrian_steps_out`]).
+    /// (`longtail::hidden_pedestrian_steps_out`).
     HiddenPedestrian,
     /// Cones close the expert's lane ahead and it changes lanes through a gap
-    /// ([`super::longtail::lane_closed_ahead`]).
+    /// (`longtail::lane_closed_ahead`).
     LaneClosedAhead,
 }
 
