@@ -76,28 +76,46 @@ pub const HEALTH_TEXT_BYTES: usize = 128;
 /// Channel indices of `ego_agent_past` rows. Velocities and accelerations are the rear axle's in
 /// the body frame of each sample (not rotated into the current frame), as in the reference.
 pub mod ego {
+    /// Rear-axle x in the current ego frame (m).
     pub const X: usize = 0;
+    /// Rear-axle y in the current ego frame (m).
     pub const Y: usize = 1;
+    /// Heading in the current ego frame (rad).
     pub const HEADING: usize = 2;
+    /// Longitudinal velocity in the sample's body frame (m/s).
     pub const VX: usize = 3;
+    /// Lateral velocity in the sample's body frame (m/s).
     pub const VY: usize = 4;
+    /// Longitudinal acceleration in the sample's body frame (m/s²).
     pub const AX: usize = 5;
+    /// Lateral acceleration in the sample's body frame (m/s²).
     pub const AY: usize = 6;
 }
 
 /// Channel indices of `neighbor_agents_past` rows (nuPlan's `AgentFeatureIndex` order plus the
 /// type one-hot). Velocities are rotated into the current ego frame.
 pub mod neighbor {
+    /// Box-centre x in the current ego frame (m).
     pub const X: usize = 0;
+    /// Box-centre y in the current ego frame (m).
     pub const Y: usize = 1;
+    /// Heading in the current ego frame (rad).
     pub const HEADING: usize = 2;
+    /// Velocity x in the current ego frame (m/s).
     pub const VX: usize = 3;
+    /// Velocity y in the current ego frame (m/s).
     pub const VY: usize = 4;
+    /// Yaw rate (rad/s).
     pub const YAW_RATE: usize = 5;
+    /// Box length (m).
     pub const LENGTH: usize = 6;
+    /// Box width (m).
     pub const WIDTH: usize = 7;
+    /// 1 for a vehicle, else 0.
     pub const IS_VEHICLE: usize = 8;
+    /// 1 for a pedestrian, else 0.
     pub const IS_PEDESTRIAN: usize = 9;
+    /// 1 for a bicycle, else 0.
     pub const IS_BICYCLE: usize = 10;
     /// The type one-hot block.
     pub const TYPE_ONE_HOT: core::ops::Range<usize> = IS_VEHICLE..IS_BICYCLE + 1;
@@ -113,12 +131,19 @@ pub mod neighbor {
 /// Channel indices of `map_lanes` points. The traffic-light one-hot is nuPlan's
 /// `TrafficLightStatusType` order [green, yellow, red, unknown].
 pub mod lane {
+    /// Point x in the current ego frame (m).
     pub const X: usize = 0;
+    /// Point y in the current ego frame (m).
     pub const Y: usize = 1;
+    /// Direction of travel at the point, in the current ego frame (rad).
     pub const HEADING: usize = 2;
+    /// 1 when the lane's light is green.
     pub const LIGHT_GREEN: usize = 3;
+    /// 1 when the lane's light is yellow.
     pub const LIGHT_YELLOW: usize = 4;
+    /// 1 when the lane's light is red.
     pub const LIGHT_RED: usize = 5;
+    /// 1 when the light is unknown or the lane has none.
     pub const LIGHT_UNKNOWN: usize = 6;
     /// The traffic-light one-hot block.
     pub const LIGHT_ONE_HOT: core::ops::Range<usize> = LIGHT_GREEN..LIGHT_UNKNOWN + 1;
@@ -126,7 +151,10 @@ pub mod lane {
 
 /// Channel indices of crosswalk and route-lane points.
 pub mod polyline {
+    /// Point x in the current ego frame (m).
     pub const X: usize = 0;
+    /// Point y in the current ego frame (m).
     pub const Y: usize = 1;
+    /// Direction of the polyline at the point, in the current ego frame (rad).
     pub const HEADING: usize = 2;
 }

@@ -5,30 +5,86 @@
 /// indices, e.g. `neighbor_agents_past[3][20][5]`.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProtocolError {
+    /// A value is NaN or infinite.
     #[error("{field} is not finite ({value})")]
-    NonFinite { field: String, value: f64 },
+    NonFinite {
+        /// The element, with indices.
+        field: String,
+        /// What it held.
+        value: f64,
+    },
+    /// A finite value outside its plausible range ([`crate::limits`]).
     #[error("{field} = {value} is outside [{min}, {max}]")]
-    OutOfRange { field: String, value: f64, min: f64, max: f64 },
+    OutOfRange {
+        /// The element, with indices.
+        field: String,
+        /// What it held.
+        value: f64,
+        /// Smallest accepted value.
+        min: f64,
+        /// Largest accepted value.
+        max: f64,
+    },
+    /// A count larger than the array it counts.
     #[error("{field} = {value} exceeds its capacity {max}")]
-    InvalidCount { field: &'static str, value: u64, max: u64 },
+    InvalidCount {
+        /// The count field.
+        field: &'static str,
+        /// What it held.
+        value: u64,
+        /// The array's capacity.
+        max: u64,
+    },
+    /// A text field whose bytes are not UTF-8.
     #[error("{field} is not valid UTF-8 (valid up to byte {valid_up_to})")]
-    InvalidUtf8 { field: &'static str, valid_up_to: usize },
+    InvalidUtf8 {
+        /// The text field.
+        field: &'static str,
+        /// Length of the valid prefix (bytes).
+        valid_up_to: usize,
+    },
+    /// Text longer than its fixed field.
     #[error("{field}: text of {len} bytes does not fit in {capacity} bytes")]
-    TextTooLong { field: &'static str, len: usize, capacity: usize },
+    TextTooLong {
+        /// The text field.
+        field: &'static str,
+        /// The text's length (bytes).
+        len: usize,
+        /// The field's capacity (bytes).
+        capacity: usize,
+    },
+    /// An enum code no variant has.
     #[error("{field} = {value} is not a known code")]
-    UnknownCode { field: &'static str, value: u32 },
+    UnknownCode {
+        /// The code field.
+        field: &'static str,
+        /// What it held.
+        value: u32,
+    },
+    /// A one-hot block (agent type, light state) without exactly one 1 and zeros elsewhere.
     #[error("{field} is not a one-hot vector")]
-    InvalidOneHot { field: String },
+    InvalidOneHot {
+        /// The block, with indices.
+        field: String,
+    },
+    /// Data past a count, which must be zero so that stale content cannot leak.
     #[error("{field} lies past the valid count but is not zero")]
-    PaddingNotZero { field: String },
+    PaddingNotZero {
+        /// The element, with indices.
+        field: String,
+    },
+    /// A recording's bytes are not a message (bincode's reason).
     #[error("recording could not be decoded: {0}")]
     Decode(String),
+    /// A message could not be encoded (bincode's reason).
     #[error("recording could not be encoded: {0}")]
     Encode(String),
+    /// Bytes left over after the message (the count).
     #[error("recording has {0} trailing bytes after the message")]
     TrailingBytes(usize),
 }
 
+/// The crate's result type.
 pub type Result<T, E = ProtocolError> = std::result::Result<T, E>;
 
 /// Checks that `v` is finite and within `[min, max]`; `field` is only evaluated on failure.

@@ -24,6 +24,7 @@ pub struct AlignmentTelemetry {
 }
 
 impl AlignmentTelemetry {
+    /// All heads zero (no alignment output).
     pub const ZERO: AlignmentTelemetry = AlignmentTelemetry {
         ego_v_a: [0.0; 4],
         neighbour_lane: [0.0; 2],
@@ -58,6 +59,7 @@ impl AlignmentTelemetry {
 pub mod feature_flags {
     /// `alignment` holds the heads' outputs; otherwise it is zero.
     pub const HAS_ALIGNMENT: u32 = 1 << 0;
+    /// Every defined bit; a flags word with any other bit set is rejected.
     pub const ALL: u32 = HAS_ALIGNMENT;
 }
 
@@ -70,6 +72,7 @@ pub mod feature_flags {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
 #[type_name("AsyncDriverInstructionFeatureV2")]
 pub struct InstructionFeature {
+    /// Publisher's sequence number, increasing by one per feature.
     pub seq: u64,
     /// Publish time.
     pub timestamp_us: u64,
@@ -79,7 +82,9 @@ pub struct InstructionFeature {
     pub llm_end_us: u64,
     /// `seq`, `tick` and simulation time (µs) of the scene the prompt was built from.
     pub source_scene_seq: u64,
+    /// The source scene's simulation tick.
     pub source_scene_tick: u64,
+    /// The source scene's simulation time (µs).
     pub source_scene_sim_time_us: u64,
     /// Identity of the weights (a hash of the model file and adapter; 0 = unknown).
     pub model_fingerprint: u64,
@@ -91,14 +96,19 @@ pub struct InstructionFeature {
     pub model_name: FixedText<MODEL_NAME_BYTES>,
     /// The instruction text the prompt actually carried (routing plus operator words).
     pub instruction_text: FixedText<FEATURE_INSTRUCTION_TEXT_BYTES>,
+    /// The instruction feature the planner's Adaptive Injection Block attends to.
     pub feature: [f32; FEATURE_DIM],
+    /// The Alignment Assistance heads' outputs on the same hidden state (valid with
+    /// [`feature_flags::HAS_ALIGNMENT`]).
     pub alignment: AlignmentTelemetry,
 }
 
+/// Size of an [`InstructionFeature`] on the wire (checked at compile time).
 pub const INSTRUCTION_FEATURE_BYTES: usize = 1_736;
 const _: () = assert!(core::mem::size_of::<InstructionFeature>() == INSTRUCTION_FEATURE_BYTES);
 
 impl InstructionFeature {
+    /// All fields zero.
     pub const fn zeroed() -> Self {
         Self {
             seq: 0,
@@ -118,6 +128,7 @@ impl InstructionFeature {
         }
     }
 
+    /// Whether `alignment` holds the heads' outputs.
     pub fn has_alignment(&self) -> bool {
         self.flags & feature_flags::HAS_ALIGNMENT != 0
     }

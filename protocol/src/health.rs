@@ -9,17 +9,24 @@ use iceoryx2::prelude::ZeroCopySend;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
 pub enum Component {
+    /// The closed-loop simulator (`asyncdriver-sim`).
     Simulator = 0,
+    /// The real-time planner daemon (`asyncdriver-planner`).
     Planner = 1,
+    /// The LLM feature daemon (`asyncdriver-llm`).
     LlmDaemon = 2,
+    /// The operator's command line (`asyncdriver-ctl`).
     Operator = 3,
+    /// The simulator-to-daemons bridge.
     Bridge = 4,
 }
 
 impl Component {
+    /// Every component, in code order.
     pub const ALL: [Component; 5] =
         [Component::Simulator, Component::Planner, Component::LlmDaemon, Component::Operator, Component::Bridge];
 
+    /// The component with this wire code.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|c| *c as u32 == code)
     }
@@ -29,17 +36,22 @@ impl Component {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
 pub enum HealthState {
+    /// Working normally.
     Ok = 0,
     /// Working, but on a fallback (stale feature, missed deadlines).
     Degraded = 1,
+    /// Not working (the last error says why).
     Failed = 2,
+    /// Shutting down (SIGTERM received).
     Stopping = 3,
 }
 
 impl HealthState {
+    /// Every state, in code order.
     pub const ALL: [HealthState; 4] =
         [HealthState::Ok, HealthState::Degraded, HealthState::Failed, HealthState::Stopping];
 
+    /// The state with this wire code.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|c| *c as u32 == code)
     }
@@ -51,6 +63,7 @@ pub mod health_flags {
     pub const HAS_FEATURE: u32 = 1 << 0;
     /// The planner's stop guard holds an operator's `stop` in force.
     pub const STOP_GUARD_ACTIVE: u32 = 1 << 1;
+    /// Every defined bit; a flags word with any other bit set is rejected.
     pub const ALL: u32 = HAS_FEATURE | STOP_GUARD_ACTIVE;
 }
 
@@ -59,6 +72,7 @@ pub mod health_flags {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
 #[type_name("AsyncDriverHealthV2")]
 pub struct Health {
+    /// Publisher's sequence number, increasing by one per report.
     pub seq: u64,
     /// Wall-clock publish time (µs since the UNIX epoch).
     pub timestamp_us: u64,
@@ -92,10 +106,12 @@ pub struct Health {
     pub injection_gate: f32,
 }
 
+/// Size of a [`Health`] on the wire (checked at compile time).
 pub const HEALTH_BYTES: usize = 224;
 const _: () = assert!(core::mem::size_of::<Health>() == HEALTH_BYTES);
 
 impl Health {
+    /// All fields zero.
     pub const fn zeroed() -> Self {
         Self {
             seq: 0,
@@ -116,15 +132,18 @@ impl Health {
         }
     }
 
+    /// A report of `component` in `state`, every counter zero.
     pub fn new(component: Component, state: HealthState) -> Self {
         Self { component: component as u32, state: state as u32, ..Self::zeroed() }
     }
 
+    /// The reporting component; an unknown code is an error.
     pub fn component(&self) -> Result<Component> {
         Component::from_code(self.component)
             .ok_or(ProtocolError::UnknownCode { field: "component", value: self.component })
     }
 
+    /// The reported state; an unknown code is an error.
     pub fn state(&self) -> Result<HealthState> {
         HealthState::from_code(self.state).ok_or(ProtocolError::UnknownCode { field: "state", value: self.state })
     }

@@ -17,12 +17,17 @@ pub enum InstructionKind {
     Clear = 0,
     /// Come to a stop and stay stopped until resumed.
     Stop = 1,
+    /// Turn left at the next junction (or `distance_m` ahead).
     TurnLeft = 2,
+    /// Turn right at the next junction (or `distance_m` ahead).
     TurnRight = 3,
+    /// Go straight through the next junction (or `distance_m` ahead).
     GoStraight = 4,
     /// Drive on after a stop.
     Resume = 5,
+    /// Change to the lane on the left (now, or `distance_m` ahead).
     LaneChangeLeft = 6,
+    /// Change to the lane on the right (now, or `distance_m` ahead).
     LaneChangeRight = 7,
     /// Free text for the LLM, nothing else.
     Say = 8,
@@ -31,6 +36,7 @@ pub enum InstructionKind {
 }
 
 impl InstructionKind {
+    /// Every kind, in code order.
     pub const ALL: [InstructionKind; 10] = [
         InstructionKind::Clear,
         InstructionKind::Stop,
@@ -44,10 +50,12 @@ impl InstructionKind {
         InstructionKind::SetSpeed,
     ];
 
+    /// The wire code.
     pub const fn code(self) -> u32 {
         self as u32
     }
 
+    /// The kind with this wire code.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|c| c.code() == code)
     }
@@ -86,6 +94,7 @@ pub mod command_flags {
     pub const HAS_DISTANCE: u32 = 1 << 0;
     /// `target_speed_mps` is set ([`super::InstructionKind::SetSpeed`] only, and always there).
     pub const HAS_TARGET_SPEED: u32 = 1 << 1;
+    /// Every defined bit; a flags word with any other bit set is rejected.
     pub const ALL: u32 = HAS_DISTANCE | HAS_TARGET_SPEED;
 }
 
@@ -116,12 +125,14 @@ pub struct InstructionCommand {
     pub target_speed_mps: f32,
 }
 
+/// Size of an [`InstructionCommand`] on the wire (checked at compile time).
 pub const INSTRUCTION_COMMAND_BYTES: usize = 296;
 const _: () = assert!(core::mem::size_of::<InstructionCommand>() == INSTRUCTION_COMMAND_BYTES);
 
 const US_PER_S: f64 = 1e6;
 
 impl InstructionCommand {
+    /// All fields zero (a `Clear` with seq 0).
     pub const fn zeroed() -> Self {
         Self {
             seq: 0,
@@ -184,6 +195,7 @@ impl InstructionCommand {
         InstructionKind::from_code(self.kind).ok_or(ProtocolError::UnknownCode { field: "kind", value: self.kind })
     }
 
+    /// The distance ahead (m) when flagged.
     pub fn distance(&self) -> Option<f32> {
         (self.flags & command_flags::HAS_DISTANCE != 0).then_some(self.distance_m)
     }
@@ -227,6 +239,7 @@ impl InstructionCommand {
         })
     }
 
+    /// Checks the invariants listed on the type.
     pub fn validate(&self) -> Result<()> {
         let kind = self.kind()?;
         if self.flags & !command_flags::ALL != 0 {

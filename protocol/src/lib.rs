@@ -20,6 +20,8 @@
 //! routing-instruction generator, which reads scenes but is no part of the contract, is the
 //! crate `asyncdriver-routing`.
 
+#![warn(missing_docs)]
+
 pub mod clock;
 pub mod dims;
 pub mod error;

@@ -19,6 +19,7 @@ pub mod scene_flags {
     /// all-zero type one-hot and zero velocity (see `dims::neighbor::is_static_row`). Frames
     /// without it hold agents only, as the reference does.
     pub const STATIC_OBJECT_ROWS: u32 = 1 << 3;
+    /// Every defined bit; a flags word with any other bit set is rejected.
     pub const ALL: u32 = HAS_REFERENCE_PATH | SPEED_LIMIT_DEFAULTED | INSTRUCTION_TRUNCATED | STATIC_OBJECT_ROWS;
 }
 
@@ -27,8 +28,9 @@ pub mod scene_flags {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
 #[type_name("AsyncDriverRoutePointV1")]
 pub struct RoutePoint {
-    /// Position (m), ego frame.
+    /// Position x (m), ego frame.
     pub x: f32,
+    /// Position y (m), ego frame.
     pub y: f32,
     /// Tangent heading (rad), ego frame, wrapped to (−π, π].
     pub heading: f32,
@@ -39,6 +41,7 @@ pub struct RoutePoint {
 }
 
 impl RoutePoint {
+    /// All fields zero.
     pub const ZERO: RoutePoint = RoutePoint { x: 0.0, y: 0.0, heading: 0.0, curvature: 0.0, speed_limit: 0.0 };
 
     fn as_array(&self) -> [f32; 5] {
@@ -153,6 +156,7 @@ impl SceneFrame {
         &self.reference_path[..(self.reference_path_len as usize).min(REFERENCE_PATH_POINTS)]
     }
 
+    /// Whether the frame carries a route reference path ([`scene_flags::HAS_REFERENCE_PATH`]).
     pub fn has_reference_path(&self) -> bool {
         self.flags & scene_flags::HAS_REFERENCE_PATH != 0
     }

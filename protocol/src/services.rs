@@ -32,6 +32,7 @@ pub enum Topic {
 }
 
 impl Topic {
+    /// Every topic.
     pub const ALL: [Topic; 5] = [Topic::Scene, Topic::Feature, Topic::Trajectory, Topic::Instruction, Topic::Health];
 
     /// The topic's last path component.
@@ -56,10 +57,15 @@ impl Topic {
     }
 }
 
+/// Production service name of [`Topic::Scene`].
 pub const SCENE: &str = "asyncdriver/scene";
+/// Production service name of [`Topic::Feature`].
 pub const FEATURE: &str = "asyncdriver/feature";
+/// Production service name of [`Topic::Trajectory`].
 pub const TRAJECTORY: &str = "asyncdriver/trajectory";
+/// Production service name of [`Topic::Instruction`].
 pub const INSTRUCTION: &str = "asyncdriver/instruction";
+/// Production service name of [`Topic::Health`].
 pub const HEALTH: &str = "asyncdriver/health";
 
 #[cfg(test)]

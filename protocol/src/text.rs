@@ -9,10 +9,12 @@ use iceoryx2::prelude::ZeroCopySend;
 pub struct FixedText<const N: usize> {
     /// Number of text bytes (≤ N).
     pub len: u32,
+    /// The text's bytes, zero past `len`.
     pub bytes: [u8; N],
 }
 
 impl<const N: usize> FixedText<N> {
+    /// The empty text.
     pub const fn zeroed() -> Self {
         Self { len: 0, bytes: [0; N] }
     }
@@ -47,10 +49,12 @@ impl<const N: usize> FixedText<N> {
         Ok(())
     }
 
+    /// `N`, the most bytes it holds.
     pub const fn capacity(&self) -> usize {
         N
     }
 
+    /// Whether the text has no bytes.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

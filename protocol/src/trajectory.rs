@@ -11,6 +11,7 @@ pub mod plan_flags {
     pub const USED_FEATURE: u32 = 1 << 0;
     /// The planner fell back to its rule-based path (no learned plan this tick).
     pub const FALLBACK: u32 = 1 << 1;
+    /// Every defined bit; a flags word with any other bit set is rejected.
     pub const ALL: u32 = USED_FEATURE | FALLBACK;
 }
 
@@ -19,8 +20,9 @@ pub mod plan_flags {
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bincode::Encode, bincode::Decode)]
 #[type_name("AsyncDriverPlannedPoseV1")]
 pub struct PlannedPose {
-    /// Rear-axle position (m).
+    /// Rear-axle position x (m).
     pub x: f32,
+    /// Rear-axle position y (m).
     pub y: f32,
     /// Heading (rad); may be unwrapped.
     pub heading: f32,
@@ -31,6 +33,7 @@ pub struct PlannedPose {
 }
 
 impl PlannedPose {
+    /// All fields zero.
     pub const ZERO: PlannedPose = PlannedPose { x: 0.0, y: 0.0, heading: 0.0, speed: 0.0, acceleration: 0.0 };
 }
 
@@ -71,14 +74,18 @@ pub struct PlannedTrajectory {
     pub feature_age_us: u64,
     /// [`plan_flags`] bits.
     pub flags: u32,
+    /// Where the planner's time went on this plan.
     pub timing: PlanTiming,
+    /// The plan: [`PLAN_POSES`] poses at [`crate::dims::STEP_S`], starting one step ahead.
     pub poses: [PlannedPose; PLAN_POSES],
 }
 
+/// Size of a [`PlannedTrajectory`] on the wire (checked at compile time).
 pub const PLANNED_TRAJECTORY_BYTES: usize = 1_672;
 const _: () = assert!(core::mem::size_of::<PlannedTrajectory>() == PLANNED_TRAJECTORY_BYTES);
 
 impl PlannedTrajectory {
+    /// All fields zero.
     pub const fn zeroed() -> Self {
         Self {
             seq: 0,
@@ -93,6 +100,7 @@ impl PlannedTrajectory {
         }
     }
 
+    /// Whether the plan used an instruction feature ([`plan_flags::USED_FEATURE`]).
     pub fn used_feature(&self) -> bool {
         self.flags & plan_flags::USED_FEATURE != 0
     }

@@ -36,6 +36,7 @@ use std::time::{Duration, Instant};
 
 /// The port types of a message `T` on service variant `S`.
 pub type MessagePublisher<S, T> = Publisher<S, T, ()>;
+/// The subscriber port of a message `T` on service variant `S`.
 pub type MessageSubscriber<S, T> = Subscriber<S, T, ()>;
 
 /// Sample history kept for late subscribers and per-subscriber queue length: the newest only.
@@ -45,24 +46,57 @@ pub const NEWEST_ONLY: usize = 1;
 /// (they are `Copy` enums whose `Display` is the variant name anyway).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TransportError {
+    /// iceoryx2 refused the service name.
     #[error("invalid service name {name:?}: {reason}")]
-    ServiceName { name: String, reason: String },
+    ServiceName {
+        /// The name asked for.
+        name: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// The service could not be created or opened (for example, incompatible settings).
     #[error("opening service {name:?}: {reason}")]
-    OpenService { name: String, reason: String },
+    OpenService {
+        /// The service name.
+        name: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// No publisher port could be created.
     #[error("creating a publisher on {name:?}: {reason}")]
-    CreatePublisher { name: String, reason: String },
+    CreatePublisher {
+        /// The service name.
+        name: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// No subscriber port could be created.
     #[error("creating a subscriber on {name:?}: {reason}")]
-    CreateSubscriber { name: String, reason: String },
+    CreateSubscriber {
+        /// The service name.
+        name: String,
+        /// iceoryx2's reason.
+        reason: String,
+    },
+    /// No shared-memory sample could be loaned for publishing.
     #[error("loaning a sample: {0}")]
     Loan(String),
+    /// A loaned sample could not be sent.
     #[error("sending a sample: {0}")]
     Send(String),
+    /// Receiving failed (not: nothing was there).
     #[error("receiving a sample: {0}")]
     Receive(String),
+    /// A received message failed `validate()`.
     #[error("received an invalid message: {0}")]
     Invalid(#[from] crate::ProtocolError),
+    /// A lossless queue's subscriber did not make room in time.
     #[error("a subscriber's queue stayed full for {waited_ms} ms; the message was not delivered to it")]
-    Undeliverable { waited_ms: u64 },
+    Undeliverable {
+        /// How long the publisher waited (ms).
+        waited_ms: u64,
+    },
+    /// The iceoryx2 node list could not be read (stale-node cleanup).
     #[error("listing iceoryx2 nodes: {0}")]
     ListNodes(String),
 }
@@ -238,6 +272,7 @@ impl<S: Service, T: Message> NewestValue<S, T> {
         self.received_at().map(|at| at.elapsed())
     }
 
+    /// The receive counters so far.
     pub fn stats(&self) -> NewestStats {
         self.stats
     }
@@ -310,7 +345,12 @@ pub enum AckOutcome {
     /// Every connected receiver (at least one) acknowledged; how many.
     Acknowledged(usize),
     /// The timeout passed; how many had acknowledged and how many receivers were connected.
-    TimedOut { acked: usize, receivers: usize },
+    TimedOut {
+        /// Receivers that acknowledged.
+        acked: usize,
+        /// Receivers connected.
+        receivers: usize,
+    },
     /// SIGINT/SIGTERM arrived while waiting.
     Shutdown,
 }
@@ -493,6 +533,7 @@ impl<S: Service, T: Message> QueueReceiver<S, T> {
         self.last_seq
     }
 
+    /// The receive counters so far.
     pub fn stats(&self) -> QueueStats {
         self.stats
     }
