@@ -4,6 +4,8 @@
 //! them cannot be compared with another machine's. [`Host::detect`] reads `/proc/cpuinfo`
 //! (Linux); elsewhere the model is `unknown` and no flags are listed.
 
+#![warn(missing_docs)]
+
 /// The flags that select different kernels in the crates the project benchmarks.
 pub const KERNEL_FLAGS: [&str; 6] = ["avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile"];
 

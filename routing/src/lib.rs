@@ -23,13 +23,18 @@
 //! - [`runtime_instruction`]: at run time, from the reference path truncated to
 //!   [`RUNTIME_PATH_LENGTH_M`]; a path shorter than [`MIN_PATH_LENGTH_M`] reads `"stop. "`.
 
+#![warn(missing_docs)]
+
 use asyncdriver_protocol::SceneFrame;
 use std::fmt::Write;
 
 /// A pose of a path: position (m) and heading (rad, counter-clockwise), in the ego frame.
 pub trait PathPose: Copy {
+    /// Position x (m).
     fn x(&self) -> f64;
+    /// Position y (m).
     fn y(&self) -> f64;
+    /// Heading (rad).
     fn heading(&self) -> f64;
     /// A pose made by interpolation ([`resample_poses`]).
     fn from_xyh(x: f64, y: f64, heading: f64) -> Self;
@@ -38,12 +43,16 @@ pub trait PathPose: Copy {
 /// The plain [`PathPose`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Pose2 {
+    /// Position x (m).
     pub x: f64,
+    /// Position y (m).
     pub y: f64,
+    /// Heading (rad).
     pub heading: f64,
 }
 
 impl Pose2 {
+    /// The pose at (`x`, `y`) facing `heading`.
     pub const fn new(x: f64, y: f64, heading: f64) -> Self {
         Self { x, y, heading }
     }
@@ -89,9 +98,13 @@ pub const RUNTIME_PATH_STEP_M: f64 = 0.1;
 /// One navigation command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Cmd {
+    /// The path turns left (heading change beyond [`HEADING_THRESHOLD_RAD`]).
     TurnLeft,
+    /// The path turns right.
     TurnRight,
+    /// The path keeps its heading.
     GoStraight,
+    /// The path does not move (or is too short to say).
     Stop,
 }
 
@@ -111,13 +124,16 @@ impl Cmd {
 /// numpy's `round(·, 2)` does).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Segment {
+    /// What the path does over this run.
     pub cmd: Cmd,
+    /// The run's path length (m); 0 for a stop.
     pub distance_m: f64,
 }
 
 /// A sequence of segments, nearest first.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Instruction {
+    /// The runs in order along the path.
     pub segments: Vec<Segment>,
 }
 
@@ -127,6 +143,7 @@ impl Instruction {
         Self { segments: vec![Segment { cmd: Cmd::Stop, distance_m: 0.0 }] }
     }
 
+    /// Whether every segment says stop.
     pub fn is_stop(&self) -> bool {
         self.segments.iter().all(|s| s.cmd == Cmd::Stop)
     }
