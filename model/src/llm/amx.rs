@@ -218,19 +218,11 @@ impl PackedBf16 {
         }
         let (n_blocks, k_blocks) = (self.n_blocks(), self.k_blocks());
         let (m_pad, k_pad, n_pad) = (m.div_ceil(TILE_ROWS) * TILE_ROWS, k_blocks * TILE_K, n_blocks * TILE_N);
-        let mut a = vec![0u16; m_pad * k_pad];
-        for (dst, src) in a.chunks_exact_mut(k_pad).zip(x.chunks_exact(self.k)) {
-            for (d, &s) in dst.iter_mut().zip(src) {
-                *d = bf16_bits(s);
-            }
-        }
+        let a = self.bf16_rows(x, m_pad, k_pad);
         // C rows are written whole by tile stores: padded rows/columns are dropped afterwards.
         let mut c = vec![0f32; m_pad * n_pad];
-        let threads = rayon::current_num_threads().max(1);
-        // Pairs of N blocks per thread (the kernel's 2×2 tile block), whole pairs where possible.
-        let per_thread = n_blocks.div_ceil(2).div_ceil(threads).max(1) * 2;
-        let ranges: Vec<(usize, usize)> =
-            (0..n_blocks).step_by(per_thread).map(|b0| (b0, (b0 + per_thread).min(n_blocks))).collect();
+        // Pairs of N blocks per thread (the kernel's 2×2 tile block).
+        let ranges = block_ranges(n_blocks, 2);
         let dst = CPtr(c.as_mut_ptr());
         let run = |&(b0, b1): &(usize, usize)| {
             // SAFETY: `available()` was checked; `a` is m_pad × k_pad, the tiles cover
@@ -238,19 +230,8 @@ impl PackedBf16 {
             // its own blocks [b0, b1).
             unsafe { kernel(&a, k_pad, &self.tiles, k_blocks, dst, n_pad, m_pad / TILE_ROWS, b0, b1) }
         };
-        if ranges.len() > 1 {
-            ranges.par_iter().for_each(run);
-        } else {
-            ranges.iter().for_each(run);
-        }
-        if n_pad == self.n && m_pad == m {
-            return Ok(c);
-        }
-        let mut out = Vec::with_capacity(m * self.n);
-        for row in c.chunks_exact(n_pad).take(m) {
-            out.extend_from_slice(&row[..self.n]);
-        }
-        Ok(out)
+        for_each_range(&ranges, run);
+        Ok(self.valid_part(c, m, n_pad))
     }
 }
 
@@ -260,38 +241,57 @@ impl PackedBf16 {
     fn matmul_dpbf16(&self, x: &[f32], m: usize) -> Vec<f32> {
         let (n_blocks, k_blocks) = (self.n_blocks(), self.k_blocks());
         let (k_pad, n_pad) = (k_blocks * TILE_K, n_blocks * TILE_N);
-        let mut a = vec![0u16; m * k_pad];
-        for (dst, src) in a.chunks_exact_mut(k_pad).zip(x.chunks_exact(self.k)) {
-            for (d, &s) in dst.iter_mut().zip(src) {
-                *d = bf16_bits(s);
-            }
-        }
+        let a = self.bf16_rows(x, m, k_pad);
         let mut c = vec![0f32; m * n_pad];
-        let threads = rayon::current_num_threads().max(1);
-        // Whole micro-kernel widths of N blocks per thread where possible.
-        let nr = super::dpbf16::NR;
-        let per_thread = n_blocks.div_ceil(nr).div_ceil(threads).max(1) * nr;
-        let ranges: Vec<(usize, usize)> =
-            (0..n_blocks).step_by(per_thread).map(|b0| (b0, (b0 + per_thread).min(n_blocks))).collect();
+        // Whole micro-kernel widths of N blocks per thread.
+        let ranges = block_ranges(n_blocks, super::dpbf16::NR);
         let dst = CPtr(c.as_mut_ptr());
         let run = |&(b0, b1): &(usize, usize)| {
             // SAFETY: `matmul_with` checked the kernel runs here; `a` is m × k_pad, the tiles cover
             // n_blocks × k_blocks, `c` is m × n_pad, and this range writes only its own blocks.
             unsafe { super::dpbf16::kernel(&a, k_pad, m, &self.tiles, k_blocks, dst.get(), n_pad, b0, b1) }
         };
-        if ranges.len() > 1 {
-            ranges.par_iter().for_each(run);
-        } else {
-            ranges.iter().for_each(run);
+        for_each_range(&ranges, run);
+        self.valid_part(c, m, n_pad)
+    }
+
+    /// x (m, k) rounded to bf16 into `rows` × `k_pad` (zero padding on both axes).
+    fn bf16_rows(&self, x: &[f32], rows: usize, k_pad: usize) -> Vec<u16> {
+        let mut a = vec![0u16; rows * k_pad];
+        for (dst, src) in a.chunks_exact_mut(k_pad).zip(x.chunks_exact(self.k)) {
+            for (d, &s) in dst.iter_mut().zip(src) {
+                *d = bf16_bits(s);
+            }
         }
-        if n_pad == self.n {
+        a
+    }
+
+    /// The first `m` rows and `n` columns of a padded C with rows `n_pad` wide.
+    fn valid_part(&self, c: Vec<f32>, m: usize, n_pad: usize) -> Vec<f32> {
+        if n_pad == self.n && c.len() == m * n_pad {
             return c;
         }
         let mut out = Vec::with_capacity(m * self.n);
-        for row in c.chunks_exact(n_pad) {
+        for row in c.chunks_exact(n_pad).take(m) {
             out.extend_from_slice(&row[..self.n]);
         }
         out
+    }
+}
+
+/// N-block ranges, one per rayon thread, each a whole number of `group` blocks where possible.
+fn block_ranges(n_blocks: usize, group: usize) -> Vec<(usize, usize)> {
+    let threads = rayon::current_num_threads().max(1);
+    let per_thread = n_blocks.div_ceil(group).div_ceil(threads).max(1) * group;
+    (0..n_blocks).step_by(per_thread).map(|b0| (b0, (b0 + per_thread).min(n_blocks))).collect()
+}
+
+/// Runs `run` on every range, on rayon's threads when there is more than one.
+fn for_each_range(ranges: &[(usize, usize)], run: impl Fn(&(usize, usize)) + Sync + Send) {
+    if ranges.len() > 1 {
+        ranges.par_iter().for_each(run);
+    } else {
+        ranges.iter().for_each(run);
     }
 }
 
