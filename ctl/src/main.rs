@@ -113,10 +113,7 @@ fn instruct(prefix: &str, what: &Kind, ttl_s: f32, wait_s: f64, check_s: f64) ->
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    asyncdriver_logging::init("warn", asyncdriver_logging::LogFormat::Text);
     let result = match &cli.command {
         Command::Instruct { kind, ttl, wait, check } => instruct(&cli.prefix, kind, *ttl, *wait, *check),
         Command::Echo { topic, count, duration, full } => {

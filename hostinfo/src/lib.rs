@@ -7,7 +7,8 @@
 #![warn(missing_docs)]
 
 /// The flags that select different kernels in the crates the project benchmarks.
-pub const KERNEL_FLAGS: [&str; 6] = ["avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile"];
+pub const KERNEL_FLAGS: [&str; 10] =
+    ["avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile"];
 
 /// The machine, as a benchmark reports it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -50,6 +51,15 @@ impl Host {
         let missing = if missing.is_empty() { String::new() } else { format!(" (no {})", missing.join(", ")) };
         format!("{}, {} logical cores, flags {flags}{missing}", self.cpu_model, self.logical_cores)
     }
+
+    /// Every one of [`KERNEL_FLAGS`] with `yes` or `no`, e.g. `avx2 yes, fma yes, f16c yes, …`.
+    pub fn flag_table(&self) -> String {
+        KERNEL_FLAGS
+            .into_iter()
+            .map(|f| format!("{f} {}", if self.kernel_flags.contains(&f) { "yes" } else { "no" }))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
 }
 
 #[cfg(test)]
@@ -64,10 +74,16 @@ mod tests {
     fn the_first_processor_names_the_machine() {
         let h = Host::from_cpuinfo(ZEN5, 2);
         assert_eq!(h.cpu_model, "AMD EPYC 9B45");
-        assert_eq!(h.kernel_flags, ["avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni"]);
+        assert_eq!(h.kernel_flags, ["avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16"]);
         assert_eq!(
             h.describe(),
-            "AMD EPYC 9B45, 2 logical cores, flags avx2 fma avx512f avx512_bf16 avx512_vnni (no amx_tile)"
+            "AMD EPYC 9B45, 2 logical cores, flags avx2 fma avx512f avx512_vnni avx512_bf16 \
+             (no f16c, avx512bw, avx512vl, amx_bf16, amx_tile)"
+        );
+        assert_eq!(
+            h.flag_table(),
+            "avx2 yes, fma yes, f16c no, avx512f yes, avx512bw no, avx512vl no, avx512_vnni yes, \
+             avx512_bf16 yes, amx_bf16 no, amx_tile no"
         );
     }
 

@@ -8,15 +8,7 @@ use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Log line format.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum LogFormat {
-    #[default]
-    Text,
-    /// One JSON object per line.
-    Json,
-}
+pub use asyncdriver_logging::LogFormat;
 
 /// The `[daemon]`-level keys of the TOML file; `[feature]` is the pipeline's own table.
 #[derive(Debug, Clone, PartialEq, Deserialize)]

@@ -20,6 +20,7 @@
 //! A manoeuvre found impossible is refused by [`crate::instructions::InstructionState`]: it is
 //! dropped from the prompt and counted.
 
+use asyncdriver_geometry::wrap_angle;
 use asyncdriver_protocol::SceneFrame;
 use asyncdriver_protocol::dims::{LANE_POINTS, lane};
 use std::f64::consts::PI;
@@ -62,7 +63,7 @@ pub enum Movement {
 impl Movement {
     /// The simulator's classification of a heading change (rad, positive left).
     pub fn of_heading_change(delta: f64) -> Option<Self> {
-        let d = wrap(delta);
+        let d = wrap_angle(delta);
         if d.abs() < PI / 6.0 {
             Some(Movement::Straight)
         } else if d > PI / 4.0 && d < 3.0 * PI / 4.0 {
@@ -75,16 +76,21 @@ impl Movement {
     }
 }
 
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(2.0 * PI) - PI
-}
-
 /// One lane baseline of the frame as `(x, y, heading)` points.
 struct Baseline {
     points: Vec<[f64; 3]>,
+    /// The points' positions and cumulative arc lengths, for projections.
+    xy: Vec<[f64; 2]>,
+    s: Vec<f64>,
 }
 
 impl Baseline {
+    fn new(points: Vec<[f64; 3]>) -> Self {
+        let xy: Vec<[f64; 2]> = points.iter().map(|p| [p[0], p[1]]).collect();
+        let s = asyncdriver_geometry::arc_lengths(&xy);
+        Self { points, xy, s }
+    }
+
     fn start(&self) -> [f64; 3] {
         self.points[0]
     }
@@ -96,32 +102,15 @@ impl Baseline {
     /// Heading change from the first segment to the last (rad, positive left).
     fn heading_change(&self) -> f64 {
         // The last point repeats the previous segment's heading; the first is its own segment's.
-        wrap(self.end()[2] - self.start()[2])
+        wrap_angle(self.end()[2] - self.start()[2])
     }
 
     /// `(station, signed lateral offset, heading)` of the nearest point of the baseline to `p`
-    /// (lateral positive to the left of the baseline).
-    fn project(&self, p: [f64; 2]) -> (f64, f64, f64) {
-        let mut best = (f64::INFINITY, 0.0, 0.0, 0.0);
-        let mut station = 0.0;
-        for w in self.points.windows(2) {
-            let (a, b) = (w[0], w[1]);
-            let d = [b[0] - a[0], b[1] - a[1]];
-            let len2 = d[0] * d[0] + d[1] * d[1];
-            let len = len2.sqrt();
-            if len < 1e-6 {
-                continue;
-            }
-            let u = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
-            let q = [a[0] + u * d[0], a[1] + u * d[1]];
-            let dist = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
-            if dist < best.0 {
-                let cross = d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]);
-                best = (dist, station + u * len, cross.signum() * dist, d[1].atan2(d[0]));
-            }
-            station += len;
-        }
-        (best.1, best.2, best.3)
+    /// (lateral positive to the left of the baseline), or `None` when every point is the same.
+    fn project(&self, p: [f64; 2]) -> Option<(f64, f64, f64)> {
+        let hit = asyncdriver_geometry::nearest_point(&self.xy, p)?;
+        let (a, b) = (self.xy[hit.segment], self.xy[hit.segment + 1]);
+        Some((hit.station(&self.s), hit.signed_distance(), (b[1] - a[1]).atan2(b[0] - a[0])))
     }
 
     /// `(x, y, heading)` at arc length `s` (clamped to the baseline).
@@ -143,7 +132,7 @@ impl Baseline {
     }
 
     fn length(&self) -> f64 {
-        self.points.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt()).sum()
+        self.s.last().copied().unwrap_or(0.0)
     }
 }
 
@@ -156,7 +145,7 @@ fn baselines(frame: &SceneFrame) -> Vec<Baseline> {
             let points: Vec<[f64; 3]> =
                 row.iter().map(|p| [p[lane::X] as f64, p[lane::Y] as f64, p[lane::HEADING] as f64]).collect();
             let finite = points.iter().all(|p| p.iter().all(|v| v.is_finite()));
-            (finite && points.len() == LANE_POINTS).then_some(Baseline { points })
+            (finite && points.len() == LANE_POINTS).then(|| Baseline::new(points))
         })
         .collect()
 }
@@ -167,8 +156,8 @@ fn own_lane(lanes: &[Baseline]) -> Option<usize> {
         .iter()
         .enumerate()
         .filter_map(|(i, l)| {
-            let (_, lateral, heading) = l.project([0.0, 0.0]);
-            (lateral.abs() <= OWN_LANE_M && wrap(heading).abs() < PI / 5.0).then_some((lateral.abs(), i))
+            let (_, lateral, heading) = l.project([0.0, 0.0])?;
+            (lateral.abs() <= OWN_LANE_M && wrap_angle(heading).abs() < PI / 5.0).then_some((lateral.abs(), i))
         })
         .min_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, i)| i)
@@ -180,7 +169,7 @@ pub fn lane_change(frame: &SceneFrame, left: bool) -> Feasibility {
     let lanes = baselines(frame);
     let Some(own) = own_lane(&lanes) else { return Feasibility::Unknown };
     let base = &lanes[own];
-    let (s0, _, _) = base.project([0.0, 0.0]);
+    let Some((s0, _, _)) = base.project([0.0, 0.0]) else { return Feasibility::Unknown };
     let length = base.length();
     let side = if left { 1.0 } else { -1.0 };
     let from = (s0 - BESIDE_WINDOW_M).max(0.0);
@@ -194,8 +183,9 @@ pub fn lane_change(frame: &SceneFrame, left: bool) -> Feasibility {
             .copied()
             .filter(|&s| {
                 let p = base.point_at(s);
-                let (_, lateral, heading) = l.project([p[0], p[1]]);
-                BESIDE_M.contains(&(-side * lateral)) && wrap(p[2] - heading).abs() <= BESIDE_HEADING_RAD
+                l.project([p[0], p[1]]).is_some_and(|(_, lateral, heading)| {
+                    BESIDE_M.contains(&(-side * lateral)) && wrap_angle(p[2] - heading).abs() <= BESIDE_HEADING_RAD
+                })
             })
             .collect();
         along.last().zip(along.first()).is_some_and(|(hi, lo)| hi - lo >= BESIDE_SPAN_M)
@@ -217,7 +207,9 @@ pub fn turn(frame: &SceneFrame, movement: Movement) -> Feasibility {
     let successors_of = |i: usize| -> Vec<usize> {
         let end = lanes[i].end();
         (0..lanes.len())
-            .filter(|&j| j != i && near(lanes[j].start(), end) && wrap(lanes[j].start()[2] - end[2]).abs() < PI / 3.0)
+            .filter(|&j| {
+                j != i && near(lanes[j].start(), end) && wrap_angle(lanes[j].start()[2] - end[2]).abs() < PI / 3.0
+            })
             .collect()
     };
     for _ in 0..MAX_WALK_LANES {
@@ -230,7 +222,7 @@ pub fn turn(frame: &SceneFrame, movement: Movement) -> Feasibility {
                 let (c, s) = (end[2].cos(), end[2].sin());
                 let along = dx * c + dy * s;
                 let across = -dx * s + dy * c;
-                j == current || (along.abs() < 3.0 && across.abs() < 12.0 && wrap(e[2] - end[2]).abs() < PI / 9.0)
+                j == current || (along.abs() < 3.0 && across.abs() < 12.0 && wrap_angle(e[2] - end[2]).abs() < PI / 9.0)
             })
             .collect();
         let own_successors = successors_of(current);

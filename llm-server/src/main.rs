@@ -134,15 +134,6 @@ impl Cli {
     }
 }
 
-fn init_logging(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    match format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().init(),
-    }
-}
-
 fn run(cli: &Cli, settings: FileConfig) -> Result<()> {
     if let Some(path) = std::env::var_os(IOX2_CONFIG_ENV) {
         let path = PathBuf::from(path);
@@ -225,7 +216,7 @@ fn main() -> ExitCode {
         // SAFETY: as above, still before any other thread exists.
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
-    init_logging(settings.log_format);
+    asyncdriver_logging::init("info", settings.log_format);
     match run(&cli, settings) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

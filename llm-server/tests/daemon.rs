@@ -9,6 +9,7 @@
 use asyncdriver_llm::instructions::InstructionState;
 use asyncdriver_model::llm::model_path;
 use asyncdriver_model::multimodal::synthetic::synthetic_frame;
+use asyncdriver_protocol::clock::unix_time_us as unix_us;
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{
     self, MessagePublisher, NewestValue, QUEUE_SEND_TIMEOUT, QueuePublisher, TransportError, Update,
@@ -18,14 +19,10 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::{NodeBuilder, ipc};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// Generous: a loaded 2-core CI box runs the suite in parallel with this.
 const FEATURE_TIMEOUT: Duration = Duration::from_secs(180);
-
-fn unix_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
 
 fn unique_prefix(tag: &str) -> String {
     format!("llmd-test-{tag}-{}-{}", std::process::id(), unix_us())

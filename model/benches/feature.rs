@@ -186,7 +186,7 @@ fn run() -> Result<(), BoxError> {
         asyncdriver_model::llm::amx::Bf16Kernel::detect()
             .map_or("no bf16 kernel on this host (not run)", asyncdriver_model::llm::amx::Bf16Kernel::describe)
     );
-    println!("cpu flags: {}", cpu_flags());
+    println!("cpu flags: {}", asyncdriver_hostinfo::Host::detect().flag_table());
     match &llama_info {
         Some(info) => println!("llama.cpp build: {info}"),
         None => println!("llama.cpp: unavailable (see the messages above)"),
@@ -241,30 +241,6 @@ fn run() -> Result<(), BoxError> {
         );
     }
     Ok(())
-}
-
-/// The CPU's SIMD flags that decide which kernels run (ours and llama.cpp's), from /proc/cpuinfo.
-fn cpu_flags() -> String {
-    const RELEVANT: [&str; 10] = [
-        "avx2",
-        "fma",
-        "f16c",
-        "avx512f",
-        "avx512bw",
-        "avx512vl",
-        "avx512_vnni",
-        "avx512_bf16",
-        "amx_bf16",
-        "amx_tile",
-    ];
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let flags: Vec<&str> =
-        info.lines().find(|l| l.starts_with("flags")).map(|l| l.split_whitespace().collect()).unwrap_or_default();
-    RELEVANT
-        .iter()
-        .map(|f| format!("{f} {}", if flags.contains(f) { "yes" } else { "no" }))
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 /// (p50, p90) of milliseconds.

@@ -24,11 +24,7 @@ pub struct ReferencePath {
     s: Vec<f64>,
 }
 
-/// Wraps an angle to (−π, π].
-pub fn wrap_angle(a: f64) -> f64 {
-    let w = (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-    if w <= -std::f64::consts::PI { w + std::f64::consts::TAU } else { w }
-}
+pub use asyncdriver_geometry::wrap_angle;
 
 impl ReferencePath {
     /// `None` when the frame has fewer than two path points or any of them is not finite.
@@ -87,14 +83,7 @@ impl ReferencePath {
         if n < 2 {
             return None;
         }
-        let mut s = Vec::with_capacity(n);
-        let mut acc = 0.0;
-        for k in 0..n {
-            if k > 0 {
-                acc += (kept[k][0] - kept[k - 1][0]).hypot(kept[k][1] - kept[k - 1][1]);
-            }
-            s.push(acc);
-        }
+        let s = asyncdriver_geometry::arc_lengths(&kept);
         let chord = |a: usize, b: usize| (kept[b][1] - kept[a][1]).atan2(kept[b][0] - kept[a][0]);
         let mut headings: Vec<f64> = Vec::with_capacity(n);
         for k in 0..n {
@@ -162,28 +151,15 @@ impl ReferencePath {
 
     /// Closest point of the path to `p`.
     pub fn project(&self, p: [f64; 2]) -> Projection {
-        let mut best = (f64::INFINITY, Projection { s: 0.0, lateral: 0.0, heading: self.headings[0] });
-        for i in 0..self.points.len() - 1 {
-            let (a, b) = (self.points[i], self.points[i + 1]);
-            let d = [b[0] - a[0], b[1] - a[1]];
-            let len2 = d[0] * d[0] + d[1] * d[1];
-            let t =
-                if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
-            let q = [a[0] + t * d[0], a[1] + t * d[1]];
-            let dist = (p[0] - q[0]).hypot(p[1] - q[1]);
-            if dist < best.0 {
-                let cross = d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]);
-                best = (
-                    dist,
-                    Projection {
-                        s: self.s[i] + t * (self.s[i + 1] - self.s[i]),
-                        lateral: dist.copysign(if cross == 0.0 { 1.0 } else { cross }),
-                        heading: self.headings[i] + t * (self.headings[i + 1] - self.headings[i]),
-                    },
-                );
-            }
+        // Both constructors leave a positive length, so some segment has one.
+        match asyncdriver_geometry::nearest_point(&self.points, p) {
+            Some(hit) => Projection {
+                s: hit.station(&self.s),
+                lateral: hit.signed_distance(),
+                heading: hit.interpolate(&self.headings),
+            },
+            None => Projection { s: 0.0, lateral: 0.0, heading: self.headings[0] },
         }
-        best.1
     }
 }
 

@@ -7,6 +7,7 @@
 //! `cargo test --workspace`, or `cargo build -p asyncdriver-sim`).
 
 use asyncdriver_planner::stop_guard::StopGuard;
+use asyncdriver_protocol::clock::unix_time_us as now_us;
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{
     self, AckOutcome, MessagePublisher, NewestValue, QUEUE_SEND_TIMEOUT, QueuePublisher,
@@ -46,10 +47,6 @@ fn unique_prefix(tag: &str) -> String {
     static COUNTER: AtomicUsize = AtomicUsize::new(0);
     let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
     format!("adplan-{}-{nanos}-{}-{tag}", std::process::id(), COUNTER.fetch_add(1, Ordering::Relaxed))
-}
-
-fn now_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
 }
 
 /// The simulator binary next to the planner binary.

@@ -25,6 +25,7 @@
 
 #![warn(missing_docs)]
 
+use asyncdriver_geometry::wrap_angle;
 use asyncdriver_protocol::SceneFrame;
 use std::fmt::Write;
 
@@ -71,16 +72,6 @@ impl PathPose for Pose2 {
     fn from_xyh(x: f64, y: f64, heading: f64) -> Self {
         Self { x, y, heading }
     }
-}
-
-/// Wraps an angle to (−π, π].
-fn wrap_angle(a: f64) -> f64 {
-    use std::f64::consts::PI;
-    let mut r = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if r <= -PI {
-        r += 2.0 * PI;
-    }
-    r
 }
 
 /// Heading (rad) beyond which a pose counts as turning.

@@ -7,32 +7,8 @@
 
 use geo::{Coord, LineString, Polygon};
 use serde::{Deserialize, Serialize};
-use std::f64::consts::PI;
 
-/// Wraps an angle to (-π, π].
-pub fn wrap_angle(a: f64) -> f64 {
-    let mut r = (a + PI).rem_euclid(2.0 * PI) - PI;
-    if r <= -PI {
-        r += 2.0 * PI;
-    }
-    r
-}
-
-/// Unwraps a sequence of angles so that consecutive differences lie in (-π, π] (numpy.unwrap).
-pub fn unwrap_angles(angles: &[f64]) -> Vec<f64> {
-    let mut out = Vec::with_capacity(angles.len());
-    let mut offset = 0.0;
-    for (i, &a) in angles.iter().enumerate() {
-        if i > 0 {
-            let prev = angles[i - 1];
-            let d = a - prev;
-            let wrapped = wrap_angle(d);
-            offset += wrapped - d;
-        }
-        out.push(a + offset);
-    }
-    out
-}
+pub use asyncdriver_geometry::{unwrap_angles, wrap_angle};
 
 /// A pose in SE(2): position and heading.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -279,14 +255,7 @@ impl Polyline {
                 pts.push(p);
             }
         }
-        let mut s = Vec::with_capacity(pts.len());
-        let mut acc = 0.0;
-        for (i, p) in pts.iter().enumerate() {
-            if i > 0 {
-                acc += distance(pts[i - 1], *p);
-            }
-            s.push(acc);
-        }
+        let s = asyncdriver_geometry::arc_lengths(&pts);
         Self { points: pts, s }
     }
 
@@ -355,27 +324,18 @@ impl Polyline {
 
     /// Closest point on the polyline to `p`.
     pub fn project(&self, p: [f64; 2]) -> Projection {
-        if self.points.len() < 2 {
-            let q = self.points.first().copied().unwrap_or([0.0, 0.0]);
-            return Projection { s: 0.0, lateral: 0.0, segment: 0, distance: distance(p, q) };
-        }
-        let mut best = Projection { s: 0.0, lateral: 0.0, segment: 0, distance: f64::INFINITY };
-        for i in 0..self.points.len() - 1 {
-            let a = self.points[i];
-            let b = self.points[i + 1];
-            let d = [b[0] - a[0], b[1] - a[1]];
-            let len2 = d[0] * d[0] + d[1] * d[1];
-            let t =
-                if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
-            let q = [a[0] + t * d[0], a[1] + t * d[1]];
-            let dist = distance(p, q);
-            if dist < best.distance {
-                let len = len2.sqrt();
-                let cross = if len > 0.0 { (d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0])) / len } else { 0.0 };
-                best = Projection { s: self.s[i] + t * len, lateral: cross, segment: i, distance: dist };
+        match asyncdriver_geometry::nearest_point(&self.points, p) {
+            Some(hit) => Projection {
+                s: self.s[hit.segment] + hit.t * hit.segment_length,
+                lateral: hit.line_offset(),
+                segment: hit.segment,
+                distance: hit.distance,
+            },
+            None => {
+                let q = self.points.first().copied().unwrap_or([0.0, 0.0]);
+                Projection { s: 0.0, lateral: 0.0, segment: 0, distance: distance(p, q) }
             }
         }
-        best
     }
 
     /// The part of the polyline between arc lengths `s0` and `s1` (clamped).
@@ -457,6 +417,7 @@ impl Polyline {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     #[test]
     fn pose_round_trip() {

@@ -102,10 +102,7 @@ struct ImportArgs {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .with_writer(std::io::stderr)
-        .init();
+    asyncdriver_logging::init("error", asyncdriver_logging::LogFormat::Text);
     let cli = Cli::parse();
     match cli.command {
         Command::Merge { out, inputs, csv } => merge(&out, &inputs, csv.as_deref()),

@@ -77,13 +77,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    asyncdriver_logging::init("info", asyncdriver_logging::LogFormat::Text);
     let args = Args::parse();
     let bin_dir = match &args.bin_dir {
         Some(d) => d.clone(),

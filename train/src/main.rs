@@ -395,11 +395,7 @@ fn set_threads(n: usize) -> Result<()> {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    asyncdriver_logging::init("info", asyncdriver_logging::LogFormat::Text);
     match Cli::parse().command {
         Command::Dataset(a) => run_dataset(a),
         Command::Qa(a) => run_qa(a),

@@ -161,10 +161,7 @@ fn print_counters(name: &str, c: &PlannerCounters) {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    asyncdriver_logging::init("warn", asyncdriver_logging::LogFormat::Text);
     let args = Args::parse();
     let base = match &args.config {
         Some(path) => PlannerConfig::from_toml_file(path)?,

@@ -55,10 +55,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .with_writer(std::io::stderr)
-        .init();
+    asyncdriver_logging::init("error", asyncdriver_logging::LogFormat::Text);
     let args = Args::parse();
     let mut endpoint = PlannerEndpoint::<ipc::Service>::open(&args.service_prefix)?;
     let planner = FrameIdmPlanner::default();

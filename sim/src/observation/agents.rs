@@ -2,6 +2,7 @@
 
 use super::ObservationConfig;
 use crate::geometry::{Pose, unwrap_angles};
+use crate::metrics::savgol::savgol_derivative_w3;
 use crate::planner::PlannerInput;
 use crate::state::{AgentKind, EgoState, TrackedObject};
 use asyncdriver_protocol::SceneFrame;
@@ -53,26 +54,6 @@ pub(super) fn fill_ego_past(window: &HistoryWindow, anchor: &Pose, frame: &mut S
         row[ego::VY] = e.velocity[1] as f32;
         row[ego::AX] = e.acceleration[0] as f32;
         row[ego::AY] = e.acceleration[1] as f32;
-    }
-}
-
-/// The Savitzky–Golay first derivative with window 3 and order 2 as nuPlan computes it: the
-/// central difference `(y[i+1] − y[i−1]) / 2δ` inside, and at both ends the plain difference of
-/// the two end samples, NOT divided by δ (nuPlan's edge rule; kept for fidelity).
-pub fn savgol_derivative_w3(y: &[f64], delta: f64) -> Vec<f64> {
-    let n = y.len();
-    match n {
-        0 => Vec::new(),
-        1 => vec![0.0],
-        _ => {
-            let mut d = vec![0.0; n];
-            for i in 1..n - 1 {
-                d[i] = (y[i + 1] - y[i - 1]) / (2.0 * delta);
-            }
-            d[0] = y[1] - y[0];
-            d[n - 1] = y[n - 1] - y[n - 2];
-            d
-        }
     }
 }
 

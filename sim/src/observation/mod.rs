@@ -107,7 +107,6 @@ pub(crate) mod test_world;
 #[cfg(test)]
 mod tests;
 
-pub use agents::savgol_derivative_w3;
 use agents::*;
 pub use polylines::resample_by_index;
 use polylines::*;

@@ -1,5 +1,6 @@
 use super::test_world::*;
 use super::*;
+use crate::metrics::savgol::savgol_derivative_w3;
 use crate::state::{AgentKind, SignalState, TrackedObject, VehicleParameters};
 
 fn input<'a>(

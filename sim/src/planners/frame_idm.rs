@@ -81,14 +81,7 @@ impl FramePath {
         }
         let points: Vec<[f64; 2]> = pts.iter().map(|p| [p.x as f64, p.y as f64]).collect();
         let headings = unwrap_angles(&pts.iter().map(|p| p.heading as f64).collect::<Vec<_>>());
-        let mut s = Vec::with_capacity(points.len());
-        let mut acc = 0.0;
-        for (k, p) in points.iter().enumerate() {
-            if k > 0 {
-                acc += (p[0] - points[k - 1][0]).hypot(p[1] - points[k - 1][1]);
-            }
-            s.push(acc);
-        }
+        let s = asyncdriver_geometry::arc_lengths(&points);
         let limits = pts.iter().map(|p| p.speed_limit as f64).collect();
         Some(FramePath { points, headings, s, limits })
     }
@@ -122,25 +115,19 @@ impl FramePath {
 
     /// Closest point of the path to `p`.
     fn project(&self, p: [f64; 2]) -> PathProjection {
-        let mut best = PathProjection { s: 0.0, distance: f64::INFINITY, heading: self.headings[0] };
-        for i in 0..self.points.len() - 1 {
-            let (a, b) = (self.points[i], self.points[i + 1]);
-            let d = [b[0] - a[0], b[1] - a[1]];
-            let len2 = d[0] * d[0] + d[1] * d[1];
-            let t =
-                if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
-            let q = [a[0] + t * d[0], a[1] + t * d[1]];
-            let dist = (p[0] - q[0]).hypot(p[1] - q[1]);
-            if dist < best.distance {
-                let s = self.s[i] + t * (self.s[i + 1] - self.s[i]);
-                best = PathProjection {
-                    s,
-                    distance: dist,
-                    heading: self.headings[i] + t * (self.headings[i + 1] - self.headings[i]),
-                };
-            }
+        match asyncdriver_geometry::nearest_point(&self.points, p) {
+            Some(hit) => PathProjection {
+                s: hit.station(&self.s),
+                distance: hit.distance,
+                heading: hit.interpolate(&self.headings),
+            },
+            // Every point the same: the path is its first point.
+            None => PathProjection {
+                s: 0.0,
+                distance: (p[0] - self.points[0][0]).hypot(p[1] - self.points[0][1]),
+                heading: self.headings[0],
+            },
         }
-        best
     }
 }
 

@@ -9,6 +9,7 @@
 
 #![allow(dead_code)] // each test file uses its own subset
 
+pub use asyncdriver_protocol::clock::unix_time_us as unix_us;
 use asyncdriver_protocol::services::Topic;
 use asyncdriver_protocol::transport::{NewestValue, Update};
 use asyncdriver_protocol::{InstructionFeature, PlannedTrajectory, plan_flags};
@@ -18,14 +19,10 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// Bounds for waiting on a loaded 2-core box running a debug build; nothing asserts on speed.
 pub const LONG_WAIT: Duration = Duration::from_secs(180);
-
-pub fn unix_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
-}
 
 /// A service prefix no other test or run uses.
 pub fn unique_prefix(tag: &str) -> String {

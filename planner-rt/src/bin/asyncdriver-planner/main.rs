@@ -160,16 +160,6 @@ impl Args {
     }
 }
 
-fn init_logging(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    match format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().init(),
-    }
-}
-
 /// The network the configuration asks for, and how to name it in the statistics.
 fn load_network(cfg: &DaemonConfig) -> Result<(PlanningNetwork, String)> {
     if cfg.fresh_weights {
@@ -205,7 +195,7 @@ fn run(args: Args) -> Result<()> {
         // `main`), so nobody reads the environment concurrently.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", cfg.compute_threads.to_string()) };
     }
-    init_logging(cfg.log_format);
+    asyncdriver_logging::init("info", cfg.log_format);
     if let Some(path) = std::env::var_os(IOX2_CONFIG_ENV).filter(|p| !p.is_empty()) {
         let shown = PathBuf::from(&path).display().to_string();
         let fp = FilePath::new(path.as_encoded_bytes())

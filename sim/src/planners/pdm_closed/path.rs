@@ -64,14 +64,7 @@ impl PdmPath {
         for i in 1..headings.len() {
             headings[i] = headings[i - 1] + wrap_angle(headings[i] - headings[i - 1]);
         }
-        let mut s = Vec::with_capacity(points.len());
-        let mut acc = 0.0;
-        for i in 0..points.len() {
-            if i > 0 {
-                acc += (points[i][0] - points[i - 1][0]).hypot(points[i][1] - points[i - 1][1]);
-            }
-            s.push(acc);
-        }
+        let s = asyncdriver_geometry::arc_lengths(&points);
         let segments = points.len().saturating_sub(1);
         let chunks = (0..segments.div_ceil(CHUNK))
             .map(|k| aabb_of(&points[k * CHUNK..((k + 1) * CHUNK + 1).min(points.len())]))
@@ -128,32 +121,14 @@ impl PdmPath {
     /// Arc length of the point of the path nearest to `p` (shapely's `project`); chunks whose
     /// bounding box is farther than the best distance so far are skipped.
     pub fn project(&self, p: [f64; 2]) -> f64 {
-        if self.points.len() < 2 {
-            return 0.0;
-        }
-        let segments = self.points.len() - 1;
-        let mut best_d2 = f64::INFINITY;
-        let mut best_s = 0.0;
+        let mut best: Option<asyncdriver_geometry::NearestPoint> = None;
         for (k, bb) in self.chunks.iter().enumerate() {
-            let d = aabb_point_distance(bb, p);
-            if d * d > best_d2 {
+            if best.is_some_and(|b| aabb_point_distance(bb, p) > b.distance) {
                 continue;
             }
-            for i in k * CHUNK..((k + 1) * CHUNK).min(segments) {
-                let a = self.points[i];
-                let b = self.points[i + 1];
-                let d = [b[0] - a[0], b[1] - a[1]];
-                let len2 = d[0] * d[0] + d[1] * d[1];
-                let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0);
-                let q = [a[0] + t * d[0] - p[0], a[1] + t * d[1] - p[1]];
-                let d2 = q[0] * q[0] + q[1] * q[1];
-                if d2 < best_d2 {
-                    best_d2 = d2;
-                    best_s = self.s[i] + t * (self.s[i + 1] - self.s[i]);
-                }
-            }
+            best = asyncdriver_geometry::nearest_point_in(&self.points, k * CHUNK..(k + 1) * CHUNK, p, best);
         }
-        best_s
+        best.map_or(0.0, |hit| hit.station(&self.s))
     }
 
     /// The vertices whose arc length lies in `[s0, s1]` (PDM's fast substring); when fewer than
