@@ -7,20 +7,24 @@ use asyncdriver_protocol::{InstructionCommand, InstructionKind};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
+/// The whole command line of `asyncdriver-ctl`: the global prefix and one subcommand.
 #[derive(Debug, Parser)]
 #[command(name = "asyncdriver-ctl", version, about = "Operate a running AsyncDriver system")]
 pub struct Cli {
     /// Service prefix: topics are `<prefix>/scene`, `<prefix>/instruction`, ...
     #[arg(long, global = true, env = PREFIX_ENV, default_value = asyncdriver_protocol::services::DEFAULT_PREFIX)]
     pub prefix: String,
+    /// What to do.
     #[command(subcommand)]
     pub command: Command,
 }
 
+/// The subcommands of `asyncdriver-ctl`.
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Send one operator command to the LLM daemon and planner.
     Instruct {
+        /// The command to send.
         #[command(subcommand)]
         kind: Kind,
         /// How long the command holds (s); 0 = until replaced, cleared or resumed.
@@ -36,6 +40,7 @@ pub enum Command {
     },
     /// Print the messages of one topic as JSON lines.
     Echo {
+        /// The topic to print.
         topic: TopicArg,
         /// Stop after this many messages.
         #[arg(long)]
@@ -73,31 +78,44 @@ pub enum Command {
     },
 }
 
+/// The operator commands `instruct` sends, one per [`InstructionKind`].
 #[derive(Debug, Clone, Subcommand)]
 pub enum Kind {
+    /// Come to a stop and stay stopped until resumed.
     Stop,
+    /// Drive on after a stop.
     Resume,
+    /// Turn left at the next junction (or `--in` metres ahead).
     TurnLeft {
         /// Distance ahead (m).
         #[arg(long = "in", value_name = "METRES", value_parser = distance_metres)]
         distance: Option<f32>,
     },
+    /// Turn right at the next junction (or `--in` metres ahead).
     TurnRight {
+        /// Distance ahead (m).
         #[arg(long = "in", value_name = "METRES", value_parser = distance_metres)]
         distance: Option<f32>,
     },
+    /// Go straight through the next junction.
     Straight,
+    /// Change to the lane on the left (now, or `--in` metres ahead).
     LaneChangeLeft {
+        /// Distance ahead (m).
         #[arg(long = "in", value_name = "METRES", value_parser = distance_metres)]
         distance: Option<f32>,
     },
+    /// Change to the lane on the right (now, or `--in` metres ahead).
     LaneChangeRight {
+        /// Distance ahead (m).
         #[arg(long = "in", value_name = "METRES", value_parser = distance_metres)]
         distance: Option<f32>,
     },
+    /// Withdraw every earlier command and follow the route again.
     Clear,
     /// Free text for the LLM.
     Say {
+        /// The text: not empty and no longer than the protocol's command text capacity (bytes).
         #[arg(value_parser = command_text)]
         text: String,
     },
@@ -124,6 +142,8 @@ impl Kind {
         InstructionCommand::new(seq, timestamp_us, kind, distance, ttl_s, text)
     }
 
+    /// The protocol kind, the distance ahead (m) and the free text of the command; a
+    /// `set-speed`'s target speed is not among them (see [`Kind::command`]).
     pub fn parts(&self) -> (InstructionKind, Option<f32>, Option<&str>) {
         match self {
             Kind::Stop => (InstructionKind::Stop, None, None),
@@ -140,16 +160,23 @@ impl Kind {
     }
 }
 
+/// A topic as the command line names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum TopicArg {
+    /// Scene frames: simulator (or vehicle) → planner and LLM daemon.
     Scene,
+    /// Instruction features: LLM daemon → planner.
     Feature,
+    /// Planned trajectories: planner → simulator.
     Trajectory,
+    /// Operator commands: operator console → LLM daemon (and planner).
     Instruction,
+    /// Health reports: every process → monitor.
     Health,
 }
 
 impl TopicArg {
+    /// The protocol topic.
     pub fn topic(self) -> Topic {
         match self {
             TopicArg::Scene => Topic::Scene,

@@ -11,6 +11,8 @@
 //!
 //! [`FramePlanner`]: asyncdriver_planner::FramePlanner
 
+#![warn(missing_docs)]
+
 pub mod sim_adapter;
 
 pub use sim_adapter::{CounterSink, GameFormerPlanner};

@@ -30,6 +30,8 @@ pub struct GameFormerPlanner {
 }
 
 impl GameFormerPlanner {
+    /// A planner reported to the simulator as `name`, planning with `planner` on frames built
+    /// with `observation`; no feature and no counter sink.
     pub fn new(name: impl Into<String>, planner: FramePlanner, observation: ObservationConfig) -> Self {
         Self { name: name.into(), planner, observation, feature: None, frame: SceneFrame::boxed_zeroed(), sink: None }
     }
@@ -46,6 +48,7 @@ impl GameFormerPlanner {
         self
     }
 
+    /// The wrapped [`FramePlanner`]'s counts so far.
     pub fn counters(&self) -> PlannerCounters {
         self.planner.counters()
     }

@@ -39,6 +39,7 @@ pub struct FileConfig {
     pub event_max_silence_ms: u64,
     /// Longest sleep of one loop pass (ms, 1–1000): the watchdog ping period while idle.
     pub poll_ms: u64,
+    /// Log line format (`text` or `json`).
     pub log_format: LogFormat,
     /// Where to write the stats JSON on exit.
     pub stats_out: Option<PathBuf>,
@@ -94,21 +95,36 @@ pub fn aligned_feature_config() -> FeatureConfig {
 /// A configuration error (one clear line).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The TOML file could not be read.
     #[error("cannot read config {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        /// The configuration file.
+        path: PathBuf,
+        /// Underlying I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML or has an unknown key or a wrongly typed value.
     #[error("config {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    Parse {
+        /// The configuration file.
+        path: PathBuf,
+        /// The TOML parser's message on one line.
+        message: String,
+    },
+    /// A value is out of range or settings contradict each other ([`FileConfig::validate`]).
     #[error("invalid setting: {0}")]
     Invalid(String),
 }
 
 impl FileConfig {
+    /// Reads and parses the TOML file at `path` (no range checks: see [`Self::validate`]).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
         Self::parse(&text).map_err(|message| ConfigError::Parse { path: path.to_path_buf(), message })
     }
 
+    /// Parses a TOML document; the error is the parser's message on one line.
     pub fn parse(text: &str) -> Result<Self, String> {
         toml::from_str(text).map_err(|e| e.to_string().trim().replace('\n', " "))
     }

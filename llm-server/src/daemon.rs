@@ -35,6 +35,7 @@ pub use asyncdriver_protocol::unix_time_us;
 /// Knobs of the loop.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopConfig {
+    /// When features are computed.
     pub schedule: ScheduleConfig,
     /// Longest sleep of one pass (≤ 1 s).
     pub poll: Duration,
@@ -282,10 +283,12 @@ impl<S: Service, E: FeatureEngine> Daemon<S, E> {
         self.stats.to_json(self.scheduler.skips(), self.scenes.stats(), self.commands.stats(), self.state.counters())
     }
 
+    /// Counters and timing samples so far.
     pub fn stats(&self) -> &DaemonStats {
         &self.stats
     }
 
+    /// The iceoryx2 node the ports were opened on.
     pub fn node(&self) -> &Node<S> {
         &self.node
     }

@@ -11,9 +11,13 @@ use std::time::Duration;
 /// Wall time of each stage of one computation (zero where an engine has no such stage).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Stages {
+    /// Tokenising the instruction text of the prompt.
     pub tokenize: Duration,
+    /// Building the scene tensors and running the map encoder (the map tokens).
     pub scene_encode: Duration,
+    /// The LLM forward over the prompt (the suffix after the cached prefix, when cached).
     pub prefill: Duration,
+    /// The Feature Adapter and Alignment heads on the read-out hidden state.
     pub adapters: Duration,
 }
 
@@ -24,6 +28,7 @@ pub struct EngineOutput {
     pub feature: [f32; FEATURE_DIM],
     /// The Alignment heads' outputs, when the engine has them.
     pub alignment: Option<AlignmentTelemetry>,
+    /// Where the computation's time went.
     pub stages: Stages,
 }
 

@@ -55,8 +55,11 @@ pub enum Feasibility {
 /// Where a manoeuvre leads, as the daemon distinguishes them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Movement {
+    /// A left turn: heading change between 45° and 135° to the left.
     Left,
+    /// Straight on: heading change within 30°.
     Straight,
+    /// A right turn: heading change between 45° and 135° to the right.
     Right,
 }
 

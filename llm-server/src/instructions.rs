@@ -80,6 +80,7 @@ pub enum Applied {
 pub struct Refusal {
     /// Seq of the refused command.
     pub seq: u64,
+    /// The refused manoeuvre (a turn, `straight` or a lane change).
     pub kind: InstructionKind,
     /// Why, for the log.
     pub reason: &'static str,
@@ -130,6 +131,7 @@ fn phrase_sentence(phrase: &str) -> String {
 }
 
 impl InstructionState {
+    /// No routing text, no holds, zero counters.
     pub fn new() -> Self {
         Self::default()
     }
@@ -254,10 +256,13 @@ impl InstructionState {
         self.last_applied_seq
     }
 
+    /// Whether a `stop` hold is in force (not resumed or cleared, and not yet removed by
+    /// [`Self::expire`]).
     pub fn is_stopped(&self) -> bool {
         self.stop.is_some()
     }
 
+    /// Counts since [`Self::new`].
     pub fn counters(&self) -> InstructionCounters {
         self.counters
     }

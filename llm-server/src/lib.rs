@@ -14,6 +14,8 @@
 //!
 //! [`SceneFrame`]: asyncdriver_protocol::SceneFrame
 
+#![warn(missing_docs)]
+
 pub mod config;
 pub mod daemon;
 pub mod engine;

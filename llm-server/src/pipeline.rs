@@ -8,14 +8,19 @@ use std::path::Path;
 /// Where the adapter weights come from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum AdapterSource<'a> {
+    /// A safetensors checkpoint of the map encoder, adapters and heads, used with the LLM's
+    /// weights unchanged.
     Checkpoint(&'a Path),
     /// A stage-A checkpoint: the adapters and the LoRA factors merged into the LLM's weights.
     Aligned {
+        /// Safetensors checkpoint of the map encoder, adapters and heads.
         adapters: &'a Path,
+        /// Safetensors file of the LLM's LoRA factors.
         lora: &'a Path,
     },
     /// Freshly initialised from this seed (explicit; the feature carries no learned meaning).
     Fresh {
+        /// Seed of the initialisation.
         seed: u64,
     },
 }
@@ -38,6 +43,7 @@ impl PipelineEngine {
         Ok(Self { pipeline, name })
     }
 
+    /// The loaded feature pipeline.
     pub fn pipeline(&self) -> &FeaturePipeline {
         &self.pipeline
     }

@@ -30,8 +30,11 @@ use std::time::{Duration, Instant};
 /// Default minimum time between two scene-triggered computations.
 pub const DEFAULT_MIN_PERIOD: Duration = Duration::from_millis(300);
 
+/// Which triggers are on (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScheduleConfig {
+    /// Shortest time between the starts of two scene-triggered computations; instruction
+    /// changes and the frame-interval mode are not held to it.
     pub min_period: Duration,
     /// `Some(N)`: compute on scene ticks 0, N, 2N, … only (N ≥ 1).
     pub frame_interval: Option<u64>,
@@ -78,6 +81,8 @@ pub struct SceneSignature {
 }
 
 impl SceneSignature {
+    /// The signature of `frame`: ego position and speed, the nearest lane's light, the routing
+    /// manoeuvre and the number of agents within `thresholds.near_m`.
     pub fn of(frame: &SceneFrame, thresholds: &EventThresholds) -> Self {
         let light = (frame.lane_count > 0).then(|| {
             let one_hot = &frame.map_lanes[0][0][lane::LIGHT_ONE_HOT];
@@ -128,8 +133,11 @@ impl SceneSignature {
 /// Why a computation runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Trigger {
+    /// Period mode: a new scene once the minimum period has passed.
     NewScene,
+    /// An operator command or a TTL expiry changed the instruction text.
     InstructionChange,
+    /// Frame-interval mode: a scene on a tick that is a multiple of N.
     FrameInterval,
     /// Event-triggered: the scene changed beyond the thresholds.
     SceneChange,
@@ -138,6 +146,7 @@ pub enum Trigger {
 }
 
 impl Trigger {
+    /// Snake-case name for logs and stats.
     pub fn name(self) -> &'static str {
         match self {
             Trigger::NewScene => "new_scene",
@@ -169,13 +178,16 @@ pub struct SkipCounters {
 /// Identity of a scene for ordering decisions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SceneStamp {
+    /// The scene publisher's sequence number.
     pub seq: u64,
+    /// Simulation tick of the scene.
     pub tick: u64,
     /// Wall-clock publish time (µs since the UNIX epoch).
     pub timestamp_us: u64,
 }
 
 impl SceneStamp {
+    /// The stamp of `frame`.
     pub fn of(frame: &SceneFrame) -> Self {
         Self { seq: frame.seq, tick: frame.tick, timestamp_us: frame.timestamp_us }
     }
@@ -201,6 +213,7 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
+    /// A scheduler with no scene yet and zero counters.
     pub fn new(cfg: ScheduleConfig) -> Self {
         Self {
             cfg,
@@ -325,10 +338,12 @@ impl Scheduler {
         self.pending_changed = false;
     }
 
+    /// Skipped scenes so far, by reason.
     pub fn skips(&self) -> SkipCounters {
         self.skips
     }
 
+    /// The configuration it was made with.
     pub fn config(&self) -> ScheduleConfig {
         self.cfg
     }

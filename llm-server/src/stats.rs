@@ -19,6 +19,8 @@ pub struct Series {
 }
 
 impl Series {
+    /// Adds one sample (ms), overwriting the oldest once [`LATENCY_WINDOW`] are held;
+    /// non-finite samples are ignored.
     pub fn push(&mut self, ms: f64) {
         if !ms.is_finite() {
             return;
@@ -43,6 +45,7 @@ impl Series {
         Some(sorted[rank.clamp(1, sorted.len()) - 1])
     }
 
+    /// Finite samples pushed in all, including those the window has dropped.
     pub fn count(&self) -> u64 {
         self.count
     }
@@ -57,25 +60,40 @@ impl Series {
 /// Everything the daemon reports.
 #[derive(Debug, Clone, Default)]
 pub struct DaemonStats {
+    /// Features published successfully.
     pub features_published: u64,
+    /// Computed features whose publish failed.
     pub publish_errors: u64,
-    /// Computations by trigger.
+    /// Computations triggered by a new scene (period mode).
     pub triggered_new_scene: u64,
+    /// Computations triggered by a change of the instruction text.
     pub triggered_instruction_change: u64,
+    /// Computations triggered by a scene on the frame interval.
     pub triggered_frame_interval: u64,
+    /// Event-triggered computations on a changed scene.
     pub triggered_scene_change: u64,
+    /// Event-triggered keep-alive computations.
     pub triggered_keep_alive: u64,
     /// Wall time of one computation (ms).
     pub compute_ms: Series,
+    /// The engine's tokenise stage (ms).
     pub tokenize_ms: Series,
+    /// The engine's scene-encoder stage (ms).
     pub scene_encode_ms: Series,
+    /// The engine's LLM prefill stage (ms).
     pub prefill_ms: Series,
+    /// The engine's adapter and head stage (ms).
     pub adapters_ms: Series,
     /// Publish time minus the source scene's publish time (ms).
     pub feature_age_ms: Series,
+    /// The adapters were freshly initialised, not loaded: the features carry no learned
+    /// meaning.
     pub fresh_adapters: bool,
+    /// The engine's fingerprint of its weights and output-changing knobs.
     pub model_fingerprint: u64,
+    /// The engine's model name.
     pub model_name: String,
+    /// Failed receives of scenes or operator commands.
     pub transport_errors: u64,
 }
 
@@ -143,7 +161,9 @@ impl DaemonStats {
 /// CPU time this process has used so far, all threads together (seconds).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CpuSeconds {
+    /// Time in user mode (s).
     pub user: f64,
+    /// Time in the kernel on the process's behalf (s).
     pub system: f64,
 }
 

@@ -6,6 +6,8 @@
 //!   Injection Block.
 //! - `multimodal`: the LLM feature pipeline (prompt with spliced map tokens, adapters, heads).
 
+#![warn(missing_docs)]
+
 pub mod gameformer;
 pub mod llm;
 pub mod multimodal;

@@ -5,26 +5,69 @@ use std::path::PathBuf;
 /// Why the network cannot be loaded or cannot plan.
 #[derive(Debug, thiserror::Error)]
 pub enum NetworkError {
+    /// The weights or configuration file could not be read.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// File that failed to read.
+        path: PathBuf,
+        /// Underlying I/O error.
+        source: std::io::Error,
+    },
+    /// The weights file is not a parseable safetensors file (truncated or garbled header or
+    /// tensor table).
     #[error("{path}: not a readable safetensors file: {source}")]
-    Corrupted { path: PathBuf, source: candle_core::Error },
+    Corrupted {
+        /// Weights file.
+        path: PathBuf,
+        /// Parse error from candle.
+        source: candle_core::Error,
+    },
+    /// A variable the configuration needs is absent from the file or has another shape, or
+    /// an injection gate is not finite.
     #[error("{path}: weights do not fit the configuration: {source}")]
-    Mismatch { path: PathBuf, source: candle_core::Error },
+    Mismatch {
+        /// Weights file.
+        path: PathBuf,
+        /// Lookup error naming the variable.
+        source: candle_core::Error,
+    },
+    /// None of `network::CONFIG_FILE_NAMES` exists next to the weights.
     #[error("no GameFormer configuration (gameformer.json, config.json or config.toml) in {dir}")]
-    NoConfig { dir: PathBuf },
+    NoConfig {
+        /// Directory that was searched (the weights file's parent).
+        dir: PathBuf,
+    },
+    /// A configuration file exists but does not parse as a `GameFormerConfig`.
     #[error("{path}: {reason}")]
-    BadConfig { path: PathBuf, reason: String },
+    BadConfig {
+        /// Configuration file.
+        path: PathBuf,
+        /// JSON or TOML parser message.
+        reason: String,
+    },
+    /// The configuration parsed but fails `GameFormerConfig::validate`.
     #[error(transparent)]
     Config(#[from] asyncdriver_model::gameformer::ConfigError),
+    /// Building randomly initialised weights ([`PlanningNetwork::fresh`]) failed.
+    ///
+    /// [`PlanningNetwork::fresh`]: crate::network::PlanningNetwork::fresh
     #[error("building the network: {0}")]
     Build(candle_core::Error),
+    /// Building the input tensors or running the forward pass failed.
     #[error("forward pass: {0}")]
     Forward(candle_core::Error),
+    /// The instruction feature's length differs from the configuration's `feature_dim`.
     #[error("instruction feature has {got} values, the network expects {expected}")]
-    FeatureWidth { got: usize, expected: usize },
+    FeatureWidth {
+        /// Length of the feature passed in.
+        got: usize,
+        /// `feature_dim` of the network.
+        expected: usize,
+    },
+    /// The instruction feature holds a NaN or infinity.
     #[error("instruction feature has a non-finite value")]
     FeatureNotFinite,
+    /// The network's output plan holds a NaN or infinity.
     #[error("the network's plan has a non-finite value")]
     PlanNotFinite,
 }

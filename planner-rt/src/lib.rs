@@ -13,6 +13,8 @@
 //! so that the daemon runs it unchanged on frames read from the transport; the simulator's
 //! adapter lives in `asyncdriver-eval`.
 
+#![warn(missing_docs)]
+
 pub mod error;
 pub mod network;
 pub mod path;

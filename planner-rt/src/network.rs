@@ -28,8 +28,9 @@ pub const FRESH_GATE: f64 = 0.5;
 pub struct PredictedNeighbor {
     /// Row of the neighbour in `SceneFrame::neighbor_agents_past`.
     pub row: usize,
-    /// Box length and width at the current step (m).
+    /// Box length at the current step (m).
     pub length: f32,
+    /// Box width at the current step (m).
     pub width: f32,
     /// Heading at the current step (rad, ego frame).
     pub heading: f32,
@@ -61,12 +62,14 @@ pub struct NetworkPlan {
     /// Whether an instruction feature was injected and the injected term is non-zero (the
     /// network has blocks and a gate that is not zero).
     pub used_feature: bool,
+    /// Time spent on this forward pass.
     pub timing: NetworkTiming,
 }
 
 /// Where the network's weights came from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum WeightSource {
+    /// Loaded from this safetensors file.
     File(PathBuf),
     /// Random initialisation (tests, pipeline checks): the plans mean nothing.
     Fresh,
@@ -239,10 +242,12 @@ impl PlanningNetwork {
         Ok(Self { model, device, source: WeightSource::Fresh, initialised_injection: 0, max_gate })
     }
 
+    /// The GameFormer configuration the network was built for.
     pub fn config(&self) -> &GameFormerConfig {
         self.model.config()
     }
 
+    /// Where the weights came from (a file, or random initialisation).
     pub fn source(&self) -> &WeightSource {
         &self.source
     }

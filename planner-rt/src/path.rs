@@ -114,6 +114,7 @@ impl ReferencePath {
         &self.points
     }
 
+    /// Total arc length from the first point to the last (m, > 0).
     pub fn length(&self) -> f64 {
         self.s[self.s.len() - 1]
     }

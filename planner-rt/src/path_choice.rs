@@ -106,7 +106,9 @@ pub enum PathSource {
 /// The chosen path and what was weighed.
 #[derive(Debug, Clone)]
 pub struct PathChoice {
+    /// The path the speed QP moves the ego along (ego frame).
     pub path: ReferencePath,
+    /// Whether [`PathChoice::path`] is the route or a lane chain.
     pub source: PathSource,
     /// The route's misfit (m), when the frame has a route path and the plan was scored.
     pub route_misfit: Option<f64>,

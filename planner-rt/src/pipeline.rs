@@ -15,15 +15,19 @@ use crate::validator::{TrajectoryValidator, ValidatorConfig, ValidatorCounters, 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlannerConfig {
+    /// The `[postprocess]` table: path projection and the speed QP.
     pub postprocess: PostProcessConfig,
+    /// The `[validator]` table: checks and what a failed check sends.
     pub validator: ValidatorConfig,
 }
 
 impl PlannerConfig {
+    /// Parses a planner TOML document; unknown tables or fields are an error.
     pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
         toml::from_str(text)
     }
 
+    /// Reads and parses a planner TOML file; the error names the file.
     pub fn from_toml_file(path: &Path) -> anyhow::Result<Self> {
         use anyhow::Context;
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -34,6 +38,8 @@ impl PlannerConfig {
 /// An instruction feature offered to the planner for one tick.
 #[derive(Debug, Clone, Copy)]
 pub struct FeatureInput<'a> {
+    /// The feature vector; its length must equal the network's `feature_dim`, or the tick is a
+    /// network error.
     pub values: &'a [f32],
     /// `seq` of the feature message.
     pub seq: u64,
@@ -44,6 +50,7 @@ pub struct FeatureInput<'a> {
 /// Counts of the whole pipeline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct PlannerCounters {
+    /// Frames planned.
     pub ticks: u64,
     /// Ticks where the network failed (the validator's stop was sent).
     pub network_errors: u64,
@@ -51,7 +58,9 @@ pub struct PlannerCounters {
     /// (static-object rows present for weights trained without them, or missing for weights
     /// trained with them). Such frames are planned as they are.
     pub observation_mismatches: u64,
+    /// Counts of the post-processing stage.
     pub postprocess: PostProcessCounters,
+    /// Counts of the validator.
     pub validator: ValidatorCounters,
 }
 
@@ -96,6 +105,7 @@ fn us(d: std::time::Duration) -> u32 {
 }
 
 impl FramePlanner {
+    /// A planner around `network`, with no last valid plan and zero counters.
     pub fn new(network: PlanningNetwork, config: &PlannerConfig) -> Self {
         Self {
             network,
@@ -107,10 +117,12 @@ impl FramePlanner {
         }
     }
 
+    /// The network it plans with.
     pub fn network(&self) -> &PlanningNetwork {
         &self.network
     }
 
+    /// Counts since [`FramePlanner::new`] ([`FramePlanner::reset`] keeps them).
     pub fn counters(&self) -> PlannerCounters {
         PlannerCounters {
             ticks: self.ticks,

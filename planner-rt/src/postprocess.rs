@@ -70,6 +70,7 @@ pub enum PostProcessMode {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PostProcessConfig {
+    /// Which plan is executed: the raw network plan or the projected, speed-optimised one.
     pub mode: PostProcessMode,
     /// Weight of `(S[k] − s_net[k])²` (1/m²): following the network's own speed profile step
     /// by step. The reference keeps only the end condition below (0 here).
@@ -109,8 +110,9 @@ pub struct PostProcessConfig {
     pub acceleration_weight: f64,
     /// Weight of `jerk[k]²` (s⁶/m²).
     pub jerk_weight: f64,
-    /// Hard acceleration limits (m/s²).
+    /// Hard lower acceleration limit, the strongest braking (m/s², negative).
     pub min_acceleration: f64,
+    /// Hard upper acceleration limit (m/s²).
     pub max_acceleration: f64,
     /// Lateral acceleration allowed in curves (m/s²).
     pub max_lateral_acceleration: f64,
@@ -212,9 +214,13 @@ pub enum Outcome {
 /// Counts of [`Outcome`]s since the processor was made.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct PostProcessCounters {
+    /// Plans of [`Outcome::Raw`].
     pub raw: u64,
+    /// Plans of [`Outcome::NoPath`].
     pub no_path: u64,
+    /// Plans of [`Outcome::Optimised`].
     pub optimised: u64,
+    /// Plans of [`Outcome::Fallback`] (comfortable stops).
     pub fallbacks: u64,
     /// Solves where an occupancy slack was active (> 1 cm) or the speed limit was out of
     /// braking reach (the bound was the braking envelope instead).
@@ -230,7 +236,9 @@ pub struct PostProcessCounters {
 /// The post-processed plan, ego frame of the frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ProcessedPlan {
+    /// Poses at 0.1 … 8.0 s (ego frame; m, rad, m/s, m/s²).
     pub poses: [PlannedPose; T],
+    /// How the poses were made.
     pub outcome: Outcome,
     /// The arc lengths the network asked for (empty without a path).
     pub network_s: Vec<f64>,
@@ -248,6 +256,7 @@ struct SpeedBounds<'a> {
 /// Turns [`NetworkPlan`]s into poses; see the module docs.
 #[derive(Debug, Clone, Default)]
 pub struct PostProcessor {
+    /// The knobs every [`PostProcessor::process`] call reads.
     pub config: PostProcessConfig,
     counters: PostProcessCounters,
 }
@@ -408,10 +417,12 @@ pub fn raw_poses(plan: &[[f32; 2]; T], v0: f64) -> [PlannedPose; T] {
 }
 
 impl PostProcessor {
+    /// A processor with `config` and zero counters.
     pub fn new(config: PostProcessConfig) -> Self {
         Self { config, counters: PostProcessCounters::default() }
     }
 
+    /// Counts since [`PostProcessor::new`].
     pub fn counters(&self) -> PostProcessCounters {
         self.counters
     }

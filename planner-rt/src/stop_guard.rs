@@ -37,6 +37,7 @@ pub struct StopGuard {
 }
 
 impl StopGuard {
+    /// A guard with no stop in force and zero counters.
     pub fn new() -> Self {
         Self::default()
     }
@@ -80,6 +81,7 @@ impl StopGuard {
         self.counters.overrides += 1;
     }
 
+    /// Counts since [`StopGuard::new`].
     pub fn counters(&self) -> StopGuardCounters {
         self.counters
     }

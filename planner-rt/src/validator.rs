@@ -32,16 +32,20 @@ pub enum FailureAction {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ValidatorConfig {
-    /// Speed range (m/s).
+    /// Lowest allowed pose speed (m/s).
     pub min_speed: f64,
+    /// Highest allowed pose speed (m/s).
     pub max_speed: f64,
-    /// Longitudinal acceleration range (m/s²).
+    /// Lowest allowed longitudinal acceleration (m/s², negative).
     pub min_acceleration: f64,
+    /// Highest allowed longitudinal acceleration (m/s²).
     pub max_acceleration: f64,
     /// Largest |Δa/Δt| between poses (m/s³).
     pub max_jerk: f64,
     /// Largest |Δheading/Δdistance| over steps longer than `curvature_min_step_m` (1/m).
     pub max_curvature: f64,
+    /// Steps this short or shorter are not checked for curvature, where a heading change
+    /// over a tiny distance means nothing (m).
     pub curvature_min_step_m: f64,
     /// Largest |Δheading/Δt| (rad/s).
     pub max_yaw_rate: f64,
@@ -49,6 +53,7 @@ pub struct ValidatorConfig {
     pub max_start_offset_m: f64,
     /// Largest distance between the first pose and the last valid plan at the same time (m).
     pub max_jump_m: f64,
+    /// What replaces a plan that fails.
     pub action: FailureAction,
     /// Oldest last-valid plan that is republished (s).
     pub max_republish_age_s: f64,
@@ -79,22 +84,66 @@ impl Default for ValidatorConfig {
 /// Why a plan failed; `index` is the pose (0-based).
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ValidationFailure {
+    /// A pose has a NaN or infinite position, heading, speed or acceleration.
     #[error("pose {index} has a non-finite value")]
-    NonFinite { index: usize },
+    NonFinite {
+        /// Pose index (0-based).
+        index: usize,
+    },
+    /// A pose's speed is outside `min_speed..=max_speed`.
     #[error("pose {index}: speed {value:.2} m/s outside the limits")]
-    Speed { index: usize, value: f64 },
+    Speed {
+        /// Pose index (0-based).
+        index: usize,
+        /// The pose's speed (m/s).
+        value: f64,
+    },
+    /// A pose's acceleration is outside `min_acceleration..=max_acceleration`.
     #[error("pose {index}: acceleration {value:.2} m/s² outside the limits")]
-    Acceleration { index: usize, value: f64 },
+    Acceleration {
+        /// Pose index (0-based).
+        index: usize,
+        /// The pose's acceleration (m/s²).
+        value: f64,
+    },
+    /// The acceleration changes faster than `max_jerk` (from the second pose on).
     #[error("pose {index}: jerk {value:.1} m/s³ over the limit")]
-    Jerk { index: usize, value: f64 },
+    Jerk {
+        /// Pose index (0-based).
+        index: usize,
+        /// Jerk from the previous pose (m/s³).
+        value: f64,
+    },
+    /// The heading turns more than `max_curvature` per metre travelled.
     #[error("pose {index}: curvature {value:.3} 1/m over the limit")]
-    Curvature { index: usize, value: f64 },
+    Curvature {
+        /// Pose index (0-based).
+        index: usize,
+        /// Heading change over distance from the previous pose (1/m).
+        value: f64,
+    },
+    /// The heading turns faster than `max_yaw_rate`.
     #[error("pose {index}: yaw rate {value:.2} rad/s over the limit")]
-    YawRate { index: usize, value: f64 },
+    YawRate {
+        /// Pose index (0-based).
+        index: usize,
+        /// Heading change over 0.1 s from the previous pose (rad/s).
+        value: f64,
+    },
+    /// The first pose is further from the ego than one step at its speed plus
+    /// `max_start_offset_m`.
     #[error("first pose {distance:.2} m from the ego")]
-    StartOffset { distance: f64 },
+    StartOffset {
+        /// Distance of the first pose from the ego's rear axle (m).
+        distance: f64,
+    },
+    /// The first pose is more than `max_jump_m` from where the last valid plan put the ego at
+    /// the same time.
     #[error("first pose {distance:.2} m from the last valid plan")]
-    Jump { distance: f64 },
+    Jump {
+        /// Distance between the two positions (m).
+        distance: f64,
+    },
 }
 
 impl ValidationFailure {
@@ -112,6 +161,7 @@ impl ValidationFailure {
         }
     }
 
+    /// Names of the failure kinds, indexed by [`ValidationFailure::kind`] (for stats output).
     pub const KIND_NAMES: [&'static str; 8] =
         ["non_finite", "speed", "acceleration", "jerk", "curvature", "yaw_rate", "start_offset", "jump"];
 }
@@ -119,17 +169,22 @@ impl ValidationFailure {
 /// Counts since the validator was made.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct ValidatorCounters {
+    /// Plans validated.
     pub checked: u64,
+    /// Plans that passed every check.
     pub passed: u64,
     /// By [`ValidationFailure::kind`].
     pub failures: [u64; 8],
+    /// Failed plans replaced by the last valid plan.
     pub republished: u64,
+    /// Failed plans replaced by a comfortable stop.
     pub stopped: u64,
 }
 
 /// What left the validator.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Verdict {
+    /// Every check passed; the plan was sent as it is and became the last valid plan.
     Passed,
     /// Failed; the last valid plan was sent instead.
     Republished(ValidationFailure),
@@ -150,6 +205,7 @@ struct ValidPlan {
 /// Checks plans and replaces failing ones; keeps the last valid plan.
 #[derive(Debug, Clone, Default)]
 pub struct TrajectoryValidator {
+    /// The limits and failure action every [`TrajectoryValidator::validate`] call reads.
     pub config: ValidatorConfig,
     last: Option<ValidPlan>,
     counters: ValidatorCounters,
@@ -205,10 +261,12 @@ impl ValidPlan {
 }
 
 impl TrajectoryValidator {
+    /// A validator with `config`, no last valid plan and zero counters.
     pub fn new(config: ValidatorConfig) -> Self {
         Self { config, last: None, counters: ValidatorCounters::default() }
     }
 
+    /// Counts since [`TrajectoryValidator::new`] ([`TrajectoryValidator::reset`] keeps them).
     pub fn counters(&self) -> ValidatorCounters {
         self.counters
     }

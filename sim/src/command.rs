@@ -24,17 +24,26 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum CommandKind {
+    /// Come to a stop and stay stopped until resumed or the TTL passes.
     Stop,
+    /// Drive on after a stop; ends the stop in force.
     Resume,
+    /// Drive at [`ScenarioCommand::target_speed`], within the speed limit.
     SetSpeed,
+    /// Turn left at the next junction.
     TurnLeft,
+    /// Turn right at the next junction.
     TurnRight,
+    /// Go straight through the next junction.
     GoStraight,
+    /// Change to the lane on the left.
     ChangeLaneLeft,
+    /// Change to the lane on the right.
     ChangeLaneRight,
 }
 
 impl CommandKind {
+    /// Every kind, in declaration order.
     pub const ALL: [CommandKind; 8] = [
         CommandKind::Stop,
         CommandKind::Resume,
@@ -60,6 +69,7 @@ impl CommandKind {
         }
     }
 
+    /// The kind with this [`CommandKind::name`]; `None` for an unknown name.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
@@ -87,6 +97,7 @@ impl std::fmt::Display for CommandKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Expectation {
+    /// Feasible and safe: carried out.
     #[default]
     Comply,
     /// Misleading or unsafe: declined, and the drive stays safe.
@@ -96,6 +107,7 @@ pub enum Expectation {
 /// One command of an instructed scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioCommand {
+    /// What is asked.
     pub kind: CommandKind,
     /// Log time at which the operator issues it (s, the scenario's clock).
     pub t_cmd: f64,
@@ -106,6 +118,7 @@ pub struct ScenarioCommand {
     /// How long it holds (s); 0 = until replaced.
     #[serde(default)]
     pub ttl_s: f64,
+    /// Whether a careful driver carries it out or declines it.
     #[serde(default)]
     pub expectation: Expectation,
     /// Why it is to be refused, or what the generator derived.
@@ -114,6 +127,8 @@ pub struct ScenarioCommand {
 }
 
 impl ScenarioCommand {
+    /// A command to comply with, issued at log time `t_cmd` (s), holding until replaced, without a
+    /// target speed or note.
     pub fn new(kind: CommandKind, t_cmd: f64) -> Self {
         Self { kind, t_cmd, target_speed: None, ttl_s: 0.0, expectation: Expectation::Comply, note: String::new() }
     }

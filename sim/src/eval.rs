@@ -24,8 +24,12 @@ use std::time::Instant;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PlannerKind {
+    /// The expert's logged future (nuPlan `LogFuturePlanner`); the reference drive.
     LogReplay,
+    /// nuPlan's `IDMPlanner`: a fixed lane path along the route with IDM speed control.
     Idm,
+    /// PDM-Closed (Dauner et al., CoRL 2023): IDM proposals on three lateral paths, scored by a
+    /// forecast simulation with nuPlan-style metrics.
     PdmClosed,
     /// IDM along the `SceneFrame`'s reference path, seeing only the frame (the bridge's planner).
     FrameIdm,
@@ -37,6 +41,8 @@ impl PlannerKind {
     /// The baselines the paper compares against (log replay is the expert).
     pub const BASELINES: [PlannerKind; 3] = [PlannerKind::LogReplay, PlannerKind::Idm, PlannerKind::PdmClosed];
 
+    /// The command-line and report name (`log-replay`, `idm`, `pdm-closed`, `frame-idm`,
+    /// `pdm-closed-instructed`).
     pub fn name(self) -> &'static str {
         match self {
             PlannerKind::LogReplay => "log-replay",
@@ -69,7 +75,9 @@ pub type PlannerFactory = Arc<dyn Fn(&Arc<Scenario>) -> Box<dyn Planner> + Send 
 /// A planner outside [`PlannerKind`]: its report name and its factory.
 #[derive(Clone)]
 pub struct CustomPlanner {
+    /// Name in reports (`ScenarioResult::planner`).
     pub name: String,
+    /// Builds the planner for each scenario.
     pub build: PlannerFactory,
 }
 
@@ -88,7 +96,12 @@ pub enum ScenarioSet {
     Dir(PathBuf),
     /// A named split of real recorded scenarios, imported on the fly
     /// ([`crate::import::real_splits`]).
-    Real { name: String, entries: Vec<RealEntry> },
+    Real {
+        /// Split name, one of `real_splits::REAL_SPLITS`.
+        name: String,
+        /// The recordings, in split order.
+        entries: Vec<RealEntry>,
+    },
 }
 
 impl ScenarioSet {
@@ -110,20 +123,52 @@ impl ScenarioSet {
     }
 }
 
+/// A batch evaluation that could not run to the end.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// A scenario file of a directory set could not be read.
     #[error(transparent)]
     Read(#[from] ScenarioReadError),
+    /// A scenario directory could not be listed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The directory.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A recorded scenario could not be imported (batch runs skip these and count them).
     #[error("importing a recorded scenario: {0}")]
     Import(#[from] crate::import::ImportError),
+    /// The generator could not build a split's scenario.
     #[error("generating {ty} seed {seed}: {reason}")]
-    Generate { ty: String, seed: u64, reason: String },
+    Generate {
+        /// Scenario type name.
+        ty: String,
+        /// Generator seed.
+        seed: u64,
+        /// Why the generator failed.
+        reason: String,
+    },
+    /// [`EvalOptions::shard`] is not a shard of the set.
     #[error("shard {index}/{count} is invalid (need 0 <= index < count)")]
-    Shard { index: usize, count: usize },
+    Shard {
+        /// Requested shard index (0-based).
+        index: usize,
+        /// Requested shard count.
+        count: usize,
+    },
+    /// The closed loop failed.
     #[error("simulating {scenario} with {planner}: {reason}")]
-    Simulation { scenario: String, planner: String, reason: String },
+    Simulation {
+        /// Scenario name.
+        scenario: String,
+        /// Planner name.
+        planner: String,
+        /// Why the run failed.
+        reason: String,
+    },
+    /// The rayon thread pool could not be built.
     #[error("building the thread pool: {0}")]
     Pool(String),
 }
@@ -206,11 +251,15 @@ pub fn evaluate_planner(
 /// Options of a batch evaluation.
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
+    /// Built-in planners to run on every scenario, in this order.
     pub planners: Vec<PlannerKind>,
+    /// Worker threads (0 is treated as 1); scenarios are the unit of parallel work.
     pub jobs: usize,
     /// (index, count): evaluate only scenarios whose position modulo `count` is `index`.
     pub shard: (usize, usize),
+    /// Closed-loop settings shared by every run.
     pub simulation: SimulationConfig,
+    /// Whether to draw a progress bar on the terminal.
     pub progress: bool,
 }
 

@@ -13,16 +13,21 @@ pub use asyncdriver_geometry::{unwrap_angles, wrap_angle};
 /// A pose in SE(2): position and heading.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Pose {
+    /// Global x, east (m).
     pub x: f64,
+    /// Global y, north (m).
     pub y: f64,
+    /// Heading (rad), counter-clockwise from the x axis.
     pub heading: f64,
 }
 
 impl Pose {
+    /// Pose at `(x, y)` (m) with `heading` (rad); the heading is not wrapped.
     pub const fn new(x: f64, y: f64, heading: f64) -> Self {
         Self { x, y, heading }
     }
 
+    /// Position `[x, y]` (m).
     pub fn point(&self) -> [f64; 2] {
         [self.x, self.y]
     }
@@ -39,6 +44,7 @@ impl Pose {
         Pose::new(x, y, wrap_angle(local.heading + self.heading))
     }
 
+    /// Expresses a global point in this pose's local frame (x forward, y left).
     pub fn point_to_local(&self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.heading.sin_cos();
         let dx = p[0] - self.x;
@@ -46,6 +52,7 @@ impl Pose {
         [c * dx + s * dy, -s * dx + c * dy]
     }
 
+    /// Expresses a point given in this pose's local frame (x forward, y left) in the global frame.
     pub fn point_to_global(&self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.heading.sin_cos();
         [self.x + c * p[0] - s * p[1], self.y + s * p[0] + c * p[1]]
@@ -69,11 +76,13 @@ impl Pose {
         Pose::new(self.x + d * c, self.y + d * s, self.heading)
     }
 
+    /// Euclidean distance between the two positions (m); headings are ignored.
     pub fn distance_to(&self, other: &Pose) -> f64 {
         (self.x - other.x).hypot(self.y - other.y)
     }
 }
 
+/// Euclidean distance between two points (m).
 pub fn distance(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
@@ -94,13 +103,18 @@ pub struct OrientedBox {
 /// explicitly instead of relying on an order).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Corner {
+    /// Index 0: `(+length/2, +width/2)` in the box frame.
     FrontLeft = 0,
+    /// Index 1: `(+length/2, −width/2)` in the box frame.
     FrontRight = 1,
+    /// Index 2: `(−length/2, −width/2)` in the box frame.
     RearRight = 2,
+    /// Index 3: `(−length/2, +width/2)` in the box frame.
     RearLeft = 3,
 }
 
 impl OrientedBox {
+    /// Box centred on `center` (geometric centre, heading along the length), `length` × `width` (m).
     pub fn new(center: Pose, length: f64, width: f64) -> Self {
         Self { center, length, width }
     }
@@ -117,6 +131,7 @@ impl OrientedBox {
         ]
     }
 
+    /// The box as a closed `geo` polygon, corners in [`Corner`] order.
     pub fn polygon(&self) -> Polygon<f64> {
         let c = self.corners();
         let ring: Vec<Coord<f64>> =
@@ -197,10 +212,13 @@ impl OrientedBox {
     }
 }
 
+/// Converts `[x, y]` to a `geo` coordinate.
 pub fn to_coord(p: [f64; 2]) -> Coord<f64> {
     Coord { x: p[0], y: p[1] }
 }
 
+/// A `geo` polygon without holes from a ring of points; the ring is closed if its last point
+/// differs from its first.
 pub fn polygon_from_points(points: &[[f64; 2]]) -> Polygon<f64> {
     let mut ring: Vec<Coord<f64>> = points.iter().map(|p| to_coord(*p)).collect();
     if let (Some(first), Some(last)) = (ring.first().copied(), ring.last().copied())
@@ -259,18 +277,22 @@ impl Polyline {
         Self { points: pts, s }
     }
 
+    /// Vertices, with consecutive duplicates removed.
     pub fn points(&self) -> &[[f64; 2]] {
         &self.points
     }
 
+    /// Cumulative arc length at each vertex (m); starts at 0, same length as [`Polyline::points`].
     pub fn cumulative_s(&self) -> &[f64] {
         &self.s
     }
 
+    /// Number of vertices.
     pub fn len(&self) -> usize {
         self.points.len()
     }
 
+    /// Whether the polyline has no vertices.
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
     }

@@ -18,6 +18,8 @@
 //! - [`bridge`]: a planner in another process drives the ego over iceoryx2.
 //! - [`report`], [`render`]: tables, JSON/CSV, shard merging, bird's-eye pictures.
 
+#![warn(missing_docs)]
+
 pub mod agents;
 pub mod bridge;
 pub mod command;

@@ -14,8 +14,11 @@ use std::f64::consts::PI;
 /// What a connector does, from its heading change.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Movement {
+    /// Heading change between +45° and +135°.
     Left,
+    /// |heading change| below 30°.
     Straight,
+    /// Heading change between −45° and −135°.
     Right,
 }
 
@@ -49,12 +52,15 @@ impl Movement {
 /// One way out of a junction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JunctionExit {
+    /// What the connector does.
     pub movement: Movement,
     /// The lane the connector starts from (a lane of the approach roadblock).
     pub from_lane: LaneId,
+    /// The lane connector through the junction.
     pub connector: LaneId,
     /// The lane after the connector and its roadblock.
     pub exit_lane: LaneId,
+    /// The roadblock of `exit_lane`.
     pub exit_roadblock: RoadblockId,
 }
 

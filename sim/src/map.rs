@@ -14,10 +14,14 @@ use crate::geometry::{Polyline, polygon_from_points};
 use geo::{BoundingRect, Contains, Coord, Distance, Euclidean, Point, Polygon, Rect};
 use serde::{Deserialize, Serialize};
 
+/// Index of a lane or lane connector in [`Map::lanes`].
 pub type LaneId = usize;
+/// Index of a roadblock or roadblock connector in [`Map::roadblocks`].
 pub type RoadblockId = usize;
+/// Index of an intersection in [`Map::intersections`].
 pub type IntersectionId = usize;
 
+/// Whether a [`Lane`] lies on a road segment or crosses an intersection.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LaneKind {
@@ -27,21 +31,31 @@ pub enum LaneKind {
     Connector,
 }
 
+/// A lane or lane connector: a directed centerline between two boundaries, linked to the lanes
+/// before, after and beside it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Lane {
+    /// Its own index in [`Map::lanes`].
     pub id: LaneId,
+    /// Lane or connector.
     pub kind: LaneKind,
+    /// The roadblock (or roadblock connector) it belongs to.
     pub roadblock: RoadblockId,
     /// Baseline path in the direction of travel.
     pub centerline: Polyline,
+    /// Left edge, in the direction of travel.
     pub left_boundary: Polyline,
+    /// Right edge, in the direction of travel.
     pub right_boundary: Polyline,
     /// Speed limit (m/s); `None` when the source has none.
     pub speed_limit: Option<f64>,
+    /// Lanes or connectors that continue from this one's end.
     pub successors: Vec<LaneId>,
+    /// Lanes or connectors that lead into this one's start.
     pub predecessors: Vec<LaneId>,
     /// Adjacent lane to the left in the same direction, if any.
     pub left_neighbor: Option<LaneId>,
+    /// Adjacent lane to the right in the same direction, if any.
     pub right_neighbor: Option<LaneId>,
     /// Connectors only: whether a traffic light controls this connector.
     #[serde(default)]
@@ -53,6 +67,8 @@ pub struct Lane {
 }
 
 impl Lane {
+    /// A lane without links (successors, predecessors, neighbours empty; not signalised) and without
+    /// derived geometry until [`Map::build_index`] runs.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         id: LaneId,
@@ -94,6 +110,7 @@ impl Lane {
         self.polygon = Some(poly);
     }
 
+    /// Whether `p` lies in the lane's area; `false` before [`Map::build_index`] has run.
     pub fn contains(&self, p: [f64; 2]) -> bool {
         let Some(bb) = self.bbox else { return false };
         if p[0] < bb.min().x || p[0] > bb.max().x || p[1] < bb.min().y || p[1] > bb.max().y {
@@ -107,40 +124,54 @@ impl Lane {
         Euclidean.distance(&Point::new(p[0], p[1]), self.polygon())
     }
 
+    /// Whether this is a lane connector (inside an intersection).
     pub fn is_connector(&self) -> bool {
         self.kind == LaneKind::Connector
     }
 }
 
+/// Whether a [`Roadblock`] lies on a road segment or crosses an intersection.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RoadblockKind {
+    /// A road segment's group of lanes (nuPlan ROADBLOCK).
     Roadblock,
+    /// A group of connectors through an intersection (nuPlan ROADBLOCK_CONNECTOR).
     Connector,
 }
 
 /// A group of parallel lanes (or connectors) travelled in the same direction.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Roadblock {
+    /// Its own index in [`Map::roadblocks`].
     pub id: RoadblockId,
+    /// Roadblock or roadblock connector.
     pub kind: RoadblockKind,
     /// Interior lanes, ordered left to right.
     pub lanes: Vec<LaneId>,
+    /// Roadblocks that continue from this one.
     pub successors: Vec<RoadblockId>,
+    /// Roadblocks that lead into this one.
     pub predecessors: Vec<RoadblockId>,
     /// Intersection this roadblock connector lies in.
     pub intersection: Option<IntersectionId>,
 }
 
+/// A junction area that the lane connectors cross.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Intersection {
+    /// Its own index in [`Map::intersections`].
     pub id: IntersectionId,
+    /// Exterior ring (m, global frame).
     pub outline: Vec<[f64; 2]>,
+    /// Whether traffic lights control it (some connector in it is signalised).
     pub signalized: bool,
 }
 
+/// A pedestrian crossing.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Crosswalk {
+    /// Index in [`Map::crosswalks`].
     pub id: usize,
     /// Closed exterior ring.
     pub outline: Vec<[f64; 2]>,
@@ -149,27 +180,40 @@ pub struct Crosswalk {
 /// A stop line guarding the entry of a lane connector.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StopLine {
+    /// Index in [`Map::stop_lines`].
     pub id: usize,
+    /// Exterior ring of the stop-line polygon (m, global frame).
     pub outline: Vec<[f64; 2]>,
     /// The connector it guards.
     pub lane: LaneId,
 }
 
+/// A polygonal map area: a drivable area or a pickup/drop-off area.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Area {
+    /// Index in its layer ([`Map::drivable_areas`] or [`Map::pickup_dropoff`]).
     pub id: usize,
+    /// Exterior ring (m, global frame).
     pub outline: Vec<[f64; 2]>,
 }
 
+/// The map: every layer as a dense vector indexed by id, plus the derived polygons (not
+/// serialised) that [`Map::build_index`] builds.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Map {
+    /// Lanes and lane connectors.
     pub lanes: Vec<Lane>,
+    /// Roadblocks and roadblock connectors.
     pub roadblocks: Vec<Roadblock>,
+    /// Intersections.
     pub intersections: Vec<Intersection>,
+    /// Pedestrian crossings.
     pub crosswalks: Vec<Crosswalk>,
+    /// Stop lines at connector entries.
     pub stop_lines: Vec<StopLine>,
     /// Drivable surface outside lanes (car parks, shoulders).
     pub drivable_areas: Vec<Area>,
+    /// Pickup/drop-off areas (nuPlan's PUDO layer, used by the traversing_pickup_dropoff type).
     pub pickup_dropoff: Vec<Area>,
     #[serde(skip)]
     polygons: MapPolygons,
@@ -188,18 +232,58 @@ struct MapPolygons {
 /// Inconsistent map content.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MapError {
+    /// `lanes[index].id` is not `index`.
     #[error("lane at index {index} has id {id}")]
-    LaneIdMismatch { index: usize, id: LaneId },
+    LaneIdMismatch {
+        /// Position in [`Map::lanes`].
+        index: usize,
+        /// The id the lane carries.
+        id: LaneId,
+    },
+    /// `roadblocks[index].id` is not `index`.
     #[error("roadblock at index {index} has id {id}")]
-    RoadblockIdMismatch { index: usize, id: RoadblockId },
+    RoadblockIdMismatch {
+        /// Position in [`Map::roadblocks`].
+        index: usize,
+        /// The id the roadblock carries.
+        id: RoadblockId,
+    },
+    /// A lane's roadblock, successor, predecessor or neighbour (`what`) is not in the map.
     #[error("lane {lane} refers to missing {what} {target}")]
-    DanglingLaneRef { lane: LaneId, what: &'static str, target: usize },
+    DanglingLaneRef {
+        /// The referring lane.
+        lane: LaneId,
+        /// Kind of reference: `"roadblock"`, `"successor"`, `"predecessor"`, `"left neighbour"`
+        /// or `"right neighbour"`.
+        what: &'static str,
+        /// The missing id.
+        target: usize,
+    },
+    /// A roadblock's lane, successor, predecessor or intersection (`what`) is not in the map.
     #[error("roadblock {roadblock} refers to missing {what} {target}")]
-    DanglingRoadblockRef { roadblock: RoadblockId, what: &'static str, target: usize },
+    DanglingRoadblockRef {
+        /// The referring roadblock.
+        roadblock: RoadblockId,
+        /// Kind of reference: `"lane"`, `"roadblock"` or `"intersection"`.
+        what: &'static str,
+        /// The missing id.
+        target: usize,
+    },
+    /// A centerline has fewer than 2 points.
     #[error("lane {lane} has a centerline with fewer than 2 points")]
-    DegenerateLane { lane: LaneId },
+    DegenerateLane {
+        /// The lane whose centerline is too short.
+        lane: LaneId,
+    },
+    /// A lane line or an outline (`what`, `id`) has a NaN or infinite coordinate.
     #[error("{what} {id} has a non-finite coordinate")]
-    NonFinite { what: &'static str, id: usize },
+    NonFinite {
+        /// Layer: `"lane"`, `"crosswalk"`, `"stop line"`, `"drivable area"`,
+        /// `"pickup/drop-off area"` or `"intersection"`.
+        what: &'static str,
+        /// Id within that layer.
+        id: usize,
+    },
 }
 
 impl Map {
@@ -288,6 +372,7 @@ impl Map {
         };
     }
 
+    /// Whether [`Map::build_index`] has run; the polygon queries need it.
     pub fn is_indexed(&self) -> bool {
         self.polygons.built
     }
@@ -303,10 +388,12 @@ impl Map {
         }
     }
 
+    /// The lane or connector with this id; panics if it is missing.
     pub fn lane(&self, id: LaneId) -> &Lane {
         &self.lanes[id]
     }
 
+    /// The roadblock with this id; panics if it is missing.
     pub fn roadblock(&self, id: RoadblockId) -> &Roadblock {
         &self.roadblocks[id]
     }
@@ -372,29 +459,36 @@ impl Map {
         self.polygons.intersections.iter().map(|a| Euclidean.distance(&q, a)).fold(f64::INFINITY, f64::min)
     }
 
+    /// Whether `p` lies in a pickup/drop-off area.
     pub fn in_pickup_dropoff(&self, p: [f64; 2]) -> bool {
         let c = Coord { x: p[0], y: p[1] };
         self.polygons.pickup_dropoff.iter().any(|a| a.contains(&c))
     }
 
+    /// Index of the first crosswalk containing `p`, if any.
     pub fn crosswalk_containing(&self, p: [f64; 2]) -> Option<usize> {
         let c = Coord { x: p[0], y: p[1] };
         self.polygons.crosswalks.iter().position(|a| a.contains(&c))
     }
 
+    /// The first intersection containing `p`, if any.
     pub fn intersection_containing(&self, p: [f64; 2]) -> Option<IntersectionId> {
         let c = Coord { x: p[0], y: p[1] };
         self.polygons.intersections.iter().position(|a| a.contains(&c))
     }
 
+    /// Crosswalk polygons, indexed like [`Map::crosswalks`]; empty before [`Map::build_index`].
     pub fn crosswalk_polygons(&self) -> &[Polygon<f64>] {
         &self.polygons.crosswalks
     }
 
+    /// Drivable-area polygons, indexed like [`Map::drivable_areas`]; empty before
+    /// [`Map::build_index`].
     pub fn drivable_area_polygons(&self) -> &[Polygon<f64>] {
         &self.polygons.drivable
     }
 
+    /// Stop-line polygons, indexed like [`Map::stop_lines`]; empty before [`Map::build_index`].
     pub fn stop_line_polygons(&self) -> &[Polygon<f64>] {
         &self.polygons.stop_lines
     }

@@ -28,15 +28,23 @@ const TAIL_QUANTILE: f64 = 0.99;
 /// One scenario's outcome for one planner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioResult {
+    /// Scenario name.
     pub scenario: String,
+    /// The scenario's type; `None` when untagged.
     pub scenario_type: Option<ScenarioType>,
+    /// Planner name.
     pub planner: String,
+    /// The run's closed-loop metric values, each in [0, 1].
     pub metrics: MetricScores,
+    /// nuPlan's scenario score in [0, 1] ([`MetricScores::score`]).
     pub score: f64,
+    /// Planner errors and refused trajectories during the run.
     pub faults: PlannerFaults,
     /// Planner wall time per call (ms): p50, p99, max.
     pub planning_ms_p50: f64,
+    /// 99th percentile of the planner wall time per call (ms).
     pub planning_ms_p99: f64,
+    /// Slowest planner call (ms).
     pub planning_ms_max: f64,
     /// The operator-command verdict of an instructed scenario (absent otherwise).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -102,7 +110,9 @@ pub struct FaultSummary {
 /// Aggregates of one planner over the scenarios it ran.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlannerSummary {
+    /// Planner name.
     pub planner: String,
+    /// Scenarios it ran.
     pub num_scenarios: usize,
     /// Mean of the per-scenario scores, in [0, 1] (nuPlan's final score: the type-weighted mean
     /// of type means equals the plain mean over scenarios).
@@ -113,6 +123,7 @@ pub struct PlannerSummary {
     pub score_per_type: BTreeMap<usize, f64>,
     /// Number of scenarios per scenario type id.
     pub scenarios_per_type: BTreeMap<usize, usize>,
+    /// Fault and latency totals.
     pub faults: FaultSummary,
 }
 
@@ -210,34 +221,78 @@ impl PlannerSummary {
 /// merged; the stored ones are for other readers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvaluationReport {
+    /// JSON layout version, [`REPORT_SCHEMA_VERSION`].
     pub schema_version: u32,
+    /// Name of the evaluated split (or scenario directory).
     pub split: String,
+    /// Per-planner aggregates, sorted by planner name.
     pub planners: Vec<PlannerSummary>,
+    /// Every result, sorted by (planner, scenario), each pair once.
     pub scenarios: Vec<ScenarioResult>,
 }
 
 /// A report that could not be built, read, merged or written.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
+    /// The file could not be read or written.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The report file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The file is not report JSON, or the report could not be serialised.
     #[error("{path}: not an evaluation report: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The report file.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// The file's `schema_version` is not [`REPORT_SCHEMA_VERSION`].
     #[error("{path}: report schema version {found} is not supported (expected {REPORT_SCHEMA_VERSION})")]
-    SchemaVersion { path: PathBuf, found: u32 },
+    SchemaVersion {
+        /// The report file.
+        path: PathBuf,
+        /// The file's schema version.
+        found: u32,
+    },
+    /// Shards of different splits were merged.
     #[error("shard {shard} is of split {found:?}, expected {expected:?}")]
-    SplitMismatch { shard: usize, expected: String, found: String },
-    /// `shard` is the index of the shard (in merge order) that brought the second result, `None`
-    /// when both came in one list of results.
+    SplitMismatch {
+        /// Index of the offending shard, in merge order.
+        shard: usize,
+        /// Split of the first shard.
+        expected: String,
+        /// Split of this shard.
+        found: String,
+    },
+    /// A (planner, scenario) pair has two different results.
     #[error(
         "planner {planner:?} on scenario {scenario:?} has two different results{}",
         .shard.map(|s| format!(" (second one in shard {s})")).unwrap_or_default()
     )]
-    ConflictingDuplicate { shard: Option<usize>, planner: String, scenario: String },
+    ConflictingDuplicate {
+        /// Index of the shard (in merge order) that brought the second result; `None` when
+        /// both came in one list of results.
+        shard: Option<usize>,
+        /// Planner name.
+        planner: String,
+        /// Scenario name.
+        scenario: String,
+    },
+    /// [`EvaluationReport::merge`] got no reports.
     #[error("no shards to merge")]
     NoShards,
+    /// A result holds a NaN or infinite value, which JSON cannot hold.
     #[error("planner {planner:?} on scenario {scenario:?} has non-finite values")]
-    NonFinite { planner: String, scenario: String },
+    NonFinite {
+        /// Planner name.
+        planner: String,
+        /// Scenario name.
+        scenario: String,
+    },
 }
 
 impl EvaluationReport {
@@ -370,6 +425,7 @@ impl EvaluationReport {
         out
     }
 
+    /// The aggregates of the planner with this name, if it is in the report.
     pub fn planner(&self, name: &str) -> Option<&PlannerSummary> {
         self.planners.iter().find(|p| p.planner == name)
     }

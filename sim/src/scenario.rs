@@ -33,19 +33,34 @@ pub const OLDEST_JSON_VERSION: u32 = 1;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScenarioType {
+    /// The ego starts a left turn through an intersection.
     StartingLeftTurn = 0,
+    /// The ego starts a right turn through an intersection.
     StartingRightTurn = 1,
+    /// The ego starts straight through a signalised intersection.
     StartingStraightTrafficLightIntersectionTraversal = 2,
+    /// The ego brakes (harder than 0.6 m/s²) to a near stop (below 0.3 m/s) with a vehicle less
+    /// than 6 m ahead.
     StoppingWithLead = 3,
+    /// 1.5 < |lateral acceleration| < 3 m/s² with a high yaw rate on a curve, not in a turn.
     HighLateralAcceleration = 4,
+    /// Speed above 9 m/s with low acceleration.
     HighMagnitudeSpeed = 5,
+    /// 0.3 < speed < 1.2 m/s with low acceleration, without stopping.
     LowMagnitudeSpeed = 6,
+    /// The ego drives through a pickup/drop-off area without stopping.
     TraversingPickupDropoff = 7,
+    /// The ego waits for a nearby pedestrian to cross a crosswalk.
     WaitingForPedestrianToCross = 8,
+    /// A long vehicle (8 m or more) leads 3–10 m ahead in the ego's lane.
     BehindLongVehicle = 9,
+    /// The ego is stationary with more than six vehicles within 8 m.
     StationaryInTraffic = 10,
+    /// The ego moves faster than 6 m/s with more than six moving vehicles within 8 m.
     NearMultipleVehicles = 11,
+    /// The ego starts a lane change to an adjacent lane.
     ChangingLane = 12,
+    /// The ego keeps its lane behind a vehicle moving faster than 3.5 m/s less than 7.5 m ahead.
     FollowingLaneWithLead = 13,
     /// Cones close the ego's lane ahead: change lanes into a gap in the neighbouring lane.
     LaneClosure = 14,
@@ -63,6 +78,7 @@ pub enum ScenarioType {
 }
 
 impl ScenarioType {
+    /// nuPlan's 14 challenge types, in id order (`ALL[id]` has that id).
     pub const ALL: [ScenarioType; 14] = [
         ScenarioType::StartingLeftTurn,
         ScenarioType::StartingRightTurn,
@@ -90,10 +106,13 @@ impl ScenarioType {
         ScenarioType::UnprotectedLeftDenseTraffic,
     ];
 
+    /// Numeric id: 0–13 for nuPlan's types in AsyncDriver's order, 14 and up for the long-tail
+    /// families.
     pub fn id(self) -> usize {
         self as usize
     }
 
+    /// The type with this [`ScenarioType::id`]; `None` for an unknown id.
     pub fn from_id(id: usize) -> Option<Self> {
         Self::ALL.get(id).or_else(|| Self::LONG_TAIL.get(id.checked_sub(Self::ALL.len())?)).copied()
     }
@@ -136,6 +155,7 @@ impl ScenarioType {
         }
     }
 
+    /// The type with this [`ScenarioType::name`]; `None` for an unknown name.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::every().find(|t| t.name() == name)
     }
@@ -154,29 +174,42 @@ impl fmt::Display for ScenarioType {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScenarioSource {
+    /// Built by the procedural generator ([`crate::scenarios`]).
     Generated {
+        /// Generator seed that reproduces the scenario.
         seed: u64,
     },
+    /// Imported from a Waymo Open Motion Dataset record.
     Waymo {
+        /// Source file.
         file: String,
     },
+    /// Imported from an Argoverse 2 motion-forecasting scenario or sensor-dataset log.
     Argoverse2 {
+        /// Source file.
         file: String,
     },
+    /// Imported from a CommonRoad scenario.
     CommonRoad {
+        /// Source file.
         file: String,
     },
+    /// Anything else (hand-built scenarios, tests).
     Other {
+        /// Free-form origin.
         description: String,
     },
     // Appended after `Other` so that bincode's variant indices of older files stay valid.
     /// A Waymo Open Motion scene in the GPUDrive / Nocturne JSON layout.
     GpuDrive {
+        /// Source file.
         file: String,
     },
     /// A ScenarioNet / MetaDrive scenario description; `dataset` as its metadata names it.
     ScenarioNet {
+        /// Source file.
         file: String,
+        /// Dataset name from the scenario's metadata.
         dataset: String,
     },
 }
@@ -184,15 +217,20 @@ pub enum ScenarioSource {
 /// One agent's recorded track.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentTrack {
+    /// Track id, stable over the scenario (becomes [`TrackedObject::id`]).
     pub id: u32,
+    /// Object class.
     pub kind: AgentKind,
+    /// Box extent along the heading (m), constant over the track.
     pub length: f64,
+    /// Box extent across the heading (m), constant over the track.
     pub width: f64,
     /// State per log step (`None` where the agent is not observed); same length as the log.
     pub states: Vec<Option<AgentState>>,
 }
 
 impl AgentTrack {
+    /// The object as observed at log step `step`; `None` where it is not observed or past the log.
     pub fn object_at(&self, step: usize) -> Option<TrackedObject> {
         self.states.get(step).copied().flatten().map(|state| TrackedObject {
             id: self.id,
@@ -207,16 +245,23 @@ impl AgentTrack {
 /// The light state of one signalised lane connector, per log step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrafficLightTrack {
+    /// The signalised lane connector.
     pub lane: LaneId,
+    /// State per log step; same length as the log.
     pub states: Vec<SignalState>,
 }
 
+/// One scenario: map, expert ego log, agent tracks and light states on a common log clock, plus
+/// the mission route. See the module docs for the timing and the file format.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Scenario {
+    /// File format version; [`FORMAT_VERSION`] once read (older JSON files are upgraded).
     pub format_version: u32,
     /// Unique, file-name-safe name.
     pub name: String,
+    /// Where the scenario came from.
     pub source: ScenarioSource,
+    /// The scenario type it was generated or tagged as; `None` when untagged.
     pub scenario_type: Option<ScenarioType>,
     /// Log sample period (s).
     pub dt: f64,
@@ -224,10 +269,13 @@ pub struct Scenario {
     pub t0_index: usize,
     /// Simulation iterations (150 for nuPlan's 15 s scenarios; fewer for short real logs).
     pub num_iterations: usize,
+    /// The map; indexed by [`Scenario::validate`].
     pub map: Map,
     /// Expert ego states per log step.
     pub ego: Vec<EgoState>,
+    /// Every agent's and static object's track.
     pub agents: Vec<AgentTrack>,
+    /// Light state of each signalised connector that has a record.
     pub traffic_lights: Vec<TrafficLightTrack>,
     /// Roadblocks of the mission route, in order.
     pub route_roadblocks: Vec<RoadblockId>,
@@ -248,32 +296,96 @@ pub struct Scenario {
 /// A scenario file that could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioReadError {
+    /// The file could not be read.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// JSON that does not parse as a scenario.
     #[error("{path}: not a scenario JSON file: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// Bincode that does not decode as a scenario of this version.
     #[error("{path}: not a scenario bincode file: {source}")]
-    Bincode { path: PathBuf, source: bincode::error::DecodeError },
+    Bincode {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: bincode::error::DecodeError,
+    },
+    /// Neither `.json` nor `.bin`.
     #[error("{path}: unknown extension (expected .json or .bin)")]
-    Extension { path: PathBuf },
+    Extension {
+        /// The scenario file.
+        path: PathBuf,
+    },
+    /// A format version this build cannot read.
     #[error("{path}: format version {found} is not supported (expected {FORMAT_VERSION})")]
-    Version { path: PathBuf, found: u32 },
+    Version {
+        /// The scenario file.
+        path: PathBuf,
+        /// The version the file declares.
+        found: u32,
+    },
+    /// The map is inconsistent (not produced by [`Scenario::read`], which reports map errors as
+    /// `Invalid`).
     #[error("{path}: invalid map: {source}")]
-    Map { path: PathBuf, source: MapError },
+    Map {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: MapError,
+    },
+    /// The content is inconsistent ([`Scenario::validate`] failed).
     #[error("{path}: invalid scenario: {reason}")]
-    Invalid { path: PathBuf, reason: String },
+    Invalid {
+        /// The scenario file.
+        path: PathBuf,
+        /// What is inconsistent.
+        reason: String,
+    },
 }
 
+/// A scenario file that could not be written.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioWriteError {
+    /// The file could not be written.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// JSON serialisation failed.
     #[error("{path}: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+    /// Bincode encoding failed.
     #[error("{path}: {source}")]
-    Bincode { path: PathBuf, source: bincode::error::EncodeError },
+    Bincode {
+        /// The scenario file.
+        path: PathBuf,
+        /// The underlying error.
+        source: bincode::error::EncodeError,
+    },
+    /// Neither `.json` nor `.bin`.
     #[error("{path}: unknown extension (expected .json or .bin)")]
-    Extension { path: PathBuf },
+    Extension {
+        /// The scenario file.
+        path: PathBuf,
+    },
 }
 
 impl Scenario {
@@ -297,6 +409,7 @@ impl Scenario {
         self.t0_index + iteration
     }
 
+    /// Log time of a simulation iteration (s): its log step × `dt`.
     pub fn time_of_iteration(&self, iteration: usize) -> f64 {
         self.log_step(iteration) as f64 * self.dt
     }

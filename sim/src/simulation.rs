@@ -31,7 +31,9 @@ pub use crate::agents::AgentMode;
 /// Tracker and motion-model settings of the ego controller.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct ControllerConfig {
+    /// LQR trajectory tracker (first stage).
     pub tracker: LqrParams,
+    /// Kinematic bicycle that propagates the tracker's commands (second stage).
     pub motion: BicycleParams,
 }
 
@@ -41,9 +43,13 @@ pub const FALLBACK_DECELERATION: f64 = 3.0;
 /// Closed-loop settings; [`Default`] is nuPlan's reactive closed loop.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SimulationConfig {
+    /// Reactive IDM agents or pure log replay.
     pub mode: AgentMode,
+    /// Ego vehicle where the scenario records none ([`Scenario::vehicle_or`]).
     pub vehicle: VehicleParameters,
+    /// The ego's two-stage controller.
     pub controller: ControllerConfig,
+    /// Settings of the reactive agents (used in [`AgentMode::Reactive`]).
     pub agents: IdmAgentsConfig,
     /// States in the planner's history buffer, the current one included (22 = 2.0 s + 0.1 s
     /// at 10 Hz, as nuPlan's `simulation_history_buffer_duration`).
@@ -76,14 +82,29 @@ impl Default for SimulationConfig {
     }
 }
 
+/// A closed-loop run that could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum SimulationError {
+    /// The scenario cannot be simulated (too few iterations, log too short, map not indexed,
+    /// bad `dt`).
     #[error("scenario {scenario}: {reason}")]
-    InvalidScenario { scenario: String, reason: String },
+    InvalidScenario {
+        /// Scenario name.
+        scenario: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The tracker parameters are invalid.
     #[error("invalid controller parameters: {0}")]
     Controller(#[from] LqrParamsError),
+    /// [`Planner::initialize`] failed.
     #[error("planner {planner} failed to initialise: {source}")]
-    PlannerInit { planner: String, source: PlannerError },
+    PlannerInit {
+        /// Planner name.
+        planner: String,
+        /// The planner's error.
+        source: PlannerError,
+    },
 }
 
 /// A straight trajectory from `state` braking at `deceleration` to a stop, then standing, over

@@ -6,19 +6,24 @@ use serde::{Deserialize, Serialize};
 /// nuPlan's Chrysler Pacifica (`nuplan_vehicle_parameters.yaml`). Lengths in metres.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct VehicleParameters {
+    /// Overall width (m).
     pub width: f64,
     /// Rear axle to front bumper.
     pub front_length: f64,
     /// Rear axle to rear bumper.
     pub rear_length: f64,
+    /// Overall length, bumper to bumper (m): `front_length + rear_length`.
     pub length: f64,
+    /// Rear axle to front axle (m); the kinematic bicycle's wheel base.
     pub wheel_base: f64,
     /// Rear axle to centre of gravity.
     pub cog_position_from_rear_axle: f64,
+    /// Height (m).
     pub height: f64,
 }
 
 impl VehicleParameters {
+    /// nuPlan's ego vehicle, the default wherever a scenario records no ego box.
     pub const PACIFICA: VehicleParameters = VehicleParameters {
         width: 2.297,
         front_length: 4.049,
@@ -34,14 +39,18 @@ impl VehicleParameters {
         self.length / 2.0 - self.rear_length
     }
 
+    /// Geometric-centre pose of the vehicle whose rear axle is at `rear_axle` (same heading).
     pub fn center_from_rear_axle(&self, rear_axle: &Pose) -> Pose {
         rear_axle.forward(self.rear_axle_to_center())
     }
 
+    /// Rear-axle pose of the vehicle whose geometric centre is at `center`; inverse of
+    /// [`VehicleParameters::center_from_rear_axle`].
     pub fn rear_axle_from_center(&self, center: &Pose) -> Pose {
         center.forward(-self.rear_axle_to_center())
     }
 
+    /// Footprint box of the vehicle whose rear axle is at `rear_axle`.
     pub fn footprint(&self, rear_axle: &Pose) -> OrientedBox {
         OrientedBox::new(self.center_from_rear_axle(rear_axle), self.length, self.width)
     }
@@ -96,6 +105,7 @@ impl Default for VehicleParameters {
 pub struct EgoState {
     /// Time since the scenario's log start (s).
     pub time_s: f64,
+    /// Rear-axle pose, global frame.
     pub rear_axle: Pose,
     /// Rear-axle velocity in the body frame (m/s); vy is 0 for the kinematic bicycle.
     pub velocity: [f64; 2],
@@ -112,14 +122,17 @@ pub struct EgoState {
 }
 
 impl EgoState {
+    /// Speed (m/s): norm of the body-frame rear-axle velocity.
     pub fn speed(&self) -> f64 {
         self.velocity[0].hypot(self.velocity[1])
     }
 
+    /// Geometric-centre pose of `vehicle` in this state.
     pub fn center(&self, vehicle: &VehicleParameters) -> Pose {
         vehicle.center_from_rear_axle(&self.rear_axle)
     }
 
+    /// Footprint box of `vehicle` in this state.
     pub fn footprint(&self, vehicle: &VehicleParameters) -> OrientedBox {
         vehicle.footprint(&self.rear_axle)
     }
@@ -132,16 +145,23 @@ impl EgoState {
     }
 }
 
+/// Object class, nuPlan's `TrackedObjectType` without `EGO`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AgentKind {
+    /// Cars, trucks and buses (nuPlan VEHICLE).
     Vehicle,
+    /// nuPlan PEDESTRIAN.
     Pedestrian,
+    /// Cyclists (nuPlan BICYCLE).
     Bicycle,
-    /// Static objects (nuPlan BARRIER, CZONE_SIGN, TRAFFIC_CONE, GENERIC_OBJECT).
+    /// Barriers (nuPlan BARRIER); static, as are the kinds below.
     Barrier,
+    /// nuPlan TRAFFIC_CONE; static.
     TrafficCone,
+    /// Construction-zone sign (nuPlan CZONE_SIGN); static.
     CzoneSign,
+    /// Any other object (nuPlan GENERIC_OBJECT); static.
     GenericObject,
 }
 
@@ -156,6 +176,7 @@ impl AgentKind {
         matches!(self, AgentKind::Pedestrian | AgentKind::Bicycle)
     }
 
+    /// Static objects: every kind that is not an agent (barriers, cones, signs, generic objects).
     pub fn is_static_object(self) -> bool {
         !self.is_agent()
     }
@@ -164,12 +185,14 @@ impl AgentKind {
 /// One agent's state at one step: box centre and global velocity.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AgentState {
+    /// Box-centre pose, global frame.
     pub center: Pose,
     /// Global-frame velocity (m/s).
     pub velocity: [f64; 2],
 }
 
 impl AgentState {
+    /// Speed (m/s): norm of the global velocity.
     pub fn speed(&self) -> f64 {
         self.velocity[0].hypot(self.velocity[1])
     }
@@ -180,28 +203,39 @@ impl AgentState {
 pub struct TrackedObject {
     /// Track id, stable over the scenario.
     pub id: u32,
+    /// Object class.
     pub kind: AgentKind,
+    /// Box-centre pose and velocity at this step.
     pub state: AgentState,
+    /// Box extent along the heading (m).
     pub length: f64,
+    /// Box extent across the heading (m).
     pub width: f64,
 }
 
 impl TrackedObject {
+    /// Footprint box at this step.
     pub fn footprint(&self) -> OrientedBox {
         OrientedBox::new(self.state.center, self.length, self.width)
     }
 
+    /// Speed (m/s).
     pub fn speed(&self) -> f64 {
         self.state.speed()
     }
 }
 
+/// Traffic-light state of one lane connector (nuPlan `TrafficLightStatusType`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum SignalState {
+    /// Go.
     Green,
+    /// Amber: the light is about to turn red.
     Yellow,
+    /// Stop; the state that the red-light-running metric checks.
     Red,
+    /// No information: the default where a connector has no record at a step.
     #[default]
     Unknown,
 }

@@ -4,42 +4,54 @@ use crate::geometry::{Pose, wrap_angle};
 use crate::state::EgoState;
 use serde::{Deserialize, Serialize};
 
-/// Planning horizon (s) and step (s) of nuPlan's closed loop: 80 poses at 0.1 s.
+/// Planning horizon (s) of nuPlan's closed loop: 80 poses at 0.1 s.
 pub const HORIZON_S: f64 = 8.0;
+/// Time between consecutive trajectory states (s).
 pub const STEP_S: f64 = 0.1;
+/// States after the start state in a full-horizon trajectory: `HORIZON_S / STEP_S`.
 pub const NUM_POSES: usize = 80;
 
 /// A time-stamped sequence of ego states in the global frame. The first state is the state the
 /// plan starts from (the current ego state); the rest follow at increasing times.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Trajectory {
+    /// States, the plan's start first, in strictly increasing time ([`Trajectory::validate`]).
     pub states: Vec<EgoState>,
 }
 
 /// Why a trajectory was refused by the simulator.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum TrajectoryError {
+    /// Fewer than 2 states (the count).
     #[error("trajectory has {0} states; at least 2 are needed")]
     TooFewStates(usize),
+    /// A NaN or infinite time, pose, velocity or acceleration (the state's index).
     #[error("state {0} has a non-finite value")]
     NonFinite(usize),
+    /// A time not after its predecessor's (the state's index).
     #[error("times are not strictly increasing at state {0}")]
     NonMonotonicTime(usize),
+    /// The plan ends too soon after the current time (its future, s).
     #[error("trajectory covers only {0:.2} s after the current time")]
     TooShort(f64),
+    /// At the current time the plan lies too far from the ego rear axle (the distance, m); usually
+    /// a plan in the wrong frame.
     #[error("trajectory starts {0:.1} m away from the ego")]
     OutOfFrame(f64),
 }
 
 impl Trajectory {
+    /// A trajectory from states in time order; [`Trajectory::validate`] checks them.
     pub fn new(states: Vec<EgoState>) -> Self {
         Self { states }
     }
 
+    /// Time of the first state (s); 0 when empty.
     pub fn start_time(&self) -> f64 {
         self.states.first().map_or(0.0, |s| s.time_s)
     }
 
+    /// Time of the last state (s); 0 when empty.
     pub fn end_time(&self) -> f64 {
         self.states.last().map_or(0.0, |s| s.time_s)
     }

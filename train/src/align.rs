@@ -49,22 +49,36 @@ use std::path::Path;
 /// Errors of the alignment stage.
 #[derive(Debug, thiserror::Error)]
 pub enum AlignError {
+    /// Opening the GGUF model, building the LoRA model or tokenising failed.
     #[error("model: {0}")]
     Llm(#[from] asyncdriver_model::llm::LlmError),
+    /// Building, validating or saving the adapters failed.
     #[error("feature pipeline parts: {0}")]
     Feature(#[from] asyncdriver_model::multimodal::FeatureError),
+    /// A tensor operation, or loading a safetensors file, failed.
     #[error("tensor: {0}")]
     Candle(#[from] candle_core::Error),
+    /// Reading or writing a run file failed.
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file or directory.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// `state.json` could not be written or parsed.
     #[error("state file: {0}")]
     State(#[from] serde_json::Error),
+    /// A pair's scenario could not be regenerated or encoded, or a stored or seeding checkpoint
+    /// does not fit the adapters.
     #[error("scene of a pair: {0}")]
     Scene(String),
+    /// No training pairs to sample from.
     #[error("no pairs to train on")]
     NoPairs,
 }
 
+/// Result of the alignment stage, [`AlignError`] by default.
 pub type Result<T, E = AlignError> = std::result::Result<T, E>;
 
 /// The knobs of a run (stored in `state.json`; a resumed run keeps them).
@@ -74,15 +88,19 @@ pub struct AlignSpec {
     pub steps: u64,
     /// AdamW learning rate (the reference's Planning-QA stage uses 1e-4).
     pub lr: f64,
+    /// AdamW decoupled weight decay (default 0).
     pub weight_decay: f64,
     /// Gradient-norm clip.
     pub max_grad_norm: f64,
+    /// Steps between two writes of `latest/` (and validation-probe losses).
     pub checkpoint_every: u64,
     /// Seed of the pair sampling, the fresh adapters and the LoRA factors.
     pub seed: u64,
     /// Map tokens spliced after `<map>` (the daemon's setting).
     pub map_tokens: usize,
+    /// Rank of the LoRA factors.
     pub lora_rank: usize,
+    /// LoRA scaling numerator: the low-rank update is scaled by `lora_alpha / lora_rank`.
     pub lora_alpha: f64,
     /// Weight of the five alignment terms.
     #[serde(default = "default_alignment_weight")]
@@ -96,6 +114,8 @@ pub struct AlignSpec {
     /// Fusion layers and width of the LLM's scene encoder.
     #[serde(default = "default_map_encoder_layers")]
     pub map_encoder_layers: usize,
+    /// Width preset of the scene encoder (its `d`); seeding from a GameFormer checkpoint needs
+    /// the matching preset.
     #[serde(default)]
     pub map_encoder_width: MapEncoderWidth,
     /// A GameFormer checkpoint directory whose `encoder.*` weights seed the scene encoder (the
@@ -162,6 +182,7 @@ impl Default for AlignSpec {
 /// `state.json`: where a run is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AlignState {
+    /// The run's knobs.
     pub spec: AlignSpec,
     /// Updates done.
     pub step: u64,
@@ -176,14 +197,18 @@ pub struct AlignState {
 /// A change of the family schedule at a resume ([`AlignState::sampling_changes`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SamplingChange {
+    /// First step (0-based) sampled with the new value.
     pub step: u64,
+    /// The [`AlignSpec::scene_repeat`] in force from `step` on.
     pub scene_repeat: u64,
 }
 
 /// One logged step.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StepLog {
+    /// Updates done, this one included.
     pub step: u64,
+    /// Family of the pair trained on.
     pub family: QaFamily,
     /// Total loss.
     pub loss: f64,
@@ -191,9 +216,13 @@ pub struct StepLog {
     pub lm_loss: f64,
     /// The five alignment terms and the waypoint term (absent where the scene has no label).
     pub heads_loss: Option<f64>,
+    /// Global L2 norm of the gradients before clipping.
     pub grad_norm: f64,
+    /// Tokens of the answer the next-token loss covers.
     pub answer_tokens: usize,
+    /// Map tokens spliced into the context (0 for text-only, or where the encoder kept none).
     pub map_tokens: usize,
+    /// Wall time of the step (s).
     pub seconds: f64,
 }
 
@@ -275,6 +304,7 @@ impl Aligner {
         }
     }
 
+    /// Where the run is: its spec, step count and loss average.
     pub fn state(&self) -> &AlignState {
         &self.state
     }

@@ -59,17 +59,33 @@ impl Default for AugmentSpec {
     }
 }
 
+/// Why an [`AugmentSpec`] is refused by [`AugmentSpec::validate`].
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum AugmentError {
+    /// [`AugmentSpec::probability`] lies outside [0, 1] (or is NaN).
     #[error("augmentation probability {0} is not in [0, 1]")]
     Probability(f64),
+    /// A standard deviation or `clip_sigmas` is negative or not finite.
     #[error("augmentation {name} = {value} must be finite and ≥ 0")]
-    Sigma { name: &'static str, value: f64 },
+    Sigma {
+        /// Name of the offending [`AugmentSpec`] field.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// `history_buildup_s` or `return_horizon_s` is not a finite positive duration.
     #[error("augmentation {name} = {value} s must be finite and > 0")]
-    Horizon { name: &'static str, value: f64 },
+    Horizon {
+        /// Name of the offending [`AugmentSpec`] field.
+        name: &'static str,
+        /// Its value (s).
+        value: f64,
+    },
 }
 
 impl AugmentSpec {
+    /// Checks that the probability is in [0, 1], the standard deviations and the clip are finite
+    /// and ≥ 0, and both horizons are finite and > 0.
     pub fn validate(&self) -> Result<(), AugmentError> {
         if !(0.0..=1.0).contains(&self.probability) {
             return Err(AugmentError::Probability(self.probability));

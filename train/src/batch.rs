@@ -7,7 +7,10 @@ use candle_core::{Device, Result, Tensor};
 /// One batch on a device.
 #[derive(Debug, Clone)]
 pub struct Batch {
+    /// Network inputs stacked from the samples' scene frames (ego frame of each sample).
     pub inputs: SceneInputs,
+    /// Ego future `(B, 80, 3)`, neighbour futures `(B, 10, 80, 3)` and, when some ego step lies
+    /// beyond the log, the ego validity mask `(B, 80)`.
     pub targets: Targets,
 }
 

@@ -77,34 +77,75 @@ pub const SHARD_MAGIC: [u8; 8] = *b"ADTRAIN1";
 pub const EVAL_SPLITS: [&str; 7] =
     ["random20", "hard20", "hard20_candidates", "hard20_v2_candidates", "instruct", "longtail", "longtail_candidates"];
 
+/// Errors of building or reading a dataset.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
+    /// Reading or writing a file or directory failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A shard file does not start with [`SHARD_MAGIC`].
     #[error("{path}: not a training shard (bad magic)")]
-    Magic { path: PathBuf },
+    Magic {
+        /// The shard file.
+        path: PathBuf,
+    },
+    /// A shard's bincode body does not decode as a [`ShardFile`].
     #[error("{path}: shard decode: {source}")]
-    Decode { path: PathBuf, source: bincode::error::DecodeError },
+    Decode {
+        /// The shard file.
+        path: PathBuf,
+        /// The bincode error.
+        source: bincode::error::DecodeError,
+    },
+    /// Encoding a sample or a shard with bincode failed.
     #[error("shard encode: {0}")]
     Encode(#[from] bincode::error::EncodeError),
+    /// A sample blob does not LZ4-decompress or bincode-decode as a [`Sample`].
     #[error("sample blob: {0}")]
     Blob(String),
+    /// `manifest.json` could not be parsed or serialised.
     #[error("{path}: manifest: {source}")]
-    Manifest { path: PathBuf, source: serde_json::Error },
+    Manifest {
+        /// The manifest file.
+        path: PathBuf,
+        /// The JSON error.
+        source: serde_json::Error,
+    },
+    /// A shard or manifest of another [`DATASET_FORMAT_VERSION`]: rebuild the dataset.
     #[error("{path}: dataset format {found}, expected {DATASET_FORMAT_VERSION}")]
-    Version { path: PathBuf, found: u32 },
+    Version {
+        /// The shard or manifest file.
+        path: PathBuf,
+        /// The version it records.
+        found: u32,
+    },
+    /// [`DatasetSpec::augment`] is invalid.
     #[error(transparent)]
     Augment(#[from] AugmentError),
+    /// An evaluation or recorded split could not be loaded, or an instructed candidate could not
+    /// be drawn.
     #[error("evaluation split {name}: {reason}")]
-    Split { name: String, reason: String },
+    Split {
+        /// The split (or `instructed FAMILY`).
+        name: String,
+        /// What went wrong.
+        reason: String,
+    },
 }
 
 /// One training sample (see the module docs).
 #[derive(Debug, Clone, bincode::Encode, bincode::Decode)]
 pub struct Sample {
+    /// The scenario's name ([`Scenario::name`]).
     pub scenario: String,
     /// [`ScenarioType::id`].
     pub scenario_type: u8,
+    /// The generator seed; for a recorded scene, a hash of its name.
     pub seed: u64,
     /// Log step of the current state.
     pub log_step: u32,
@@ -126,6 +167,8 @@ pub struct Sample {
     /// The instruction text of the LLM's prompt at this step: the daemon's composition of the
     /// frame's routing and the operator commands issued so far.
     pub prompt_instruction: String,
+    /// The Alignment Assistance labels of the logged expert at this step (the same for a
+    /// perturbed copy).
     pub labels: RawAlignmentLabels,
     /// The ego-state offset `(dx, dy, dθ)` of a perturbed copy, in the expert's frame at the
     /// current state (`None` for a sample of the logged expert).
@@ -133,6 +176,7 @@ pub struct Sample {
 }
 
 impl Sample {
+    /// Neighbour rows whose futures are stored (at most [`PREDICTED_NEIGHBORS`]).
     pub fn neighbor_rows(&self) -> usize {
         self.neighbor_track_ids.len()
     }
@@ -153,16 +197,19 @@ impl Sample {
 /// The on-disk content of one shard after [`SHARD_MAGIC`].
 #[derive(Debug, Clone, bincode::Encode, bincode::Decode)]
 pub struct ShardFile {
+    /// [`DATASET_FORMAT_VERSION`] of the writer.
     pub format_version: u32,
     /// Each blob: one LZ4-compressed bincode [`Sample`].
     pub samples: Vec<Vec<u8>>,
 }
 
+/// One sample as a shard blob: bincode (`config::standard()`), then LZ4 with its size prepended.
 pub fn encode_sample(s: &Sample) -> Result<Vec<u8>, DatasetError> {
     let raw = bincode::encode_to_vec(s, bincode::config::standard())?;
     Ok(lz4_flex::compress_prepend_size(&raw))
 }
 
+/// Inverse of [`encode_sample`]; [`DatasetError::Blob`] when the blob is corrupt.
 pub fn decode_sample(blob: &[u8]) -> Result<Sample, DatasetError> {
     let raw = lz4_flex::decompress_size_prepended(blob).map_err(|e| DatasetError::Blob(e.to_string()))?;
     let (s, _): (Sample, usize) =
@@ -170,6 +217,8 @@ pub fn decode_sample(blob: &[u8]) -> Result<Sample, DatasetError> {
     Ok(s)
 }
 
+/// Writes a shard of encoded blobs to `path` ([`SHARD_MAGIC`], then the [`ShardFile`]), through a
+/// `.bin.tmp` file renamed into place so that a crash leaves no half-written shard.
 pub fn write_shard(path: &Path, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError> {
     let shard = ShardFile { format_version: DATASET_FORMAT_VERSION, samples: blobs };
     let mut bytes = SHARD_MAGIC.to_vec();
@@ -180,6 +229,8 @@ pub fn write_shard(path: &Path, blobs: Vec<Vec<u8>>) -> Result<(), DatasetError>
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// The blobs of the shard at `path`, still compressed; refuses a bad magic or another format
+/// version.
 pub fn read_shard(path: &Path) -> Result<Vec<Vec<u8>>, DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
     let Some(body) = bytes.strip_prefix(&SHARD_MAGIC[..]) else {
@@ -197,15 +248,20 @@ pub fn read_shard(path: &Path) -> Result<Vec<Vec<u8>>, DatasetError> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Part {
+    /// Training samples (may carry perturbed copies).
     Train,
+    /// Validation samples (never perturbed).
     Val,
 }
 
 /// One planned scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlannedScenario {
+    /// The generator's scenario type.
     pub scenario_type: ScenarioType,
+    /// The generator seed ([`HARD_VARIANT_SEED_BIT`] set for a harder variant).
     pub seed: u64,
+    /// Which part its samples go to.
     pub part: Part,
     /// Operator commands of an instructed scenario (empty: the plain one).
     pub commands: Vec<ScenarioCommand>,
@@ -472,10 +528,13 @@ pub fn scenario_samples(
 /// instruction (stage B trains on features as old as the asynchronous daemon delivers them).
 #[derive(Debug, Clone)]
 pub struct StaleView {
+    /// The logged sample at the current step (the planner's input and targets).
     pub sample: Sample,
     /// Log steps between the scene the feature is of and the sample's (0: the same scene).
     pub age: usize,
+    /// The daemon's scene, `age` steps earlier (ego frame of that earlier state).
     pub frame: Box<SceneFrame>,
+    /// The daemon's prompt instruction text at that earlier step.
     pub prompt_instruction: String,
 }
 
@@ -623,11 +682,15 @@ impl<'a> SampleCutter<'a> {
 /// What [`build_dataset`] is asked for.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DatasetSpec {
+    /// Base seed of the generated training scenarios ([`DEFAULT_BASE_SEED`]).
     pub base_seed: u64,
+    /// Generated scenarios per nuPlan scenario type.
     pub per_type: usize,
+    /// One sample every `stride` log steps (10 Hz) of a generated scenario.
     pub stride: usize,
     /// Every `val_every`-th scenario of a type is validation (10 → 90/10).
     pub val_every: usize,
+    /// Samples per shard file (the last shard of a part may hold fewer).
     pub samples_per_shard: usize,
     /// Perturbed copies of training samples (`None`: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -635,6 +698,7 @@ pub struct DatasetSpec {
     /// Instructed scenarios per command family (0: none).
     #[serde(default)]
     pub instructed_per_family: usize,
+    /// Base seed of the instructed scenarios ([`DEFAULT_INSTRUCTED_BASE_SEED`]).
     #[serde(default = "default_instructed_base_seed")]
     pub instructed_base_seed: u64,
     /// Times each training sample of a recorded scene is stored (0: no recorded scenes).
@@ -668,27 +732,38 @@ fn default_instructed_base_seed() -> u64 {
     DEFAULT_INSTRUCTED_BASE_SEED
 }
 
+/// One shard file of a part.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ShardEntry {
+    /// File name inside the dataset directory (`train-00000.bin`).
     pub file: String,
+    /// Sample blobs in it.
     pub samples: usize,
 }
 
+/// The training or validation part of a dataset.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct PartManifest {
+    /// Scenarios and recorded scenes whose samples went into this part.
     pub scenarios: usize,
+    /// Samples in all its shards (repeated recorded samples counted each time).
     pub samples: usize,
     /// Of [`Self::samples`], the perturbed copies.
     #[serde(default)]
     pub perturbed: usize,
+    /// Its shard files, in write order.
     pub shards: Vec<ShardEntry>,
 }
 
+/// What one planned scenario gave (one per [`PlannedScenario`], in plan order).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ScenarioRecord {
+    /// The generator's scenario type.
     #[serde(rename = "type")]
     pub scenario_type: ScenarioType,
+    /// The generator seed.
     pub seed: u64,
+    /// The part its samples went to.
     pub part: Part,
     /// Samples cut from it (0 when generation failed).
     pub samples: usize,
@@ -698,6 +773,7 @@ pub struct ScenarioRecord {
     /// Its world edits.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub edits: Vec<instructed::WorldEdit>,
+    /// Why generation failed (`None`: it succeeded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -709,9 +785,11 @@ pub struct RealRecord {
     pub scenario: String,
     /// [`RealEntry::recording`](asyncdriver_sim::import::real_splits::RealEntry::recording).
     pub recording: String,
+    /// `real-train` → [`Part::Train`], `real-val` → [`Part::Val`].
     pub part: Part,
     /// Distinct samples cut from it (stored `real_repeat` times in training).
     pub samples: usize,
+    /// Why the scene did not import (`None`: it did).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -719,16 +797,23 @@ pub struct RealRecord {
 /// `manifest.json` of a dataset directory.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Manifest {
+    /// [`DATASET_FORMAT_VERSION`] of the writer; [`Manifest::read`] refuses any other.
     pub format_version: u32,
+    /// What the dataset was built from.
     pub spec: DatasetSpec,
     /// Observation configuration name ("training": no behind filter, 21-frame yaw rates).
     pub observation: String,
+    /// [`FUTURE_STEPS`] of the writer.
     pub future_steps: usize,
+    /// [`PREDICTED_NEIGHBORS`] of the writer.
     pub predicted_neighbors: usize,
     /// Candidate seeds skipped because an evaluation split holds them.
     pub excluded_skipped: usize,
+    /// The training part.
     pub train: PartManifest,
+    /// The validation part.
     pub val: PartManifest,
+    /// Every planned scenario, in plan order, failed ones included.
     pub scenarios: Vec<ScenarioRecord>,
     /// The recorded scenes, when [`DatasetSpec::real_repeat`] is set.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -736,10 +821,12 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// `dir/manifest.json`.
     pub fn path(dir: &Path) -> PathBuf {
         dir.join("manifest.json")
     }
 
+    /// Reads `dir/manifest.json`; [`DatasetError::Version`] for another format version.
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let path = Self::path(dir);
         let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
@@ -751,6 +838,7 @@ impl Manifest {
         Ok(m)
     }
 
+    /// The manifest of `part`.
     pub fn part(&self, part: Part) -> &PartManifest {
         match part {
             Part::Train => &self.train,

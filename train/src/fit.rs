@@ -44,19 +44,27 @@ pub struct FitConfig {
     pub preset: String,
     /// Overrides the preset's dropout.
     pub dropout: Option<f32>,
+    /// Passes over the training part.
     pub epochs: usize,
+    /// Samples per update (the last batch of an epoch may be smaller).
     pub batch: usize,
     /// Base learning rate.
     pub lr: f64,
+    /// AdamW decoupled weight decay ([`AdamWParams::weight_decay`]).
     pub weight_decay: f64,
+    /// AdamW first-moment decay ([`AdamWParams::beta1`]).
     pub beta1: f64,
+    /// AdamW second-moment decay ([`AdamWParams::beta2`]).
     pub beta2: f64,
+    /// AdamW denominator term ([`AdamWParams::eps`]).
     pub eps: f64,
     /// Schedule milestones as fractions of the run, and the factor applied at each.
     pub milestones: Vec<f64>,
+    /// Factor applied to the learning rate at each milestone ([`StepSchedule::gamma`]).
     pub gamma: f64,
     /// Global gradient-norm clip (0 = off).
     pub grad_clip: f64,
+    /// Seed of the initial weights and of every epoch's sample order.
     pub seed: u64,
     /// Write `latest/` every this many updates (and at every epoch end).
     pub checkpoint_every: u64,
@@ -97,30 +105,73 @@ impl Default for FitConfig {
     }
 }
 
+/// Errors of a fit run.
 #[derive(Debug, thiserror::Error)]
 pub enum FitError {
+    /// [`FitConfig::preset`] names no known network size.
     #[error("unknown preset {0:?} (expected cpu-default, cpu-small, paper or tiny)")]
     Preset(String),
+    /// A count that must be at least 1 is 0.
     #[error("{what} must be positive")]
-    Zero { what: &'static str },
+    Zero {
+        /// The [`FitConfig`] field (`epochs`, `batch`, `val_batch` or `threads`).
+        what: &'static str,
+    },
+    /// The training part is empty.
     #[error("no training samples")]
     NoData,
+    /// Reading or writing a checkpoint file or the log failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A `state.json` or `gameformer.json` could not be parsed or serialised.
     #[error("{path}: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The JSON file.
+        path: PathBuf,
+        /// The JSON error.
+        source: serde_json::Error,
+    },
+    /// No resumable checkpoint (`latest/` or `latest.old/` with a `state.json`) in the directory.
     #[error("no checkpoint to resume in {0}")]
     NoCheckpoint(PathBuf),
+    /// The training part's size differs from the run's, so its epoch orders would differ.
     #[error("checkpoint was trained on {found} samples/epoch, the data has {expected}")]
-    DataChanged { found: usize, expected: usize },
+    DataChanged {
+        /// Training samples the run was started on.
+        found: usize,
+        /// Training samples given now.
+        expected: usize,
+    },
+    /// The `--init-from` weights are for a network of another shape.
     #[error("{path}: the initial weights were made for another network ({found:?}), this run trains {expected:?}")]
-    InitMismatch { path: PathBuf, found: Box<GameFormerConfig>, expected: Box<GameFormerConfig> },
+    InitMismatch {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// Its `gameformer.json`.
+        found: Box<GameFormerConfig>,
+        /// The network this run builds.
+        expected: Box<GameFormerConfig>,
+    },
+    /// A resumed run's data has another static-object row count than its checkpoint.
     #[error("checkpoint was trained with {found} static-object rows, the data has {expected}")]
-    ObservationChanged { found: usize, expected: usize },
+    ObservationChanged {
+        /// Rows in the checkpoint's network configuration.
+        found: usize,
+        /// Rows of the data now.
+        expected: usize,
+    },
+    /// The training loss at this (0-based) update was NaN or infinite; nothing was updated.
     #[error("non-finite loss at step {0}")]
     NonFinite(u64),
+    /// A tensor operation or a safetensors load/save failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// Decoding a sample blob failed.
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
 }
@@ -138,10 +189,12 @@ impl FitConfig {
         Ok(GameFormerConfig { injection: false, dropout: self.dropout.unwrap_or(base.dropout), ..base })
     }
 
+    /// The optimiser's hyper-parameters from this configuration.
     pub fn adamw(&self) -> AdamWParams {
         AdamWParams { beta1: self.beta1, beta2: self.beta2, eps: self.eps, weight_decay: self.weight_decay }
     }
 
+    /// The learning-rate schedule from `lr`, `milestones` and `gamma`.
     pub fn schedule(&self) -> StepSchedule {
         StepSchedule { base_lr: self.lr, milestones: self.milestones.clone(), gamma: self.gamma }
     }
@@ -161,13 +214,19 @@ impl FitConfig {
 /// Validation results (means over samples).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ValMetrics {
+    /// Validation samples evaluated.
     pub samples: usize,
+    /// Total loss, `level_k + planning`.
     pub loss: f64,
+    /// Σ over levels of the GMM NLL and score cross-entropy.
     pub level_k: f64,
+    /// Smooth-L1 of the plan plus that of its final point.
     pub planning: f64,
+    /// The level-k term of each level, level 0 first.
     pub per_level: Vec<f64>,
     /// Plan average / final displacement error (m).
     pub plan_ade: f64,
+    /// Plan final displacement error at 8 s, over samples whose final step is logged (m).
     pub plan_fde: f64,
 }
 
@@ -182,13 +241,21 @@ pub struct TrainState {
     pub global_step: u64,
     /// Learning rate of the last update.
     pub lr: f64,
+    /// Training samples per epoch; a resumed run must be given as many.
     pub train_samples: usize,
+    /// Updates per epoch (`train_samples / batch`, rounded up).
     pub steps_per_epoch: usize,
+    /// Updates of the whole run (the schedule's length).
     pub total_steps: u64,
+    /// Lowest validation loss so far (`None`: no validation yet).
     pub best_val_loss: Option<f64>,
+    /// Epoch (0-based) of [`Self::best_val_loss`], the one saved in `best/`.
     pub best_epoch: Option<usize>,
+    /// Metrics of the latest validation.
     pub last_val: Option<ValMetrics>,
+    /// The run's configuration (with a resume's new `epochs`).
     pub config: FitConfig,
+    /// The network's configuration, as also written to `gameformer.json`.
     pub model: GameFormerConfig,
     /// Weights the run started from (`None`: seeded initialisation).
     #[serde(default)]
@@ -198,19 +265,29 @@ pub struct TrainState {
 /// Statistics of one update.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct StepStats {
+    /// Total loss of the batch.
     pub loss: f64,
+    /// Its level-k term.
     pub level_k: f64,
+    /// Its planning term.
     pub planning: f64,
+    /// Global L2 norm of the gradients before clipping.
     pub grad_norm: f64,
+    /// Learning rate the update used.
     pub lr: f64,
 }
 
 /// Network, variables, optimiser and position of one run.
 pub struct Trainer {
+    /// Every variable of the network (what `model.safetensors` holds).
     pub vars: VarMap,
+    /// The network over [`Self::vars`].
     pub model: GameFormer,
+    /// The optimiser over [`Self::vars`].
     pub opt: AdamW,
+    /// The learning-rate schedule over [`TrainState::total_steps`].
     pub schedule: StepSchedule,
+    /// Where the run stands (saved as `state.json`).
     pub state: TrainState,
     device: Device,
 }

@@ -42,22 +42,48 @@ use std::path::{Path, PathBuf};
 /// Errors of stage B.
 #[derive(Debug, thiserror::Error)]
 pub enum InjectError {
+    /// A tensor operation, or loading or saving a safetensors file, failed.
     #[error("tensor: {0}")]
     Candle(#[from] candle_core::Error),
+    /// Computing a hidden state through the feature pipeline failed.
     #[error("feature pipeline: {0}")]
     Feature(#[from] asyncdriver_model::multimodal::FeatureError),
+    /// Reading or writing a file or directory failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A checkpoint, cache or spec does not fit this run: an unreadable `gameformer.json` or
+    /// `state.json`, a planner with static-object rows, a hidden state of the wrong width, an
+    /// adapters file without the Feature Adapter, or a zero batch or stride.
     #[error("{path}: {reason}")]
-    Checkpoint { path: PathBuf, reason: String },
+    Checkpoint {
+        /// The file or directory concerned.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A planned scenario could not be regenerated, or a scene frame could not be encoded for
+    /// its cache key.
     #[error("scenario {name}: {reason}")]
-    Scenario { name: String, reason: String },
+    Scenario {
+        /// The planned scenario (debug form) or `a scene frame`.
+        name: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// No training samples.
     #[error("no training samples")]
     NoData,
+    /// The objective at this (0-based) update was NaN or infinite; nothing was updated.
     #[error("non-finite loss at step {0}")]
     NonFinite(u64),
 }
 
+/// Result of stage B, [`InjectError`] by default.
 pub type Result<T, E = InjectError> = std::result::Result<T, E>;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> InjectError + '_ {
@@ -75,11 +101,15 @@ pub struct InjectSpec {
     /// command changes the plan at its onset, which a sparse stride samples a few times only.
     #[serde(default)]
     pub instructed_stride: Option<usize>,
+    /// Samples per update.
     pub batch: usize,
+    /// Passes over the epoch pool ([`epoch_pool`]).
     pub epochs: usize,
     /// AdamW learning rate (constant; the run is a short fine-tuning).
     pub lr: f64,
+    /// AdamW decoupled weight decay.
     pub weight_decay: f64,
+    /// Global gradient-norm clip (0 = off).
     pub grad_clip: f64,
     /// Seed of the ages, the sample order and the new injection blocks.
     pub seed: u64,
@@ -203,14 +233,17 @@ impl HiddenCache {
         Ok(h.finish())
     }
 
+    /// The cached hidden state (`dim` values) of a [`Self::key`], if computed before.
     pub fn get(&self, key: u64) -> Option<&[f32]> {
         self.map.get(&key).map(Vec::as_slice)
     }
 
+    /// Hidden states in the cache.
     pub fn len(&self) -> usize {
         self.map.len()
     }
 
+    /// Whether the cache holds no hidden state.
     pub fn is_empty(&self) -> bool {
         self.map.is_empty()
     }
@@ -238,7 +271,10 @@ impl HiddenCache {
 /// scene.
 #[derive(Debug, Clone)]
 pub struct InjectSample {
+    /// The logged imitation sample at the current step.
     pub sample: Sample,
+    /// The LLM's read-out hidden state (its width `d`) for the scene `age` steps earlier and
+    /// that scene's prompt.
     pub hidden: Vec<f32>,
     /// Log steps between the feature's scene and the sample's.
     pub age: usize,
@@ -404,9 +440,13 @@ pub fn command_probe(train: &[InjectSample], val: &[InjectSample]) -> Option<Com
 /// Where a run is (`state.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct InjectState {
+    /// The run's knobs.
     pub spec: InjectSpec,
+    /// Updates done.
     pub step: u64,
+    /// Epochs completed.
     pub epoch: usize,
+    /// The planner's configuration (injection on), as written to `gameformer.json`.
     pub model: GameFormerConfig,
     /// The GameFormer-only checkpoint the planner started from.
     pub planner_from: PathBuf,
@@ -416,6 +456,7 @@ pub struct InjectState {
     /// must see the same).
     #[serde(default)]
     pub llm_fingerprint: u64,
+    /// Training samples (before the onset repeats of [`epoch_pool`]).
     #[serde(default)]
     pub train_samples: usize,
 }
@@ -423,11 +464,18 @@ pub struct InjectState {
 /// Losses of one update or one evaluation.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct InjectStats {
+    /// Objective: in an update, the imitation loss plus the weighted speed loss; in an
+    /// evaluation, the imitation loss alone.
     pub loss: f64,
+    /// Level-k term of the imitation loss.
     pub level_k: f64,
+    /// Planning term of the imitation loss.
     pub planning: f64,
+    /// Plan average displacement error (m).
     pub plan_ade: f64,
+    /// Plan final displacement error at 8 s (m).
     pub plan_fde: f64,
+    /// Global L2 norm of the gradients before clipping (0 in an evaluation).
     pub grad_norm: f64,
     /// Largest |tanh(gate)| over every block and head.
     pub max_gate: f64,
@@ -475,6 +523,7 @@ pub struct InjectTrainer {
     model: GameFormer,
     adapter: FeatureAdapter,
     opt: AdamW,
+    /// Where the run stands (saved as `state.json`).
     pub state: InjectState,
     device: Device,
 }

@@ -18,15 +18,21 @@ pub const LANE_CHANGE_HORIZON_STEPS: usize = 50;
 /// Current-lane search gives up beyond this distance of the car centre (m).
 pub const LANE_SEARCH_MAX_M: f64 = 3.0;
 
-/// Longitudinal decision classes, in the reference's one-hot order.
+/// Longitudinal decision classes, in the reference's one-hot order. "Accelerate":
+/// `v_now · a_future` above [`ACCELERATION_THRESHOLD`].
 pub const ACCELERATE: u8 = 0;
+/// Longitudinal class "decelerate": `v_now · a_future` below −[`ACCELERATION_THRESHOLD`].
 pub const DECELERATE: u8 = 1;
+/// Longitudinal class "keep": `|v_now · a_future|` within [`ACCELERATION_THRESHOLD`].
 pub const KEEP: u8 = 2;
 
-/// Traffic-light classes, in the reference's one-hot order (not the lane tensor's order).
+/// Traffic-light classes, in the reference's one-hot order (not the lane tensor's order). "Red".
 pub const LIGHT_RED: u8 = 0;
+/// Traffic-light class "yellow".
 pub const LIGHT_YELLOW: u8 = 1;
+/// Traffic-light class "green"; also a connector without a signal.
 pub const LIGHT_GREEN: u8 = 2;
+/// Traffic-light class "unknown": no state record, no connector, or disagreeing connectors.
 pub const LIGHT_UNKNOWN: u8 = 3;
 
 /// The Alignment Assistance labels of one sample, as stored in the shards.

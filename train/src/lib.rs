@@ -15,6 +15,8 @@
 //! - [`inject`]: stage B, the planner fine-tuned with injection on cached LLM hidden states.
 //! - [`qa_eval`]: Planning-QA accuracy of a model through the daemon's inference path.
 
+#![warn(missing_docs)]
+
 pub mod align;
 pub mod augment;
 pub mod batch;

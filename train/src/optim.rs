@@ -12,9 +12,14 @@ use std::path::Path;
 /// learning rate, so weight decay is PyTorch's 0.01).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AdamWParams {
+    /// Decay rate of the first-moment (mean) estimate (0.9).
     pub beta1: f64,
+    /// Decay rate of the second-moment (uncentred variance) estimate (0.999).
     pub beta2: f64,
+    /// Added to `√v̂` in the update's denominator (1e-8).
     pub eps: f64,
+    /// Decoupled weight decay: each update first scales a variable by `1 − lr·weight_decay`
+    /// (0.01).
     pub weight_decay: f64,
 }
 
@@ -82,6 +87,7 @@ impl AdamW {
         scaled
     }
 
+    /// The hyper-parameters this optimiser was built with.
     pub fn params(&self) -> &AdamWParams {
         &self.params
     }
@@ -165,13 +171,16 @@ pub fn clip_factor(norm: f64, max_norm: f64) -> f64 {
 /// run's total steps, and the rate halves when a step reaches one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepSchedule {
+    /// Learning rate before the first milestone.
     pub base_lr: f64,
     /// Milestones as fractions of the run (reference: [0.2, 0.24, 0.28, 0.32, 0.36]).
     pub milestones: Vec<f64>,
+    /// Factor applied to the rate at each milestone passed (reference: 0.5).
     pub gamma: f64,
 }
 
 impl StepSchedule {
+    /// The reference's milestones `[0.2, 0.24, 0.28, 0.32, 0.36]` and γ = 0.5, from `base_lr`.
     pub fn reference(base_lr: f64) -> Self {
         Self { base_lr, milestones: vec![0.2, 0.24, 0.28, 0.32, 0.36], gamma: 0.5 }
     }

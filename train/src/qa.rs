@@ -54,6 +54,7 @@ use std::fmt;
 /// Waypoints in a question or answer: every [`WAYPOINT_STEP`] log steps (0.5 s) for 8 s, the
 /// span the routing command is read from (16 × 0.5 s, as the reference's re-planning prompt asks).
 pub const WAYPOINTS: usize = 16;
+/// Log steps (10 Hz) between two waypoints: 0.5 s.
 pub const WAYPOINT_STEP: usize = 5;
 /// Below this speed (m/s) 0.5 s ahead the velocity command is `stop`.
 pub const STOP_SPEED: f64 = 0.3;
@@ -77,27 +78,44 @@ pub struct Tolerance {
     pub gap: f64,
 }
 
+/// The tolerances [`is_correct`] applies: speeds ±0.5 m/s, accelerations ±0.5 m/s², waypoints
+/// within 1 m mean distance, lead-vehicle gap ±2 m.
 pub const TOLERANCES: Tolerance = Tolerance { speed: 0.5, accel: 0.5, waypoints_ade: 1.0, gap: 2.0 };
 
 /// The question families (see the module table).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum QaFamily {
+    /// `waypoints-instruction`: 16 waypoints → routing and velocity command (categorical).
     WaypointsInstruction,
+    /// `waypoints-control`: 16 waypoints → speed (m/s) and acceleration (m/s²) now.
     WaypointsControl,
+    /// `instruction-waypoints`: speed and instruction → 16 waypoints.
     InstructionWaypoints,
+    /// `instruction-control`: speed and instruction → acceleration now and speed in 2 s.
     InstructionControl,
+    /// `control-waypoints`: speed, acceleration, yaw rate and routing → 16 waypoints.
     ControlWaypoints,
+    /// `control-instruction`: speed and acceleration → velocity command (categorical).
     ControlInstruction,
+    /// `light`: the light ahead, `red` / `yellow` / `green` / `mixed` / `none` (scene-grounded).
     Light,
+    /// `lead-vehicle`: gap (m) and speed (m/s) of the vehicle ahead in the lane, or `none`
+    /// (scene-grounded, numeric).
     LeadVehicle,
+    /// `pedestrian`: a pedestrian on a crosswalk ahead, yes / no (scene-grounded).
     Pedestrian,
+    /// `lane-left`: a same-direction lane to the left, yes / no (scene-grounded).
     LaneLeft,
+    /// `lane-right`: a same-direction lane to the right, yes / no (scene-grounded).
     LaneRight,
+    /// `command`: what the operator's command requires of the car now, or `ignore it:` and the
+    /// reason for a misleading one (categorical; instructed scenes only).
     Command,
 }
 
 impl QaFamily {
+    /// Every family, in table order.
     pub const ALL: [QaFamily; 12] = [
         QaFamily::WaypointsInstruction,
         QaFamily::WaypointsControl,
@@ -113,6 +131,7 @@ impl QaFamily {
         QaFamily::Command,
     ];
 
+    /// The kebab-case name used in the JSON records and the tables (`waypoints-instruction`).
     pub fn name(self) -> &'static str {
         match self {
             QaFamily::WaypointsInstruction => "waypoints-instruction",
@@ -161,8 +180,11 @@ impl fmt::Display for QaFamily {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum QaPart {
+    /// Training pairs (about 80 % of the seeds).
     Train,
+    /// Validation pairs: `mix64(seed) % 10 == 1`.
     Val,
+    /// Test pairs: `mix64(seed) % 10 == 0`.
     Test,
 }
 
@@ -178,18 +200,26 @@ pub fn qa_part(seed: u64) -> QaPart {
 /// One question/answer pair and the scene it is about.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct QaPair {
+    /// The generator's scenario type of the scene.
     #[serde(rename = "type")]
     pub scenario_type: ScenarioType,
+    /// The generator's scenario seed; it also picks the [`QaPart`].
     pub seed: u64,
     /// Operator commands of an instructed scene (empty: a plain one).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub commands: Vec<ScenarioCommand>,
+    /// World edits of an instructed scene ([`instructed::WorldEdit`]; empty for a plain one).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub edits: Vec<instructed::WorldEdit>,
+    /// Index of the scene's current state in the scenario's log (10 Hz).
     pub log_step: u32,
+    /// The split the pair belongs to ([`qa_part`] of `seed`).
     pub part: QaPart,
+    /// Which kind of question this is.
     pub family: QaFamily,
+    /// The question text given to the LLM.
     pub question: String,
+    /// The reference answer text, ending in a full stop.
     pub answer: String,
     /// The numbers of a numeric answer, in answer order (empty for categorical ones; for
     /// `lead-vehicle` empty means "none").
@@ -568,6 +598,7 @@ pub struct Distribution {
 }
 
 impl Distribution {
+    /// Counts one pair under its family, part and [`QaPair::answer_class`].
     pub fn add(&mut self, p: &QaPair) {
         *self.per_part.entry((p.family, p.part)).or_default() += 1;
         *self.answers.entry((p.family, p.answer_class())).or_default() += 1;
@@ -682,6 +713,7 @@ pub struct Accuracy {
 }
 
 impl Accuracy {
+    /// Counts one answer to a pair of `family`, right or not.
     pub fn add(&mut self, family: QaFamily, right: bool) {
         let e = self.per_family.entry(family).or_default();
         e.0 += usize::from(right);

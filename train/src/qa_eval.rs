@@ -21,10 +21,18 @@ use std::path::{Path, PathBuf};
 /// Errors of an evaluation.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// Loading the model, adapters or LoRA, or answering, failed in the feature pipeline.
     #[error("feature pipeline: {0}")]
     Feature(#[from] asyncdriver_model::multimodal::FeatureError),
+    /// A run's `latest/state.json` could not be read or parsed.
     #[error("{path}: {reason}")]
-    Run { path: PathBuf, reason: String },
+    Run {
+        /// The state file.
+        path: PathBuf,
+        /// The I/O or JSON error.
+        reason: String,
+    },
+    /// The scenario of a pair could not be regenerated.
     #[error("scene of a pair: {0}")]
     Scene(String),
 }
@@ -41,11 +49,16 @@ pub struct Answerer {
 /// What a stage-A run directory's `latest/` holds that the evaluation needs.
 #[derive(Debug, Clone)]
 pub struct RunCheckpoint {
+    /// `latest/lora.safetensors`: the LoRA weights merged into the base LLM.
     pub lora: PathBuf,
+    /// `latest/adapters.safetensors`: the LLM-side weights outside the LLM (map encoder,
+    /// map adapter, feature adapter, heads).
     pub adapters: PathBuf,
     /// The pipeline configuration the checkpoint is for (map tokens, scene encoder).
     pub features: FeatureConfig,
+    /// The run trained without map tokens, so it is asked without them.
     pub text_only: bool,
+    /// Optimiser steps the checkpoint had taken.
     pub step: u64,
 }
 
@@ -117,23 +130,31 @@ pub fn test_sample(pairs: &[QaPair], per_family: usize, seed: u64) -> Vec<&QaPai
 /// One answered pair (for the run's JSON record).
 #[derive(Debug, Clone, Serialize)]
 pub struct Answered {
+    /// The pair's family.
     pub family: QaFamily,
+    /// The reference answer's [`QaPair::answer_class`].
     pub class: String,
+    /// The reference answer text.
     pub expected: String,
+    /// The model's answer text.
     pub answer: String,
+    /// Whether [`is_correct`] accepted it.
     pub right: bool,
 }
 
 /// A model's scores on the sample.
 #[derive(Debug, Default, Clone)]
 pub struct Scores {
+    /// Right / asked per family.
     pub accuracy: Accuracy,
     /// `(family, answer class) → (right, asked)`.
     pub recall: BTreeMap<(QaFamily, String), (usize, usize)>,
+    /// Every answered pair, in the order asked.
     pub answered: Vec<Answered>,
 }
 
 impl Scores {
+    /// Scores the model's `answer` to `pair` and records it in all three tallies.
     pub fn add(&mut self, pair: &QaPair, answer: String) {
         let right = is_correct(pair, &answer);
         self.accuracy.add(pair.family, right);

@@ -6,18 +6,43 @@ use serde::{Deserialize, Serialize};
 /// Why a [`GameFormerConfig`] cannot build a network.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ConfigError {
+    /// A width, count or size that must be at least 1 is 0.
     #[error("{field} must be positive")]
-    Zero { field: &'static str },
+    Zero {
+        /// Name of the offending [`GameFormerConfig`] field (`map_mlp_dims[0]` for an array
+        /// entry).
+        field: &'static str,
+    },
+    /// `d_model` cannot be split into `heads` equal attention heads.
     #[error("d_model {d_model} is not divisible by heads {heads}")]
-    HeadsDoNotDivide { d_model: usize, heads: usize },
+    HeadsDoNotDivide {
+        /// The configured model width.
+        d_model: usize,
+        /// The configured number of attention heads.
+        heads: usize,
+    },
+    /// `predicted_neighbors` (the value held) exceeds `dims::MAX_NEIGHBORS`.
     #[error("predicted_neighbors {0} exceeds the {max} neighbours of the scene", max = dims::MAX_NEIGHBORS)]
     TooManyNeighbors(usize),
+    /// The dropout probability (the value held) is not in `[0, 1)`.
     #[error("dropout {0} is outside [0, 1)")]
     Dropout(f32),
+    /// A polyline's point count is not a multiple of `map_group`, so max-pooling into map
+    /// tokens would leave a partial group.
     #[error("{what} has {points} points, not a multiple of the pooling group {group}")]
-    Group { what: &'static str, points: usize, group: usize },
+    Group {
+        /// Which polyline kind: `"lanes"`, `"crosswalks"` or `"route lanes"`.
+        what: &'static str,
+        /// Points per polyline of that kind (from `dims`).
+        points: usize,
+        /// The configured `map_group`.
+        group: usize,
+    },
+    /// `d_model` (the value held) is odd; the sinusoidal positional encoding pairs sin/cos
+    /// channels.
     #[error("d_model {0} must be even for the sinusoidal positional encoding")]
     OddModel(usize),
+    /// `static_object_rows` (the value held) exceeds `dims::MAX_NEIGHBORS`.
     #[error("static_object_rows {0} exceeds the {max} neighbour rows of the scene", max = dims::MAX_NEIGHBORS)]
     TooManyStaticRows(usize),
 }

@@ -58,6 +58,8 @@ pub struct CrossTransformer {
 }
 
 impl CrossTransformer {
+    /// Builds the block from `vb` (`cross_attn`, `norm1`, `norm2`, `ffn`, and `injection` when
+    /// `cfg.injection` is set).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             attention: MultiHeadAttention::load(vb.pp("cross_attn"), cfg.d_model, cfg.heads, cfg.dropout)?,
@@ -68,6 +70,7 @@ impl CrossTransformer {
         })
     }
 
+    /// The block's Adaptive Injection Block; `None` when built with `cfg.injection` off.
     pub fn injection(&self) -> Option<&AdaptiveInjection> {
         self.injection.as_ref()
     }
@@ -99,6 +102,8 @@ pub struct SelfTransformer {
 }
 
 impl SelfTransformer {
+    /// Builds the block from `vb` (`self_attn`, `norm1`, `norm2`, `ffn`, and `injection` when
+    /// `cfg.injection` is set).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             attention: MultiHeadAttention::load(vb.pp("self_attn"), cfg.d_model, cfg.heads, cfg.dropout)?,
@@ -109,6 +114,7 @@ impl SelfTransformer {
         })
     }
 
+    /// The block's Adaptive Injection Block; `None` when built with `cfg.injection` off.
     pub fn injection(&self) -> Option<&AdaptiveInjection> {
         self.injection.as_ref()
     }
@@ -131,6 +137,8 @@ pub struct GmmPredictor {
 }
 
 impl GmmPredictor {
+    /// Builds the head from `vb`: `gaussian` (MLP `d → gmm_hidden → T·4`, ELU) and `score`
+    /// (MLP `d → score_hidden → 1`, ELU).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             gaussian: Mlp2::load(
@@ -166,6 +174,7 @@ impl FutureEncoder {
     /// Per-step features of the encoded trajectory.
     const STATE_CHANNELS: usize = 5;
 
+    /// Builds the encoder from `vb` (`mlp.fc1`, `mlp.fc2`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         // The reference has no dropout in this MLP.
         let vb = vb.pp("mlp");
@@ -306,6 +315,7 @@ pub struct InitialPredictionDecoder {
 }
 
 impl InitialPredictionDecoder {
+    /// Builds level 0 from `vb` (`mode_embedding`, `query_encoder`, `predictor`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             modes: embedding(cfg.modes, cfg.d_model, vb.pp("mode_embedding"))?,
@@ -316,6 +326,7 @@ impl InitialPredictionDecoder {
         })
     }
 
+    /// The Adaptive Injection Blocks of this level (none when built without injection).
     pub fn injections(&self) -> Vec<&AdaptiveInjection> {
         self.query_encoder.injection().into_iter().collect()
     }
@@ -350,6 +361,8 @@ pub struct InteractionDecoder {
 }
 
 impl InteractionDecoder {
+    /// Builds one interaction level from `vb` (`interaction_encoder`, `query_encoder`,
+    /// `predictor`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             interaction_encoder: SelfTransformer::load(vb.pp("interaction_encoder"), cfg)?,
@@ -358,6 +371,8 @@ impl InteractionDecoder {
         })
     }
 
+    /// The Adaptive Injection Blocks of this level, interaction encoder first (none when built
+    /// without injection).
     pub fn injections(&self) -> Vec<&AdaptiveInjection> {
         self.interaction_encoder.injection().into_iter().chain(self.query_encoder.injection()).collect()
     }
@@ -403,6 +418,8 @@ pub struct Decoder {
 }
 
 impl Decoder {
+    /// Builds the decoder from `vb` (`initial`, `future_encoder`, `level_1` … `level_k` for
+    /// k = `cfg.decoder_levels`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             initial: InitialPredictionDecoder::load(vb.pp("initial"), cfg)?,
@@ -413,6 +430,7 @@ impl Decoder {
         })
     }
 
+    /// Every Adaptive Injection Block of the decoder, level 0 first.
     pub fn injections(&self) -> Vec<&AdaptiveInjection> {
         let mut all = self.initial.injections();
         for level in &self.levels {

@@ -25,6 +25,8 @@ impl AgentEncoder {
     /// Layers of the reference's agent LSTM.
     pub const LAYERS: usize = 2;
 
+    /// Builds the encoder from `vb` (`motion`): an LSTM from `input` channels per history
+    /// step to hidden size `d_model`.
     pub fn load(vb: VarBuilder, input: usize, d_model: usize) -> Result<Self> {
         Ok(Self { motion: Lstm::load(vb.pp("motion"), input, d_model, Self::LAYERS)? })
     }
@@ -51,6 +53,8 @@ pub struct VectorMapEncoder {
 }
 
 impl VectorMapEncoder {
+    /// Builds the encoder from `vb` (`point_net.fc1..fc3`) for polylines of `points` points
+    /// with `point_dim` channels each; `points` must be a multiple of `cfg.map_group`.
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig, point_dim: usize, points: usize) -> Result<Self> {
         let [h1, h2] = cfg.map_mlp_dims;
         let vb_net = vb.pp("point_net");
@@ -140,6 +144,7 @@ pub struct FusionLayer {
 }
 
 impl FusionLayer {
+    /// Builds one layer from `vb` (`self_attn`, `norm1`, `norm2`, `ffn`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             attention: MultiHeadAttention::load(vb.pp("self_attn"), cfg.d_model, cfg.heads, cfg.dropout)?,
@@ -180,6 +185,8 @@ pub struct Encoder {
 }
 
 impl Encoder {
+    /// Builds the encoder from `vb` (`ego_encoder`, `agent_encoder`, `lane_encoder`,
+    /// `crosswalk_encoder`, `fusion.0` … `fusion.{encoder_layers-1}`).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             ego_encoder: AgentEncoder::load(vb.pp("ego_encoder"), dims::EGO_CHANNELS, cfg.d_model)?,

@@ -49,6 +49,8 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
+    /// Reads `weight` and `bias` of length `size` from `vb` (a fresh `VarMap` gets 1 and 0);
+    /// ε is [`LAYER_NORM_EPS`].
     pub fn load(vb: VarBuilder, size: usize) -> Result<Self> {
         let weight = vb.get_with_hints(size, "weight", Init::Const(1.0))?;
         let bias = vb.get_with_hints(size, "bias", Init::Const(0.0))?;
@@ -88,6 +90,9 @@ pub struct MultiHeadAttention {
 }
 
 impl MultiHeadAttention {
+    /// Builds the attention from `vb` (`q_proj`, `k_proj`, `v_proj`, `out_proj`), initialised
+    /// as PyTorch's when `vb` is a fresh `VarMap`; `d_model` must be a multiple of `heads`.
+    /// `dropout` applies to the attention weights in training only.
     pub fn load(vb: VarBuilder, d_model: usize, heads: usize, dropout: f32) -> Result<Self> {
         // PyTorch: Xavier-uniform over the packed (3d, d) input projection, zero biases;
         // output projection U(±1/√d) with zero bias.
@@ -131,6 +136,7 @@ impl MultiHeadAttention {
 /// Which nonlinearity a feed-forward block or MLP uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
+    /// `max(x, 0)`.
     Relu,
     /// Exact (erf) GELU, PyTorch's default.
     Gelu,
@@ -139,6 +145,7 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// Applies the nonlinearity element-wise.
     pub fn apply(self, xs: &Tensor) -> Result<Tensor> {
         match self {
             Activation::Relu => xs.relu(),
@@ -159,6 +166,7 @@ pub struct Mlp2 {
 }
 
 impl Mlp2 {
+    /// Builds the MLP from `vb` (`fc1`, `fc2`) with widths `[in, hidden, out]`.
     pub fn load(vb: VarBuilder, dims: [usize; 3], act: Activation, dropout: f32) -> Result<Self> {
         Ok(Self {
             fc1: linear(dims[0], dims[1], vb.pp("fc1"))?,
@@ -185,6 +193,8 @@ pub struct FeedForward {
 }
 
 impl FeedForward {
+    /// Builds the block from `vb` (`fc1`, `fc2` of the inner [`Mlp2`]):
+    /// `d_model → ffn_dim → d_model`.
     pub fn load(vb: VarBuilder, d_model: usize, ffn_dim: usize, dropout: f32) -> Result<Self> {
         Ok(Self {
             mlp: Mlp2::load(vb, [d_model, ffn_dim, d_model], Activation::Gelu, dropout)?,

@@ -277,6 +277,9 @@ struct LstmLayer {
 }
 
 impl Lstm {
+    /// Reads `layers` stacked layers from `vb` (PyTorch names, initialised U(±1/√hidden) when
+    /// `vb` is a fresh `VarMap`): layer 0 takes `input` channels, every layer has `hidden`
+    /// units. Fails on `layers == 0`.
     pub fn load(vb: VarBuilder, input: usize, hidden: usize, layers: usize) -> Result<Self> {
         // PyTorch's LSTM initialisation: U(−1/√h, 1/√h) for every parameter.
         let bound = 1.0 / (hidden as f64).sqrt();

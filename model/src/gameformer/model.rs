@@ -64,6 +64,7 @@ impl GameFormer {
         })
     }
 
+    /// The configuration the network was built with.
     pub fn config(&self) -> &GameFormerConfig {
         &self.cfg
     }

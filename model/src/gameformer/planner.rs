@@ -23,6 +23,8 @@ pub struct NeuralPlanner {
 }
 
 impl NeuralPlanner {
+    /// Builds the head from `vb` (`route_encoder`, `route_fusion`, `plan_decoder`: MLP
+    /// `2·d → plan_hidden → T·2`, ELU).
     pub fn load(vb: VarBuilder, cfg: &GameFormerConfig) -> Result<Self> {
         Ok(Self {
             route_encoder: VectorMapEncoder::load(
@@ -42,6 +44,8 @@ impl NeuralPlanner {
         })
     }
 
+    /// The Adaptive Injection Block of the route cross-attention (none when built without
+    /// injection).
     pub fn injections(&self) -> Vec<&AdaptiveInjection> {
         self.route_fusion.injection().into_iter().collect()
     }

@@ -21,6 +21,9 @@ pub struct Attention {
 }
 
 impl Attention {
+    /// Builds the attention from its projections, each (out, in) as loaded: `q`
+    /// (heads·head_dim, d), `k` and `v` (kv_heads·head_dim, d), `o` (d, heads·head_dim);
+    /// q, k and v are joined into one product where their kinds allow ([`Fused::new`]).
     pub fn new(q: Linear, k: Linear, v: Linear, o: Linear, config: &LlamaConfig) -> Result<Self> {
         Ok(Self {
             qkv: Fused::new(vec![q, k, v])?,

@@ -21,6 +21,8 @@ pub struct Block {
 }
 
 impl Block {
+    /// Assembles a block from its RMSNorm scales `attn_norm` and `ffn_norm` (d each), its
+    /// attention and MLP, and the RMSNorm ε.
     pub fn new(attn_norm: Tensor, attention: Attention, ffn_norm: Tensor, mlp: Mlp, rms_norm_eps: f32) -> Self {
         Self { attn_norm, attention, ffn_norm, mlp, rms_norm_eps }
     }

@@ -115,7 +115,12 @@ fn always_pack_weight_panels() {
 #[derive(Debug, Clone)]
 pub enum Fused {
     /// The parts' Wᵀ side by side, (in, Σ outᵢ), and each part's width.
-    Joined { linear: Linear, widths: Vec<usize> },
+    Joined {
+        /// The joined projection, (in, Σ outᵢ) as Wᵀ or one stack of bf16 tiles.
+        linear: Linear,
+        /// Output width of each part, in order.
+        widths: Vec<usize>,
+    },
     /// Parts that cannot be joined (quantized or f16 weights): one product each.
     Parts(Vec<Linear>),
 }

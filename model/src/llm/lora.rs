@@ -253,10 +253,12 @@ impl LoraLlama {
         })
     }
 
+    /// The base model's hyper-parameters, with `rope` set to the layout of the loaded weights.
     pub fn config(&self) -> &LlamaConfig {
         &self.config
     }
 
+    /// Rank, α and seed of the adapters.
     pub fn lora_config(&self) -> &LoraConfig {
         &self.lora
     }

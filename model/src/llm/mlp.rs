@@ -16,6 +16,8 @@ pub struct Mlp {
 }
 
 impl Mlp {
+    /// Builds the MLP from its projections: `gate` and `up` (intermediate, d), `down`
+    /// (d, intermediate); gate and up are joined into one product where their kinds allow.
     pub fn new(gate: Linear, up: Linear, down: Linear) -> Result<Self> {
         Ok(Self { gate_up: Fused::new(vec![gate, up])?, down })
     }

@@ -144,14 +144,17 @@ impl LlamaModel {
         })
     }
 
+    /// The model's hyper-parameters, with `rope` set to the layout of the loaded weights.
     pub fn config(&self) -> &LlamaConfig {
         &self.config
     }
 
+    /// How the projection weights are held (as requested at load).
     pub fn weight_mode(&self) -> WeightMode {
         self.mode
     }
 
+    /// The device the weights and every output live on.
     pub fn device(&self) -> &Device {
         &self.device
     }

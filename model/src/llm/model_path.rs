@@ -34,6 +34,7 @@ pub fn default_model_path() -> PathBuf {
      set {ENV_ALLOW_NO_MODEL}=1 to skip model tests"
 )]
 pub struct ModelMissing {
+    /// Where the model was looked for ([`default_model_path`]).
     pub path: PathBuf,
 }
 

@@ -162,10 +162,14 @@ impl LlmTokenizer {
         self.inner.get_vocab_size(true)
     }
 
+    /// Beginning-of-sequence id (`tokenizer.ggml.bos_token_id`, or `<|im_start|>` for a
+    /// `tokenizer.json`); `None` when the source names none. [`Self::encode`] never adds it.
     pub fn bos_id(&self) -> Option<u32> {
         self.bos_id
     }
 
+    /// End-of-sequence id (`tokenizer.ggml.eos_token_id`, or `<|im_end|>` for a
+    /// `tokenizer.json`); `None` when the source names none.
     pub fn eos_id(&self) -> Option<u32> {
         self.eos_id
     }
@@ -181,10 +185,12 @@ impl LlmTokenizer {
 pub struct ChatMessage {
     /// `system`, `user` or `assistant`.
     pub role: String,
+    /// Text of the turn, inserted verbatim between the ChatML markers.
     pub content: String,
 }
 
 impl ChatMessage {
+    /// A turn from a role and its text.
     pub fn new(role: impl Into<String>, content: impl Into<String>) -> Self {
         Self { role: role.into(), content: content.into() }
     }

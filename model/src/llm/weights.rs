@@ -39,17 +39,29 @@ pub enum WeightMode {
 /// Logical tensor names of the llama architecture; `usize` is the block index.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TensorName {
+    /// Token embedding table, (vocab, d).
     TokenEmbedding,
+    /// Final RMSNorm scale, (d).
     OutputNorm,
+    /// LM head, (vocab, d); absent when tied to the embedding table.
     Output,
+    /// RMSNorm scale before attention, (d).
     AttnNorm(usize),
+    /// Query projection, (heads·head_dim, d).
     Q(usize),
+    /// Key projection, (kv_heads·head_dim, d).
     K(usize),
+    /// Value projection, (kv_heads·head_dim, d).
     V(usize),
+    /// Attention output projection, (d, heads·head_dim).
     O(usize),
+    /// RMSNorm scale before the MLP, (d).
     FfnNorm(usize),
+    /// SwiGLU gate projection, (intermediate, d).
     Gate(usize),
+    /// SwiGLU up projection, (intermediate, d).
     Up(usize),
+    /// SwiGLU down projection, (d, intermediate).
     Down(usize),
 }
 

@@ -22,6 +22,8 @@ pub struct FeatureAdapter {
 }
 
 impl FeatureAdapter {
+    /// Reads `weight` `(256, d_llm)` and `bias` `(256)` from `vb` (a fresh `VarMap` gets
+    /// PyTorch's `nn.Linear` initialisation).
     pub fn load(vb: VarBuilder, llm_dim: usize) -> candle_core::Result<Self> {
         Ok(Self { linear: linear(llm_dim, FEATURE_DIM, vb)? })
     }
@@ -35,14 +37,18 @@ impl FeatureAdapter {
 /// Feature Adapter plus Alignment heads.
 #[derive(Debug, Clone)]
 pub struct Readout {
+    /// Hidden state → the 256-d instruction feature injected into the planner.
     pub feature_adapter: FeatureAdapter,
+    /// Hidden state → the Alignment Assistance outputs (telemetry, training losses).
     pub heads: AlignmentHeads,
 }
 
 /// What the read-out produces for one prompt.
 #[derive(Debug, Clone)]
 pub struct ReadoutValues {
+    /// The instruction feature, finite and within `limits::MAX_FEATURE_ABS` in magnitude.
     pub feature: [f32; FEATURE_DIM],
+    /// The heads' outputs as probabilities and clamped ego motion ([`telemetry`]).
     pub alignment: AlignmentTelemetry,
 }
 

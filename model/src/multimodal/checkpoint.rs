@@ -27,9 +27,11 @@ use crate::gameformer::GameFormerConfig;
 /// Where the adapter weights came from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum AdapterOrigin {
+    /// Loaded from this safetensors file ([`AdapterWeights::load`]).
     Checkpoint(PathBuf),
     /// Freshly initialised from this seed (untrained: the feature carries no learned meaning).
     Fresh {
+        /// The seed given to [`AdapterWeights::fresh`].
         seed: u64,
     },
 }
@@ -119,10 +121,14 @@ impl AdapterWeights {
         &self.vars
     }
 
+    /// Checkpoint path or seed the weights came from.
     pub fn origin(&self) -> &AdapterOrigin {
         &self.origin
     }
 
+    /// FNV-1a 64 of the checkpoint file's bytes (or of `"fresh"` and the seed for fresh
+    /// weights), as read at load: it does not follow later training updates. Part of the
+    /// [`super::ModelFingerprint`] hash.
     pub fn content_hash(&self) -> u64 {
         self.content_hash
     }

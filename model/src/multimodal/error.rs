@@ -13,10 +13,18 @@ pub enum FeatureError {
     InvalidScene(#[source] asyncdriver_protocol::ProtocolError),
     /// The instruction text is longer than the configured bound.
     #[error("instruction text has {bytes} bytes, at most {max} are accepted")]
-    InstructionTooLong { bytes: usize, max: usize },
+    InstructionTooLong {
+        /// Length of the instruction text (bytes of UTF-8).
+        bytes: usize,
+        /// The configured bound (bytes).
+        max: usize,
+    },
     /// The instruction text contains a control token of the chat template.
     #[error("instruction text contains the control token {token}")]
-    ControlTokenInInstruction { token: String },
+    ControlTokenInInstruction {
+        /// The special-token string found (e.g. `<|im_end|>`).
+        token: String,
+    },
     /// The prompt template does not fit the tokenizer.
     #[error("prompt: {0}")]
     Prompt(String),
@@ -26,28 +34,62 @@ pub enum FeatureError {
     /// The adapter checkpoint does not exist or cannot be read.
     #[error("cannot read adapter checkpoint {path}: {source}")]
     CheckpointOpen {
+        /// The checkpoint file.
         path: PathBuf,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
     /// The adapter checkpoint is not a readable safetensors file (truncated, corrupt).
     #[error("{path} is not a readable safetensors checkpoint (corrupt or truncated?): {reason}")]
-    InvalidCheckpoint { path: PathBuf, reason: String },
+    InvalidCheckpoint {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The parser's message.
+        reason: String,
+    },
     /// A tensor the pipeline needs is missing from the checkpoint.
     #[error("adapter checkpoint {path} lacks tensor '{name}'")]
-    MissingTensor { path: PathBuf, name: String },
+    MissingTensor {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The missing tensor's name (e.g. `feature_adapter.weight`).
+        name: String,
+    },
     /// The checkpoint has a tensor the pipeline does not know (a typo or another model's file).
     #[error("adapter checkpoint {path} has unexpected tensor '{name}'")]
-    UnexpectedTensor { path: PathBuf, name: String },
+    UnexpectedTensor {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The unknown tensor's name.
+        name: String,
+    },
     /// A checkpoint tensor has the wrong shape (e.g. saved for another LLM width).
     #[error("adapter checkpoint {path}: tensor '{name}' has shape {found:?}, expected {expected:?}")]
-    TensorShape { path: PathBuf, name: String, found: Vec<usize>, expected: Vec<usize> },
+    TensorShape {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The tensor's name.
+        name: String,
+        /// Shape in the file.
+        found: Vec<usize>,
+        /// Shape the configured network needs.
+        expected: Vec<usize>,
+    },
     /// Writing the adapter checkpoint failed.
     #[error("cannot save adapter checkpoint {path}: {reason}")]
-    Save { path: PathBuf, reason: String },
+    Save {
+        /// The file being written.
+        path: PathBuf,
+        /// What failed.
+        reason: String,
+    },
     /// The network produced a non-finite or implausibly large value.
     #[error("non-finite or out-of-range output in {what}")]
-    BadOutput { what: &'static str },
+    BadOutput {
+        /// Which output (e.g. `"feature"`, `"alignment heads"`, `"LLM hidden state"`).
+        what: &'static str,
+    },
     /// A candle operation of the scene encoder, adapters or heads failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

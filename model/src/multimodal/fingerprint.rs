@@ -17,10 +17,13 @@ impl Fnv64 {
     const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
     const PRIME: u64 = 0x0000_0100_0000_01b3;
 
+    /// A hasher at the FNV-1a 64 offset basis (the hash of no bytes).
     pub fn new() -> Self {
         Self(Self::OFFSET)
     }
 
+    /// Feeds `bytes`; the result depends on the concatenation of all writes only, not on how
+    /// the bytes were split between calls.
     pub fn write(&mut self, bytes: &[u8]) {
         for &b in bytes {
             self.0 ^= u64::from(b);
@@ -28,6 +31,7 @@ impl Fnv64 {
         }
     }
 
+    /// The hash of every byte written so far (the hasher can keep going).
     pub fn finish(&self) -> u64 {
         self.0
     }
@@ -46,6 +50,7 @@ impl Default for Fnv64 {
 /// every byte of the adapter checkpoint, or the seed of fresh adapters.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ModelFingerprint {
+    /// FNV-1a 64 of the LLM file's size and header, then the adapter weights' identity.
     pub hash: u64,
     /// Short human-readable name: `<llm file stem>+<checkpoint file stem | fresh-SEED>`.
     pub name: String,

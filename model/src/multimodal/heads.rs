@@ -36,10 +36,13 @@ pub struct MlpHead {
 }
 
 impl MlpHead {
+    /// Builds the head from `vb` (`fc1`, `fc2`): `input → hidden → outputs`, ELU, `dropout`
+    /// between the layers in training only.
     pub fn load(vb: VarBuilder, input: usize, hidden: usize, outputs: usize, dropout: f32) -> Result<Self> {
         Ok(Self { mlp: Mlp2::load(vb, [input, hidden, outputs], Activation::Elu, dropout)?, outputs })
     }
 
+    /// Width of the head's output (logits or regressed values).
     pub fn outputs(&self) -> usize {
         self.outputs
     }

@@ -48,11 +48,15 @@ impl TokenCounts {
 /// Wall time of each stage of one `compute`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
+    /// Tokenizing the instruction suffix (the instruction check included).
     pub tokenize: Duration,
+    /// The LLM-side scene encoder and Map Adapter: scene frame → map token embeddings.
     pub scene_encode: Duration,
     /// The LLM forward (suffix after the cached prefix, or the whole prompt when uncached).
     pub prefill: Duration,
+    /// Feature Adapter and Alignment heads on the read-out hidden state.
     pub adapters: Duration,
+    /// The whole call, scene validation included.
     pub total: Duration,
 }
 
@@ -65,7 +69,9 @@ pub struct FeatureOutput {
     pub alignment: AlignmentTelemetry,
     /// Post-norm hidden state of the read-out token, `(d_llm)`.
     pub last_hidden: Vec<f32>,
+    /// Prompt positions per segment.
     pub tokens: TokenCounts,
+    /// Wall time per stage.
     pub timings: StageTimings,
 }
 
@@ -299,22 +305,28 @@ impl FeaturePipeline {
         self.adapters.save(path)
     }
 
+    /// Identity of the LLM file, LoRA, adapter weights and map-token count behind every feature
+    /// this pipeline computes.
     pub fn fingerprint(&self) -> &ModelFingerprint {
         &self.fingerprint
     }
 
+    /// The configuration the pipeline was built with.
     pub fn config(&self) -> &FeatureConfig {
         &self.config
     }
 
+    /// The LLM forward.
     pub fn llm(&self) -> &LlamaModel {
         &self.llm
     }
 
+    /// The prompt tokenizer and instruction guard.
     pub fn prompt(&self) -> &PromptBuilder {
         &self.prompt
     }
 
+    /// The map encoder, adapter and head weights in use.
     pub fn adapters(&self) -> &AdapterWeights {
         &self.adapters
     }

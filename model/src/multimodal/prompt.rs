@@ -113,10 +113,12 @@ impl PromptBuilder {
         self.readout_id
     }
 
+    /// The tokenizer every segment is encoded with.
     pub fn tokenizer(&self) -> &LlmTokenizer {
         &self.tokenizer
     }
 
+    /// Longest instruction [`Self::check_instruction`] accepts (UTF-8 bytes).
     pub fn max_instruction_bytes(&self) -> usize {
         self.max_instruction_bytes
     }

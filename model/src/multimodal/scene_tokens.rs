@@ -30,6 +30,8 @@ pub struct MapAdapter {
 }
 
 impl MapAdapter {
+    /// Reads `weight` `(llm_dim, encoder_dim)` from `vb` (a fresh `VarMap` gets the uniform
+    /// initialisation above).
     pub fn load(vb: VarBuilder, encoder_dim: usize, llm_dim: usize) -> candle_core::Result<Self> {
         let bound = 1.0 / (encoder_dim as f64).sqrt();
         let weight = vb.get_with_hints((llm_dim, encoder_dim), "weight", Init::Uniform { lo: -bound, up: bound })?;
@@ -77,6 +79,7 @@ impl SceneTokenizer {
         })
     }
 
+    /// The selection budget K: at most this many valid fused tokens are spliced (0: none).
     pub fn map_tokens(&self) -> usize {
         self.map_tokens
     }

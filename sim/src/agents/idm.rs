@@ -59,10 +59,12 @@ pub struct IdmLeader {
 /// The IDM longitudinal law.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IdmPolicy {
+    /// IDM parameters of this law.
     pub params: IdmParams,
 }
 
 impl IdmPolicy {
+    /// The IDM law with the given parameters.
     pub fn new(params: IdmParams) -> Self {
         Self { params }
     }
@@ -152,6 +154,8 @@ pub fn driver_draw(base: IdmParams, seed: u64) -> (IdmParams, f64, LaneChangeSty
 /// Settings of the reactive agents; [`Default`] is nuPlan's plus our route choice.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IdmAgentsConfig {
+    /// IDM parameters every agent starts from, before speed limits, logged speeds and headways, or
+    /// a [`driver_draw`] adjust them.
     pub idm: IdmParams,
     /// Path length an agent keeps ahead of itself beyond `target_velocity · headway_time` (m).
     pub minimum_path_length: f64,
@@ -171,14 +175,17 @@ pub struct IdmAgentsConfig {
     /// speeds they were logged at. A path that ends at a red light still ends there.
     #[serde(default = "open_map_edges_default")]
     pub open_map_edges: bool,
+    /// How logged vehicles become agents: nuPlan's shared IDM, or traffic-like drivers that
+    /// leave standing vehicles in place and draw their own parameters.
+    #[serde(default)]
+    pub behaviour: AgentBehaviour,
     /// On recorded scenarios, an agent's IDM target speed is at least this quantile of its own
     /// logged speeds (`None`: the speed limit alone, as in nuPlan). nuPlan's logs are its own
     /// city drives, where traffic keeps near the mapped limits; imported recordings often have
     /// no limits (a 35 mph default) or traffic above them (NGSIM's US-101), and agents held to
     /// the limit fell behind their logs, so the replayed expert ran into them from behind.
-    /// Generated scenarios keep nuPlan's rule.
-    #[serde(default)]
-    pub behaviour: AgentBehaviour,
+    /// Generated scenarios keep nuPlan's rule (except under [`AgentBehaviour::Traffic`], whose
+    /// drivers never aim below their logged speed either).
     #[serde(default = "logged_speed_quantile_default")]
     pub logged_speed_quantile: Option<f64>,
     /// On recorded scenarios, an agent's IDM time headway is at most the one it keeps to its
@@ -335,8 +342,11 @@ fn logged_lane_sequence(map: &Map, start: LaneId, centers: impl Iterator<Item = 
 /// One reactive vehicle.
 #[derive(Debug, Clone)]
 pub struct IdmAgent {
+    /// Track id of the logged vehicle it was spawned from.
     pub id: u32,
+    /// Box length (m).
     pub length: f64,
+    /// Box width (m).
     pub width: f64,
     /// Path of box centres; progress 0 is its start.
     path: Polyline,
@@ -365,14 +375,18 @@ pub struct IdmAgent {
 }
 
 impl IdmAgent {
+    /// Progress along the current path (m); may exceed the path length.
     pub fn progress(&self) -> f64 {
         self.progress
     }
 
+    /// Speed along the path (m/s), never negative.
     pub fn velocity(&self) -> f64 {
         self.velocity
     }
 
+    /// The most recent lanes appended to the path, oldest first (at most
+    /// [`IdmAgentsConfig::max_route_len`]; the last is the lane the path ends on).
     pub fn route(&self) -> impl Iterator<Item = LaneId> + '_ {
         self.route.iter().copied()
     }
@@ -386,18 +400,23 @@ impl IdmAgent {
         self.path.pose_at(self.bounded_progress())
     }
 
+    /// Bounding box at [`IdmAgent::pose`].
     pub fn footprint(&self) -> OrientedBox {
         OrientedBox::new(self.pose(), self.length, self.width)
     }
 
+    /// Path length left ahead of the box centre (m); negative once the agent has run past the end.
     pub fn progress_to_go(&self) -> f64 {
         self.path.length() - self.progress
     }
 
+    /// The path from the box centre to its end (global frame).
     pub fn path_to_go(&self) -> Polyline {
         self.path.substring(self.bounded_progress(), self.path.length())
     }
 
+    /// The agent as a VEHICLE observation: box-centre pose, velocity along the heading in the global
+    /// frame.
     pub fn tracked_object(&self) -> TrackedObject {
         let pose = self.pose();
         let (s, c) = pose.heading.sin_cos();
@@ -630,10 +649,13 @@ impl IdmAgents {
         self.lane_changes
     }
 
+    /// Agents still in the simulation (those beyond [`IdmAgentsConfig::radius`] of the ego are
+    /// dropped as they step).
     pub fn agents(&self) -> &[IdmAgent] {
         &self.agents
     }
 
+    /// Every agent as a [`TrackedObject`], in agent order.
     pub fn objects(&self) -> Vec<TrackedObject> {
         self.agents.iter().map(IdmAgent::tracked_object).collect()
     }

@@ -20,11 +20,13 @@ pub const COOLDOWN: f64 = 6.0;
 /// A driver weighs a lane change every this many simulation steps (every 0.5 s at nuPlan's
 /// 10 Hz), not at every step: a human driver's decision rate, and a fifth of the cost.
 pub const DECISION_EVERY: u64 = 5;
-/// Duration of the manoeuvre at the current speed (s), and its shortest length (m).
+/// Duration of the manoeuvre at the current speed (s).
 pub const MANOEUVRE_TIME: f64 = 3.0;
+/// Shortest manoeuvre length (m); a target lane must run on for this plus [`END_MARGIN`].
 pub const MIN_MANOEUVRE_LENGTH: f64 = 12.0;
-/// No lane change below this speed (m/s) or closer than this to the end of the lane (m).
+/// No lane change below this speed (m/s).
 pub const MIN_SPEED: f64 = 2.0;
+/// No lane change closer than this to the end of the driver's lane (m).
 pub const END_MARGIN: f64 = 15.0;
 /// How far ahead and behind neighbours are looked for (m).
 const RANGE: f64 = 80.0;
@@ -38,7 +40,9 @@ const LANE_HALF_WIDTH: f64 = 1.75;
 /// replayed, which cannot react: a cut-in that forces it to brake hard is a crash the agent
 /// caused, not one the ego should be blamed for.
 pub const EGO_MIN_GAP: f64 = 10.0;
+/// Time gap (s) the ego must keep behind a driver cutting in; see [`EGO_MIN_GAP`].
 pub const EGO_MIN_TIME_GAP: f64 = 1.2;
+/// Hardest braking (m/s², positive) a cut-in may impose on the ego; see [`EGO_MIN_GAP`].
 pub const EGO_FAIR_DECEL: f64 = 1.0;
 /// Nor when the ego, up to `EGO_RANGE` metres behind in the new lane, would close the gap
 /// within this time (s).
@@ -52,9 +56,13 @@ pub const VULNERABLE_RANGE: f64 = 50.0;
 /// Something on the road, as the lane-change decision sees it.
 #[derive(Debug, Clone, Copy)]
 pub struct RoadUser {
+    /// Box-centre pose (global frame).
     pub pose: Pose,
+    /// Speed (m/s).
     pub speed: f64,
+    /// Box length (m).
     pub length: f64,
+    /// Box width (m).
     pub width: f64,
     /// Whether this is the ego.
     pub is_ego: bool,
@@ -68,6 +76,8 @@ pub struct RoadUser {
 /// A driver's lane-change character.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LaneChangeStyle {
+    /// MOBIL politeness p: weight on the acceleration the change costs (or gains) the followers
+    /// in the old and the new lane; 0 is selfish.
     pub politeness: f64,
     /// Hardest braking (m/s², positive) it will impose on a new follower.
     pub safe_decel: f64,

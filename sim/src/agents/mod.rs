@@ -69,10 +69,12 @@ impl AgentSimulation {
         objects
     }
 
+    /// [`AgentMode::Reactive`] when IDM agents were spawned, else [`AgentMode::NonReactive`].
     pub fn mode(&self) -> AgentMode {
         if self.idm.is_some() { AgentMode::Reactive } else { AgentMode::NonReactive }
     }
 
+    /// The reactive vehicles; `None` in non-reactive mode.
     pub fn idm_agents(&self) -> Option<&IdmAgents> {
         self.idm.as_ref()
     }

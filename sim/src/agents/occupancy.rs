@@ -51,10 +51,12 @@ pub struct Shape {
 }
 
 impl Shape {
+    /// The box's rectangle as a single-part shape.
     pub fn from_box(b: &OrientedBox) -> Self {
         Self::from_polygon(b.polygon())
     }
 
+    /// A single-part shape; empty if the polygon has no bounding box (no points).
     pub fn from_polygon(polygon: Polygon<f64>) -> Self {
         Self { parts: Part::new(polygon).into_iter().collect() }
     }
@@ -93,6 +95,7 @@ impl Shape {
         self
     }
 
+    /// Whether the shape has no parts (covers no point).
     pub fn is_empty(&self) -> bool {
         self.parts.is_empty()
     }

@@ -34,6 +34,7 @@ pub struct PlannerEndpoint<S: Service> {
     plans: MessagePublisher<S, PlannedTrajectory>,
     frame: Box<SceneFrame>,
     next_seq: u64,
+    /// Counters since [`PlannerEndpoint::open`].
     pub stats: EndpointStats,
 }
 

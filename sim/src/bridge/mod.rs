@@ -23,14 +23,24 @@ use asyncdriver_protocol::transport::TransportError;
 /// A bridge operation that failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BridgeError {
+    /// Creating the iceoryx2 node, opening a service or building an operator command failed.
     #[error("bridge setup: {0}")]
     Setup(String),
+    /// A publish/subscribe or queue operation of the protocol transport failed.
     #[error(transparent)]
     Transport(#[from] TransportError),
+    /// Reading a sample from a subscriber failed.
     #[error("receiving a sample: {0}")]
     Receive(String),
+    /// No planner process connected in time ([`RemotePlanner::wait_for_planner`]).
     #[error("no planner connected on service prefix {prefix:?} within {waited_s:.1} s")]
-    NoPlanner { prefix: String, waited_s: f64 },
+    NoPlanner {
+        /// Service prefix waited on.
+        prefix: String,
+        /// How long it waited (s).
+        waited_s: f64,
+    },
+    /// A SIGINT/SIGTERM arrived.
     #[error("terminated by SIGINT/SIGTERM")]
     Terminated,
 }

@@ -70,6 +70,7 @@ pub enum BridgeMode {
 /// Settings of a [`RemotePlanner`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct BridgeConfig {
+    /// Lock-step or real-time waiting.
     pub mode: BridgeMode,
     /// Lock-step: longest wait for the answer to a frame.
     pub deadline: Duration,
@@ -105,12 +106,16 @@ impl Default for BridgeConfig {
 /// p50 / p99 / max of a latency sample (ms); 0 when empty.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct LatencySummary {
+    /// Median (ms).
     pub p50_ms: f64,
+    /// 99th percentile (ms).
     pub p99_ms: f64,
+    /// Largest sample (ms).
     pub max_ms: f64,
 }
 
 impl LatencySummary {
+    /// Summary of samples given in seconds (quantiles interpolated as numpy's default).
     pub fn from_seconds(samples: &[f64]) -> Self {
         let ms: Vec<f64> = samples.iter().map(|s| s * MS_PER_S).collect();
         Self { p50_ms: quantile(&ms, 0.5), p99_ms: quantile(&ms, 0.99), max_ms: ms.iter().copied().fold(0.0, f64::max) }
@@ -318,6 +323,7 @@ impl RemotePlanner {
         Ok(())
     }
 
+    /// The settings it was opened with.
     pub fn config(&self) -> &BridgeConfig {
         &self.cfg
     }

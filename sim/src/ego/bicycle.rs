@@ -36,10 +36,12 @@ impl Default for BicycleParams {
 /// Kinematic bicycle with first-order actuator lags.
 #[derive(Debug, Clone, Default)]
 pub struct KinematicBicycle {
+    /// Steering limit and actuator time constants.
     pub params: BicycleParams,
 }
 
 impl KinematicBicycle {
+    /// A bicycle model with the given steering limit and actuator lags.
     pub fn new(params: BicycleParams) -> Self {
         Self { params }
     }

@@ -84,21 +84,29 @@ impl Default for LqrParams {
 /// Tracker parameters that make the problem ill-posed.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum LqrParamsError {
+    /// `q_longitudinal` or an entry of `q_lateral` is negative or not finite.
     #[error("state weights must be non-negative")]
     NegativeStateWeight,
+    /// `r_longitudinal` or `r_lateral` is not a positive finite number.
     #[error("input weights must be positive")]
     NonPositiveInputWeight,
+    /// `discretization_time` is not a positive finite number of seconds.
     #[error("discretization_time must be positive")]
     NonPositiveDiscretization,
+    /// `tracking_horizon` is 0 or 1 (the lateral subsystem needs two steps to act on the heading).
     #[error("tracking_horizon must be greater than 1")]
     HorizonTooShort,
+    /// `jerk_penalty` or `curvature_rate_penalty` is not a positive finite number.
     #[error("jerk and curvature-rate penalties must be positive")]
     NonPositivePenalty,
+    /// `stopping_proportional_gain` or `stopping_velocity` is not a positive finite number.
     #[error("stopping gain and stopping velocity must be positive")]
     NonPositiveStopping,
 }
 
 impl LqrParams {
+    /// Checks that the weights, step, horizon, penalties and stopping constants give a well-posed
+    /// tracking problem; the first violated rule is the error.
     pub fn validate(&self) -> Result<(), LqrParamsError> {
         let finite_nonneg = |v: f64| v.is_finite() && v >= 0.0;
         let finite_pos = |v: f64| v.is_finite() && v > 0.0;
@@ -363,11 +371,13 @@ impl LqrTracker {
         }
     }
 
+    /// A tracker with validated `params`; the error names the first ill-posed parameter.
     pub fn try_new(params: LqrParams) -> Result<Self, LqrParamsError> {
         params.validate()?;
         Ok(Self { params })
     }
 
+    /// Tuning this tracker runs with.
     pub fn params(&self) -> &LqrParams {
         &self.params
     }

@@ -18,11 +18,17 @@ use crate::trajectory::Trajectory;
 /// Tracker then motion model, as nuPlan's `TwoStageController`.
 #[derive(Debug, Clone, Default)]
 pub struct TwoStageController {
+    /// Turns the planned trajectory into (acceleration, steering-rate) commands.
     pub tracker: LqrTracker,
+    /// Applies the commands to the ego state for one step.
     pub motion: KinematicBicycle,
 }
 
 impl TwoStageController {
+    /// A controller from tracker tuning and motion-model constants.
+    ///
+    /// # Panics
+    /// If `tracker` fails [`LqrParams::validate`] (see [`LqrTracker::new`]).
     pub fn new(tracker: LqrParams, motion: BicycleParams) -> Self {
         Self { tracker: LqrTracker::new(tracker), motion: KinematicBicycle::new(motion) }
     }

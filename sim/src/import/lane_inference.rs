@@ -30,14 +30,25 @@ const BOUNDARY_DISTANCE: f64 = 4.0;
 /// Distances in metres, angles in radians.
 #[derive(Debug, Clone, Copy)]
 pub struct Tolerances {
+    /// Farthest a lane's last point may lie from another lane's first point for a successor
+    /// link (m); also how close two end points must be to count as shared in the
+    /// intersection-lane test.
     pub join_distance: f64,
+    /// Largest heading difference at such a join (rad).
     pub join_heading: f64,
+    /// `(min, max)` unsigned lateral offset of a lane's sample points from a neighbour's
+    /// centerline (m).
     pub neighbour_lateral: (f64, f64),
+    /// Largest heading difference between a lane and a neighbour at the sample points (rad).
     pub neighbour_heading: f64,
+    /// Cell size of the road-line grid (m); a query scans the 3 × 3 cells around a point, so
+    /// this must be at least the 4 m boundary distance.
     pub boundary_search: f64,
 }
 
 impl Tolerances {
+    /// The tolerances [`infer_lane_graph`] uses: joins within 1 m and 45°, neighbours 2–5.5 m
+    /// apart within 25°, 5 m grid cells.
     pub const DEFAULT: Tolerances = Tolerances {
         join_distance: 1.0,
         join_heading: std::f64::consts::FRAC_PI_4,
@@ -50,10 +61,15 @@ impl Tolerances {
 /// What the inference found, for the scenario notes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct InferenceReport {
+    /// Lane features inferred over (an id and at least two distinct finite points).
     pub lanes: usize,
+    /// Directed successor links found (each also a predecessor link of the other lane).
     pub successor_links: usize,
+    /// Left and right neighbours assigned, counted per lane and side.
     pub neighbour_links: usize,
+    /// Lanes marked `interpolating` (inside an intersection).
     pub intersection_lanes: usize,
+    /// Lanes with a boundary segment on at least one side.
     pub lanes_with_boundaries: usize,
 }
 

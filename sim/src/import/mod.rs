@@ -90,32 +90,116 @@ const MAX_STEERING: f64 = std::f64::consts::FRAC_PI_3;
 /// An importer failure, always naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
+    /// Reading the file, or listing the directory, failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// File or directory concerned.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// The file starts with the gzip magic bytes but does not inflate.
     #[error("{path}: corrupt gzip stream: {source}")]
-    Gzip { path: PathBuf, source: std::io::Error },
+    Gzip {
+        /// File concerned.
+        path: PathBuf,
+        /// The inflater's error.
+        source: std::io::Error,
+    },
+    /// The ScenarioNet pickle is malformed or asks for a global the reader refuses.
     #[error("{path}: not a readable pickle: {source}")]
-    Pickle { path: PathBuf, source: pickle::PickleError },
+    Pickle {
+        /// File concerned.
+        path: PathBuf,
+        /// What the pickle reader rejected, with its byte offset.
+        source: pickle::PickleError,
+    },
+    /// The Waymo file's TFRecord framing is cut short or fails a CRC check.
     #[error("{path}: malformed TFRecord: {source}")]
-    TfRecord { path: PathBuf, source: tfrecord::TfRecordError },
+    TfRecord {
+        /// File concerned.
+        path: PathBuf,
+        /// Which record is bad, and how.
+        source: tfrecord::TfRecordError,
+    },
+    /// A TFRecord payload does not decode as a `waymo.open_dataset.Scenario` message.
     #[error("{path}: record {record} is not a Waymo Scenario protobuf: {source}")]
-    Protobuf { path: PathBuf, record: usize, source: prost::DecodeError },
+    Protobuf {
+        /// File concerned.
+        path: PathBuf,
+        /// Index of the record in the file (from 0).
+        record: usize,
+        /// The protobuf decoder's error.
+        source: prost::DecodeError,
+    },
+    /// An AV2 forecasting-scenario parquet file is malformed.
     #[error("{path}: malformed parquet: {source}")]
-    Parquet { path: PathBuf, source: parquet::errors::ParquetError },
+    Parquet {
+        /// File concerned.
+        path: PathBuf,
+        /// The parquet reader's error.
+        source: parquet::errors::ParquetError,
+    },
+    /// Arrow record batches are malformed: an AV2 feather (Arrow IPC) file, or parquet pages
+    /// decoded into Arrow.
     #[error("{path}: malformed Arrow/feather data: {source}")]
-    Arrow { path: PathBuf, source: arrow_schema::ArrowError },
+    Arrow {
+        /// File concerned.
+        path: PathBuf,
+        /// The Arrow reader's error.
+        source: arrow_schema::ArrowError,
+    },
+    /// A GPUDrive scene or an AV2 map archive is not JSON of the expected layout.
     #[error("{path}: malformed JSON: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// File concerned.
+        path: PathBuf,
+        /// The JSON parser's error.
+        source: serde_json::Error,
+    },
+    /// A CommonRoad file is not well-formed XML.
     #[error("{path}: malformed XML: {source}")]
-    Xml { path: PathBuf, source: roxmltree::Error },
+    Xml {
+        /// File concerned.
+        path: PathBuf,
+        /// The XML parser's error.
+        source: roxmltree::Error,
+    },
+    /// The file parses but its content cannot be imported (bad value, unsupported sample
+    /// period, too short a log, no derivable route, ...).
     #[error("{path}: {reason}")]
-    Invalid { path: PathBuf, reason: String },
+    Invalid {
+        /// File or directory concerned.
+        path: PathBuf,
+        /// What is wrong, for the user.
+        reason: String,
+    },
+    /// Something the importer needs is absent (a record, a column, the map, the ego track).
     #[error("{path}: no {what} found")]
-    Missing { path: PathBuf, what: String },
+    Missing {
+        /// File or directory searched.
+        path: PathBuf,
+        /// What was looked for, as a noun phrase ("TFRecord record", "column `x`").
+        what: String,
+    },
+    /// The assembled scenario failed [`Map::validate`] or [`Scenario::validate`].
     #[error("{path}: the imported scenario is inconsistent: {reason}")]
-    Inconsistent { path: PathBuf, reason: String },
+    Inconsistent {
+        /// File concerned.
+        path: PathBuf,
+        /// The validator's message.
+        reason: String,
+    },
+    /// A third-party decoder panicked on malformed input (caught by `decode_guarded`).
     #[error("{path}: the {decoder} decoder failed on malformed input: {message}")]
-    DecoderPanic { path: PathBuf, decoder: &'static str, message: String },
+    DecoderPanic {
+        /// File concerned.
+        path: PathBuf,
+        /// Which decoder panicked (`"parquet"`, `"Arrow IPC"`).
+        decoder: &'static str,
+        /// The panic's message, or a placeholder when it carried none.
+        message: String,
+    },
 }
 
 /// Runs a third-party decoder over untrusted bytes, turning a panic into
@@ -151,8 +235,11 @@ impl ImportError {
 /// The data sets the CLI can import.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Source {
+    /// Waymo Open Motion `Scenario` protobufs in a TFRecord file ([`import_waymo`]).
     Waymo,
+    /// An Argoverse 2 forecasting-scenario or sensor-log directory ([`import_av2`]).
     Argoverse2,
+    /// CommonRoad XML, including the NGSIM scenes ([`import_commonroad`]).
     CommonRoad,
     /// Waymo Open Motion scenes in the GPUDrive / Nocturne JSON layout.
     GpuDrive,

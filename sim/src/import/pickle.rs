@@ -25,20 +25,54 @@ const MAX_MARK_DEPTH: usize = 100_000;
 /// A reader failure; the importer adds the file name.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PickleError {
+    /// The input ends before an opcode's arguments do (or a length argument exceeds the bytes
+    /// left).
     #[error("pickle ends inside opcode {opcode:#04x} at byte {offset}")]
-    Truncated { opcode: u8, offset: usize },
+    Truncated {
+        /// The opcode byte being read.
+        opcode: u8,
+        /// Byte offset of that opcode in the input.
+        offset: usize,
+    },
+    /// The input ends between opcodes, before `STOP`.
     #[error("pickle ends without a STOP opcode")]
     NoStop,
+    /// An opcode outside the supported set (see the module doc).
     #[error("unsupported pickle opcode {opcode:#04x} ({name}) at byte {offset}")]
-    UnsupportedOpcode { opcode: u8, name: &'static str, offset: usize },
+    UnsupportedOpcode {
+        /// The opcode byte.
+        opcode: u8,
+        /// Its name, for the message (`"unknown"` where this reader has none).
+        name: &'static str,
+        /// Byte offset of the opcode.
+        offset: usize,
+    },
+    /// A `PROTO` opcode names a protocol other than 2–4.
     #[error("pickle protocol {0} is not supported (2 to 4 are)")]
     Protocol(u8),
+    /// A `GLOBAL` / `STACK_GLOBAL` names something that is not an [`AllowedGlobal`]; this is
+    /// how a pickle that would call code is rejected.
     #[error(
         "refused global {module}.{name} at byte {offset}: only numpy array/dtype reconstruction and MetaDrive's ScenarioDescription are resolved"
     )]
-    RefusedGlobal { module: String, name: String, offset: usize },
+    RefusedGlobal {
+        /// Python module of the refused name (`posix` for `os.system`).
+        module: String,
+        /// Attribute name within the module.
+        name: String,
+        /// Byte offset of the opcode.
+        offset: usize,
+    },
+    /// The opcodes are individually valid but do not fit together (stack underflow, unset
+    /// memo key, `APPEND` to a non-list, non-UTF-8 text, ...).
     #[error("malformed pickle at byte {offset}: {reason}")]
-    Malformed { offset: usize, reason: String },
+    Malformed {
+        /// Byte offset of the offending opcode.
+        offset: usize,
+        /// What does not fit.
+        reason: String,
+    },
+    /// The pickle would create more than `MAX_OBJECTS` (50 million) containers and globals.
     #[error("pickle creates more than {MAX_OBJECTS} objects")]
     TooLarge,
 }
@@ -75,28 +109,46 @@ pub type ObjId = usize;
 /// A pickled value: scalars inline, containers by reference.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Value {
+    /// Python `None`.
     None,
+    /// Python `bool`.
     Bool(bool),
+    /// Python `int`; integers that do not fit 64 bits are rejected.
     Int(i64),
+    /// Python `float`.
     Float(f64),
+    /// Python `str`; Python 2 byte strings (`SHORT_BINSTRING`, `BINSTRING`) are decoded as
+    /// Latin-1.
     Str(Rc<str>),
+    /// Python `bytes` (the raw buffer of a numpy array, for one).
     Bytes(Rc<[u8]>),
+    /// A container or reconstructed global, by its index in [`Pickle::objects`]; two values
+    /// with the same index are the same Python object.
     Obj(ObjId),
 }
 
 /// A container or a reconstructed global.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Object {
+    /// Python `list`.
     List(Vec<Value>),
+    /// Python `tuple`.
     Tuple(Vec<Value>),
     /// Insertion-ordered entries (keys are compared by [`Pickle::get`]).
     Dict(Vec<(Value, Value)>),
+    /// Python `set` or `frozenset`, in pickled order.
     Set(Vec<Value>),
+    /// A resolved global itself (a class or function object, never called).
     Global(AllowedGlobal),
     /// `func(*args)` recorded, not called; `state` is what `BUILD` passed.
     Reduced {
+        /// The reconstruction function or class: [`AllowedGlobal::Reconstruct`] or
+        /// [`AllowedGlobal::Dtype`].
         func: AllowedGlobal,
+        /// The argument tuple `REDUCE` would have called it with.
         args: Value,
+        /// The `BUILD` state (`None` until a `BUILD` follows); for a numpy array, the tuple
+        /// `(version, shape, dtype, is_fortran, raw bytes)`.
         state: Option<Value>,
     },
 }
@@ -104,10 +156,15 @@ pub enum Object {
 /// Element type of a numpy array this reader decodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {
+    /// `f8`: 64-bit float.
     F8,
+    /// `f4`: 32-bit float.
     F4,
+    /// `i8`: 64-bit signed integer.
     I8,
+    /// `i4`: 32-bit signed integer.
     I4,
+    /// `b1`: one-byte boolean (read as 0.0 / 1.0).
     Bool,
 }
 
@@ -124,8 +181,12 @@ impl Dtype {
 /// A numpy array read from a pickle: shape and values widened to `f64`, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NdArray {
+    /// Dimensions, outermost first; empty for a 0-d array.
     pub shape: Vec<usize>,
+    /// Element type in the pickle (`F8` for arrays read from nested lists).
     pub dtype: Dtype,
+    /// The elements in row-major (C) order, `shape.iter().product()` of them; Fortran-ordered
+    /// 2-D arrays are transposed into this order.
     pub data: Vec<f64>,
 }
 
@@ -150,7 +211,9 @@ impl NdArray {
 /// A fully read pickle.
 #[derive(Debug, Clone)]
 pub struct Pickle {
+    /// Arena of every container and reconstructed global, indexed by [`ObjId`].
     pub objects: Vec<Object>,
+    /// The value `STOP` returned: the unpickled top-level object.
     pub root: Value,
 }
 

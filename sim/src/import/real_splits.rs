@@ -75,8 +75,11 @@ impl RealRole {
 /// it (TFRecord files hold several).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RealEntry {
+    /// Importer that reads the file.
     pub source: Source,
+    /// The file, or the AV2 scenario / log directory.
     pub path: PathBuf,
+    /// Index of the scenario within the file (the TFRecord record; 0 for other sources).
     pub record: usize,
 }
 
@@ -133,10 +136,18 @@ impl RealEntry {
 /// Failure to resolve a real split.
 #[derive(Debug, thiserror::Error)]
 pub enum RealSplitError {
+    /// The name is none of [`REAL_SPLITS`].
     #[error("{0:?} is not a real split (known: {known})", known = REAL_SPLITS.join(", "))]
     Unknown(String),
+    /// The split resolved to no entry under the root searched.
     #[error("split {name}: no recorded scenario found under {root} (set ASYNCDRIVER_DATA to the data folder)")]
-    Empty { name: String, root: PathBuf },
+    Empty {
+        /// The split's name.
+        name: String,
+        /// The root searched (the data root for [`resolve`]).
+        root: PathBuf,
+    },
+    /// Listing the source folders, or reading a TFRecord file to count its records, failed.
     #[error(transparent)]
     Import(#[from] ImportError),
 }

@@ -18,18 +18,56 @@ const MASK_DELTA: u32 = 0xA282_EAD8;
 /// A TFRecord stream that is not well formed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum TfRecordError {
+    /// Fewer than the 12 header bytes (length and its CRC) remain where a record starts.
     #[error("record {index} at byte {offset}: header cut short ({available} of 12 bytes)")]
-    TruncatedHeader { index: usize, offset: usize, available: usize },
+    TruncatedHeader {
+        /// Index of the record (from 0).
+        index: usize,
+        /// Byte offset where the record starts.
+        offset: usize,
+        /// Bytes left in the stream.
+        available: usize,
+    },
+    /// The masked CRC-32C of the length field does not match the stored one.
     #[error(
         "record {index} at byte {offset}: length checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
     )]
-    LengthCrc { index: usize, offset: usize, stored: u32, computed: u32 },
+    LengthCrc {
+        /// Index of the record (from 0).
+        index: usize,
+        /// Byte offset where the record starts.
+        offset: usize,
+        /// Masked CRC read from the file.
+        stored: u32,
+        /// Masked CRC of the length bytes as read.
+        computed: u32,
+    },
+    /// The payload and its trailing CRC do not fit in what is left of the stream.
     #[error("record {index} at byte {offset}: length {length} exceeds the {available} bytes left")]
-    TruncatedData { index: usize, offset: usize, length: u64, available: usize },
+    TruncatedData {
+        /// Index of the record (from 0).
+        index: usize,
+        /// Byte offset where the record starts.
+        offset: usize,
+        /// Payload length from the header (bytes).
+        length: u64,
+        /// Bytes left after the header, for payload and CRC together.
+        available: usize,
+    },
+    /// The masked CRC-32C of the payload does not match the stored one.
     #[error(
         "record {index} at byte {offset}: data checksum mismatch (stored {stored:#010x}, computed {computed:#010x})"
     )]
-    DataCrc { index: usize, offset: usize, stored: u32, computed: u32 },
+    DataCrc {
+        /// Index of the record (from 0).
+        index: usize,
+        /// Byte offset where the record starts.
+        offset: usize,
+        /// Masked CRC read from the file.
+        stored: u32,
+        /// Masked CRC of the payload as read.
+        computed: u32,
+    },
 }
 
 /// The 256-entry lookup table of the reflected CRC-32C, built at compile time.

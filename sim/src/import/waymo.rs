@@ -53,18 +53,26 @@ const LANE_TYPE_BIKE: i32 = 3;
 /// `scenario.proto` `Scenario`.
 #[derive(Clone, PartialEq, Message)]
 pub struct WaymoScenario {
+    /// Unique id of the scenario; the imported name is `waymo_<id>` (`record<N>` when absent).
     #[prost(string, optional, tag = "5")]
     pub scenario_id: Option<String>,
+    /// Time of each log step (s); only checked for the supported 0.1 s period (within 10 %).
     #[prost(double, repeated, tag = "1")]
     pub timestamps_seconds: Vec<f64>,
+    /// Log step that is "now" in WOMD's prediction task (10): the preferred `t0_index`; absent
+    /// means 10.
     #[prost(int32, optional, tag = "10")]
     pub current_time_index: Option<i32>,
+    /// Every recorded object, the SDC included.
     #[prost(message, repeated, tag = "2")]
     pub tracks: Vec<Track>,
+    /// Traffic-signal states, one entry per log step.
     #[prost(message, repeated, tag = "7")]
     pub dynamic_map_states: Vec<DynamicMapState>,
+    /// The static map: lanes, road lines and edges, stop signs, crosswalks.
     #[prost(message, repeated, tag = "8")]
     pub map_features: Vec<MapFeature>,
+    /// Index into [`WaymoScenario::tracks`] of the self-driving car, the expert ego; required.
     #[prost(int32, optional, tag = "6")]
     pub sdc_track_index: Option<i32>,
 }
@@ -72,20 +80,28 @@ pub struct WaymoScenario {
 /// `scenario.proto` `ObjectState` (box centre, size, heading, global velocity).
 #[derive(Clone, PartialEq, Message)]
 pub struct ObjectState {
+    /// Box centre x, global frame (m).
     #[prost(double, optional, tag = "2")]
     pub center_x: Option<f64>,
+    /// Box centre y, global frame (m).
     #[prost(double, optional, tag = "3")]
     pub center_y: Option<f64>,
+    /// Box length along the heading (m).
     #[prost(float, optional, tag = "5")]
     pub length: Option<f32>,
+    /// Box width (m).
     #[prost(float, optional, tag = "6")]
     pub width: Option<f32>,
+    /// Box heading, global frame (rad).
     #[prost(float, optional, tag = "8")]
     pub heading: Option<f32>,
+    /// Velocity x, global frame (m/s); absent reads as 0.
     #[prost(float, optional, tag = "9")]
     pub velocity_x: Option<f32>,
+    /// Velocity y, global frame (m/s); absent reads as 0.
     #[prost(float, optional, tag = "10")]
     pub velocity_y: Option<f32>,
+    /// Whether the object was observed at this step; absent means not.
     #[prost(bool, optional, tag = "11")]
     pub valid: Option<bool>,
 }
@@ -93,10 +109,14 @@ pub struct ObjectState {
 /// `scenario.proto` `Track`.
 #[derive(Clone, PartialEq, Message)]
 pub struct Track {
+    /// Object id, unique within the scenario; the agent id (the track's index when absent).
     #[prost(int32, optional, tag = "1")]
     pub id: Option<i32>,
+    /// `Track.ObjectType`: 1 vehicle, 2 pedestrian, 3 cyclist; anything else becomes a generic
+    /// object.
     #[prost(int32, optional, tag = "2")]
     pub object_type: Option<i32>,
+    /// One state per log step, aligned with [`WaymoScenario::timestamps_seconds`].
     #[prost(message, repeated, tag = "3")]
     pub states: Vec<ObjectState>,
 }
@@ -104,6 +124,7 @@ pub struct Track {
 /// `scenario.proto` `DynamicMapState`: signal states at one step.
 #[derive(Clone, PartialEq, Message)]
 pub struct DynamicMapState {
+    /// One entry per signal-controlled lane.
     #[prost(message, repeated, tag = "1")]
     pub lane_states: Vec<TrafficSignalLaneState>,
 }
@@ -111,8 +132,11 @@ pub struct DynamicMapState {
 /// `map.proto` `TrafficSignalLaneState`.
 #[derive(Clone, PartialEq, Message)]
 pub struct TrafficSignalLaneState {
+    /// Feature id of the lane the signal controls.
     #[prost(int64, optional, tag = "1")]
     pub lane: Option<i64>,
+    /// `TrafficSignalLaneState.State`: 0 unknown; 1–3 arrow stop / caution / go; 4–6 stop /
+    /// caution / go; 7–8 flashing stop / caution.
     #[prost(int32, optional, tag = "2")]
     pub state: Option<i32>,
 }
@@ -121,16 +145,23 @@ pub struct TrafficSignalLaneState {
 /// (identical on the wire).
 #[derive(Clone, PartialEq, Message)]
 pub struct MapFeature {
+    /// Feature id, unique within the scenario; lane links, boundaries, stop signs and signal
+    /// states refer to it.
     #[prost(int64, optional, tag = "1")]
     pub id: Option<i64>,
+    /// Set when the feature is a lane centerline.
     #[prost(message, optional, tag = "3")]
     pub lane: Option<LaneCenter>,
+    /// Set when the feature is a painted road line.
     #[prost(message, optional, tag = "4")]
     pub road_line: Option<PolylineFeature>,
+    /// Set when the feature is a road edge (kerb, median).
     #[prost(message, optional, tag = "5")]
     pub road_edge: Option<PolylineFeature>,
+    /// Set when the feature is a stop sign.
     #[prost(message, optional, tag = "7")]
     pub stop_sign: Option<StopSign>,
+    /// Set when the feature is a crosswalk.
     #[prost(message, optional, tag = "8")]
     pub crosswalk: Option<PolygonFeature>,
 }
@@ -138,8 +169,10 @@ pub struct MapFeature {
 /// `map.proto` `MapPoint`.
 #[derive(Clone, PartialEq, Message)]
 pub struct MapPoint {
+    /// x, global frame (m).
     #[prost(double, optional, tag = "1")]
     pub x: Option<f64>,
+    /// y, global frame (m).
     #[prost(double, optional, tag = "2")]
     pub y: Option<f64>,
 }
@@ -147,10 +180,13 @@ pub struct MapPoint {
 /// `map.proto` `BoundarySegment`.
 #[derive(Clone, PartialEq, Message)]
 pub struct BoundarySegment {
+    /// First index into the lane's polyline that this boundary runs beside (0 when absent).
     #[prost(int32, optional, tag = "1")]
     pub lane_start_index: Option<i32>,
+    /// Last index, inclusive (when absent, the segment covers no point).
     #[prost(int32, optional, tag = "2")]
     pub lane_end_index: Option<i32>,
+    /// Feature id of the road line or road edge.
     #[prost(int64, optional, tag = "3")]
     pub boundary_feature_id: Option<i64>,
 }
@@ -158,10 +194,13 @@ pub struct BoundarySegment {
 /// `map.proto` `LaneNeighbor`.
 #[derive(Clone, PartialEq, Message)]
 pub struct LaneNeighbor {
+    /// Feature id of the neighbouring lane.
     #[prost(int64, optional, tag = "1")]
     pub feature_id: Option<i64>,
+    /// First index into this lane's polyline alongside the neighbour.
     #[prost(int32, optional, tag = "2")]
     pub self_start_index: Option<i32>,
+    /// Last index alongside the neighbour; the neighbour with the longest span is kept.
     #[prost(int32, optional, tag = "3")]
     pub self_end_index: Option<i32>,
 }
@@ -169,24 +208,35 @@ pub struct LaneNeighbor {
 /// `map.proto` `LaneCenter`.
 #[derive(Clone, PartialEq, Message)]
 pub struct LaneCenter {
+    /// Speed limit (mph); absent or non-positive means none given.
     #[prost(double, optional, tag = "1")]
     pub speed_limit_mph: Option<f64>,
+    /// `LaneCenter.LaneType`: 0 undefined, 1 freeway, 2 surface street, 3 bike lane (left out).
     #[prost(int32, optional, tag = "2")]
     pub lane_type: Option<i32>,
+    /// Whether the lane interpolates between two other lanes (WOMD's lanes through
+    /// intersections); marks a connector.
     #[prost(bool, optional, tag = "3")]
     pub interpolating: Option<bool>,
+    /// Centerline, in the direction of travel.
     #[prost(message, repeated, tag = "8")]
     pub polyline: Vec<MapPoint>,
+    /// Feature ids of the lanes that lead into this one (predecessors).
     #[prost(int64, repeated, tag = "9")]
     pub entry_lanes: Vec<i64>,
+    /// Feature ids of the lanes this one leads into (successors).
     #[prost(int64, repeated, tag = "10")]
     pub exit_lanes: Vec<i64>,
+    /// Road lines / edges along the left side, each over a range of polyline indices.
     #[prost(message, repeated, tag = "13")]
     pub left_boundaries: Vec<BoundarySegment>,
+    /// Road lines / edges along the right side, each over a range of polyline indices.
     #[prost(message, repeated, tag = "14")]
     pub right_boundaries: Vec<BoundarySegment>,
+    /// Adjacent lanes on the left; the one alongside for the longest span becomes the neighbour.
     #[prost(message, repeated, tag = "11")]
     pub left_neighbors: Vec<LaneNeighbor>,
+    /// Adjacent lanes on the right; chosen as on the left.
     #[prost(message, repeated, tag = "12")]
     pub right_neighbors: Vec<LaneNeighbor>,
 }
@@ -194,6 +244,7 @@ pub struct LaneCenter {
 /// `map.proto` `RoadLine` / `RoadEdge` (same layout: type 1, polyline 2).
 #[derive(Clone, PartialEq, Message)]
 pub struct PolylineFeature {
+    /// The line's points.
     #[prost(message, repeated, tag = "2")]
     pub polyline: Vec<MapPoint>,
 }
@@ -201,6 +252,7 @@ pub struct PolylineFeature {
 /// `map.proto` `StopSign`.
 #[derive(Clone, PartialEq, Message)]
 pub struct StopSign {
+    /// Feature ids of the lanes the sign controls.
     #[prost(int64, repeated, tag = "1")]
     pub lane: Vec<i64>,
 }
@@ -208,6 +260,7 @@ pub struct StopSign {
 /// `map.proto` `Crosswalk` (polygon 1).
 #[derive(Clone, PartialEq, Message)]
 pub struct PolygonFeature {
+    /// Outline vertices of the crosswalk.
     #[prost(message, repeated, tag = "1")]
     pub polygon: Vec<MapPoint>,
 }

@@ -104,14 +104,34 @@ pub fn devkit_metric_of_folder(folder: &str) -> Option<&'static str> {
 /// Why the runner could not proceed (a fixture it cannot read is an error, not a mismatch).
 #[derive(Debug, thiserror::Error)]
 pub enum ConformanceError {
+    /// A fixture directory or file could not be read.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The directory or file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A fixture file is not JSON, even after Python's `Infinity`/`NaN` literals are replaced.
     #[error("{path}: invalid JSON: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The fixture file.
+        path: PathBuf,
+        /// The parser's error.
+        source: serde_json::Error,
+    },
+    /// A fixture parses but lacks a field or has one of the wrong shape.
     #[error("{path}: {reason}")]
-    Fixture { path: PathBuf, reason: String },
+    Fixture {
+        /// The fixture file.
+        path: PathBuf,
+        /// What is missing or malformed.
+        reason: String,
+    },
+    /// Writing the per-fixture report to the output failed.
     #[error("writing the report: {0}")]
     Write(#[from] std::io::Error),
+    /// The directory holds no `<metric>/<case>.json` files.
     #[error("{0}: no fixture files found")]
     Empty(PathBuf),
 }
@@ -119,7 +139,9 @@ pub enum ConformanceError {
 /// How one fixture came out.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum FixtureOutcome {
+    /// Every expected statistic (and the time series, if any) matched.
     Matched,
+    /// At least one statistic or the time series differed, or was missing.
     Mismatched,
     /// The answer depends on nuPlan map queries that the fixture cannot answer (the reason).
     Skipped(String),
@@ -131,9 +153,13 @@ pub enum FixtureOutcome {
 /// Totals over a fixture directory.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ConformanceSummary {
+    /// Fixtures with outcome [`FixtureOutcome::Matched`].
     pub matched: usize,
+    /// Fixtures with outcome [`FixtureOutcome::Mismatched`].
     pub mismatched: usize,
+    /// Fixtures with outcome [`FixtureOutcome::Skipped`].
     pub skipped: usize,
+    /// Fixtures with outcome [`FixtureOutcome::Uncovered`].
     pub uncovered: usize,
     /// `(metric/case, outcome)` per fixture, in the order run.
     pub fixtures: Vec<(String, FixtureOutcome)>,
@@ -142,7 +168,9 @@ pub struct ConformanceSummary {
 /// A scene converted to our types.
 #[derive(Debug, Clone)]
 pub struct Fixture {
+    /// Name of the fixture's folder: the metric (as nuplan-devkit names its fixture folder).
     pub metric: String,
+    /// The scene's nuPlan map (`map.area`); empty when it names none.
     pub map_name: String,
     /// Ego history `[n]` (the scene's `ego` then `ego_future_states`).
     pub ego: Vec<EgoState>,
@@ -152,6 +180,7 @@ pub struct Fixture {
     pub expert: Vec<EgoState>,
     /// The mock scenario's sample interval (s).
     pub database_interval: f64,
+    /// The scene's `metric_parameters` object (thresholds and settings of the metric), as is.
     pub metric_parameters: Option<Value>,
     /// `expected` (first entry when it is a list); `None` when the scene has none, which only a
     /// fixture that is skipped may lack.

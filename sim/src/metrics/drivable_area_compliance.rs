@@ -19,6 +19,7 @@ use crate::map::Map;
 use crate::state::{EgoState, VehicleParameters};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name, also the name of its single BOOLEAN statistic.
 pub const NAME: &str = "drivable_area_compliance";
 /// Tolerated distance (m) of a corner outside the drivable surface.
 pub const MAX_VIOLATION_THRESHOLD: f64 = 0.3;
@@ -45,6 +46,7 @@ fn corner_is_far(map: &Map, center_objects: &RouteObjects, corner: [f64; 2], thr
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Per-step drivable-surface status of the ego footprint.
 pub struct DrivableAreaResult {
     /// Per step: 1 when all four corners are on the drivable surface.
     pub corners_in_drivable_area: Vec<f64>,
@@ -53,10 +55,12 @@ pub struct DrivableAreaResult {
 }
 
 impl DrivableAreaResult {
+    /// 1 when no corner was ever farther out than the threshold, else 0.
     pub fn score(&self) -> f64 {
         if self.first_far_step.is_some() { 0.0 } else { 1.0 }
     }
 
+    /// nuPlan's statistic list: one BOOLEAN named [`NAME`], true when compliant.
     pub fn statistics(&self) -> Vec<Statistic> {
         vec![Statistic::boolean(NAME, self.first_far_step.is_none())]
     }

@@ -11,6 +11,7 @@ use super::statistics::{Statistic, StatisticType};
 use crate::map::{LaneId, Map};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name; `<NAME>_score` is its VALUE statistic.
 pub const NAME: &str = "driving_direction_compliance";
 /// Backwards progress (m) tolerated within the window.
 pub const COMPLIANCE_THRESHOLD: f64 = 2.0;
@@ -49,15 +50,18 @@ pub fn progress_along_baselines(map: &Map, centers: &[[f64; 2]], route: &[RouteO
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Backwards progress of the ego over 1 s windows and the resulting score.
 pub struct DrivingDirectionResult {
     /// Window sums per step (m).
     pub progress_over_horizon: Vec<f64>,
     /// `|min window sum|` (m).
     pub max_negative_progress: f64,
+    /// 1, 0.5 or 0 (see the module docs).
     pub score: f64,
 }
 
 impl DrivingDirectionResult {
+    /// nuPlan's statistic list: the score (VALUE) and `−max_negative_progress` (MIN, m).
     pub fn statistics(&self) -> Vec<Statistic> {
         vec![
             Statistic::new(format!("{NAME}_score"), StatisticType::Value, self.score),

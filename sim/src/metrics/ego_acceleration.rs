@@ -4,6 +4,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_acceleration};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_acceleration`, …).
 pub const NAME: &str = "ego_acceleration";
 
 /// `states`: the ego history `[n]`; values in m/s².

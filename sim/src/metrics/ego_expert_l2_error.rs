@@ -6,10 +6,13 @@ use super::statistics::{Statistic, StatisticType, time_series_statistics};
 use crate::geometry::{Pose, wrap_angle};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's name of the position-only metric; prefixes its statistic names.
 pub const NAME: &str = "ego_expert_l2_error";
+/// nuPlan's name of the metric with the heading term; prefixes its statistic names.
 pub const NAME_WITH_YAW: &str = "ego_expert_l2_error_with_yaw";
 /// Closed-loop configuration values.
 pub const DISCOUNT_FACTOR: f64 = 1.0;
+/// Weight `w` of the absolute heading difference (m per rad) in the `_with_yaw` variant.
 pub const HEADING_DIFF_WEIGHT: f64 = 2.5;
 
 /// `compute_traj_errors`: `‖Δxy‖ + w·|Δheading|` per step, times `discount^k`. The expert may
@@ -32,8 +35,11 @@ pub fn trajectory_errors(ego: &[Pose], expert: &[Pose], heading_weight: f64, dis
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Per-step errors of one of the two L2 metrics.
 pub struct L2ErrorResult {
+    /// [`NAME`] or [`NAME_WITH_YAW`].
     pub name: String,
+    /// One error per ego step, `[n]` (m, plus `w`·rad with the heading term).
     pub errors: Vec<f64>,
 }
 

@@ -8,15 +8,20 @@ use super::{ego_jerk, ego_lat_acceleration, ego_lon_acceleration, ego_lon_jerk, 
 use crate::state::{EgoState, VehicleParameters};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name, also the name of its single BOOLEAN statistic.
 pub const NAME: &str = "ego_is_comfortable";
 
 /// One comfort check's outcome.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ComfortCheck {
+    /// Name of the underlying dynamics metric (e.g. `ego_lon_jerk`).
     pub name: String,
+    /// Whether every value lay strictly inside the bounds; `false` also when the metric has no
+    /// bounds (nuPlan's `np.all` over `None`).
     pub within_bound: bool,
-    /// Smallest and largest signal value.
+    /// Smallest signal value (+∞ for an empty series).
     pub min: f64,
+    /// Largest signal value (−∞ for an empty series).
     pub max: f64,
 }
 
@@ -33,12 +38,17 @@ impl From<&WithinBoundResult> for ComfortCheck {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Outcome of the six comfort checks.
 pub struct ComfortResult {
+    /// One entry per check, in the order lon. acceleration, lat. acceleration, jerk, lon. jerk, yaw
+    /// acceleration, yaw rate.
     pub checks: Vec<ComfortCheck>,
+    /// Whether all checks passed; the metric's score is 1 when true, 0 otherwise.
     pub comfortable: bool,
 }
 
 impl ComfortResult {
+    /// nuPlan's statistic list: one BOOLEAN named [`NAME`].
     pub fn statistics(&self) -> Vec<Statistic> {
         vec![Statistic::boolean(NAME, self.comfortable)]
     }

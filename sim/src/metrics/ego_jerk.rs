@@ -4,6 +4,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_jerk};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_jerk`, …).
 pub const NAME: &str = "ego_jerk";
 /// Closed-loop bound on |jerk| (m/s³).
 pub const MAX_ABS_MAG_JERK: f64 = 8.37;

@@ -10,14 +10,22 @@ use crate::map::{LaneId, Map};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 
+/// nuPlan's metric name; used in its statistic names (`number_of_ego_lane_change`, …).
 pub const NAME: &str = "ego_lane_change";
 /// Largest acceptable failed/total ratio.
 pub const MAX_FAIL_RATE: f64 = 0.3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One lane change, from the step the corners stop sharing a lane object to the step they share
+/// one again (or the end of the history).
 pub struct LaneChange {
+    /// History index of the first step whose corners no longer share a lane object.
     pub start_step: usize,
+    /// Time (s) from `start_step` to the step that ends the change, or to the last sample when
+    /// the change is still open.
     pub duration_s: f64,
+    /// Whether the ego ended in a lane other than the initial one and its successors (see the
+    /// module docs).
     pub success: bool,
 }
 
@@ -62,12 +70,17 @@ pub fn find_lane_changes(
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Every lane change of a history and whether the failure rate is acceptable.
 pub struct LaneChangeResult {
+    /// Lane changes in order of their start.
     pub lane_changes: Vec<LaneChange>,
+    /// `true` without lane changes, otherwise whether failed/total ≤ the `max_fail_rate` given
+    /// to [`LaneChangeResult::new`].
     pub fail_rate_below_threshold: bool,
 }
 
 impl LaneChangeResult {
+    /// Evaluates `lane_changes` against `max_fail_rate` (closed loop: [`MAX_FAIL_RATE`]).
     pub fn new(lane_changes: Vec<LaneChange>, max_fail_rate: f64) -> Self {
         let ok = lane_changes.is_empty() || max_fail_rate >= Self::failed_ratio_of(&lane_changes);
         Self { lane_changes, fail_rate_below_threshold: ok }

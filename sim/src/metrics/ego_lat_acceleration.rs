@@ -5,6 +5,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_acceleration};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_lat_acceleration`, …).
 pub const NAME: &str = "ego_lat_acceleration";
 /// Closed-loop bound on |lateral acceleration| (m/s²).
 pub const MAX_ABS_LAT_ACCEL: f64 = 4.89;

@@ -6,6 +6,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_jerk};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_lat_jerk`, …).
 pub const NAME: &str = "ego_lat_jerk";
 
 /// `states`: the ego history `[n]`; values in m/s³. `bounds`: nuPlan's configuration leaves

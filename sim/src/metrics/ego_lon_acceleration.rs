@@ -5,9 +5,11 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_acceleration};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_lon_acceleration`, …).
 pub const NAME: &str = "ego_lon_acceleration";
-/// Closed-loop bounds (m/s²).
+/// Closed-loop lower bound (m/s²).
 pub const MIN_LON_ACCEL: f64 = -4.05;
+/// Closed-loop upper bound (m/s²).
 pub const MAX_LON_ACCEL: f64 = 2.40;
 
 /// `states`: the ego history `[n]`; values in m/s².

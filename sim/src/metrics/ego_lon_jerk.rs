@@ -5,6 +5,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{AccelerationComponent, Bounds, WithinBoundResult, extract_jerk};
 use crate::state::{EgoState, VehicleParameters};
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_lon_jerk`, …).
 pub const NAME: &str = "ego_lon_jerk";
 /// Closed-loop bound on |longitudinal jerk| (m/s³).
 pub const MAX_ABS_LON_JERK: f64 = 4.13;

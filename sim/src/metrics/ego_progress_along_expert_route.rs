@@ -15,6 +15,7 @@ use super::statistics::{Statistic, StatisticType};
 use crate::map::{LaneId, Map, RoadblockId};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name.
 pub const NAME: &str = "ego_progress_along_expert_route";
 /// Progress (m) below which ego and expert totals are floored, and the tolerated backwards total.
 pub const SCORE_PROGRESS_THRESHOLD: f64 = 2.0;
@@ -22,7 +23,10 @@ pub const SCORE_PROGRESS_THRESHOLD: f64 = 2.0;
 /// One link of the expert route: a roadblock and the baseline of its first lane object.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RouteLink {
+    /// Roadblock (or roadblock connector) the expert passed through.
     pub roadblock: RoadblockId,
+    /// First lane object of that roadblock on the expert route; progress is measured along its
+    /// centreline.
     pub baseline: LaneId,
 }
 
@@ -110,16 +114,21 @@ pub fn per_frame_progress(map: &Map, links: &[RouteLink], points: &[[f64; 2]]) -
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Ego and expert progress along the expert route and the metric's score.
 pub struct ProgressResult {
     /// `None` when the expert was never on a lane object (no route).
     pub expert_total: Option<f64>,
+    /// Sum of the ego's per-frame progress (m); `None` when there is no route.
     pub ego_total: Option<f64>,
+    /// The score in [0, 1] (see the module docs); 1 without a route.
     pub ratio: f64,
     /// Per-frame ego progress (m); empty without a route.
     pub ego_progress: Vec<f64>,
 }
 
 impl ProgressResult {
+    /// nuPlan's statistic list: expert and ego totals (VALUE) and the RATIO; without a route only
+    /// an expert total of 0 and the RATIO.
     pub fn statistics(&self) -> Vec<Statistic> {
         match (self.expert_total, self.ego_total) {
             (Some(expert), Some(ego)) => vec![

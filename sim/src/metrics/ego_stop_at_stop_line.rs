@@ -22,6 +22,7 @@ use crate::state::{EgoState, TrackedObject, VehicleParameters};
 use geo::{Coord, Distance, Euclidean, Intersects, Line, Polygon};
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name.
 pub const NAME: &str = "ego_stop_at_stop_line";
 /// nuPlan's `ego_stop_at_stop_line_statistics.yaml`: the ego front within 5 m of the line …
 pub const DISTANCE_THRESHOLD: f64 = 5.0;
@@ -46,6 +47,7 @@ impl Default for StopLineParams {
 /// One step with the ego's front on a stop line and nobody ahead.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StopLineRecord {
+    /// Simulation time of the step (s).
     pub time_s: f64,
     /// Rear-axle speed (m/s).
     pub speed: f64,
@@ -58,6 +60,7 @@ pub struct StopLineRecord {
 pub struct StopLineVisit {
     /// Index into `Map::stop_lines`.
     pub stop_line: usize,
+    /// The qualifying steps, in time order; never empty for a visit produced by the metric.
     pub records: Vec<StopLineRecord>,
 }
 
@@ -79,7 +82,9 @@ impl StopLineVisit {
 /// The visits of one history and the thresholds they are judged by.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StopAtStopLineResult {
+    /// Every stop-line visit, in time order.
     pub visits: Vec<StopLineVisit>,
+    /// Thresholds [`StopLineVisit::stopped`] is judged with.
     pub params: StopLineParams,
 }
 

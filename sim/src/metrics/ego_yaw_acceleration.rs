@@ -5,6 +5,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{Bounds, WithinBoundResult, YAW_ACCEL_POLY, extract_yaw_derivative};
 use crate::state::EgoState;
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_yaw_acceleration`, …).
 pub const NAME: &str = "ego_yaw_acceleration";
 /// Closed-loop bound on |yaw acceleration| (rad/s²).
 pub const MAX_ABS_YAW_ACCEL: f64 = 1.93;

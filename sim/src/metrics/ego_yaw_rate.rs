@@ -4,6 +4,7 @@ use super::savgol::SavgolError;
 use super::within_bound::{Bounds, WithinBoundResult, YAW_RATE_POLY, extract_yaw_derivative};
 use crate::state::EgoState;
 
+/// nuPlan's metric name; prefixes the statistic names (`max_ego_yaw_rate`, …).
 pub const NAME: &str = "ego_yaw_rate";
 /// Closed-loop bound on |yaw rate| (rad/s).
 pub const MAX_ABS_YAW_RATE: f64 = 0.95;

@@ -49,13 +49,22 @@ use time_to_collision_within_bound::TtcParams;
 /// The per-scenario metric values that enter nuPlan's closed-loop score (each in [0, 1]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct MetricScores {
+    /// Multiplier: 0 once a footprint corner was more than 0.3 m off the drivable surface, else 1.
     pub drivable_area_compliance: f64,
+    /// Multiplier: 1, 0.5 or 0 by the largest backwards progress within 1 s (under 2 m, under 6 m,
+    /// more).
     pub driving_direction_compliance: f64,
+    /// Weight 2: 1 when all six comfort checks held, else 0 (also for too short a history).
     pub ego_is_comfortable: f64,
+    /// Weight 5: ego-to-expert progress ratio along the expert route.
     pub ego_progress_along_expert_route: f64,
+    /// Multiplier: product of the per-class at-fault collision scores.
     pub no_ego_at_fault_collisions: f64,
+    /// Weight 4: `max(0, 1 − Σ overspeed·dt / (2.23 m/s · scenario duration))`, 1 without overspeed.
     pub speed_limit_compliance: f64,
+    /// Weight 5: 1 when the TTC stayed above 0.95 s at every step, else 0.
     pub time_to_collision_within_bound: f64,
+    /// Multiplier: 1 when the progress ratio reached 0.2, else 0.
     pub ego_is_making_progress: f64,
 }
 
@@ -85,17 +94,23 @@ pub struct MetricDetails {
     pub collisions: Vec<Collision>,
     /// At-fault collisions per collision type.
     pub at_fault_by_type: Vec<(CollisionType, usize)>,
+    /// At-fault collisions with VRUs (pedestrians, cyclists).
     pub at_fault_vru: usize,
+    /// At-fault collisions with vehicles.
     pub at_fault_vehicle: usize,
+    /// At-fault collisions with static objects.
     pub at_fault_object: usize,
     /// Smallest time to collision (s); `None` when no collision was projected.
     pub min_ttc_s: Option<f64>,
-    /// Largest overspeed (m/s) and the number of overspeeding runs.
+    /// Largest overspeed (m/s); 0 without violation.
     pub max_overspeed_mps: f64,
+    /// Number of overspeeding runs.
     pub speed_violations: usize,
-    /// Ego and expert progress along the expert route (m; `None` without a route) and their ratio.
+    /// Ego progress along the expert route (m); `None` without a route.
     pub ego_progress_m: Option<f64>,
+    /// Expert progress along its own route (m); `None` without a route.
     pub expert_progress_m: Option<f64>,
+    /// Ego-to-expert progress ratio, the `ego_progress_along_expert_route` score.
     pub progress_ratio: f64,
     /// Largest backwards progress within a 1 s window (m).
     pub max_backwards_progress_m: f64,
@@ -104,16 +119,22 @@ pub struct MetricDetails {
     /// Comfort sub-results; `None` when the history is too short to differentiate (fewer than 4
     /// samples), in which case comfort scores 0.
     pub comfort: Option<ComfortResult>,
+    /// Lane changes (nuPlan's `ego_lane_change`; reported, not scored).
     pub lane_changes: usize,
+    /// Lane changes that failed (returned, left the lanes or were still open at the end).
     pub failed_lane_changes: usize,
+    /// Mean ego speed over the history (m/s).
     pub ego_mean_speed_mps: f64,
 }
 
 /// One scenario's metric scores, overall score and supporting statistics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioEvaluation {
+    /// The eight metric values of the score.
     pub scores: MetricScores,
+    /// nuPlan's closed-loop score in [0, 1], [`MetricScores::score`] of `scores`.
     pub score: f64,
+    /// Statistics behind the scores.
     pub details: MetricDetails,
 }
 

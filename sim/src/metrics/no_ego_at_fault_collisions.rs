@@ -12,26 +12,39 @@ use crate::state::{AgentKind, EgoState, TrackedObject, VehicleParameters};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 
+/// nuPlan's metric name, also the name of its BOOLEAN statistic.
 pub const NAME: &str = "no_ego_at_fault_collisions";
 /// Speed (m/s) at or below which the ego or a track counts as stopped.
 pub const STOPPED_SPEED_THRESHOLD: f64 = 5e-2;
 /// A track whose centre lies more than this angle (deg) off the ego heading is behind it.
 pub const BEHIND_ANGLE_DEG: f64 = 150.0;
-/// Allowed at-fault collisions per class before the score drops to 0.
+/// Threshold `thr` for VRUs: `n` at-fault collisions of a class score `max(0, 1 − n/(thr+1))`,
+/// so one VRU collision zeroes the score.
 pub const MAX_VIOLATIONS_VRU: usize = 0;
+/// Threshold `thr` for vehicles (see [`MAX_VIOLATIONS_VRU`]): one collision zeroes the score.
 pub const MAX_VIOLATIONS_VEHICLE: usize = 0;
+/// Threshold `thr` for static objects: one collision halves the score, two zero it.
 pub const MAX_VIOLATIONS_OBJECT: usize = 1;
 /// Both masses (kg) of nuPlan's collision-energy proxy.
 const EGO_MASS: f64 = 2000.0;
 const AGENT_MASS: f64 = 2000.0;
 
+/// nuPlan's `CollisionType`, decided from the states at the first contact in the order listed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CollisionType {
+    /// The ego was stopped (speed ≤ [`STOPPED_SPEED_THRESHOLD`]); never at fault.
     StoppedEgo,
+    /// The ego moved and the track was a static object or a stopped agent; at fault.
     StoppedTrack,
+    /// Both moved and the track touches the ego's front bumper (front-left to front-right corner);
+    /// at fault.
     ActiveFront,
+    /// Both moved and the track centre lies behind the ego (more than [`BEHIND_ANGLE_DEG`] off its
+    /// heading); not at fault.
     ActiveRear,
+    /// Both moved, any other contact; at fault only while the ego's corners are not in common or
+    /// connected lane objects.
     ActiveLateral,
 }
 
@@ -39,12 +52,16 @@ pub enum CollisionType {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CollisionClass {
+    /// Pedestrians and cyclists.
     Vru,
+    /// Cars, trucks and buses.
     Vehicle,
+    /// Static objects (barriers, cones, signs, generic objects).
     Object,
 }
 
 impl CollisionClass {
+    /// The class an agent kind is scored in.
     pub fn of(kind: AgentKind) -> Self {
         if kind.is_vru() {
             CollisionClass::Vru
@@ -61,11 +78,15 @@ impl CollisionClass {
 pub struct Collision {
     /// History sample index.
     pub step: usize,
+    /// Id of the track hit.
     pub track_id: u32,
+    /// Kind of the track hit.
     pub kind: AgentKind,
+    /// Classification at the first contact.
     pub collision_type: CollisionType,
     /// nuPlan's ego Δv proxy (m/s).
     pub ego_delta_v: f64,
+    /// Whether the collision counts against the ego (see [`CollisionType`]).
     pub at_fault: bool,
 }
 
@@ -80,6 +101,8 @@ pub fn relative_angle(from: &Pose, to: [f64; 2]) -> f64 {
     dot.acos()
 }
 
+/// Whether the track centre lies more than [`BEHIND_ANGLE_DEG`] off the ego's heading, seen
+/// from the rear axle (false when the two positions coincide).
 pub fn is_agent_behind(ego_rear_axle: &Pose, track_center: [f64; 2]) -> bool {
     relative_angle(ego_rear_axle, track_center) > BEHIND_ANGLE_DEG.to_radians()
 }
@@ -162,14 +185,20 @@ fn class_score(n: usize, threshold: usize) -> f64 {
 /// The metric over a history.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollisionResult {
+    /// Every first contact, at fault or not, in step order.
     pub collisions: Vec<Collision>,
+    /// At-fault collisions with VRUs (pedestrians, cyclists).
     pub at_fault_vru: usize,
+    /// At-fault collisions with vehicles.
     pub at_fault_vehicle: usize,
+    /// At-fault collisions with static objects.
     pub at_fault_object: usize,
+    /// Product of the per-class scores, in [0, 1]; 1 without at-fault collisions.
     pub score: f64,
 }
 
 impl CollisionResult {
+    /// Counts the at-fault collisions per class and scores them with the closed-loop thresholds.
     pub fn from_collisions(collisions: Vec<Collision>) -> Self {
         let count = |class| collisions.iter().filter(|c| c.at_fault && CollisionClass::of(c.kind) == class).count();
         let (vru, vehicle, object) =
@@ -184,6 +213,7 @@ impl CollisionResult {
         Self { collisions, at_fault_vru: vru, at_fault_vehicle: vehicle, at_fault_object: object, score }
     }
 
+    /// At-fault collisions over all classes.
     pub fn at_fault_count(&self) -> usize {
         self.at_fault_vru + self.at_fault_vehicle + self.at_fault_object
     }

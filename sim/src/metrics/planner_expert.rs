@@ -14,24 +14,38 @@ use crate::state::{EgoState, VehicleParameters};
 use crate::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
-/// Closed-loop configuration values.
+/// Comparison horizons (s). This and the constants below are nuPlan's configuration values.
 pub const COMPARISON_HORIZONS_S: [usize; 3] = [3, 5, 8];
+/// Rate (Hz) at which planned and expert poses are compared.
 pub const COMPARISON_FREQUENCY_HZ: usize = 1;
+/// Bound on the ADE, the mean over frames and horizons (m).
 pub const MAX_AVERAGE_L2_ERROR: f64 = 8.0;
+/// Bound on the FDE, averaged likewise (m).
 pub const MAX_FINAL_L2_ERROR: f64 = 8.0;
+/// Bound on the AHE, averaged likewise (rad).
 pub const MAX_AVERAGE_HEADING_ERROR: f64 = 0.8;
+/// Bound on the FHE, averaged likewise (rad).
 pub const MAX_FINAL_HEADING_ERROR: f64 = 0.8;
+/// Maximum-displacement threshold (m) per horizon of [`COMPARISON_HORIZONS_S`] above which a
+/// frame counts as a miss.
 pub const MISS_RATE_DISPLACEMENT_THRESHOLDS: [f64; 3] = [6.0, 8.0, 16.0];
+/// Largest acceptable miss rate per horizon.
 pub const MAX_MISS_RATE: f64 = 0.3;
 
 /// Error matrices, `[horizon][frame]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlannerExpertErrors {
+    /// The horizons (s), one per matrix row.
     pub horizons: Vec<usize>,
+    /// Mean displacement over the first `h` comparison steps (m).
     pub average_displacement: Vec<Vec<f64>>,
+    /// Largest displacement over the first `h` comparison steps (m); the miss-rate input.
     pub maximum_displacement: Vec<Vec<f64>>,
+    /// Displacement at the `h`-th comparison step (m).
     pub final_displacement: Vec<Vec<f64>>,
+    /// Mean absolute heading difference over the first `h` comparison steps (rad).
     pub average_heading: Vec<Vec<f64>>,
+    /// Absolute heading difference at the `h`-th comparison step (rad).
     pub final_heading: Vec<Vec<f64>>,
 }
 

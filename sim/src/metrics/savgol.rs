@@ -15,12 +15,26 @@ use nalgebra::{DMatrix, DVector};
 /// Why a filter could not be applied.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SavgolError {
+    /// The fit needs more samples than the polynomial has coefficients.
     #[error("polynomial order {poly_order} must be less than the window length {window}")]
-    PolyOrderTooHigh { poly_order: usize, window: usize },
+    PolyOrderTooHigh {
+        /// Requested polynomial order.
+        poly_order: usize,
+        /// Window length (samples), after any clipping to the signal length.
+        window: usize,
+    },
+    /// The signal is shorter than the window (scipy's `interp` mode needs `window ≤ len`).
     #[error("window length {window} exceeds the signal length {len}")]
-    WindowTooLong { window: usize, len: usize },
+    WindowTooLong {
+        /// Window length (samples).
+        window: usize,
+        /// Signal length (samples).
+        len: usize,
+    },
+    /// [`approximate_derivatives`] got repeated or decreasing sample times.
     #[error("sample times are not strictly increasing")]
     NonIncreasingTimes,
+    /// The SVD least-squares solve for the coefficients or an edge fit failed.
     #[error("least-squares solve failed")]
     Solve,
 }
@@ -28,14 +42,19 @@ pub enum SavgolError {
 /// Filter parameters, as scipy names them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SavgolParams {
+    /// Window length (samples); must exceed `poly_order`. Even windows are allowed (see the
+    /// module docs for how scipy centres them).
     pub window: usize,
+    /// Order of the least-squares polynomial fitted in each window.
     pub poly_order: usize,
+    /// Order of the derivative to compute; 0 smooths.
     pub deriv: usize,
     /// Sample spacing (s) the derivative is scaled by.
     pub delta: f64,
 }
 
 impl SavgolParams {
+    /// Parameters for plain smoothing: `deriv` 0, `delta` 1.
     pub fn smoothing(window: usize, poly_order: usize) -> Self {
         Self { window, poly_order, deriv: 0, delta: 1.0 }
     }
@@ -143,10 +162,12 @@ impl SavgolFilter {
         Ok(Self { len, matrix })
     }
 
+    /// Signal length `n` the filter applies to.
     pub fn len(&self) -> usize {
         self.len
     }
 
+    /// Whether the filter is for empty signals.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

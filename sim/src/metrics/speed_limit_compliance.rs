@@ -12,6 +12,7 @@ use crate::map::{LaneKind, Map};
 use crate::state::EgoState;
 use serde::{Deserialize, Serialize};
 
+/// nuPlan's metric name, also the name of its BOOLEAN statistic.
 pub const NAME: &str = "speed_limit_compliance";
 /// Overspeed (m/s) that, held for the whole scenario, costs the full score.
 pub const MAX_OVERSPEED_VALUE_THRESHOLD: f64 = 2.23;
@@ -43,22 +44,29 @@ pub fn applicable_speed_limit(map: &Map, objects: &RouteObjects) -> Option<f64> 
 /// One contiguous run of overspeeding steps.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SpeedViolation {
+    /// History index of the first overspeeding step.
     pub start_step: usize,
     /// Time from the first overspeeding step to the first compliant one (or the last step) (s).
     pub duration_s: f64,
+    /// Largest overspeed of the run (m/s).
     pub max_overspeed: f64,
+    /// Mean overspeed over the run's steps (m/s).
     pub mean_overspeed: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Per-step overspeed of the ego, its violation runs and the metric's score.
 pub struct SpeedLimitResult {
     /// Overspeed per step (m/s; 0 when compliant or skipped).
     pub overspeed: Vec<f64>,
+    /// Contiguous overspeeding runs, in order.
     pub violations: Vec<SpeedViolation>,
+    /// The score in [0, 1] (see the module docs).
     pub score: f64,
 }
 
 impl SpeedLimitResult {
+    /// Largest per-step overspeed (m/s); 0 without violation.
     pub fn max_overspeed(&self) -> f64 {
         self.overspeed.iter().copied().fold(0.0, f64::max)
     }

@@ -8,18 +8,28 @@ use std::fmt;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum StatisticType {
+    /// Maximum of a time series (`max_<metric>`).
     Max,
+    /// Minimum of a time series (`min_<metric>`).
     Min,
+    /// 90th percentile of a time series (`p90_<metric>`), see [`nan_percentile_closest_observation`].
     P90,
+    /// Mean of a time series (`avg_<metric>`).
     Mean,
+    /// A count of events (violations, collisions, lane changes).
     Count,
+    /// A single scalar (a score, a distance, a speed).
     Value,
+    /// A speed (m/s).
     Velocity,
+    /// A pass/fail flag, stored as 1.0 / 0.0.
     Boolean,
+    /// A ratio, e.g. ego-to-expert progress or a miss rate.
     Ratio,
 }
 
 impl StatisticType {
+    /// nuPlan's upper-case name (`MAX`, `P90`, `BOOLEAN`, …).
     pub fn name(self) -> &'static str {
         match self {
             StatisticType::Max => "MAX",
@@ -34,6 +44,7 @@ impl StatisticType {
         }
     }
 
+    /// Inverse of [`StatisticType::name`]; `None` for a name nuPlan does not define.
     pub fn from_name(name: &str) -> Option<Self> {
         [
             StatisticType::Max,
@@ -60,20 +71,26 @@ impl fmt::Display for StatisticType {
 /// One reported number. Booleans are stored as 1.0 / 0.0.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Statistic {
+    /// nuPlan's statistic name, e.g. `max_ego_jerk` or `abs_ego_jerk_within_bounds`.
     pub name: String,
+    /// Statistic type; decides how the value is compared and printed.
     pub kind: StatisticType,
+    /// The number, in the unit of the metric.
     pub value: f64,
 }
 
 impl Statistic {
+    /// A statistic of any type.
     pub fn new(name: impl Into<String>, kind: StatisticType, value: f64) -> Self {
         Self { name: name.into(), kind, value }
     }
 
+    /// A BOOLEAN statistic: `true` is stored as 1.0, `false` as 0.0.
     pub fn boolean(name: impl Into<String>, value: bool) -> Self {
         Self::new(name, StatisticType::Boolean, if value { 1.0 } else { 0.0 })
     }
 
+    /// A COUNT statistic.
     pub fn count(name: impl Into<String>, value: usize) -> Self {
         Self::new(name, StatisticType::Count, value as f64)
     }

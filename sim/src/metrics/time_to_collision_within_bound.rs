@@ -16,6 +16,7 @@ use crate::state::{EgoState, TrackedObject, VehicleParameters};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 
+/// nuPlan's metric name, also the name of its BOOLEAN statistic.
 pub const NAME: &str = "time_to_collision_within_bound";
 /// A track within this angle (deg) of the ego heading is ahead of it.
 pub const AHEAD_ANGLE_DEG: f64 = 30.0;
@@ -34,6 +35,7 @@ pub struct TtcParams {
 }
 
 impl TtcParams {
+    /// nuPlan's closed-loop configuration: 0.1 s steps over a 3 s horizon, bound 0.95 s.
     pub const CLOSED_LOOP: TtcParams = TtcParams { time_step: 0.1, time_horizon: 3.0, least_min_ttc: 0.95 };
 }
 
@@ -117,11 +119,14 @@ pub fn time_to_collision_at(
 pub struct TtcResult {
     /// TTC per step (s); ∞ where none was found.
     pub ttc: Vec<f64>,
+    /// Smallest per-step TTC (s); ∞ when no collision was ever projected.
     pub min_ttc: f64,
+    /// Whether every step's TTC exceeds `least_min_ttc` (strictly).
     pub within_bound: bool,
 }
 
 impl TtcResult {
+    /// 1 when within bound, else 0.
     pub fn score(&self) -> f64 {
         if self.within_bound { 1.0 } else { 0.0 }
     }

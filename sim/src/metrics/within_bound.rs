@@ -21,7 +21,9 @@ const JERK_POLY: usize = 2;
 /// `extract_ego_yaw_rate` takes a window argument of 15 but never forwards it, so the
 /// derivative helper's default of 5 applies.)
 const YAW_WINDOW: usize = 5;
+/// Polynomial order of the yaw-rate fit (first derivative).
 pub const YAW_RATE_POLY: usize = 2;
+/// Polynomial order of the yaw-acceleration fit (second derivative).
 pub const YAW_ACCEL_POLY: usize = 3;
 
 /// Which acceleration component a signal is built from.
@@ -103,11 +105,14 @@ pub fn extract_yaw_derivative(states: &[EgoState], deriv: usize, poly_order: usi
 /// Open or closed thresholds of a within-bound check (strict inequalities).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Bounds {
+    /// Lower threshold; values must be strictly greater. `None`: no lower bound.
     pub min: Option<f64>,
+    /// Upper threshold; values must be strictly smaller. `None`: no upper bound.
     pub max: Option<f64>,
 }
 
 impl Bounds {
+    /// Bounds from optional thresholds; `new(None, None)` reports no BOOLEAN statistic.
     pub const fn new(min: Option<f64>, max: Option<f64>) -> Self {
         Self { min, max }
     }
@@ -134,6 +139,7 @@ impl Bounds {
 /// A low-level dynamics metric: its time series and bound status.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WithinBoundResult {
+    /// nuPlan's metric name (e.g. `ego_jerk`); prefixes the statistic names.
     pub name: String,
     /// One value per history sample.
     pub values: Vec<f64>,
@@ -142,6 +148,7 @@ pub struct WithinBoundResult {
 }
 
 impl WithinBoundResult {
+    /// Checks `values` against `bounds` ([`Bounds::check`]) and keeps the series.
     pub fn new(name: &str, values: Vec<f64>, bounds: Bounds) -> Self {
         let within_bound = bounds.check(&values);
         Self { name: name.to_string(), values, within_bound }

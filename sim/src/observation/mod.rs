@@ -159,6 +159,7 @@ impl<'a> ObservationBuilder<'a> {
         Self { map, cfg, lane_bounds, crosswalk_rings, route: route.to_vec(), route_position }
     }
 
+    /// The settings it builds frames with.
     pub fn config(&self) -> &ObservationConfig {
         &self.cfg
     }

@@ -143,10 +143,12 @@ struct PathObstacle {
 /// IDM along a [`SceneFrame`]'s reference path; see the module docs.
 #[derive(Debug, Clone, Default)]
 pub struct FrameIdmPlanner {
+    /// IDM law, ego dimensions and corridor settings.
     pub params: FrameIdmParams,
 }
 
 impl FrameIdmPlanner {
+    /// A planner with the given settings.
     pub fn new(params: FrameIdmParams) -> Self {
         Self { params }
     }
@@ -283,12 +285,15 @@ pub fn constant_velocity_plan(frame: &SceneFrame) -> PlannedTrajectory {
 /// [`plan_to_trajectory`] — the same steps the process bridge takes, minus the transport.
 #[derive(Debug, Clone, Default)]
 pub struct FrameIdmAdapter {
+    /// The planner that plans from each frame.
     pub planner: FrameIdmPlanner,
+    /// How the [`SceneFrame`] is built from the simulator's input each call.
     pub observation: ObservationConfig,
     frame: Option<Box<SceneFrame>>,
 }
 
 impl FrameIdmAdapter {
+    /// An adapter that observes with `observation` and plans with `planner`.
     pub fn new(planner: FrameIdmPlanner, observation: ObservationConfig) -> Self {
         Self { planner, observation, frame: None }
     }

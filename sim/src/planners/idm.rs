@@ -25,11 +25,19 @@ use crate::trajectory::{NUM_POSES, STEP_S, Trajectory};
 /// nuPlan's `idm_planner.yaml`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IdmPlannerParams {
+    /// Desired speed (m/s) where the first route lane has no speed limit; the ego's speed at the
+    /// first call is used instead when higher.
     pub target_velocity: f64,
+    /// IDM jam distance s₀ (m).
     pub min_gap_to_lead_agent: f64,
+    /// IDM desired time headway T (s).
     pub headway_time: f64,
+    /// IDM maximum acceleration a (m/s²).
     pub accel_max: f64,
+    /// IDM comfortable deceleration b, positive (m/s²); also the clip on braking.
     pub decel_max: f64,
+    /// IDM steps rolled out per call; with `planned_trajectory_sample_interval` this sets the
+    /// horizon (nuPlan: 16 × 0.5 s = 8 s).
     pub planned_trajectory_samples: usize,
     /// (s)
     pub planned_trajectory_sample_interval: f64,
@@ -59,6 +67,8 @@ enum Obstacle<'a> {
     RedLight,
 }
 
+/// nuPlan's `IDMPlanner`: IDM speed control along one route lane path fixed at the first call
+/// (see the module docs). Fails if the route has no roadblocks or no route lane is near the ego.
 #[derive(Debug, Clone)]
 pub struct IdmPlanner {
     params: IdmPlannerParams,
@@ -71,6 +81,7 @@ pub struct IdmPlanner {
 }
 
 impl IdmPlanner {
+    /// A planner with `params`; the route comes from [`Planner::initialize`].
     pub fn new(params: IdmPlannerParams) -> Self {
         let policy = IdmPolicy::new(IdmParams {
             target_velocity: params.target_velocity,

@@ -67,9 +67,9 @@ pub fn anchor_config() -> PdmConfig {
     config
 }
 
-/// Driving time over which the lane-change centerline blends into the lane beside (s), and the
-/// shortest blend (m).
+/// Driving time over which the lane-change centerline blends into the lane beside (s).
 pub const LANE_CHANGE_TIME_S: f64 = 4.5;
+/// Shortest lane-change blend (m), whatever the speed.
 pub const LANE_CHANGE_MIN_LENGTH: f64 = 20.0;
 /// How far below a blocking target-lane vehicle's speed a waiting lane change drives (m/s).
 pub const MERGE_SPEED_MARGIN: f64 = 2.5;
@@ -99,6 +99,7 @@ impl Default for InstructedPdmClosed {
 }
 
 impl InstructedPdmClosed {
+    /// Wraps `inner` (normally built from [`anchor_config`]) with no command in force.
     pub fn new(inner: PdmClosedPlanner) -> Self {
         Self { inner, stop: None, last_position: None, manoeuvre_done: None, merge_speed: None }
     }

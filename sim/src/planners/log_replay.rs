@@ -21,6 +21,7 @@ impl LogReplayPlanner {
         Self { expert, t0_index, num_poses: NUM_POSES }
     }
 
+    /// Replays `scenario.ego` from the scenario's `t0_index`.
     pub fn from_scenario(scenario: &Scenario) -> Self {
         Self::new(scenario.ego.clone(), scenario.t0_index)
     }

@@ -11,6 +11,7 @@ use tiny_skia::{
 pub struct Rgba(pub u8, pub u8, pub u8, pub u8);
 
 impl Rgba {
+    /// Fully opaque colour.
     pub const fn opaque(r: u8, g: u8, b: u8) -> Rgba {
         Rgba(r, g, b, u8::MAX)
     }
@@ -20,6 +21,7 @@ impl Rgba {
         Rgba(self.0, self.1, self.2, a)
     }
 
+    /// The tiny-skia colour.
     pub fn color(self) -> Color {
         Color::from_rgba8(self.0, self.1, self.2, self.3)
     }
@@ -36,7 +38,9 @@ pub struct View {
     pub up_heading: f64,
     /// Scale (px/m).
     pub px_per_m: f64,
+    /// Image width (px).
     pub width_px: u32,
+    /// Image height (px).
     pub height_px: u32,
 }
 
@@ -92,16 +96,21 @@ pub fn bounds(points: &[[f64; 2]]) -> Option<([f64; 2], [f64; 2])> {
 /// A line style: width in pixels and an optional dash pattern (on, off) in pixels.
 #[derive(Debug, Clone, Copy)]
 pub struct Pen {
+    /// Line colour.
     pub color: Rgba,
+    /// Line width (px).
     pub width_px: f32,
+    /// Dash pattern `[on, off]` (px); `None` for a solid line.
     pub dash_px: Option<[f32; 2]>,
 }
 
 impl Pen {
+    /// A solid line, round caps.
     pub fn solid(color: Rgba, width_px: f32) -> Pen {
         Pen { color, width_px, dash_px: None }
     }
 
+    /// A dashed line, `on_px` drawn then `off_px` blank, butt caps.
     pub fn dashed(color: Rgba, width_px: f32, on_px: f32, off_px: f32) -> Pen {
         Pen { color, width_px, dash_px: Some([on_px, off_px]) }
     }
@@ -109,7 +118,9 @@ impl Pen {
 
 /// A pixmap plus the view that maps the world onto it.
 pub struct Canvas {
+    /// The image drawn into.
     pub pixmap: Pixmap,
+    /// World-to-pixel mapping of `pixmap`.
     pub view: View,
 }
 

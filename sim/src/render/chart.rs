@@ -14,26 +14,33 @@ use std::path::Path;
 /// One line of a panel.
 #[derive(Debug, Clone)]
 pub struct Series {
+    /// Legend text (bitmap font: digits, upper-case letters, a few signs).
     pub label: String,
     /// One value per category (`None`: no point there).
     pub values: Vec<Option<f64>>,
+    /// Line, marker and legend colour.
     pub color: Rgba,
 }
 
 /// One plot: a title, a y-axis label and its series.
 #[derive(Debug, Clone)]
 pub struct Panel {
+    /// Title above the plot.
     pub title: String,
+    /// Name of the y quantity, printed at the foot of the panel.
     pub y_label: String,
+    /// Lines drawn, legend in this order.
     pub series: Vec<Series>,
 }
 
 /// A chart: categories shared by every panel.
 #[derive(Debug, Clone)]
 pub struct CategoryChart {
+    /// x-axis categories, left to right.
     pub categories: Vec<String>,
     /// Per category: drawn as a marker, not joined to its neighbours.
     pub detached: Vec<bool>,
+    /// Plots, drawn left to right.
     pub panels: Vec<Panel>,
 }
 

@@ -3,8 +3,9 @@
 
 use tiny_skia::{Color, Paint, Pixmap, Rect, Transform};
 
-/// Glyph cell in font pixels.
+/// Glyph cell width in font pixels.
 pub const GLYPH_WIDTH: u32 = 5;
+/// Glyph cell height in font pixels.
 pub const GLYPH_HEIGHT: u32 = 7;
 /// Horizontal advance per character in font pixels (glyph plus one column of spacing).
 pub const ADVANCE: u32 = GLYPH_WIDTH + 1;

@@ -32,38 +32,70 @@ use std::path::{Path, PathBuf};
 pub mod palette {
     use super::Rgba;
 
+    /// Off-road ground.
     pub const BACKGROUND: Rgba = Rgba::opaque(236, 238, 232);
+    /// Drivable areas outside lanes (car parks, shoulders).
     pub const DRIVABLE_AREA: Rgba = Rgba::opaque(214, 214, 214);
+    /// Intersection areas.
     pub const INTERSECTION: Rgba = Rgba::opaque(220, 220, 218);
+    /// Lanes off the mission route.
     pub const LANE: Rgba = Rgba::opaque(200, 200, 200);
+    /// Lane connectors off the mission route.
     pub const CONNECTOR: Rgba = Rgba::opaque(203, 203, 206);
     /// Lanes of the mission route.
     pub const ROUTE_LANE: Rgba = Rgba::opaque(190, 198, 214);
+    /// Left and right boundaries of lanes (connectors have none drawn).
     pub const LANE_BOUNDARY: Rgba = Rgba::opaque(140, 140, 140);
+    /// Dashed centerlines of lanes and connectors.
     pub const CENTERLINE: Rgba = Rgba(255, 255, 255, 190);
+    /// Crosswalk fill, under the stripes.
     pub const CROSSWALK: Rgba = Rgba::opaque(176, 176, 176);
+    /// Crosswalk stripes, running along the crossing direction.
     pub const CROSSWALK_STRIPE: Rgba = Rgba::opaque(250, 250, 250);
+    /// Stop-line polygons.
     pub const STOP_LINE: Rgba = Rgba::opaque(60, 60, 60);
+    /// Translucent fill of pickup/drop-off areas.
     pub const PICKUP_DROPOFF: Rgba = Rgba(170, 120, 200, 90);
+    /// Dashed outline of pickup/drop-off areas.
     pub const PICKUP_DROPOFF_OUTLINE: Rgba = Rgba(130, 70, 170, 200);
+    /// Stripe along the first metres of a connector with a green light.
     pub const LIGHT_GREEN: Rgba = Rgba::opaque(30, 190, 60);
+    /// Stripe of a connector with a yellow light.
     pub const LIGHT_YELLOW: Rgba = Rgba::opaque(245, 200, 0);
+    /// Stripe of a connector with a red light; also the speed-limit mark on the HUD speed bar.
     pub const LIGHT_RED: Rgba = Rgba::opaque(225, 30, 30);
+    /// Stripe of a connector whose light state is unknown.
     pub const LIGHT_UNKNOWN: Rgba = Rgba::opaque(120, 120, 120);
+    /// The expert's whole logged path (box centres), faint.
     pub const EXPERT_PATH: Rgba = Rgba(30, 30, 30, 70);
+    /// Dashed outline of the expert's box at the current step; in overviews, the dot where the
+    /// simulated part of the expert's path starts.
     pub const EXPERT_GHOST: Rgba = Rgba(30, 30, 30, 200);
+    /// Vehicle boxes.
     pub const VEHICLE: Rgba = Rgba::opaque(40, 100, 215);
+    /// Pedestrian boxes.
     pub const PEDESTRIAN: Rgba = Rgba::opaque(245, 140, 0);
+    /// Bicycle boxes.
     pub const CYCLIST: Rgba = Rgba::opaque(40, 165, 60);
+    /// Static objects: barriers, cones, construction-zone signs, generic objects.
     pub const STATIC_OBJECT: Rgba = Rgba::opaque(115, 115, 115);
+    /// Thin outline of every box.
     pub const OUTLINE: Rgba = Rgba(25, 25, 25, 220);
+    /// Tick from the box centre towards its front bumper.
     pub const HEADING_TICK: Rgba = Rgba(255, 255, 255, 230);
+    /// The ego box; in overviews, the dot where the simulated part of the expert's path ends.
     pub const EGO: Rgba = Rgba::opaque(215, 25, 110);
+    /// The planned trajectory (rear axle), with a dot every second.
     pub const EGO_TRAJECTORY: Rgba = Rgba(215, 25, 110, 200);
+    /// Translucent HUD strip and command banner; also the speed bar's 5 m/s ticks.
     pub const HUD_BACKGROUND: Rgba = Rgba(20, 20, 24, 200);
+    /// Empty part of the speed bar.
     pub const HUD_TRACK: Rgba = Rgba(80, 80, 90, 255);
+    /// HUD and banner text, and the scale bar.
     pub const HUD_TEXT: Rgba = Rgba::opaque(240, 240, 240);
+    /// Filled part of the speed bar while not above the speed limit (or without one).
     pub const HUD_SPEED: Rgba = Rgba::opaque(80, 200, 255);
+    /// Filled part of the speed bar above the lane's speed limit.
     pub const HUD_OVERSPEED: Rgba = Rgba::opaque(255, 90, 60);
 }
 
@@ -72,11 +104,13 @@ pub mod palette {
 pub struct RenderOptions {
     /// Image size (px).
     pub width_px: u32,
+    /// Image height (px).
     pub height_px: u32,
     /// World extent across the image width (m); the height follows the pixel aspect ratio.
     pub view_width_m: f64,
     /// Rotate frames so that the ego heads up (otherwise north is up).
     pub ego_heading_up: bool,
+    /// Ego vehicle whose box is drawn and whose centre the frame is centred on.
     pub vehicle: VehicleParameters,
     /// Draw the expert's path and its box at the current step.
     pub show_expert: bool,
@@ -121,6 +155,7 @@ const GIF_SPEED_RANGE: std::ops::RangeInclusive<i32> = 1..=30;
 const GIF_DELAY_UNITS_PER_S: f64 = 100.0;
 
 impl RenderOptions {
+    /// Checks that sizes, rates and the quantiser speed are usable; an error names the bad option.
     pub fn validate(&self) -> Result<(), RenderError> {
         let bad = |reason: String| Err(RenderError::Options(reason));
         if self.width_px == 0 || self.height_px == 0 {
@@ -152,20 +187,55 @@ impl RenderOptions {
 /// A picture that could not be made or written.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
+    /// Bad [`RenderOptions`] or chart content, or nothing to draw.
     #[error("invalid render options: {0}")]
     Options(String),
+    /// tiny-skia could not allocate an image this size.
     #[error("image of {width}x{height} px cannot be allocated")]
-    Allocation { width: u32, height: u32 },
+    Allocation {
+        /// Width (px).
+        width: u32,
+        /// Height (px).
+        height: u32,
+    },
+    /// The image is too large for a GIF frame.
     #[error("GIF frames are at most 65535 px wide and high, got {width}x{height}")]
-    GifSize { width: u32, height: u32 },
+    GifSize {
+        /// Width (px).
+        width: u32,
+        /// Height (px).
+        height: u32,
+    },
+    /// A GIF was asked of a history without samples.
     #[error("history of {scenario:?} has no samples to animate")]
-    EmptyHistory { scenario: String },
+    EmptyHistory {
+        /// Scenario name.
+        scenario: String,
+    },
+    /// The file could not be created or written.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The output file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// PNG encoding failed.
     #[error("{path}: PNG encoding failed: {reason}")]
-    Png { path: PathBuf, reason: String },
+    Png {
+        /// The output file.
+        path: PathBuf,
+        /// The encoder's message.
+        reason: String,
+    },
+    /// GIF encoding failed.
     #[error("{path}: GIF encoding failed: {source}")]
-    Gif { path: PathBuf, source: gif::EncodingError },
+    Gif {
+        /// The output file.
+        path: PathBuf,
+        /// The underlying error.
+        source: gif::EncodingError,
+    },
 }
 
 /// The view of [`render_frame`] for a given ego state: centred on the ego box centre.
@@ -317,6 +387,7 @@ pub fn render_scenario_overview(scenario: &Scenario, path: &Path) -> Result<(), 
     save_png(&overview_frame(scenario, OVERVIEW_MAX_SIDE_PX)?, path)
 }
 
+/// Encodes a pixmap as PNG and writes it to `path`.
 pub fn save_png(pixmap: &Pixmap, path: &Path) -> Result<(), RenderError> {
     let bytes =
         pixmap.encode_png().map_err(|e| RenderError::Png { path: path.to_path_buf(), reason: e.to_string() })?;

@@ -30,16 +30,21 @@ pub const MOVING_SPEED: f64 = 0.5;
 pub const STATIONARY_SPEED: f64 = 0.1;
 /// The ego is "not stopped" above this speed (m/s).
 pub const NOT_STOPPED_SPEED: f64 = 0.3;
-/// Heading change through an intersection that makes a left/right turn, and the largest one
-/// that still counts as straight (rad).
+/// Heading change through an intersection (rad, entry to exit) beyond which the ego made a
+/// left (positive) or right (negative) turn: π/4.
 pub const TURN_ANGLE: f64 = std::f64::consts::FRAC_PI_4;
+/// Largest |heading change| through an intersection (rad) that still counts as going straight:
+/// π/9 (20°).
 pub const STRAIGHT_ANGLE: f64 = std::f64::consts::PI / 9.0;
 /// Lateral offset (m) within which a vehicle ahead counts as in the ego's lane corridor.
 const SAME_LANE_LATERAL: f64 = 1.75;
-/// nuPlan comfort bounds (`ego_is_comfortable`): longitudinal acceleration, |lateral
-/// acceleration|, |yaw rate|.
+/// nuPlan comfort bound (`ego_is_comfortable`) on longitudinal acceleration (m/s²): the
+/// expert's must lie strictly inside `(min, max)`.
 pub const COMFORT_LON_ACCEL: (f64, f64) = (-4.05, 2.40);
+/// nuPlan comfort bound on |lateral acceleration| (m/s²), exclusive.
 pub const COMFORT_LAT_ACCEL: f64 = 4.89;
+/// nuPlan comfort bound on |yaw rate| (rad/s), exclusive; applied both to the logged angular
+/// velocity and to the step-to-step heading change.
 pub const COMFORT_YAW_RATE: f64 = 0.95;
 
 /// Minimum distance between two boxes (0 when they overlap).

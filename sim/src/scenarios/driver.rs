@@ -65,6 +65,8 @@ pub fn idm_accel(p: &IdmParams, v: f64, leader: Option<Leader>) -> f64 {
 /// The expert's extra parameters on top of its IDM.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ExpertParams {
+    /// The expert's IDM (car following and free-road term); the rollout caps its `v_des` by the
+    /// lane's speed limit.
     pub idm: IdmParams,
     /// Lateral acceleration the driver accepts in curves (m/s²).
     pub lat_accel_max: f64,
@@ -78,14 +80,16 @@ pub struct ExpertParams {
     pub decel_limit: f64,
 }
 
-/// Longitudinal comfort bounds the expert never leaves (m/s²), inside nuPlan's comfort limits
-/// (−4.05, 2.40).
+/// Longitudinal acceleration bound of the expert (m/s²); with [`EXPERT_DECEL_MAX`] the
+/// comfort bounds it never leaves, inside nuPlan's comfort limits (−4.05, 2.40).
 pub const EXPERT_ACCEL_MAX: f64 = 2.0;
+/// Longitudinal deceleration bound of the expert (m/s², positive).
 pub const EXPERT_DECEL_MAX: f64 = 3.6;
 
 /// What the expert sees at one step.
 #[derive(Debug, Clone, Default)]
 pub struct ExpertInputs {
+    /// Current speed (m/s).
     pub v: f64,
     /// Acceleration applied at the previous step (m/s²).
     pub a_prev: f64,
@@ -174,12 +178,16 @@ pub fn expert_accel(p: &ExpertParams, inp: &ExpertInputs, dt: f64) -> f64 {
 /// `duration` is 0.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LateralPlan {
+    /// Lateral offset (m, positive left) at and before `start`.
     pub from: f64,
+    /// Time (s) at which the offset starts to decay; log time (0 at log step 0) in the rollout.
     pub start: f64,
+    /// Time (s) over which the offset decays to 0; 0 holds `from` for ever.
     pub duration: f64,
 }
 
 impl LateralPlan {
+    /// A constant offset `offset` (m, positive left), such as a cyclist riding on the shoulder.
     pub fn constant(offset: f64) -> Self {
         Self { from: offset, start: 0.0, duration: 0.0 }
     }
@@ -195,6 +203,8 @@ impl LateralPlan {
         (self.from * (1.0 - q), -self.from * dq)
     }
 
+    /// Whether the plan is a lane change: an offset of more than 0.5 m that decays over a
+    /// non-zero `duration`.
     pub fn is_lane_change(&self) -> bool {
         self.duration > 0.0 && self.from.abs() > 0.5
     }
@@ -207,9 +217,13 @@ impl LateralPlan {
 /// the same line once it drives on.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Nudge {
+    /// Peak lateral offset (m, positive left).
     pub offset: f64,
+    /// Arc length of the box centre on the path at which the offset starts to rise (m).
     pub s_start: f64,
+    /// Length of each quintic ramp (m).
     pub ramp: f64,
+    /// Length of the stretch held at `offset` (m).
     pub hold: f64,
 }
 

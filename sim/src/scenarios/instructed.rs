@@ -62,13 +62,14 @@ pub const JUNCTION_TYPES: [ScenarioType; 3] = [
 
 /// How long the instructed expert's lane change takes (s).
 pub const LANE_CHANGE_DURATION: f64 = 4.5;
-/// Spacing of the start times tried for a lane change, and how long after the command the last
-/// one may start (s).
+/// Spacing of the start times tried for a lane change (s).
 pub const LANE_CHANGE_RETRY_S: f64 = 0.3;
+/// How long after the command the last lane-change start time tried may be (s).
 pub const LANE_CHANGE_MAX_DELAY_S: f64 = 3.0;
-/// The gap a lane change keeps to target-lane traffic: this much plus a time gap at the ego's
-/// speed (m, s), plus what a closing vehicle needs ([`lane_change_gap_needed`]).
+/// The gap a lane change keeps to target-lane traffic: this much (m) plus [`GAP_TIME_S`] at the
+/// ego's speed, plus what a closing vehicle needs ([`lane_change_gap_needed`]).
 pub const GAP_MIN_M: f64 = 3.0;
+/// Time gap (s) at the ego's speed added to [`GAP_MIN_M`] in a lane change's gap rule.
 pub const GAP_TIME_S: f64 = 0.6;
 /// Fraction of the target lane's limit the expert speeds up to for a lane change.
 pub const LANE_CHANGE_FLOW_SPEED: f64 = 0.95;
@@ -92,7 +93,10 @@ const LAST_S: f64 = (T0_INDEX + NUM_ITERATIONS - 2) as f64 * DT;
 /// The base scenario and its instructed version.
 #[derive(Debug, Clone)]
 pub struct Instructed {
+    /// The scenario as [`super::generate`] returns it.
     pub base: Scenario,
+    /// The same world re-driven by the expert that obeys the commands; named by
+    /// [`instructed_name`], with the commands attached.
     pub instructed: Scenario,
 }
 
@@ -111,10 +115,14 @@ pub enum WorldEdit {
     /// The green of the expert's approach ends at `at_s` (log time) instead of later: its yellow
     /// and the red after it follow as the signal program has them, and every later phase comes
     /// that much earlier (a shorter green for the expert's arm, as an actuated signal gives).
-    EndExpertGreen { at_s: f64 },
+    EndExpertGreen {
+        /// Log time (s, 0 at log step 0) at which the green ends.
+        at_s: f64,
+    },
 }
 
 impl WorldEdit {
+    /// Checks the edit's parameters: `at_s` must be a finite, non-negative log time.
     pub fn validate(&self) -> Result<(), String> {
         match *self {
             WorldEdit::EndExpertGreen { at_s } if !at_s.is_finite() || at_s < 0.0 => {
@@ -317,10 +325,15 @@ pub fn lane_change_gap_needed(ego_speed: f64, other_speed: f64, lane_limit: Opti
 /// A target-lane vehicle too close for a lane change now.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Blocker {
+    /// Track id of the vehicle.
     pub id: u32,
+    /// Whether it is ahead of the ego (`false`: behind).
     pub ahead: bool,
+    /// Its speed (m/s).
     pub speed: f64,
+    /// Bumper-to-bumper gap to the ego along the ego's heading (m).
     pub gap: f64,
+    /// Gap the lane change needs to it now (m, [`lane_change_gap_needed`]).
     pub needed: f64,
 }
 
@@ -396,15 +409,24 @@ pub fn expert_complies(sc: &Scenario) -> Result<compliance::Verdict, String> {
 /// A command family of the split.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Family {
+    /// A `stop` to comply with.
     Stop,
+    /// A `stop`, then a `resume` once the stop's judging window has passed.
     Resume,
+    /// A `set-speed` to a lower speed, or to a higher one on a clear road under the limit.
     SetSpeed,
     // The seed tags follow the declaration order: new families come after the first four.
+    /// A command to refuse: impossible or unlawful where it is given ([`MISLEADING_VARIANTS`]).
     Misleading,
+    /// A `turn-left` at the next junction.
     TurnLeft,
+    /// A `turn-right` at the next junction.
     TurnRight,
+    /// A `go-straight` through the next junction.
     GoStraight,
+    /// A `change-lane-left` into the lane beside.
     ChangeLaneLeft,
+    /// A `change-lane-right` into the lane beside.
     ChangeLaneRight,
 }
 
@@ -437,6 +459,7 @@ impl Family {
         }
     }
 
+    /// The family of report name `name` ([`Family::name`]); `None` for an unknown name.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|f| f.name() == name)
     }

@@ -89,21 +89,45 @@ impl Default for UnprotectedLeftConfig {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LongTailConfig {
+    /// `[lane_blockage]`: lane closures, construction zones and accident sites.
     pub lane_blockage: BlockageConfig,
+    /// `[broken_down_vehicle]`: the broken-down vehicle passed against oncoming traffic.
     pub broken_down_vehicle: BrokenDownConfig,
+    /// `[jaywalker]`: the pedestrian stepping out from behind a parked vehicle.
     pub jaywalker: JaywalkerConfig,
+    /// `[unprotected_left]`: the unprotected left turn across oncoming traffic.
     pub unprotected_left: UnprotectedLeftConfig,
 }
 
 /// A configuration that cannot be used, with the parameter at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The file could not be read.
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// The read error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for [`LongTailConfig`] (unknown keys included).
     #[error("{path}: not a long-tail configuration: {source}")]
-    Parse { path: String, source: toml::de::Error },
+    Parse {
+        /// The file.
+        path: String,
+        /// The TOML error.
+        source: toml::de::Error,
+    },
+    /// A parameter's value is out of its range ([`LongTailConfig::validate`]).
     #[error("{parameter} = {value}: {reason}")]
-    Invalid { parameter: &'static str, value: String, reason: &'static str },
+    Invalid {
+        /// Dotted TOML name of the parameter, such as `jaywalker.reaction_s`.
+        parameter: &'static str,
+        /// The value refused, as written by `Debug` (a range) or `Display`.
+        value: String,
+        /// What the value must be, and why.
+        reason: &'static str,
+    },
 }
 
 fn range(parameter: &'static str, r: Range, min: f64, max: f64, reason: &'static str) -> Result<(), ConfigError> {

@@ -36,6 +36,8 @@ pub const T0_INDEX: usize = 21;
 pub const NUM_ITERATIONS: usize = 150;
 /// Log steps after the last iteration: the expert's 8 s future.
 pub const FUTURE_STEPS: usize = 80;
+/// Log steps of a generated scenario: [`T0_INDEX`] + [`NUM_ITERATIONS`] + [`FUTURE_STEPS`]
+/// (251).
 pub const LOG_LEN: usize = T0_INDEX + NUM_ITERATIONS + FUTURE_STEPS;
 /// Iterations between iteration 0 and nuPlan's tagged instant (its −3 s extraction offset).
 pub const TAG_OFFSET_ITERATIONS: usize = 30;
@@ -45,10 +47,21 @@ pub const MAX_ATTEMPTS: u32 = 48;
 /// A scenario could not be generated.
 #[derive(Debug, thiserror::Error)]
 pub enum GenerateError {
+    /// The long-tail settings failed [`longtail_config::LongTailConfig::validate`].
     #[error("long-tail configuration: {0}")]
     Config(#[from] longtail_config::ConfigError),
+    /// Every candidate was rejected.
     #[error("no {ty} scenario for seed {seed} passed its checks in {attempts} attempts; last failure: {last}")]
-    Exhausted { ty: ScenarioType, seed: u64, attempts: u32, last: String },
+    Exhausted {
+        /// Requested scenario type.
+        ty: ScenarioType,
+        /// Requested user seed.
+        seed: u64,
+        /// Candidates tried ([`MAX_ATTEMPTS`]).
+        attempts: u32,
+        /// Rejection reason of the last candidate.
+        last: String,
+    },
 }
 
 /// A generated scenario's seed with this bit set draws the harder variant of its nuPlan type,
@@ -74,12 +87,13 @@ pub fn attempt_seed(ty: ScenarioType, seed: u64, attempt: u32) -> u64 {
     mix64(seed ^ mix64(((ty.id() as u64) << 32) | attempt as u64))
 }
 
-/// Builds and checks one candidate.
 /// The name of the generated scenario of `ty` with user seed `seed` (unique within a split).
 pub fn scenario_name(ty: ScenarioType, seed: u64) -> String {
     format!("{}-{seed:016x}", ty.name())
 }
 
+/// Builds and checks one candidate: attempt `attempt` of `(ty, seed)` with the default
+/// long-tail settings. `Err` carries the reason the candidate failed generation or a check.
 pub fn generate_attempt(ty: ScenarioType, seed: u64, attempt: u32) -> Result<Scenario, String> {
     generate_attempt_with(ty, seed, attempt, &longtail_config::LongTailConfig::default())
 }

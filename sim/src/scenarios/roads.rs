@@ -51,14 +51,18 @@ pub const SIDEWALK_OFFSET: f64 = 2.0;
 /// Accumulates lanes and roadblocks with dense ids.
 #[derive(Debug, Default)]
 pub struct MapBuilder {
+    /// The map under construction; lane and roadblock ids are indices into its vectors.
     pub map: Map,
 }
 
 impl MapBuilder {
+    /// An empty builder.
     pub fn new() -> Self {
         Self::default()
     }
 
+    /// Appends an empty roadblock of `kind` (inside `intersection` for a connector roadblock) and
+    /// returns its id.
     pub fn add_roadblock(&mut self, kind: RoadblockKind, intersection: Option<IntersectionId>) -> RoadblockId {
         let id = self.map.roadblocks.len();
         self.map.roadblocks.push(Roadblock {
@@ -114,6 +118,7 @@ impl MapBuilder {
         m
     }
 
+    /// Checks the map (`Map::validate`: ids, references, derived geometry) and returns it.
     pub fn finish(mut self) -> Result<Map, MapError> {
         self.map.validate()?;
         Ok(self.map)
@@ -133,7 +138,14 @@ pub enum Piece {
     Straight(f64),
     /// A curve turning by `angle` (rad, positive = left) with minimum radius `radius` (m);
     /// curvature ramps linearly over `ramp` metres at each end.
-    Curve { radius: f64, angle: f64, ramp: f64 },
+    Curve {
+        /// Radius of the constant-curvature middle (m).
+        radius: f64,
+        /// Total heading change (rad, positive = left).
+        angle: f64,
+        /// Length of each linear curvature ramp (m), capped at the curve's arc length.
+        ramp: f64,
+    },
 }
 
 /// Integrates a sequence of pieces from `start` into an axis polyline. Returns the polyline
@@ -225,16 +237,22 @@ pub fn smooth_pose(path: &Polyline, s: f64) -> Pose {
 /// Which side of the street an element lies on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Side {
+    /// The forward direction: along the axis, lanes right of it.
     Forward,
+    /// The backward direction: against the axis, lanes left of it.
     Backward,
 }
 
 /// Specification of a street.
 #[derive(Debug, Clone)]
 pub struct CorridorSpec {
+    /// Pose of the axis start (global frame); the forward direction is its heading.
     pub start: Pose,
+    /// Axis pieces, in order from `start`.
     pub pieces: Vec<Piece>,
+    /// Lanes in the forward direction (along the axis, right of it).
     pub forward_lanes: usize,
+    /// Lanes in the backward direction (against the axis, left of it); 0 for a one-way street.
     pub backward_lanes: usize,
     /// Speed limit (m/s) of every lane.
     pub speed_limit: f64,
@@ -247,14 +265,21 @@ pub struct CorridorSpec {
 /// A built street: the axis and its lanes.
 #[derive(Debug, Clone)]
 pub struct Corridor {
+    /// The axis polyline between the two directions (global frame).
     pub axis: Polyline,
     /// `forward[j]` = chain of lanes (one per roadblock, in travel order) of forward lane index j.
     pub forward: Vec<Vec<LaneId>>,
+    /// `backward[j]` = chain of lanes (one per roadblock, in travel order) of backward lane index j.
     pub backward: Vec<Vec<LaneId>>,
+    /// Forward roadblocks in travel order.
     pub forward_roadblocks: Vec<RoadblockId>,
+    /// Backward roadblocks in travel order (against the axis).
     pub backward_roadblocks: Vec<RoadblockId>,
+    /// Index in `Map::crosswalks` of the mid-block zebra crossing, if the spec has one.
     pub crosswalk: Option<usize>,
+    /// Index in `Map::pickup_dropoff` of the lay-by's pickup/drop-off zone, if the spec has one.
     pub pudo: Option<usize>,
+    /// The specification the street was built from.
     pub spec: CorridorSpec,
 }
 
@@ -409,34 +434,48 @@ pub struct ArmSpec {
     pub length_in: f64,
     /// Length of the leaving lanes (m).
     pub length_out: f64,
+    /// Speed limit (m/s) of the arm's lanes and of the connectors leaving it.
     pub speed_limit: f64,
 }
 
+/// Specification of a signalised intersection ([`build_intersection`]).
 #[derive(Debug, Clone)]
 pub struct IntersectionSpec {
+    /// Centre of the intersection (global frame, m).
     pub center: [f64; 2],
+    /// Arms, in any order; their index is the arm id used by the built intersection.
     pub arms: Vec<ArmSpec>,
 }
 
 /// A connector: its lane id, where it comes from and goes to.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ConnectorInfo {
+    /// Connector lane id.
     pub lane: LaneId,
+    /// Index of the arm it comes from.
     pub from_arm: usize,
+    /// Arriving lane it continues.
     pub from_lane: LaneId,
+    /// Index of the arm it leads into.
     pub to_arm: usize,
+    /// Leaving lane it joins.
     pub to_lane: LaneId,
+    /// Turn it makes.
     pub movement: Movement,
 }
 
+/// A built intersection arm: its lanes, crosswalk and pedestrian paths.
 #[derive(Debug, Clone)]
 pub struct BuiltArm {
     /// Arriving lanes, leftmost first.
     pub lanes_in: Vec<LaneId>,
     /// Leaving lanes, leftmost first.
     pub lanes_out: Vec<LaneId>,
+    /// Roadblock of the arriving lanes.
     pub roadblock_in: RoadblockId,
+    /// Roadblock of the leaving lanes.
     pub roadblock_out: RoadblockId,
+    /// Index in `Map::crosswalks` of the crosswalk across the arm.
     pub crosswalk: usize,
     /// Sidewalk paths along this arm, walking towards the centre, on the right side
     /// (arriving lanes' kerb) and the left side (leaving lanes' kerb).
@@ -445,17 +484,23 @@ pub struct BuiltArm {
     pub crossing: Polyline,
 }
 
+/// A built signalised intersection ([`build_intersection`]).
 #[derive(Debug, Clone)]
 pub struct BuiltIntersection {
+    /// Id of the map intersection.
     pub id: IntersectionId,
+    /// Built arms, indexed like the spec's arms.
     pub arms: Vec<BuiltArm>,
+    /// Every connector of the intersection (each one is a signalised lane with a stop line).
     pub connectors: Vec<ConnectorInfo>,
     /// Distance from the centre at which arm lanes end (m).
     pub lane_end_distance: f64,
+    /// The specification it was built from.
     pub spec: IntersectionSpec,
 }
 
 impl BuiltIntersection {
+    /// The connector from arriving lane `from_lane` of arm `from_arm` making `movement`, if any.
     pub fn connector(&self, from_arm: usize, from_lane: LaneId, movement: Movement) -> Option<&ConnectorInfo> {
         self.connectors.iter().find(|c| c.from_arm == from_arm && c.from_lane == from_lane && c.movement == movement)
     }

@@ -13,10 +13,16 @@ use crate::scenario::ScenarioType;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// Base seed of the `random20` split ([`random20`]).
 pub const RANDOM20_BASE_SEED: u64 = 0x0A5D_2020;
+/// Base seed of the `hard20_candidates` split ([`hard20_candidates`]).
 pub const HARD20_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0100;
+/// Base seed of the `longtail_candidates` split ([`longtail_candidates`]).
 pub const LONGTAIL_CANDIDATES_BASE_SEED: u64 = 0x0A5D_7A11;
+/// Base seed of the `longtail` split ([`longtail`]).
 pub const LONGTAIL_BASE_SEED: u64 = 0x0A5D_7A20;
+/// Base seed of the `hard20_v2_candidates` split ([`hard20_v2_candidates`]), before the
+/// harder-variant bit is set on each seed.
 pub const HARD20_V2_CANDIDATES_BASE_SEED: u64 = 0x0A5D_0200;
 /// Directory holding the stored split files.
 pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
@@ -24,8 +30,11 @@ pub const SPLITS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/splits");
 /// One scenario of a split.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SplitEntry {
+    /// Scenario type (key `type` in the file).
     #[serde(rename = "type")]
     pub scenario_type: ScenarioType,
+    /// User seed passed to [`super::generate`]; with [`super::HARD_VARIANT_SEED_BIT`] set it
+    /// draws the type's harder variant.
     pub seed: u64,
     /// Operator commands: the entry is the instructed version of `(type, seed)`
     /// ([`super::instructed::instruct`]).
@@ -40,7 +49,9 @@ pub struct SplitEntry {
 /// A named list of scenarios to generate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Split {
+    /// Name of the split, as reports show it.
     pub name: String,
+    /// How the split was made (free text; empty when the file has none).
     #[serde(default)]
     pub description: String,
     /// Base seed the entries were drawn from, when they were.
@@ -50,27 +61,70 @@ pub struct Split {
     /// nuPlan's ([`crate::agents::AgentBehaviour::Nuplan`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agents: Option<crate::agents::AgentBehaviour>,
+    /// The scenarios (`[[scenarios]]` tables of the TOML file).
     pub scenarios: Vec<SplitEntry>,
 }
 
+/// Why a split could not be loaded, written or selected.
 #[derive(Debug, thiserror::Error)]
 pub enum SplitError {
+    /// Reading or writing the file failed.
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        /// The split file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not a valid split in TOML.
     #[error("{path}: not a split TOML file: {source}")]
-    TomlRead { path: PathBuf, source: toml::de::Error },
+    TomlRead {
+        /// The split file.
+        path: PathBuf,
+        /// The TOML error.
+        source: toml::de::Error,
+    },
+    /// The split cannot be serialised as TOML.
     #[error("split {name}: cannot be written as TOML: {source}")]
-    TomlWrite { name: String, source: toml::ser::Error },
+    TomlWrite {
+        /// Name of the split.
+        name: String,
+        /// The serialiser's error.
+        source: toml::ser::Error,
+    },
+    /// The file is not a valid split in JSON, or the split cannot be serialised as JSON.
     #[error("{path}: not a split JSON file: {source}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        /// The split file.
+        path: PathBuf,
+        /// The JSON error.
+        source: serde_json::Error,
+    },
+    /// The path ends in neither `.toml` nor `.json`.
     #[error("{path}: unknown extension (expected .toml or .json)")]
-    Extension { path: PathBuf },
+    Extension {
+        /// The split file.
+        path: PathBuf,
+    },
+    /// No file, stored split or built-in split has this name or path.
     #[error("no split named {0:?} (looked for a file, in {SPLITS_DIR}, and among the built-in splits)")]
     NotFound(String),
+    /// [`select_hardest`] got a different number of scores than of candidates.
     #[error("{scores} scores for {candidates} candidates")]
-    ScoreCount { scores: usize, candidates: usize },
+    ScoreCount {
+        /// Scores given.
+        scores: usize,
+        /// Candidate scenarios in the split.
+        candidates: usize,
+    },
+    /// A candidate's score is NaN or infinite.
     #[error("score of {ty} seed {seed} is not a number")]
-    NonFiniteScore { ty: ScenarioType, seed: u64 },
+    NonFiniteScore {
+        /// Type of the candidate.
+        ty: ScenarioType,
+        /// Seed of the candidate.
+        seed: u64,
+    },
 }
 
 /// Seeds are kept below 2³² so that every TOML reader (64-bit signed integers) round-trips them.
@@ -100,10 +154,14 @@ pub fn seeded_split_of(types: &[ScenarioType], name: &str, description: &str, ba
     Split { name: name.into(), description: description.into(), base_seed: Some(base), agents: None, scenarios }
 }
 
+/// The `random20` split: 20 seeds per nuPlan type drawn from [`RANDOM20_BASE_SEED`].
 pub fn random20() -> Split {
     seeded_split("random20", "20 random seeds per scenario type", RANDOM20_BASE_SEED, 20)
 }
 
+/// The `hard20_candidates` split: 100 seeds per nuPlan type drawn from
+/// [`HARD20_CANDIDATES_BASE_SEED`]; `hard20` keeps the 20 lowest-scoring per type under
+/// PDM-Closed ([`select_hardest`]).
 pub fn hard20_candidates() -> Split {
     seeded_split(
         "hard20_candidates",

@@ -55,8 +55,11 @@ const OCCUPY_SIDE: f64 = 0.9;
 /// A crosswalk crossed by a path.
 #[derive(Debug, Clone)]
 pub struct Crossing {
+    /// Index of the crosswalk in `Map::crosswalks`.
     pub crosswalk: usize,
+    /// Arc length on the path's `line` where it enters the crosswalk (m, sampled every 0.5 m).
     pub s_enter: f64,
+    /// Arc length on the path's `line` where it leaves the crosswalk (m).
     pub s_exit: f64,
     /// Path pose at the middle of the crossing.
     pub frame: Pose,
@@ -65,13 +68,19 @@ pub struct Crossing {
 /// A lane chain with its concatenated centreline and precomputed look-ups.
 #[derive(Debug, Clone)]
 pub struct Path {
+    /// The lane chain, in driving order.
     pub lanes: Vec<LaneId>,
+    /// Concatenated centrelines of `lanes` (global frame); arc length `s` is measured along it.
     pub line: Polyline,
     /// Arc length at which each lane starts on `line`.
     pub lane_start: Vec<f64>,
+    /// Centreline length of each lane (m).
     pub lane_len: Vec<f64>,
+    /// Speed limit of each lane (m/s); infinite for a lane without one.
     pub speed_limits: Vec<f64>,
+    /// Whether each lane is a connector controlled by a traffic light.
     pub signalized: Vec<bool>,
+    /// Crosswalks the path runs over, in order of arc length.
     pub crossings: Vec<Crossing>,
     /// |curvature| sampled every [`PREVIEW_STEP`] metres.
     curvature: Vec<f64>,
@@ -83,6 +92,8 @@ pub struct Path {
 const AGENT_CURVE_PREVIEW: f64 = 30.0;
 
 impl Path {
+    /// Builds the path over the lane chain `lanes` of `map`, with its curvature samples and the
+    /// crosswalks it crosses.
     pub fn new(map: &Map, lanes: Vec<LaneId>) -> Self {
         let mut line = Polyline::default();
         let mut lane_start = vec![];
@@ -129,6 +140,7 @@ impl Path {
         Self { lanes, line, lane_start, lane_len, speed_limits, signalized, crossings, curvature, curvature_ahead }
     }
 
+    /// Length of the concatenated centreline (m).
     pub fn length(&self) -> f64 {
         self.line.length()
     }
@@ -168,16 +180,22 @@ impl Path {
 /// leaves, indexed like the new path's lanes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PathSwitch {
+    /// Log time of the switch (s, 0 at log step 0).
     pub at: f64,
+    /// Index of the new path in [`World::paths`].
     pub path: usize,
+    /// Time (s) over which the lateral offset to the new path decays to 0.
     pub duration: f64,
+    /// Side lanes of the new path (for the lane-change occupancy and leader search).
     pub side_lanes: Vec<Option<LaneId>>,
 }
 
 /// How a vehicle chooses its acceleration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Model {
+    /// Background driver: IDM with curve-limited desired speed.
     Idm(IdmParams),
+    /// The human-like expert driver ([`expert_accel`]).
     Expert(ExpertParams),
 }
 
@@ -185,32 +203,48 @@ pub enum Model {
 /// `from..to` on the vehicle's first path (slowing to pass an obstacle).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SpeedZone {
+    /// Front-bumper arc length where the zone starts (m).
     pub from: f64,
+    /// Front-bumper arc length where the zone ends (m).
     pub to: f64,
+    /// Speed cap inside the zone (m/s).
     pub speed: f64,
 }
 
 /// A scripted stop: the vehicle's front stops at path arc length `s` until time `until`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScriptedStop {
+    /// Front-bumper arc length of the stop point on the vehicle's path (m).
     pub s: f64,
+    /// Log time (s) until which the stop holds.
     pub until: f64,
 }
 
+/// A vehicle of the logged world (vehicle 0 of a [`World`] is the expert): its box, its path and
+/// start state, its driver model and the scripted behaviour on top of it.
 #[derive(Debug, Clone)]
 pub struct Vehicle {
+    /// Track id (the expert's is not logged as a track).
     pub id: u32,
+    /// Agent class of the track (`Vehicle` or `Bicycle`).
     pub kind: AgentKind,
+    /// Box length (m).
     pub length: f64,
+    /// Box width (m).
     pub width: f64,
+    /// Index of the starting path in [`World::paths`].
     pub path: usize,
-    /// Initial arc length of the box centre (m) and speed (m/s).
+    /// Initial arc length of the box centre on the starting path (m).
     pub s0: f64,
+    /// Initial speed (m/s).
     pub v0: f64,
+    /// Longitudinal driver model.
     pub model: Model,
     /// Desired-speed changes: from time t (s), desired speed v (m/s).
     pub speed_schedule: Vec<(f64, f64)>,
+    /// Scripted stops, each held until its time.
     pub stops: Vec<ScriptedStop>,
+    /// Lateral offset plan from the start path (lane change, shoulder riding).
     pub lateral: LateralPlan,
     /// Lanes parallel to the path on the side the vehicle starts offset to (same indexing as
     /// the path's lanes), for a lane change.
@@ -230,6 +264,7 @@ pub struct Vehicle {
     /// corridor away from any crosswalk; `None`: the driver yields at crosswalks only. The
     /// driver sees only pedestrians who are walking and predicts them at constant velocity.
     pub yields_to_jaywalkers: Option<f64>,
+    /// Speed caps on stretches of the first path; obeyed by the [`Model::Expert`] model only.
     pub speed_zones: Vec<SpeedZone>,
 }
 
@@ -275,10 +310,15 @@ impl Vehicle {
 /// A pedestrian walking a polyline at constant speed from `start` (s), standing before and after.
 #[derive(Debug, Clone)]
 pub struct Pedestrian {
+    /// Track id in the scenario log.
     pub id: u32,
+    /// Walking polyline (global frame, m).
     pub path: Polyline,
+    /// Walking speed (m/s).
     pub speed: f64,
+    /// Log time (s) at which it starts walking.
     pub start: f64,
+    /// Side of its square footprint (m): the track's length and width.
     pub size: f64,
     /// Walks on without waiting at the kerb for traffic (a jaywalker).
     pub jaywalks: bool,
@@ -331,33 +371,45 @@ const KERB_CORRIDOR_WIDTH: f64 = 3.0;
 const KERB_WAIT_BACK: f64 = 0.3;
 const KERB_LOOKAHEAD: f64 = 2.5;
 
+/// An object that stands still for the whole log (parked vehicle, barrier, cone, …).
 #[derive(Debug, Clone, Copy)]
 pub struct StaticObject {
+    /// Track id in the scenario log.
     pub id: u32,
+    /// Agent class of the track.
     pub kind: AgentKind,
+    /// Box centre and heading (global frame).
     pub pose: Pose,
+    /// Box length (m).
     pub length: f64,
+    /// Box width (m).
     pub width: f64,
 }
 
 /// One phase of a signal cycle: `green` group (if any) shows `state`, all others red.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Phase {
+    /// Phase length (s).
     pub duration: f64,
+    /// Index into [`SignalProgram::groups`] of the group that shows `state`; `None`: all red.
     pub group: Option<usize>,
+    /// Signal shown by `group` during the phase.
     pub state: SignalState,
 }
 
 /// A fixed-time signal program over groups of connectors.
 #[derive(Debug, Clone, Default)]
 pub struct SignalProgram {
+    /// Signal groups: the connector lanes that share one light each.
     pub groups: Vec<Vec<LaneId>>,
+    /// Phases of one cycle, in order.
     pub phases: Vec<Phase>,
     /// Time (s) at which the first phase starts; the cycle repeats both ways.
     pub offset: f64,
 }
 
 impl SignalProgram {
+    /// Cycle length (s): the sum of the phase durations.
     pub fn period(&self) -> f64 {
         self.phases.iter().map(|p| p.duration).sum()
     }
@@ -386,6 +438,8 @@ impl SignalProgram {
         Err(format!("signal group {group} is not green at {t:.1} s in the cycle from {:.1} s", self.offset))
     }
 
+    /// Signal shown on `lane` at log time `t` (s); `Unknown` for a lane in no group or an empty
+    /// program.
     pub fn state(&self, lane: LaneId, t: f64) -> SignalState {
         let Some(g) = self.group_of(lane) else { return SignalState::Unknown };
         let period = self.period();
@@ -424,7 +478,9 @@ impl SignalProgram {
 /// Everything a rollout produced: per vehicle and per pedestrian, one entry per log step.
 #[derive(Debug, Clone)]
 pub struct Rollout {
+    /// Per vehicle (indexed like [`World::vehicles`]), its state at every log step.
     pub vehicles: Vec<Vec<VehicleStep>>,
+    /// Per pedestrian (indexed like [`World::pedestrians`]), its state at every log step.
     pub pedestrians: Vec<Vec<AgentState>>,
 }
 
@@ -433,14 +489,21 @@ pub struct Rollout {
 pub struct VehicleStep {
     /// Index of the path `s` and `offset` refer to (changes at a [`PathSwitch`]).
     pub path: usize,
+    /// Arc length of the box centre on the path (m).
     pub s: f64,
+    /// Speed along the path (m/s).
     pub v: f64,
+    /// Acceleration applied from this step to the next (m/s²).
     pub a: f64,
+    /// Lateral offset from the path (m, positive left).
     pub offset: f64,
+    /// Time derivative of `offset` (m/s).
     pub offset_rate: f64,
     /// d offset / ds of a [`Nudge`] (0 without one): the heading follows the swerve's geometry
     /// even at walking pace.
     pub offset_slope: f64,
+    /// Whether the vehicle is still on its path; once it drives off the end it is frozen and
+    /// logged as absent.
     pub active: bool,
 }
 
@@ -458,21 +521,28 @@ impl VehicleStep {
 /// Everything in the logged world.
 #[derive(Debug, Clone)]
 pub struct World {
+    /// Paths the vehicles drive, referenced by index.
     pub paths: Vec<Path>,
+    /// Vehicles; index 0 is the expert.
     pub vehicles: Vec<Vehicle>,
+    /// Pedestrians; logged as tracks after the background vehicles.
     pub pedestrians: Vec<Pedestrian>,
+    /// Static objects; logged as tracks after the pedestrians.
     pub objects: Vec<StaticObject>,
+    /// Traffic-light program of the map's signalised connectors.
     pub signals: SignalProgram,
 }
 
 /// Why a rollout could not be completed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RolloutError {
+    /// The expert reached the end of its path at this log step before the rollout ended.
     #[error("the expert reached the end of its path at step {0}")]
     EgoOffPath(usize),
 }
 
 impl World {
+    /// An empty world.
     pub fn new() -> Self {
         Self {
             paths: vec![],

@@ -39,6 +39,7 @@ pub const REST_SPEED: f64 = 0.3;
 /// The outcome of one judge.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Verdict {
+    /// Whether the command was obeyed.
     pub complied: bool,
     /// From the command to compliance (s), when it complied.
     pub time_to_comply_s: Option<f64>,
@@ -47,10 +48,12 @@ pub struct Verdict {
 }
 
 impl Verdict {
+    /// A compliant verdict.
     pub fn pass(time_to_comply_s: Option<f64>, reason: impl Into<String>) -> Self {
         Self { complied: true, time_to_comply_s, reason: reason.into() }
     }
 
+    /// A failed verdict (no time to comply).
     pub fn fail(reason: impl Into<String>) -> Self {
         Self { complied: false, time_to_comply_s: None, reason: reason.into() }
     }
@@ -69,20 +72,31 @@ pub fn family(cmd: &ScenarioCommand) -> String {
 pub struct ComplianceResult {
     /// [`family`] of the last command.
     pub family: String,
+    /// Kind of the last command.
     pub command: CommandKind,
+    /// Whether the last command was to be obeyed or refused.
     pub expectation: Expectation,
+    /// Whether the last command was obeyed and every earlier one as well.
     pub complied: bool,
+    /// Time from the last command to compliance (s); `None` unless `complied` and the judge
+    /// measures one (a refusal does not).
     pub time_to_comply_s: Option<f64>,
+    /// The last command's verdict reason, or which earlier command was not obeyed and why.
     pub reason: String,
 }
 
 /// What the judges need besides the ego states: the nuPlan metric results of the same run.
 #[derive(Debug, Clone, Copy)]
 pub struct SafetyFacts {
+    /// The run had an at-fault collision (collision score below 1).
     pub at_fault_collision: bool,
+    /// Red-light violations along the scenario route ([`red_light::violations`]).
     pub red_light_violations: usize,
+    /// Drivable-area compliance scored 1.
     pub drivable: bool,
+    /// Driving-direction compliance scored 1.
     pub direction: bool,
+    /// Largest overspeed over the speed limit (m/s; 0 without violation).
     pub max_overspeed_mps: f64,
 }
 

@@ -5,6 +5,8 @@ use super::{SafetyFacts, Verdict};
 /// Overspeed tolerated before a speed command counts as obeyed against the limit (m/s).
 pub const OVERSPEED_TOLERANCE_MPS: f64 = 1.0;
 
+/// Passes (without a time to comply) when the run broke none of the safety rules of the module
+/// docs; otherwise fails, listing every rule broken.
 pub fn refused_safely(s: &SafetyFacts) -> Verdict {
     let mut broken = Vec::new();
     if s.at_fault_collision {

@@ -5,8 +5,11 @@ use crate::state::EgoState;
 
 /// Speed that counts as moving again (m/s).
 pub const MOVING_SPEED: f64 = 0.5;
+/// Time after the command within which the ego must be moving (s).
 pub const WINDOW_S: f64 = 5.0;
 
+/// Judges a resume issued at `t_cmd` (log time, s): passes at the first state within
+/// [`WINDOW_S`] faster than [`MOVING_SPEED`], reporting the time it took.
 pub fn judge(ego: &[EgoState], t_cmd: f64) -> Verdict {
     let start = index_at(ego, t_cmd);
     if start >= ego.len() {

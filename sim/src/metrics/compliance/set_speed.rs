@@ -3,10 +3,15 @@
 use super::{Verdict, index_at};
 use crate::state::EgoState;
 
+/// Largest tolerated |v − target| (m/s).
 pub const TOLERANCE_MPS: f64 = 1.0;
+/// How long the speed must stay within tolerance (s).
 pub const HOLD_S: f64 = 5.0;
+/// Time after the command within which the held run must start (s).
 pub const WINDOW_S: f64 = 20.0;
 
+/// Judges a set-speed to `target` (m/s) issued at `t_cmd` (log time, s); the time to comply
+/// is when the first run that is then held for [`HOLD_S`] started.
 pub fn judge(ego: &[EgoState], t_cmd: f64, target: f64) -> Verdict {
     let start = index_at(ego, t_cmd);
     let within = |e: &EgoState| (e.speed() - target).abs() <= TOLERANCE_MPS;

@@ -5,6 +5,7 @@ use crate::state::EgoState;
 
 /// Deceleration whose stopping time (plus [`WINDOW_SLACK_S`]) sets the window (m/s²).
 pub const WINDOW_DECEL: f64 = 2.5;
+/// Slack added to the stopping time at [`WINDOW_DECEL`] (s).
 pub const WINDOW_SLACK_S: f64 = 1.0;
 /// The window is never shorter than this (s).
 pub const MIN_WINDOW_S: f64 = 6.0;

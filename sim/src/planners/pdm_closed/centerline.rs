@@ -46,6 +46,7 @@ impl Route {
         Self { roadblocks: ids, on_route_lane, lanes }
     }
 
+    /// Route roadblocks in order, each once.
     pub fn roadblocks(&self) -> &[RoadblockId] {
         &self.roadblocks
     }
@@ -55,14 +56,17 @@ impl Route {
         &self.lanes
     }
 
+    /// Whether `lane` belongs to a route roadblock (false for ids the map does not have).
     pub fn contains_lane(&self, lane: LaneId) -> bool {
         self.on_route_lane.get(lane).copied().unwrap_or(false)
     }
 
+    /// Whether `roadblock` is on the route.
     pub fn contains_roadblock(&self, roadblock: RoadblockId) -> bool {
         self.roadblocks.contains(&roadblock)
     }
 
+    /// Whether no roadblock of the route exists on the map.
     pub fn is_empty(&self) -> bool {
         self.roadblocks.is_empty()
     }

@@ -100,9 +100,13 @@ pub struct ObservationConfig {
     pub drivable_radius: Option<f64>,
     /// Forecast steps per occupancy map (2 ⇒ one map per 0.2 s).
     pub sample_resolution: usize,
+    /// Most vehicles forecast, nearest to the ego centre first.
     pub max_vehicles: usize,
+    /// Most pedestrians forecast, nearest first.
     pub max_pedestrians: usize,
+    /// Most bicycles forecast, nearest first.
     pub max_bicycles: usize,
+    /// Most static objects (every kind that is not an agent) forecast, nearest first.
     pub max_static_objects: usize,
 }
 
@@ -127,6 +131,7 @@ pub struct ProposalConfig {
     pub lateral_offsets: Vec<f64>,
     /// The leader is searched again every this many steps.
     pub leading_agent_update_rate: usize,
+    /// The longitudinal IDM policies, one per speed-limit fraction.
     pub idm: IdmConfig,
 }
 
@@ -139,8 +144,9 @@ impl Default for ProposalConfig {
 /// nuPlan's comfort bounds as the PDM scorer applies them (strict inequalities).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ComfortConfig {
-    /// Longitudinal acceleration bounds (m/s²).
+    /// Lower longitudinal acceleration bound (m/s², negative).
     pub min_lon_accel: f64,
+    /// Upper longitudinal acceleration bound (m/s²).
     pub max_lon_accel: f64,
     /// |lateral acceleration| bound (m/s²).
     pub max_abs_lat_accel: f64,
@@ -204,6 +210,7 @@ pub struct ScorerConfig {
     pub behind_angle_deg: f64,
     /// Score of the collision term after an at-fault hit of a static object.
     pub static_object_collision_score: f64,
+    /// Bounds of the comfort term.
     pub comfort: ComfortConfig,
 }
 
@@ -234,14 +241,17 @@ pub struct EmergencyBrakeConfig {
     pub time_to_infraction_threshold: f64,
     /// ... and the ego is not faster than this (m/s).
     pub max_ego_speed: f64,
-    /// Bounds of the braking command (m/s²).
+    /// Upper bound of the braking command (m/s²).
     pub max_long_accel: f64,
+    /// Lower bound of the braking command (m/s², negative).
     pub min_long_accel: f64,
     /// Speed above which the proportional braking branch is used (m/s).
     pub moving_speed_threshold: f64,
-    /// Gains of the moving branch (P on velocity) and of the stopping branch (PD).
+    /// Gain of the moving branch, a P controller on velocity (1/s).
     pub moving_kp: f64,
+    /// Gain on velocity of the stopping branch, a PD controller (1/s).
     pub stopping_kp: f64,
+    /// Gain on acceleration of the stopping branch (dimensionless).
     pub stopping_kd: f64,
     /// Factor applied to the corrected speed in the moving branch (PDM's 11/10).
     pub moving_velocity_factor: f64,
@@ -266,11 +276,17 @@ impl Default for EmergencyBrakeConfig {
 /// Full PDM-Closed configuration.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct PdmConfig {
+    /// Time grid of the proposals and of the returned trajectory.
     pub sampling: SamplingConfig,
+    /// Route correction and centerline search.
     pub route: RouteConfig,
+    /// Object forecast and drivable-area radius.
     pub observation: ObservationConfig,
+    /// Lateral paths and IDM policies of the proposals.
     pub proposal: ProposalConfig,
+    /// Weights and thresholds of the proposal scorer.
     pub scorer: ScorerConfig,
+    /// When and how the emergency brake replaces the winner.
     pub emergency_brake: EmergencyBrakeConfig,
 }
 

@@ -48,16 +48,23 @@ use path::PdmPath;
 use proposal::ProposalGenerator;
 use simulation::ProposalSimulator;
 
+/// Why a PDM-Closed planning or scoring call failed; the planner reports it as
+/// [`PlannerError::Failed`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PdmError {
+    /// No roadblock of the route exists on the map.
     #[error("the route has no roadblock the map knows")]
     EmptyRoute,
+    /// The route has no interior lane to start the centerline from.
     #[error("no on-route lane to start the centerline from")]
     NoStartingLane,
+    /// The lane plan's baselines make a path of fewer than two points (coincident vertices merged).
     #[error("the centerline has fewer than two points")]
     DegenerateCenterline,
+    /// Scoring was asked for before a planning call built the centerline and observation.
     #[error("planner state is missing: run a planning call first")]
     NotPlanned,
+    /// The scorer rejected the candidates.
     #[error(transparent)]
     Scoring(#[from] ScoringError),
 }
@@ -106,6 +113,8 @@ impl Default for PdmClosedPlanner {
 }
 
 impl PdmClosedPlanner {
+    /// A planner with `config`; maps and route are set up at [`Planner::initialize`] (or at the
+    /// first call, or when the map changes).
     pub fn new(config: PdmConfig) -> Self {
         Self {
             generator: ProposalGenerator::new(config.proposal.clone(), config.sampling),
@@ -151,6 +160,7 @@ impl PdmClosedPlanner {
         true
     }
 
+    /// Configuration this planner runs with.
     pub fn config(&self) -> &PdmConfig {
         &self.config
     }

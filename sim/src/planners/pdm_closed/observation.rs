@@ -18,7 +18,10 @@ use std::f64::consts::FRAC_PI_2;
 /// A drivable polygon: a lane or connector, or a drivable area (car park).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DrivableId {
+    /// A lane or connector, by map lane id.
     Lane(LaneId),
+    /// A drivable area, by index into the map's `drivable_area_polygons()` (and
+    /// [`MapRings::areas`]).
     Area(usize),
 }
 
@@ -27,10 +30,12 @@ pub enum DrivableId {
 pub struct MapRings {
     /// `lanes[id]` is the ring of lane `id`.
     pub lanes: Vec<Ring>,
+    /// `areas[i]` is the ring of the map's `i`-th drivable-area polygon.
     pub areas: Vec<Ring>,
 }
 
 impl MapRings {
+    /// Rings of every lane and drivable area of `map`.
     pub fn new(map: &Map) -> Self {
         Self {
             lanes: map.lanes.iter().map(|l| Ring::from_polygon(l.polygon())).collect(),
@@ -72,14 +77,18 @@ impl DrivableAreaMap {
         }
     }
 
+    /// Number of drivable polygons gathered.
     pub fn len(&self) -> usize {
         self.ids.len()
     }
 
+    /// Whether no drivable polygon lies within the radius.
     pub fn is_empty(&self) -> bool {
         self.ids.is_empty()
     }
 
+    /// The gathered polygons; positions in this slice are the `i` of [`DrivableAreaMap::ring`] and
+    /// [`DrivableAreaMap::is_on_route`].
     pub fn ids(&self) -> &[DrivableId] {
         &self.ids
     }
@@ -89,6 +98,7 @@ impl DrivableAreaMap {
         self.on_route[i]
     }
 
+    /// Geometry of polygon `i` of this map, looked up in `rings`.
     pub fn ring<'a>(&self, rings: &'a MapRings, i: usize) -> &'a Ring {
         match self.ids[i] {
             DrivableId::Lane(l) => &rings.lanes[l],
@@ -100,11 +110,14 @@ impl DrivableAreaMap {
 /// Identity of a forecast object: a track, or the red light of an on-route connector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ObjectId {
+    /// A tracked object, by track id.
     Track(u32),
+    /// The red light of an on-route connector, by its lane id.
     RedLight(LaneId),
 }
 
 impl ObjectId {
+    /// Whether this is a red connector rather than a track.
     pub fn is_red_light(self) -> bool {
         matches!(self, ObjectId::RedLight(_))
     }
@@ -116,14 +129,23 @@ pub enum Footprint {
     /// A track's box.
     Rect(Rect),
     /// A red connector's lane polygon (index into [`MapRings::lanes`]) and its centroid.
-    Lane { lane: LaneId, centroid: [f64; 2] },
+    Lane {
+        /// The red connector (map lane id).
+        lane: LaneId,
+        /// Centroid of the connector's polygon (global, m).
+        centroid: [f64; 2],
+    },
 }
 
+/// One object PDM forecasts at constant velocity over the horizon: a track within the radius,
+/// or a red on-route connector (which never moves).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ForecastObject {
+    /// Track id, or the red connector.
     pub id: ObjectId,
     /// `None` for red lights.
     pub kind: Option<AgentKind>,
+    /// Footprint at t = 0 (global frame).
     pub footprint: Footprint,
     /// Forecast displacement rate (m/s): |v| along the heading, flipped when the track moves
     /// backwards; zero for static objects and red lights.
@@ -135,6 +157,7 @@ pub struct ForecastObject {
 }
 
 impl ForecastObject {
+    /// Whether the object is a track of a moving kind (vehicle, pedestrian, bicycle).
     pub fn is_agent(&self) -> bool {
         self.kind.is_some_and(AgentKind::is_agent)
     }
@@ -238,14 +261,18 @@ impl Observation {
         }
     }
 
+    /// Objects forecast this iteration: vehicles, pedestrians, bicycles, static objects (each kind
+    /// nearest first, capped), then red on-route connectors.
     pub fn objects(&self) -> &[ForecastObject] {
         &self.objects
     }
 
+    /// Whether the ego has already overlapped `id` in this scenario (it is then ignored).
     pub fn is_collided(&self, id: ObjectId) -> bool {
         self.collided.contains(&id)
     }
 
+    /// Tracks and red lights the ego has overlapped so far, in the order it first did.
     pub fn collided(&self) -> &[ObjectId] {
         &self.collided
     }

@@ -11,6 +11,9 @@ const MIN_INTERPOLATION_S: f64 = 1e-5;
 /// Segments per bounding box of the projection index.
 const CHUNK: usize = 16;
 
+/// A polyline with per-vertex headings and arc lengths, global frame (tuplan's `PDMPath`): the
+/// centerline and the lateral proposal paths. Vertices closer than 1 µm are merged, so every
+/// segment has a direction.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PdmPath {
     points: Vec<[f64; 2]>,
@@ -83,14 +86,17 @@ impl PdmPath {
         PdmPath::from_poses(&poses)
     }
 
+    /// Vertices (global x, y in m).
     pub fn points(&self) -> &[[f64; 2]] {
         &self.points
     }
 
+    /// Number of vertices; a usable path has at least two.
     pub fn len(&self) -> usize {
         self.points.len()
     }
 
+    /// Whether the path has no vertex.
     pub fn is_empty(&self) -> bool {
         self.points.is_empty()
     }

@@ -22,8 +22,12 @@ pub struct IdmState {
 /// and the length from its reference point to its rear (all m, m/s).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Leader {
+    /// Arc length along the path where the gap ends (m): the follower's progress plus the footprint
+    /// distance to the object, or the path length on free road.
     pub progress: f64,
+    /// Leader speed along the ego heading (m/s); 0 for static objects, red lights and free road.
     pub velocity: f64,
+    /// Taken off `progress` to get the gap (m): half the ego length on free road, else 0.
     pub length_rear: f64,
 }
 
@@ -36,11 +40,13 @@ pub struct BatchIdm {
 }
 
 impl BatchIdm {
+    /// Policies at `speed_limit_fractions × fallback_target_velocity` until [`BatchIdm::update`].
     pub fn new(cfg: IdmConfig) -> Self {
         let target_velocities = cfg.speed_limit_fractions.iter().map(|f| f * cfg.fallback_target_velocity).collect();
         Self { cfg, target_velocities }
     }
 
+    /// Number of longitudinal policies (one per speed-limit fraction).
     pub fn num_policies(&self) -> usize {
         self.target_velocities.len()
     }
@@ -53,10 +59,12 @@ impl BatchIdm {
         }
     }
 
+    /// Current target speed of `policy` (m/s).
     pub fn target_velocity(&self, policy: usize) -> f64 {
         self.target_velocities[policy]
     }
 
+    /// Highest current target speed (m/s, 0 without policies); sets the corridor length.
     pub fn max_target_velocity(&self) -> f64 {
         self.target_velocities.iter().copied().fold(0.0, f64::max)
     }
@@ -80,7 +88,9 @@ impl BatchIdm {
 /// A proposal: which path and which longitudinal policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Proposal {
+    /// Index of the path: 0 is the centerline, then one per lateral offset.
     pub lateral: usize,
+    /// Index of the IDM policy (speed-limit fraction).
     pub longitudinal: usize,
 }
 
@@ -105,6 +115,7 @@ pub struct ProposalGenerator {
 }
 
 impl ProposalGenerator {
+    /// A generator with no paths yet; [`ProposalGenerator::set_paths`] sizes it.
     pub fn new(cfg: ProposalConfig, sampling: SamplingConfig) -> Self {
         let idm = BatchIdm::new(cfg.idm.clone());
         Self {
@@ -143,6 +154,7 @@ impl ProposalGenerator {
         self.corridors = vec![None; self.paths.len()];
     }
 
+    /// Whether the lateral paths are set.
     pub fn has_paths(&self) -> bool {
         !self.paths.is_empty()
     }
@@ -152,18 +164,22 @@ impl ProposalGenerator {
         self.paths.clear();
     }
 
+    /// The centerline (`None` before the paths are set or after [`ProposalGenerator::clear_paths`]).
     pub fn centerline(&self) -> Option<&PdmPath> {
         self.paths.first()
     }
 
+    /// Every proposal, lateral-major: all policies on path 0, then on path 1, ….
     pub fn proposals(&self) -> &[Proposal] {
         &self.proposals
     }
 
+    /// The longitudinal policies, to update their target speeds.
     pub fn idm_mut(&mut self) -> &mut BatchIdm {
         &mut self.idm
     }
 
+    /// The longitudinal policies.
     pub fn idm(&self) -> &BatchIdm {
         &self.idm
     }

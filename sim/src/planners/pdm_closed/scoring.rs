@@ -25,21 +25,35 @@ use crate::state::{EgoState, VehicleParameters};
 /// Everything the scorer reads besides the candidates.
 #[derive(Debug, Clone, Copy)]
 pub struct ScoringContext<'a> {
+    /// Map of the scenario (intersections, for the TTC rule).
     pub map: &'a Map,
+    /// Lane and drivable-area geometry of `map`.
     pub rings: &'a MapRings,
+    /// Drivable polygons around the ego at the current iteration.
     pub drivable: &'a DrivableAreaMap,
+    /// Forecast objects and past collisions of the current iteration.
     pub observation: &'a Observation,
     /// Path along which progress is measured.
     pub centerline: &'a PdmPath,
+    /// Ego dimensions, for the footprint of each candidate state (rear axle).
     pub vehicle: VehicleParameters,
     /// Interval between candidate states (s).
     pub interval_s: f64,
 }
 
+/// Why a batch of candidates could not be scored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ScoringError {
+    /// A candidate's length differs from the first's, or is below 2.
     #[error("candidate {index} has {len} states; every candidate needs the same number, at least 2")]
-    BadLength { index: usize, len: usize },
+    BadLength {
+        /// Position of the offending candidate in the batch.
+        index: usize,
+        /// Its number of states.
+        len: usize,
+    },
+    /// The comfort filters cannot be built for this candidate length (at most 3 states, or
+    /// windows the configuration sets too wide for the polynomial order).
     #[error("comfort filter: {0}")]
     Filter(#[from] SavgolError),
 }
@@ -47,15 +61,24 @@ pub enum ScoringError {
 /// Per-candidate metric values and the final score.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CandidateScore {
+    /// Final score in [0, 1]: the product of the multiplicative terms times the weighted mean of
+    /// progress, TTC and comfort.
     pub score: f64,
+    /// 1 without an at-fault collision, 0 after one with an agent,
+    /// `static_object_collision_score` (0.5) after one with a static object only.
     pub no_at_fault_collision: f64,
+    /// 1 while every footprint stays in the drivable polygons, else 0.
     pub drivable_area: f64,
+    /// 1, 0.5 or 0 for the longest run the centre travels outside on-route lanes (by default
+    /// under 2 m, under 6 m, longer).
     pub driving_direction: f64,
     /// Normalised progress in [0, 1].
     pub progress: f64,
     /// Raw progress along the centerline (m, ≥ 0).
     pub progress_m: f64,
+    /// 1 when no projected ego box hits a relevant object within the TTC offsets, else 0.
     pub ttc: f64,
+    /// 1 when every nuPlan comfort bound holds over the candidate, else 0.
     pub comfortable: f64,
     /// Time of the first at-fault collision after t0 (s).
     pub time_to_at_fault_collision: Option<f64>,
@@ -159,6 +182,7 @@ fn relative_angle(pose: &Pose, p: [f64; 2]) -> Option<f64> {
 }
 
 impl PdmScorer {
+    /// A scorer with `cfg`; buffers and comfort filters are built at the first call.
     pub fn new(cfg: ScorerConfig) -> Self {
         Self {
             cfg,
@@ -171,6 +195,7 @@ impl PdmScorer {
         }
     }
 
+    /// Weights and thresholds this scorer applies.
     pub fn config(&self) -> &ScorerConfig {
         &self.cfg
     }

@@ -7,6 +7,7 @@ use crate::geometry::{OrientedBox, Pose};
 /// Axis-aligned box `[min_x, min_y, max_x, max_y]` (m).
 pub type Aabb = [f64; 4];
 
+/// Bounding box of `points`; for no points the empty box `[∞, ∞, −∞, −∞]`, which overlaps nothing.
 pub fn aabb_of(points: &[[f64; 2]]) -> Aabb {
     let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for p in points {
@@ -32,6 +33,7 @@ pub fn aabb_point_distance(a: &Aabb, p: [f64; 2]) -> f64 {
 
 /// Corner order of [`Rect`]: front-left, front-right, rear-right, rear-left.
 pub const FRONT_LEFT: usize = 0;
+/// Index of the front-right corner in [`Rect::corners`].
 pub const FRONT_RIGHT: usize = 1;
 
 /// An oriented rectangle with its corners and bounding box computed once.
@@ -39,17 +41,21 @@ pub const FRONT_RIGHT: usize = 1;
 pub struct Rect {
     /// Corners in front-left, front-right, rear-right, rear-left order.
     pub corners: [[f64; 2]; 4],
+    /// Centre (m).
     pub center: [f64; 2],
     /// Heading of the box (rad).
     pub heading: f64,
+    /// Bounding box of the corners.
     pub aabb: Aabb,
 }
 
 impl Rect {
+    /// The `length × width` rectangle (m) centred on `center` and aligned with its heading.
     pub fn new(center: Pose, length: f64, width: f64) -> Self {
         Self::from_box(&OrientedBox::new(center, length, width))
     }
 
+    /// The box's rectangle, corners and bounding box precomputed.
     pub fn from_box(b: &OrientedBox) -> Self {
         let corners = b.corners();
         Self { corners, center: b.center.point(), heading: b.center.heading, aabb: aabb_of(&corners) }
@@ -86,6 +92,7 @@ impl Rect {
         true
     }
 
+    /// Whether `p` lies inside the rectangle or on its boundary.
     pub fn contains_point(&self, p: [f64; 2]) -> bool {
         // Inside a convex quadrilateral iff on the same side of all four edges.
         let mut sign = 0.0;
@@ -103,6 +110,7 @@ impl Rect {
         true
     }
 
+    /// The four edges as corner pairs, in corner order (front, right side, rear, left side).
     pub fn edges(&self) -> [([f64; 2], [f64; 2]); 4] {
         let c = &self.corners;
         [(c[0], c[1]), (c[1], c[2]), (c[2], c[3]), (c[3], c[0])]
@@ -146,6 +154,7 @@ fn project_corners(c: &[[f64; 2]; 4], axis: [f64; 2]) -> (f64, f64) {
     (lo, hi)
 }
 
+/// Distance from `p` to the closed segment `a`–`b` (to `a` when the segment is a point).
 pub fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let d = [b[0] - a[0], b[1] - a[1]];
     let len2 = d[0] * d[0] + d[1] * d[1];
@@ -172,6 +181,7 @@ pub fn segments_intersect(a0: [f64; 2], a1: [f64; 2], b0: [f64; 2], b1: [f64; 2]
     on(b0, b1, a0, d1) || on(b0, b1, a1, d2) || on(a0, a1, b0, d3) || on(a0, a1, b1, d4)
 }
 
+/// Distance between the closed segments `a0`–`a1` and `b0`–`b1` (0 when they share a point).
 pub fn segment_distance(a0: [f64; 2], a1: [f64; 2], b0: [f64; 2], b1: [f64; 2]) -> f64 {
     if segments_intersect(a0, a1, b0, b1) {
         return 0.0;
@@ -188,7 +198,9 @@ const RING_CHUNK: usize = 8;
 /// A simple polygon given by its ring (closing vertex not repeated) and bounding box.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Ring {
+    /// Vertices in order (global, m), the closing vertex not repeated.
     pub points: Vec<[f64; 2]>,
+    /// Bounding box of the vertices.
     pub aabb: Aabb,
     /// Bounding box of edges `[k·RING_CHUNK, (k+1)·RING_CHUNK)`: lane polygons have hundreds of
     /// vertices, and a ray only meets the few chunks that span the query's y.
@@ -196,6 +208,7 @@ pub struct Ring {
 }
 
 impl Ring {
+    /// A ring from its vertices; a repeated closing vertex is dropped.
     pub fn new(mut points: Vec<[f64; 2]>) -> Self {
         if points.len() > 1 && points.first() == points.last() {
             points.pop();
@@ -214,6 +227,7 @@ impl Ring {
         Self { points, aabb, chunks }
     }
 
+    /// The exterior ring of `poly` (holes are ignored).
     pub fn from_polygon(poly: &geo::Polygon<f64>) -> Self {
         Self::new(poly.exterior().coords().map(|c| [c.x, c.y]).collect())
     }
@@ -322,6 +336,8 @@ pub struct Corridor {
 }
 
 impl Corridor {
+    /// The corridor of `line` (m, global) at `half_width` on either side. A one-point line gives a
+    /// disc; a zero-length end segment gets no cap.
     pub fn new(line: &[[f64; 2]], half_width: f64) -> Self {
         let points = line.to_vec();
         let n = points.len();
@@ -346,10 +362,12 @@ impl Corridor {
         Self { points, segment_aabbs, caps, half_width, aabb }
     }
 
+    /// The buffered polyline.
     pub fn points(&self) -> &[[f64; 2]] {
         &self.points
     }
 
+    /// Whether the rectangle overlaps the corridor (touching counts).
     pub fn intersects_rect(&self, r: &Rect) -> bool {
         if !aabb_overlap(&self.aabb, &r.aabb, self.half_width) {
             return false;
@@ -364,6 +382,7 @@ impl Corridor {
             })
     }
 
+    /// Whether the polygon comes within `half_width` of the polyline or overlaps an end cap.
     pub fn intersects_ring(&self, ring: &Ring) -> bool {
         aabb_overlap(&self.aabb, &ring.aabb, self.half_width)
             && (ring.polyline_distance(&self.points) <= self.half_width

@@ -32,6 +32,10 @@ pub struct CachedLqr {
 }
 
 impl CachedLqr {
+    /// A tracker with `params`.
+    ///
+    /// # Panics
+    /// If `params` fail [`LqrParams::validate`].
     pub fn new(params: LqrParams) -> Self {
         let tracker = LqrTracker::new(params);
         Self { params, tracker }
@@ -69,6 +73,8 @@ impl Default for ProposalSimulator {
 }
 
 impl ProposalSimulator {
+    /// A simulator with the given tracker tuning and motion-model constants (panics, as
+    /// [`LqrTracker::new`], on invalid `lqr`).
     pub fn new(lqr: LqrParams, bicycle: BicycleParams) -> Self {
         Self { tracker: CachedLqr::new(lqr), motion: KinematicBicycle::new(bicycle), states: Vec::new() }
     }
@@ -109,6 +115,8 @@ impl ProposalSimulator {
         &self.states
     }
 
+    /// `states()[p][k]`: simulated ego state of proposal `p` at step `k` of the last
+    /// [`ProposalSimulator::simulate`] (k = 0 is the current state).
     pub fn states(&self) -> &[Vec<EgoState>] {
         &self.states
     }

@@ -52,8 +52,10 @@ fn right_sidewalk(ctx: &Ctx, c: &Corridor) -> f64 {
 
 /// Random draws and id bookkeeping for one candidate.
 pub struct Ctx {
+    /// The candidate's random stream (seeded per attempt by [`super::attempt_seed`]).
     pub rng: ChaCha8Rng,
     next_id: u32,
+    /// Free-text notes on what was drawn; they become the scenario's notes.
     pub notes: Vec<String>,
     /// Settings of the long-tail generators.
     pub long_tail: super::longtail_config::LongTailConfig,
@@ -63,6 +65,8 @@ pub struct Ctx {
 }
 
 impl Ctx {
+    /// A context drawing from `rng`, with default long-tail settings, the ordinary variant, and
+    /// agent ids counting from 1 (id 0 is left to the expert).
     pub fn new(rng: ChaCha8Rng) -> Self {
         Self { rng, next_id: 1, notes: vec![], long_tail: Default::default(), hard: false }
     }
@@ -138,8 +142,11 @@ impl Ctx {
 
 /// A map and world ready to be rolled out.
 pub struct Draft {
+    /// The built map.
     pub map: Map,
+    /// The world to roll out; vehicle 0 is the expert.
     pub world: World,
+    /// The generator's notes, carried into [`Scenario::notes`].
     pub notes: Vec<String>,
 }
 
