@@ -108,6 +108,10 @@ pub struct ProposalGenerator {
     idm_states: Vec<Vec<IdmState>>,
     leaders: Vec<Vec<Leader>>,
     corridors: Vec<Option<Corridor>>,
+    /// Per lateral path, whether each map lane's polygon meets its corridor (`None`: not yet
+    /// tested). Lane footprints (red lights) do not move, so the test holds for every step of
+    /// the corridor's life; a recorded map's lane polygons have hundreds of edges.
+    corridor_lanes: Vec<Vec<Option<bool>>>,
     /// Scratch: (object index, progress along the path) of corridor objects.
     corridor_objects: Vec<(usize, f64)>,
     /// Steps unrolled so far in the current iteration.
@@ -128,6 +132,7 @@ impl ProposalGenerator {
             idm_states: Vec::new(),
             leaders: Vec::new(),
             corridors: Vec::new(),
+            corridor_lanes: Vec::new(),
             corridor_objects: Vec::new(),
             unrolled: 0,
         }
@@ -152,6 +157,7 @@ impl ProposalGenerator {
         self.idm_states = vec![vec![IdmState::default(); steps]; n];
         self.leaders = vec![vec![Leader::default(); steps]; n];
         self.corridors = vec![None; self.paths.len()];
+        self.corridor_lanes = vec![Vec::new(); self.paths.len()];
     }
 
     /// Whether the lateral paths are set.
@@ -288,6 +294,8 @@ impl ProposalGenerator {
             let end = start + self.idm.max_target_velocity().abs() * horizon;
             let line = self.paths[lateral].substring(start, end);
             self.corridors[lateral] = Some(Corridor::new(&line, vehicle.width / 2.0));
+            self.corridor_lanes[lateral].clear();
+            self.corridor_lanes[lateral].resize(rings.lanes.len(), None);
         }
         let Some(corridor) = &self.corridors[lateral] else { return };
         self.corridor_objects.clear();
@@ -297,7 +305,10 @@ impl ProposalGenerator {
             }
             let inside = match &o.footprint {
                 Footprint::Rect(_) => obs.rect_at(o, step).is_some_and(|r| corridor.intersects_rect(&r)),
-                Footprint::Lane { lane, .. } => corridor.intersects_ring(&rings.lanes[*lane]),
+                Footprint::Lane { lane, .. } => match self.corridor_lanes[lateral].get_mut(*lane) {
+                    Some(known) => *known.get_or_insert_with(|| corridor.intersects_ring(&rings.lanes[*lane])),
+                    None => corridor.intersects_ring(&rings.lanes[*lane]),
+                },
             };
             if inside {
                 let progress = self.paths[lateral].project(obs.centroid_at(o, step));

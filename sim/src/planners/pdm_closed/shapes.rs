@@ -24,6 +24,14 @@ pub fn aabb_overlap(a: &Aabb, b: &Aabb, margin: f64) -> bool {
     a[0] - margin <= b[2] && b[0] - margin <= a[2] && a[1] - margin <= b[3] && b[1] - margin <= a[3]
 }
 
+/// Distance between two boxes (0 when they overlap): a lower bound of the distance between
+/// anything inside them.
+pub fn aabb_distance(a: &Aabb, b: &Aabb) -> f64 {
+    let dx = (a[0] - b[2]).max(b[0] - a[2]).max(0.0);
+    let dy = (a[1] - b[3]).max(b[1] - a[3]).max(0.0);
+    dx.hypot(dy)
+}
+
 /// Distance from a point to a box (0 inside).
 pub fn aabb_point_distance(a: &Aabb, p: [f64; 2]) -> f64 {
     let dx = (a[0] - p[0]).max(p[0] - a[2]).max(0.0);
@@ -276,9 +284,16 @@ impl Ring {
         if r.corners.iter().any(|&c| self.contains(c)) || self.points.first().is_some_and(|&p| r.contains_point(p)) {
             return 0.0;
         }
+        // Chunks whose box is farther than the nearest edge so far cannot hold a nearer edge.
+        let n = self.points.len();
         let mut d = f64::INFINITY;
-        for (a, b) in self.edges() {
-            d = d.min(r.segment_distance(a, b));
+        for (k, bb) in self.chunks.iter().enumerate() {
+            if aabb_distance(bb, &r.aabb) > d {
+                continue;
+            }
+            for i in k * RING_CHUNK..((k + 1) * RING_CHUNK).min(n) {
+                d = d.min(r.segment_distance(self.points[i], self.points[(i + 1) % n]));
+            }
         }
         d
     }
@@ -301,6 +316,25 @@ impl Ring {
             }
         }
         d
+    }
+
+    /// Whether the polyline comes within `distance` of the polygon (touching or inside counts):
+    /// `polyline_distance(line) <= distance`, with the pairs of a segment and an edge chunk whose
+    /// boxes are farther apart than `distance` skipped. A lane polygon of a recorded map has
+    /// hundreds of edges and a corridor tens of segments; few pairs are near.
+    /// `segment_aabbs[i]` is the box of `line[i]`–`line[i + 1]`.
+    pub fn within_polyline(&self, line: &[[f64; 2]], segment_aabbs: &[Aabb], distance: f64) -> bool {
+        if line.iter().any(|&p| self.contains(p)) {
+            return true;
+        }
+        let n = self.points.len();
+        line.windows(2).zip(segment_aabbs).any(|(w, bb)| {
+            self.chunks.iter().enumerate().any(|(k, chunk)| {
+                aabb_overlap(bb, chunk, distance)
+                    && (k * RING_CHUNK..((k + 1) * RING_CHUNK).min(n))
+                        .any(|i| segment_distance(self.points[i], self.points[(i + 1) % n], w[0], w[1]) <= distance)
+            })
+        })
     }
 
     /// Area-weighted centroid (shoelace); the vertex mean for degenerate rings.
@@ -385,7 +419,7 @@ impl Corridor {
     /// Whether the polygon comes within `half_width` of the polyline or overlaps an end cap.
     pub fn intersects_ring(&self, ring: &Ring) -> bool {
         aabb_overlap(&self.aabb, &ring.aabb, self.half_width)
-            && (ring.polyline_distance(&self.points) <= self.half_width
+            && (ring.within_polyline(&self.points, &self.segment_aabbs, self.half_width)
                 || self.caps.iter().any(|c| ring.rect_distance(c) == 0.0))
     }
 }
@@ -403,6 +437,46 @@ mod tests {
         assert!(a.intersects(&b.translated([-2.5, 0.0])));
         assert!(a.contains_point([1.9, 0.9]) && !a.contains_point([2.1, 0.0]));
         assert!((a.segment_distance([0.0, 3.0], [5.0, 3.0]) - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pruned_polygon_tests_agree_with_the_full_scan() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for case in 0..400 {
+            // A wobbly lane-like ring of 20–300 vertices and a corridor line of 2–30 points.
+            let n = rng.random_range(20..300);
+            let (cx, cy) = (rng.random_range(-20.0..20.0), rng.random_range(-20.0..20.0));
+            let ring = Ring::new(
+                (0..n)
+                    .map(|i| {
+                        let a = i as f64 / n as f64 * std::f64::consts::TAU;
+                        let r = rng.random_range(3.0..12.0);
+                        [cx + 2.0 * r * a.cos(), cy + r * a.sin()]
+                    })
+                    .collect(),
+            );
+            let m = rng.random_range(2..30);
+            let mut p = [rng.random_range(-60.0..60.0), rng.random_range(-60.0..60.0)];
+            let line: Vec<[f64; 2]> = (0..m)
+                .map(|_| {
+                    p = [p[0] + rng.random_range(-4.0..4.0), p[1] + rng.random_range(-4.0..4.0)];
+                    p
+                })
+                .collect();
+            let boxes: Vec<Aabb> = line.windows(2).map(aabb_of).collect();
+            let rect = Rect::new(Pose::new(p[0], p[1], rng.random_range(-3.0..3.0)), 5.0, 2.0);
+            let brute = if rect.corners.iter().any(|&c| ring.contains(c)) || rect.contains_point(ring.points[0]) {
+                0.0
+            } else {
+                ring.edges().map(|(a, b)| rect.segment_distance(a, b)).fold(f64::INFINITY, f64::min)
+            };
+            assert!((ring.rect_distance(&rect) - brute).abs() < 1e-9, "case {case}");
+            let d = ring.polyline_distance(&line);
+            for t in [0.0, 0.5, 1.0, 2.0, d, d * 0.999, d * 1.001] {
+                assert_eq!(ring.within_polyline(&line, &boxes, t), d <= t, "case {case}: distance {d}, threshold {t}");
+            }
+        }
     }
 
     #[test]
