@@ -88,6 +88,8 @@ for part in adapters lora; do
 done
 install -m 0644 "$repo/deploy/sysusers.d/asyncdriver.conf" "$root/usr/lib/sysusers.d/asyncdriver.conf"
 install -m 0644 "$repo/README.md" "$root$docdir/README.md"
+install -m 0644 "$repo/ARCHITECTURE.md" "$root$docdir/ARCHITECTURE.md"
+install -D -m 0644 "$repo/docs/simulator.md" "$root$docdir/docs/simulator.md"
 
 if [[ "$fetch_model" == 1 ]]; then
     bash "$repo/scripts/fetch-model.sh" "$root$statedir/models" >/dev/null
