@@ -74,7 +74,7 @@ impl Attention {
             Some(mask) if !last_only => scores.broadcast_add(mask)?,
             _ => scores,
         };
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = super::elementwise::softmax_last_dim(&scores)?;
         let t_q = probs.dim(2)?;
         // (b, heads, t_q, hd) → (b, t_q, heads·hd)
         let out = probs.matmul(&v.contiguous()?)?.transpose(1, 2)?.reshape((b, t_q, self.num_heads * self.head_dim))?;

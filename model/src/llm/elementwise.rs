@@ -1,4 +1,4 @@
-//! SwiGLU as one fused CPU op with a vectorising `exp`.
+//! SwiGLU and softmax as fused CPU ops with a vectorising `exp`.
 //!
 //! candle's CPU `silu` calls libm's scalar `expf` per element, and SwiGLU ran as separate passes
 //! over strided views of the joined [gate | up] product (perf: silu 8.6 % of a bf16 bench run on
@@ -6,9 +6,11 @@
 //! 16-lane AVX-512 (or 8-lane AVX2) code in the function built for those features, chosen at run
 //! time: a 64 × 1536 SwiGLU took 0.065 ms instead of 0.25–0.5 ms.
 //!
-//! Attention's softmax stays candle's (10.5 % of the same run): a fused one with lane-wise partial
-//! sums made a KV-cached continuation and the longer uncached forward differ in the last bits,
-//! which an f16 model's activation rounding amplified to 1e-3 (candle's: bit for bit equal there).
+//! Attention's softmax is one pass per row with the same [`exp`] (candle's called libm's scalar
+//! `expf`: 6 % of a bf16 bench run on AVX512-BF16). Its sum stays sequential: a KV-cached
+//! continuation and the longer uncached forward must give the same bits (an f16 model's
+//! activation rounding amplified a last-bit difference to 1e-3), and lane-wise partial sums broke
+//! that.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 
@@ -128,6 +130,89 @@ pub fn swiglu(joined: &Tensor) -> Result<Tensor> {
     Ok((candle_nn::ops::silu(&gate)? * up)?)
 }
 
+/// softmax over each row of `width` values, in place: max, then e^(x − max) vectorised, then the
+/// sum, then the division.
+fn softmax_rows(data: &mut [f32], width: usize) {
+    #[inline(always)]
+    fn rows(data: &mut [f32], width: usize) {
+        for row in data.chunks_exact_mut(width) {
+            // Max in 16 lanes (max is exact in any order; the lanes let it vectorise).
+            let mut lane_max = [f32::NEG_INFINITY; 16];
+            let mut chunks = row.chunks_exact(16);
+            for chunk in &mut chunks {
+                for (m, &v) in lane_max.iter_mut().zip(chunk) {
+                    *m = m.max(v);
+                }
+            }
+            let max = chunks.remainder().iter().chain(&lane_max).fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            for v in row.iter_mut() {
+                *v = exp(*v - max);
+            }
+            // Sequential, in column order: the masked columns after a causal row's last key are
+            // exact zeros, which leave the sum unchanged, so a cached continuation and the
+            // longer uncached forward give the same bits.
+            let mut sum = 0f32;
+            for &v in row.iter() {
+                sum += v;
+            }
+            for v in row.iter_mut() {
+                *v /= sum;
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(data: &mut [f32], width: usize) {
+            rows(data, width)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(data: &mut [f32], width: usize) {
+            rows(data, width)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { avx512(data, width) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { avx2(data, width) };
+        }
+    }
+    rows(data, width)
+}
+
+/// softmax over the last dimension of a contiguous f32 CPU tensor.
+struct SoftmaxLastDim;
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let Some(&width) = layout.shape().dims().last() else { candle_core::bail!("softmax needs a rank ≥ 1 input") };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("softmax needs a contiguous input")
+        };
+        let mut out = storage.as_slice::<f32>()?[start..end].to_vec();
+        // Rows are independent, so splitting them between threads changes no value.
+        if let Some(rows_per_task) = 16_384usize.checked_div(width) {
+            use rayon::prelude::*;
+            out.par_chunks_mut(rows_per_task.max(1) * width).for_each(|chunk| softmax_rows(chunk, width));
+        }
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+}
+
+/// softmax over the last dimension: the fused op above for f32 on the CPU, candle's elsewhere.
+pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        return Ok(xs.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)?);
+    }
+    Ok(candle_nn::ops::softmax_last_dim(xs)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,6 +236,32 @@ mod tests {
         assert!(exp(f32::INFINITY).is_finite() && exp(f32::INFINITY) > 1e38);
         assert!(exp(f32::NAN).is_nan());
         assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
+    fn fused_softmax_matches_candles_and_ignores_trailing_masked_columns() {
+        let dev = Device::Cpu;
+        // 37 columns: not a multiple of any vector width.
+        let x = Tensor::randn(0f32, 4.0, (3, 7, 37), &dev).unwrap();
+        let got = softmax_last_dim(&x).unwrap();
+        assert!(max_diff(&got, &candle_nn::ops::softmax_last_dim(&x).unwrap()) < 1e-6);
+        // A row with −∞ columns appended (a causal mask's tail) gives bit for bit the same values
+        // in its first columns and exact zeros after them.
+        let tail = Tensor::full(f32::NEG_INFINITY, (3, 7, 11), &dev).unwrap();
+        let longer = softmax_last_dim(&Tensor::cat(&[&x, &tail], 2).unwrap()).unwrap();
+        let head = longer.narrow(2, 0, 37).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(head, got.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert!(
+            longer
+                .narrow(2, 37, 11)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .all(|&v| v == 0.0)
+        );
     }
 
     #[test]
