@@ -248,7 +248,22 @@ mod tests {
         let path = dir.join("s.json");
         write_json(&path, &v).unwrap();
         let back: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(back, v);
+        // serde_json's default float parser may land one ulp off (its exact `float_roundtrip`
+        // feature is not enabled), and the process's CPU seconds are arbitrary floats.
+        fn same(a: &Value, b: &Value) -> bool {
+            match (a, b) {
+                (Value::Number(x), Value::Number(y)) => match (x.as_f64(), y.as_f64()) {
+                    (Some(x), Some(y)) => (x - y).abs() <= 1e-12 * x.abs().max(1.0),
+                    _ => x == y,
+                },
+                (Value::Object(x), Value::Object(y)) => {
+                    x.len() == y.len() && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| same(v, w)))
+                }
+                (Value::Array(x), Value::Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(v, w)| same(v, w)),
+                _ => a == b,
+            }
+        }
+        assert!(same(&back, &v), "{back} != {v}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
